@@ -1,0 +1,36 @@
+# Two entry points for a fresh machine: `make demo` and `make test` (see README.md).
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP_RUN   := $(VENV)/.installed-runtime
+STAMP_TRAIN := $(VENV)/.installed-train
+
+.PHONY: demo test bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+$(STAMP_RUN): pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q -e .
+	touch $@
+
+$(STAMP_TRAIN): pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q -e '.[train,dev]'
+	touch $@ $(STAMP_RUN)
+
+## demo: install the runtime (no torch) and run the main job on the embedded default
+demo: $(STAMP_RUN)
+	$(BIN)/deepmp-edge demo --out out/demo
+
+## test: install runtime + training extras and run the whole test suite
+test: $(STAMP_TRAIN)
+	$(BIN)/python -m pytest -q tests
+
+## bench: the quick benchmarks CI prints
+bench: $(STAMP_TRAIN)
+	$(BIN)/deepmp-edge bench latency --quick
+	$(BIN)/deepmp-edge bench accuracy --quick
+
+clean:
+	rm -rf $(VENV) out .pytest_cache
