@@ -370,9 +370,10 @@ def condition(
     """
     cfg = dist.config
     zz = np.atleast_1d(as_array("z", z, ndim=(0, 1)))
-    qq = as_array("q", q, ndim=(1, 2)).reshape(-1, cfg.n_joints) if np.ndim(q) else None
-    if qq is None or qq.shape != (len(zz), cfg.n_joints):
-        raise ValueError(f"q: expected shape ({len(zz)}, {cfg.n_joints}), got {np.shape(q)}")
+    qq = as_array("q", q, ndim=(1, 2))
+    if qq.size != len(zz) * cfg.n_joints:
+        raise ValueError(f"q: expected shape ({len(zz)}, {cfg.n_joints}), got {qq.shape}")
+    qq = qq.reshape(len(zz), cfg.n_joints)
     h = observation_matrix(zz, cfg)  # [V*7, 7N]
     r = np.asarray(obs_var, dtype=float)
     r = np.diag(np.broadcast_to(r, (h.shape[0],))) if r.ndim <= 1 else r
