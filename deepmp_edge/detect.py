@@ -1,0 +1,143 @@
+"""Classical perception of the phantom: nipple from depth and colour, WPP target disk, edge points.
+
+No learning: the geometry comes from the depth image through the shared camera model, the
+nipple is refined as the darkest blob near the top of the dome. Used by the planner (wedge-path
+targets relative to the detected nipple) and by the classical baseline of the benchmarks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Intrinsics, depth_to_points, project, transform_points
+from .preprocess import IMAGE_SIZE, TARGET_COLOUR
+
+__all__ = ["Detection", "DetectionError", "height_map", "detect_nipple", "detect_target_disk", "edge_point"]
+
+#: Points higher than this above the table belong to an object on it, metres.
+OBJECT_HEIGHT = 0.008
+
+
+class DetectionError(RuntimeError):
+    """No phantom (or no target disk) could be found in the image."""
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A detected point: pixel (u, v) in the input image and position in the base frame."""
+
+    pixel: np.ndarray
+    position: np.ndarray
+
+
+def height_map(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> np.ndarray:
+    """Height above the table of every pixel, shape (H, W); NaN where depth is invalid."""
+    pts, uv = depth_to_points(depth, intr)
+    base = transform_points(extrinsics, pts)
+    h = np.full((intr.height, intr.width), np.nan)
+    h[uv[:, 1], uv[:, 0]] = base[:, 2] - table_height
+    return h
+
+
+def detect_nipple(
+    rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0
+) -> Detection:
+    """Find the nipple: the darkest small blob among the highest pixels of the largest raised object.
+
+    Parameters
+    ----------
+    rgb : array, shape (H, W, 3), uint8
+    depth : array, shape (H, W), metres, 0 = invalid
+
+    Raises
+    ------
+    DetectionError
+        When nothing higher than :data:`OBJECT_HEIGHT` stands on the table.
+    """
+    import cv2
+
+    h = height_map(depth, intr, extrinsics, table_height)
+    h_filled = cv2.medianBlur(np.nan_to_num(h, nan=0.0).astype(np.float32), 5)
+    mask = (h_filled > OBJECT_HEIGHT).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask)
+    if n <= 1:
+        raise DetectionError("no object stands on the table")
+    biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    obj = labels == biggest
+    top = float(np.max(h_filled[obj]))
+    if top < 0.02:
+        raise DetectionError(f"the largest object is only {1000 * top:.0f} mm high: not a phantom")
+    # candidates: the upper part of the dome; nipple = darkest pixels there (grey level, blurred)
+    near_top = obj & (h_filled > top - 0.012)
+    grey = cv2.GaussianBlur(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32), (7, 7), 0)
+    vals = np.where(near_top, grey, np.inf)
+    thresh = np.percentile(grey[near_top], 5)
+    dark = near_top & (vals <= thresh)
+    v, u = np.nonzero(dark)
+    if len(u) == 0:
+        v, u = np.nonzero(near_top)
+    pix = np.array([np.median(u), np.median(v)])
+    # 3-D position: median of valid back-projected points in a small window
+    pts, uv = depth_to_points(depth, intr)
+    win = np.all(np.abs(uv - pix) <= 4, axis=1)
+    if not np.any(win):
+        raise DetectionError("no valid depth at the detected nipple")
+    pos = np.median(transform_points(extrinsics, pts[win]), axis=0)
+    return Detection(pixel=pix, position=pos)
+
+
+def detect_target_disk(image256: np.ndarray, tol: int = 40) -> np.ndarray:
+    """Pixel (u, v) of the brown WPP target disk in a 256x256 RGB image.
+
+    Raises
+    ------
+    DetectionError
+        When no pixel is within ``tol`` of the disk's colour.
+    """
+    img = np.asarray(image256).astype(int)
+    dist = np.abs(img - np.array(TARGET_COLOUR)).sum(axis=2)
+    v, u = np.nonzero(dist < tol)
+    if len(u) < 5:
+        raise DetectionError("no target disk in the image")
+    # keep the cluster around the strongest response (robust to a few stray skin pixels)
+    best = np.argmin(dist[v, u])
+    keep = (np.abs(u - u[best]) < 12) & (np.abs(v - v[best]) < 12)
+    return np.array([u[keep].mean(), v[keep].mean()])
+
+
+def edge_point(
+    nipple: np.ndarray,
+    angle: float,
+    depth: np.ndarray,
+    intr: Intrinsics,
+    extrinsics: np.ndarray,
+    inset: float = 0.01,
+    table_height: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Walk from the nipple along ``angle`` (base frame, rad) to where the dome meets the table.
+
+    Returns
+    -------
+    position : array (3,), base frame, ``inset`` metres inside the footprint's edge, on the table
+    pixel256 : array (2,), its pixel in the 256x256 network image
+    """
+    h = height_map(depth, intr, extrinsics, table_height)
+    direction = np.array([np.cos(angle), np.sin(angle), 0.0])
+    steps = np.arange(0.0, 0.15, 0.002)
+    pts = nipple[None, :] * np.array([1, 1, 0]) + steps[:, None] * direction
+    pts[:, 2] = table_height
+    cam = transform_points(np.linalg.inv(extrinsics), pts)
+    uv = project(cam, intr)
+    ui = np.clip(np.round(uv[:, 0]).astype(int), 0, intr.width - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(int), 0, intr.height - 1)
+    heights = h[vi, ui]
+    inside = np.nan_to_num(heights, nan=1.0) > OBJECT_HEIGHT
+    first_out = int(np.argmin(inside)) if not inside.all() else len(steps) - 1
+    r = max(steps[first_out] - inset, 0.0)
+    pos = nipple * np.array([1, 1, 0]) + r * direction
+    pos[2] = table_height
+    pix = project(transform_points(np.linalg.inv(extrinsics), pos[None]), intr)[0]
+    scale = np.array([IMAGE_SIZE / intr.width, IMAGE_SIZE / intr.height])
+    return pos, (pix + 0.5) * scale - 0.5

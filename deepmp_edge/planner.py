@@ -1,0 +1,266 @@
+"""The edge planner: an RGB-D frame from the home pose -> a verified, timed joint trajectory.
+
+Pipeline (no torch anywhere): validate inputs -> shared preprocessing -> onnxruntime zoo model
+(weights, trajectory, OOD score) -> refuse out-of-distribution images -> collision scene from the
+depth image -> motion-safety stage (start-state conditioning, joint-limit projection, collision
+check, retiming, independent verification). A :class:`Planner` loads each zoo model once and plans
+repeatedly, so a ROS node keeps one warm process.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import preprocess
+from .camera import Intrinsics
+from .inputs import check_depth, check_image
+from .promp import ProMPConfig, trajectory_to_weights
+from .robot import HOME, forward_kinematics, inverse_kinematics
+from .validate import InputError, as_array
+
+__all__ = ["Planner", "Plan", "OutOfDistribution", "TASKS"]
+
+TASKS = ("rtp", "wpp")
+
+
+class OutOfDistribution(RuntimeError):
+    """The image is unlike the model's training images: no trajectory is produced."""
+
+    def __init__(self, model_id: str, score: float, threshold: float):
+        super().__init__(
+            f"refused: image is out of distribution for {model_id} "
+            f"(reconstruction error {score:.5f} > threshold {threshold:.5f})"
+        )
+        self.model_id, self.score, self.threshold = model_id, score, threshold
+
+
+@dataclass
+class Plan:
+    """One verified segment.
+
+    Attributes
+    ----------
+    task : 'rtp' or 'wpp'
+    model_id, sha256 : the zoo model that produced it
+    safe : safety.SafePlan (1 kHz t, q, qd, qdd and the SafetyReport)
+    weights : array (7 N,), the model's ProMP weights (for d-DMP: the ProMP fit of its rollout)
+    weight_cov : array (7 N, 7 N), the card's test-residual covariance (uncertainty band)
+    raw_trajectory : array (T, 7), the model's trajectory before the safety stage
+    ood_score, ood_threshold : float
+    target_pixel : array (2,) in the 256x256 network image (WPP), else None
+    contact_end : array (3,), contact point of the final sample, base frame
+    """
+
+    task: str
+    model_id: str
+    sha256: str
+    safe: object
+    weights: np.ndarray
+    weight_cov: np.ndarray
+    promp: ProMPConfig
+    raw_trajectory: np.ndarray
+    ood_score: float
+    ood_threshold: float
+    target_pixel: np.ndarray | None = None
+    contact_end: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def duration(self) -> float:
+        return float(self.safe.t[-1])
+
+    def extra(self) -> dict:
+        """What the plan file records beside the trajectory."""
+        return {
+            "task": self.task,
+            "model": self.model_id,
+            "model_sha256": self.sha256,
+            "promp": self.promp.to_dict(),
+            "weights": self.weights.tolist(),
+            "ood_score": self.ood_score,
+            "ood_threshold": self.ood_threshold,
+            "target_pixel_256": None if self.target_pixel is None else self.target_pixel.tolist(),
+            "contact_end": self.contact_end.tolist(),
+        }
+
+
+class Planner:
+    """Loads zoo models once and turns RGB-D frames into safe plans.
+
+    Parameters
+    ----------
+    model : str
+        Zoo model name without the task, e.g. 'cnn_residual', 'cnn', 'fc', 'pointnet', 'ddmp'.
+    zoo_dir : path, optional
+        Folder with ``manifest.json`` (default: the committed zoo).
+    threads : int, optional
+        onnxruntime intra-op threads.
+    safety_config : safety.SafetyConfig, optional
+        Default: ``SafetyConfig.load()``.
+    intrinsics : camera.Intrinsics, optional
+        Overrides the camera recorded in the zoo card.
+    """
+
+    def __init__(
+        self,
+        model: str = "cnn_residual",
+        zoo_dir: str | Path | None = None,
+        threads: int | None = None,
+        safety_config: object | None = None,
+        intrinsics: Intrinsics | None = None,
+    ):
+        import safety
+
+        from .zoo import ZOO_DIR, load_manifest
+
+        self.model = model
+        self.zoo_dir = Path(zoo_dir) if zoo_dir is not None else ZOO_DIR
+        self.threads = threads
+        self.safety_config = safety_config if safety_config is not None else safety.SafetyConfig.load()
+        self._intrinsics = intrinsics
+        self._manifest = load_manifest(self.zoo_dir)
+        self._models: dict[str, object] = {}
+
+    # -- zoo -------------------------------------------------------------------------------
+    def model_id(self, task: str) -> str:
+        if task not in TASKS:
+            raise InputError(f"task: expected one of {', '.join(TASKS)}, got {task!r}")
+        mid = f"{self.model}-{task}"
+        if mid not in self._manifest["models"]:
+            have = sorted(m for m in self._manifest["models"] if m.endswith(f"-{task}") and not m.startswith("ae-"))
+            raise InputError(f"model: no zoo model {mid!r} (available for {task}: {', '.join(have)})")
+        return mid
+
+    def zoo_model(self, task: str):
+        """The loaded (sha256-checked) zoo model for ``task``, created once."""
+        from .zoo import load_model
+
+        mid = self.model_id(task)
+        if mid not in self._models:
+            self._models[mid] = load_model(mid, self.zoo_dir, threads=self.threads)
+        return self._models[mid]
+
+    def intrinsics(self, task: str = "rtp") -> Intrinsics:
+        if self._intrinsics is not None:
+            return self._intrinsics
+        return Intrinsics.from_dict(self._manifest["models"][self.model_id(task)]["intrinsics"])
+
+    def extrinsics(self, task: str = "rtp") -> np.ndarray:
+        return np.asarray(self._manifest["models"][self.model_id(task)]["extrinsics"], dtype=float)
+
+    # -- planning --------------------------------------------------------------------------
+    def scene(self, depth: np.ndarray, task: str = "rtp"):
+        """Collision scene (table plane and phantom surface, base frame) from a depth image."""
+        import safety
+
+        return safety.scene_from_depth(depth, self.intrinsics(task), self.extrinsics(task))
+
+    def nipple_contact_state(self, image: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Joint state with the tactile patch on the detected nipple (the WPP start state)."""
+        from .detect import detect_nipple
+
+        det = detect_nipple(image, depth, self.intrinsics("wpp"), self.extrinsics("wpp"))
+        return inverse_kinematics(det.position, axis=np.array([0.0, 0.0, -1.0]), q0=HOME)
+
+    def wedge_target(self, image: np.ndarray, depth: np.ndarray, path: int) -> np.ndarray:
+        """Target pixel (256x256 image) of wedge path ``path`` (1-7) relative to the detected nipple."""
+        from .data.demos import WPP_ANGLES
+        from .detect import detect_nipple, edge_point
+
+        if not 1 <= int(path) <= len(WPP_ANGLES):
+            raise InputError(f"path: expected 1..{len(WPP_ANGLES)}, got {path}")
+        intr, ext = self.intrinsics("wpp"), self.extrinsics("wpp")
+        det = detect_nipple(image, depth, intr, ext)
+        _, pix = edge_point(det.position, float(WPP_ANGLES[int(path) - 1]), depth, intr, ext)
+        return pix
+
+    def plan(
+        self,
+        image: np.ndarray,
+        depth: np.ndarray,
+        task: str = "rtp",
+        target: np.ndarray | None = None,
+        path: int | None = None,
+        start_state: np.ndarray | None = None,
+        scene: object | None = None,
+    ) -> Plan:
+        """Plan one segment from an RGB-D frame taken at the home pose.
+
+        Parameters
+        ----------
+        image : array, shape (H, W, 3), uint8 RGB at the camera's resolution
+        depth : array, shape (H, W), float metres or uint16 millimetres
+        task : 'rtp' (home -> nipple) or 'wpp' (nipple -> phantom edge)
+        target : array (2,), WPP target pixel (u, v) in the 256x256 network image
+        path : int, WPP wedge-path number 1-7 (target relative to the detected nipple)
+        start_state : array (7,), the robot's current joints (default: HOME for RTP, the nipple
+            contact pose by IK for WPP)
+
+        Raises
+        ------
+        InputError : bad input
+        OutOfDistribution : the image is unlike the training images
+        safety.PlanRefused : the safety stage refused (report attached)
+        """
+        import safety
+
+        mid = self.model_id(task)
+        intr = self.intrinsics(task)
+        img = check_image(image, intr)
+        dep = check_depth(depth, intr)
+        zm = self.zoo_model(task)
+        card = zm.card
+        feeds: dict[str, np.ndarray] = {}
+        target_pixel = None
+        if task == "wpp":
+            if (target is None) == (path is None):
+                raise InputError("wpp: give exactly one of a target pixel or a wedge-path number")
+            target_pixel = as_array("target", target, shape=(2,)) if target is not None else self.wedge_target(img, dep, path)
+            if np.any(target_pixel < 0) or np.any(target_pixel >= preprocess.IMAGE_SIZE):
+                raise InputError(f"target: pixel {target_pixel.tolist()} is outside the 256x256 image")
+            small = preprocess.draw_target(preprocess.resize_image(img), target_pixel)
+            feeds["image"] = preprocess.image_tensor(small)
+            feeds["target"] = preprocess.target_tensor(target_pixel)
+        else:
+            if target is not None or path is not None:
+                raise InputError("rtp: --target and --path apply to the wpp task only")
+            feeds["image"] = preprocess.image_tensor(img)
+        if start_state is None:
+            start = HOME.copy() if task == "rtp" else self.nipple_contact_state(img, dep)
+        else:
+            start = as_array("start_state", start_state, shape=(7,))
+        names = set(zm.input_names)
+        if "points" in names:
+            feeds["points"] = preprocess.point_cloud(dep, intr, self.extrinsics(task))[None]
+        if "start" in names:
+            feeds["start"] = start[None].astype(np.float32)
+        out = zm.run(**feeds)
+
+        score = float(out["ood_score"][0])
+        threshold = float(card["ood"]["threshold"])
+        if not np.isfinite(score) or score > threshold:
+            raise OutOfDistribution(mid, score, threshold)
+
+        cfg = ProMPConfig.from_dict(card["promp"]) if "promp" in card else ProMPConfig.for_task(task)
+        raw = np.asarray(out["trajectory"][0], dtype=float)
+        weights = np.asarray(out["weights"][0], dtype=float) if "weights" in out else trajectory_to_weights(raw, cfg)
+        cov = np.asarray(card["residual_cov"], dtype=float)
+        scn = scene if scene is not None else self.scene(dep, task)
+        safe = safety.make_safe(weights, start, scn, task, self.safety_config, promp_config=cfg, weight_cov=cov)
+        contact, _ = forward_kinematics(safe.q[-1])
+        return Plan(
+            task=task,
+            model_id=mid,
+            sha256=card["sha256"],
+            safe=safe,
+            weights=weights,
+            weight_cov=cov,
+            promp=cfg,
+            raw_trajectory=raw,
+            ood_score=score,
+            ood_threshold=threshold,
+            target_pixel=target_pixel,
+            contact_end=contact,
+        )

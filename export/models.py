@@ -1,0 +1,359 @@
+"""PyTorch networks of the model zoo (the paper's Fig. 2), and the exported graph around them.
+
+Every network reads the frozen autoencoder bottleneck (B, 3, 32, 32) of the preprocessed image
+(:func:`deepmp_edge.preprocess.image_tensor`), except PointNet, which reads the point cloud
+(:func:`deepmp_edge.preprocess.point_cloud`). :class:`ZooGraph` wraps one head with its frozen
+autoencoder and the constant output map (ProMP basis matrix or DMP rollout map), so the ONNX
+graph goes from preprocessed inputs to ``weights``/``dmp_params``, ``trajectory`` and
+``ood_score`` in one piece.
+
+Departures from the reference (also written into each model card, see :data:`DEPARTURES`):
+ReLU activations and BatchNorm in the convolutional heads (the reference RTP CNN is linear apart
+from pooling), a 0.9 M-parameter FC head instead of 37.5 M, PointNet of our own design (the
+reference never released it), and a d-DMP trained through the DMP rollout with its outputs
+scaled by training-split statistics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = [
+    "HEADS",
+    "DEPARTURES",
+    "Autoencoder",
+    "ConvTrunk",
+    "CNNHead",
+    "FCHead",
+    "PointNetHead",
+    "DDMPHead",
+    "ZooGraph",
+    "build_head",
+]
+
+#: Head names of the zoo, in the order of the paper's tables.
+HEADS = ("cnn_residual", "cnn", "fc", "pointnet", "ddmp")
+
+DEPARTURES = {
+    "ae": "ReLU encoder/decoder as the reference; nearest-neighbour upsampling; trained on the "
+    "training split only (validation for early stopping).",
+    "cnn": "Conv 32/16/8 + Conv 4 as the reference but with BatchNorm and ReLU after every conv "
+    "(the reference RTP CNN is linear apart from pooling); dropout 0.25; Dense 64 ReLU; linear output.",
+    "cnn_residual": "The CNN trunk above; output = training-split mean weights (a constant of the "
+    "graph) + network residual. Unlike the reference it never reads the sample's region label.",
+    "fc": "Flatten 3072 -> Dense 256 -> 128 -> 64 (ReLU, dropout 0.25) -> output: 0.83 M parameters "
+    "instead of the reference's 13-layer 37.5 M stack, to keep the zoo a few MB.",
+    "pointnet": "Our own PointNet (the reference never released its code): points centred and scaled "
+    "by fixed workspace constants, shared MLP 3-64-128-256 (BatchNorm, ReLU), max pooling, Dense "
+    "128-64, output = training-split mean weights + residual.",
+    "ddmp": "The CNN trunk -> 182 DMP parameters (7 goals, 7 x 25 forcing weights), scaled by the "
+    "training-split mean and std of the DMP fits of the demos, trained through the linear DMP rollout "
+    "(trajectory RMSE, Ridge et al. 2020) instead of the reference's parameter loss; the rollout "
+    "starts from the `start` input.",
+}
+
+
+class Autoencoder(nn.Module):
+    """256x256x3 image -> 32x32x3 bottleneck -> 256x256x3 reconstruction (about 3.7 k parameters).
+
+    Encoder Conv 16, 8, 3 (3x3 'same', ReLU), each followed by 2x2 max-pooling; the decoder mirrors
+    it with nearest upsampling and ends in a sigmoid conv.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+
+        def conv(cin: int, cout: int) -> nn.Conv2d:
+            return nn.Conv2d(cin, cout, 3, padding=1)
+
+        self.encoder = nn.Sequential(
+            conv(3, 16), nn.ReLU(), nn.MaxPool2d(2),
+            conv(16, 8), nn.ReLU(), nn.MaxPool2d(2),
+            conv(8, 3), nn.ReLU(), nn.MaxPool2d(2),
+        )  # fmt: skip
+        self.decoder = nn.Sequential(
+            conv(3, 3), nn.ReLU(), nn.Upsample(scale_factor=2, mode="nearest"),
+            conv(3, 8), nn.ReLU(), nn.Upsample(scale_factor=2, mode="nearest"),
+            conv(8, 16), nn.ReLU(), nn.Upsample(scale_factor=2, mode="nearest"),
+            conv(16, 3), nn.Sigmoid(),
+        )  # fmt: skip
+
+    def encode(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 3, 256, 256) in [0, 1] -> bottleneck (B, 3, 32, 32)."""
+        return self.encoder(image)
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns (bottleneck (B, 3, 32, 32), reconstruction (B, 3, 256, 256))."""
+        z = self.encoder(image)
+        return z, self.decoder(z)
+
+    @staticmethod
+    def score(image: torch.Tensor, reconstruction: torch.Tensor) -> torch.Tensor:
+        """Mean squared reconstruction error per sample, shape (B,): the OOD score."""
+        return ((reconstruction - image) ** 2).mean(dim=(1, 2, 3))
+
+
+class ConvTrunk(nn.Module):
+    """Bottleneck (B, 3, 32, 32) -> 64 features: Conv 32/16/8 (pool, dropout) -> Conv 4 -> flatten."""
+
+    def __init__(self, dropout: float = 0.25) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        cin = 3
+        for cout in (32, 16, 8):
+            layers += [
+                nn.Conv2d(cin, cout, 3, padding=1),
+                nn.BatchNorm2d(cout),
+                nn.ReLU(),
+                nn.MaxPool2d(2),
+                nn.Dropout(dropout),
+            ]
+            cin = cout
+        layers += [nn.Conv2d(cin, 4, 3, padding=1), nn.BatchNorm2d(4), nn.ReLU(), nn.Flatten()]
+        self.net = nn.Sequential(*layers)  # [B, 4 * 4 * 4 = 64]
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.net(z)
+
+
+class _Head(nn.Module):
+    """Common interface: forward(features, target, start) -> raw output (B, n_out)."""
+
+    uses_target: bool = False
+    uses_points: bool = False
+    uses_start: bool = False
+
+
+class CNNHead(_Head):
+    """CNN deep-MP (optionally residual on a constant mean, optionally with the WPP target).
+
+    Parameters
+    ----------
+    n_out : int
+        7 N ProMP weights.
+    with_target : bool
+        Concatenate the target pixel (B, 2) to the 64 features (WPP).
+    mean : array, shape (n_out,), optional
+        Residual form: output = mean + network residual.
+    """
+
+    def __init__(self, n_out: int, with_target: bool = False, mean: np.ndarray | None = None) -> None:
+        super().__init__()
+        self.uses_target = with_target
+        self.trunk = ConvTrunk()
+        self.dense = nn.Sequential(nn.Linear(64 + (2 if with_target else 0), 64), nn.ReLU())
+        self.out = nn.Linear(64, n_out)
+        self.residual = mean is not None
+        m = np.zeros(n_out) if mean is None else np.asarray(mean, dtype=np.float64)
+        self.register_buffer("mean", torch.as_tensor(m, dtype=torch.float32))
+        if self.residual:  # start at the mean: small residual layer
+            nn.init.zeros_(self.out.bias)
+            self.out.weight.data.mul_(0.1)
+
+    def forward(self, z: torch.Tensor, target: torch.Tensor | None = None) -> torch.Tensor:
+        f = self.trunk(z)
+        if self.uses_target:
+            f = torch.cat([f, target], dim=1)
+        y = self.out(self.dense(f))
+        return self.mean + y if self.residual else y
+
+
+class FCHead(_Head):
+    """FC deep-MP: flatten the bottleneck (3072) -> Dense 256 -> 128 -> 64 -> 7 N."""
+
+    def __init__(self, n_out: int, dropout: float = 0.25) -> None:
+        super().__init__()
+        widths = (3 * 32 * 32, 256, 128, 64)
+        layers: list[nn.Module] = [nn.Flatten()]
+        for a, b in zip(widths[:-1], widths[1:]):
+            layers += [nn.Linear(a, b), nn.ReLU(), nn.Dropout(dropout)]
+        layers.append(nn.Linear(widths[-1], n_out))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.net(z)
+
+
+#: Fixed normalisation of base-frame point clouds (metres): roughly the centre and half-size of
+#: :data:`deepmp_edge.preprocess.CLOUD_BOX`.
+POINT_CENTRE = (0.5, -0.075, 0.1)
+POINT_SCALE = 0.3
+
+
+class PointNetHead(_Head):
+    """PointNet deep-MP: points (B, P, 3) -> shared MLP -> max pool -> Dense -> mean + residual."""
+
+    uses_points = True
+
+    def __init__(self, n_out: int, mean: np.ndarray) -> None:
+        super().__init__()
+        chans = (3, 64, 128, 256)
+        layers: list[nn.Module] = []
+        for a, b in zip(chans[:-1], chans[1:]):
+            layers += [nn.Conv1d(a, b, 1), nn.BatchNorm1d(b), nn.ReLU()]
+        self.mlp = nn.Sequential(*layers)
+        self.dense = nn.Sequential(
+            nn.Linear(chans[-1], 128), nn.ReLU(), nn.Dropout(0.25), nn.Linear(128, 64), nn.ReLU()
+        )
+        self.out = nn.Linear(64, n_out)
+        nn.init.zeros_(self.out.bias)
+        self.out.weight.data.mul_(0.1)
+        self.register_buffer("centre", torch.tensor(POINT_CENTRE, dtype=torch.float32))
+        self.register_buffer("mean", torch.as_tensor(np.asarray(mean), dtype=torch.float32))
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        p = ((points - self.centre) / POINT_SCALE).transpose(1, 2)  # [B, 3, P]
+        g = self.mlp(p).amax(dim=2)  # [B, 256] global feature
+        return self.mean + self.out(self.dense(g))
+
+
+class DDMPHead(_Head):
+    """d-DMP baseline: CNN trunk -> 182 DMP parameters = mean + std * network output.
+
+    Parameters
+    ----------
+    n_out : int
+        7 + 7 K DMP parameters (:func:`deepmp_edge.dmp.pack` layout).
+    mean, std : array, shape (n_out,)
+        Training-split statistics of the demos' DMP fits.
+    with_target : bool
+        Concatenate the WPP target pixel to the features.
+    """
+
+    uses_start = True
+
+    def __init__(self, n_out: int, mean: np.ndarray, std: np.ndarray, with_target: bool = False) -> None:
+        super().__init__()
+        self.uses_target = with_target
+        self.trunk = ConvTrunk()
+        self.dense = nn.Sequential(nn.Linear(64 + (2 if with_target else 0), 64), nn.ReLU())
+        self.out = nn.Linear(64, n_out)
+        nn.init.zeros_(self.out.bias)
+        self.out.weight.data.mul_(0.1)
+        self.register_buffer("mean", torch.as_tensor(np.asarray(mean), dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(np.asarray(std), dtype=torch.float32))
+
+    def forward(self, z: torch.Tensor, target: torch.Tensor | None = None) -> torch.Tensor:
+        f = self.trunk(z)
+        if self.uses_target:
+            f = torch.cat([f, target], dim=1)
+        return self.mean + self.std * self.out(self.dense(f))
+
+
+class ProMPMap(nn.Module):
+    """Weights (B, 7 N) -> trajectory (B, T, 7) through a constant basis matrix Phi (T, N)."""
+
+    def __init__(self, phi: np.ndarray, n_joints: int = 7) -> None:
+        super().__init__()
+        self.n_joints = n_joints
+        self.register_buffer("phi_t", torch.as_tensor(np.asarray(phi).T.copy(), dtype=torch.float32))
+
+    def forward(self, weights: torch.Tensor) -> torch.Tensor:
+        w = weights.reshape(weights.shape[0], self.n_joints, -1)  # [B, 7, N]
+        return torch.matmul(w, self.phi_t).transpose(1, 2)  # [B, 7, T] -> [B, T, 7]
+
+
+class DMPMap(nn.Module):
+    """(start (B, 7), params (B, 7 + 7 K)) -> trajectory (B, T, 7) through the rollout map L (T, 2 + K)."""
+
+    def __init__(self, lmap: np.ndarray, n_joints: int = 7) -> None:
+        super().__init__()
+        self.n_joints = n_joints
+        lm = np.asarray(lmap)
+        self.register_buffer("l_start", torch.as_tensor(lm[:, 0].copy(), dtype=torch.float32))
+        self.register_buffer("l_goal", torch.as_tensor(lm[:, 1].copy(), dtype=torch.float32))
+        self.register_buffer("l_w_t", torch.as_tensor(lm[:, 2:].T.copy(), dtype=torch.float32))
+
+    def forward(self, start: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
+        j = self.n_joints
+        goal = params[:, :j]  # [B, 7]
+        w = params[:, j:].reshape(params.shape[0], j, -1)  # [B, 7, K]
+        forced = torch.matmul(w, self.l_w_t).transpose(1, 2)  # [B, T, 7]
+        return forced + start[:, None, :] * self.l_start[None, :, None] + goal[:, None, :] * self.l_goal[None, :, None]
+
+
+class ZooGraph(nn.Module):
+    """The exported graph: frozen autoencoder + head + constant trajectory map.
+
+    Inputs (in this order, only those the head uses): image (B, 3, 256, 256), target (B, 2),
+    points (B, P, 3), start (B, 7). Outputs: (weights or dmp_params, trajectory (B, T, 7),
+    ood_score (B,)).
+    """
+
+    def __init__(self, ae: Autoencoder, head: _Head, traj_map: nn.Module) -> None:
+        super().__init__()
+        self.ae = ae
+        self.head = head
+        self.traj_map = traj_map
+
+    @property
+    def input_names(self) -> list[str]:
+        names = ["image"]
+        if self.head.uses_target:
+            names.append("target")
+        if self.head.uses_points:
+            names.append("points")
+        if self.head.uses_start:
+            names.append("start")
+        return names
+
+    @property
+    def output_names(self) -> list[str]:
+        return ["dmp_params" if self.head.uses_start else "weights", "trajectory", "ood_score"]
+
+    def predict(
+        self,
+        z: torch.Tensor | None,
+        target: torch.Tensor | None = None,
+        points: torch.Tensor | None = None,
+        start: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Head output and trajectory from the bottleneck ``z`` (training path, AE bypassed)."""
+        if self.head.uses_points:
+            out = self.head(points)
+        elif isinstance(self.head, (CNNHead, DDMPHead)):
+            out = self.head(z, target)
+        else:
+            out = self.head(z)
+        traj = self.traj_map(start, out) if self.head.uses_start else self.traj_map(out)
+        return out, traj
+
+    def forward(self, image: torch.Tensor, *extra: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        named = dict(zip(self.input_names[1:], extra))
+        z, recon = self.ae(image)
+        out, traj = self.predict(z, named.get("target"), named.get("points"), named.get("start"))
+        return out, traj, Autoencoder.score(image, recon)
+
+
+def build_head(
+    name: str,
+    task: str,
+    n_out: int,
+    mean: np.ndarray | None = None,
+    std: np.ndarray | None = None,
+) -> _Head:
+    """The head ``name`` for ``task`` ('rtp' or 'wpp'); ``mean``/``std`` as each head needs them."""
+    wpp = task == "wpp"
+    if name == "cnn":
+        return CNNHead(n_out, with_target=wpp)
+    if name == "cnn_residual":
+        if mean is None:
+            raise ValueError("cnn_residual: needs the training-split mean weights")
+        return CNNHead(n_out, with_target=wpp, mean=mean)
+    if name == "fc":
+        if wpp:
+            raise ValueError("fc: only trained for the rtp task")
+        return FCHead(n_out)
+    if name == "pointnet":
+        if wpp:
+            raise ValueError("pointnet: only trained for the rtp task")
+        if mean is None:
+            raise ValueError("pointnet: needs the training-split mean weights")
+        return PointNetHead(n_out, mean)
+    if name == "ddmp":
+        if mean is None or std is None:
+            raise ValueError("ddmp: needs the training-split DMP parameter mean and std")
+        return DDMPHead(n_out, mean, std, with_target=wpp)
+    raise ValueError(f"model: expected one of {', '.join(HEADS)}, got {name!r}")
