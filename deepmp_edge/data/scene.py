@@ -33,6 +33,7 @@ __all__ = [
     "surface_point",
     "edge_distance",
     "phantom_mesh",
+    "box_mesh",
     "phantom_albedo",
     "in_footprint",
 ]
