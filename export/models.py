@@ -40,11 +40,13 @@ DEPARTURES = {
     "ae": "ReLU encoder/decoder as the reference; nearest-neighbour upsampling; trained on the "
     "training split only (validation for early stopping).",
     "cnn": "Conv 32/16/8 + Conv 4 as the reference but with BatchNorm and ReLU after every conv "
-    "(the reference RTP CNN is linear apart from pooling); dropout 0.25; Dense 64 ReLU; linear output.",
+    "(the reference RTP CNN is linear apart from pooling); dropout 0.25; Dense 64 ReLU; linear output "
+    "whose learnable bias starts at the training-split mean weights (the reference starts it at zero).",
     "cnn_residual": "The CNN trunk above; output = training-split mean weights (a constant of the "
     "graph) + network residual. Unlike the reference it never reads the sample's region label.",
     "fc": "Flatten 3072 -> Dense 256 -> 128 -> 64 (ReLU, dropout 0.25) -> output: 0.83 M parameters "
-    "instead of the reference's 13-layer 37.5 M stack, to keep the zoo a few MB.",
+    "instead of the reference's 13-layer 37.5 M stack, to keep the zoo a few MB; the output bias "
+    "starts at the training-split mean weights.",
     "pointnet": "Our own PointNet (the reference never released its code): points centred and scaled "
     "by fixed workspace constants, shared MLP 3-64-128-256 (BatchNorm, ReLU), max pooling, Dense "
     "128-64, output = training-split mean weights + residual.",
@@ -91,8 +93,12 @@ class Autoencoder(nn.Module):
 
     @staticmethod
     def score(image: torch.Tensor, reconstruction: torch.Tensor) -> torch.Tensor:
-        """Mean squared reconstruction error per sample, shape (B,): the OOD score."""
-        return ((reconstruction - image) ** 2).mean(dim=(1, 2, 3))
+        """Mean squared reconstruction error per sample, shape (B,): the OOD score.
+
+        Reduced one axis at a time (256, 256, then 3 terms) so float32 accumulation error stays
+        small and torch and onnxruntime agree to well under 1e-5.
+        """
+        return ((reconstruction - image) ** 2).mean(dim=3).mean(dim=2).mean(dim=1)
 
 
 class ConvTrunk(nn.Module):
@@ -136,10 +142,14 @@ class CNNHead(_Head):
     with_target : bool
         Concatenate the target pixel (B, 2) to the 64 features (WPP).
     mean : array, shape (n_out,), optional
-        Residual form: output = mean + network residual.
+        Residual form: output = mean + network residual (a constant of the graph).
+    init_bias : array, shape (n_out,), optional
+        Plain form: initial value of the output layer's (learnable) bias.
     """
 
-    def __init__(self, n_out: int, with_target: bool = False, mean: np.ndarray | None = None) -> None:
+    def __init__(
+        self, n_out: int, with_target: bool = False, mean: np.ndarray | None = None, init_bias: np.ndarray | None = None
+    ) -> None:
         super().__init__()
         self.uses_target = with_target
         self.trunk = ConvTrunk()
@@ -151,6 +161,8 @@ class CNNHead(_Head):
         if self.residual:  # start at the mean: small residual layer
             nn.init.zeros_(self.out.bias)
             self.out.weight.data.mul_(0.1)
+        elif init_bias is not None:  # plain head: a learnable bias that starts at the mean
+            self.out.bias.data.copy_(torch.as_tensor(np.asarray(init_bias), dtype=torch.float32))
 
     def forward(self, z: torch.Tensor, target: torch.Tensor | None = None) -> torch.Tensor:
         f = self.trunk(z)
@@ -163,13 +175,16 @@ class CNNHead(_Head):
 class FCHead(_Head):
     """FC deep-MP: flatten the bottleneck (3072) -> Dense 256 -> 128 -> 64 -> 7 N."""
 
-    def __init__(self, n_out: int, dropout: float = 0.25) -> None:
+    def __init__(self, n_out: int, dropout: float = 0.25, init_bias: np.ndarray | None = None) -> None:
         super().__init__()
         widths = (3 * 32 * 32, 256, 128, 64)
         layers: list[nn.Module] = [nn.Flatten()]
         for a, b in zip(widths[:-1], widths[1:]):
             layers += [nn.Linear(a, b), nn.ReLU(), nn.Dropout(dropout)]
-        layers.append(nn.Linear(widths[-1], n_out))
+        out = nn.Linear(widths[-1], n_out)
+        if init_bias is not None:  # a learnable bias that starts at the mean
+            out.bias.data.copy_(torch.as_tensor(np.asarray(init_bias), dtype=torch.float32))
+        layers.append(out)
         self.net = nn.Sequential(*layers)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
@@ -334,10 +349,15 @@ def build_head(
     mean: np.ndarray | None = None,
     std: np.ndarray | None = None,
 ) -> _Head:
-    """The head ``name`` for ``task`` ('rtp' or 'wpp'); ``mean``/``std`` as each head needs them."""
+    """The head ``name`` for ``task`` ('rtp' or 'wpp').
+
+    ``mean`` is the training-split mean output (ProMP weights, or DMP parameters for d-DMP):
+    the constant of the residual forms, the initial bias of the plain ones; ``std`` scales the
+    d-DMP outputs.
+    """
     wpp = task == "wpp"
     if name == "cnn":
-        return CNNHead(n_out, with_target=wpp)
+        return CNNHead(n_out, with_target=wpp, init_bias=mean)
     if name == "cnn_residual":
         if mean is None:
             raise ValueError("cnn_residual: needs the training-split mean weights")
@@ -345,7 +365,7 @@ def build_head(
     if name == "fc":
         if wpp:
             raise ValueError("fc: only trained for the rtp task")
-        return FCHead(n_out)
+        return FCHead(n_out, init_bias=mean)
     if name == "pointnet":
         if wpp:
             raise ValueError("pointnet: only trained for the rtp task")

@@ -156,7 +156,7 @@ def train(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
             count += len(idx)
         val = evaluate(module, loss_fn, val_data, cfg.eval_batch)
         history.append((total / max(count, 1), val))

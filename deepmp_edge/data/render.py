@@ -15,6 +15,7 @@ Pure numpy + OpenCV, vectorised; about 40-70 ms per 640x480 frame on one core.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -74,7 +75,7 @@ def _dome_height(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.where(s2 < 1.0, z, -1.0)
 
 
-def _intersect_dome(ph: Phantom, o: np.ndarray, d: np.ndarray, steps: int = 40, bisect: int = 10) -> np.ndarray:
+def _intersect_dome(ph: Phantom, o: np.ndarray, d: np.ndarray, steps: int = 28, bisect: int = 9) -> np.ndarray:
     """Ray parameter of the first dome hit for rays o + t d (d: (P, 3)); inf where missed."""
     t_hit = np.full(len(d), np.inf)
     dz = d[:, 2]
@@ -148,24 +149,66 @@ def _value_noise(rng: np.random.Generator, shape: tuple[int, int], cells: tuple[
     return cv2.resize(grid, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
 
 
-def _table_texture(rng: np.random.Generator, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Table albedo (P, 3) at world points: a random base colour with wood-like grain and blotches."""
+@lru_cache(maxsize=8)
+def _geometry(intr: Intrinsics, ext_bytes: bytes) -> dict:
+    """Per-camera constants (cached): ray directions, table hits, texture maps, vignetting."""
+    ext = np.frombuffer(ext_bytes, dtype=np.float64).reshape(4, 4)
+    h, w = intr.height, intr.width
+    v, u = np.mgrid[0:h, 0:w]
+    dc = np.stack([(u.ravel() - intr.cx) / intr.fx, (v.ravel() - intr.cy) / intr.fy, np.ones(h * w)], 1)
+    rot, o = ext[:3, :3], ext[:3, 3].copy()
+    d = dc @ rot.T  # [P, 3] world directions with unit optical-axis component
+    view = (-d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_tab = (TABLE_HEIGHT - o[2]) / d[:, 2]
+    tab = np.isfinite(t_tab) & (t_tab > 0)
+    t_tab = np.where(tab, t_tab, np.inf)
+    pts = o + np.where(tab, t_tab, 0.0)[:, None] * d
+    res = 256  # world-anchored texture grid over a 1.6 m square
+    mapx = np.clip((pts[:, 0] + 0.8) / 1.6 * (res - 1), 0, res - 1).reshape(h, w).astype(np.float32)
+    mapy = np.clip((pts[:, 1] + 0.8) / 1.6 * (res - 1), 0, res - 1).reshape(h, w).astype(np.float32)
+    rr = (((u - intr.cx) / w) ** 2 + ((v - intr.cy) / w) ** 2).astype(np.float32)
+    for a in (d, view, t_tab, tab, pts, mapx, mapy, rr):
+        a.setflags(write=False)
+    return {"o": o, "d": d, "view": view, "t_tab": t_tab, "tab": tab, "table_xy": pts[:, :2].astype(np.float32),
+            "mapx": mapx, "mapy": mapy, "rr": rr, "rot": rot.copy()}
+
+
+def _roi(corners: np.ndarray, ext: np.ndarray, intr: Intrinsics, pad: int = 2) -> np.ndarray | None:
+    """Flat pixel indices of the image box containing the projection of world points (K, 3)."""
+    from ..camera import project, transform_points
+
+    cam = transform_points(np.linalg.inv(ext), corners)
+    if np.any(cam[:, 2] <= 1e-3):
+        return np.arange(intr.width * intr.height)  # straddles the camera plane: test every ray
+    uv = project(cam, intr)
+    u0, v0 = np.floor(uv.min(axis=0)).astype(int) - pad
+    u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + pad
+    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, intr.width - 1), min(v1, intr.height - 1)
+    if u0 > u1 or v0 > v1:
+        return None
+    vv, uu = np.mgrid[v0 : v1 + 1, u0 : u1 + 1]
+    return (vv * intr.width + uu).ravel()
+
+
+def _bbox_corners(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float) -> np.ndarray:
+    return np.array([[x, y, z] for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)])
+
+
+def _table_albedo(rng: np.random.Generator, geo: dict, h: int, w: int) -> np.ndarray:
+    """Full-frame table albedo (H*W, 3): random base colour, wood-like grain and blotches."""
     import cv2
 
     base = np.asarray(_TABLE_COLOURS[rng.integers(len(_TABLE_COLOURS))]) * rng.uniform(0.9, 1.1, 3)
-    # world-anchored textures on a 1.6 m square sampled with bilinear remapping
-    res = 256
-    blotch = _value_noise(rng, (res, res), (10, 10))
+    blotch = _value_noise(rng, (256, 256), (10, 10))
+    b = cv2.remap(blotch, geo["mapx"], geo["mapy"], cv2.INTER_LINEAR).reshape(-1)
     grain_dir = rng.uniform(0, np.pi)
     period = rng.uniform(0.004, 0.012)
-    gx = ((x + 0.8) / 1.6 * (res - 1)).astype(np.float32)
-    gy = ((y + 0.8) / 1.6 * (res - 1)).astype(np.float32)
-    b = cv2.remap(blotch, gx.reshape(-1, 1), gy.reshape(-1, 1), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    b = b.reshape(-1)
-    along = x * np.cos(grain_dir) + y * np.sin(grain_dir)
-    grain = np.sin(2 * np.pi * along / period + 3.0 * b) * rng.uniform(0.0, 0.06)
-    tex = 1.0 + rng.uniform(0.03, 0.09) * b + grain
-    return base[None] * tex[:, None], base
+    xy = geo["table_xy"]
+    along = xy[:, 0] * np.float32(np.cos(grain_dir) * 2 * np.pi / period) + xy[:, 1] * np.float32(
+        np.sin(grain_dir) * 2 * np.pi / period)
+    tex = 1.0 + np.float32(rng.uniform(0.03, 0.09)) * b + np.sin(along + 3.0 * b) * np.float32(rng.uniform(0.0, 0.06))
+    return base.astype(np.float32)[None] * tex[:, None]
 
 
 def render(
@@ -183,54 +226,61 @@ def render(
     ext = camera_extrinsics() if extrinsics is None else np.asarray(extrinsics, float)
     if ext.shape != (4, 4) or not np.all(np.isfinite(ext)):
         raise ValueError(f"extrinsics: expected a finite (4, 4) transform, got shape {ext.shape}")
+    ext = np.ascontiguousarray(ext, dtype=np.float64)
+    geo = _geometry(intr, ext.tobytes())
     h, w = intr.height, intr.width
+    o, d = geo["o"], geo["d"]
     boxes = list(clutter or [])
+    n_plate = 0
     if phantom is not None and phantom.base_half is not None:
         boxes.insert(0, Box(phantom.x, phantom.y, phantom.yaw,
                             (2 * phantom.base_half, 2 * phantom.base_half, phantom.base_thickness),
                             tuple(np.asarray(phantom.skin) * 0.97), TABLE_HEIGHT))
-    n_plate = 1 if (phantom is not None and phantom.base_half is not None) else 0
+        n_plate = 1
 
-    # rays: camera-frame direction (x_n, y_n, 1) so that the ray parameter is the depth z
-    v, u = np.mgrid[0:h, 0:w]
-    dc = np.stack([(u.ravel() - intr.cx) / intr.fx, (v.ravel() - intr.cy) / intr.fy, np.ones(h * w)], 1)
-    rot, o = ext[:3, :3], ext[:3, 3]
-    d = dc @ rot.T  # [P, 3] world directions
-    view = -d / np.linalg.norm(d, axis=1, keepdims=True)
-
-    t = np.full(h * w, np.inf)
-    label = np.full(h * w, LABEL_NONE, dtype=np.int8)
-    normal = np.zeros((h * w, 3))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_tab = (TABLE_HEIGHT - o[2]) / d[:, 2]
-    tab = np.isfinite(t_tab) & (t_tab > 0)
-    t[tab], label[tab], normal[tab] = t_tab[tab], LABEL_TABLE, (0.0, 0.0, 1.0)
+    t = geo["t_tab"].copy()
+    hit_any = geo["tab"]
+    label = np.where(hit_any, LABEL_TABLE, LABEL_NONE).astype(np.int8)
+    normal = np.zeros((h * w, 3), dtype=np.float32)
+    normal[:, 2] = 1.0
     if phantom is not None:
-        t_d = _intersect_dome(phantom, o, d)
-        m = t_d < t
-        t[m], label[m] = t_d[m], LABEL_PHANTOM
-        pts = o + t_d[m, None] * d[m]
-        normal[m] = surface_normal(phantom, pts[:, 0], pts[:, 1])
+        r = max(phantom.semi_a, phantom.semi_b)
+        idx = _roi(_bbox_corners(phantom.x - r, phantom.x + r, phantom.y - r, phantom.y + r,
+                                 phantom.base_top, phantom.top), ext, intr)
+        if idx is not None:
+            t_d = _intersect_dome(phantom, o, d[idx])
+            m = t_d < t[idx]
+            sel = idx[m]
+            t[sel], label[sel] = t_d[m], LABEL_PHANTOM
+            pts = o + t_d[m, None] * d[sel]
+            normal[sel] = surface_normal(phantom, pts[:, 0], pts[:, 1])
     for k, box in enumerate(boxes):
-        t_b, n_b = _intersect_box(box, o, d)
-        m = t_b < t
-        t[m], normal[m] = t_b[m], n_b[m]
-        label[m] = LABEL_BASE if k < n_plate else 3 + k - n_plate
+        half = 0.5 * float(np.hypot(box.size[0], box.size[1]))
+        idx = _roi(_bbox_corners(box.x - half, box.x + half, box.y - half, box.y + half,
+                                 box.z0, box.z0 + box.size[2]), ext, intr)
+        if idx is None:
+            continue
+        t_b, n_b = _intersect_box(box, o, d[idx])
+        m = t_b < t[idx]
+        sel = idx[m]
+        t[sel], normal[sel] = t_b[m], n_b[m]
+        label[sel] = LABEL_BASE if k < n_plate else 3 + k - n_plate
     hit = np.isfinite(t)
     t[~hit] = 0.0
-    pts = o + t[:, None] * d
+    obj = np.flatnonzero(label > LABEL_TABLE)  # pixels showing anything but the table
+    pts_obj = o + t[obj, None] * d[obj]
 
     # albedo
-    albedo = np.zeros((h * w, 3))
-    mt = label == LABEL_TABLE
-    albedo[mt], table_base = _table_texture(rng, pts[mt, 0], pts[mt, 1])
+    albedo = _table_albedo(rng, geo, h, w)
+    albedo[~hit] = 0.0
     skin_gain = rng.uniform(0.9, 1.08) * rng.uniform(0.96, 1.04, 3)
+    lab_obj = label[obj]
     if phantom is not None:
-        mp = label == LABEL_PHANTOM
-        albedo[mp] = phantom_albedo(phantom, pts[mp, 0], pts[mp, 1]) * skin_gain
+        mp = lab_obj == LABEL_PHANTOM
+        albedo[obj[mp]] = phantom_albedo(phantom, pts_obj[mp, 0], pts_obj[mp, 1]) * skin_gain
     for k, box in enumerate(boxes):
-        mb = label == (LABEL_BASE if k < n_plate else 3 + k - n_plate)
-        albedo[mb] = np.asarray(box.colour) * (skin_gain if k < n_plate else 1.0)
+        mb = lab_obj == (LABEL_BASE if k < n_plate else 3 + k - n_plate)
+        albedo[obj[mb]] = np.asarray(box.colour) * (skin_gain if k < n_plate else 1.0)
     speckle = _value_noise(rng, (h, w), (60, 80)).reshape(-1)
     albedo *= (1.0 + 0.02 * speckle)[:, None]
 
@@ -238,52 +288,62 @@ def render(
     elev, azim = rng.uniform(np.radians(45), np.radians(80)), rng.uniform(0, 2 * np.pi)
     light = np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
     inten, amb = rng.uniform(0.7, 1.0), rng.uniform(0.22, 0.38)
-    lam = np.clip(normal @ light, 0.0, None)
-    shadow = np.ones(h * w)
+    lam = np.clip(normal @ light.astype(np.float32), 0.0, None)
+    shade = np.ones(h * w, dtype=np.float32)
     if phantom is not None:
-        cand = np.flatnonzero(hit & (label != LABEL_PHANTOM) & (
-            np.hypot(pts[:, 0] - phantom.x, pts[:, 1] - phantom.y)
-            < phantom.footprint_radius + phantom.top / np.tan(elev) + 0.01))
-        if len(cand):
+        reach = phantom.footprint_radius + phantom.top / np.tan(elev) + 0.01
+        idx = _roi(_bbox_corners(phantom.x - reach, phantom.x + reach, phantom.y - reach, phantom.y + reach,
+                                 TABLE_HEIGHT, phantom.base_top), ext, intr)
+        if idx is not None:
+            cand = idx[hit[idx] & (label[idx] != LABEL_PHANTOM)]
+            p = o + t[cand, None] * d[cand]
             occl = np.zeros(len(cand), bool)
             for s in np.linspace(0.004, phantom.top / np.sin(elev), 14):
-                q = pts[cand] + s * light
+                q = p + s * light
                 occl |= _dome_height(phantom, q[:, 0], q[:, 1]) > q[:, 2]
-            shadow[cand[occl]] = 0.0
-        shadow = cv2.GaussianBlur(shadow.reshape(h, w).astype(np.float32), (0, 0), 2.0).reshape(-1)
-    half = light[None] + view
-    half /= np.linalg.norm(half, axis=1, keepdims=True)
-    spec = np.where(label == LABEL_PHANTOM, np.clip(np.einsum("pi,pi->p", normal, half), 0, 1) ** 40, 0.0)
-    radiance = albedo * (amb + inten * lam * shadow)[:, None] + (rng.uniform(0.02, 0.08) * inten * shadow * spec)[:, None]
+            shade[cand[occl]] = 0.0
+            shade = cv2.GaussianBlur(shade.reshape(h, w), (0, 0), 2.0).reshape(-1)
+    diffuse = amb + inten * lam * shade
+    radiance = albedo * diffuse[:, None]
+    if phantom is not None and len(obj):
+        view = geo["view"][obj]
+        half = light[None] + view
+        half /= np.linalg.norm(half, axis=1, keepdims=True)
+        spec = np.clip(np.einsum("pi,pi->p", normal[obj], half), 0, 1) ** 40 * (lab_obj == LABEL_PHANTOM)
+        radiance[obj] += (rng.uniform(0.02, 0.08) * inten * shade[obj] * spec)[:, None]
 
     # camera: exposure, white balance, vignetting, optics blur, sensor noise, gamma
-    img = radiance.reshape(h, w, 3) * rng.uniform(0.85, 1.15) * rng.uniform(0.95, 1.05, 3)
-    rr = ((u - intr.cx) / intr.width) ** 2 + ((v - intr.cy) / intr.width) ** 2
-    img *= (1.0 - rng.uniform(0.1, 0.3) * rr)[..., None]
+    gain = (rng.uniform(0.85, 1.15) * rng.uniform(0.95, 1.05, 3)).astype(np.float32)
+    img = radiance.reshape(h, w, 3) * gain * (1.0 - np.float32(rng.uniform(0.1, 0.3)) * geo["rr"])[..., None]
     img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), rng.uniform(0.5, 0.9))
-    img = np.clip(img, 0.0, 1.0) ** (1 / 2.2) * 255.0
-    img += rng.normal(0.0, rng.uniform(1.5, 3.5), img.shape) + rng.normal(0, 0.02, img.shape) * img
+    img = np.clip(img, 0.0, 1.0) ** np.float32(1 / 2.2) * np.float32(255.0)
+    read = np.float32(rng.uniform(1.5, 3.5))
+    img += rng.standard_normal(img.shape, dtype=np.float32) * (read + np.float32(0.02) * img)
     rgb = np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
     # depth: z^2 noise, a smooth low-frequency wobble, quantisation, holes
     clean = t.reshape(h, w)
-    z = clean
-    wobble = 0.3e-3 * _value_noise(rng, (h, w), (6, 8))
-    depth = z + DEPTH_NOISE * z**2 * rng.standard_normal((h, w)) + wobble
-    depth = np.rint(depth / DEPTH_UNIT) * DEPTH_UNIT
+    z = clean.astype(np.float32)
+    wobble = np.float32(0.3e-3) * _value_noise(rng, (h, w), (6, 8))
+    depth = z + np.float32(DEPTH_NOISE) * z * z * rng.standard_normal((h, w), dtype=np.float32) + wobble
+    depth = np.rint(depth / np.float32(DEPTH_UNIT)) * np.float32(DEPTH_UNIT)
     valid = hit.reshape(h, w) & (z > 0.11)  # D435i minimum range
-    gy, gx = np.gradient(clean)
-    jump = np.hypot(gx, gy) > 0.004
+    gy, gx = np.gradient(z)
+    jump = (np.abs(gx) + np.abs(gy)) > 0.005
     jump = cv2.dilate(jump.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    valid &= ~(jump & (rng.random((h, w)) < 0.8))
-    grazing = np.einsum("pi,pi->p", normal, view).reshape(h, w)
-    valid &= ~((grazing < 0.35) & (rng.random((h, w)) < 0.7))
-    lum = albedo.mean(axis=1).reshape(h, w) * (amb + inten * lam * shadow).reshape(h, w)
-    valid &= ~((lum < 0.06) & (rng.random((h, w)) < 0.6))
-    valid &= rng.random((h, w)) > rng.uniform(0.002, 0.008)
+    r1 = rng.random((h, w), dtype=np.float32)
+    r2 = rng.random((h, w), dtype=np.float32)
+    valid &= ~(jump & (r1 < 0.8))
+    if len(obj):
+        grazing = np.ones(h * w, dtype=np.float32)
+        grazing[obj] = np.einsum("pi,pi->p", normal[obj], geo["view"][obj])
+        valid &= ~((grazing.reshape(h, w) < 0.35) & (r2 < 0.7))
+    lum = (albedo.mean(axis=1) * diffuse).reshape(h, w)
+    valid &= ~((lum < 0.06) & (r1 > 0.4))
+    valid &= r2 > rng.uniform(0.002, 0.008)
     blobs = _value_noise(rng, (h, w), (24, 32))
-    valid &= blobs < np.quantile(blobs, 1.0 - rng.uniform(0.002, 0.01))
-    depth = np.where(valid, depth, 0.0).astype(np.float32)
+    valid &= blobs < rng.uniform(2.3, 2.9)
+    depth = np.where(valid, depth, np.float32(0.0)).astype(np.float32)
     return RenderOutput(
         rgb=rgb,
         depth=depth,

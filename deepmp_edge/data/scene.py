@@ -31,6 +31,7 @@ __all__ = [
     "surface_gradient",
     "surface_normal",
     "surface_point",
+    "patch_normal",
     "edge_distance",
     "phantom_mesh",
     "box_mesh",
@@ -75,12 +76,12 @@ class Phantom:
     semi_a: float = 0.072
     semi_b: float = 0.066
     height: float = 0.056
-    nipple_height: float = 0.006
-    nipple_sigma: float = 0.0042
+    nipple_height: float = 0.005
+    nipple_sigma: float = 0.0045
     areola_radius: float = 0.0175
     base_half: float | None = None
     base_thickness: float = 0.012
-    skin: tuple[float, float, float] = (0.86, 0.66, 0.55)
+    skin: tuple[float, float, float] = (0.80, 0.57, 0.45)
 
     def __post_init__(self) -> None:
         for name in ("x", "y", "yaw", "semi_a", "semi_b", "height", "nipple_height", "nipple_sigma"):
@@ -190,6 +191,21 @@ def surface_normal(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Unit outward normal of the top surface at base-frame (x, y), shape (..., 3)."""
     gx, gy = surface_gradient(ph, x, y)
     n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def patch_normal(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Normal at the tactile patch's scale: the dome's normal without the nipple bump, (..., 3).
+
+    The uSkin patch (about 2 cm) rests on the dome and the 5 mm nipple presses into it, so the
+    contact frame's z axis follows this normal (it equals :func:`surface_normal` away from the
+    nipple and at its apex).
+    """
+    xl, yl, one, _, inside = _dome_terms(ph, x, y)
+    gxl = np.where(inside, -4.0 * ph.height * one * xl / ph.semi_a**2, 0.0)
+    gyl = np.where(inside, -4.0 * ph.height * one * yl / ph.semi_b**2, 0.0)
+    c, s = np.cos(ph.yaw), np.sin(ph.yaw)
+    n = np.stack([-(c * gxl - s * gyl), -(s * gxl + c * gyl), np.ones_like(gxl)], axis=-1)
     return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
 

@@ -1,0 +1,51 @@
+"""Motion-safety stage: nothing reaches the Panda unless it was made safe, then proved safe.
+
+Public API::
+
+    from safety import make_safe, SafePlan, SafetyReport, SafetyConfig, PlanRefused, Scene, \
+        scene_from_depth, verify_plan, write_plan, read_plan
+
+The six stages are described in :mod:`safety.pipeline`; every number they use lives in
+:class:`SafetyConfig` (``safety/defaults.json``). Heavy dependencies (casadi, toppra, fcl, coal)
+are imported only when a stage runs.
+"""
+
+from .config import SafetyConfig
+from .pipeline import SafePlan, make_safe
+from .plan_io import PlanFormatError, read_plan, validate_plan_dict, write_plan
+from .report import (
+    Check,
+    CollisionRefusal,
+    IndentationRefusal,
+    JointLimitRefusal,
+    PlanRefused,
+    RetimingRefusal,
+    SafetyReport,
+    StartStateRefusal,
+    VerificationRefusal,
+)
+from .scene import Scene, SceneError, scene_from_depth
+from .verify import verify_plan
+
+__all__ = [
+    "Check",
+    "CollisionRefusal",
+    "IndentationRefusal",
+    "JointLimitRefusal",
+    "PlanFormatError",
+    "PlanRefused",
+    "RetimingRefusal",
+    "SafePlan",
+    "SafetyConfig",
+    "SafetyReport",
+    "Scene",
+    "SceneError",
+    "StartStateRefusal",
+    "VerificationRefusal",
+    "make_safe",
+    "read_plan",
+    "scene_from_depth",
+    "validate_plan_dict",
+    "verify_plan",
+    "write_plan",
+]

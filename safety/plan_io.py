@@ -1,0 +1,148 @@
+"""Plan files: JSON shaped like ROS ``trajectory_msgs/JointTrajectory``, written atomically.
+
+Layout::
+
+    {
+      "joint_names": ["panda_joint1", ... "panda_joint7"],
+      "points": [{"positions": [7], "velocities": [7], "accelerations": [7],
+                  "time_from_start": {"secs": int, "nsecs": int}}, ...],
+      "safety_report": {...},          # SafetyReport.to_dict()
+      ... extra keys (model, sha256, weights, ood_score, ...)
+    }
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from deepmp_edge.joints import JOINT_NAMES
+from deepmp_edge.validate import InputError
+
+__all__ = ["write_plan", "read_plan", "validate_plan_dict", "plan_to_dict", "PlanFormatError"]
+
+RESERVED = ("joint_names", "points", "safety_report")
+
+
+class PlanFormatError(InputError):
+    """A plan file or dict does not follow the plan schema."""
+
+
+def plan_to_dict(plan, extra: dict | None = None) -> dict:
+    """The JSON-ready dict of a :class:`~safety.pipeline.SafePlan` plus ``extra`` keys."""
+    extra = dict(extra or {})
+    clash = sorted(set(extra) & set(RESERVED))
+    if clash:
+        raise ValueError(f"extra: keys {clash} are reserved by the plan format")
+    points = []
+    for ti, qi, vi, ai in zip(plan.t, plan.q, plan.qd, plan.qdd):
+        ns = int(round(float(ti) * 1e9))
+        points.append({
+            "positions": [float(x) for x in qi],
+            "velocities": [float(x) for x in vi],
+            "accelerations": [float(x) for x in ai],
+            "time_from_start": {"secs": ns // 1_000_000_000, "nsecs": ns % 1_000_000_000},
+        })
+    out = {"joint_names": list(JOINT_NAMES), "points": points, "safety_report": plan.report.to_dict()}
+    out.update(_jsonable(extra))
+    return out
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    return v
+
+
+def write_plan(path: str | Path, plan, extra: dict | None = None) -> None:
+    """Write ``plan`` to ``path`` atomically (temporary file in the same folder + os.replace)."""
+    p = Path(path)
+    d = plan_to_dict(plan, extra)
+    validate_plan_dict(d)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(d, fh, allow_nan=False, separators=(",", ":"))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def read_plan(path: str | Path) -> dict:
+    """Read and validate a plan file; errors are one line naming the file and the problem."""
+    p = Path(path)
+    if not p.is_file():
+        raise PlanFormatError(f"plan file not found: {p}")
+    try:
+        d = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise PlanFormatError(f"{p}: not valid JSON ({exc})") from None
+    try:
+        validate_plan_dict(d)
+    except PlanFormatError as exc:
+        raise PlanFormatError(f"{p}: {exc}") from None
+    return d
+
+
+def _finite_list(x, n: int, what: str) -> None:
+    if not isinstance(x, list) or len(x) != n:
+        raise PlanFormatError(f"{what}: expected a list of {n} numbers")
+    for v in x:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise PlanFormatError(f"{what}: expected finite numbers, got {v!r}")
+
+
+def validate_plan_dict(d: object) -> None:
+    """Raise :class:`PlanFormatError` (one line) unless ``d`` follows the plan schema."""
+    if not isinstance(d, dict):
+        raise PlanFormatError("plan: expected a JSON object")
+    for key in RESERVED:
+        if key not in d:
+            raise PlanFormatError(f"plan: missing key {key!r}")
+    if d["joint_names"] != list(JOINT_NAMES):
+        raise PlanFormatError(f"joint_names: expected {list(JOINT_NAMES)}, got {d['joint_names']!r}")
+    pts = d["points"]
+    if not isinstance(pts, list) or len(pts) < 2:
+        raise PlanFormatError("points: expected a list of at least 2 points")
+    n = len(JOINT_NAMES)
+    prev = -1
+    for i, pt in enumerate(pts):
+        if not isinstance(pt, dict):
+            raise PlanFormatError(f"points[{i}]: expected an object")
+        for key in ("positions", "velocities", "accelerations"):
+            if key not in pt:
+                raise PlanFormatError(f"points[{i}]: missing {key!r}")
+            _finite_list(pt[key], n, f"points[{i}].{key}")
+        tfs = pt.get("time_from_start")
+        if not isinstance(tfs, dict) or not all(isinstance(tfs.get(k), int) and not isinstance(tfs.get(k), bool)
+                                                for k in ("secs", "nsecs")):
+            raise PlanFormatError(f"points[{i}].time_from_start: expected {{secs: int, nsecs: int}}")
+        if not 0 <= tfs["nsecs"] < 1_000_000_000 or tfs["secs"] < 0:
+            raise PlanFormatError(f"points[{i}].time_from_start: out of range {tfs}")
+        ns = tfs["secs"] * 1_000_000_000 + tfs["nsecs"]
+        if ns <= prev:
+            raise PlanFormatError(f"points[{i}].time_from_start: times must increase strictly")
+        prev = ns
+    rep = d["safety_report"]
+    if not isinstance(rep, dict) or not all(k in rep for k in ("task", "passed", "checks", "config")):
+        raise PlanFormatError("safety_report: expected an object with task, passed, checks and config")
+    if rep["task"] not in ("rtp", "wpp"):
+        raise PlanFormatError(f"safety_report.task: expected 'rtp' or 'wpp', got {rep['task']!r}")

@@ -1,0 +1,247 @@
+"""Stages 4 and 5: time-optimal retiming with TOPP-RA, then a jerk-limited 1 kHz time law.
+
+Stage 4 (TOPP-RA)
+    The path is the ProMP curve itself, q(s) = Psi(s) w with exact derivatives from
+    :func:`deepmp_edge.promp.basis` (never noisy samples). Constraints on ``retime_grid`` points:
+    joint velocity and acceleration limits times ``velocity_scale`` / ``acceleration_scale``,
+    and a speed cap on the contact point, ``free_speed`` in free motion and ``approach_speed``
+    where the tactile finger is within ``approach_distance`` of the phantom or in contact (both
+    times ``speed_cap_factor``). The cap enters TOPP-RA as a path-varying joint velocity limit
+    |q_j'(s)| sdot <= |q_j'(s)| v_cap / |p'(s)|, which bounds sdot by v_cap / |p'(s)| exactly.
+    A None result of TOPP-RA is a refusal.
+
+Stage 5 (jerk and end conditions)
+    TOPP-RA's time law s0(t) (piecewise-constant sddot, sdot = 0 at both ends) is sampled at
+    1 kHz, padded with s = 0 before and s = 1 after, and filtered twice with a moving average of
+    ``filter_window`` seconds. Each pass adds one order of smoothness: sddot becomes continuous
+    and sdddot bounded (|sdddot| <= 2 max|sddot| / window), velocity and acceleration are zero
+    at both ends, s runs exactly from 0 to 1 and stays monotone (positive kernel), so the robot
+    follows the very curve stage 3 checked. The motion lasts two windows longer. The 1 kHz
+    result is then measured against the full Franka limits and the stated speed caps; on a
+    violation the scale factors are halved and the window doubled (``retime_attempts`` times).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from deepmp_edge import promp
+from deepmp_edge.joints import CONTROL_RATE_HZ
+from deepmp_edge.promp import ProMPConfig
+from deepmp_edge.robot import JointLimits, load_panda
+
+from .config import SafetyConfig
+from .report import RetimingRefusal, SafetyReport
+
+__all__ = ["TimedTrajectory", "retime", "contact_speed_profile", "speed_caps"]
+
+
+@dataclass(frozen=True)
+class TimedTrajectory:
+    """A 1 kHz trajectory along the ProMP curve.
+
+    Attributes
+    ----------
+    t : array, shape (K,), seconds from 0
+    s : array, shape (K,), phase, 0 to 1
+    q, qd, qdd : arrays, shape (K, 7)
+    topp_duration : float
+        Duration of TOPP-RA's time law before filtering, s.
+    attempts : int
+    """
+
+    t: np.ndarray
+    s: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    topp_duration: float
+    attempts: int
+
+
+def contact_speed_profile(weights: np.ndarray, cfg: ProMPConfig, s: np.ndarray) -> np.ndarray:
+    """|dp/ds| of the contact point along the curve, shape (S,) (pinocchio frame Jacobian)."""
+    import pinocchio as pin
+
+    panda = load_panda()
+    model, data = panda.model, panda.model.createData()
+    q = promp.weights_to_trajectory(weights, cfg, z=s)
+    dq = promp.weights_to_trajectory(weights, cfg, z=s, order=1)
+    out = np.empty(len(s))
+    fid = panda.contact_frame
+    for i in range(len(s)):
+        jac = pin.computeFrameJacobian(model, data, q[i], fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        out[i] = np.linalg.norm(jac[:3] @ dq[i])
+    return out
+
+
+def speed_caps(s: np.ndarray, gap_phases: np.ndarray, gap: np.ndarray, config: SafetyConfig) -> np.ndarray:
+    """Contact-point speed cap at phases ``s`` (S,): slow where any check pose within half a grid
+    step is closer than ``approach_distance`` to the phantom (or in contact)."""
+    half = 0.5 / max(len(s) - 1, 1)
+    near_pts = gap_phases[gap < config.approach_distance]
+    caps = np.full(len(s), config.free_speed)
+    if len(near_pts):
+        idx = np.searchsorted(near_pts, s - half)
+        hit = (idx < len(near_pts)) & (near_pts[np.minimum(idx, len(near_pts) - 1)] <= s + half)
+        caps[hit] = config.approach_speed
+    return caps
+
+
+def _time_law(ss: np.ndarray, sd: np.ndarray, rate: float) -> tuple[np.ndarray, float]:
+    """s0 sampled at ``rate`` from gridpoints ss (S,) and sdot (S,), constant sddot per segment."""
+    ds = np.diff(ss)
+    vsum = sd[:-1] + sd[1:]
+    if np.any(vsum <= 0):
+        raise ValueError("TOPP-RA profile stops inside the path")
+    dt = 2.0 * ds / vsum
+    tg = np.concatenate([[0.0], np.cumsum(dt)])
+    acc = (sd[1:] ** 2 - sd[:-1] ** 2) / (2.0 * ds)
+    n = int(np.ceil(tg[-1] * rate)) + 1
+    t = np.minimum(np.arange(n) / rate, tg[-1])
+    i = np.clip(np.searchsorted(tg, t, side="right") - 1, 0, len(ds) - 1)
+    tau = t - tg[i]
+    s0 = np.minimum(ss[i] + sd[i] * tau + 0.5 * acc[i] * tau**2, 1.0)
+    s0[-1] = 1.0
+    return np.maximum.accumulate(s0), float(tg[-1])
+
+
+def _smooth(s0: np.ndarray, window: int) -> np.ndarray:
+    """Two moving averages of ``window`` samples over s0 padded with 0 before and 1 after."""
+    box = np.full(window, 1.0 / window)
+    x = np.concatenate([np.zeros(2 * window), s0, np.ones(2 * window)])
+    y = np.convolve(np.convolve(x, box, mode="valid"), box, mode="valid")
+    first = int(np.flatnonzero(y > 0)[0]) - 1
+    last = int(np.flatnonzero(y < 1)[-1]) + 1
+    y = y[max(first, 0) : last + 1].copy()
+    y[0], y[-1] = 0.0, 1.0
+    return y
+
+
+def _run_toppra(weights, cfg, limits, caps_scaled, dp_ds, grid, vscale, ascale):
+    import toppra.algorithm as algo
+    import toppra.constraint as constraint
+    from toppra.interpolator import AbstractGeometricPath
+
+    class ProMPPath(AbstractGeometricPath):
+        """q(s) = Psi(s) w with exact phase derivatives."""
+
+        def __call__(self, path_positions, order=0):
+            s = np.atleast_1d(np.asarray(path_positions, dtype=float))
+            out = promp.weights_to_trajectory(weights, cfg, z=s, order=order)
+            return out[0] if np.ndim(path_positions) == 0 else out
+
+        @property
+        def dof(self):
+            return cfg.n_joints
+
+        @property
+        def path_interval(self):
+            return np.array([0.0, 1.0])
+
+    path = ProMPPath()
+    dq = np.abs(path(grid, 1))  # [S, 7]
+    vmax = limits.velocity * vscale
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sd_cart = np.where(dp_ds > 1e-9, caps_scaled / dp_ds, np.inf)  # [S]
+    vgrid = np.minimum(vmax[None], dq * sd_cart[:, None]) + 1e-9  # [S, 7]
+    lookup = {float(s): v for s, v in zip(grid, vgrid)}
+
+    def vlim(s: float) -> np.ndarray:
+        v = lookup.get(float(s))
+        if v is None:
+            v = vgrid[int(np.argmin(np.abs(grid - s)))]
+        return np.column_stack([-v, v])
+
+    cons = [
+        constraint.JointVelocityConstraintVarying(vlim),
+        constraint.JointAccelerationConstraint(limits.acceleration * ascale),
+    ]
+    inst = algo.TOPPRA(cons, path, gridpoints=grid, parametrizer="ParametrizeConstAccel")
+    _, sd, _ = inst.compute_parameterization(0.0, 0.0)  # sd: sdot at the gridpoints, or None
+    return sd
+
+
+def retime(
+    weights: np.ndarray,
+    cfg: ProMPConfig,
+    gap_phases: np.ndarray,
+    gap: np.ndarray,
+    config: SafetyConfig,
+    report: SafetyReport,
+    limits: JointLimits | None = None,
+) -> TimedTrajectory:
+    """Stages 4 and 5 on the ProMP curve of ``weights``.
+
+    Parameters
+    ----------
+    weights : array, shape (7 * N,)
+    gap_phases, gap : arrays, shape (C,)
+        Stage 3's check phases and the tactile finger's vertical gap to the phantom there.
+
+    Raises
+    ------
+    RetimingRefusal
+        TOPP-RA finds no parameterisation, or the 1 kHz result breaks a limit after every
+        attempt, or the plan is longer than ``max_duration``.
+    """
+    limits = limits or load_panda().limits
+    rate = CONTROL_RATE_HZ
+    dt = 1.0 / rate
+    grid = np.linspace(0.0, 1.0, config.retime_grid)
+    dp_ds = contact_speed_profile(weights, cfg, grid)
+    caps = speed_caps(grid, gap_phases, gap, config)
+    vscale, ascale, fscale, window = (config.velocity_scale, config.acceleration_scale,
+                                      config.speed_cap_factor, config.filter_window)
+    reason = "not attempted"
+    for attempt in range(1, config.retime_attempts + 1):
+        sd = _run_toppra(weights, cfg, limits, caps * fscale, dp_ds, grid, vscale, ascale)
+        if sd is None or not np.all(np.isfinite(sd)):
+            reason = "TOPP-RA found no feasible parameterisation (returned None)"
+            vscale, ascale, fscale = 0.5 * vscale, 0.5 * ascale, 0.5 * fscale
+            continue
+        sd = np.clip(sd, 0.0, None)
+        sd[0] = sd[-1] = 0.0
+        s0, topp_t = _time_law(grid, sd, rate)
+        s = _smooth(s0, max(2, int(round(window * rate))))
+        sdot = np.gradient(s, dt)
+        sddot = np.gradient(sdot, dt)
+        sdot[[0, -1]] = 0.0
+        sddot[[0, -1]] = 0.0
+        q = promp.weights_to_trajectory(weights, cfg, z=s)
+        d1 = promp.weights_to_trajectory(weights, cfg, z=s, order=1)
+        d2 = promp.weights_to_trajectory(weights, cfg, z=s, order=2)
+        qd = d1 * sdot[:, None]
+        qdd = d2 * (sdot**2)[:, None] + d1 * sddot[:, None]
+        # measure the 1 kHz samples (finite differences of positions) against the full limits
+        v = np.diff(q, axis=0) / dt
+        a = np.diff(v, axis=0) / dt
+        j = np.diff(a, axis=0) / dt
+        ratios = {
+            "velocity": float(np.max(np.abs(v) / limits.velocity)),
+            "acceleration": float(np.max(np.abs(a) / limits.acceleration)),
+            "jerk": float(np.max(np.abs(j) / limits.jerk)),
+        }
+        speed = np.interp(s, grid, dp_ds) * np.abs(sdot)
+        cap_t = np.interp(s, grid, caps)
+        ratios["contact_speed"] = float(np.max(speed / cap_t))
+        duration = (len(s) - 1) * dt
+        if all(r <= 1.0 for r in ratios.values()) and duration <= config.max_duration:
+            report.add("retime.duration", duration, config.max_duration, True,
+                       f"s; TOPP-RA {topp_t:.3f} s + 2 x {window * 1000:.0f} ms filter, attempt {attempt}")
+            for name, r in ratios.items():
+                report.add(f"retime.{name}_ratio", r, 1.0, True,
+                           "max over 1 kHz samples of |value| / limit (contact speed: / stated cap)")
+            return TimedTrajectory(
+                t=np.arange(len(s)) * dt, s=s, q=q, qd=qd, qdd=qdd, topp_duration=topp_t, attempts=attempt
+            )
+        if duration > config.max_duration:
+            reason = f"plan lasts {duration:.1f} s, longer than max_duration {config.max_duration:g} s"
+            break
+        worst = max(ratios, key=ratios.get)
+        reason = f"1 kHz trajectory exceeds the {worst} limit by {100 * (ratios[worst] - 1):.1f}% after retiming"
+        vscale, ascale, fscale, window = 0.5 * vscale, 0.5 * ascale, 0.5 * fscale, 2 * window
+    report.add("retime.feasible", 0.0, 1.0, False, reason)
+    raise RetimingRefusal(reason, report)

@@ -1,0 +1,245 @@
+"""The workspace the robot must respect: the table plane and the phantom's surface (base frame).
+
+A :class:`Scene` holds the table height and the phantom as a triangle mesh (vertices in metres in
+the robot base frame, faces as vertex indices). The phantom seen by a camera above it is a 2.5-D
+surface, so the scene also rasterises the mesh into a regular height field (top surface, 3 mm
+cells) used for the contact rules: the *depth* of a point is the surface height above it minus
+its height (positive = inside the phantom), measured vertically, which over-estimates the depth
+along the normal on sloped skin (conservative for the indentation limit).
+
+:func:`scene_from_depth` builds a scene from a depth image: a RANSAC plane fit for the table and
+a triangulated, downsampled pixel grid for everything standing on it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from deepmp_edge.camera import Intrinsics, depth_to_points, transform_points
+from deepmp_edge.validate import as_array
+
+__all__ = ["Scene", "scene_from_depth", "SceneError"]
+
+#: Height-field cell size, metres.
+RASTER_RES = 0.003
+
+
+class SceneError(ValueError):
+    """The depth image does not show a usable table (and phantom)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Table plane z = ``table_height`` and the phantom mesh, base frame, metres.
+
+    Parameters
+    ----------
+    table_height : float
+        Height of the table plane in the base frame (0 when the robot stands on it).
+    phantom_vertices : array, shape (V, 3)
+    phantom_faces : array of int, shape (F, 3)
+        May be empty (V = F = 0) for a scene with the table only.
+    source : str
+        Where the scene came from (recorded in reports).
+    """
+
+    table_height: float
+    phantom_vertices: np.ndarray
+    phantom_faces: np.ndarray
+    source: str = "mesh"
+    _raster: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        th = float(self.table_height)
+        if not np.isfinite(th):
+            raise ValueError(f"table_height: expected a finite number, got {self.table_height}")
+        v = as_array("phantom_vertices", np.asarray(self.phantom_vertices, dtype=float).reshape(-1, 3), shape=(None, 3))
+        f = np.asarray(self.phantom_faces).reshape(-1, 3)
+        if f.dtype.kind not in "iu":
+            raise ValueError(f"phantom_faces: expected integer vertex indices, got dtype {f.dtype}")
+        f = f.astype(np.int64)
+        if len(f) and (f.min() < 0 or f.max() >= len(v)):
+            raise ValueError(f"phantom_faces: indices must lie in [0, {len(v)}), got [{f.min()}, {f.max()}]")
+        v.setflags(write=False)
+        f.setflags(write=False)
+        object.__setattr__(self, "table_height", th)
+        object.__setattr__(self, "phantom_vertices", v)
+        object.__setattr__(self, "phantom_faces", f)
+        object.__setattr__(self, "_raster", _rasterise(v, f, th))
+
+    @property
+    def has_phantom(self) -> bool:
+        return len(self.phantom_faces) > 0
+
+    @property
+    def phantom_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned box (lo (3,), hi (3,)) of the phantom; an empty box without one."""
+        if not self.has_phantom:
+            return np.full(3, np.inf), np.full(3, -np.inf)
+        return self.phantom_vertices.min(axis=0), self.phantom_vertices.max(axis=0)
+
+    def surface_height(self, xy: np.ndarray) -> np.ndarray:
+        """Height of the top surface (phantom or table) above points, shape (P,) for xy (P, 2)."""
+        origin, heights = self._raster
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        if heights.size == 0:
+            return np.full(len(xy), self.table_height)
+        g = (xy - origin) / RASTER_RES
+        i0 = np.floor(g).astype(np.int64)
+        fr = g - i0
+        nx, ny = heights.shape
+        out = np.full(len(xy), self.table_height)
+        ok = (i0[:, 0] >= 0) & (i0[:, 1] >= 0) & (i0[:, 0] < nx - 1) & (i0[:, 1] < ny - 1)
+        i, j, fx, fy = i0[ok, 0], i0[ok, 1], fr[ok, 0], fr[ok, 1]
+        out[ok] = (
+            heights[i, j] * (1 - fx) * (1 - fy)
+            + heights[i + 1, j] * fx * (1 - fy)
+            + heights[i, j + 1] * (1 - fx) * fy
+            + heights[i + 1, j + 1] * fx * fy
+        )
+        return out
+
+    def depth(self, points: np.ndarray) -> np.ndarray:
+        """Vertical depth below the phantom surface, shape (P,) for points (P, 3); > 0 inside."""
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        return self.surface_height(p[:, :2]) - p[:, 2]
+
+    def to_dict(self) -> dict:
+        return {"source": self.source, "table_height": self.table_height,
+                "phantom_vertices": len(self.phantom_vertices), "phantom_faces": len(self.phantom_faces)}
+
+
+def _rasterise(v: np.ndarray, f: np.ndarray, table: float) -> tuple[np.ndarray, np.ndarray]:
+    """Top-surface height field of a mesh: (origin (2,), heights (nx, ny)), table where empty."""
+    if len(f) == 0:
+        return np.zeros(2), np.zeros((0, 0))
+    lo = v[:, :2].min(axis=0) - 2 * RASTER_RES
+    hi = v[:, :2].max(axis=0) + 2 * RASTER_RES
+    n = np.ceil((hi - lo) / RASTER_RES).astype(np.int64) + 1
+    heights = np.full(int(n[0] * n[1]), table)
+    tri = v[f]  # [F, 3 corners, 3]
+    tmin = np.ceil((tri[:, :, :2].min(axis=1) - lo) / RASTER_RES).astype(np.int64)
+    tmax = np.floor((tri[:, :, :2].max(axis=1) - lo) / RASTER_RES).astype(np.int64)
+    cnt = np.clip(tmax - tmin + 1, 0, None)  # [F, 2]
+    per = cnt[:, 0] * cnt[:, 1]
+    keep = per > 0
+    if not keep.any():
+        return lo, heights.reshape(n[0], n[1])
+    tid = np.repeat(np.flatnonzero(keep), per[keep])
+    # index of each candidate grid point inside its triangle's bounding box
+    start = np.repeat(np.cumsum(per[keep]) - per[keep], per[keep])
+    k = np.arange(len(tid)) - start
+    gx = tmin[tid, 0] + k // cnt[tid, 1]
+    gy = tmin[tid, 1] + k % cnt[tid, 1]
+    px, py = lo[0] + gx * RASTER_RES, lo[1] + gy * RASTER_RES
+    a, b, c = tri[tid, 0], tri[tid, 1], tri[tid, 2]
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    good = np.abs(det) > 1e-14
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l1 = ((px - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (py - a[:, 1])) / det
+        l2 = ((b[:, 0] - a[:, 0]) * (py - a[:, 1]) - (px - a[:, 0]) * (b[:, 1] - a[:, 1])) / det
+    l0 = 1 - l1 - l2
+    eps = -1e-9
+    inside = good & (l0 >= eps) & (l1 >= eps) & (l2 >= eps)
+    z = l0 * a[:, 2] + l1 * b[:, 2] + l2 * c[:, 2]
+    flat = gx * n[1] + gy
+    np.maximum.at(heights, flat[inside], z[inside])
+    return lo, heights.reshape(n[0], n[1])
+
+
+def _ransac_plane(p: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: float = 0.004):
+    """Plane (unit normal n with n_z > 0, offset d: n.x = d) with the most inliers within ``tol``."""
+    idx = rng.integers(0, len(p), size=(iters, 3))
+    a, b, c = p[idx[:, 0]], p[idx[:, 1]], p[idx[:, 2]]
+    n = np.cross(b - a, c - a)
+    nn = np.linalg.norm(n, axis=1)
+    ok = nn > 1e-9
+    n = n[ok] / nn[ok, None]
+    n *= np.sign(n[:, 2:3] + 1e-12)
+    d = np.einsum("ij,ij->i", n, a[ok])
+    sub = p[rng.integers(0, len(p), size=min(len(p), 2000))]
+    score = (np.abs(sub @ n.T - d) < tol).sum(axis=0)
+    best = int(np.argmax(score))
+    nb, db = n[best], d[best]
+    inl = np.abs(p @ nb - db) < tol
+    # least-squares refit on the inliers
+    q = p[inl]
+    centre = q.mean(axis=0)
+    _, _, vt = np.linalg.svd(q - centre, full_matrices=False)
+    nb = vt[2] * np.sign(vt[2, 2] + 1e-12)
+    return nb, float(nb @ centre), inl
+
+
+def scene_from_depth(
+    depth: np.ndarray,
+    intr: Intrinsics,
+    extrinsics: np.ndarray,
+    *,
+    stride: int = 6,
+    min_height: float = 0.004,
+    max_edge: float = 0.03,
+    max_tilt_deg: float = 10.0,
+    seed: int = 0,
+) -> Scene:
+    """Table plane and phantom surface from a depth image.
+
+    Parameters
+    ----------
+    depth : array, shape (H, W) float32, metres along the optical axis, 0 = invalid
+    intr : Intrinsics
+    extrinsics : array, shape (4, 4)
+        base <- camera optical frame.
+    stride : int
+        Pixel stride of the triangulated grid (6 gives a few thousand triangles on a phantom).
+    min_height : float
+        m. Points this far above the fitted table belong to the phantom (or anything on it).
+    max_edge : float
+        m. Triangles with a longer edge (depth discontinuities) are dropped.
+    max_tilt_deg : float
+        The fitted table normal must be within this angle of the base z axis.
+
+    Returns
+    -------
+    Scene with ``table_height`` the median height of the table inliers (the fitted plane must
+    be horizontal within ``max_tilt_deg``) and the phantom mesh of every grid cell whose four
+    corners are valid and at least one lies above the table.
+
+    Raises
+    ------
+    SceneError
+        Too few valid pixels, or no horizontal table plane.
+    """
+    d = as_array("depth", depth, shape=(intr.height, intr.width))
+    t = as_array("extrinsics", extrinsics, shape=(4, 4))
+    pts_cam, uv = depth_to_points(d, intr, stride=1 if stride < 1 else int(stride))
+    if len(pts_cam) < 100:
+        raise SceneError(f"depth: only {len(pts_cam)} valid pixels, expected at least 100")
+    pts = transform_points(t, pts_cam)
+    n, off, inl = _ransac_plane(pts, np.random.default_rng(seed))
+    tilt = np.degrees(np.arccos(np.clip(n[2], -1, 1)))
+    if tilt > max_tilt_deg or inl.sum() < 0.2 * len(pts):
+        raise SceneError(
+            f"depth: no horizontal table plane found (best plane tilted {tilt:.1f} deg, "
+            f"{inl.sum()} of {len(pts)} points)"
+        )
+    table = float(np.median(pts[inl, 2]))
+    # grid of the strided pixels: index every valid point by its (row, col) in the strided grid
+    rows, cols = (intr.height + stride - 1) // stride, (intr.width + stride - 1) // stride
+    grid = np.full((rows, cols), -1, dtype=np.int64)
+    grid[uv[:, 1] // stride, uv[:, 0] // stride] = np.arange(len(pts))
+    above = pts[:, 2] - table > min_height
+    c00, c01, c10, c11 = grid[:-1, :-1], grid[:-1, 1:], grid[1:, :-1], grid[1:, 1:]
+    valid = (c00 >= 0) & (c01 >= 0) & (c10 >= 0) & (c11 >= 0)
+    any_above = valid & (above[c00] | above[c01] | above[c10] | above[c11])
+    a, b, c, e = c00[any_above], c01[any_above], c10[any_above], c11[any_above]
+    faces = np.concatenate([np.column_stack([a, c, b]), np.column_stack([b, c, e])])
+    if len(faces):
+        tri = pts[faces]
+        edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+        faces = faces[edges <= max_edge]
+    used = np.unique(faces)
+    remap = np.full(len(pts), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return Scene(table, pts[used], remap[faces], source="depth")

@@ -1,0 +1,298 @@
+"""Stage 6: independent re-check of the final 1 kHz trajectory (pinocchio + coal).
+
+Nothing here reuses stages 2-5: limits are checked on finite differences of the positions only
+(velocity, acceleration, jerk at 1 kHz against the full Franka limits), collisions with coal
+through ``pinocchio.computeCollisions`` on a GeometryModel that adds the table (a box whose top
+is the table plane) and the phantom (a coal BVH of the scene mesh), each pair carrying its
+clearance as coal's security margin, so "collision" means "closer than the clearance".
+
+Check samples are spaced so that no robot point moves more than ``verify_step`` between two,
+from a configuration-independent bound: a point moved by joint j lies within R_j (the sum of the
+kinematic chain's link offsets after j plus the farthest geometry vertex from joint 7) of its
+axis. Margins are the clearances minus stage 3's ``check_step`` (what stage 3 guarantees between
+its own checks).
+
+Contact rules: the tactile finger lifted vertically by the indentation limit must not intersect
+the phantom (no point deeper than the limit); for RTP the tactile finger must not touch it
+before the final contact window; the contact point's depth (WPP: along the path, within
+[-lift, limit]; RTP: at the end) comes from vertical ray casting on the scene's triangles.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from deepmp_edge.joints import CONTROL_RATE_HZ, N_JOINTS
+from deepmp_edge.robot import load_panda
+from deepmp_edge.validate import as_array
+
+from .config import SafetyConfig
+from .report import SafetyReport, VerificationRefusal
+from .robot_geometry import robot_geometry
+from .scene import Scene
+
+__all__ = ["verify_plan", "vertical_depth"]
+
+#: Relative slack on the finite-difference limit checks (floating point only).
+FD_SLACK = 1e-9
+
+
+def vertical_depth(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, table: float) -> np.ndarray:
+    """Depth below the top surface by vertical ray casting on triangles, shape (P,).
+
+    Points outside every triangle's footprint get their depth below the table plane.
+    """
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    top = np.full(len(p), table)
+    if len(faces):
+        tri = vertices[faces]  # [F, 3, 3]
+        lo, hi = tri[:, :, :2].min(axis=1), tri[:, :, :2].max(axis=1)
+        inside = np.all((p[:, None, :2] >= lo[None] - 1e-12) & (p[:, None, :2] <= hi[None] + 1e-12), axis=2)
+        pi, fi = np.nonzero(inside)  # candidate (point, face) pairs
+        a, b, c = tri[fi, 0], tri[fi, 1], tri[fi, 2]
+        x, y = p[pi, 0], p[pi, 1]
+        det = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+        ok = np.abs(det) > 1e-15
+        det = np.where(ok, det, 1.0)
+        l1 = ((b[:, 1] - c[:, 1]) * (x - c[:, 0]) + (c[:, 0] - b[:, 0]) * (y - c[:, 1])) / det
+        l2 = ((c[:, 1] - a[:, 1]) * (x - c[:, 0]) + (a[:, 0] - c[:, 0]) * (y - c[:, 1])) / det
+        l3 = 1 - l1 - l2
+        hit = ok & (l1 >= -1e-9) & (l2 >= -1e-9) & (l3 >= -1e-9)
+        z = l1 * a[:, 2] + l2 * b[:, 2] + l3 * c[:, 2]
+        np.maximum.at(top, pi[hit], z[hit])
+    return top - p[:, 2]
+
+
+@lru_cache(maxsize=1)
+def _reach_bounds() -> np.ndarray:
+    """R_j (7,): configuration-independent bound on a moved point's distance from joint j."""
+    panda = load_panda()
+    geo = robot_geometry()
+    offs = [np.linalg.norm(panda.model.jointPlacements[j].translation) for j in range(1, 8)]
+    tool = max(np.linalg.norm(v, axis=1).max() for g, v in enumerate(geo.vertices) if geo.joints[g] == 7)
+    return np.array([sum(offs[j + 1 :]) + tool for j in range(7)])
+
+
+@lru_cache(maxsize=4)
+def _geometry(scene: Scene, config: SafetyConfig):
+    """GeometryModel with table, phantom, tactile patch (and a lifted copy of the tactile finger)."""
+    import coal
+    import pinocchio as pin
+
+    panda = load_panda()
+    geo = robot_geometry()
+    gm = panda.collision.copy()
+    robot_ids = list(range(len(gm.geometryObjects)))
+    patch_pose = pin.SE3(geo.box_poses[-1][:3, :3], geo.box_poses[-1][:3, 3])
+    patch = gm.addGeometryObject(pin.GeometryObject("tactile_patch", 7, patch_pose, coal.Box(*(2 * geo.boxes[-1]))))
+    robot_ids.append(patch)
+    table = gm.addGeometryObject(
+        pin.GeometryObject("table", 0, pin.SE3(np.eye(3), np.array([0.0, 0.0, scene.table_height - 0.5])),
+                           coal.Box(6.0, 6.0, 1.0)))
+    pairs: list[tuple[int, int, float, str]] = []
+    slack = config.check_step
+    for g in robot_ids:
+        name = gm.geometryObjects[g].name
+        group = geo.groups[g]
+        if group != "base":
+            c = config.clearance_table if group == "arm" else config.clearance_table_tool
+            pairs.append((g, table, max(c - slack, 0.0), "table"))
+    phantom = None
+    lifted = []
+    if scene.has_phantom:
+        bvh = coal.BVHModelOBBRSS()
+        bvh.beginModel(len(scene.phantom_faces), len(scene.phantom_vertices))
+        bvh.addVertices(np.ascontiguousarray(scene.phantom_vertices, dtype=float))
+        bvh.addTriangles(np.ascontiguousarray(scene.phantom_faces, dtype=np.int64))
+        bvh.endModel()
+        phantom = gm.addGeometryObject(pin.GeometryObject("phantom", 0, pin.SE3.Identity(), bvh))
+        for g in robot_ids:
+            group = geo.groups[g]
+            if group in ("base", "arm"):
+                pairs.append((g, phantom, max(config.clearance_phantom - slack, 0.0), "phantom"))
+            elif group == "tool":
+                pairs.append((g, phantom, max(config.clearance_phantom_tool - slack, 0.0), "phantom"))
+        # the tactile finger lifted by the indentation limit: touching the phantom = too deep
+        for g in robot_ids:
+            if geo.groups[g] == "tactile":
+                o = gm.geometryObjects[g]
+                m = o.placement.copy()
+                lifted.append(gm.addGeometryObject(pin.GeometryObject(o.name + "_lifted", 7, m, o.geometry.clone())))
+    for cp in panda.collision.collisionPairs:
+        pairs.append((int(cp.first), int(cp.second), 0.0, "self"))
+    left0 = [g for g in robot_ids if gm.geometryObjects[g].name == "panda_leftfinger_0"][0]
+    for cp in panda.collision.collisionPairs:
+        if int(cp.second) == left0:
+            pairs.append((int(cp.first), patch, 0.0, "self"))
+    tactile_pairs = [(g, phantom) for g in robot_ids if geo.groups[g] == "tactile"] if phantom is not None else []
+    for a, b, _, _ in pairs:
+        gm.addCollisionPair(pin.CollisionPair(a, b))
+    n_main = len(pairs)
+    for a, b in tactile_pairs:
+        gm.addCollisionPair(pin.CollisionPair(a, b))
+    for g in lifted:
+        gm.addCollisionPair(pin.CollisionPair(g, phantom))
+    return gm, pairs, n_main, len(tactile_pairs), lifted, phantom
+
+
+def verify_plan(
+    plan: dict | tuple,
+    scene: Scene,
+    task: str,
+    config: SafetyConfig,
+    start_state: np.ndarray,
+    report: SafetyReport | None = None,
+) -> SafetyReport:
+    """Re-check a final 1 kHz trajectory; raise :class:`VerificationRefusal` on any failure.
+
+    Parameters
+    ----------
+    plan : dict with ``t`` (K,) and ``q`` (K, 7) arrays, a plan dict as written by
+        :func:`safety.plan_io.write_plan` (``points``), or a tuple ``(t, q)``.
+    scene : Scene
+    task : 'rtp' or 'wpp'
+    start_state : array, shape (7,)
+    report : SafetyReport, optional
+        Checks are appended to it (a new report otherwise).
+
+    Returns
+    -------
+    report : SafetyReport with ``passed`` True.
+    """
+    import pinocchio as pin
+
+    if task not in ("rtp", "wpp"):
+        raise ValueError(f"task: expected 'rtp' or 'wpp', got {task!r}")
+    t, q = _arrays(plan)
+    start = as_array("start_state", start_state, shape=(N_JOINTS,))
+    rep = report if report is not None else SafetyReport(task, config.to_dict(), start.tolist())
+    panda = load_panda()
+    lim = panda.limits
+    dt = 1.0 / CONTROL_RATE_HZ
+    fails: list[str] = []
+
+    def check(name, value, limit, ok, detail=""):
+        rep.add(f"verify.{name}", value, limit, ok, detail)
+        if not ok:
+            fails.append(f"{name} {value:.4g} vs limit {limit:.4g}" + (f" ({detail})" if detail else ""))
+
+    # timing and limits from positions only
+    steps = np.diff(t)
+    check("sample_period", float(np.max(np.abs(steps - dt))) if len(steps) else np.inf, 1e-6, len(steps) > 2
+          and bool(np.max(np.abs(steps - dt)) <= 1e-6), "max |dt - 1 ms|, s")
+    check("start_state", float(np.max(np.abs(q[0] - start))), config.start_tolerance,
+          bool(np.max(np.abs(q[0] - start)) <= config.start_tolerance), "max |q(0) - start|, rad")
+    low = float(np.min(q - lim.lower))
+    high = float(np.min(lim.upper - q))
+    check("position", min(low, high), 0.0, min(low, high) >= 0, "smallest distance to a position limit, rad")
+    v = np.diff(q, axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    j = np.diff(a, axis=0) / dt
+    for name, x, limit in (("velocity", v, lim.velocity), ("acceleration", a, lim.acceleration), ("jerk", j, lim.jerk)):
+        r = float(np.max(np.abs(x) / limit)) if len(x) else 0.0
+        check(f"{name}_ratio", r, 1.0, r <= 1.0 + FD_SLACK, f"max |finite-difference {name}| / Franka limit")
+    end_v = float(max(np.abs(v[0]).max(), np.abs(v[-1]).max()))
+    end_a = float(max(np.abs(a[0]).max(), np.abs(a[-1]).max()))
+    check("end_velocity", end_v, 1e-3, end_v <= 1e-3, "max |qdot| over the first and last step, rad/s")
+    check("end_acceleration", end_a, 0.5, end_a <= 0.5, "max |qddot| at the first and last step, rad/s^2")
+
+    # collision and contact with coal
+    sel = _check_samples(q, config.verify_step)
+    window_start = 1.0 - config.rtp_contact_window
+    phase = _arc_phase(q)
+    gm, pairs, n_main, n_tact, lifted, phantom = _geometry(scene, config)
+    gd = pin.GeometryData(gm)
+    for i, (_, _, margin, _) in enumerate(pairs):
+        gd.collisionRequests[i].security_margin = margin
+    data = panda.model.createData()
+    first_hit: dict[str, tuple[int, str]] = {}
+    lift_up = pin.SE3(np.eye(3), np.array([0.0, 0.0, config.indentation_limit]))
+    lift_ids = set(lifted)
+    geo_names = [o.name for o in gm.geometryObjects]
+    touch_allowed = False
+    for k in sel:
+        pin.forwardKinematics(panda.model, data, q[k])
+        pin.updateGeometryPlacements(panda.model, data, gm, gd)
+        for g in lift_ids:  # lift in the world frame: oMg <- T(up) * oMg
+            gd.oMg[g] = lift_up * gd.oMg[g]
+        allow_touch = task == "wpp" or phase[k] >= window_start
+        if allow_touch != touch_allowed:
+            for i in range(n_main, n_main + n_tact):
+                (gd.deactivateCollisionPair if allow_touch else gd.activateCollisionPair)(i)
+            touch_allowed = allow_touch
+        if not pin.computeCollisions(gm, gd, False):
+            continue
+        for i in range(len(gm.collisionPairs)):
+            if gd.activeCollisionPairs[i] and gd.collisionResults[i].isCollision():
+                cp = gm.collisionPairs[i]
+                if i < n_main:
+                    kind = pairs[i][3]
+                elif i < n_main + n_tact:
+                    kind = "early_touch"
+                else:
+                    kind = "indentation"
+                first_hit.setdefault(kind, (int(k), f"{geo_names[cp.first]} x {geo_names[cp.second]}"))
+    for kind in ("table", "phantom", "self") + (("indentation",) if scene.has_phantom else ()) + (
+            ("early_touch",) if scene.has_phantom and task == "rtp" else ()):
+        hit = first_hit.get(kind)
+        detail = f"coal at {len(sel)} samples" + ("" if hit is None else f"; {hit[1]} at t = {t[hit[0]]:.3f} s")
+        check(f"collision.{kind}", 0.0 if hit is None else 1.0, 0.0, hit is None, detail)
+    if scene.has_phantom:
+        tip = _contact_points(q, sel if task == "wpp" else np.array([len(q) - 1]))
+        d = vertical_depth(tip, scene.phantom_vertices, scene.phantom_faces, scene.table_height)
+        check("contact.depth", float(d.max()), config.indentation_limit, bool(d.max() <= config.indentation_limit),
+              "contact-point depth below the surface (ray cast), m")
+        if task == "wpp":
+            check("contact.lift", float(-d.min()), config.wpp_max_lift, bool(-d.min() <= config.wpp_max_lift),
+                  "contact point height above the surface along the path, m")
+    if fails:
+        raise VerificationRefusal(fails[0], rep)
+    rep.passed = True
+    rep.reason = None
+    return rep
+
+
+def _arrays(plan) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(plan, tuple):
+        t, q = plan
+    elif isinstance(plan, dict) and "points" in plan:
+        pts = plan["points"]
+        q = np.array([p["positions"] for p in pts], dtype=float)
+        t = np.array([p["time_from_start"]["secs"] + 1e-9 * p["time_from_start"]["nsecs"] for p in pts])
+    elif isinstance(plan, dict):
+        t, q = plan["t"], plan["q"]
+    else:
+        raise ValueError(f"plan: expected a plan dict or (t, q), got {type(plan).__name__}")
+    q = as_array("plan q", q, shape=(None, N_JOINTS))
+    t = as_array("plan t", t, shape=(len(q),))
+    if len(q) < 4:
+        raise ValueError(f"plan: expected at least 4 points, got {len(q)}")
+    return t, q
+
+
+def _check_samples(q: np.ndarray, step: float) -> np.ndarray:
+    """Indices such that no robot point moves more than ``step`` between two (plus the last)."""
+    moves = np.abs(np.diff(q, axis=0)) @ _reach_bounds()  # [K-1] displacement bound per sample
+    cum = np.concatenate([[0.0], np.cumsum(moves)])
+    idx = np.unique(np.searchsorted(cum, np.arange(0.0, cum[-1] + step, step), side="right") - 1)
+    return np.unique(np.concatenate([idx, [len(q) - 1]]))
+
+
+def _arc_phase(q: np.ndarray) -> np.ndarray:
+    """Normalised joint-space arc length, 0 to 1: the phase of each sample for the contact window."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+    return arc / arc[-1] if arc[-1] > 0 else np.zeros(len(q))
+
+
+def _contact_points(q: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    import pinocchio as pin
+
+    panda = load_panda()
+    data = panda.model.createData()
+    out = np.empty((len(idx), 3))
+    for n, k in enumerate(idx):
+        pin.framesForwardKinematics(panda.model, data, q[k])
+        out[n] = data.oMf[panda.contact_frame].translation
+    return out
