@@ -49,7 +49,7 @@ class Plan:
     weights : array (7 N,), the model's ProMP weights (for d-DMP: the ProMP fit of its rollout)
     weight_cov : array (7 N, 7 N), the card's test-residual covariance (uncertainty band)
     raw_trajectory : array (T, 7), the model's trajectory before the safety stage
-    ood_score, ood_threshold : float
+    ood_score, ood_threshold : float, or None for a geometric segment (exam returns)
     target_pixel : array (2,) in the 256x256 network image (WPP), else None
     contact_end : array (3,), contact point of the final sample, base frame
     """
@@ -62,8 +62,8 @@ class Plan:
     weight_cov: np.ndarray
     promp: ProMPConfig
     raw_trajectory: np.ndarray
-    ood_score: float
-    ood_threshold: float
+    ood_score: float | None
+    ood_threshold: float | None
     target_pixel: np.ndarray | None = None
     contact_end: np.ndarray = field(default_factory=lambda: np.zeros(3))
 

@@ -83,12 +83,14 @@ RTP_REGIONS: dict[str, Region] = {
 WPP_ANGLES = np.arange(7) * (2 * np.pi / 7)
 WPP_ANGLES.setflags(write=False)
 
-#: Phantom poses (x, y, yaw) of the WPP configurations I-IV on the table.
+#: Phantom poses (x, y, yaw) of the WPP configurations I-IV on the table. The yaws are near
+#: multiples of 2 pi / 7 so that no wedge path points straight at the robot (a path towards
+#: the base needs the finger tilted away from it, at the edge of the wrist's joint range).
 WPP_CONFIGURATIONS: dict[str, tuple[float, float, float]] = {
     "I": (0.45, -0.05, 0.0),
-    "II": (0.55, 0.04, 0.45),
-    "III": (0.42, -0.19, -0.6),
-    "IV": (0.53, -0.13, 1.0),
+    "II": (0.55, 0.04, 0.90),
+    "III": (0.42, -0.19, -0.90),
+    "IV": (0.53, -0.13, 1.80),
 }
 
 
