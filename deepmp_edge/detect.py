@@ -14,7 +14,15 @@ import numpy as np
 from .camera import Intrinsics, depth_to_points, project, transform_points
 from .preprocess import IMAGE_SIZE, TARGET_COLOUR
 
-__all__ = ["Detection", "DetectionError", "height_map", "detect_nipple", "detect_target_disk", "edge_point"]
+__all__ = [
+    "Detection",
+    "DetectionError",
+    "height_map",
+    "detect_nipple",
+    "detect_target_disk",
+    "edge_point",
+    "estimate_yaw",
+]
 
 #: Points higher than this above the table belong to an object on it, metres.
 OBJECT_HEIGHT = 0.008
@@ -86,6 +94,28 @@ def detect_nipple(
         raise DetectionError("no valid depth at the detected nipple")
     pos = np.median(transform_points(extrinsics, pts[win]), axis=0)
     return Detection(pixel=pix, position=pos)
+
+
+def estimate_yaw(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> float:
+    """Direction of the phantom footprint's major axis in the base frame, rad in (-pi/2, pi/2].
+
+    The dome is slightly elliptical, its major axis along the phantom's x axis; the footprint
+    (points higher than :data:`OBJECT_HEIGHT`) gives that axis up to a half turn, resolved to the
+    branch nearest the robot's +x axis.
+    """
+    pts, _ = depth_to_points(depth, intr, stride=2)
+    base = transform_points(extrinsics, pts)
+    xy = base[base[:, 2] - table_height > OBJECT_HEIGHT, :2]
+    if len(xy) < 50:
+        raise DetectionError("no object stands on the table")
+    vals, vecs = np.linalg.eigh(np.cov(xy, rowvar=False))
+    major = vecs[:, np.argmax(vals)]
+    yaw = float(np.arctan2(major[1], major[0]))
+    if yaw <= -np.pi / 2:
+        yaw += np.pi
+    elif yaw > np.pi / 2:
+        yaw -= np.pi
+    return yaw
 
 
 def detect_target_disk(image256: np.ndarray, tol: int = 40) -> np.ndarray:

@@ -165,15 +165,21 @@ class Planner:
         return inverse_kinematics(det.position, axis=np.array([0.0, 0.0, -1.0]), q0=HOME)
 
     def wedge_target(self, image: np.ndarray, depth: np.ndarray, path: int) -> np.ndarray:
-        """Target pixel (256x256 image) of wedge path ``path`` (1-7) relative to the detected nipple."""
+        """Target pixel (256x256 image) of wedge path ``path`` (1-7) relative to the detected nipple.
+
+        Path k runs from the detected nipple at ``yaw + WPP_ANGLES[k - 1]`` (the dataset's
+        numbering, in the phantom frame), with the yaw estimated from the footprint's major axis
+        (a half-turn ambiguity: resolved towards the robot's +x axis), to 1 cm inside the edge.
+        """
         from .data.demos import WPP_ANGLES
-        from .detect import detect_nipple, edge_point
+        from .detect import detect_nipple, edge_point, estimate_yaw
 
         if not 1 <= int(path) <= len(WPP_ANGLES):
             raise InputError(f"path: expected 1..{len(WPP_ANGLES)}, got {path}")
         intr, ext = self.intrinsics("wpp"), self.extrinsics("wpp")
         det = detect_nipple(image, depth, intr, ext)
-        _, pix = edge_point(det.position, float(WPP_ANGLES[int(path) - 1]), depth, intr, ext)
+        angle = estimate_yaw(depth, intr, ext) + float(WPP_ANGLES[int(path) - 1])
+        _, pix = edge_point(det.position, angle, depth, intr, ext)
         return pix
 
     def plan(

@@ -29,6 +29,9 @@ was measured more conservative; see the report of issue 5.)
 
 from __future__ import annotations
 
+import os
+import sys
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -91,6 +94,28 @@ def _matrices(config: ProMPConfig, grid: int) -> tuple[np.ndarray, np.ndarray, n
     return phi, hess, a
 
 
+_BANNER_SHOWN = False
+
+
+@contextmanager
+def _quiet_stdout():
+    """Silence file descriptor 1 around the first qpOASES call of the process."""
+    global _BANNER_SHOWN
+    if _BANNER_SHOWN:
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        _BANNER_SHOWN = True
+
+
 @lru_cache(maxsize=16)
 def _solver(n: int, rows: int):
     import casadi as ca
@@ -121,7 +146,8 @@ def solve_joint_qp(
         When the solver does not report success (e.g. infeasible constraints).
     """
     solver = _solver(len(w0), len(a))
-    sol = solver(h=hess, g=-hess @ w0, a=a, lba=lba, uba=uba)
+    with _quiet_stdout():  # qpOASES prints a licence banner on its first solve
+        sol = solver(h=hess, g=-hess @ w0, a=a, lba=lba, uba=uba)
     stats = solver.stats()
     if not stats.get("success", False):
         raise QPError(f"qpOASES: {stats.get('return_status', 'failed')}")

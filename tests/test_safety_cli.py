@@ -43,11 +43,12 @@ def test_verify_plan_refuses_a_tampered_plan_with_exit_3(plan_file, tmp_path):
     assert "velocity_ratio" in res.output
 
 
-def test_verify_plan_rejects_missing_and_malformed_files(tmp_path):
+def test_verify_plan_rejects_missing_and_malformed_files(plan_file, tmp_path):
     res = CliRunner().invoke(app, ["verify-plan", str(tmp_path / "none.json")])
     assert res.exit_code == EXIT_BAD_INPUT and "not found" in res.output
     (tmp_path / "x.json").write_text(json.dumps({"joint_names": []}))
     res = CliRunner().invoke(app, ["verify-plan", str(tmp_path / "x.json")])
     assert res.exit_code == EXIT_BAD_INPUT and "x.json" in res.output
     np.save(tmp_path / "d.npy", np.zeros((4, 4), np.float32))
-    (tmp_path / "ok.json").write_text(json.dumps({"joint_names": []}))
+    res = CliRunner().invoke(app, ["verify-plan", str(plan_file), "--depth", str(tmp_path / "d.npy")])
+    assert res.exit_code == EXIT_BAD_INPUT and "depth" in res.output

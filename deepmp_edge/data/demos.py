@@ -89,7 +89,7 @@ WPP_ANGLES.setflags(write=False)
 WPP_CONFIGURATIONS: dict[str, tuple[float, float, float]] = {
     "I": (0.45, -0.05, 0.0),
     "II": (0.55, 0.04, 0.90),
-    "III": (0.42, -0.19, -0.90),
+    "III": (0.42, 0.08, -0.90),
     "IV": (0.53, -0.13, 1.80),
 }
 
@@ -395,7 +395,7 @@ def wpp_demo(
     rng: np.random.Generator,
     *,
     n_range: tuple[int, int] = (100, 220),
-    max_tries: int = 12,
+    max_tries: int = 20,
 ) -> Demo:
     """A wedge palpation path: from the nipple radially along the surface to near the edge.
 

@@ -1,0 +1,100 @@
+"""The embedded default (``deepmp-edge demo`` / ``make demo``): simulate, plan, compare with truth.
+
+One RTP scene (a phantom drawn in region A) and one WPP scene (configuration I, wedge path 1)
+are rendered by the dataset simulator, written as the robot's camera would deliver them
+(``*-image.png``, ``*-depth.npy``), planned by the zoo model through the safety stage exactly as
+``deepmp-edge plan`` does, and the planned contact point is compared with the scene's ground
+truth. Every number printed is measured in this run.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["run_demo"]
+
+
+def _save_inputs(out: Path, name: str, rgb: np.ndarray, depth: np.ndarray) -> tuple[Path, Path]:
+    import cv2
+
+    img_path, depth_path = out / f"{name}-image.png", out / f"{name}-depth.npy"
+    if not cv2.imwrite(str(img_path), rgb[:, :, ::-1]):
+        raise OSError(f"could not write {img_path}")
+    np.save(depth_path, depth)
+    return img_path, depth_path
+
+
+def run_demo(out: str | Path, seed: int = 7, model: str = "cnn_residual") -> list[str]:
+    """Run the demo into folder ``out``; returns the lines to print.
+
+    Raises
+    ------
+    OutOfDistribution, safety.PlanRefused : if the planner refuses a simulated scene (reported,
+        not hidden: the demo then fails).
+    """
+    from .data.demos import RTP_REGIONS, WPP_ANGLES, wpp_phantom
+    from .data.render import render_scene
+    from .data.scene import Phantom, edge_distance, surface_point
+    from .inputs import read_depth, read_image
+    from .plan_file import write_plans
+    from .planner import Planner
+    from .plot import plot_plan
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    planner = Planner(model=model)
+    intr = planner.intrinsics("rtp")
+    lines = [f"deepmp-edge demo: model {model}, seed {seed}, output in {out}/"]
+
+    # RTP: home -> nipple, phantom somewhere in region A
+    reg = RTP_REGIONS["A"]
+    r, a = 0.6 * reg.radius * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+    phantom = Phantom(reg.centre[0] + r * np.cos(a), reg.centre[1] + r * np.sin(a), rng.uniform(-np.pi, np.pi))
+    rgb, depth = render_scene(phantom, rng)
+    img_path, depth_path = _save_inputs(out, "rtp", rgb, depth)
+    img, dep = read_image(img_path, intr), read_depth(depth_path, intr)
+    rtp = planner.plan(img, dep, task="rtp")
+    write_plans(out / "plan-rtp.json", [rtp])
+    plot_plan(out / "plan-rtp.png", img, [rtp])
+    err = 1000 * np.linalg.norm(rtp.contact_end - phantom.nipple)
+    lines += [
+        f"RTP  phantom at ({phantom.x:.3f}, {phantom.y:.3f}) m, yaw {phantom.yaw:+.2f} rad (region A)",
+        f"     safe plan: {rtp.duration:.2f} s, {len(rtp.safe.t)} points at 1 kHz, "
+        f"OOD score {rtp.ood_score:.4f} (threshold {rtp.ood_threshold:.4f})",
+        f"     contact point {err:.1f} mm from the true nipple "
+        f"(model test AveED: {_card_ed(planner, 'rtp')})",
+        f"     -> {out / 'plan-rtp.json'}, {out / 'plan-rtp.png'}",
+    ]
+
+    # WPP: configuration I, wedge path 1, target relative to the detected nipple
+    ph = wpp_phantom("I")
+    rgb, depth = render_scene(ph, rng)
+    img_path, depth_path = _save_inputs(out, "wpp", rgb, depth)
+    img, dep = read_image(img_path, intr), read_depth(depth_path, intr)
+    wpp = planner.plan(img, dep, task="wpp", path=1)  # start: IK at the detected nipple
+    write_plans(out / "plan-wpp.json", [wpp])
+    plot_plan(out / "plan-wpp.png", img, [wpp])
+    theta = ph.yaw + float(WPP_ANGLES[0])
+    rho = float(edge_distance(ph, np.array(theta))) - 0.010
+    truth = surface_point(ph, ph.x + rho * np.cos(theta), ph.y + rho * np.sin(theta))
+    err = 1000 * np.linalg.norm(wpp.contact_end - truth)
+    lines += [
+        "WPP  configuration I, wedge path 1 (target from the detected nipple)",
+        f"     safe plan: {wpp.duration:.2f} s, {len(wpp.safe.t)} points, "
+        f"OOD score {wpp.ood_score:.4f} (threshold {wpp.ood_threshold:.4f})",
+        f"     end point {err:.1f} mm from the ideal terminal point (1 cm inside the edge) "
+        f"(model test AveED: {_card_ed(planner, 'wpp')})",
+        f"     -> {out / 'plan-wpp.json'}, {out / 'plan-wpp.png'}",
+    ]
+    return lines
+
+
+def _card_ed(planner, task: str) -> str:
+    card = planner.zoo_model(task).card
+    try:
+        return f"{card['metrics']['overall']['ave_ed_mm']:.1f} mm"
+    except (KeyError, TypeError):
+        return "n/a"
