@@ -48,8 +48,8 @@ DEPARTURES = {
     "instead of the reference's 13-layer 37.5 M stack, to keep the zoo a few MB; the output bias "
     "starts at the training-split mean weights.",
     "pointnet": "Our own PointNet (the reference never released its code): points centred and scaled "
-    "by fixed workspace constants, shared MLP 3-64-128-256 (BatchNorm, ReLU), max pooling, Dense "
-    "128-64, output = training-split mean weights + residual.",
+    "by fixed workspace constants, shared MLP 3-32-64-128 (BatchNorm, ReLU; narrow to fit the CPU "
+    "training budget), max pooling, Dense 64-64, output = training-split mean weights + residual.",
     "ddmp": "The CNN trunk -> 182 DMP parameters (7 goals, 7 x 25 forcing weights), scaled by the "
     "training-split mean and std of the DMP fits of the demos, trained through the linear DMP rollout "
     "(trajectory RMSE, Ridge et al. 2020) instead of the reference's parameter loss; the rollout "
@@ -204,13 +204,13 @@ class PointNetHead(_Head):
 
     def __init__(self, n_out: int, mean: np.ndarray) -> None:
         super().__init__()
-        chans = (3, 64, 128, 256)
+        chans = (3, 32, 64, 128)
         layers: list[nn.Module] = []
         for a, b in zip(chans[:-1], chans[1:]):
             layers += [nn.Conv1d(a, b, 1), nn.BatchNorm1d(b), nn.ReLU()]
         self.mlp = nn.Sequential(*layers)
         self.dense = nn.Sequential(
-            nn.Linear(chans[-1], 128), nn.ReLU(), nn.Dropout(0.25), nn.Linear(128, 64), nn.ReLU()
+            nn.Linear(chans[-1], 64), nn.ReLU(), nn.Dropout(0.25), nn.Linear(64, 64), nn.ReLU()
         )
         self.out = nn.Linear(64, n_out)
         nn.init.zeros_(self.out.bias)
@@ -220,7 +220,7 @@ class PointNetHead(_Head):
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         p = ((points - self.centre) / POINT_SCALE).transpose(1, 2)  # [B, 3, P]
-        g = self.mlp(p).amax(dim=2)  # [B, 256] global feature
+        g = self.mlp(p).amax(dim=2)  # [B, 128] global feature
         return self.mean + self.out(self.dense(g))
 
 

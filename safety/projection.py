@@ -23,8 +23,10 @@ q'' = sum_i (w_i - c) psi_i'' for any constant c, so
 
 The grid is doubled until this excursion bound is below half the margin for every joint, so the
 trajectory keeps at least m/2 from every limit at every instant, not only at the grid points.
-(Constraining the weights themselves, which the convex-combination property makes sufficient,
-was measured more conservative; see the report of issue 5.)
+Constraining the weights themselves (sufficient by the convex-combination property) was
+measured on a reach pushed 0.02 rad past joint 7's limit: correction 0.11 rad against 0.036 rad
+for the grid with the default basis (h = 0.0102), 0.58 against 0.043 rad with the reference
+basis (h = 0.07, weights spanning +-35 rad): the grid is used.
 """
 
 from __future__ import annotations
@@ -94,14 +96,13 @@ def _matrices(config: ProMPConfig, grid: int) -> tuple[np.ndarray, np.ndarray, n
     return phi, hess, a
 
 
-_BANNER_SHOWN = False
+_QUIETED: set = set()
 
 
 @contextmanager
-def _quiet_stdout():
-    """Silence file descriptor 1 around the first qpOASES call of the process."""
-    global _BANNER_SHOWN
-    if _BANNER_SHOWN:
+def _quiet_stdout(key: tuple):
+    """Silence file descriptor 1 around the first call of each qpOASES solver (its banner)."""
+    if key in _QUIETED:
         yield
         return
     sys.stdout.flush()
@@ -111,9 +112,19 @@ def _quiet_stdout():
             os.dup2(null.fileno(), 1)
             yield
     finally:
+        _flush_c_stdout()  # the banner sits in C's stdio buffer until flushed
         os.dup2(saved, 1)
         os.close(saved)
-        _BANNER_SHOWN = True
+        _QUIETED.add(key)
+
+
+def _flush_c_stdout() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
 
 
 @lru_cache(maxsize=16)
@@ -145,8 +156,8 @@ def solve_joint_qp(
     QPError
         When the solver does not report success (e.g. infeasible constraints).
     """
-    solver = _solver(len(w0), len(a))
-    with _quiet_stdout():  # qpOASES prints a licence banner on its first solve
+    with _quiet_stdout((len(w0), len(a))):  # qpOASES prints a licence banner on its first solve
+        solver = _solver(len(w0), len(a))
         sol = solver(h=hess, g=-hess @ w0, a=a, lba=lba, uba=uba)
     stats = solver.stats()
     if not stats.get("success", False):

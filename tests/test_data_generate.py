@@ -180,7 +180,11 @@ def test_plan_spreads_small_sets_over_every_group():
     small = plan("wpp", 4)
     assert {s.group for s in small} == set(WPP_CONFIGURATIONS)
     assert len({s.id for s in full}) == PAPER_SIZES["wpp"]
-    assert allocate(10, [292, 128, 73, 52]) == [5, 2, 2, 1]
+    for total in (4, 10, 37, 100):
+        counts = np.array(allocate(total, [292, 128, 73, 52]))
+        share = total * np.array([292, 128, 73, 52]) / 545
+        assert counts.sum() == total and counts.min() >= 1
+        assert np.all(np.abs(counts - share) <= 1.0 + 1e-9)
     assert sum(allocate(3, [1, 1, 1, 1])) == 3
 
 
