@@ -32,6 +32,7 @@ def generate_cmd(
     seed: int = typer.Option(0, "--seed", help="Random seed: same seed, same files."),
     samples: int | None = typer.Option(None, "--samples", min=1, help="Sample count (default: the paper's 545/868/500)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset directory."),
+    workers: int | None = typer.Option(None, "--workers", min=1, help="Worker processes (default: up to 2)."),
 ) -> None:
     """Simulate a dataset in the paper's layout (atomically: nothing is left on failure)."""
     from .data import generate, plan
@@ -40,7 +41,7 @@ def generate_cmd(
     with typer.progressbar(length=total, label=f"{name.value}") as bar:
         try:
             path = generate(name.value, out, seed=seed, samples=samples, progress=lambda done, _t: bar.update(1),
-                            overwrite=overwrite)
+                            overwrite=overwrite, workers=workers)
         except FileExistsError as exc:
             raise fail(str(exc), EXIT_BAD_INPUT) from None
     typer.echo(f"wrote {total} samples to {path}")

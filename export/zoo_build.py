@@ -29,6 +29,7 @@ from deepmp_edge.robot import HOME
 from deepmp_edge.splits import Split, make_split
 from deepmp_edge.zoo import TASK_DATASET, TASK_MODELS, ZOO_DIR, load_manifest, sha256_file
 
+from .model_card import write_model_card
 from .losses import dmp_map, mse, promp_map, trajectory_rmse
 from .models import DEPARTURES, Autoencoder, ZooGraph, build_head
 from .onnx_export import OPSET, PARITY_TOL, ExportError, export_graph, ort_outputs, parity, torch_outputs
@@ -41,6 +42,7 @@ __all__ = [
     "BuildOptions",
     "prepare",
     "promp_fit_rmse",
+    "promp_fit_summary",
     "train_autoencoder",
     "train_head",
     "build",
@@ -171,6 +173,18 @@ def promp_fit_rmse(trajectories: list, config: ProMPConfig) -> dict:
         sq.append(((rec - t) ** 2).ravel())
         worst = max(worst, float(np.abs(rec - t).max()))
     return {"rmse": float(np.sqrt(np.concatenate(sq).mean())), "max_abs": worst, "weight_range": [float(w.min()), float(w.max())]}
+
+
+def promp_fit_summary(data: TaskData) -> dict:
+    """ProMP reconstruction error of the demos with the zoo's config and with the reference's h."""
+    ref = ProMPConfig.reference(data.task).with_(ridge=data.promp.ridge)
+    return {
+        "n_basis": data.promp.n_basis,
+        "zoo_width": data.promp.width,
+        "zoo": promp_fit_rmse(data.trajectories, data.promp),
+        "reference_width": ref.width,
+        "reference": promp_fit_rmse(data.trajectories, ref),
+    }
 
 
 def _t(a: np.ndarray | None) -> torch.Tensor | None:
@@ -489,7 +503,9 @@ def build(
     }
     if model == "ddmp":
         card["promp"] = data.promp.to_dict()  # the weight space of residual_cov
+    card["promp_fit"] = promp_fit_summary(data)
     _update_manifest(zoo_dir, model_id, card)
+    write_model_card(zoo_dir)
     log(f"{model_id}: test AveMSE {metrics['overall']['ave_mse']:.5f} rad^2, AveED {metrics['overall']['ave_ed_mm']:.1f} mm, parity {parity_max:.1e}")
     return card
 

@@ -334,12 +334,12 @@ def check_collisions(
         tact = np.flatnonzero(np.repeat(groups == "tactile", counts))
         pts = np.concatenate([verts[:, tact], np.einsum("kab,b->ka", poses[:, 7, :3, :3], geo.contact_point)[:, None]
                               + poses[:, 7, None, :3, 3]], axis=1)  # [K, n_t + 1, 3]
-        depth = scene.depth(pts.reshape(-1, 3)).reshape(k_n, -1)
+        depth = scene.normal_depth(pts.reshape(-1, 3)).reshape(k_n, -1)  # along the skin's normal
         deepest = depth.max(axis=1)
         contact_gap = -deepest
         k = _first(deepest > config.indentation_limit)
         report.add("contact.indentation", deepest.max(), config.indentation_limit, k is None,
-                   f"deepest tactile-finger point below the phantom surface, m; {where(k)}")
+                   f"deepest tactile-finger point below the phantom surface (along its normal), m; {where(k)}")
         if k is not None:
             refusals.append((IndentationRefusal, f"tactile finger {deepest.max() * 1000:.1f} mm below the phantom "
                              f"surface (limit {config.indentation_limit * 1000:.1f} mm) {where(k)}"))

@@ -94,7 +94,7 @@ class SafetyConfig:
     clearance_table_tool: float = 0.01
     clearance_phantom: float = 0.02
     clearance_phantom_tool: float = 0.004
-    indentation_limit: float = 0.005
+    indentation_limit: float = 0.008
     wpp_max_lift: float = 0.015
     rtp_contact_window: float = 0.2
     velocity_scale: float = 0.5

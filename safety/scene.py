@@ -106,6 +106,20 @@ class Scene:
         p = np.asarray(points, dtype=float).reshape(-1, 3)
         return self.surface_height(p[:, :2]) - p[:, 2]
 
+    def normal_depth(self, points: np.ndarray, step: float = 2 * RASTER_RES) -> np.ndarray:
+        """Depth below the surface measured along its normal, shape (P,); > 0 inside.
+
+        The vertical depth times the cosine of the local slope, cos = 1 / sqrt(1 + |grad h|^2),
+        with the gradient of :meth:`surface_height` by central differences over ``step``: the
+        distance to the tangent plane, which is what a finger pressing along the normal feels.
+        """
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        xy = p[:, :2]
+        ex, ey = np.array([step, 0.0]), np.array([0.0, step])
+        gx = (self.surface_height(xy + ex) - self.surface_height(xy - ex)) / (2 * step)
+        gy = (self.surface_height(xy + ey) - self.surface_height(xy - ey)) / (2 * step)
+        return self.depth(p) / np.sqrt(1.0 + gx**2 + gy**2)
+
     def to_dict(self) -> dict:
         return {"source": self.source, "table_height": self.table_height,
                 "phantom_vertices": len(self.phantom_vertices), "phantom_faces": len(self.phantom_faces)}
@@ -172,6 +186,29 @@ def _ransac_plane(p: np.ndarray, rng: np.random.Generator, iters: int = 200, tol
     return nb, float(nb @ centre), inl
 
 
+def fill_holes(depth: np.ndarray, max_radius_px: int = 24) -> np.ndarray:
+    """Fill invalid (0) depth pixels with the nearest surface towards the camera, (H, W).
+
+    Each pass gives an invalid pixel the smallest valid depth in its 5x5 neighbourhood (the
+    higher of the surfaces around a hole: the conservative choice for collision checks, and no
+    hole through the phantom for the contact checks); holes wider than ``2 * max_radius_px``
+    stay partly invalid.
+    """
+    import cv2
+
+    d = np.asarray(depth, dtype=np.float32).copy()
+    big = np.float32(1e6)
+    kernel = np.ones((5, 5), np.uint8)
+    for _ in range(max(1, max_radius_px // 2)):
+        hole = d <= 0
+        if not hole.any():
+            break
+        nearest = cv2.erode(np.where(hole, big, d), kernel)
+        fill = hole & (nearest < big)
+        d[fill] = nearest[fill]
+    return d
+
+
 def scene_from_depth(
     depth: np.ndarray,
     intr: Intrinsics,
@@ -202,7 +239,7 @@ def scene_from_depth(
 
     Returns
     -------
-    Scene with ``table_height`` the median height of the table inliers (the fitted plane must
+    Scene (holes in the depth filled first, see :func:`fill_holes`) with ``table_height`` the median height of the table inliers (the fitted plane must
     be horizontal within ``max_tilt_deg``) and the phantom mesh of every grid cell whose four
     corners are valid and at least one lies above the table.
 
@@ -211,7 +248,7 @@ def scene_from_depth(
     SceneError
         Too few valid pixels, or no horizontal table plane.
     """
-    d = as_array("depth", depth, shape=(intr.height, intr.width))
+    d = fill_holes(as_array("depth", depth, shape=(intr.height, intr.width)))
     t = as_array("extrinsics", extrinsics, shape=(4, 4))
     pts_cam, uv = depth_to_points(d, intr, stride=1 if stride < 1 else int(stride))
     if len(pts_cam) < 100:

@@ -12,10 +12,11 @@ kinematic chain's link offsets after j plus the farthest geometry vertex from jo
 axis. Margins are the clearances minus stage 3's ``check_step`` (what stage 3 guarantees between
 its own checks).
 
-Contact rules: the tactile finger lifted vertically by the indentation limit must not intersect
-the phantom (no point deeper than the limit); for RTP the tactile finger must not touch it
-before the final contact window; the contact point's depth (WPP: along the path, within
-[-lift, limit]; RTP: at the end) comes from vertical ray casting on the scene's triangles.
+Contact rules: the tactile finger lifted back along its approach axis by the indentation limit
+must not intersect the phantom (no point deeper than the limit); for RTP the tactile finger must
+not touch it before the final contact window; the contact point's depth (WPP: along the path,
+within [-lift, limit]; RTP: at the end) is its distance below the plane of the triangle that a
+vertical ray through it hits (depth along the skin's normal).
 """
 
 from __future__ import annotations
@@ -39,13 +40,10 @@ __all__ = ["verify_plan", "vertical_depth"]
 FD_SLACK = 1e-9
 
 
-def vertical_depth(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, table: float) -> np.ndarray:
-    """Depth below the top surface by vertical ray casting on triangles, shape (P,).
-
-    Points outside every triangle's footprint get their depth below the table plane.
-    """
-    p = np.asarray(points, dtype=float).reshape(-1, 3)
+def _top_hits(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray, table: float) -> tuple[np.ndarray, np.ndarray]:
+    """Highest surface above each point by vertical ray casting: (top z (P,), face index or -1)."""
     top = np.full(len(p), table)
+    face = np.full(len(p), -1)
     if len(faces):
         tri = vertices[faces]  # [F, 3, 3]
         lo, hi = tri[:, :, :2].min(axis=1), tri[:, :, :2].max(axis=1)
@@ -61,8 +59,40 @@ def vertical_depth(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, 
         l3 = 1 - l1 - l2
         hit = ok & (l1 >= -1e-9) & (l2 >= -1e-9) & (l3 >= -1e-9)
         z = l1 * a[:, 2] + l2 * b[:, 2] + l3 * c[:, 2]
-        np.maximum.at(top, pi[hit], z[hit])
-    return top - p[:, 2]
+        pi, fi, z = pi[hit], fi[hit], z[hit]
+        order = np.lexsort((z, pi))  # by point, then height: the last of each point is its top
+        last = np.r_[pi[order][1:] != pi[order][:-1], True]
+        sel = order[last]
+        better = z[sel] > top[pi[sel]]
+        top[pi[sel][better]] = z[sel][better]
+        face[pi[sel][better]] = fi[sel][better]
+    return top, face
+
+
+def vertical_depth(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, table: float) -> np.ndarray:
+    """Depth below the top surface by vertical ray casting on triangles, shape (P,).
+
+    Points outside every triangle's footprint get their depth below the table plane.
+    """
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    return _top_hits(p, vertices, faces, table)[0] - p[:, 2]
+
+
+def normal_depth(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, table: float) -> np.ndarray:
+    """Depth below the top surface along the normal of the triangle hit by a vertical ray, (P,).
+
+    The perpendicular distance to that triangle's plane: the vertical depth times |n_z|.
+    Points outside every triangle are measured against the (horizontal) table plane.
+    """
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    top, face = _top_hits(p, vertices, faces, table)
+    cos = np.ones(len(p))
+    hit = face >= 0
+    if hit.any():
+        tri = vertices[faces[face[hit]]]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        cos[hit] = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-15)
+    return (top - p[:, 2]) * cos
 
 
 @lru_cache(maxsize=1)
@@ -208,15 +238,19 @@ def verify_plan(
         gd.collisionRequests[i].security_margin = margin
     data = panda.model.createData()
     first_hit: dict[str, tuple[int, str]] = {}
-    lift_up = pin.SE3(np.eye(3), np.array([0.0, 0.0, config.indentation_limit]))
     lift_ids = set(lifted)
     geo_names = [o.name for o in gm.geometryObjects]
     touch_allowed = False
     for k in sel:
         pin.forwardKinematics(panda.model, data, q[k])
         pin.updateGeometryPlacements(panda.model, data, gm, gd)
-        for g in lift_ids:  # lift in the world frame: oMg <- T(up) * oMg
-            gd.oMg[g] = lift_up * gd.oMg[g]
+        if lift_ids:
+            # lift the tactile finger back along its approach axis (the skin's normal when it
+            # presses straight): touching the phantom then means deeper than the limit
+            approach = pin.updateFramePlacement(panda.model, data, panda.contact_frame).rotation[:, 2]
+            lift = pin.SE3(np.eye(3), -config.indentation_limit * approach)
+            for g in lift_ids:  # in the world frame: oMg <- T(lift) * oMg
+                gd.oMg[g] = lift * gd.oMg[g]
         allow_touch = task == "wpp" or phase[k] >= window_start
         if allow_touch != touch_allowed:
             for i in range(n_main, n_main + n_tact):
@@ -241,9 +275,9 @@ def verify_plan(
         check(f"collision.{kind}", 0.0 if hit is None else 1.0, 0.0, hit is None, detail)
     if scene.has_phantom:
         tip = _contact_points(q, sel if task == "wpp" else np.array([len(q) - 1]))
-        d = vertical_depth(tip, scene.phantom_vertices, scene.phantom_faces, scene.table_height)
+        d = normal_depth(tip, scene.phantom_vertices, scene.phantom_faces, scene.table_height)
         check("contact.depth", float(d.max()), config.indentation_limit, bool(d.max() <= config.indentation_limit),
-              "contact-point depth below the surface (ray cast), m")
+              "contact-point depth below the surface along the hit triangle's normal (ray cast), m")
         if task == "wpp":
             check("contact.lift", float(-d.min()), config.wpp_max_lift, bool(-d.min() <= config.wpp_max_lift),
                   "contact point height above the surface along the path, m")

@@ -180,7 +180,8 @@ def test_plan_spreads_small_sets_over_every_group():
     small = plan("wpp", 4)
     assert {s.group for s in small} == set(WPP_CONFIGURATIONS)
     assert len({s.id for s in full}) == PAPER_SIZES["wpp"]
-    for total in (4, 10, 37, 100):
+    assert allocate(4, [292, 128, 73, 52]) == [1, 1, 1, 1]
+    for total in (10, 37, 100):
         counts = np.array(allocate(total, [292, 128, 73, 52]))
         share = total * np.array([292, 128, 73, 52]) / 545
         assert counts.sum() == total and counts.min() >= 1
@@ -189,7 +190,9 @@ def test_plan_spreads_small_sets_over_every_group():
 
 
 def test_generation_is_atomic(tmp_path, monkeypatch):
-    import deepmp_edge.data.generate as gen
+    import importlib
+
+    gen = importlib.import_module("deepmp_edge.data.generate")  # the module, not the function
 
     calls = {"n": 0}
     real = gen._sample

@@ -103,7 +103,7 @@ def test_elbow_sweeping_through_the_phantom_is_refused(reach_weights):
 
 def test_finger_pressed_too_deep_is_refused(scene):
     with pytest.raises(IndentationRefusal) as exc:
-        make_safe(reach(contact_pose(0.008)), HOME, scene, "rtp", SAFETY, CFG)
+        make_safe(reach(contact_pose(SAFETY.indentation_limit + 0.003)), HOME, scene, "rtp", SAFETY, CFG)
     assert "below the phantom surface" in str(exc.value)
     assert exc.value.report.check("contact.indentation").value > SAFETY.indentation_limit
 

@@ -215,3 +215,17 @@ def test_committed_zoo_verifies():
         res = verify_model(mid)
         assert res.ok, f"{mid}: {res.message}"
         assert card["parity_max_abs"] <= 1e-5
+
+
+def test_model_card_is_rendered_from_the_manifest(zoo):
+    from export.model_card import BEGIN, END, write_model_card
+
+    text = (zoo / "README.md").read_text()
+    assert BEGIN in text and END in text
+    m = load_manifest(zoo)["models"]["cnn_residual-rtp"]["metrics"]["overall"]
+    assert f"**{m['ave_mse']:.4f}**" in text  # the numbers come from the manifest
+    assert "cnn-rtp | not built" in text
+    (zoo / "README.md").write_text("# hand-written intro\n\n" + text + "\nhand-written outro\n")
+    write_model_card(zoo)
+    again = (zoo / "README.md").read_text()
+    assert again.startswith("# hand-written intro") and "hand-written outro" in again and again.count(BEGIN) == 1

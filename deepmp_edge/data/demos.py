@@ -42,6 +42,8 @@ __all__ = [
     "RTP_REGIONS",
     "WPP_ANGLES",
     "WPP_CONFIGURATIONS",
+    "WPP_END_HEIGHT",
+    "wpp_end_radius",
     "JOINT_MARGIN",
     "Demo",
     "DemoError",
@@ -360,7 +362,7 @@ def wpp_nominal_knots(phantom: Phantom, path: int) -> np.ndarray:
     if key in _NOMINAL_CACHE:
         return _NOMINAL_CACHE[key]
     theta = phantom.yaw + WPP_ANGLES[path - 1]
-    rho_end = float(edge_distance(phantom, theta)) - 0.010
+    rho_end = wpp_end_radius(phantom, theta)
     pts, axes, _ = _radial_knots(phantom, theta, rho_end, _WPP_KNOTS, np.full(_WPP_KNOTS, 3e-3),
                                  phantom.nipple[:2], 0.0)
     q_nip = inverse_kinematics(pts[0], axis=axes[0], q0=HOME, margin=JOINT_MARGIN)
@@ -389,6 +391,34 @@ def wpp_nominal_knots(phantom: Phantom, path: int) -> np.ndarray:
     return best
 
 
+#: Wedge paths end where the skin is still this high above the phantom's support (metres):
+#: further out the dome is steep (up to 50 degrees) and low, and a finger following its normal
+#: brings the tactile patch and the hand within the safety stage's table clearance.
+WPP_END_HEIGHT = 0.026
+
+
+def wpp_end_radius(phantom: Phantom, theta: float) -> float:
+    """Distance from the nipple along ``theta`` where a wedge path ends, metres.
+
+    The outermost point whose skin is :data:`WPP_END_HEIGHT` above the support, and never less
+    than 1 cm inside the edge (bisection on the height, which falls monotonically outwards).
+    """
+    edge = float(edge_distance(phantom, np.array(theta)))
+    d = np.array([np.cos(theta), np.sin(theta)])
+
+    def height(r: float) -> float:
+        x, y = phantom.nipple[:2] + r * d
+        return float(surface_height(phantom, np.asarray(x), np.asarray(y))) - phantom.base_top
+
+    lo, hi = 0.0, edge - 0.010
+    if height(hi) >= WPP_END_HEIGHT:
+        return hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if height(mid) >= WPP_END_HEIGHT else (lo, mid)
+    return lo
+
+
 def wpp_demo(
     phantom: Phantom,
     path: int,
@@ -397,7 +427,10 @@ def wpp_demo(
     n_range: tuple[int, int] = (100, 220),
     max_tries: int = 20,
 ) -> Demo:
-    """A wedge palpation path: from the nipple radially along the surface to near the edge.
+    """A wedge palpation path: from the nipple radially along the surface towards the edge.
+
+    It ends near :func:`wpp_end_radius` (the outermost skin :data:`WPP_END_HEIGHT` above the
+    support), varied by a few millimetres from trial to trial as a human's end point would.
 
     Parameters
     ----------
@@ -417,8 +450,8 @@ def wpp_demo(
     reason = "no attempt"
     for _ in range(max_tries):
         theta = phantom.yaw + WPP_ANGLES[path - 1] + rng.normal(0.0, np.radians(2.0))
-        edge = float(edge_distance(phantom, theta))
-        rho_end = float(np.clip(edge - 0.010 + rng.normal(0.0, 0.004), edge - 0.022, edge - 0.003))
+        end = wpp_end_radius(phantom, theta)
+        rho_end = float(np.clip(end + rng.normal(0.0, 0.004), end - 0.010, end + 0.002))
         start_xy = phantom.nipple[:2] + rng.normal(0.0, 0.8e-3, 2)
         k = _WPP_KNOTS
         r = np.linspace(0.0, 1.0, k)

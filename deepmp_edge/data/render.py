@@ -75,7 +75,7 @@ def _dome_height(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.where(s2 < 1.0, z, -1.0)
 
 
-def _intersect_dome(ph: Phantom, o: np.ndarray, d: np.ndarray, steps: int = 28, bisect: int = 9) -> np.ndarray:
+def _intersect_dome(ph: Phantom, o: np.ndarray, d: np.ndarray, steps: int = 16, bisect: int = 10) -> np.ndarray:
     """Ray parameter of the first dome hit for rays o + t d (d: (P, 3)); inf where missed."""
     t_hit = np.full(len(d), np.inf)
     dz = d[:, 2]
@@ -96,22 +96,35 @@ def _intersect_dome(ph: Phantom, o: np.ndarray, d: np.ndarray, steps: int = 28, 
     idx, dd, t_top, t_bot = idx[near], dd[near], t_top[near], t_bot[near]
     if len(idx) == 0:
         return t_hit
+    # the dome in the phantom frame along each ray: (x_l, y_l) is linear in t, z too
+    c, sn = np.cos(ph.yaw), np.sin(ph.yaw)
+    ox, oy = o[0] - ph.x, o[1] - ph.y
+    lx0, ly0 = c * ox + sn * oy, -sn * ox + c * oy
+    ldx, ldy = c * dd[:, 0] + sn * dd[:, 1], -sn * dd[:, 0] + c * dd[:, 1]
+    ia2, ib2, is2 = 1.0 / ph.semi_a**2, 1.0 / ph.semi_b**2, -0.5 / ph.nipple_sigma**2
+
+    dz = dd[:, 2]
+
+    def above(t: np.ndarray, ax: np.ndarray, ay: np.ndarray, az: np.ndarray) -> np.ndarray:
+        """True where the ray point at t lies on or below the dome surface."""
+        xl = lx0 + t * ax
+        yl = ly0 + t * ay
+        s2 = xl * xl * ia2 + yl * yl * ib2
+        one = 1.0 - s2
+        z = ph.base_top + ph.height * one * one + ph.nipple_height * np.exp((xl * xl + yl * yl) * is2)
+        return (s2 < 1.0) & (z >= o[2] + t * az)
+
     frac = np.linspace(0.0, 1.0, steps + 1)
     ts = t_top[:, None] + (t_bot - t_top)[:, None] * frac[None]  # [P, K+1]
-    px = o[0] + ts * dd[:, 0:1]
-    py = o[1] + ts * dd[:, 1:2]
-    pz = o[2] + ts * dd[:, 2:3]
-    below = _dome_height(ph, px, py) >= pz  # [P, K+1]
+    below = above(ts, ldx[:, None], ldy[:, None], dz[:, None])
     hit = below.any(axis=1)
     k = np.argmax(below, axis=1)
     rows = np.flatnonzero(hit & (k > 0))
     lo = ts[rows, k[rows] - 1]
     hi = ts[rows, k[rows]]
-    dr = dd[rows]
     for _ in range(bisect):
         mid = 0.5 * (lo + hi)
-        q = o + mid[:, None] * dr
-        inside = _dome_height(ph, q[:, 0], q[:, 1]) >= q[:, 2]
+        inside = above(mid, ldx[rows], ldy[rows], dz[rows])
         hi = np.where(inside, mid, hi)
         lo = np.where(inside, lo, mid)
     t_hit[idx[rows]] = hi

@@ -1,0 +1,13 @@
+"""Benchmarks of deepmp-edge: the paper's accuracy tables beside ours, baselines, CPU latency.
+
+Modules: :mod:`.accuracy` (Table 1 / Table 2 on the held-out test splits, with the safety stage),
+:mod:`.baselines` (mean ProMP, nearest neighbour in bottleneck space, classical detection + IK),
+:mod:`.latency` (onnxruntime vs torch eager, int8, safety stage, warm and cold planning, FLOP
+floor), :mod:`.tables` (the paper's numbers, Markdown and JSON writers), :mod:`.machine` (what
+the numbers were measured on). Torch-free: the torch timing lives in ``export/bench_torch.py``
+and is imported only when asked for.
+"""
+
+from .tables import PAPER_SOURCE, write_results
+
+__all__ = ["PAPER_SOURCE", "write_results"]
