@@ -397,8 +397,12 @@ def check_collisions(
                f"poses checked (no point moves more than {config.check_step * 1000:g} mm between two)")
 
     if refusals:
-        # collisions outrank contact rules; within a kind, the first recorded
-        refusals.sort(key=lambda r: 0 if r[0] is CollisionRefusal else 1)
+        # a finger pressed too deep also brings the hand and right finger close to the skin:
+        # the indentation is then the cause worth naming; otherwise collisions come first
+        rank = {IndentationRefusal: 0, CollisionRefusal: 1}
+        deep = any(cls is IndentationRefusal and "below the phantom" in why for cls, why in refusals)
+        refusals.sort(key=lambda r: rank.get(r[0], 2) if deep else (0 if r[0] is CollisionRefusal else 1))
         cls, reason = refusals[0]
-        raise cls(reason, report)
+        more = len(refusals) - 1
+        raise cls(reason + (f" (and {more} more violation(s) in the report)" if more else ""), report)
     return CollisionResult(phases=phases, contact_gap=contact_gap, n_checks=k_n)

@@ -60,6 +60,8 @@ def _top_hits(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray, table: flo
         hit = ok & (l1 >= -1e-9) & (l2 >= -1e-9) & (l3 >= -1e-9)
         z = l1 * a[:, 2] + l2 * b[:, 2] + l3 * c[:, 2]
         pi, fi, z = pi[hit], fi[hit], z[hit]
+        if len(pi) == 0:
+            return top, face
         order = np.lexsort((z, pi))  # by point, then height: the last of each point is its top
         last = np.r_[pi[order][1:] != pi[order][:-1], True]
         sel = order[last]

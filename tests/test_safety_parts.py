@@ -181,3 +181,29 @@ def test_plan_file_round_trip_and_schema(tmp_path):
         read_plan(tmp_path / "x.json")
     with pytest.raises(ValueError, match="reserved"):
         write_plan(path, plan, {"points": []})
+
+
+def test_normal_depth_is_the_distance_to_the_sloped_plane():
+    """On a 45-degree roof the vertical depth is sqrt(2) times the depth along the normal."""
+    from safety.verify import normal_depth, vertical_depth
+
+    v = np.array([[0.0, -1.0, 0.0], [1.0, -1.0, 1.0], [1.0, 1.0, 1.0], [0.0, 1.0, 0.0]])
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    p = np.array([[0.5, 0.0, 0.5 - 0.01], [0.5, 0.0, 0.6], [3.0, 0.0, -0.02]])
+    np.testing.assert_allclose(vertical_depth(p, v, f, 0.0), [0.01, -0.1, 0.02], atol=1e-12)
+    np.testing.assert_allclose(normal_depth(p, v, f, 0.0), [0.01 / np.sqrt(2), -0.1 / np.sqrt(2), 0.02], atol=1e-12)
+    scene = Scene(0.0, v, f)
+    np.testing.assert_allclose(scene.normal_depth(p[:1]), [0.01 / np.sqrt(2)], rtol=0.05)
+
+
+def test_depth_holes_are_filled_with_the_nearer_surface():
+    from safety.scene import fill_holes
+
+    d = np.full((40, 40), 0.6, dtype=np.float32)
+    d[10:20, 10:20] = 0.5
+    d[14:16, 14:16] = 0.0  # a hole in the near object
+    d[30:34, 30:34] = 0.0  # a hole in the table
+    out = fill_holes(d)
+    assert np.all(out > 0)
+    np.testing.assert_allclose(out[14:16, 14:16], 0.5)
+    np.testing.assert_allclose(out[30:34, 30:34], 0.6)
