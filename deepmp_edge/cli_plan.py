@@ -64,6 +64,7 @@ def plan_command(
     from .planner import OutOfDistribution, Planner
     from .robot import IKError
     from .validate import InputError
+    from .zoo import ZooError
 
     import safety
 
@@ -85,10 +86,12 @@ def plan_command(
     except (InputError, ValueError) as exc:
         raise fail(str(exc), EXIT_BAD_INPUT) from None
     except OutOfDistribution as exc:
-        raise fail(str(exc), EXIT_REFUSED) from None
+        raise fail(f"refused: {exc}", EXIT_REFUSED) from None
     except safety.PlanRefused as exc:
         raise fail(f"refused: {exc}", EXIT_REFUSED) from None
     except (DetectionError, IKError) as exc:
+        raise fail(f"refused: {exc}", EXIT_REFUSED) from None
+    except ZooError as exc:  # a missing or tampered model file: nothing may be planned with it
         raise fail(f"refused: {exc}", EXIT_REFUSED) from None
 
     from .plan_file import write_plans

@@ -22,10 +22,15 @@ __all__ = [
     "detect_target_disk",
     "edge_point",
     "estimate_yaw",
+    "PhantomShape",
+    "check_phantom",
 ]
 
 #: Points higher than this above the table belong to an object on it, metres.
 OBJECT_HEIGHT = 0.008
+#: The yaw is read from the outline of the dome above this height (its lower flanks are partly
+#: hidden from the camera, which skews the outline), metres.
+YAW_HEIGHT = 0.02
 
 
 class DetectionError(RuntimeError):
@@ -47,6 +52,71 @@ def height_map(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, tabl
     h = np.full((intr.height, intr.width), np.nan)
     h[uv[:, 1], uv[:, 0]] = base[:, 2] - table_height
     return h
+
+
+#: What a breast phantom looks like from the home pose (metres, and the dome's profile ratio).
+PHANTOM_HEIGHT = (0.03, 0.10)
+PHANTOM_DIAMETER = (0.08, 0.22)
+#: Area above half the height over area above a tenth of it: about 0.4 for a dome, 1 for a box.
+MAX_PROFILE_RATIO = 0.7
+
+
+@dataclass(frozen=True)
+class PhantomShape:
+    """Measured shape of the largest object on the table."""
+
+    height: float
+    diameter: float
+    profile_ratio: float
+
+
+def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> PhantomShape:
+    """Refuse a frame whose largest object on the table is not dome-shaped like a phantom.
+
+    The autoencoder's reconstruction error flags images unlike the training images, but a bare
+    table or a box is easy to reconstruct; this geometric check catches those from the depth:
+    the object must be :data:`PHANTOM_HEIGHT` high, :data:`PHANTOM_DIAMETER` across (equivalent
+    circle of its footprint) and rounded (profile ratio below :data:`MAX_PROFILE_RATIO`).
+
+    Raises
+    ------
+    DetectionError
+        With a one-line reason naming the measured value.
+    """
+    import cv2
+
+    h = height_map(depth, intr, extrinsics, table_height)
+    h_filled = cv2.medianBlur(np.nan_to_num(h, nan=0.0).astype(np.float32), 5)
+    mask = (h_filled > OBJECT_HEIGHT).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask)
+    if n <= 1:
+        raise DetectionError("no phantom in view: nothing stands on the table")
+    obj = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    pts, uv = depth_to_points(depth, intr)
+    base = transform_points(extrinsics, pts)
+    on_obj = obj[uv[:, 1], uv[:, 0]]
+    z = base[on_obj, 2] - table_height
+    if len(z) < 50:
+        raise DetectionError("no phantom in view: the object on the table is too small")
+    top = float(np.percentile(z, 99.5))
+    xy = base[on_obj, :2]
+    # footprint area from the measured points' plan-view cells (2 mm grid)
+    cells = np.unique(np.floor(xy / 0.002).astype(np.int64), axis=0)
+    diameter = float(2 * np.sqrt(len(cells) * 0.002**2 / np.pi))
+    ratio = float(np.mean(z > 0.5 * top) / max(np.mean(z > 0.1 * top), 1e-9))
+    shape = PhantomShape(height=top, diameter=diameter, profile_ratio=ratio)
+    lo, hi = PHANTOM_HEIGHT
+    if not lo <= top <= hi:
+        raise DetectionError(f"no phantom in view: the object on the table is {1000 * top:.0f} mm high "
+                             f"(a phantom is {1000 * lo:.0f}-{1000 * hi:.0f} mm)")
+    lo, hi = PHANTOM_DIAMETER
+    if not lo <= diameter <= hi:
+        raise DetectionError(f"no phantom in view: the object on the table is {1000 * diameter:.0f} mm across "
+                             f"(a phantom is {1000 * lo:.0f}-{1000 * hi:.0f} mm)")
+    if ratio > MAX_PROFILE_RATIO:
+        raise DetectionError(f"no phantom in view: the object on the table has a flat top (profile ratio "
+                             f"{ratio:.2f} > {MAX_PROFILE_RATIO}), not a dome")
+    return shape
 
 
 def detect_nipple(
@@ -99,13 +169,13 @@ def detect_nipple(
 def estimate_yaw(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> float:
     """Direction of the phantom footprint's major axis in the base frame, rad in (-pi/2, pi/2].
 
-    The dome is slightly elliptical, its major axis along the phantom's x axis; the footprint
-    (points higher than :data:`OBJECT_HEIGHT`) gives that axis up to a half turn, resolved to the
+    The dome is slightly elliptical, its major axis along the phantom's x axis; the outline of
+    its points higher than :data:`YAW_HEIGHT` gives that axis up to a half turn, resolved to the
     branch nearest the robot's +x axis.
     """
     pts, _ = depth_to_points(depth, intr, stride=2)
     base = transform_points(extrinsics, pts)
-    xy = base[base[:, 2] - table_height > OBJECT_HEIGHT, :2]
+    xy = base[base[:, 2] - table_height > YAW_HEIGHT, :2]
     if len(xy) < 50:
         raise DetectionError("no object stands on the table")
     vals, vecs = np.linalg.eigh(np.cov(xy, rowvar=False))
@@ -143,31 +213,39 @@ def edge_point(
     depth: np.ndarray,
     intr: Intrinsics,
     extrinsics: np.ndarray,
+    end_height: float = 0.0,
     inset: float = 0.01,
     table_height: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Walk from the nipple along ``angle`` (base frame, rad) to where the dome meets the table.
+    """Where a wedge path from the nipple along ``angle`` (base frame, rad) ends.
+
+    Walks outwards over the depth's height map: the end is the outermost point whose skin is at
+    least ``end_height`` above the table and at least ``inset`` inside the footprint's edge
+    (the rule of :func:`deepmp_edge.data.demos.wpp_end_radius`, measured instead of known).
 
     Returns
     -------
-    position : array (3,), base frame, ``inset`` metres inside the footprint's edge, on the table
+    position : array (3,), base frame, on the measured skin
     pixel256 : array (2,), its pixel in the 256x256 network image
     """
     h = height_map(depth, intr, extrinsics, table_height)
     direction = np.array([np.cos(angle), np.sin(angle), 0.0])
-    steps = np.arange(0.0, 0.15, 0.002)
+    steps = np.arange(0.0, 0.15, 0.001)
     pts = nipple[None, :] * np.array([1, 1, 0]) + steps[:, None] * direction
     pts[:, 2] = table_height
-    cam = transform_points(np.linalg.inv(extrinsics), pts)
-    uv = project(cam, intr)
+    uv = project(transform_points(np.linalg.inv(extrinsics), pts), intr)
     ui = np.clip(np.round(uv[:, 0]).astype(int), 0, intr.width - 1)
     vi = np.clip(np.round(uv[:, 1]).astype(int), 0, intr.height - 1)
-    heights = h[vi, ui]
-    inside = np.nan_to_num(heights, nan=1.0) > OBJECT_HEIGHT
-    first_out = int(np.argmin(inside)) if not inside.all() else len(steps) - 1
-    r = max(steps[first_out] - inset, 0.0)
-    pos = nipple * np.array([1, 1, 0]) + r * direction
-    pos[2] = table_height
+    heights = np.nan_to_num(h[vi, ui], nan=np.inf)  # a hole does not end the phantom
+    outside = heights <= OBJECT_HEIGHT
+    edge = steps[int(np.argmax(outside))] if outside.any() else steps[-1]
+    measured = np.isfinite(heights)
+    high = np.flatnonzero(measured & (heights >= max(end_height, OBJECT_HEIGHT)) & (steps <= edge - inset))
+    if len(high) == 0:
+        raise DetectionError(f"no skin {1000 * end_height:.0f} mm high along the wedge direction {angle:.2f} rad")
+    k = int(high[-1])
+    pos = pts[k].copy()
+    pos[2] = table_height + float(heights[k])
     pix = project(transform_points(np.linalg.inv(extrinsics), pos[None]), intr)[0]
     scale = np.array([IMAGE_SIZE / intr.width, IMAGE_SIZE / intr.height])
     return pos, (pix + 0.5) * scale - 0.5

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import preprocess
 from .camera import Intrinsics
+from .detect import DetectionError, check_phantom
 from .inputs import check_depth, check_image
 from .promp import ProMPConfig, trajectory_to_weights
 from .robot import HOME, forward_kinematics, inverse_kinematics
@@ -27,14 +28,16 @@ TASKS = ("rtp", "wpp")
 
 
 class OutOfDistribution(RuntimeError):
-    """The image is unlike the model's training images: no trajectory is produced."""
+    """The frame is unlike the model's training frames: no trajectory is produced.
 
-    def __init__(self, model_id: str, score: float, threshold: float):
-        super().__init__(
-            f"refused: image is out of distribution for {model_id} "
-            f"(reconstruction error {score:.5f} > threshold {threshold:.5f})"
-        )
-        self.model_id, self.score, self.threshold = model_id, score, threshold
+    Two tests, both must pass: the depth shows a dome-shaped phantom on the table
+    (:func:`deepmp_edge.detect.check_phantom`), and the autoencoder's reconstruction error of the
+    image is below the card's threshold.
+    """
+
+    def __init__(self, model_id: str, reason: str, score: float | None = None, threshold: float | None = None):
+        super().__init__(f"out of distribution for {model_id}: {reason}")
+        self.model_id, self.reason, self.score, self.threshold = model_id, reason, score, threshold
 
 
 @dataclass
@@ -169,9 +172,10 @@ class Planner:
 
         Path k runs from the detected nipple at ``yaw + WPP_ANGLES[k - 1]`` (the dataset's
         numbering, in the phantom frame), with the yaw estimated from the footprint's major axis
-        (a half-turn ambiguity: resolved towards the robot's +x axis), to 1 cm inside the edge.
+        (a half-turn ambiguity: resolved towards the robot's +x axis), to where the skin is
+        ``WPP_END_HEIGHT`` above the table, as in the dataset.
         """
-        from .data.demos import WPP_ANGLES
+        from .data.demos import WPP_ANGLES, WPP_END_HEIGHT
         from .detect import detect_nipple, edge_point, estimate_yaw
 
         if not 1 <= int(path) <= len(WPP_ANGLES):
@@ -179,7 +183,7 @@ class Planner:
         intr, ext = self.intrinsics("wpp"), self.extrinsics("wpp")
         det = detect_nipple(image, depth, intr, ext)
         angle = estimate_yaw(depth, intr, ext) + float(WPP_ANGLES[int(path) - 1])
-        _, pix = edge_point(det.position, angle, depth, intr, ext)
+        _, pix = edge_point(det.position, angle, depth, intr, ext, end_height=WPP_END_HEIGHT)
         return pix
 
     def plan(
@@ -207,7 +211,8 @@ class Planner:
         Raises
         ------
         InputError : bad input
-        OutOfDistribution : the image is unlike the training images
+        OutOfDistribution : no phantom-shaped object in the depth, or the image is unlike the
+            training images
         safety.PlanRefused : the safety stage refused (report attached)
         """
         import safety
@@ -216,6 +221,10 @@ class Planner:
         intr = self.intrinsics(task)
         img = check_image(image, intr)
         dep = check_depth(depth, intr)
+        try:
+            check_phantom(dep, intr, self.extrinsics(task))
+        except DetectionError as exc:
+            raise OutOfDistribution(mid, str(exc)) from None
         zm = self.zoo_model(task)
         card = zm.card
         feeds: dict[str, np.ndarray] = {}
@@ -247,7 +256,9 @@ class Planner:
         score = float(out["ood_score"][0])
         threshold = float(card["ood"]["threshold"])
         if not np.isfinite(score) or score > threshold:
-            raise OutOfDistribution(mid, score, threshold)
+            raise OutOfDistribution(
+                mid, f"image reconstruction error {score:.5f} > threshold {threshold:.5f}", score, threshold
+            )
 
         cfg = ProMPConfig.from_dict(card["promp"]) if "promp" in card else ProMPConfig.for_task(task)
         raw = np.asarray(out["trajectory"][0], dtype=float)

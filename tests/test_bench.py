@@ -225,7 +225,8 @@ def test_classical_pipeline_reaches_the_demonstrated_contact(tiny_rtp_dir):
 
 def _table_rows(md: str, title: str) -> list[list[str]]:
     block = md.split(title, 1)[1]
-    rows = [line for line in block.split("\n\n", 2)[2].splitlines() if line.startswith("|")]
+    rows = block.split("\n\n")[2].splitlines()  # title rest, the split sentence, then the table
+    assert rows and all(r.startswith("|") for r in rows)
     width = rows[0].count("|")
     assert all(r.count("|") == width for r in rows), "ragged Markdown table"
     return [[c.strip() for c in r.strip("|").split("|")] for r in rows[2:]]

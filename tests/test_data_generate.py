@@ -9,8 +9,9 @@ import pytest
 
 from deepmp_edge.camera import D435I, camera_extrinsics, project, transform_points
 from deepmp_edge.data import generate, load_dataset, plan
-from deepmp_edge.data.demos import JOINT_MARGIN, RTP_REGIONS, WPP_CONFIGURATIONS
+from deepmp_edge.data.demos import JOINT_MARGIN, RTP_REGIONS, WPP_ANGLES, WPP_CONFIGURATIONS, wpp_end_radius
 from deepmp_edge.data.generate import PAPER_SIZES, allocate
+from deepmp_edge.data.scene import Phantom, edge_distance
 from deepmp_edge.preprocess import IMAGE_SIZE, TARGET_COLOUR
 from deepmp_edge.promp import ProMPConfig
 from deepmp_edge.robot import HOME, forward_kinematics, load_panda
@@ -121,10 +122,14 @@ def test_wpp_paths_run_from_the_nipple_to_the_terminal_point(wpp):
         end, rot = forward_kinematics(q[-1])
         assert np.linalg.norm(start - np.asarray(m["nipple"])) < WPP_CONTACT_TOL
         assert np.linalg.norm(end - np.asarray(m["target"])) < WPP_CONTACT_TOL
-        # the terminal point lies 3-22 mm inside the dome's edge, contact axis tilted inwards
+        # the terminal point lies near the path's end radius (skin WPP_END_HEIGHT high), inside
+        # the dome's edge, and the contact axis is tilted inwards
         ph = m["phantom"]
+        phantom = Phantom.from_dict(ph)
+        theta = phantom.yaw + WPP_ANGLES[m["path"] - 1]
         r = np.hypot(m["target"][0] - ph["x"], m["target"][1] - ph["y"])
-        assert 0.04 < r < max(ph["semi_a"], ph["semi_b"])
+        assert abs(r - wpp_end_radius(phantom, theta)) < 0.014
+        assert r < edge_distance(phantom, theta) - 0.002
         inward = np.array([ph["x"], ph["y"]]) - np.asarray(m["target"][:2])
         assert rot[:2, 2] @ inward > 0
 
@@ -137,14 +142,17 @@ def test_wpp_target_pixel_is_the_projected_terminal_point_and_is_drawn(wpp):
         np.testing.assert_allclose(img[v, u], TARGET_COLOUR, atol=12)
 
 
-def test_wpp_trials_of_a_path_vary_their_terminal_point(tmp_path):
-    d = generate("wpp", tmp_path / "w", seed=3, samples=112)  # 4 trials of every cell
-    ds = load_dataset(d, WPP)
-    sel = (ds.groups == "I") & (ds.paths == 2)
-    ends = np.array([m["target"] for m, s in zip(ds.meta, sel) if s])
-    assert len(ends) == 4
+def test_wpp_trials_of_a_path_vary_their_terminal_point():
+    from deepmp_edge.data.demos import wpp_demo, wpp_phantom
+
+    ph = wpp_phantom("I")
+    demos = [wpp_demo(ph, 2, np.random.default_rng(k)) for k in range(4)]
+    ends = np.array([d.target for d in demos])
     spread = np.linalg.norm(ends - ends.mean(axis=0), axis=1)
     assert 5e-4 < spread.max() < 0.03
+    assert len({len(d.q) for d in demos}) > 1
+    for d in demos:  # every trial starts at the nipple
+        assert np.linalg.norm(d.start - ph.nipple) < WPP_CONTACT_TOL
 
 
 def test_rtp_rgb_reaches_the_base_plate_corner(tiny_rgb_dir):

@@ -18,7 +18,8 @@ RTP (home -> nipple, or home -> base-plate corner for RTP-RGB)
 WPP (nipple -> edge)
     The guide runs radially from the nipple at a path's angle (plus a trial's angle error), with
     a slight lateral bow, on the surface pressed 2-4 mm in, the contact z axis along minus the
-    normal, to a terminal point about 1 cm inside the dome's edge (trial-to-trial sd 4 mm).
+    normal, to a terminal point near :func:`wpp_end_radius` (where the skin is
+    :data:`WPP_END_HEIGHT` high, at least 1 cm inside the dome's edge; trial-to-trial sd 4 mm).
     100-220 samples at 30-60 Hz.
 
 The rate is lowered (the motion slowed) where a joint would exceed half its velocity limit.

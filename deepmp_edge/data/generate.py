@@ -41,7 +41,7 @@ from .scene import Phantom
 __all__ = ["GENERATOR_VERSION", "PAPER_SIZES", "SampleSpec", "plan", "generate", "allocate"]
 
 #: Bump when any generated file changes for the same (name, seed, samples).
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"
 PAPER_SIZES = {"rtp-rgbd": 545, "wpp": 868, "rtp-rgb": 500}
 _KIND_CODE = {"rtp-rgbd": 1, "wpp": 2, "rtp-rgb": 3}
 WPP_TRIALS = 31
