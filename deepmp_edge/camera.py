@@ -121,7 +121,8 @@ def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a homogeneous transform (4, 4) to points (P, 3)."""
     t = as_array("transform", transform, shape=(4, 4))
     p = as_array("points", points, shape=(None, 3))
-    return p @ t[:3, :3].T + t[:3, 3]
+    # einsum, not p @ R.T: BLAS's skinny (P, 3) x (3, 3) product is ~10x slower on 2 cores
+    return np.einsum("ij,pj->pi", t[:3, :3], p) + t[:3, 3]
 
 
 def camera_extrinsics(q: np.ndarray | None = None) -> np.ndarray:
