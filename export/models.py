@@ -102,21 +102,12 @@ class Autoencoder(nn.Module):
 
 
 class ConvTrunk(nn.Module):
-    """Bottleneck (B, 3, 32, 32) -> 64 features: Conv 32/16/8 (pool, dropout) -> Conv 4 -> flatten.
+    """Bottleneck (B, 3, 32, 32) -> 64 features: Conv 32/16/8 (pool, dropout) -> Conv 4 -> flatten."""
 
-    With ``coords`` two constant channels holding the pixel's normalised (u, v) in [-1, 1] are
-    appended to the bottleneck (CoordConv, Liu et al. 2018): the target's position in the image is
-    what the trajectory depends on, and plain convolutions are blind to absolute position.
-    """
-
-    def __init__(self, dropout: float = 0.25, coords: bool = True, size: int = 32) -> None:
+    def __init__(self, dropout: float = 0.25) -> None:
         super().__init__()
-        self.coords = coords
-        if coords:
-            v, u = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")
-            self.register_buffer("grid", torch.stack([u, v])[None])  # [1, 2, size, size]
         layers: list[nn.Module] = []
-        cin = 3 + (2 if coords else 0)
+        cin = 3
         for cout in (32, 16, 8):
             layers += [
                 nn.Conv2d(cin, cout, 3, padding=1),
@@ -130,8 +121,6 @@ class ConvTrunk(nn.Module):
         self.net = nn.Sequential(*layers)  # [B, 4 * 4 * 4 = 64]
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        if self.coords:
-            z = torch.cat([z, self.grid.expand(z.shape[0], -1, -1, -1)], dim=1)
         return self.net(z)
 
 
