@@ -211,3 +211,21 @@ def test_plan_path_never_imports_torch(frames):
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-2000:]
+
+
+def test_exam_chains_every_segment_and_the_file_verifies_segment_by_segment(planner, frames, tmp_path):
+    from deepmp_edge.exam import plan_exam
+    from deepmp_edge.plan_file import write_plans
+
+    ph, rgb, depth, img, dep = frames["wpp"]
+    segments = plan_exam(planner, rgb, depth, paths=(1, 4))
+    assert [s.model_id for s in segments] == [f"{MODEL}-rtp", f"{MODEL}-wpp", "return", f"{MODEL}-wpp", "return"]
+    for a, b in zip(segments, segments[1:]):
+        np.testing.assert_allclose(b.safe.q[0], a.safe.q[-1], atol=1e-6)  # each starts where the last ended
+    out = tmp_path / "exam.json"
+    write_plans(out, segments)
+    d = safety.read_plan(out)
+    assert d["safety_report"]["task"] == "exam" and len(d["segments"]) == 5
+    assert len(d["points"]) == sum(len(s.safe.t) for s in segments) - 4
+    res = runner.invoke(app, ["verify-plan", str(out), "--depth", str(dep)])
+    assert res.exit_code == 0, res.output
