@@ -45,13 +45,23 @@ class Detection:
     position: np.ndarray
 
 
+def base_grid(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, stride: int = 1) -> np.ndarray:
+    """Base-frame position of every ``stride``-th pixel, shape (H / stride, W / stride, 3).
+
+    NaN where the depth is invalid. Computed on the pixel grid directly (no point list), which
+    keeps a full 640x480 frame to a few milliseconds.
+    """
+    d = np.asarray(depth, dtype=np.float64)[::stride, ::stride]
+    v, u = np.mgrid[0 : intr.height : stride, 0 : intr.width : stride]
+    z = np.where(d > 0, d, np.nan)
+    cam = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=-1)  # [h, w, 3]
+    t = np.asarray(extrinsics, dtype=float)
+    return np.einsum("ij,hwj->hwi", t[:3, :3], cam) + t[:3, 3]
+
+
 def height_map(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> np.ndarray:
     """Height above the table of every pixel, shape (H, W); NaN where depth is invalid."""
-    pts, uv = depth_to_points(depth, intr)
-    base = transform_points(extrinsics, pts)
-    h = np.full((intr.height, intr.width), np.nan)
-    h[uv[:, 1], uv[:, 0]] = base[:, 2] - table_height
-    return h
+    return base_grid(depth, intr, extrinsics)[..., 2] - table_height
 
 
 #: What a breast phantom looks like from the home pose (metres, and the dome's profile ratio).
@@ -85,24 +95,22 @@ def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, t
     """
     import cv2
 
-    h = height_map(depth, intr, extrinsics, table_height)
-    h_filled = cv2.medianBlur(np.nan_to_num(h, nan=0.0).astype(np.float32), 5)
+    grid = base_grid(depth, intr, extrinsics, stride=2)  # [240, 320, 3]
+    h = grid[..., 2] - table_height
+    h_filled = cv2.medianBlur(np.nan_to_num(h, nan=0.0).astype(np.float32), 3)
     mask = (h_filled > OBJECT_HEIGHT).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask)
     if n <= 1:
         raise DetectionError("no phantom in view: nothing stands on the table")
-    obj = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    pts, uv = depth_to_points(depth, intr)
-    base = transform_points(extrinsics, pts)
-    on_obj = obj[uv[:, 1], uv[:, 0]]
-    z = base[on_obj, 2] - table_height
+    obj = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))) & np.isfinite(h)
+    z = h[obj]
     if len(z) < 50:
         raise DetectionError("no phantom in view: the object on the table is too small")
     top = float(np.percentile(z, 99.5))
-    xy = base[on_obj, :2]
-    # footprint area from the measured points' plan-view cells (2 mm grid)
-    cells = np.unique(np.floor(xy / 0.002).astype(np.int64), axis=0)
-    diameter = float(2 * np.sqrt(len(cells) * 0.002**2 / np.pi))
+    # footprint: each pixel of the (straight-down) view covers (stride * depth / f)^2 of the table
+    d = np.asarray(depth, dtype=np.float64)[::2, ::2]
+    area = float(np.sum((2 * d[obj] / intr.fx) * (2 * d[obj] / intr.fy)))
+    diameter = float(2 * np.sqrt(area / np.pi))
     ratio = float(np.mean(z > 0.5 * top) / max(np.mean(z > 0.1 * top), 1e-9))
     shape = PhantomShape(height=top, diameter=diameter, profile_ratio=ratio)
     lo, hi = PHANTOM_HEIGHT
