@@ -23,8 +23,10 @@ $(STAMP_TRAIN): pyproject.toml | $(BIN)/python
 demo: $(STAMP_RUN)
 	$(BIN)/deepmp-edge demo --out out/demo
 
-## test: install runtime + training extras and run the whole test suite
+## test: install runtime + training extras, print the quick benchmarks, run the whole test suite
 test: $(STAMP_TRAIN)
+	$(BIN)/deepmp-edge bench latency --quick --out out/bench-quick
+	$(BIN)/deepmp-edge bench accuracy --quick --out out/bench-quick
 	$(BIN)/python -m pytest -q tests
 
 ## bench: the quick benchmarks CI prints
