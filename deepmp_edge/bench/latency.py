@@ -231,17 +231,29 @@ def _int8(model_id: str, card: dict, zoo_dir: Path, feeds: dict, threads: int, o
     }
 
 
+#: A forked child's ru_maxrss starts at its parent's RSS (hundreds of MB once torch is loaded in
+#: this process), so the command is started from a small launcher whose own child it is.
+_LAUNCHER = (
+    "import os, subprocess, sys\n"
+    "p = subprocess.Popen(sys.argv[1:])\n"
+    "_, status, ru = os.wait4(p.pid, 0)\n"
+    "sys.stderr.write(f'\\n__maxrss_kb__ {ru.ru_maxrss}\\n')\n"
+    "sys.exit(os.waitstatus_to_exitcode(status))\n"
+)
+
+
 def _run_wait4(cmd: list[str], env: dict | None = None) -> dict:
-    """Run ``cmd``; wall time, exit code, peak RSS in MB (this child only, via os.wait4)."""
+    """Run ``cmd``; wall time, exit code, peak RSS in MB (the command's process alone)."""
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env)
-        _, status, ru = os.wait4(proc.pid, 0)
+        proc = subprocess.run([sys.executable, "-c", _LAUNCHER, *cmd], stdout=out, stderr=err, env=env)
         wall = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
         err.seek(0)
-        tail = err.read().decode(errors="replace").strip().splitlines()[-1:] or [""]
-    return {"wall_s": wall, "rc": proc.returncode, "peak_rss_mb": ru.ru_maxrss / 1024.0, "stderr_tail": tail[0][:300]}
+        lines = err.read().decode(errors="replace").strip().splitlines()
+    rss = [ln for ln in lines if ln.startswith("__maxrss_kb__ ")]
+    peak = float(rss[-1].split()[1]) / 1024.0 if rss else float("nan")
+    tail = [ln for ln in lines if not ln.startswith("__maxrss_kb__ ") and ln.strip()][-1:] or [""]
+    return {"wall_s": wall, "rc": proc.returncode, "peak_rss_mb": peak, "stderr_tail": tail[0][:300]}
 
 
 def _cli() -> list[str]:
