@@ -151,11 +151,13 @@ def verify(
         res = verify_model(mid, zoo_dir)
         if res.ok and torch_parity is not None:
             try:
-                res.torch_max_abs = torch_parity(mid, zoo_dir)
+                found = torch_parity(mid, zoo_dir)
             except Exception as exc:  # a checkpoint that does not fit the graph is a mismatch
-                res.ok, res.message = False, f"torch checkpoint: {exc}"
-            if res.torch_max_abs is not None and not res.torch_max_abs <= 1e-5:
-                res.ok, res.message = False, f"torch differs by {res.torch_max_abs:.2e}"
+                found, res.ok, res.message = None, False, f"torch checkpoint: {exc}"
+            if found is not None:
+                res.torch_max_abs, within = found
+                if not within:
+                    res.ok, res.message = False, f"torch differs by {res.torch_max_abs:.2e}"
         results.append(res)
     if as_json:
         typer.echo(json.dumps([r.to_dict() for r in results], indent=1))

@@ -33,6 +33,7 @@ __all__ = [
     "ZooModel",
     "VerifyResult",
     "sha256_file",
+    "within_tolerance",
     "load_manifest",
     "load_model",
     "load_golden",
@@ -47,7 +48,10 @@ MANIFEST_FORMAT = 1
 TASK_MODELS = {"rtp": ("cnn", "cnn_residual", "fc", "pointnet", "ddmp"), "wpp": ("cnn", "cnn_residual", "ddmp")}
 #: The dataset (``deepmp_edge.data.generate`` name) each task trains on.
 TASK_DATASET = {"rtp": "rtp-rgbd", "wpp": "wpp"}
-#: Largest absolute difference allowed between a run and the golden outputs.
+#: Largest difference allowed between a run and the golden outputs: absolute for outputs of
+#: magnitude up to 1 (weights, trajectories in rad, OOD scores), relative to the output's largest
+#: magnitude beyond (d-DMP forcing weights reach several hundred, where one float32 ulp is
+#: already above 1e-5), see :func:`within_tolerance`.
 GOLDEN_TOL = 1e-5
 
 _CARD_KEYS = ("file", "sha256", "inputs", "outputs", "golden", "model", "task")
@@ -70,6 +74,12 @@ class TamperedModelError(ZooError):
     def __init__(self, path: Path, expected: str, actual: str) -> None:
         super().__init__(f"{path}: sha256 {actual[:12]}... does not match the manifest's {expected[:12]}...")
         self.path, self.expected, self.actual = Path(path), expected, actual
+
+
+def within_tolerance(diff: float, reference: np.ndarray, tol: float = GOLDEN_TOL) -> bool:
+    """Whether a max abs difference ``diff`` from ``reference`` is within ``tol`` x max(1, max|reference|)."""
+    scale = max(1.0, float(np.max(np.abs(reference)))) if np.size(reference) else 1.0
+    return bool(diff <= tol * scale)
 
 
 def sha256_file(path: str | Path) -> str:
@@ -256,7 +266,8 @@ class VerifyResult:
     sha256_ok : bool
         Model and golden files match the manifest.
     golden_max_abs : float or None
-        Largest |onnxruntime - golden| over all outputs (None when it could not run).
+        Largest |onnxruntime - golden| over all outputs (None when it could not run); each output
+        must be within :func:`within_tolerance`.
     torch_max_abs : float or None
         Largest |onnxruntime - torch checkpoint| (filled by the CLI when torch is present).
     message : str
@@ -298,8 +309,8 @@ def verify_model(model_id: str, zoo_dir: str | Path = ZOO_DIR, tol: float = GOLD
             continue
         diff = float(np.max(np.abs(got[name].astype(np.float64) - ref))) if ref.size else 0.0
         worst = max(worst, diff)
-        if not diff <= tol:
-            bad.append(f"{name} differs by {diff:.2e} > {tol:.0e}")
+        if not within_tolerance(diff, ref, tol):
+            bad.append(f"{name} differs by {diff:.2e} (tolerance {tol:.0e} x max(1, max|{name}|))")
     if bad:
         return VerifyResult(model_id, False, True, worst, message="golden mismatch: " + "; ".join(bad))
     return VerifyResult(model_id, True, True, worst)

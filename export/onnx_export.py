@@ -3,7 +3,8 @@
 ``torch.onnx.export`` (the dynamo exporter of torch 2.13, opset 20) with the batch axis dynamic
 and the weights inside the one ``.onnx`` file (``external_data=False``). The file is checked by
 ``onnx.checker`` (full check, with shape inference) and run by onnxruntime on held-out inputs;
-the largest absolute difference from torch over every output is the parity number of the card.
+the largest absolute difference from torch over every output is the parity number of the card
+(each output within 1e-5, relative to its magnitude where that exceeds 1: :func:`parity_ok`).
 """
 
 from __future__ import annotations
@@ -19,7 +20,17 @@ import torch
 
 from .models import ZooGraph
 
-__all__ = ["OPSET", "PARITY_TOL", "ExportError", "export_graph", "check_model", "torch_outputs", "ort_outputs", "parity"]
+__all__ = [
+    "OPSET",
+    "PARITY_TOL",
+    "ExportError",
+    "export_graph",
+    "check_model",
+    "torch_outputs",
+    "ort_outputs",
+    "parity",
+    "parity_ok",
+]
 
 OPSET = 20
 #: Largest absolute difference allowed between torch and onnxruntime outputs.
@@ -111,8 +122,10 @@ def ort_outputs(path: str | Path, inputs: dict[str, np.ndarray]) -> dict[str, np
     return dict(zip(names, sess.run(names, feed)))
 
 
-def parity(graph: ZooGraph, path: str | Path, inputs: dict[str, np.ndarray]) -> tuple[float, dict[str, float]]:
-    """Largest |torch - onnxruntime| over all outputs, and per output.
+def parity(
+    graph: ZooGraph, path: str | Path, inputs: dict[str, np.ndarray]
+) -> tuple[float, dict[str, float], dict[str, float]]:
+    """Largest |torch - onnxruntime| over all outputs, per output, and each output's max |value|.
 
     Raises
     ------
@@ -122,8 +135,19 @@ def parity(graph: ZooGraph, path: str | Path, inputs: dict[str, np.ndarray]) -> 
     ref = torch_outputs(graph, inputs)
     got = ort_outputs(path, inputs)
     per: dict[str, float] = {}
+    scale: dict[str, float] = {}
     for name, r in ref.items():
         if name not in got or got[name].shape != r.shape:
             raise ExportError(f"{path}: output {name} missing or of shape {getattr(got.get(name), 'shape', None)}, expected {r.shape}")
         per[name] = float(np.max(np.abs(got[name].astype(np.float64) - r)))
-    return max(per.values()), per
+        scale[name] = float(np.max(np.abs(r)))
+    return max(per.values()), per, scale
+
+
+def parity_ok(per: dict[str, float], scale: dict[str, float], tol: float = PARITY_TOL) -> bool:
+    """Every output within ``tol`` absolute, or ``tol`` relative to its largest magnitude above 1.
+
+    Trajectories (rad), ProMP weights and OOD scores are O(1), so this is the plain 1e-5 max abs
+    there; d-DMP forcing weights reach several hundred, where one float32 ulp exceeds 1e-5.
+    """
+    return all(per[k] <= tol * max(1.0, scale[k]) for k in per)

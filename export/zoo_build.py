@@ -32,7 +32,7 @@ from deepmp_edge.zoo import TASK_DATASET, TASK_MODELS, ZOO_DIR, load_manifest, s
 from .model_card import write_model_card
 from .losses import dmp_map, mse, promp_map, trajectory_rmse
 from .models import DEPARTURES, Autoencoder, ZooGraph, build_head
-from .onnx_export import OPSET, PARITY_TOL, ExportError, export_graph, ort_outputs, parity, torch_outputs
+from .onnx_export import OPSET, PARITY_TOL, ExportError, export_graph, ort_outputs, parity, parity_ok, torch_outputs
 from .train import EpochReport, TrainConfig, TrainResult, evaluate, seed_everything, train
 
 __all__ = [
@@ -346,15 +346,16 @@ def _run_ort_chunks(path: Path, inputs: dict[str, np.ndarray], chunk: int = 64) 
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def _parity_chunks(graph: ZooGraph, path: Path, inputs: dict[str, np.ndarray], chunk: int = 64) -> tuple[float, dict]:
+def _parity_chunks(graph: ZooGraph, path: Path, inputs: dict[str, np.ndarray], chunk: int = 64) -> tuple[float, dict, dict]:
     n = len(inputs["image"])
-    worst, per = 0.0, {}
+    worst, per, scale = 0.0, {}, {}
     for s in range(0, n, chunk):
-        w, p = parity(graph, path, {k: v[s : s + chunk] for k, v in inputs.items()})
+        w, p, sc = parity(graph, path, {k: v[s : s + chunk] for k, v in inputs.items()})
         worst = max(worst, w)
         for k, v in p.items():
             per[k] = max(per.get(k, 0.0), v)
-    return worst, per
+            scale[k] = max(scale.get(k, 0.0), sc[k])
+    return worst, per, scale
 
 
 def _update_manifest(zoo_dir: Path, model_id: str, card: dict) -> None:
@@ -420,9 +421,9 @@ def build(
     onnx_path = zoo_dir / f"{model_id}.onnx"
     test_in = graph_inputs(graph, data, split.test)
     export_graph(graph, {k: v[:2] for k, v in test_in.items()}, onnx_path)
-    parity_max, parity_per = _parity_chunks(graph, onnx_path, test_in)
-    if not parity_max <= PARITY_TOL:
-        raise ExportError(f"{onnx_path}: onnxruntime differs from torch by {parity_max:.2e} > {PARITY_TOL:.0e} ({parity_per})")
+    parity_max, parity_per, parity_scale = _parity_chunks(graph, onnx_path, test_in)
+    if not parity_ok(parity_per, parity_scale):
+        raise ExportError(f"{onnx_path}: onnxruntime differs from torch beyond {PARITY_TOL:.0e} ({parity_per}, magnitudes {parity_scale})")
 
     # metrics of what the robot runs: the ONNX graph on the held-out test set
     outs = _run_ort_chunks(onnx_path, test_in)
@@ -498,6 +499,7 @@ def build(
         "golden": {"file": f"golden/{golden_path.name}", "sha256": sha256_file(golden_path), "n": int(len(g_idx))},
         "parity_max_abs": parity_max,
         "parity_per_output": parity_per,
+        "parity_rule": f"per output: max abs <= {PARITY_TOL:g} x max(1, max |output|) on the {len(split.test)} test samples",
         "departures": DEPARTURES[model] + " Autoencoder: " + DEPARTURES["ae"],
         "build_wall_s": round(time.perf_counter() - t0, 1),
     }
@@ -533,8 +535,9 @@ def checkpoint_graph(path: str | Path) -> ZooGraph:
     return graph.eval()
 
 
-def torch_parity(model_id: str, zoo_dir: Path = ZOO_DIR, checkpoint_dir: Path = CHECKPOINT_DIR) -> float | None:
-    """Largest |onnxruntime - torch| on the golden inputs, or None without a checkpoint."""
+def torch_parity(model_id: str, zoo_dir: Path = ZOO_DIR, checkpoint_dir: Path = CHECKPOINT_DIR) -> tuple[float, bool] | None:
+    """(largest |onnxruntime - torch| on the golden inputs, within :func:`parity_ok`), or None
+    without a checkpoint."""
     from deepmp_edge.zoo import load_golden
 
     path = Path(checkpoint_dir) / f"{model_id}.pt"
@@ -542,5 +545,5 @@ def torch_parity(model_id: str, zoo_dir: Path = ZOO_DIR, checkpoint_dir: Path = 
         return None
     card = load_manifest(zoo_dir)["models"][model_id]
     inputs, _ = load_golden(card, zoo_dir)
-    worst, _ = parity(checkpoint_graph(path), Path(zoo_dir) / card["file"], inputs)
-    return worst
+    worst, per, scale = parity(checkpoint_graph(path), Path(zoo_dir) / card["file"], inputs)
+    return worst, parity_ok(per, scale)

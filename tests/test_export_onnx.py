@@ -12,7 +12,7 @@ from deepmp_edge.promp import ProMPConfig
 from deepmp_edge.robot import HOME
 from export.losses import dmp_map, promp_map
 from export.models import Autoencoder, ZooGraph, build_head
-from export.onnx_export import PARITY_TOL, export_graph, parity
+from export.onnx_export import PARITY_TOL, export_graph, parity, parity_ok
 
 torch.set_num_threads(2)
 
@@ -60,9 +60,17 @@ def test_export_round_trips_within_tolerance(tmp_path, task, model):
     assert [o.name for o in proto.graph.output] == graph.output_names
     assert not list(tmp_path.glob("*.data")), "weights must be inside the .onnx file"
     # another batch size than the example: the batch axis is dynamic
-    worst, per = parity(graph, path, _inputs(graph.input_names, 5, 1))
-    assert worst <= PARITY_TOL, per
+    worst, per, scale = parity(graph, path, _inputs(graph.input_names, 5, 1))
+    assert per["trajectory"] <= PARITY_TOL and per["ood_score"] <= PARITY_TOL, per
+    assert parity_ok(per, scale), (per, scale)
     assert set(per) == set(graph.output_names)
+
+
+def test_parity_rule_is_absolute_up_to_magnitude_one_then_relative():
+    assert parity_ok({"trajectory": 9e-6}, {"trajectory": 2.9})  # 9e-6 <= 1e-5 x 2.9
+    assert not parity_ok({"trajectory": 2e-5}, {"trajectory": 0.5})  # small outputs: absolute 1e-5
+    assert parity_ok({"dmp_params": 5e-5}, {"dmp_params": 400.0})  # one float32 ulp at 400 is 3e-5
+    assert not parity_ok({"dmp_params": 5e-3}, {"dmp_params": 400.0})
 
 
 def test_exported_graph_shapes_follow_the_contract(tmp_path):
