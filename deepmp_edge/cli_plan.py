@@ -80,9 +80,9 @@ def plan_command(
         if task == "exam":
             from .exam import plan_exam
 
-            plans = plan_exam(planner, img, dep)
+            plans, skipped = plan_exam(planner, img, dep)
         else:
-            plans = [planner.plan(img, dep, task=task, target=tgt, path=path, start_state=start_state)]
+            plans, skipped = [planner.plan(img, dep, task=task, target=tgt, path=path, start_state=start_state)], []
     except (InputError, ValueError) as exc:
         raise fail(str(exc), EXIT_BAD_INPUT) from None
     except OutOfDistribution as exc:
@@ -96,16 +96,19 @@ def plan_command(
 
     from .plan_file import write_plans
 
-    write_plans(out, plans)
+    write_plans(out, plans, skipped)
     if plot is not None:
         from .plot import plot_plan
 
         plot_plan(plot, img, plans)
     if as_json:
-        typer.echo(json.dumps({"out": str(out), "segments": [p.extra() | {"duration": p.duration} for p in plans]}))
+        typer.echo(json.dumps({"out": str(out), "segments": [p.extra() | {"duration": p.duration} for p in plans],
+                                "skipped": skipped}))
     else:
         for p in plans:
             typer.echo(_summary(p, None))
+        for s in skipped:
+            typer.echo(f"wedge path {s['path']} left out: {s['reason']}")
         typer.echo(f"written {out}" + (f" and {plot}" if plot else ""))
 
 

@@ -48,7 +48,9 @@ def export(
     seed: int = typer.Option(0, "--seed", help="seed of the split and the training"),
     split: str = typer.Option("random", "--split", help="random (85/15) or WPP1 ... WPP10"),
     minutes: Optional[float] = typer.Option(4.0, "--minutes", help="wall-time cap per network (0: none)"),
+    ae_epochs: int = typer.Option(60, "--ae-epochs", min=1, help="maximum autoencoder epochs"),
     zoo_dir: Path = typer.Option(ZOO_DIR, "--zoo", help="zoo folder to update"),
+    checkpoints: Optional[Path] = typer.Option(None, "--checkpoints", help="checkpoint folder (default checkpoints/)"),
     list_: bool = typer.Option(False, "--list", help="list the model names and exit"),
 ) -> None:
     """Train a model (its task's autoencoder first), export it to ONNX, verify it, update the zoo.
@@ -68,7 +70,7 @@ def export(
             raise fail(f"--model: {name!r} is not trained for task {task} (have {', '.join(_MODELS[task])}, or all)")
     try:
         from export.onnx_export import ExportError
-        from export.zoo_build import BuildOptions, build, prepare
+        from export.zoo_build import CHECKPOINT_DIR, BuildOptions, build, prepare
     except ImportError as exc:
         raise fail(f"export needs the training extra (pip install -e '.[train]'): {exc}")
     from .data import generate, load_dataset
@@ -88,7 +90,7 @@ def export(
         raise fail(f"--data: {exc}")
     prepared = prepare(ds, task, cfg)
     cap = None if not minutes else 60.0 * minutes
-    opts = BuildOptions(seed=seed, split=split, epochs=epochs, head_seconds=cap, ae_seconds=cap)
+    opts = BuildOptions(seed=seed, split=split, epochs=epochs, ae_epochs=ae_epochs, head_seconds=cap, ae_seconds=cap)
 
     state: dict = {}
 
@@ -104,7 +106,7 @@ def export(
 
     for name in names:
         try:
-            card = build(name, prepared, opts, zoo_dir=zoo_dir, on_epoch=on_epoch)
+            card = build(name, prepared, opts, zoo_dir=zoo_dir, checkpoint_dir=checkpoints or CHECKPOINT_DIR, on_epoch=on_epoch)
         except ExportError as exc:
             raise fail(str(exc), EXIT_REFUSED)
         except ValueError as exc:

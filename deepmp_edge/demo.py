@@ -1,7 +1,7 @@
 """The embedded default (``deepmp-edge demo`` / ``make demo``): simulate, plan, compare with truth.
 
-One RTP scene (a phantom drawn in region A) and one WPP scene (configuration I, wedge path 1)
-are rendered by the dataset simulator, written as the robot's camera would deliver them
+One RTP scene (a phantom drawn in region A) and one WPP scene (configuration I, the first wedge
+path the safety stage accepts) are rendered by the dataset simulator, written as the robot's camera would deliver them
 (``*-image.png``, ``*-depth.npy``), planned by the zoo model through the safety stage exactly as
 ``deepmp-edge plan`` does, and the planned contact point is compared with the scene's ground
 truth. Every number printed is measured in this run.
@@ -34,9 +34,9 @@ def run_demo(out: str | Path, seed: int = 7, model: str = "cnn_residual") -> lis
     OutOfDistribution, safety.PlanRefused : if the planner refuses a simulated scene (reported,
         not hidden: the demo then fails).
     """
-    from .data.demos import RTP_REGIONS, WPP_ANGLES, wpp_phantom
+    from .data.demos import RTP_REGIONS, WPP_ANGLES, wpp_end_radius, wpp_phantom
     from .data.render import render_scene
-    from .data.scene import Phantom, edge_distance, surface_point
+    from .data.scene import Phantom, surface_point
     from .inputs import read_depth, read_image
     from .plan_file import write_plans
     from .planner import Planner
@@ -69,23 +69,41 @@ def run_demo(out: str | Path, seed: int = 7, model: str = "cnn_residual") -> lis
         f"     -> {out / 'plan-rtp.json'}, {out / 'plan-rtp.png'}",
     ]
 
-    # WPP: configuration I, wedge path 1, target relative to the detected nipple
+    # WPP: configuration I; the first wedge path (1..7, targets from the detected nipple) that
+    # the safety stage accepts; the refused ones are reported with their reasons
+    import safety
+
+    from .planner import SurfaceRefusal
+    from .robot import IKError
+
     ph = wpp_phantom("I")
     rgb, depth = render_scene(ph, rng)
     img_path, depth_path = _save_inputs(out, "wpp", rgb, depth)
     img, dep = read_image(img_path, intr), read_depth(depth_path, intr)
-    wpp = planner.plan(img, dep, task="wpp", path=1)  # start: IK at the detected nipple
+    refused: list[str] = []
+    wpp = None
+    for path in range(1, len(WPP_ANGLES) + 1):
+        try:
+            wpp = planner.plan(img, dep, task="wpp", path=path)
+            break
+        except (safety.PlanRefused, SurfaceRefusal, IKError) as exc:
+            refused.append(f"     path {path} refused: {exc}")
+    lines.append("WPP  configuration I, wedge paths from the detected nipple")
+    lines += refused
+    if wpp is None:
+        lines.append("     no wedge path was accepted by the safety stage (nothing written)")
+        return lines
     write_plans(out / "plan-wpp.json", [wpp])
     plot_plan(out / "plan-wpp.png", img, [wpp])
-    theta = ph.yaw + float(WPP_ANGLES[0])
-    rho = float(edge_distance(ph, np.array(theta))) - 0.010
+    theta = ph.yaw + float(WPP_ANGLES[path - 1])
+    rho = wpp_end_radius(ph, theta)
     truth = surface_point(ph, ph.x + rho * np.cos(theta), ph.y + rho * np.sin(theta))
     err = 1000 * np.linalg.norm(wpp.contact_end - truth)
     lines += [
-        "WPP  configuration I, wedge path 1 (target from the detected nipple)",
-        f"     safe plan: {wpp.duration:.2f} s, {len(wpp.safe.t)} points, "
-        f"OOD score {wpp.ood_score:.4f} (threshold {wpp.ood_threshold:.4f})",
-        f"     end point {err:.1f} mm from the ideal terminal point (1 cm inside the edge) "
+        f"     path {path}: safe plan {wpp.duration:.2f} s, {len(wpp.safe.t)} points, "
+        f"OOD score {wpp.ood_score:.4f} (threshold {wpp.ood_threshold:.4f}), "
+        f"model {1000 * wpp.surface_correction:.0f} mm off the skin before surface following",
+        f"     end point {err:.1f} mm from the ideal terminal point "
         f"(model test AveED: {_card_ed(planner, 'wpp')})",
         f"     -> {out / 'plan-wpp.json'}, {out / 'plan-wpp.png'}",
     ]

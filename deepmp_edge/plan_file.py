@@ -63,12 +63,12 @@ def concatenate(plans: Sequence[object]) -> tuple[_Timeline, list[dict]]:
     return timeline, segs
 
 
-def write_plans(path: str | Path, plans: Sequence[object]) -> None:
-    """Write one segment or a sequence of segments atomically to ``path``."""
+def write_plans(path: str | Path, plans: Sequence[object], skipped: Sequence[dict] = ()) -> None:
+    """Write one segment, or an examination's segments (and the wedge paths it left out), atomically."""
     import safety
 
-    if len(plans) == 1:
+    if len(plans) == 1 and not skipped:
         safety.write_plan(path, plans[0].safe, plans[0].extra())
         return
     timeline, segments = concatenate(plans)
-    safety.write_plan(path, timeline, {"task": "exam", "segments": segments})
+    safety.write_plan(path, timeline, {"task": "exam", "segments": segments, "skipped": list(skipped)})

@@ -22,7 +22,7 @@ from .promp import ProMPConfig, trajectory_to_weights
 from .robot import HOME, forward_kinematics, inverse_kinematics
 from .validate import InputError, as_array
 
-__all__ = ["Planner", "Plan", "OutOfDistribution", "TASKS"]
+__all__ = ["Planner", "Plan", "Inference", "OutOfDistribution", "SurfaceRefusal", "TASKS"]
 
 TASKS = ("rtp", "wpp")
 
@@ -40,6 +40,38 @@ class OutOfDistribution(RuntimeError):
         self.model_id, self.reason, self.score, self.threshold = model_id, reason, score, threshold
 
 
+#: Largest move of a WPP contact point onto the measured skin before the prediction is refused, m.
+MAX_SURFACE_CORRECTION = 0.04
+
+
+class SurfaceRefusal(RuntimeError):
+    """A wedge path is too far from the skin to be corrected onto it: the model is not trusted."""
+
+    def __init__(self, model_id: str, correction: float):
+        super().__init__(
+            f"{model_id}: the predicted path is {1000 * correction:.0f} mm off the skin "
+            f"(at most {1000 * MAX_SURFACE_CORRECTION:.0f} mm may be corrected)"
+        )
+        self.model_id, self.correction = model_id, correction
+
+
+@dataclass
+class Inference:
+    """A zoo model's output on one validated, in-distribution frame."""
+
+    task: str
+    model_id: str
+    card: dict
+    image: np.ndarray
+    depth: np.ndarray
+    promp: ProMPConfig
+    raw_trajectory: np.ndarray
+    weights: np.ndarray
+    ood_score: float
+    ood_threshold: float
+    target_pixel: np.ndarray | None = None
+
+
 @dataclass
 class Plan:
     """One verified segment.
@@ -55,6 +87,7 @@ class Plan:
     ood_score, ood_threshold : float, or None for a geometric segment (exam returns)
     target_pixel : array (2,) in the 256x256 network image (WPP), else None
     contact_end : array (3,), contact point of the final sample, base frame
+    surface_correction : float, WPP: largest move of the predicted contact onto the skin, m
     """
 
     task: str
@@ -69,6 +102,7 @@ class Plan:
     ood_threshold: float | None
     target_pixel: np.ndarray | None = None
     contact_end: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    surface_correction: float | None = None
 
     @property
     def duration(self) -> float:
@@ -86,6 +120,7 @@ class Plan:
             "ood_threshold": self.ood_threshold,
             "target_pixel_256": None if self.target_pixel is None else self.target_pixel.tolist(),
             "contact_end": self.contact_end.tolist(),
+            "surface_correction": self.surface_correction,
         }
 
 
@@ -186,7 +221,7 @@ class Planner:
         _, pix = edge_point(det.position, angle, depth, intr, ext, end_height=WPP_END_HEIGHT)
         return pix
 
-    def plan(
+    def infer(
         self,
         image: np.ndarray,
         depth: np.ndarray,
@@ -194,29 +229,12 @@ class Planner:
         target: np.ndarray | None = None,
         path: int | None = None,
         start_state: np.ndarray | None = None,
-        scene: object | None = None,
-    ) -> Plan:
-        """Plan one segment from an RGB-D frame taken at the home pose.
+    ) -> "Inference":
+        """Validate a frame, refuse it if out of distribution, and run the zoo model on it.
 
-        Parameters
-        ----------
-        image : array, shape (H, W, 3), uint8 RGB at the camera's resolution
-        depth : array, shape (H, W), float metres or uint16 millimetres
-        task : 'rtp' (home -> nipple) or 'wpp' (nipple -> phantom edge)
-        target : array (2,), WPP target pixel (u, v) in the 256x256 network image
-        path : int, WPP wedge-path number 1-7 (target relative to the detected nipple)
-        start_state : array (7,), the robot's current joints (default: HOME for RTP, the nipple
-            contact pose by IK for WPP)
-
-        Raises
-        ------
-        InputError : bad input
-        OutOfDistribution : no phantom-shaped object in the depth, or the image is unlike the
-            training images
-        safety.PlanRefused : the safety stage refused (report attached)
+        Parameters are those of :meth:`plan`. ``start_state`` is only fed to models that take it
+        (d-DMP); without it, HOME (RTP) or the IK contact pose at the detected nipple (WPP).
         """
-        import safety
-
         mid = self.model_id(task)
         intr = self.intrinsics(task)
         img = check_image(image, intr)
@@ -242,42 +260,124 @@ class Planner:
             if target is not None or path is not None:
                 raise InputError("rtp: --target and --path apply to the wpp task only")
             feeds["image"] = preprocess.image_tensor(img)
-        if start_state is None:
-            start = HOME.copy() if task == "rtp" else self.nipple_contact_state(img, dep)
-        else:
-            start = as_array("start_state", start_state, shape=(7,))
         names = set(zm.input_names)
         if "points" in names:
             feeds["points"] = preprocess.point_cloud(dep, intr, self.extrinsics(task))[None]
         if "start" in names:
-            feeds["start"] = start[None].astype(np.float32)
+            if start_state is not None:
+                s0 = as_array("start_state", start_state, shape=(7,))
+            else:
+                s0 = HOME.copy() if task == "rtp" else self.nipple_contact_state(img, dep)
+            feeds["start"] = s0[None].astype(np.float32)
         out = zm.run(**feeds)
-
         score = float(out["ood_score"][0])
         threshold = float(card["ood"]["threshold"])
         if not np.isfinite(score) or score > threshold:
             raise OutOfDistribution(
                 mid, f"image reconstruction error {score:.5f} > threshold {threshold:.5f}", score, threshold
             )
-
         cfg = ProMPConfig.from_dict(card["promp"]) if "promp" in card else ProMPConfig.for_task(task)
         raw = np.asarray(out["trajectory"][0], dtype=float)
         weights = np.asarray(out["weights"][0], dtype=float) if "weights" in out else trajectory_to_weights(raw, cfg)
-        cov = np.asarray(card["residual_cov"], dtype=float)
-        scn = scene if scene is not None else self.scene(dep, task)
-        safe = safety.make_safe(weights, start, scn, task, self.safety_config, promp_config=cfg, weight_cov=cov)
-        contact, _ = forward_kinematics(safe.q[-1])
-        return Plan(
+        return Inference(
             task=task,
             model_id=mid,
-            sha256=card["sha256"],
-            safe=safe,
-            weights=weights,
-            weight_cov=cov,
+            card=card,
+            image=img,
+            depth=dep,
             promp=cfg,
             raw_trajectory=raw,
+            weights=weights,
             ood_score=score,
             ood_threshold=threshold,
             target_pixel=target_pixel,
+        )
+
+    def wpp_start_state(self, inf: "Inference", scene: object | None = None) -> np.ndarray:
+        """Where a wedge path starts: the model's first sample pressed onto the measured skin.
+
+        :func:`deepmp_edge.surface.contact_state` at the model's first contact point, in its own
+        wrist orientation (the skin near the apex curves by about 20 degrees over 1 cm, so a start
+        taken elsewhere, e.g. at the detected nipple, would twist the wrist at once). The robot
+        is expected there before a wedge path; the exam's transfer segments bring it there.
+        """
+        from .surface import contact_state
+
+        scn = scene if scene is not None else self.scene(inf.depth, "wpp")
+        p0, _ = forward_kinematics(inf.raw_trajectory[0])
+        return contact_state(inf.raw_trajectory[0], p0[:2], scn)
+
+    def plan(
+        self,
+        image: np.ndarray,
+        depth: np.ndarray,
+        task: str = "rtp",
+        target: np.ndarray | None = None,
+        path: int | None = None,
+        start_state: np.ndarray | None = None,
+        scene: object | None = None,
+    ) -> Plan:
+        """Plan one segment from an RGB-D frame taken at the home pose.
+
+        Parameters
+        ----------
+        image : array, shape (H, W, 3), uint8 RGB at the camera's resolution
+        depth : array, shape (H, W), float metres or uint16 millimetres
+        task : 'rtp' (home -> nipple) or 'wpp' (nipple -> phantom edge)
+        target : array (2,), WPP target pixel (u, v) in the 256x256 network image
+        path : int, WPP wedge-path number 1-7 (target relative to the detected nipple)
+        start_state : array (7,), the robot's current joints (default: HOME for RTP; for WPP the
+            contact pose at the detected nipple on the model's wrist branch, see
+            :meth:`wpp_start_state`)
+        scene : safety.Scene, optional (default: built from ``depth``)
+
+        Raises
+        ------
+        InputError : bad input
+        OutOfDistribution : no phantom-shaped object in the depth, or the image is unlike the
+            training images
+        SurfaceRefusal : a WPP path would need a larger correction onto the skin than allowed
+        safety.PlanRefused : the safety stage refused (report attached)
+        """
+        inf = self.infer(image, depth, task, target, path, start_state)
+        scn = scene if scene is not None else self.scene(inf.depth, task)
+        if start_state is not None:
+            start = as_array("start_state", start_state, shape=(7,))
+        else:
+            start = HOME.copy() if task == "rtp" else self.wpp_start_state(inf, scn)
+        return self.plan_inference(inf, start, scn)
+
+    def plan_inference(self, inf: "Inference", start: np.ndarray, scene: object | None = None) -> Plan:
+        """The safety stage (and, for WPP, surface following) on a model's inference."""
+        import safety
+
+        from .data.demos import WPP_END_HEIGHT
+        from .surface import follow_surface
+
+        scn = scene if scene is not None else self.scene(inf.depth, inf.task)
+        cov = np.asarray(inf.card["residual_cov"], dtype=float)
+        motion = inf.weights
+        correction = None
+        if inf.task == "wpp":
+            surf = follow_surface(inf.raw_trajectory, start, scn, min_height=WPP_END_HEIGHT)
+            correction = surf.correction
+            if correction > MAX_SURFACE_CORRECTION:
+                raise SurfaceRefusal(inf.model_id, correction)
+            motion = surf.q
+        safe = safety.make_safe(motion, start, scn, inf.task, self.safety_config, promp_config=inf.promp, weight_cov=cov)
+        contact, _ = forward_kinematics(safe.q[-1])
+        return Plan(
+            task=inf.task,
+            model_id=inf.model_id,
+            sha256=inf.card["sha256"],
+            safe=safe,
+            weights=inf.weights,
+            weight_cov=cov,
+            promp=inf.promp,
+            raw_trajectory=inf.raw_trajectory,
+            ood_score=inf.ood_score,
+            ood_threshold=inf.ood_threshold,
+            target_pixel=inf.target_pixel,
             contact_end=contact,
+            surface_correction=correction,
         )

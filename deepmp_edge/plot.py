@@ -79,7 +79,7 @@ def plot_plan(
         dist = ProMPDistribution(mean=np.asarray(safe.weights), cov=plan.weight_cov, config=plan.promp)
         mean, cov = marginal(dist)
         std = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0, None))  # [T, 7]
-        z = phase_of_samples(safe.q, mean)
+        z = np.asarray(safe.s) if getattr(safe, "s", None) is not None else phase_of_samples(safe.q, mean)
         zt = np.linspace(0, 1, len(mean))
         t = safe.t + offset
         for j, ax in enumerate(joint_axes):

@@ -239,6 +239,7 @@ def inverse_kinematics(
     max_iter: int = 300,
     damping: float = 1e-3,
     margin: float = 0.02,
+    rest_gain: float = 0.0,
     panda: Panda | None = None,
 ) -> np.ndarray:
     """Damped-least-squares IK for a frame's position plus its z axis or its full rotation.
@@ -257,6 +258,10 @@ def inverse_kinematics(
         Accepted residual: position error in metres plus orientation error in radians.
     margin : float
         Iterates are kept this far (rad) inside the position limits.
+    rest_gain : float
+        Gain of a null-space pull towards ``q0`` (0 = plain damped least squares). The arm is
+        redundant for both tasks; a pull keeps the solution on the seed's branch (the elbow and
+        wrist where they were) instead of drifting along the self-motion.
 
     Returns
     -------
@@ -285,6 +290,7 @@ def inverse_kinematics(
     lo = panda.limits.lower + margin
     hi = panda.limits.upper - margin
     q = np.clip(as_array("q0", HOME if q0 is None else q0, shape=(N_JOINTS,)).copy(), lo, hi)
+    rest = q.copy()
     model, data = panda.model, panda.model.createData()
     err_norm = np.inf
     for _ in range(max_iter):
@@ -307,6 +313,8 @@ def inverse_kinematics(
             return q
         j = np.vstack(rows)
         dq = j.T @ np.linalg.solve(j @ j.T + damping * np.eye(len(e)), e)
+        if rest_gain > 0:  # exact null-space projector, so the pull never fights the task
+            dq += (np.eye(N_JOINTS) - np.linalg.pinv(j, rcond=1e-6) @ j) @ (rest_gain * (rest - q))
         step = np.max(np.abs(dq))
         if step > 0.2:
             dq *= 0.2 / step

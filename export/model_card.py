@@ -28,12 +28,14 @@ _PAPER = {  # facts.md section 4: AveMSE per group (rad^2), AveED per group (mm)
 _GROUPS = {"rtp": ("A", "B", "C", "D"), "wpp": ("I", "II", "III", "IV")}
 
 
-def _metrics_table(models: dict, task: str) -> list[str]:
+def _metrics_table(models: dict, task: str, only_built: bool = False) -> list[str]:
     groups = _GROUPS[task]
     head = "| model | " + " | ".join(f"MSE {g}" for g in groups) + " | MSE all | " + " | ".join(f"ED {g}" for g in groups)
     lines = [head + " | ED all |", "|---" * (2 * len(groups) + 3) + "|"]
     for name in TASK_MODELS[task]:
         mid = f"{name}-{task}"
+        if mid not in models and only_built:
+            continue
         if mid not in models:
             lines.append(f"| {mid} | " + " | ".join(["not built"] * (2 * len(groups) + 2)) + " |")
             continue
@@ -104,6 +106,22 @@ def render_model_card(manifest: dict) -> str:
     ]
     for task, title in (("rtp", "RTP-RGBD (regions A-D)"), ("wpp", "WPP (configurations I-IV)")):
         lines += [f"#### {title}", ""] + _metrics_table(models, task) + [""]
+    lines += [
+        "#### ProMP models conditioned on the start state",
+        "",
+        "The d-DMP rolls out from its `start` input; the ProMP graphs see only the image (and target). A "
+        "planner knows the robot's joint state, so it can condition the predicted weights on q(0) = start "
+        "(`promp.condition`, prior covariance from the validation residuals). In the WPP demonstrations the "
+        "start (the nipple) is reached with joint configurations whose standard deviation within one "
+        "phantom configuration reaches 0.3-0.47 rad on joints 1, 3 and 5 (the arm's redundancy), which no "
+        "image shows; conditioning brings that knowledge into the ProMP prediction. Test metrics after "
+        "conditioning:",
+        "",
+    ]
+    for task in ("rtp", "wpp"):
+        cond = {k: {"metrics": c["metrics_start_conditioned"]} for k, c in models.items() if c["task"] == task and "metrics_start_conditioned" in c}
+        if cond:
+            lines += _metrics_table(cond, task, only_built=True) + [""]
     lines += ["#### The paper's Tables 1 and 2 (WPP9)", ""] + _paper_table("rtp") + [""] + _paper_table("wpp") + [""]
     lines += ["### The paper's claims, here", ""] + (_claims(models) or ["- (models not built yet)"]) + [""]
 

@@ -33,7 +33,7 @@ from .model_card import write_model_card
 from .losses import dmp_map, mse, promp_map, trajectory_rmse
 from .models import DEPARTURES, Autoencoder, ZooGraph, build_head
 from .onnx_export import OPSET, PARITY_TOL, ExportError, export_graph, ort_outputs, parity, parity_ok, torch_outputs
-from .train import EpochReport, TrainConfig, TrainResult, evaluate, seed_everything, train
+from .train import EpochReport, TrainConfig, TrainResult, seed_everything, train
 
 __all__ = [
     "MODELS",
@@ -43,6 +43,7 @@ __all__ = [
     "prepare",
     "promp_fit_rmse",
     "promp_fit_summary",
+    "start_conditioned_metrics",
     "train_autoencoder",
     "train_head",
     "build",
@@ -358,6 +359,40 @@ def _parity_chunks(graph: ZooGraph, path: Path, inputs: dict[str, np.ndarray], c
     return worst, per, scale
 
 
+def start_conditioned_metrics(onnx_path: Path, data: TaskData, split: Split) -> dict:
+    """Test metrics of a ProMP model after conditioning its prediction on the start state.
+
+    The robot knows its joint state when it plans, so the planner can condition the predicted
+    weights on q(z=0) = start (:func:`deepmp_edge.promp.condition`) with the residual covariance
+    as prior. Here that covariance comes from the validation split (not the test split it is
+    evaluated on).
+
+    Returns
+    -------
+    dict ``{"test": {group: {...}}, "overall": {...}, "prior": "validation residual covariance"}``
+    """
+    from deepmp_edge.promp import ProMPDistribution, condition
+
+    val_in = {n: v for n, v in _inputs_of(data, onnx_path, split.val).items()}
+    val_w = _run_ort_chunks(onnx_path, val_in)["weights"].astype(np.float64)
+    cov = np.cov(val_w - data.weights[split.val], rowvar=False) + 1e-8 * np.eye(data.promp.n_weights)
+    test_w = _run_ort_chunks(onnx_path, _inputs_of(data, onnx_path, split.test))["weights"].astype(np.float64)
+    cond = np.stack(
+        [condition(ProMPDistribution(w, cov, data.promp), 0.0, q, obs_var=1e-8).mean for w, q in zip(test_w, data.starts[split.test].astype(np.float64))]
+    )
+    m = group_metrics(weights_to_trajectory(cond, data.promp), data.truth[split.test], data.groups[split.test])
+    m["prior"] = "predicted weights with the validation residual covariance, conditioned on q(0) = start"
+    return m
+
+
+def _inputs_of(data: TaskData, onnx_path: Path, idx: np.ndarray) -> dict[str, np.ndarray]:
+    import onnxruntime as ort
+
+    names = [i.name for i in ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).get_inputs()]
+    src = {"image": data.images, "target": data.targets, "points": data.points, "start": data.starts}
+    return {n: np.ascontiguousarray(src[n][idx], dtype=np.float32) for n in names}
+
+
 def _update_manifest(zoo_dir: Path, model_id: str, card: dict) -> None:
     path = zoo_dir / "manifest.json"
     manifest = load_manifest(zoo_dir) if path.is_file() else {"format": 1, "models": {}}
@@ -506,6 +541,8 @@ def build(
     if model == "ddmp":
         card["promp"] = data.promp.to_dict()  # the weight space of residual_cov
     card["promp_fit"] = promp_fit_summary(data)
+    if model != "ddmp":  # d-DMP rolls out from the start state already
+        card["metrics_start_conditioned"] = start_conditioned_metrics(onnx_path, data, split)
     _update_manifest(zoo_dir, model_id, card)
     write_model_card(zoo_dir)
     log(f"{model_id}: test AveMSE {metrics['overall']['ave_mse']:.5f} rad^2, AveED {metrics['overall']['ave_ed_mm']:.1f} mm, parity {parity_max:.1e}")

@@ -345,11 +345,13 @@ def check_collisions(
             refusals.append((IndentationRefusal, f"tactile finger {deepest.max() * 1000:.1f} mm below the phantom "
                              f"surface (limit {config.indentation_limit * 1000:.1f} mm) {where(k)}"))
         cdepth = depth[:, -1]
-        if task == "rtp":
+        if task in ("rtp", "transfer"):
             # phase of the contact window: normalised joint-space arc length (time-law free, and
-            # what stage 6 recomputes from the 1 kHz samples)
+            # what stage 6 recomputes from the 1 kHz samples); a transfer may also touch at its start
             arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
             early = arc < (1.0 - config.rtp_contact_window) * arc[-1]
+            if task == "transfer":
+                early &= arc > config.rtp_contact_window * arc[-1]
             touch = early & (deepest > 0)
             tg = np.flatnonzero(groups == "tactile")
             for kk in np.flatnonzero(early & ~touch & (gap[:, tg].min(axis=1) <= 0)):
@@ -362,8 +364,8 @@ def check_collisions(
                        f"deepest tactile point before {1 - config.rtp_contact_window:g} of the path (must not touch), m; "
                        f"{where(k)}")
             if k is not None:
-                refusals.append((IndentationRefusal, f"tactile finger touches the phantom before the final "
-                                 f"{config.rtp_contact_window:g} of the reach {where(k)}"))
+                refusals.append((IndentationRefusal, f"tactile finger touches the phantom outside the contact "
+                                 f"window ({config.rtp_contact_window:g} of the path) {where(k)}"))
             report.add("contact.rtp_end_depth", cdepth[-1], config.indentation_limit, True,
                        "contact-point depth at the end (info; > 0 = pressing), m")
         else:

@@ -30,7 +30,7 @@ from .report import JointLimitRefusal, PlanRefused, SafetyReport, StartStateRefu
 from .retime import retime
 from .scene import Scene
 from .start import check_start_state, condition_on_start
-from .verify import verify_plan
+from .verify import TASKS, verify_plan
 
 __all__ = ["SafePlan", "make_safe"]
 
@@ -90,7 +90,7 @@ def make_safe(
     start_state : array, shape (7,)
         The robot's current joint state (HOME for RTP, the nipple contact pose for WPP).
     scene : Scene
-    task : 'rtp' or 'wpp'
+    task : 'rtp', 'wpp' or 'transfer' (contact rules: see :data:`safety.verify.TASKS`)
     config : SafetyConfig
     promp_config : ProMPConfig
     weight_cov : array, shape (7 * N, 7 * N), optional
@@ -107,8 +107,8 @@ def make_safe(
     ValueError
         Malformed inputs (shapes, NaN, unknown task).
     """
-    if task not in ("rtp", "wpp"):
-        raise ValueError(f"task: expected 'rtp' or 'wpp', got {task!r}")
+    if task not in TASKS:
+        raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
     cfg = promp_config
     w_in, kind = _weights_of(weights_or_trajectory, cfg)
     start = as_array("start_state", start_state, shape=(N_JOINTS,))

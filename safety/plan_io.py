@@ -144,8 +144,8 @@ def validate_plan_dict(d: object) -> None:
     rep = d["safety_report"]
     if not isinstance(rep, dict) or not all(k in rep for k in ("task", "passed", "checks", "config")):
         raise PlanFormatError("safety_report: expected an object with task, passed, checks and config")
-    if rep["task"] not in ("rtp", "wpp", "exam"):
-        raise PlanFormatError(f"safety_report.task: expected 'rtp', 'wpp' or 'exam', got {rep['task']!r}")
+    if rep["task"] not in ("rtp", "wpp", "transfer", "exam"):
+        raise PlanFormatError(f"safety_report.task: expected 'rtp', 'wpp', 'transfer' or 'exam', got {rep['task']!r}")
     if rep["task"] == "exam":
         _validate_segments(d.get("segments"), len(pts))
 
@@ -162,8 +162,8 @@ def _validate_segments(segs: object, n_points: int) -> None:
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in (a, b)) or a != expect or b <= a:
             raise PlanFormatError(f"segments[{k}]: expected start_index {expect} < end_index, got {a}, {b}")
         rep = seg.get("safety_report")
-        if not isinstance(rep, dict) or rep.get("task") not in ("rtp", "wpp") or "start_state" not in rep:
-            raise PlanFormatError(f"segments[{k}].safety_report: expected an rtp or wpp report with start_state")
+        if not isinstance(rep, dict) or rep.get("task") not in ("rtp", "wpp", "transfer") or "start_state" not in rep:
+            raise PlanFormatError(f"segments[{k}].safety_report: expected an rtp, wpp or transfer report with start_state")
         expect = b
     if expect != n_points - 1:
         raise PlanFormatError(f"segments: cover points 0..{expect}, but the plan has {n_points} points")

@@ -40,6 +40,11 @@ __all__ = ["verify_plan", "vertical_depth"]
 FD_SLACK = 1e-9
 
 
+#: Contact rules: RTP may touch in its final window; WPP along the whole path (within the lift
+#: limit); a transfer (between two contacts, no model) in its first and final windows.
+TASKS = ("rtp", "wpp", "transfer")
+
+
 def _top_hits(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray, table: float) -> tuple[np.ndarray, np.ndarray]:
     """Highest surface above each point by vertical ray casting: (top z (P,), face index or -1)."""
     top = np.full(len(p), table)
@@ -195,8 +200,8 @@ def verify_plan(
     """
     import pinocchio as pin
 
-    if task not in ("rtp", "wpp"):
-        raise ValueError(f"task: expected 'rtp' or 'wpp', got {task!r}")
+    if task not in TASKS:
+        raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
     t, q = _arrays(plan)
     start = as_array("start_state", start_state, shape=(N_JOINTS,))
     rep = report if report is not None else SafetyReport(task, config.to_dict(), start.tolist())
@@ -253,7 +258,7 @@ def verify_plan(
             lift = pin.SE3(np.eye(3), -config.indentation_limit * approach)
             for g in lift_ids:  # in the world frame: oMg <- T(lift) * oMg
                 gd.oMg[g] = lift * gd.oMg[g]
-        allow_touch = task == "wpp" or phase[k] >= window_start
+        allow_touch = task == "wpp" or phase[k] >= window_start or (task == "transfer" and phase[k] <= 1 - window_start)
         if allow_touch != touch_allowed:
             for i in range(n_main, n_main + n_tact):
                 (gd.deactivateCollisionPair if allow_touch else gd.activateCollisionPair)(i)
@@ -271,12 +276,13 @@ def verify_plan(
                     kind = "indentation"
                 first_hit.setdefault(kind, (int(k), f"{geo_names[cp.first]} x {geo_names[cp.second]}"))
     for kind in ("table", "phantom", "self") + (("indentation",) if scene.has_phantom else ()) + (
-            ("early_touch",) if scene.has_phantom and task == "rtp" else ()):
+            ("early_touch",) if scene.has_phantom and task in ("rtp", "transfer") else ()):
         hit = first_hit.get(kind)
         detail = f"coal at {len(sel)} samples" + ("" if hit is None else f"; {hit[1]} at t = {t[hit[0]]:.3f} s")
         check(f"collision.{kind}", 0.0 if hit is None else 1.0, 0.0, hit is None, detail)
     if scene.has_phantom:
-        tip = _contact_points(q, sel if task == "wpp" else np.array([len(q) - 1]))
+        tip = _contact_points(q, sel if task == "wpp" else np.array([0, len(q) - 1]) if task == "transfer"
+                              else np.array([len(q) - 1]))
         d = normal_depth(tip, scene.phantom_vertices, scene.phantom_faces, scene.table_height)
         check("contact.depth", float(d.max()), config.indentation_limit, bool(d.max() <= config.indentation_limit),
               "contact-point depth below the surface along the hit triangle's normal (ray cast), m")

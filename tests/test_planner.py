@@ -218,14 +218,18 @@ def test_exam_chains_every_segment_and_the_file_verifies_segment_by_segment(plan
     from deepmp_edge.plan_file import write_plans
 
     ph, rgb, depth, img, dep = frames["wpp"]
-    segments = plan_exam(planner, rgb, depth, paths=(1, 4))
-    assert [s.model_id for s in segments] == [f"{MODEL}-rtp", f"{MODEL}-wpp", "return", f"{MODEL}-wpp", "return"]
+    segments, skipped = plan_exam(planner, rgb, depth)
+    names = [s.model_id for s in segments]
+    assert names[0] == f"{MODEL}-rtp" and len(names) % 2 == 1
+    assert names[1::2] == ["transfer"] * (len(names) // 2) and set(names[2::2]) == {f"{MODEL}-wpp"}
+    assert len(names) // 2 + len(skipped) == 7  # every wedge path is either planned or reported
+    assert all(s["reason"] for s in skipped)
     for a, b in zip(segments, segments[1:]):
         np.testing.assert_allclose(b.safe.q[0], a.safe.q[-1], atol=1e-6)  # each starts where the last ended
     out = tmp_path / "exam.json"
-    write_plans(out, segments)
+    write_plans(out, segments, skipped)
     d = safety.read_plan(out)
-    assert d["safety_report"]["task"] == "exam" and len(d["segments"]) == 5
-    assert len(d["points"]) == sum(len(s.safe.t) for s in segments) - 4
+    assert d["safety_report"]["task"] == "exam" and len(d["segments"]) == len(segments)
+    assert len(d["points"]) == sum(len(s.safe.t) for s in segments) - (len(segments) - 1)
     res = runner.invoke(app, ["verify-plan", str(out), "--depth", str(dep)])
     assert res.exit_code == 0, res.output

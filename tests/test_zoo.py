@@ -90,6 +90,8 @@ def test_manifest_cards_follow_the_contract(zoo):
     for key in ("promp", "preprocess_version", "intrinsics", "extrinsics", "departures", "opset", "golden"):
         assert key in rtp
     assert "dmp" in wpp
+    cond = rtp["metrics_start_conditioned"]  # ProMP models: also conditioned on the known start state
+    assert cond["overall"]["n"] == rtp["metrics"]["overall"]["n"] and "metrics_start_conditioned" not in wpp
 
 
 def test_verify_passes_on_an_untouched_zoo(zoo):
@@ -229,3 +231,17 @@ def test_model_card_is_rendered_from_the_manifest(zoo):
     write_model_card(zoo)
     again = (zoo / "README.md").read_text()
     assert again.startswith("# hand-written intro") and "hand-written outro" in again and again.count(BEGIN) == 1
+
+
+def test_cli_export_trains_exports_and_verifies_on_a_generated_dataset(tiny_wpp_dir, tmp_path):
+    runner = CliRunner()
+    zoo, ck = tmp_path / "zoo", tmp_path / "ck"
+    args = ["export", "--model", "cnn_residual", "--task", "wpp", "--data", str(tiny_wpp_dir), "--epochs", "2", "--ae-epochs", "1"]
+    res = runner.invoke(app, args + ["--zoo", str(zoo), "--checkpoints", str(ck)])
+    assert res.exit_code == 0, res.output
+    assert "cnn_residual-wpp: test AveMSE" in res.output
+    card = load_manifest(zoo)["models"]["cnn_residual-wpp"]
+    assert card["training"]["dataset"] == "wpp" and card["training"]["epochs_run"] <= 2
+    assert (ck / "cnn_residual-wpp.pt").is_file() and (ck / "ae-wpp.pt").is_file()
+    assert verify_model("cnn_residual-wpp", zoo).ok
+    assert runner.invoke(app, ["export", "--model", "fc", "--task", "wpp", "--data", str(tiny_wpp_dir), "--zoo", str(zoo)]).exit_code == 2
