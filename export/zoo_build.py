@@ -453,7 +453,10 @@ def build(
 
     # export and check
     zoo_dir.mkdir(parents=True, exist_ok=True)
-    onnx_path = zoo_dir / f"{model_id}.onnx"
+    # everything is written under temporary names and moved into place just before the manifest
+    # is updated, so a reader never sees a new file with an old card (a false tamper alarm)
+    onnx_final = zoo_dir / f"{model_id}.onnx"
+    onnx_path = zoo_dir / f".{model_id}.onnx.tmp"
     test_in = graph_inputs(graph, data, split.test)
     export_graph(graph, {k: v[:2] for k, v in test_in.items()}, onnx_path)
     parity_max, parity_per, parity_scale = _parity_chunks(graph, onnx_path, test_in)
@@ -477,7 +480,8 @@ def build(
     g_out = torch_outputs(graph, g_in)
     golden_dir = zoo_dir / "golden"
     golden_dir.mkdir(exist_ok=True)
-    golden_path = golden_dir / f"{model_id}.npz"
+    golden_final = golden_dir / f"{model_id}.npz"
+    golden_path = golden_dir / f".{model_id}.tmp.npz"
     arrays = {f"in_{k}": v for k, v in g_in.items() if k != "image"}
     arrays["in_image"] = data.images_u8[g_idx]
     arrays.update({f"out_{k}": v for k, v in g_out.items()})
@@ -492,7 +496,7 @@ def build(
 
     out_example = torch_outputs(graph, {k: v[:2] for k, v in test_in.items()})
     card = {
-        "file": onnx_path.name,
+        "file": onnx_final.name,
         "sha256": sha256_file(onnx_path),
         "size_bytes": onnx_path.stat().st_size,
         "opset": OPSET,
@@ -531,7 +535,7 @@ def build(
         "residual_space": "ProMP weights (" + ("fit of the d-DMP rollouts" if model == "ddmp" else "network output") + " minus ground truth), test split",
         "ood": {"threshold": ae_info["ood"]["threshold"], "percentile": ae_info["ood"]["percentile"]},
         "metrics": metrics,
-        "golden": {"file": f"golden/{golden_path.name}", "sha256": sha256_file(golden_path), "n": int(len(g_idx))},
+        "golden": {"file": f"golden/{golden_final.name}", "sha256": sha256_file(golden_path), "n": int(len(g_idx))},
         "parity_max_abs": parity_max,
         "parity_per_output": parity_per,
         "parity_rule": f"per output: max abs <= {PARITY_TOL:g} x max(1, max |output|) on the {len(split.test)} test samples",
@@ -543,6 +547,8 @@ def build(
     card["promp_fit"] = promp_fit_summary(data)
     if model != "ddmp":  # d-DMP rolls out from the start state already
         card["metrics_start_conditioned"] = start_conditioned_metrics(onnx_path, data, split)
+    os.replace(onnx_path, onnx_final)
+    os.replace(golden_path, golden_final)
     _update_manifest(zoo_dir, model_id, card)
     write_model_card(zoo_dir)
     log(f"{model_id}: test AveMSE {metrics['overall']['ave_mse']:.5f} rad^2, AveED {metrics['overall']['ave_ed_mm']:.1f} mm, parity {parity_max:.1e}")

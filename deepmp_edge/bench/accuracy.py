@@ -180,28 +180,35 @@ def _card_seed(cards: list[dict], key: str, default: int = 0) -> int:
     return default
 
 
-#: ``--quick`` evaluates on a small freshly generated set instead of the paper-size datasets (so
-#: CI need not generate 1.4 GB): new scenes from another seed, never seen in training; the
-#: baselines are fitted on its own training split, and the tables say so.
+#: Without a dataset under ``--data``, ``--quick`` evaluates on a small freshly generated set
+#: instead of generating the paper-size ones (so CI need not write 1.4 GB): new scenes from
+#: another seed, never seen in training; the baselines are fitted on its own training split,
+#: and the tables say so.
 QUICK_SAMPLES = {"rtp": 48, "wpp": 56}
 QUICK_SEED = 9001
 
 
 def load_task_dataset(task: str, data_root: Path, seed: int, config: ProMPConfig, log: Log, quick: bool = False):
-    """The task's generated dataset (created with ``seed`` when absent), depth left on disk.
+    """The task's dataset under ``data_root`` (generated with ``seed`` when absent), depth on disk.
 
-    With ``quick``, a small set of :data:`QUICK_SAMPLES` scenes from :data:`QUICK_SEED` instead.
+    With ``quick`` and no dataset there, a small fresh set of :data:`QUICK_SAMPLES` scenes from
+    :data:`QUICK_SEED` instead of the paper-size one.
+
+    Returns
+    -------
+    (dataset, fresh) : fresh is True for the small quick set
     """
     from ..data import generate, load_dataset
 
     name = TASK_DATASET[task]
-    path = Path(data_root) / ("quick" if quick else "") / name
-    if quick:
-        seed = QUICK_SEED
+    path = Path(data_root) / name
+    fresh = quick and not path.is_dir()
+    if fresh:
+        path, seed = Path(data_root) / "quick" / name, QUICK_SEED
     if not path.is_dir():
         log(f"generating the {name} dataset into {path} (seed {seed}) ...")
-        generate(name, path, seed=seed, samples=QUICK_SAMPLES[task] if quick else None)
-    return load_dataset(path, config, load_depth=False)
+        generate(name, path, seed=seed, samples=QUICK_SAMPLES[task] if fresh else None)
+    return load_dataset(path, config, load_depth=False), fresh
 
 
 def _pick(test: np.ndarray, n: int | None) -> np.ndarray:
@@ -480,15 +487,15 @@ def run_accuracy(zoo_dir: Path, data_root: Path, opts: AccuracyOptions = Accurac
         cards = [manifest[m] for m in chosen[task]]
         cfg = ProMPConfig.from_dict(cards[0]["promp"]) if cards and "promp" in cards[0] else ProMPConfig.for_task(task)
         seed = _card_seed(cards, "dataset_seed", _card_seed(cards, "seed", 0))
-        ds = load_task_dataset(task, data_root, seed, cfg, log, quick=opts.quick)
-        if opts.quick:
+        ds, fresh = load_task_dataset(task, data_root, seed, cfg, log, quick=opts.quick)
+        if fresh:
             notes.append(f"quick: {task} evaluated on {len(ds.ids)} fresh scenes (seed {QUICK_SEED}, not the training "
                          "dataset); baselines fitted on their training split")
         # (split name, split seed) -> models trained on it
         plan: dict[tuple[str, int], list[str]] = {}
-        if opts.quick:  # one random split of the fresh set for every model
+        if fresh:  # one random split of the fresh set for every model
             plan[("random", 0)] = list(chosen[task])
-        for mid in chosen[task] if not opts.quick else ():
+        for mid in chosen[task] if not fresh else ():
             tr = manifest[mid].get("training", {})
             plan.setdefault((str(tr.get("split", "random")), int(tr.get("seed", 0))), []).append(mid)
         split_seed = _card_seed(cards, "seed", 0)
@@ -518,7 +525,7 @@ def run_accuracy(zoo_dir: Path, data_root: Path, opts: AccuracyOptions = Accurac
                 card = manifest[mid]
                 check = {}
                 sizes = card.get("training", {}).get("sizes")
-                if sizes and sizes != split.sizes() and not opts.quick:
+                if sizes and sizes != split.sizes() and not fresh:
                     check["split_mismatch"] = f"card records {sizes}, this dataset gives {split.sizes()}"
                     notes.append(f"{mid}: split sizes differ from its card ({check['split_mismatch']})")
                 gv = card.get("training", {}).get("generator_version")
