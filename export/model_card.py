@@ -66,23 +66,29 @@ def _claims(models: dict) -> list[str]:
     def overall(mid: str) -> dict | None:
         return models[mid]["metrics"]["overall"] if mid in models else None
 
+    def verdict(a: dict, b: dict) -> str:
+        mse, ed = a["ave_mse"] < b["ave_mse"], a["ave_ed_mm"] < b["ave_ed_mm"]
+        if mse and ed:
+            return "holds"
+        if not mse and not ed:
+            return "does not hold"
+        return "mixed: " + ("better AveMSE, worse AveED" if mse else "worse AveMSE, better AveED")
+
+    def line(claim: str, a: dict, b: dict) -> str:
+        return (
+            f"- {claim} (the paper's claim): **{verdict(a, b)}** here "
+            f"(AveMSE {a['ave_mse']:.5f} vs {b['ave_mse']:.5f} rad^2, AveED {a['ave_ed_mm']:.1f} vs {b['ave_ed_mm']:.1f} mm)."
+        )
+
     r, c = overall("cnn_residual-rtp"), overall("cnn-rtp")
     if r and c:
-        holds = r["ave_mse"] < c["ave_mse"]
-        out.append(
-            f"- Residual beats the plain CNN on RTP (paper's claim): **{'holds' if holds else 'does not hold'}** here "
-            f"(AveMSE {r['ave_mse']:.5f} vs {c['ave_mse']:.5f} rad^2, AveED {r['ave_ed_mm']:.1f} vs {c['ave_ed_mm']:.1f} mm)."
-        )
+        out.append(line("The residual beats the plain CNN on RTP", r, c))
     d = overall("ddmp-wpp")
     if d:
         for name in ("cnn", "cnn_residual"):
             m = overall(f"{name}-wpp")
             if m:
-                holds = m["ave_mse"] < d["ave_mse"]
-                out.append(
-                    f"- {name}-wpp beats d-DMP on WPP (paper's claim): **{'holds' if holds else 'does not hold'}** here "
-                    f"(AveMSE {m['ave_mse']:.5f} vs {d['ave_mse']:.5f} rad^2, AveED {m['ave_ed_mm']:.1f} vs {d['ave_ed_mm']:.1f} mm)."
-                )
+                out.append(line(f"{name}-wpp beats d-DMP on WPP", m, d))
     return out
 
 
@@ -128,16 +134,16 @@ def render_model_card(manifest: dict) -> str:
     lines += [
         "### Training",
         "",
-        "| model | train/val/test | split | epochs run (max) | best epoch | stopped by | wall s | head params | size KB | parity max abs |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| model | train/val/test | split | epochs run (max) | best epoch | stopped by | wall s (cap) | head params | size KB | parity max abs: all outputs | trajectory |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for mid, c in models.items():
         t = c["training"]
         s = t["sizes"]
         lines.append(
             f"| {mid} | {s['train']}/{s['val']}/{s['test']} | {t['split']} (seed {t['seed']}) | {t['epochs_run']} ({t.get('epochs_max', '-')}) "
-            f"| {t['best_epoch']} | {t.get('stopped', '-')} | {t['wall_s']:.0f} | {c.get('parameters', '-')} | "
-            f"{c.get('size_bytes', 0) / 1e3:.0f} | {c['parity_max_abs']:.1e} |"
+            f"| {t['best_epoch']} | {t.get('stopped', '-')} | {t['wall_s']:.0f} ({t.get('time_cap_s') or 0:.0f}) | {c.get('parameters', '-')} | "
+            f"{c.get('size_bytes', 0) / 1e3:.0f} | {c['parity_max_abs']:.1e} | {c.get('parity_per_output', {}).get('trajectory', float('nan')):.1e} |"
         )
     aes = {}
     for c in models.values():
@@ -159,8 +165,11 @@ def render_model_card(manifest: dict) -> str:
             f"Protocol: Adam (lr {t['lr']}), batch {t['batch']}, trajectory RMSE loss through the ProMP basis matrix "
             "(d-DMP: through the DMP rollout map), early stopping on the validation split "
             f"(patience {t.get('patience', '-')} epochs, the best validation state kept), at most 150 epochs for RTP and 200 "
-            f"for WPP (the paper's), and a wall-time cap of {t.get('time_cap_s') or 0:.0f} s per network because the zoo "
-            "is trained on two shared CPU cores. The autoencoder of each dataset is trained first (batch 16, MSE, "
+            "for WPP (the paper's), and a wall-time cap per network (the table's) because the zoo "
+            "is trained on two shared CPU cores. Parity is checked on the whole test split: every output within 1e-5 "
+            "max abs, relative to its magnitude where that exceeds 1 (d-DMP forcing weights reach several hundred, "
+            "where one float32 ulp is above 1e-5); trajectories, ProMP weights and OOD scores stay under 1e-5 absolute. "
+            "The autoencoder of each dataset is trained first (batch 16, MSE, "
             "patience 10, the same time cap) on the training split and frozen; every head of that dataset trains on "
             "its bottleneck. Splits: `random` is the paper's 85/15 train/test split with 25% of the training part for "
             "validation, stratified by region / configuration and seeded (`deepmp_edge.splits`); the WPP1-WPP10 "
@@ -192,7 +201,7 @@ def render_model_card(manifest: dict) -> str:
         "### Checking the zoo",
         "",
         "`deepmp-edge verify` checks every file's sha256 against this manifest, runs the golden inputs "
-        "(`golden/<id>.npz`) through onnxruntime and compares with the golden outputs (torch's, max abs <= 1e-5), "
+        "(`golden/<id>.npz`) through onnxruntime and compares with the golden outputs (torch's; 1e-5 max abs, relative above magnitude 1), "
         "and, where torch and `checkpoints/<id>.pt` exist, compares with torch directly; it exits 3 on any mismatch.",
         "",
         END,

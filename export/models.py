@@ -44,7 +44,7 @@ DEPARTURES = {
     "whose learnable bias starts at the training-split mean weights (the reference starts it at zero).",
     "cnn_residual": "The CNN trunk above; output = training-split mean weights (a constant of the "
     "graph) + network residual. Unlike the reference it never reads the sample's region label.",
-    "fc": "Flatten 3072 -> Dense 256 -> 128 -> 64 (ReLU, dropout 0.25) -> output: 0.83 M parameters "
+    "fc": "Flatten 3072 -> Dense 256 -> 128 -> 64 (BatchNorm, ReLU, dropout 0.25) -> output: 0.83 M parameters "
     "instead of the reference's 13-layer 37.5 M stack, to keep the zoo a few MB; the output bias "
     "starts at the training-split mean weights.",
     "pointnet": "Our own PointNet (the reference never released its code): points centred and scaled "
@@ -173,14 +173,16 @@ class CNNHead(_Head):
 
 
 class FCHead(_Head):
-    """FC deep-MP: flatten the bottleneck (3072) -> Dense 256 -> 128 -> 64 -> 7 N."""
+    """FC deep-MP: flatten the bottleneck (3072) -> Dense 256 -> 128 -> 64 (BatchNorm, ReLU, dropout) -> 7 N."""
 
     def __init__(self, n_out: int, dropout: float = 0.25, init_bias: np.ndarray | None = None) -> None:
         super().__init__()
         widths = (3 * 32 * 32, 256, 128, 64)
         layers: list[nn.Module] = [nn.Flatten()]
         for a, b in zip(widths[:-1], widths[1:]):
-            layers += [nn.Linear(a, b), nn.ReLU(), nn.Dropout(dropout)]
+            # without BatchNorm the ReLU stack died on the RTP data (a constant output, val RMSE
+            # equal to the mean predictor's); with it the head learns
+            layers += [nn.Linear(a, b), nn.BatchNorm1d(b), nn.ReLU(), nn.Dropout(dropout)]
         out = nn.Linear(widths[-1], n_out)
         if init_bias is not None:  # a learnable bias that starts at the mean
             out.bias.data.copy_(torch.as_tensor(np.asarray(init_bias), dtype=torch.float32))
