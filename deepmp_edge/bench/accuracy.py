@@ -372,6 +372,9 @@ def _metrics(out: MethodOutput, ev: EvalSet) -> dict | None:
 def run_safety_stage(out: MethodOutput, ev: EvalSet, safety_config, limit: int | None = None) -> dict:
     """Every predicted plan through :func:`safety.make_safe`; acceptance, reasons, AveED after.
 
+    WPP paths are first put onto the measured skin by :func:`deepmp_edge.surface.follow_surface`
+    (refused as 'surface' when the planner would refuse them), exactly as the planner does.
+
     Returns
     -------
     dict with ``n``, ``accepted``, ``share``, ``reasons`` {stage: count}, ``checks`` {failed
@@ -379,6 +382,10 @@ def run_safety_stage(out: MethodOutput, ev: EvalSet, safety_config, limit: int |
     overall), ``ms_p50``.
     """
     import safety
+
+    from ..data.demos import WPP_END_HEIGHT
+    from ..planner import MAX_SURFACE_CORRECTION
+    from ..surface import follow_surface
 
     truth = ev.truth_for(out.config)
     chosen = np.zeros(len(ev), bool)
@@ -399,6 +406,12 @@ def run_safety_stage(out: MethodOutput, ev: EvalSet, safety_config, limit: int |
         x = out.weights[i] if out.weights is not None else out.trajectory[i]
         t0 = time.perf_counter()
         try:
+            if ev.task == "wpp":  # as the planner does: the path is put onto the measured skin first
+                surf = follow_surface(out.trajectory[i], ev.starts[i], scene, min_height=WPP_END_HEIGHT)
+                if surf.correction > MAX_SURFACE_CORRECTION:
+                    reasons["surface"] += 1
+                    continue
+                x = surf.q
             plan = safety.make_safe(x, ev.starts[i], scene, ev.task, safety_config, promp_config=out.config,
                                     weight_cov=out.weight_cov)
         except safety.PlanRefused as exc:
@@ -674,7 +687,8 @@ def accuracy_markdown(res: dict, machine: dict | None = None) -> str:
             lines.append("")
             n_s = next((r["safety"]["n"] for r in ev["methods"].values() if "safety" in r), 0)
             lines.append(f"{n_s} of the {ev['n_test_evaluated']} test samples (evenly spread over the groups). Scenes: {ev['frames']}. "
-                         "Start state: HOME (RTP) or the demonstration's first sample (WPP). 'accepted' plans passed all six "
+                         "Start state: HOME (RTP) or the demonstration's first sample (WPP); WPP paths are first put onto the "
+                         "measured skin (deepmp_edge.surface.follow_surface) as the planner does. 'accepted' plans passed all six "
                          "stages; AveED after safety is the contact distance of the plan's final 1 kHz sample, over accepted samples. "
                          "The last row runs the demonstrations themselves through the stage.")
             lines.append("")
