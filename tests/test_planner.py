@@ -243,3 +243,15 @@ def test_exam_chains_every_segment_and_the_file_verifies_segment_by_segment(plan
     assert len(d["points"]) == sum(len(s.safe.t) for s in segments) - (len(segments) - 1)
     res = runner.invoke(app, ["verify-plan", str(out), "--depth", str(dep)])
     assert res.exit_code == 0, res.output
+
+
+def test_cli_exam_writes_one_plan_and_reports_left_out_paths(frames, tmp_path):
+    _, _, _, img, dep = frames["wpp"]
+    out = tmp_path / "exam.json"
+    res = runner.invoke(app, ["plan", str(img), str(dep), "--task", "exam", "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    d = safety.read_plan(out)
+    assert d["safety_report"]["task"] == "exam"
+    assert len(summary["segments"]) == len(d["segments"]) and len(summary["skipped"]) == len(d["skipped"])
+    assert summary["segments"][0]["task"] == "rtp"
