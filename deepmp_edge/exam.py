@@ -5,7 +5,8 @@ finger is, travel hovering ``HOVER`` above the skin, come down where path k star
 (from the model, put onto the skin). Every segment starts exactly where the previous one ended
 and passes the full safety stage on its own; transfers are geometric (no model) and are checked
 under the 'transfer' contact rules (the tactile finger may touch only in the first and last
-window of the segment, nothing else touching). A wedge path the safety stage refuses is left out and reported.
+window of the segment, nothing else touching). A wedge path the safety stage refuses is left
+out and reported.
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ from .robot import forward_kinematics, inverse_kinematics
 
 __all__ = ["HOVER", "RETURN_KNOTS", "return_trajectory", "plan_exam"]
 
-#: Height of the return travel above the skin at its middle, metres (below the WPP lift limit).
+#: Height of a transfer above the skin at its middle, metres.
 HOVER = 0.010
-#: Cartesian knots solved by IK along a return segment.
+#: Cartesian knots solved by IK along a transfer.
 RETURN_KNOTS = 16
 
 
