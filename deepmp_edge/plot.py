@@ -15,29 +15,9 @@ from .camera import D435I, Intrinsics, camera_extrinsics, project, transform_poi
 from .promp import ProMPDistribution, marginal
 from .robot import forward_kinematics, load_panda
 
-__all__ = ["plot_plan", "phase_of_samples"]
+__all__ = ["plot_plan"]
 
 SEGMENT_COLOURS = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2")
-
-
-def phase_of_samples(q: np.ndarray, mean: np.ndarray) -> np.ndarray:
-    """Phase in [0, 1] of each executed sample: the nearest point of the ProMP mean, kept monotone.
-
-    Parameters
-    ----------
-    q : array, shape (K, 7), executed samples
-    mean : array, shape (T, 7), the ProMP mean on a uniform phase grid
-
-    Returns
-    -------
-    z : array, shape (K,)
-    """
-    step = max(1, len(q) // 400)
-    qs = q[::step]
-    d = np.linalg.norm(qs[:, None, :] - mean[None, :, :], axis=2)  # [K', T]
-    idx = np.maximum.accumulate(np.argmin(d, axis=1))
-    z = idx / (len(mean) - 1)
-    return np.interp(np.arange(len(q)), np.arange(0, len(q), step)[: len(z)], z)
 
 
 def plot_plan(
@@ -79,7 +59,7 @@ def plot_plan(
         dist = ProMPDistribution(mean=np.asarray(safe.weights), cov=plan.weight_cov, config=plan.promp)
         mean, cov = marginal(dist)
         std = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0, None))  # [T, 7]
-        z = np.asarray(safe.s) if getattr(safe, "s", None) is not None else phase_of_samples(safe.q, mean)
+        z = np.asarray(safe.s)  # the ProMP phase of every executed sample
         zt = np.linspace(0, 1, len(mean))
         t = safe.t + offset
         for j, ax in enumerate(joint_axes):

@@ -91,7 +91,6 @@ def joint_poses(q: np.ndarray) -> np.ndarray:
 
 def posed_vertices(geo: RobotGeometry, poses: np.ndarray) -> np.ndarray:
     """World vertices of all geometries, shape (K, sum n_g, 3), geometries in order."""
-    k = len(poses)
     parts = []
     for j, v in _vertices_by_joint(geo):
         m = poses[:, j]  # [K, 4, 4]

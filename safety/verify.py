@@ -131,7 +131,6 @@ def _geometry(scene: Scene, config: SafetyConfig):
     pairs: list[tuple[int, int, float, str]] = []
     slack = config.check_step
     for g in robot_ids:
-        name = gm.geometryObjects[g].name
         group = geo.groups[g]
         if group != "base":
             c = config.clearance_table if group == "arm" else config.clearance_table_tool

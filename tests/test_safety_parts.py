@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from safety_helpers import contact_pose, dome_height, dome_mesh, reach
 
 from deepmp_edge import promp
-from deepmp_edge.camera import D435I, camera_extrinsics, project, transform_points
+from deepmp_edge.camera import D435I, camera_extrinsics
 from deepmp_edge.robot import HOME, load_panda
 from deepmp_edge.validate import InputError
 from safety import PlanFormatError, SafetyConfig, Scene, make_safe, read_plan, scene_from_depth, validate_plan_dict, write_plan

@@ -38,9 +38,9 @@ from ..preprocess import image_tensor, point_cloud, resize_image, target_tensor
 from ..promp import ProMPConfig, fit_weights, trajectory_to_weights, weights_to_trajectory
 from ..robot import HOME
 from ..splits import Split, make_split
-from ..zoo import TASK_DATASET, TASK_MODELS, ZooError, load_manifest, load_model
+from ..zoo import TASK_DATASET, TASK_MODELS, ZooError, load_model
 from . import baselines as bl
-from .tables import PAPER_NAMES, PAPER_SOURCE, PAPER_TABLE1, PAPER_TABLE2, RTP_GROUPS, WPP_GROUPS, markdown_table
+from .tables import PAPER_NAMES, PAPER_SOURCE, PAPER_TABLE1, PAPER_TABLE2, RTP_GROUPS, WPP_GROUPS, markdown_table, zoo_cards
 
 __all__ = ["AccuracyOptions", "EvalSet", "run_accuracy", "accuracy_markdown", "select_models"]
 
@@ -484,11 +484,7 @@ def run_accuracy(zoo_dir: Path, data_root: Path, opts: AccuracyOptions = Accurac
     """Evaluate every zoo model and the three baselines; return the JSON-able results."""
     t_start = time.perf_counter()
     notes: list[str] = []
-    try:
-        manifest = load_manifest(zoo_dir)["models"]
-    except ZooError as exc:
-        manifest = {}
-        notes.append(f"no zoo: {exc}")
+    manifest = zoo_cards(zoo_dir, notes)
     chosen, missing = select_models(manifest, opts)
     safety_config = None
     if opts.with_safety:

@@ -30,8 +30,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..zoo import TASK_MODELS, ZooError, load_golden, load_manifest, load_model
-from .tables import markdown_table
+from ..zoo import TASK_MODELS, load_golden, load_model
+from .tables import markdown_table, zoo_cards
 
 __all__ = [
     "TARGETS",
@@ -316,11 +316,7 @@ def run_latency(zoo_dir: Path, opts: LatencyOptions = LatencyOptions(), log: Log
     t_start = time.perf_counter()
     opts = opts.effective()
     notes: list[str] = []
-    try:
-        manifest = load_manifest(zoo_dir)["models"]
-    except ZooError as exc:
-        manifest = {}
-        notes.append(f"no zoo: {exc}")
+    manifest = zoo_cards(zoo_dir, notes)
     chosen, missing = _choose(manifest, opts)
     bt, torch_note = _torch_side(opts, log)
     if torch_note:
@@ -503,7 +499,7 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
     lines.append("## Models: onnxruntime vs torch eager (same weights, same process)")
     lines.append("")
     headers = ["model", "threads", "ORT p50 ms", "ORT p99 ms", "torch p50 ms", "torch p99 ms", "speedup (torch/ORT)",
-               f"target", "MFLOP", "floor ms", "ORT / floor"]
+               "target", "MFLOP", "floor ms", "ORT / floor"]
     rows = []
     for mid, r in res["models"].items():
         mflop = r["flops"]["flops"] / 1e6 if r.get("flops") else None

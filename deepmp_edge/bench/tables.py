@@ -142,3 +142,17 @@ def write_results(out_dir: str | Path, name: str, markdown: str, data: dict) -> 
         tmp.replace(path)
         paths.append(path)
     return paths[0], paths[1]
+
+
+def zoo_cards(zoo_dir: Path, notes: list[str]) -> dict:
+    """The zoo's cards by model id, or none (with a note) when the zoo cannot be read.
+
+    Benchmarks still run on a missing or broken zoo: the baselines need no model.
+    """
+    from ..zoo import ZooError, load_manifest
+
+    try:
+        return load_manifest(zoo_dir)["models"]
+    except ZooError as exc:
+        notes.append(f"no zoo: {exc}")
+        return {}
