@@ -34,13 +34,13 @@ def run_demo(out: str | Path, seed: int = 7, model: str = "cnn_residual") -> lis
     OutOfDistribution, safety.PlanRefused : if the planner refuses a simulated scene (reported,
         not hidden: the demo then fails).
     """
-    from .data.demos import RTP_REGIONS, WPP_ANGLES, wpp_end_radius, wpp_phantom
-    from .data.render import render_scene
-    from .data.scene import Phantom, surface_point
-    from .inputs import read_depth, read_image
-    from .plan_file import write_plans
-    from .planner import Planner
-    from .plot import plot_plan
+    from deepmp_edge.sim.demonstrations import RTP_REGIONS, WPP_ANGLES, wpp_end_radius, wpp_phantom
+    from deepmp_edge.sim.render import render_scene
+    from deepmp_edge.sim.phantom import Phantom, surface_point
+    from deepmp_edge.io.inputs import read_depth, read_image
+    from deepmp_edge.planning.plan_file import write_plans
+    from deepmp_edge.planning.planner import Planner
+    from deepmp_edge.planning.plot import plot_plan
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -71,10 +71,10 @@ def run_demo(out: str | Path, seed: int = 7, model: str = "cnn_residual") -> lis
 
     # WPP: configuration I; the first wedge path (1..7, targets from the detected nipple) that
     # the safety stage accepts; the refused ones are reported with their reasons
-    import safety
+    from deepmp_edge import safety
 
-    from .planner import SurfaceRefusal
-    from .robot import IKError
+    from deepmp_edge.planning.planner import SurfaceRefusal
+    from deepmp_edge.core.robot import IKError
 
     ph = wpp_phantom("I")
     rgb, depth = render_scene(ph, rng)

@@ -3,7 +3,7 @@
 The benchmark compares onnxruntime with torch eager *of the same weights in the same process*.
 :func:`torch_module` rebuilds the model, in this order of preference:
 
-1. from its training checkpoint ``checkpoints/<model_id>.pt`` (:func:`export.zoo_build.checkpoint_graph`);
+1. from its training checkpoint ``checkpoints/<model_id>.pt`` (:func:`deepmp_edge.export.zoo_build.checkpoint_graph`);
 2. from the ONNX file's initializers, matched to the module's ``state_dict`` by name and shape
    (the exporter keeps parameter names), when every parameter and buffer is found;
 3. otherwise the same architecture with its initial weights (latency does not depend on the
@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from deepmp_edge.dmp import DMPConfig
-from deepmp_edge.promp import ProMPConfig
+from deepmp_edge.core.dmp import DMPConfig
+from deepmp_edge.core.promp import ProMPConfig
 
-from .losses import dmp_map, promp_map
-from .models import Autoencoder, ZooGraph, build_head
-from .zoo_build import CHECKPOINT_DIR, checkpoint_graph
+from deepmp_edge.export.losses import dmp_map, promp_map
+from deepmp_edge.export.models import Autoencoder, ZooGraph, build_head
+from deepmp_edge.export.zoo_build import CHECKPOINT_DIR, checkpoint_graph
 
 __all__ = ["torch_module", "time_eager", "max_abs_difference"]
 

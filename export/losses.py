@@ -1,4 +1,4 @@
-"""Training losses: the paper's trajectory RMSE, through the one basis matrix of deepmp_edge.promp.
+"""Training losses: the paper's trajectory RMSE, through the one basis matrix of deepmp_edge.core.promp.
 
 .. math::
 
@@ -6,18 +6,18 @@
     \\hat q_b = \\Phi \\hat\\theta_b
 
 The basis matrix (ProMP models) and the rollout map (d-DMP) are built by
-:func:`deepmp_edge.promp.basis_matrix` and :func:`deepmp_edge.dmp.rollout_map` and wrapped in
-:class:`export.models.ProMPMap` / :class:`export.models.DMPMap`; nothing here re-implements them.
+:func:`deepmp_edge.core.promp.basis_matrix` and :func:`deepmp_edge.core.dmp.rollout_map` and wrapped in
+:class:`deepmp_edge.export.models.ProMPMap` / :class:`deepmp_edge.export.models.DMPMap`; nothing here re-implements them.
 """
 
 from __future__ import annotations
 
 import torch
 
-from deepmp_edge.dmp import DMPConfig, rollout_map
-from deepmp_edge.promp import ProMPConfig, basis_matrix
+from deepmp_edge.core.dmp import DMPConfig, rollout_map
+from deepmp_edge.core.promp import ProMPConfig, basis_matrix
 
-from .models import DMPMap, ProMPMap
+from deepmp_edge.export.models import DMPMap, ProMPMap
 
 __all__ = ["trajectory_rmse", "promp_map", "dmp_map", "mse"]
 

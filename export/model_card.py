@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from deepmp_edge.zoo import TASK_MODELS, ZOO_DIR, load_manifest
+from deepmp_edge.io.zoo import TASK_MODELS, ZOO_DIR, load_manifest
 
 __all__ = ["render_model_card", "write_model_card", "BEGIN", "END"]
 
@@ -106,7 +106,7 @@ def render_model_card(manifest: dict) -> str:
         "### Test metrics (held-out split; AveMSE rad^2, AveED mm at t = T of the tactile contact frame)",
         "",
         "Ground truth is the ProMP reconstruction of each demonstration (facts.md section 1). The numbers are "
-        "those of the exported ONNX graphs run by onnxruntime, on the simulated datasets of `deepmp_edge.data`, "
+        "those of the exported ONNX graphs run by onnxruntime, on the simulated datasets of `deepmp_edge.sim`, "
         "so they are not comparable one to one with the paper's (real robot data), shown below for reference.",
         "",
     ]
@@ -172,7 +172,7 @@ def render_model_card(manifest: dict) -> str:
             "The autoencoder of each dataset is trained first (batch 16, MSE, "
             "patience 10, the same time cap) on the training split and frozen; every head of that dataset trains on "
             "its bottleneck. Splits: `random` is the paper's 85/15 train/test split with 25% of the training part for "
-            "validation, stratified by region / configuration and seeded (`deepmp_edge.splits`); the WPP1-WPP10 "
+            "validation, stratified by region / configuration and seeded (`deepmp_edge.core.splits`); the WPP1-WPP10 "
             "experiments are selectable with `deepmp-edge export --split WPP9`.",
         ]
     lines += ["", "### ProMP weight space", ""]

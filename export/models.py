@@ -1,8 +1,8 @@
 """PyTorch networks of the model zoo (the paper's Fig. 2), and the exported graph around them.
 
 Every network reads the frozen autoencoder bottleneck (B, 3, 32, 32) of the preprocessed image
-(:func:`deepmp_edge.preprocess.image_tensor`), except PointNet, which reads the point cloud
-(:func:`deepmp_edge.preprocess.point_cloud`). :class:`ZooGraph` wraps one head with its frozen
+(:func:`deepmp_edge.core.preprocess.image_tensor`), except PointNet, which reads the point cloud
+(:func:`deepmp_edge.core.preprocess.point_cloud`). :class:`ZooGraph` wraps one head with its frozen
 autoencoder and the constant output map (ProMP basis matrix or DMP rollout map), so the ONNX
 graph goes from preprocessed inputs to ``weights``/``dmp_params``, ``trajectory`` and
 ``ood_score`` in one piece.
@@ -194,7 +194,7 @@ class FCHead(_Head):
 
 
 #: Fixed normalisation of base-frame point clouds (metres): roughly the centre and half-size of
-#: :data:`deepmp_edge.preprocess.CLOUD_BOX`.
+#: :data:`deepmp_edge.core.preprocess.CLOUD_BOX`.
 POINT_CENTRE = (0.5, -0.075, 0.1)
 POINT_SCALE = 0.3
 
@@ -232,7 +232,7 @@ class DDMPHead(_Head):
     Parameters
     ----------
     n_out : int
-        7 + 7 K DMP parameters (:func:`deepmp_edge.dmp.pack` layout).
+        7 + 7 K DMP parameters (:func:`deepmp_edge.core.dmp.pack` layout).
     mean, std : array, shape (n_out,)
         Training-split statistics of the demos' DMP fits.
     with_target : bool

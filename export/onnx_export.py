@@ -1,4 +1,4 @@
-"""ONNX export of a :class:`export.models.ZooGraph`, checking, and torch/onnxruntime parity.
+"""ONNX export of a :class:`deepmp_edge.export.models.ZooGraph`, checking, and torch/onnxruntime parity.
 
 ``torch.onnx.export`` (the dynamo exporter of torch 2.13, opset 20) with the batch axis dynamic
 and the weights inside the one ``.onnx`` file (``external_data=False``). The file is checked by
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .models import ZooGraph
+from deepmp_edge.export.models import ZooGraph
 
 __all__ = [
     "OPSET",

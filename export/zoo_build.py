@@ -2,7 +2,7 @@
 
 :func:`build` runs the whole chain for one (model, task) and rewrites that model's card in
 ``zoo/manifest.json``; :func:`prepare` turns a loaded dataset into network inputs with the one
-preprocessing of :mod:`deepmp_edge.preprocess`. Checkpoints (for the torch side of
+preprocessing of :mod:`deepmp_edge.core.preprocess`. Checkpoints (for the torch side of
 ``deepmp-edge verify``) go to ``checkpoints/`` (not committed).
 """
 
@@ -19,21 +19,42 @@ from typing import Callable
 import numpy as np
 import torch
 
-from deepmp_edge import dmp as dmp_mod
-from deepmp_edge.camera import D435I, camera_extrinsics
-from deepmp_edge.dmp import DMPConfig
-from deepmp_edge.metrics import group_metrics
-from deepmp_edge.preprocess import PREPROCESS_VERSION, image_tensor, point_cloud, resize_image, target_tensor
-from deepmp_edge.promp import ProMPConfig, fit_weights, phase, trajectory_to_weights, weights_to_trajectory
-from deepmp_edge.robot import HOME
-from deepmp_edge.splits import Split, make_split
-from deepmp_edge.zoo import TASK_DATASET, TASK_MODELS, ZOO_DIR, load_manifest, sha256_file
+from deepmp_edge.core import dmp as dmp_mod
+from deepmp_edge.core.camera import D435I, camera_extrinsics
+from deepmp_edge.core.dmp import DMPConfig
+from deepmp_edge.core.metrics import group_metrics
+from deepmp_edge.core.preprocess import (
+    PREPROCESS_VERSION,
+    image_tensor,
+    point_cloud,
+    resize_image,
+    target_tensor,
+)
+from deepmp_edge.core.promp import (
+    ProMPConfig,
+    fit_weights,
+    phase,
+    trajectory_to_weights,
+    weights_to_trajectory,
+)
+from deepmp_edge.core.robot import HOME
+from deepmp_edge.core.splits import Split, make_split
+from deepmp_edge.io.zoo import TASK_DATASET, TASK_MODELS, ZOO_DIR, load_manifest, sha256_file
 
-from .model_card import write_model_card
-from .losses import dmp_map, mse, promp_map, trajectory_rmse
-from .models import DEPARTURES, Autoencoder, ZooGraph, build_head
-from .onnx_export import OPSET, PARITY_TOL, ExportError, export_graph, ort_outputs, parity, parity_ok, torch_outputs
-from .train import EpochReport, TrainConfig, TrainResult, seed_everything, train
+from deepmp_edge.export.model_card import write_model_card
+from deepmp_edge.export.losses import dmp_map, mse, promp_map, trajectory_rmse
+from deepmp_edge.export.models import DEPARTURES, Autoencoder, ZooGraph, build_head
+from deepmp_edge.export.onnx_export import (
+    OPSET,
+    PARITY_TOL,
+    ExportError,
+    export_graph,
+    ort_outputs,
+    parity,
+    parity_ok,
+    torch_outputs,
+)
+from deepmp_edge.export.train import EpochReport, TrainConfig, TrainResult, seed_everything, train
 
 __all__ = [
     "MODELS",
@@ -105,7 +126,7 @@ def _fingerprint(ids: np.ndarray, trajectories: list, images: np.ndarray) -> str
 
 
 def prepare(dataset: object, task: str, promp: ProMPConfig | None = None, dmp: DMPConfig | None = None) -> TaskData:
-    """Network inputs and targets of a loaded dataset (``deepmp_edge.data.load_dataset``).
+    """Network inputs and targets of a loaded dataset (``deepmp_edge.sim.load_dataset``).
 
     Images go through :func:`preprocess.image_tensor` (WPP images already carry the disk),
     targets through :func:`preprocess.target_tensor`, depth through :func:`preprocess.point_cloud`
@@ -363,7 +384,7 @@ def start_conditioned_metrics(onnx_path: Path, data: TaskData, split: Split) -> 
     """Test metrics of a ProMP model after conditioning its prediction on the start state.
 
     The robot knows its joint state when it plans, so the planner can condition the predicted
-    weights on q(z=0) = start (:func:`deepmp_edge.promp.condition`) with the residual covariance
+    weights on q(z=0) = start (:func:`deepmp_edge.core.promp.condition`) with the residual covariance
     as prior. Here that covariance comes from the validation split (not the test split it is
     evaluated on).
 
@@ -371,7 +392,7 @@ def start_conditioned_metrics(onnx_path: Path, data: TaskData, split: Split) -> 
     -------
     dict ``{"test": {group: {...}}, "overall": {...}, "prior": "validation residual covariance"}``
     """
-    from deepmp_edge.promp import ProMPDistribution, condition
+    from deepmp_edge.core.promp import ProMPDistribution, condition
 
     val_in = {n: v for n, v in _inputs_of(data, onnx_path, split.val).items()}
     val_w = _run_ort_chunks(onnx_path, val_in)["weights"].astype(np.float64)
@@ -581,7 +602,7 @@ def checkpoint_graph(path: str | Path) -> ZooGraph:
 def torch_parity(model_id: str, zoo_dir: Path = ZOO_DIR, checkpoint_dir: Path = CHECKPOINT_DIR) -> tuple[float, bool] | None:
     """(largest |onnxruntime - torch| on the golden inputs, within :func:`parity_ok`), or None
     without a checkpoint."""
-    from deepmp_edge.zoo import load_golden
+    from deepmp_edge.io.zoo import load_golden
 
     path = Path(checkpoint_dir) / f"{model_id}.pt"
     if not path.is_file():

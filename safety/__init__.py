@@ -5,15 +5,15 @@ Public API::
     from safety import make_safe, SafePlan, SafetyReport, SafetyConfig, PlanRefused, Scene, \
         scene_from_depth, verify_plan, write_plan, read_plan
 
-The six stages are described in :mod:`safety.pipeline`; every number they use lives in
+The six stages are described in :mod:`deepmp_edge.safety.pipeline`; every number they use lives in
 :class:`SafetyConfig` (``safety/defaults.json``). Heavy dependencies (casadi, toppra, fcl, coal)
 are imported only when a stage runs.
 """
 
-from .config import SafetyConfig
-from .pipeline import SafePlan, make_safe
-from .plan_io import PlanFormatError, read_plan, validate_plan_dict, write_plan
-from .report import (
+from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.pipeline import SafePlan, make_safe
+from deepmp_edge.safety.plan_io import PlanFormatError, read_plan, validate_plan_dict, write_plan
+from deepmp_edge.safety.report import (
     Check,
     CollisionRefusal,
     IndentationRefusal,
@@ -24,8 +24,8 @@ from .report import (
     StartStateRefusal,
     VerificationRefusal,
 )
-from .scene import Scene, SceneError, scene_from_depth
-from .verify import verify_plan
+from deepmp_edge.safety.scene import Scene, SceneError, scene_from_depth
+from deepmp_edge.safety.verify import verify_plan
 
 __all__ = [
     "Check",

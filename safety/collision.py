@@ -35,14 +35,14 @@ from functools import lru_cache
 
 import numpy as np
 
-from deepmp_edge import promp
-from deepmp_edge.promp import ProMPConfig
-from deepmp_edge.robot import load_panda
+from deepmp_edge.core import promp
+from deepmp_edge.core.promp import ProMPConfig
+from deepmp_edge.core.robot import load_panda
 
-from .config import SafetyConfig
-from .report import CollisionRefusal, IndentationRefusal, SafetyReport
-from .robot_geometry import RobotGeometry, robot_geometry
-from .scene import Scene
+from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.report import CollisionRefusal, IndentationRefusal, SafetyReport
+from deepmp_edge.safety.robot_geometry import RobotGeometry, robot_geometry
+from deepmp_edge.safety.scene import Scene
 
 __all__ = ["CollisionResult", "check_collisions", "joint_poses", "posed_vertices"]
 

@@ -1,11 +1,11 @@
 """The one configuration of the motion-safety stage: margins, scale factors, speed caps, limits.
 
 Defaults live in ``safety/defaults.json`` (shipped with the package); :meth:`SafetyConfig.load`
-reads it, or another file with the same keys, and every :class:`~safety.report.SafetyReport`
+reads it, or another file with the same keys, and every :class:`~deepmp_edge.safety.report.SafetyReport`
 records :meth:`SafetyConfig.to_dict` so a plan can always be traced to the numbers that passed it.
 
 Units are SI (metres, seconds, radians). Joint limits themselves are never configured here: they
-come only from :func:`deepmp_edge.robot.load_panda` (URDF position/velocity, Franka's
+come only from :func:`deepmp_edge.core.robot.load_panda` (URDF position/velocity, Franka's
 acceleration/jerk).
 """
 
@@ -16,7 +16,7 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
-from deepmp_edge.validate import InputError
+from deepmp_edge.core.validate import InputError
 
 __all__ = ["SafetyConfig", "DEFAULTS_PATH"]
 

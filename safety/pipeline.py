@@ -7,7 +7,7 @@
 5. jerk / ends   jerk-limited 1 kHz time law, zero velocity/acceleration  (safety.retime)
 6. verification  independent re-check with pinocchio + coal              (safety.verify)
 
-Any stage may refuse with a :class:`~safety.report.PlanRefused` subclass carrying the report.
+Any stage may refuse with a :class:`~deepmp_edge.safety.report.PlanRefused` subclass carrying the report.
 """
 
 from __future__ import annotations
@@ -17,20 +17,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepmp_edge import promp
-from deepmp_edge.joints import N_JOINTS
-from deepmp_edge.promp import ProMPConfig
-from deepmp_edge.robot import load_panda
-from deepmp_edge.validate import as_array
+from deepmp_edge.core import promp
+from deepmp_edge.core.joints import N_JOINTS
+from deepmp_edge.core.promp import ProMPConfig
+from deepmp_edge.core.robot import load_panda
+from deepmp_edge.core.validate import as_array
 
-from .collision import check_collisions
-from .config import SafetyConfig
-from .projection import QPError, project_weights
-from .report import JointLimitRefusal, PlanRefused, SafetyReport, StartStateRefusal
-from .retime import retime
-from .scene import Scene
-from .start import check_start_state, condition_on_start
-from .verify import TASKS, verify_plan
+from deepmp_edge.safety.collision import check_collisions
+from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.projection import QPError, project_weights
+from deepmp_edge.safety.report import JointLimitRefusal, PlanRefused, SafetyReport, StartStateRefusal
+from deepmp_edge.safety.retime import retime
+from deepmp_edge.safety.scene import Scene
+from deepmp_edge.safety.start import check_start_state, condition_on_start
+from deepmp_edge.safety.verify import TASKS, verify_plan
 
 __all__ = ["SafePlan", "make_safe"]
 
@@ -90,7 +90,7 @@ def make_safe(
     start_state : array, shape (7,)
         The robot's current joint state (HOME for RTP, the nipple contact pose for WPP).
     scene : Scene
-    task : 'rtp', 'wpp' or 'transfer' (contact rules: see :data:`safety.verify.TASKS`)
+    task : 'rtp', 'wpp' or 'transfer' (contact rules: see :data:`deepmp_edge.safety.verify.TASKS`)
     config : SafetyConfig
     promp_config : ProMPConfig
     weight_cov : array, shape (7 * N, 7 * N), optional

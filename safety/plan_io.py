@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmp_edge.joints import JOINT_NAMES
-from deepmp_edge.validate import InputError
+from deepmp_edge.core.joints import JOINT_NAMES
+from deepmp_edge.core.validate import InputError
 
 __all__ = ["write_plan", "read_plan", "validate_plan_dict", "plan_to_dict", "PlanFormatError"]
 
@@ -34,7 +34,7 @@ class PlanFormatError(InputError):
 
 
 def plan_to_dict(plan, extra: dict | None = None) -> dict:
-    """The JSON-ready dict of a :class:`~safety.pipeline.SafePlan` plus ``extra`` keys."""
+    """The JSON-ready dict of a :class:`~deepmp_edge.safety.pipeline.SafePlan` plus ``extra`` keys."""
     extra = dict(extra or {})
     clash = sorted(set(extra) & set(RESERVED))
     if clash:

@@ -39,8 +39,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from deepmp_edge import promp
-from deepmp_edge.promp import ProMPConfig
+from deepmp_edge.core import promp
+from deepmp_edge.core.promp import ProMPConfig
 
 __all__ = ["ProjectionResult", "project_weights", "solve_joint_qp", "curvature_constant", "QPError"]
 

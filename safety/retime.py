@@ -2,7 +2,7 @@
 
 Stage 4 (TOPP-RA)
     The path is the ProMP curve itself, q(s) = Psi(s) w with exact derivatives from
-    :func:`deepmp_edge.promp.basis` (never noisy samples). Constraints on ``retime_grid`` points:
+    :func:`deepmp_edge.core.promp.basis` (never noisy samples). Constraints on ``retime_grid`` points:
     joint velocity and acceleration limits times ``velocity_scale`` / ``acceleration_scale``,
     and a speed cap on the contact point, ``free_speed`` in free motion and ``approach_speed``
     where the tactile finger is within ``approach_distance`` of the phantom or in contact (both
@@ -27,13 +27,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepmp_edge import promp
-from deepmp_edge.joints import CONTROL_RATE_HZ
-from deepmp_edge.promp import ProMPConfig
-from deepmp_edge.robot import JointLimits, load_panda
+from deepmp_edge.core import promp
+from deepmp_edge.core.joints import CONTROL_RATE_HZ
+from deepmp_edge.core.promp import ProMPConfig
+from deepmp_edge.core.robot import JointLimits, load_panda
 
-from .config import SafetyConfig
-from .report import RetimingRefusal, SafetyReport
+from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.report import RetimingRefusal, SafetyReport
 
 __all__ = ["TimedTrajectory", "retime", "contact_speed_profile", "speed_caps"]
 

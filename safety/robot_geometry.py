@@ -3,7 +3,7 @@
 Each geometry object of ``load_panda().collision`` (STL meshes read from their ``meshPath`` by a
 tiny binary-STL reader, boxes as their 8 corners) keeps its parent joint and its vertices in that
 joint's frame. One box is added: the tactile patch and its mount on the left finger, whose outer
-face holds the contact point :data:`deepmp_edge.robot.CONTACT_FRAME`.
+face holds the contact point :data:`deepmp_edge.core.robot.CONTACT_FRAME`.
 
 Groups (the rule each one follows):
 
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmp_edge.robot import TACTILE_OFFSET, load_panda
+from deepmp_edge.core.robot import TACTILE_OFFSET, load_panda
 
 __all__ = ["RobotGeometry", "robot_geometry", "read_stl", "box_mesh", "PATCH_CENTRE", "PATCH_HALF"]
 

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from deepmp_edge.camera import Intrinsics, depth_to_points, transform_points
-from deepmp_edge.validate import as_array
+from deepmp_edge.core.camera import Intrinsics, depth_to_points, transform_points
+from deepmp_edge.core.validate import as_array
 
 __all__ = ["Scene", "scene_from_depth", "SceneError"]
 

@@ -4,7 +4,7 @@ The predicted weights are the mean of a Gaussian prior over weights: the model c
 test-residual covariance when given (it says which weight directions the model gets wrong), or
 an isotropic prior ``prior_std**2 * I`` (then conditioning is the minimum-norm weight change).
 Conditioning on q(0) = start with a near-zero observation variance moves the mean so that the
-trajectory starts exactly at the robot's state (:func:`deepmp_edge.promp.condition`).
+trajectory starts exactly at the robot's state (:func:`deepmp_edge.core.promp.condition`).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepmp_edge import promp
-from deepmp_edge.promp import ProMPConfig
+from deepmp_edge.core import promp
+from deepmp_edge.core.promp import ProMPConfig
 
 __all__ = ["StartResult", "condition_on_start", "check_start_state"]
 

@@ -25,14 +25,14 @@ from functools import lru_cache
 
 import numpy as np
 
-from deepmp_edge.joints import CONTROL_RATE_HZ, N_JOINTS
-from deepmp_edge.robot import load_panda
-from deepmp_edge.validate import as_array
+from deepmp_edge.core.joints import CONTROL_RATE_HZ, N_JOINTS
+from deepmp_edge.core.robot import load_panda
+from deepmp_edge.core.validate import as_array
 
-from .config import SafetyConfig
-from .report import SafetyReport, VerificationRefusal
-from .robot_geometry import robot_geometry
-from .scene import Scene
+from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.report import SafetyReport, VerificationRefusal
+from deepmp_edge.safety.robot_geometry import robot_geometry
+from deepmp_edge.safety.scene import Scene
 
 __all__ = ["verify_plan", "vertical_depth"]
 
@@ -186,7 +186,7 @@ def verify_plan(
     Parameters
     ----------
     plan : dict with ``t`` (K,) and ``q`` (K, 7) arrays, a plan dict as written by
-        :func:`safety.plan_io.write_plan` (``points``), or a tuple ``(t, q)``.
+        :func:`deepmp_edge.safety.plan_io.write_plan` (``points``), or a tuple ``(t, q)``.
     scene : Scene
     task : 'rtp' or 'wpp'
     start_state : array, shape (7,)

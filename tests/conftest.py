@@ -21,20 +21,20 @@ TINY_RGB_SAMPLES = 8
 
 @pytest.fixture(scope="session")
 def tiny_rtp_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from deepmp_edge.data import generate
+    from deepmp_edge.sim import generate
 
     return generate("rtp-rgbd", tmp_path_factory.mktemp("data") / "rtp-rgbd", seed=0, samples=TINY_RTP_SAMPLES)
 
 
 @pytest.fixture(scope="session")
 def tiny_wpp_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from deepmp_edge.data import generate
+    from deepmp_edge.sim import generate
 
     return generate("wpp", tmp_path_factory.mktemp("data") / "wpp", seed=0, samples=TINY_WPP_SAMPLES)
 
 
 @pytest.fixture(scope="session")
 def tiny_rgb_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from deepmp_edge.data import generate
+    from deepmp_edge.sim import generate
 
     return generate("rtp-rgb", tmp_path_factory.mktemp("data") / "rtp-rgb", seed=0, samples=TINY_RGB_SAMPLES)

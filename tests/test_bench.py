@@ -23,11 +23,11 @@ from deepmp_edge.bench import baselines as bl  # noqa: E402
 from deepmp_edge.bench.latency import count_flops  # noqa: E402
 from deepmp_edge.bench.tables import PAPER_TABLE1, markdown_table, write_results  # noqa: E402
 from deepmp_edge.cli import app  # noqa: E402
-from deepmp_edge.data import load_dataset  # noqa: E402
-from deepmp_edge.preprocess import PREPROCESS_VERSION, resize_image  # noqa: E402
-from deepmp_edge.promp import ProMPConfig, basis_matrix  # noqa: E402
-from deepmp_edge.splits import make_split  # noqa: E402
-from deepmp_edge.zoo import sha256_file  # noqa: E402
+from deepmp_edge.sim import load_dataset  # noqa: E402
+from deepmp_edge.core.preprocess import PREPROCESS_VERSION, resize_image  # noqa: E402
+from deepmp_edge.core.promp import ProMPConfig, basis_matrix  # noqa: E402
+from deepmp_edge.core.splits import make_split  # noqa: E402
+from deepmp_edge.io.zoo import sha256_file  # noqa: E402
 
 
 # ------------------------------------------------------------------------------------------
@@ -83,7 +83,7 @@ def _fake_graph(path: Path, cfg: ProMPConfig, mean: np.ndarray, with_target: boo
 def _add_model(zoo: Path, data_dir: Path, model: str, task: str) -> None:
     import onnxruntime as ort
 
-    from deepmp_edge.preprocess import image_tensor, target_tensor
+    from deepmp_edge.core.preprocess import image_tensor, target_tensor
 
     cfg = ProMPConfig.for_task(task)
     ds = load_dataset(data_dir, cfg, load_depth=False)
@@ -203,9 +203,9 @@ def test_bottleneck_is_read_from_the_onnx_graph(bench_env):
 
 
 def test_classical_pipeline_reaches_the_demonstrated_contact(tiny_rtp_dir):
-    from deepmp_edge.camera import D435I, camera_extrinsics
-    from deepmp_edge.inputs import read_depth
-    from deepmp_edge.metrics import end_distances_mm
+    from deepmp_edge.core.camera import D435I, camera_extrinsics
+    from deepmp_edge.io.inputs import read_depth
+    from deepmp_edge.core.metrics import end_distances_mm
 
     cfg = ProMPConfig.for_task("rtp")
     ds = load_dataset(tiny_rtp_dir, cfg, load_depth=False)

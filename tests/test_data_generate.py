@@ -7,14 +7,20 @@ import json
 import numpy as np
 import pytest
 
-from deepmp_edge.camera import D435I, camera_extrinsics, project, transform_points
-from deepmp_edge.data import generate, load_dataset, plan
-from deepmp_edge.data.demos import JOINT_MARGIN, RTP_REGIONS, WPP_ANGLES, WPP_CONFIGURATIONS, wpp_end_radius
-from deepmp_edge.data.generate import PAPER_SIZES, allocate
-from deepmp_edge.data.scene import Phantom, edge_distance
-from deepmp_edge.preprocess import IMAGE_SIZE, TARGET_COLOUR
-from deepmp_edge.promp import ProMPConfig
-from deepmp_edge.robot import HOME, forward_kinematics, load_panda
+from deepmp_edge.core.camera import D435I, camera_extrinsics, project, transform_points
+from deepmp_edge.sim import generate, load_dataset, plan
+from deepmp_edge.sim.demonstrations import (
+    JOINT_MARGIN,
+    RTP_REGIONS,
+    WPP_ANGLES,
+    WPP_CONFIGURATIONS,
+    wpp_end_radius,
+)
+from deepmp_edge.sim.generate import PAPER_SIZES, allocate
+from deepmp_edge.sim.phantom import Phantom, edge_distance
+from deepmp_edge.core.preprocess import IMAGE_SIZE, TARGET_COLOUR
+from deepmp_edge.core.promp import ProMPConfig
+from deepmp_edge.core.robot import HOME, forward_kinematics, load_panda
 
 RTP = ProMPConfig.for_task("rtp")
 WPP = ProMPConfig.for_task("wpp")
@@ -143,7 +149,7 @@ def test_wpp_target_pixel_is_the_projected_terminal_point_and_is_drawn(wpp):
 
 
 def test_wpp_trials_of_a_path_vary_their_terminal_point():
-    from deepmp_edge.data.demos import wpp_demo, wpp_phantom
+    from deepmp_edge.sim.demonstrations import wpp_demo, wpp_phantom
 
     ph = wpp_phantom("I")
     demos = [wpp_demo(ph, 2, np.random.default_rng(k)) for k in range(4)]
@@ -200,7 +206,7 @@ def test_plan_spreads_small_sets_over_every_group():
 def test_generation_is_atomic(tmp_path, monkeypatch):
     import importlib
 
-    gen = importlib.import_module("deepmp_edge.data.generate")  # the module, not the function
+    gen = importlib.import_module("deepmp_edge.sim.generate")  # the module, not the function
 
     calls = {"n": 0}
     real = gen._sample

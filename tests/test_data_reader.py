@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from deepmp_edge.data import DatasetError, load_dataset
-from deepmp_edge.promp import ProMPConfig, fit_weights, weights_to_trajectory
+from deepmp_edge.sim import DatasetError, load_dataset
+from deepmp_edge.core.promp import ProMPConfig, fit_weights, weights_to_trajectory
 
 RTP = ProMPConfig.for_task("rtp")
 WPP = ProMPConfig.for_task("wpp")

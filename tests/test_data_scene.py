@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepmp_edge.camera import D435I, camera_extrinsics, project, transform_points
-from deepmp_edge.data.render import LABEL_PHANTOM, LABEL_TABLE, Box, render, render_scene
-from deepmp_edge.data.scene import (
+from deepmp_edge.core.camera import D435I, camera_extrinsics, project, transform_points
+from deepmp_edge.sim.render import LABEL_PHANTOM, LABEL_TABLE, Box, render, render_scene
+from deepmp_edge.sim.phantom import (
     TABLE_HEIGHT,
     Phantom,
     edge_distance,

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from deepmp_edge import dmp
-from deepmp_edge.dmp import DMPConfig
+from deepmp_edge.core import dmp
+from deepmp_edge.core.dmp import DMPConfig
 
 
 def test_rollout_map_equals_step_by_step_integration():

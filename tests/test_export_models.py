@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from deepmp_edge.dmp import DMPConfig, rollout
-from deepmp_edge.promp import ProMPConfig, weights_to_trajectory
-from deepmp_edge.robot import HOME
-from export.losses import dmp_map, promp_map, trajectory_rmse
-from export.models import Autoencoder, ZooGraph, build_head
-from export.train import TrainConfig, evaluate, train
+from deepmp_edge.core.dmp import DMPConfig, rollout
+from deepmp_edge.core.promp import ProMPConfig, weights_to_trajectory
+from deepmp_edge.core.robot import HOME
+from deepmp_edge.export.losses import dmp_map, promp_map, trajectory_rmse
+from deepmp_edge.export.models import Autoencoder, ZooGraph, build_head
+from deepmp_edge.export.train import TrainConfig, evaluate, train
 
 torch.set_num_threads(2)
 

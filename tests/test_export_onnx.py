@@ -7,12 +7,12 @@ import onnx
 import pytest
 import torch
 
-from deepmp_edge.dmp import DMPConfig
-from deepmp_edge.promp import ProMPConfig
-from deepmp_edge.robot import HOME
-from export.losses import dmp_map, promp_map
-from export.models import Autoencoder, ZooGraph, build_head
-from export.onnx_export import PARITY_TOL, export_graph, parity, parity_ok
+from deepmp_edge.core.dmp import DMPConfig
+from deepmp_edge.core.promp import ProMPConfig
+from deepmp_edge.core.robot import HOME
+from deepmp_edge.export.losses import dmp_map, promp_map
+from deepmp_edge.export.models import Autoencoder, ZooGraph, build_head
+from deepmp_edge.export.onnx_export import PARITY_TOL, export_graph, parity, parity_ok
 
 torch.set_num_threads(2)
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from deepmp_edge.camera import D435I
-from deepmp_edge.inputs import check_depth, check_image, read_depth, read_image
-from deepmp_edge.validate import InputError
+from deepmp_edge.core.camera import D435I
+from deepmp_edge.io.inputs import check_depth, check_image, read_depth, read_image
+from deepmp_edge.core.validate import InputError
 
 
 def good_depth():

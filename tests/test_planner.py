@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-import safety
+from deepmp_edge import safety
 from deepmp_edge.cli import app
-from deepmp_edge.data.demos import wpp_phantom
-from deepmp_edge.data.render import Box, render_scene
-from deepmp_edge.data.scene import Phantom
-from deepmp_edge.planner import OutOfDistribution, Planner, SurfaceRefusal
-from deepmp_edge.robot import HOME, load_panda
-from deepmp_edge.zoo import ZOO_DIR
+from deepmp_edge.sim.demonstrations import wpp_phantom
+from deepmp_edge.sim.render import Box, render_scene
+from deepmp_edge.sim.phantom import Phantom
+from deepmp_edge.planning.planner import OutOfDistribution, Planner, SurfaceRefusal
+from deepmp_edge.core.robot import HOME, load_panda
+from deepmp_edge.io.zoo import ZOO_DIR
 
 MODEL = "cnn_residual"
 runner = CliRunner()
@@ -116,7 +116,7 @@ def test_wpp_plan_from_a_wedge_path_number(planner, frames):
     assert plan.target_pixel is not None and np.all((plan.target_pixel >= 0) & (plan.target_pixel < 256))
     assert plan.safe.report.passed
     # it starts on the nipple and moves away from it
-    start, _ = __import__("deepmp_edge.robot", fromlist=["forward_kinematics"]).forward_kinematics(plan.safe.q[0])
+    start, _ = __import__("deepmp_edge.core.robot", fromlist=["forward_kinematics"]).forward_kinematics(plan.safe.q[0])
     assert np.linalg.norm(start[:2] - ph.nipple[:2]) < 0.015
     assert np.linalg.norm(plan.contact_end[:2] - ph.nipple[:2]) > 0.02
 
@@ -187,7 +187,7 @@ def test_out_of_distribution_frames_exit_3_and_write_nothing(frames, tmp_path, s
 
 def test_out_of_distribution_raises_in_the_python_api(planner, frames):
     img, dep = frames["bare"]
-    from deepmp_edge.inputs import read_depth, read_image
+    from deepmp_edge.io.inputs import read_depth, read_image
 
     with pytest.raises(OutOfDistribution, match="no phantom"):
         planner.plan(read_image(img, planner.intrinsics()), read_depth(dep, planner.intrinsics()))
@@ -211,8 +211,8 @@ def test_plan_path_never_imports_torch(frames):
     _, _, _, img, dep = frames["rtp"][0]
     code = (
         "import sys\n"
-        "from deepmp_edge.planner import Planner\n"
-        "from deepmp_edge.inputs import read_image, read_depth\n"
+        "from deepmp_edge.planning.planner import Planner\n"
+        "from deepmp_edge.io.inputs import read_image, read_depth\n"
         f"p = Planner(model={MODEL!r})\n"
         f"plan = p.plan(read_image({str(img)!r}, p.intrinsics()), read_depth({str(dep)!r}, p.intrinsics()))\n"
         "assert plan.safe.report.passed\n"
@@ -224,8 +224,8 @@ def test_plan_path_never_imports_torch(frames):
 
 
 def test_exam_chains_every_segment_and_the_file_verifies_segment_by_segment(planner, frames, tmp_path):
-    from deepmp_edge.exam import plan_exam
-    from deepmp_edge.plan_file import write_plans
+    from deepmp_edge.planning.exam import plan_exam
+    from deepmp_edge.planning.plan_file import write_plans
 
     ph, rgb, depth, img, dep = frames["wpp"]
     segments, skipped = plan_exam(planner, rgb, depth)

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from deepmp_edge import promp
-from deepmp_edge.promp import ProMPConfig
+from deepmp_edge.core import promp
+from deepmp_edge.core.promp import ProMPConfig
 
 
 def smooth_reach(t: np.ndarray, rng: np.random.Generator) -> np.ndarray:

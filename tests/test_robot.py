@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from deepmp_edge import robot
-from deepmp_edge.joints import JOINT_NAMES
+from deepmp_edge.core import robot
+from deepmp_edge.core.joints import JOINT_NAMES
 
 
 def dh_flange(q: np.ndarray) -> np.ndarray:

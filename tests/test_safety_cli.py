@@ -6,13 +6,13 @@ import json
 
 import numpy as np
 import pytest
-from safety_helpers import contact_pose, dome_mesh, reach
+from deepmp_edge.sim.dome import contact_pose, dome_mesh, reach
 from typer.testing import CliRunner
 
-from deepmp_edge import promp
+from deepmp_edge.core import promp
 from deepmp_edge.cli import EXIT_BAD_INPUT, EXIT_REFUSED, app
-from deepmp_edge.robot import HOME
-from safety import SafetyConfig, Scene, make_safe, write_plan
+from deepmp_edge.core.robot import HOME
+from deepmp_edge.safety import SafetyConfig, Scene, make_safe, write_plan
 
 
 @pytest.fixture(scope="module")

@@ -8,15 +8,24 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from safety_helpers import contact_pose, dome_height, dome_mesh, reach
+from deepmp_edge.sim.dome import contact_pose, dome_height, dome_mesh, reach
 
-from deepmp_edge import promp
-from deepmp_edge.camera import D435I, camera_extrinsics
-from deepmp_edge.robot import HOME, load_panda
-from deepmp_edge.validate import InputError
-from safety import PlanFormatError, SafetyConfig, Scene, make_safe, read_plan, scene_from_depth, validate_plan_dict, write_plan
-from safety.projection import _matrices, project_weights, solve_joint_qp
-from safety.start import condition_on_start
+from deepmp_edge.core import promp
+from deepmp_edge.core.camera import D435I, camera_extrinsics
+from deepmp_edge.core.robot import HOME, load_panda
+from deepmp_edge.core.validate import InputError
+from deepmp_edge.safety import (
+    PlanFormatError,
+    SafetyConfig,
+    Scene,
+    make_safe,
+    read_plan,
+    scene_from_depth,
+    validate_plan_dict,
+    write_plan,
+)
+from deepmp_edge.safety.projection import _matrices, project_weights, solve_joint_qp
+from deepmp_edge.safety.start import condition_on_start
 
 CFG = promp.ProMPConfig.for_task("rtp")
 LIM = load_panda().limits
@@ -185,7 +194,7 @@ def test_plan_file_round_trip_and_schema(tmp_path):
 
 def test_normal_depth_is_the_distance_to_the_sloped_plane():
     """On a 45-degree roof the vertical depth is sqrt(2) times the depth along the normal."""
-    from safety.verify import normal_depth, vertical_depth
+    from deepmp_edge.safety.verify import normal_depth, vertical_depth
 
     v = np.array([[0.0, -1.0, 0.0], [1.0, -1.0, 1.0], [1.0, 1.0, 1.0], [0.0, 1.0, 0.0]])
     f = np.array([[0, 1, 2], [0, 2, 3]])
@@ -197,7 +206,7 @@ def test_normal_depth_is_the_distance_to_the_sloped_plane():
 
 
 def test_depth_holes_are_filled_with_the_nearer_surface():
-    from safety.scene import fill_holes
+    from deepmp_edge.safety.scene import fill_holes
 
     d = np.full((40, 40), 0.6, dtype=np.float32)
     d[10:20, 10:20] = 0.5

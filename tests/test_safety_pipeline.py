@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from safety_helpers import DOME_CENTRE, contact_pose, dome_height, dome_mesh, reach
+from deepmp_edge.sim.dome import DOME_CENTRE, contact_pose, dome_height, dome_mesh, reach
 
-from deepmp_edge import promp
-from deepmp_edge.joints import CONTROL_RATE_HZ
-from deepmp_edge.robot import HOME, forward_kinematics, inverse_kinematics, load_panda
-from safety import (
+from deepmp_edge.core import promp
+from deepmp_edge.core.joints import CONTROL_RATE_HZ
+from deepmp_edge.core.robot import HOME, forward_kinematics, inverse_kinematics, load_panda
+from deepmp_edge.safety import (
     CollisionRefusal,
     IndentationRefusal,
     JointLimitRefusal,

@@ -5,15 +5,9 @@ import sys
 
 CHECK = r"""
 import sys, runpy
-import deepmp_edge, deepmp_edge.promp, deepmp_edge.dmp, deepmp_edge.robot, deepmp_edge.camera
-import deepmp_edge.preprocess, deepmp_edge.cli
-import importlib
-for name in ("safety", "deepmp_edge.data", "deepmp_edge.zoo", "deepmp_edge.planner"):
-    try:
-        importlib.import_module(name)
-    except ModuleNotFoundError as exc:
-        if exc.name != name:
-            raise
+import deepmp_edge, deepmp_edge.core.promp, deepmp_edge.core.dmp, deepmp_edge.core.robot, deepmp_edge.core.camera
+import deepmp_edge.core.preprocess, deepmp_edge.cli
+import deepmp_edge.safety, deepmp_edge.sim, deepmp_edge.io.zoo, deepmp_edge.planning.planner
 sys.argv = ["deepmp-edge", "--help"]
 try:
     deepmp_edge.cli.main()

@@ -18,8 +18,8 @@ import pytest
 from typer.testing import CliRunner
 
 from deepmp_edge.cli import app
-from deepmp_edge.robot import HOME
-from deepmp_edge.zoo import (
+from deepmp_edge.core.robot import HOME
+from deepmp_edge.io.zoo import (
     ZOO_DIR,
     TamperedModelError,
     ZooError,
@@ -57,7 +57,7 @@ def _fake_dataset(task: str, n: int = 20, seed: int = 0) -> SimpleNamespace:
 
 @pytest.fixture(scope="module")
 def built_zoo(tmp_path_factory) -> Path:
-    from export.zoo_build import BuildOptions, build, prepare
+    from deepmp_edge.export.zoo_build import BuildOptions, build, prepare
 
     root = tmp_path_factory.mktemp("zoo")
     opts = BuildOptions(epochs=2, ae_epochs=1)
@@ -187,7 +187,7 @@ def test_cli_verify_prints_a_table_and_exits_3_on_tampering(zoo):
 
 
 def test_torch_side_of_verify_matches_the_checkpoint(zoo, built_zoo):
-    from export.zoo_build import torch_parity
+    from deepmp_edge.export.zoo_build import torch_parity
 
     found = torch_parity("ddmp-wpp", zoo, built_zoo / "ck")
     assert found is not None and found[1] and found[0] < 1e-3
@@ -197,12 +197,12 @@ def test_torch_side_of_verify_matches_the_checkpoint(zoo, built_zoo):
 def test_runtime_never_imports_torch(zoo):
     code = (
         "import sys, numpy as np\n"
-        "from deepmp_edge.zoo import load_model, load_golden, verify_model\n"
+        "from deepmp_edge.io.zoo import load_model, load_golden, verify_model\n"
         f"m = load_model('cnn_residual-rtp', {str(zoo)!r})\n"
         f"inp, _ = load_golden(m.card, {str(zoo)!r})\n"
         "m.run(**inp)\n"
         f"assert verify_model('ddmp-wpp', {str(zoo)!r}).ok\n"
-        "import deepmp_edge.cli_zoo, deepmp_edge.metrics, deepmp_edge.splits\n"
+        "import deepmp_edge.cli.zoo, deepmp_edge.core.metrics, deepmp_edge.core.splits\n"
         "print('torch' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -220,7 +220,7 @@ def test_committed_zoo_verifies():
 
 
 def test_model_card_is_rendered_from_the_manifest(zoo):
-    from export.model_card import BEGIN, END, write_model_card
+    from deepmp_edge.export.model_card import BEGIN, END, write_model_card
 
     text = (zoo / "README.md").read_text()
     assert BEGIN in text and END in text

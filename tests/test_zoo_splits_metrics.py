@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepmp_edge.metrics import end_distances_mm, group_metrics, squared_errors
-from deepmp_edge.robot import CONTACT_FRAME, HOME, forward_kinematics
-from deepmp_edge.splits import SPLIT_NAMES, WPP_PATHS, make_split, random_split, wpp_split
+from deepmp_edge.core.metrics import end_distances_mm, group_metrics, squared_errors
+from deepmp_edge.core.robot import CONTACT_FRAME, HOME, forward_kinematics
+from deepmp_edge.core.splits import SPLIT_NAMES, WPP_PATHS, make_split, random_split, wpp_split
 
 RTP_GROUPS = np.array(["A"] * 292 + ["B"] * 128 + ["C"] * 73 + ["D"] * 52)
 WPP_CONF = np.repeat(["I", "II", "III", "IV"], 217)  # 31 trials x 7 paths per configuration

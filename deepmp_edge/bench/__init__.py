@@ -8,6 +8,6 @@ the numbers were measured on). Torch-free: the torch timing lives in ``export/be
 and is imported only when asked for.
 """
 
-from .tables import PAPER_SOURCE, write_results
+from deepmp_edge.bench.tables import PAPER_SOURCE, write_results
 
 __all__ = ["PAPER_SOURCE", "write_results"]

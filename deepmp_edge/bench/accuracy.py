@@ -5,19 +5,19 @@ Protocol
 --------
 - Data: the generated datasets under ``data_root/<dataset>`` (``data/rtp-rgbd``, ``data/wpp``,
   the zoo build's folders), generated with the zoo cards' dataset seed when absent.
-- Test samples: :func:`deepmp_edge.splits.make_split` with the split name and seed each zoo
+- Test samples: :func:`deepmp_edge.core.splits.make_split` with the split name and seed each zoo
   card records, so every model is scored on samples it never saw; the split sizes are checked
   against the card's. WPP is also split by the paper's experiments WPP9 and WPP4; a zoo model
   appears in those rows only if it was trained on that split (otherwise its test set would
   contain its own training samples).
-- Metrics: :func:`deepmp_edge.metrics.group_metrics` (AveMSE rad^2, AveED mm) of the ONNX
+- Metrics: :func:`deepmp_edge.core.metrics.group_metrics` (AveMSE rad^2, AveED mm) of the ONNX
   model's trajectory against the ProMP reconstruction of the demo, per region A-D or
   configuration I-IV.
-- Safety: every method's output goes through :func:`safety.make_safe` with the start state
+- Safety: every method's output goes through :func:`deepmp_edge.safety.make_safe` with the start state
   (HOME for RTP, the demo's first sample for WPP: the robot's state at the nipple), the scene
-  from the sample's depth image (:func:`safety.scene_from_depth`) and the model card's residual
+  from the sample's depth image (:func:`deepmp_edge.safety.scene_from_depth`) and the model card's residual
   covariance. WPP samples carry no depth: their scene comes from a home RGB-D frame rendered
-  with the project's renderer (:func:`deepmp_edge.data.render_scene`) for the phantom recorded
+  with the project's renderer (:func:`deepmp_edge.sim.render_scene`) for the phantom recorded
   in the sample's ground-truth ``meta`` (one frame per configuration; the phantom is fixed per
   configuration). AveED after safety is the contact distance of the plan's last 1 kHz sample.
 """
@@ -32,15 +32,24 @@ from typing import Callable
 
 import numpy as np
 
-from ..camera import D435I, camera_extrinsics
-from ..metrics import end_distances_mm, group_metrics
-from ..preprocess import image_tensor, point_cloud, resize_image, target_tensor
-from ..promp import ProMPConfig, fit_weights, trajectory_to_weights, weights_to_trajectory
-from ..robot import HOME
-from ..splits import Split, make_split
-from ..zoo import TASK_DATASET, TASK_MODELS, ZooError, load_model
-from . import baselines as bl
-from .tables import PAPER_NAMES, PAPER_SOURCE, PAPER_TABLE1, PAPER_TABLE2, RTP_GROUPS, WPP_GROUPS, markdown_table, zoo_cards
+from deepmp_edge.core.camera import D435I, camera_extrinsics
+from deepmp_edge.core.metrics import end_distances_mm, group_metrics
+from deepmp_edge.core.preprocess import image_tensor, point_cloud, resize_image, target_tensor
+from deepmp_edge.core.promp import ProMPConfig, fit_weights, trajectory_to_weights, weights_to_trajectory
+from deepmp_edge.core.robot import HOME
+from deepmp_edge.core.splits import Split, make_split
+from deepmp_edge.io.zoo import TASK_DATASET, TASK_MODELS, ZooError, load_model
+from deepmp_edge.bench import baselines as bl
+from deepmp_edge.bench.tables import (
+    PAPER_NAMES,
+    PAPER_SOURCE,
+    PAPER_TABLE1,
+    PAPER_TABLE2,
+    RTP_GROUPS,
+    WPP_GROUPS,
+    markdown_table,
+    zoo_cards,
+)
 
 __all__ = ["AccuracyOptions", "EvalSet", "run_accuracy", "accuracy_markdown", "select_models"]
 
@@ -154,7 +163,7 @@ class EvalSet:
 
     def scene(self, i: int):
         """Collision scene of sample ``i`` (cached; RTP per sample, WPP per home frame)."""
-        import safety
+        from deepmp_edge import safety
 
         key = id(self.depth[i]) if self.depth[i] is not None else None
         if key not in self._scenes:
@@ -198,7 +207,7 @@ def load_task_dataset(task: str, data_root: Path, seed: int, config: ProMPConfig
     -------
     (dataset, fresh) : fresh is True for the small quick set
     """
-    from ..data import generate, load_dataset
+    from deepmp_edge.sim import generate, load_dataset
 
     name = TASK_DATASET[task]
     path = Path(data_root) / name
@@ -219,8 +228,8 @@ def _pick(test: np.ndarray, n: int | None) -> np.ndarray:
 
 def _wpp_home_frames(ds, index: np.ndarray, seed: int) -> tuple[list, list, str]:
     """One rendered home RGB-D frame per WPP configuration (the phantom recorded in meta)."""
-    from ..data.render import render_scene
-    from ..data.scene import Phantom
+    from deepmp_edge.sim.render import render_scene
+    from deepmp_edge.sim.phantom import Phantom
 
     cache: dict[str, tuple] = {}
     rgb, depth = [], []
@@ -238,14 +247,14 @@ def _wpp_home_frames(ds, index: np.ndarray, seed: int) -> tuple[list, list, str]
         depth.append(cache[g][1])
     note = (
         f"WPP samples have no depth: one home RGB-D frame per configuration rendered with "
-        f"deepmp_edge.data.render_scene for the phantom of the samples' meta ({len(cache)} frames)"
+        f"deepmp_edge.sim.render_scene for the phantom of the samples' meta ({len(cache)} frames)"
     )
     return rgb, depth, note
 
 
 def build_eval_set(ds, task: str, split: Split, config: ProMPConfig, n_samples: int | None = None) -> EvalSet:
     """Gather the test samples of ``split`` (or ``n_samples`` of them, evenly spread)."""
-    from ..inputs import read_depth
+    from deepmp_edge.io.inputs import read_depth
 
     idx = _pick(split.test, n_samples)
     ids = [ds.ids[i] for i in idx]
@@ -370,9 +379,9 @@ def _metrics(out: MethodOutput, ev: EvalSet) -> dict | None:
 
 
 def run_safety_stage(out: MethodOutput, ev: EvalSet, safety_config, limit: int | None = None) -> dict:
-    """Every predicted plan through :func:`safety.make_safe`; acceptance, reasons, AveED after.
+    """Every predicted plan through :func:`deepmp_edge.safety.make_safe`; acceptance, reasons, AveED after.
 
-    WPP paths are first put onto the measured skin by :func:`deepmp_edge.surface.follow_surface`
+    WPP paths are first put onto the measured skin by :func:`deepmp_edge.planning.surface.follow_surface`
     (refused as 'surface' when the planner would refuse them), exactly as the planner does.
 
     Returns
@@ -381,11 +390,11 @@ def run_safety_stage(out: MethodOutput, ev: EvalSet, safety_config, limit: int |
     check: count}, ``ed_raw_mm`` / ``ed_safe_mm`` (mean over accepted samples, per group and
     overall), ``ms_p50``.
     """
-    import safety
+    from deepmp_edge import safety
 
-    from ..data.demos import WPP_END_HEIGHT
-    from ..planner import MAX_SURFACE_CORRECTION
-    from ..surface import follow_surface
+    from deepmp_edge.sim.demonstrations import WPP_END_HEIGHT
+    from deepmp_edge.planning.planner import MAX_SURFACE_CORRECTION
+    from deepmp_edge.planning.surface import follow_surface
 
     truth = ev.truth_for(out.config)
     chosen = np.zeros(len(ev), bool)
@@ -488,7 +497,7 @@ def run_accuracy(zoo_dir: Path, data_root: Path, opts: AccuracyOptions = Accurac
     chosen, missing = select_models(manifest, opts)
     safety_config = None
     if opts.with_safety:
-        import safety
+        from deepmp_edge import safety
 
         safety_config = safety.SafetyConfig.load()
     evaluations = []
@@ -684,7 +693,7 @@ def accuracy_markdown(res: dict, machine: dict | None = None) -> str:
             n_s = next((r["safety"]["n"] for r in ev["methods"].values() if "safety" in r), 0)
             lines.append(f"{n_s} of the {ev['n_test_evaluated']} test samples (evenly spread over the groups). Scenes: {ev['frames']}. "
                          "Start state: HOME (RTP) or the demonstration's first sample (WPP); WPP paths are first put onto the "
-                         "measured skin (deepmp_edge.surface.follow_surface) as the planner does. 'accepted' plans passed all six "
+                         "measured skin (deepmp_edge.planning.surface.follow_surface) as the planner does. 'accepted' plans passed all six "
                          "stages; AveED after safety is the contact distance of the plan's final 1 kHz sample, over accepted samples. "
                          "The last row runs the demonstrations themselves through the stage.")
             lines.append("")

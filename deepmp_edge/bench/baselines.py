@@ -11,9 +11,9 @@
     image area-downsampled to 32x32x3 stands in for it (same size) and :attr:`Encoder.kind`
     says so.
 ``classical``
-    No learning: :func:`deepmp_edge.detect.detect_nipple` in the RGB-D frame (for WPP also
-    :func:`deepmp_edge.detect.detect_target_disk` in the 256x256 image, back-projected with the
-    home frame's depth), :func:`deepmp_edge.robot.inverse_kinematics` for the contact pose
+    No learning: :func:`deepmp_edge.planning.perception.detect_nipple` in the RGB-D frame (for WPP also
+    :func:`deepmp_edge.planning.perception.detect_target_disk` in the 256x256 image, back-projected with the
+    home frame's depth), :func:`deepmp_edge.core.robot.inverse_kinematics` for the contact pose
     (tactile z axis pointing down), and a minimum-jerk joint-space motion from the start state.
 """
 
@@ -23,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Intrinsics, backproject, transform_points
-from ..data.demos import min_jerk
-from ..detect import DetectionError, detect_nipple, detect_target_disk
-from ..preprocess import IMAGE_SIZE, image_tensor
-from ..promp import ProMPConfig, phase
-from ..robot import HOME, IKError, inverse_kinematics
-from ..validate import as_array
+from deepmp_edge.core.camera import Intrinsics, backproject, transform_points
+from deepmp_edge.sim.demonstrations import min_jerk
+from deepmp_edge.planning.perception import DetectionError, detect_nipple, detect_target_disk
+from deepmp_edge.core.preprocess import IMAGE_SIZE, image_tensor
+from deepmp_edge.core.promp import ProMPConfig, phase
+from deepmp_edge.core.robot import HOME, IKError, inverse_kinematics
+from deepmp_edge.core.validate import as_array
 
 __all__ = [
     "BASELINES",

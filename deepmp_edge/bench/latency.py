@@ -30,8 +30,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..zoo import TASK_MODELS, load_golden, load_model
-from .tables import markdown_table, zoo_cards
+from deepmp_edge.io.zoo import TASK_MODELS, load_golden, load_model
+from deepmp_edge.bench.tables import markdown_table, zoo_cards
 
 __all__ = [
     "TARGETS",
@@ -177,8 +177,8 @@ def count_flops(onnx_path: str | Path, batch: int = 1) -> dict:
 
 def demo_frame(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """One rendered home RGB-D frame with a phantom at the centre of region A (yaw 0.3 rad)."""
-    from ..data.render import render_scene
-    from ..data.scene import Phantom
+    from deepmp_edge.sim.render import render_scene
+    from deepmp_edge.sim.phantom import Phantom
 
     return render_scene(Phantom(0.425, -0.03, 0.3), np.random.default_rng(seed))
 
@@ -203,7 +203,7 @@ def _int8(model_id: str, card: dict, zoo_dir: Path, feeds: dict, threads: int, o
         from onnxruntime.quantization import QuantType, quantize_dynamic
     except ImportError as exc:
         return {"error": f"onnxruntime.quantization unavailable ({exc})"}
-    from ..metrics import end_distances_mm
+    from deepmp_edge.core.metrics import end_distances_mm
 
     dst = tmp / f"{model_id}.int8.onnx"
     try:
@@ -261,7 +261,7 @@ def _cli() -> list[str]:
     return [str(exe)] if exe.is_file() else [sys.executable, "-m", "deepmp_edge.cli"]
 
 
-def import_time(modules: str = "deepmp_edge.planner, safety, onnxruntime") -> dict:
+def import_time(modules: str = "deepmp_edge.planning.planner, safety, onnxruntime") -> dict:
     """Import time of the runtime: ``python -X importtime`` cumulative per top-level module, and
     the process wall time against a bare interpreter."""
     code = f"import {modules}"
@@ -303,7 +303,7 @@ def _torch_side(opts: LatencyOptions, log: Log):
     if opts.torch is False:
         return None, "not requested (--no-torch)"
     try:
-        import export.bench_torch as bt  # the only torch import path of the benchmarks
+        import deepmp_edge.export.bench_torch as bt  # the only torch import path of the benchmarks
     except ImportError as exc:
         if opts.torch:
             raise
@@ -386,14 +386,14 @@ def _pipeline(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOptions, t
     """Safety stage alone, warm Planner.plan, cold ``deepmp-edge plan``."""
     import cv2
 
-    import safety
+    from deepmp_edge import safety
 
-    from ..camera import D435I, camera_extrinsics
-    from ..planner import Planner
-    from ..robot import HOME
+    from deepmp_edge.core.camera import D435I, camera_extrinsics
+    from deepmp_edge.planning.planner import Planner
+    from deepmp_edge.core.robot import HOME
 
     rgb, depth = demo_frame()
-    out: dict = {"plan_model": model, "frame": "rendered home frame, phantom at the centre of region A (deepmp_edge.data.render_scene, seed 0)"}
+    out: dict = {"plan_model": model, "frame": "rendered home frame, phantom at the centre of region A (deepmp_edge.sim.render_scene, seed 0)"}
     # safety stage alone, on the model's output for this frame
     log("safety stage")
     planner = Planner(model=model, zoo_dir=zoo_dir, threads=1)
@@ -408,8 +408,8 @@ def _pipeline(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOptions, t
     except Exception as exc:  # refused or crashed: time the stage on the classical baseline instead
         notes.append(f"safety stage alone: the {model} plan of the rendered frame failed ({type(exc).__name__}: {str(exc)[:160]}); "
                      "timed on the classical baseline's trajectory instead")
-        from ..promp import ProMPConfig
-        from .baselines import ClassicalFailure, classical_rtp
+        from deepmp_edge.core.promp import ProMPConfig
+        from deepmp_edge.bench.baselines import ClassicalFailure, classical_rtp
 
         pcfg = ProMPConfig.from_dict(manifest[f"{model}-rtp"]["promp"])
         try:

@@ -149,7 +149,7 @@ def zoo_cards(zoo_dir: Path, notes: list[str]) -> dict:
 
     Benchmarks still run on a missing or broken zoo: the baselines need no model.
     """
-    from ..zoo import ZooError, load_manifest
+    from deepmp_edge.io.zoo import ZooError, load_manifest
 
     try:
         return load_manifest(zoo_dir)["models"]

@@ -1,0 +1,74 @@
+"""The ``deepmp-edge`` command line: parse, call the Python API, print.
+
+Each command group lives in its own ``cli_*.py`` module and registers itself here. Nothing in
+this module (or what it imports at start-up) may import torch: the training commands import the
+``export`` package inside their functions.
+
+Exit codes: 0 success; 1 internal error; 2 bad input or usage; 3 refused (unsafe, infeasible,
+out of distribution) or verification failed.
+"""
+
+from __future__ import annotations
+
+import typer
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_BAD_INPUT = 2
+EXIT_REFUSED = 3
+
+app = typer.Typer(
+    name="deepmp-edge",
+    help=(
+        "Deep movement primitives for robotic breast palpation: datasets, model zoo, safe planning.\n\n"
+        "Exit codes: 0 ok; 1 internal error; 2 bad input or usage; 3 refused or verification failed."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+@app.callback()
+def _root() -> None:
+    """Deep movement primitives for robotic breast palpation."""
+
+
+def fail(message: str, code: int = EXIT_BAD_INPUT) -> "typer.Exit":
+    """Print a one-line error to stderr and return the Exit to raise."""
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code)
+
+
+@app.command()
+def info() -> None:
+    """Print the version, the robot model's files and limits, and the camera."""
+    from deepmp_edge import __version__
+    from deepmp_edge.core.camera import D435I
+    from deepmp_edge.core.robot import HOME, load_panda
+
+    panda = load_panda()
+    typer.echo(f"deepmp-edge {__version__}")
+    typer.echo(f"robot URDF   {panda.visual_path}")
+    typer.echo(f"home (rad)   {' '.join(f'{v:+.4f}' for v in HOME)}")
+    for key, values in panda.limits.to_dict().items():
+        typer.echo(f"{key:<12} {' '.join(f'{v:g}' for v in values)}")
+    typer.echo(f"camera       {D435I}")
+
+
+def _register() -> None:
+    from deepmp_edge.cli import bench, dataset, gate, plan, zoo
+
+    for mod in (dataset, zoo, gate, plan, bench):
+        mod.register(app)
+
+
+_register()
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,98 @@
+"""``deepmp-edge bench accuracy`` and ``deepmp-edge bench latency``: thin layers over
+:mod:`deepmp_edge.bench`. Both print their Markdown tables and write ``accuracy.{md,json}`` /
+``latency.{md,json}`` into ``--out`` (default ``benchmarks/results``; ``out/bench`` with
+``--quick``, so a CI run never overwrites the committed full results).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+__all__ = ["register"]
+
+bench_app = typer.Typer(help="Benchmarks: the paper's accuracy tables beside ours, and CPU latency.", no_args_is_help=True)
+
+FULL_OUT = Path("benchmarks/results")
+QUICK_OUT = Path("out/bench")
+
+
+def _out(out: Optional[Path], quick: bool) -> Path:
+    return out if out is not None else (QUICK_OUT if quick else FULL_OUT)
+
+
+def _log(msg: str) -> None:
+    typer.echo(msg, err=True)
+
+
+@bench_app.command("accuracy")
+def accuracy(
+    quick: bool = typer.Option(False, "--quick", help="CI mode: 8 test samples per split, 2 models."),
+    out: Optional[Path] = typer.Option(None, "--out", help="results folder (default benchmarks/results, out/bench with --quick)"),
+    zoo: Optional[Path] = typer.Option(None, "--zoo", help="zoo folder (default: the committed zoo)"),
+    data: Path = typer.Option(Path("data"), "--data", help="folder holding rtp-rgbd/ and wpp/ (generated there when absent)"),
+    no_safety: bool = typer.Option(False, "--no-safety", help="skip the safety stage"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="onnxruntime intra-op threads"),
+) -> None:
+    """Table 1 (RTP-RGBD) and Table 2 (WPP9, WPP4) beside the paper, baselines, safety acceptance.
+
+    Exit codes: 0 ok; 2 bad input (unreadable dataset or zoo).
+    """
+    from deepmp_edge.bench.accuracy import AccuracyOptions, accuracy_markdown, run_accuracy
+    from deepmp_edge.bench.machine import describe
+    from deepmp_edge.bench.tables import write_results
+    from deepmp_edge.cli import fail
+    from deepmp_edge.core.validate import InputError
+    from deepmp_edge.io.zoo import ZOO_DIR, ZooError
+
+    opts = AccuracyOptions(quick=quick, with_safety=not no_safety, threads=threads)
+    try:
+        res = run_accuracy(zoo or ZOO_DIR, data, opts, log=_log)
+    except (InputError, ZooError) as exc:
+        raise fail(str(exc))
+    machine = describe(measure_peak=False)
+    res["machine"] = machine
+    md = accuracy_markdown(res, machine)
+    typer.echo(md)
+    paths = write_results(_out(out, quick), "accuracy", md, res)
+    _log(f"wrote {paths[0]} and {paths[1]}")
+
+
+@bench_app.command("latency")
+def latency(
+    quick: bool = typer.Option(False, "--quick", help="CI mode: 20 runs, 2 models, one cold run."),
+    out: Optional[Path] = typer.Option(None, "--out", help="results folder (default benchmarks/results, out/bench with --quick)"),
+    zoo: Optional[Path] = typer.Option(None, "--zoo", help="zoo folder (default: the committed zoo)"),
+    torch: Optional[bool] = typer.Option(None, "--torch/--no-torch", help="compare with torch eager (default: when installed)"),
+    checkpoints: Optional[Path] = typer.Option(None, "--checkpoints", help="torch checkpoints of the zoo (default checkpoints/)"),
+    runs: int = typer.Option(200, "--runs", min=1, help="timed calls per measurement"),
+) -> None:
+    """onnxruntime vs torch eager, int8, safety stage, warm and cold planning, FLOP floor.
+
+    Numbers are printed and written, never asserted. Exit codes: 0 ok; 2 bad input.
+    """
+    from deepmp_edge.bench.latency import LatencyOptions, latency_markdown, run_latency
+    from deepmp_edge.bench.machine import describe
+    from deepmp_edge.bench.tables import write_results
+    from deepmp_edge.cli import fail
+    from deepmp_edge.core.validate import InputError
+    from deepmp_edge.io.zoo import ZOO_DIR, ZooError
+
+    machine = describe(measure_peak=True)
+    opts = LatencyOptions(quick=quick, torch=torch, checkpoint_dir=None if checkpoints is None else str(checkpoints), runs=runs)
+    try:
+        res = run_latency(zoo or ZOO_DIR, opts, log=_log, peak_gflops=machine["matmul_gflops"])
+    except (InputError, ZooError) as exc:
+        raise fail(str(exc))
+    res["machine"] = machine
+    md = latency_markdown(res, machine)
+    typer.echo(md)
+    paths = write_results(_out(out, quick), "latency", md, res)
+    _log(f"wrote {paths[0]} and {paths[1]}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``bench`` group to the ``deepmp-edge`` app."""
+    app.add_typer(bench_app, name="bench")

@@ -1,0 +1,393 @@
+"""Probabilistic Movement Primitives for the 7-joint Panda (numpy only, no I/O).
+
+The joint trajectory is a weighted sum of normalised Gaussian basis functions of the phase
+z in [0, 1] (paper eq. 1-4):
+
+.. math::
+
+    q_j(z) = \\sum_i \\theta_{j,i} \\psi_i(z), \\qquad
+    \\psi_i(z) = \\frac{b_i(z)}{\\sum_k b_k(z)}, \\qquad
+    b_i(z) = \\exp\\left(-\\frac{(z - c_i)^2}{2h}\\right)
+
+with centres :math:`c_i = (i-1)/(N-1)` and width h (a variance). Weights are joint-major: the N
+weights of joint 1, then joint 2, ... so a weight vector has shape ``(7 * N,)`` and a batch
+``(B, 7 * N)``; trajectories are ``(B, T, 7)``.
+
+Conventions follow ``shared/reference/facts.md`` section 1 (Paraschos et al. 2013; Sanni et al.
+2022, deep movement primitives).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from typing import Sequence
+
+import numpy as np
+
+from deepmp_edge.core.joints import JOINT_NAMES
+from deepmp_edge.core.validate import as_array
+
+__all__ = [
+    "ProMPConfig",
+    "ProMPDistribution",
+    "basis",
+    "basis_matrix",
+    "observation_matrix",
+    "weights_to_trajectory",
+    "trajectory_to_weights",
+    "fit_weights",
+    "fit_distribution",
+    "marginal",
+    "condition",
+    "sample",
+    "phase",
+]
+
+
+@dataclass(frozen=True)
+class ProMPConfig:
+    """Everything that defines a ProMP weight space; serialised into every zoo card.
+
+    Attributes
+    ----------
+    n_basis : int
+        N, basis functions per joint (the reference: 8 for RTP, 10 for WPP).
+    width : float
+        h, the variance of each Gaussian in phase units (the reference: 0.07).
+    n_samples : int
+        T, samples of a trajectory after fitting (the reference: 150).
+    ridge : float
+        lambda of the ridge fit (lambda I + Phi^T Phi)^-1 Phi^T q.
+    joint_names : tuple of str
+        Joint order of the weight blocks and trajectory columns.
+    """
+
+    n_basis: int = 8
+    width: float = 0.01
+    n_samples: int = 150
+    ridge: float = 1e-6
+    joint_names: tuple[str, ...] = field(default=JOINT_NAMES)
+
+    def __post_init__(self) -> None:
+        if int(self.n_basis) < 2:
+            raise ValueError(f"n_basis: expected >= 2, got {self.n_basis}")
+        if not (np.isfinite(self.width) and self.width > 0):
+            raise ValueError(f"width: expected a positive variance, got {self.width}")
+        if int(self.n_samples) < 2:
+            raise ValueError(f"n_samples: expected >= 2, got {self.n_samples}")
+        if not (np.isfinite(self.ridge) and self.ridge >= 0):
+            raise ValueError(f"ridge: expected >= 0, got {self.ridge}")
+        object.__setattr__(self, "joint_names", tuple(self.joint_names))
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def n_weights(self) -> int:
+        return self.n_joints * self.n_basis
+
+    @property
+    def centres(self) -> np.ndarray:
+        """Basis centres, shape (N,), from 0 to 1 inclusive."""
+        return np.linspace(0.0, 1.0, self.n_basis)
+
+    @classmethod
+    def for_task(cls, task: str) -> "ProMPConfig":
+        """The zoo's default for ``task`` ('rtp' or 'wpp'): the paper's N, a well-conditioned width.
+
+        The width is half the squared centre spacing (h = 0.5 / (N - 1)^2), which keeps the fit
+        well conditioned and the weights on the trajectory's own scale (facts.md section 1).
+        """
+        n = _task_basis(task)
+        return cls(n_basis=n, width=0.5 / (n - 1) ** 2)
+
+    @classmethod
+    def reference(cls, task: str) -> "ProMPConfig":
+        """The reference implementation's conventions (h = 0.07), kept to reproduce the paper."""
+        return cls(n_basis=_task_basis(task), width=0.07)
+
+    def with_(self, **changes: object) -> "ProMPConfig":
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["joint_names"] = list(self.joint_names)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ProMPConfig":
+        known = {"n_basis", "width", "n_samples", "ridge", "joint_names"}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"ProMPConfig: unknown field(s) {sorted(unknown)}")
+        return cls(**d)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "ProMPConfig":
+        return cls.from_dict(json.loads(text))
+
+
+def _task_basis(task: str) -> int:
+    try:
+        return {"rtp": 8, "wpp": 10}[task]
+    except KeyError:
+        raise ValueError(f"task: expected 'rtp' or 'wpp', got {task!r}") from None
+
+
+def phase(n_samples: int) -> np.ndarray:
+    """Phase grid of a trajectory with ``n_samples`` samples, shape (n_samples,), 0 to 1."""
+    return np.linspace(0.0, 1.0, int(n_samples))
+
+
+def basis(z: np.ndarray, config: ProMPConfig, order: int = 0) -> np.ndarray:
+    """Normalised basis or its ``order``-th derivative with respect to phase.
+
+    Parameters
+    ----------
+    z : array, shape (T,)
+        Phase values (normally in [0, 1]).
+    config : ProMPConfig
+    order : int
+        0 for psi, 1..3 for d^k psi / dz^k (velocity, acceleration, jerk in phase units).
+
+    Returns
+    -------
+    Psi : array, shape (T, N)
+        Rows of ``order = 0`` sum to one.
+    """
+    if order not in (0, 1, 2, 3):
+        raise ValueError(f"order: expected 0, 1, 2 or 3, got {order}")
+    z = as_array("z", z, ndim=1)
+    h = config.width
+    d = z[:, None] - config.centres[None, :]  # [T, N]
+    # Subtracting the per-row maximum exponent keeps exp() finite for narrow bases; it cancels
+    # in every normalised quantity below.
+    e = -(d**2) / (2.0 * h)
+    b0 = np.exp(e - e.max(axis=1, keepdims=True))
+    # derivatives of b with respect to z
+    b = [
+        b0,
+        -(d / h) * b0,
+        ((d / h) ** 2 - 1.0 / h) * b0,
+        (-((d / h) ** 3) + 3.0 * d / h**2) * b0,
+    ]
+    s = [bk.sum(axis=1, keepdims=True) for bk in b]  # S, S', S'', S'''
+    psi = [b[0] / s[0]]
+    if order >= 1:
+        psi.append((b[1] - psi[0] * s[1]) / s[0])
+    if order >= 2:
+        psi.append((b[2] - 2 * psi[1] * s[1] - psi[0] * s[2]) / s[0])
+    if order >= 3:
+        psi.append((b[3] - 3 * psi[2] * s[1] - 3 * psi[1] * s[2] - psi[0] * s[3]) / s[0])
+    return psi[order]
+
+
+def basis_matrix(config: ProMPConfig, n_samples: int | None = None, order: int = 0) -> np.ndarray:
+    """Phi on the config's uniform phase grid: shape (T, N) with T = ``n_samples`` or config's."""
+    return basis(phase(config.n_samples if n_samples is None else n_samples), config, order)
+
+
+def observation_matrix(z: np.ndarray, config: ProMPConfig, order: int = 0) -> np.ndarray:
+    """Block matrix H mapping a joint-major weight vector to joint values at phases ``z``.
+
+    Returns
+    -------
+    H : array, shape (T * 7, 7 * N)
+        Row ``t * 7 + j`` gives joint j at phase ``z[t]``: ``q.ravel() = H @ w`` for q (T, 7).
+    """
+    psi = basis(z, config, order)  # [T, N]
+    eye = np.eye(config.n_joints)
+    # [T, 7, 7, N] -> [T*7, 7*N]: H[t, j, k, n] = delta_jk psi[t, n]
+    return np.einsum("tn,jk->tjkn", psi, eye).reshape(len(psi) * config.n_joints, config.n_weights)
+
+
+def _weights_blocks(weights: np.ndarray, config: ProMPConfig) -> tuple[np.ndarray, bool]:
+    w = as_array("weights", weights, ndim=(1, 2))
+    single = w.ndim == 1
+    w2 = w[None] if single else w
+    if w2.shape[1] != config.n_weights:
+        raise ValueError(
+            f"weights: expected {config.n_weights} = {config.n_joints} joints x {config.n_basis} "
+            f"basis per sample, got {w2.shape[1]}"
+        )
+    return w2.reshape(len(w2), config.n_joints, config.n_basis), single
+
+
+def weights_to_trajectory(
+    weights: np.ndarray, config: ProMPConfig, z: np.ndarray | None = None, order: int = 0
+) -> np.ndarray:
+    """Trajectories (or phase derivatives of order ``order``) from joint-major weights.
+
+    Parameters
+    ----------
+    weights : array, shape (B, 7 * N) or (7 * N,)
+    z : array, shape (T,), optional
+        Phases; the config's uniform grid of T samples by default.
+
+    Returns
+    -------
+    q : array, shape (B, T, 7) or (T, 7) for a single weight vector
+    """
+    w, single = _weights_blocks(weights, config)  # [B, 7, N]
+    psi = basis(phase(config.n_samples) if z is None else z, config, order)  # [T, N]
+    q = np.einsum("tn,bjn->btj", psi, w)  # [B, T, 7]
+    return q[0] if single else q
+
+
+def _ridge_projector(psi: np.ndarray, ridge: float) -> np.ndarray:
+    """(lambda I + Psi^T Psi)^-1 Psi^T, shape (N, T)."""
+    n = psi.shape[1]
+    return np.linalg.solve(ridge * np.eye(n) + psi.T @ psi, psi.T)
+
+
+def trajectory_to_weights(trajectory: np.ndarray, config: ProMPConfig) -> np.ndarray:
+    """Ridge fit of trajectories that share one length (paper eq. 9), batched.
+
+    Parameters
+    ----------
+    trajectory : array, shape (B, T, 7) or (T, 7)
+        Each sample mapped to phase [0, 1] over its T samples.
+
+    Returns
+    -------
+    weights : array, shape (B, 7 * N) or (7 * N,)
+    """
+    q = as_array("trajectory", trajectory, ndim=(2, 3))
+    single = q.ndim == 2
+    q3 = q[None] if single else q
+    if q3.shape[2] != config.n_joints:
+        raise ValueError(f"trajectory: expected {config.n_joints} joint columns, got {q3.shape[2]}")
+    if q3.shape[1] < 2:
+        raise ValueError(f"trajectory: expected at least 2 samples, got {q3.shape[1]}")
+    proj = _ridge_projector(basis(phase(q3.shape[1]), config), config.ridge)  # [N, T]
+    w = np.einsum("nt,btj->bjn", proj, q3).reshape(len(q3), config.n_weights)
+    return w[0] if single else w
+
+
+def fit_weights(demos: Sequence[np.ndarray], config: ProMPConfig) -> np.ndarray:
+    """Ridge-fit demonstrations of any lengths, each on its own phase grid.
+
+    Demonstrations of equal length are solved together (one batched solve per distinct length).
+
+    Parameters
+    ----------
+    demos : sequence of arrays, each shape (T_i, 7)
+
+    Returns
+    -------
+    weights : array, shape (len(demos), 7 * N)
+    """
+    if len(demos) == 0:
+        raise ValueError("demos: expected at least one demonstration, got none")
+    arrays = [as_array(f"demos[{i}]", d, shape=(None, config.n_joints)) for i, d in enumerate(demos)]
+    out = np.empty((len(arrays), config.n_weights))
+    lengths = np.array([len(a) for a in arrays])
+    for length in np.unique(lengths):
+        idx = np.flatnonzero(lengths == length)
+        out[idx] = trajectory_to_weights(np.stack([arrays[i] for i in idx]), config).reshape(len(idx), -1)
+    return out
+
+
+@dataclass(frozen=True)
+class ProMPDistribution:
+    """Gaussian over joint-major weights, p(theta) = N(mean, cov), plus observation noise.
+
+    Attributes
+    ----------
+    mean : array, shape (7 * N,)
+    cov : array, shape (7 * N, 7 * N)
+    config : ProMPConfig
+    noise : float
+        Variance of the observation noise epsilon_q added to the marginal, rad^2.
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+    config: ProMPConfig
+    noise: float = 0.0
+
+
+def fit_distribution(
+    weights: np.ndarray, config: ProMPConfig, regulariser: float = 1e-8, noise: float = 0.0
+) -> ProMPDistribution:
+    """Maximum-likelihood Gaussian over weights from many demonstrations.
+
+    Parameters
+    ----------
+    weights : array, shape (B, 7 * N), B >= 2
+    regulariser : float
+        Added to the covariance diagonal so it stays positive definite.
+    """
+    w = as_array("weights", weights, shape=(None, config.n_weights))
+    if len(w) < 2:
+        raise ValueError(f"weights: need at least 2 samples to fit a covariance, got {len(w)}")
+    mean = w.mean(axis=0)
+    cov = np.cov(w, rowvar=False) + regulariser * np.eye(config.n_weights)
+    return ProMPDistribution(mean=mean, cov=cov, config=config, noise=noise)
+
+
+def marginal(dist: ProMPDistribution, z: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """p(q_t | rho) = N(Psi_t mu, Psi_t Sigma Psi_t^T + Sigma_q) at every phase.
+
+    Returns
+    -------
+    mean : array, shape (T, 7)
+    cov : array, shape (T, 7, 7)
+    """
+    cfg = dist.config
+    zz = phase(cfg.n_samples) if z is None else as_array("z", z, ndim=1)
+    h = observation_matrix(zz, cfg).reshape(len(zz), cfg.n_joints, cfg.n_weights)  # [T, 7, 7N]
+    mean = h @ dist.mean  # [T, 7]
+    cov = np.einsum("tjw,wv,tkv->tjk", h, dist.cov, h) + dist.noise * np.eye(cfg.n_joints)
+    return mean, cov
+
+
+def condition(
+    dist: ProMPDistribution,
+    z: np.ndarray | float,
+    q: np.ndarray,
+    obs_var: float | np.ndarray = 1e-10,
+) -> ProMPDistribution:
+    """Condition on via-points q(z_v) = q_v (Gaussian conditioning, Paraschos et al. 2013).
+
+    Parameters
+    ----------
+    z : float or array, shape (V,)
+        Phases of the via-points (0 for the start, 1 for the goal).
+    q : array, shape (7,) or (V, 7)
+        Joint values at those phases.
+    obs_var : float or array, shape (V * 7,) or (V * 7, V * 7)
+        Variance of each via-point observation (near 0 for a hard constraint).
+
+    Returns
+    -------
+    ProMPDistribution conditioned on the via-points.
+    """
+    cfg = dist.config
+    zz = np.atleast_1d(as_array("z", z, ndim=(0, 1)))
+    qq = as_array("q", q, ndim=(1, 2))
+    if qq.size != len(zz) * cfg.n_joints:
+        raise ValueError(f"q: expected shape ({len(zz)}, {cfg.n_joints}), got {qq.shape}")
+    qq = qq.reshape(len(zz), cfg.n_joints)
+    h = observation_matrix(zz, cfg)  # [V*7, 7N]
+    r = np.asarray(obs_var, dtype=float)
+    r = np.diag(np.broadcast_to(r, (h.shape[0],))) if r.ndim <= 1 else r
+    s = h @ dist.cov @ h.T + r  # [V*7, V*7]
+    gain = np.linalg.solve(s, h @ dist.cov).T  # [7N, V*7] = Sigma H^T S^-1 (S symmetric)
+    mean = dist.mean + gain @ (qq.ravel() - h @ dist.mean)
+    cov = dist.cov - gain @ h @ dist.cov
+    cov = 0.5 * (cov + cov.T)
+    return ProMPDistribution(mean=mean, cov=cov, config=cfg, noise=dist.noise)
+
+
+def sample(dist: ProMPDistribution, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Draw ``n`` weight vectors, shape (n, 7 * N)."""
+    # eigh tolerates the tiny negative eigenvalues a hard conditioning leaves behind
+    vals, vecs = np.linalg.eigh(dist.cov)
+    root = vecs * np.sqrt(np.clip(vals, 0.0, None))
+    return dist.mean + rng.standard_normal((int(n), len(dist.mean))) @ root.T

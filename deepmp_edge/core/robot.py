@@ -1,0 +1,322 @@
+"""The Franka Emika Panda: model, limits, named frames, forward and inverse kinematics.
+
+The URDF, collision meshes and SRDF come from the installed ``example-robot-data`` package
+(found through its distribution metadata, never a machine path) and are loaded with pinocchio.
+The fingers are locked, leaving the 7 arm joints in :data:`deepmp_edge.core.joints.JOINT_NAMES` order.
+
+Two frames are added to the URDF's:
+
+``tactile_contact``
+    The palpation contact point: the centre of the uSkin patch on the left finger, offset
+    ``TACTILE_OFFSET`` from ``panda_leftfinger`` (the reference kinematics); its z axis is the
+    approach direction (the finger's axis, pointing out of the hand).
+``camera_optical``
+    The RealSense D435i colour optical frame on the hand (z forward along the hand axis,
+    x right, y down in the image), offset ``CAMERA_OFFSET`` from ``panda_hand``.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from deepmp_edge.core.joints import ACCELERATION_LIMITS, JERK_LIMITS, JOINT_NAMES, N_JOINTS
+from deepmp_edge.core.validate import as_array
+
+__all__ = [
+    "CAMERA_FRAME",
+    "CONTACT_FRAME",
+    "HOME",
+    "IKError",
+    "JointLimits",
+    "Panda",
+    "forward_kinematics",
+    "frame_pose",
+    "inverse_kinematics",
+    "load_panda",
+    "panda_files",
+]
+
+CONTACT_FRAME = "tactile_contact"
+CAMERA_FRAME = "camera_optical"
+
+#: Tactile patch centre in the ``panda_leftfinger`` frame, metres (facts.md section 5).
+TACTILE_OFFSET = np.array([0.015, 0.01, 0.067])
+#: Camera optical centre in the ``panda_hand`` frame, metres: on the hand's side, 6.5 cm off
+#: the axis and 4 cm up from the flange, looking along the hand axis.
+CAMERA_OFFSET = np.array([0.065, 0.0, 0.04])
+#: Rotation hand -> camera optical frame (columns: camera x, y, z in hand coordinates).
+CAMERA_ROTATION = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+#: The home configuration (rad): the camera optical centre 0.55 m above the table, looking
+#: straight down at (0.48, -0.08) in the base frame (the middle of the four demonstration
+#: regions), image up pointing away from the robot (+x).
+HOME = np.array([-0.0332, -0.4312, -0.1248, -2.1016, -0.0523, 1.6732, 0.6441])
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint limits in :data:`JOINT_NAMES` order (rad, rad/s, rad/s^2, rad/s^3), each (7,)."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k).tolist() for k in ("lower", "upper", "velocity", "acceleration", "jerk")}
+
+
+@dataclass(frozen=True)
+class Panda:
+    """The loaded 7-DoF Panda (pinocchio model, collision geometry, limits, frame ids).
+
+    ``model`` and ``collision`` are pinocchio objects; create a fresh ``pin.Data`` per thread.
+    """
+
+    model: object
+    collision: object
+    visual_path: Path
+    srdf_path: Path
+    package_dir: Path
+    limits: JointLimits
+    contact_frame: int
+    camera_frame: int
+    hand_frame: int
+
+
+class IKError(RuntimeError):
+    """Inverse kinematics found no joint-limit-respecting solution within tolerance."""
+
+    def __init__(self, message: str, residual: float, q: np.ndarray):
+        super().__init__(message)
+        self.residual = residual
+        self.q = q
+
+
+def panda_files() -> tuple[Path, Path, Path]:
+    """Locate the Panda URDF, SRDF and the ``share`` folder pinocchio resolves ``package://`` in.
+
+    Returns
+    -------
+    (urdf, srdf, share) : paths inside the installed example-robot-data distribution.
+    """
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError:
+        raise RuntimeError("example-robot-data is not installed (pip install example-robot-data)") from None
+    share = Path(str(dist.locate_file("cmeel.prefix/share")))
+    root = share / "example-robot-data" / "robots" / "panda_description"
+    urdf, srdf = root / "urdf" / "panda.urdf", root / "srdf" / "panda.srdf"
+    for p in (urdf, srdf):
+        if not p.is_file():
+            raise RuntimeError(f"example-robot-data is missing {p}")
+    return urdf, srdf, share
+
+
+@lru_cache(maxsize=1)
+def load_panda() -> Panda:
+    """Load the Panda once per process (the model is immutable; callers make their own Data)."""
+    import pinocchio as pin
+
+    urdf, srdf, share = panda_files()
+    full, collision, _ = pin.buildModelsFromUrdf(str(urdf), package_dirs=[str(share)])
+    fingers = [full.getJointId(n) for n in ("panda_finger_joint1", "panda_finger_joint2")]
+    q_lock = pin.neutral(full)
+    model, collision = pin.buildReducedModel(full, collision, fingers, q_lock)
+    names = tuple(model.names[1:])
+    if names != JOINT_NAMES:
+        raise RuntimeError(f"Panda URDF joint order {names} differs from {JOINT_NAMES}")
+
+    finger = model.getFrameId("panda_leftfinger")
+    hand = model.getFrameId("panda_hand")
+    contact = model.addFrame(
+        pin.Frame(
+            CONTACT_FRAME,
+            model.frames[finger].parentJoint,
+            finger,
+            model.frames[finger].placement * pin.SE3(np.eye(3), TACTILE_OFFSET),
+            pin.FrameType.OP_FRAME,
+        )
+    )
+    camera = model.addFrame(
+        pin.Frame(
+            CAMERA_FRAME,
+            model.frames[hand].parentJoint,
+            hand,
+            model.frames[hand].placement * pin.SE3(CAMERA_ROTATION, CAMERA_OFFSET),
+            pin.FrameType.OP_FRAME,
+        )
+    )
+    collision.addAllCollisionPairs()
+    pin.removeCollisionPairs(model, collision, str(srdf))
+    limits = JointLimits(
+        lower=np.array(model.lowerPositionLimit, dtype=float),
+        upper=np.array(model.upperPositionLimit, dtype=float),
+        velocity=np.array(model.velocityLimit, dtype=float),
+        acceleration=ACCELERATION_LIMITS.copy(),
+        jerk=JERK_LIMITS.copy(),
+    )
+    for arr in (limits.lower, limits.upper, limits.velocity, limits.acceleration, limits.jerk):
+        arr.setflags(write=False)
+    return Panda(
+        model=model,
+        collision=collision,
+        visual_path=urdf,
+        srdf_path=srdf,
+        package_dir=share,
+        limits=limits,
+        contact_frame=contact,
+        camera_frame=camera,
+        hand_frame=hand,
+    )
+
+
+def _frame_id(panda: Panda, frame: str | int) -> int:
+    if isinstance(frame, int):
+        return frame
+    fid = panda.model.getFrameId(frame)
+    if fid >= panda.model.nframes:
+        raise ValueError(f"frame: unknown frame {frame!r}")
+    return fid
+
+
+def forward_kinematics(
+    q: np.ndarray, frame: str | int = CONTACT_FRAME, panda: Panda | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pose of ``frame`` in the base frame over a batch of configurations.
+
+    Parameters
+    ----------
+    q : array, shape (T, 7) or (7,)
+    frame : frame name or id (default: the tactile contact point)
+
+    Returns
+    -------
+    position : array, shape (T, 3) or (3,), metres
+    rotation : array, shape (T, 3, 3) or (3, 3), columns are the frame's axes
+    """
+    import pinocchio as pin
+
+    panda = panda or load_panda()
+    qq = as_array("q", q, ndim=(1, 2))
+    single = qq.ndim == 1
+    qq = qq[None] if single else qq
+    if qq.shape[1] != N_JOINTS:
+        raise ValueError(f"q: expected {N_JOINTS} joint columns, got {qq.shape[1]}")
+    fid = _frame_id(panda, frame)
+    data = panda.model.createData()
+    pos = np.empty((len(qq), 3))
+    rot = np.empty((len(qq), 3, 3))
+    for i, qi in enumerate(qq):
+        pin.framesForwardKinematics(panda.model, data, qi)
+        m = data.oMf[fid]
+        pos[i], rot[i] = m.translation, m.rotation
+    return (pos[0], rot[0]) if single else (pos, rot)
+
+
+def frame_pose(q: np.ndarray, frame: str | int, panda: Panda | None = None) -> np.ndarray:
+    """Homogeneous transform base <- ``frame`` at one configuration, shape (4, 4)."""
+    p, r = forward_kinematics(as_array("q", q, shape=(N_JOINTS,)), frame, panda)
+    t = np.eye(4)
+    t[:3, :3], t[:3, 3] = r, p
+    return t
+
+
+def inverse_kinematics(
+    position: np.ndarray,
+    axis: np.ndarray | None = None,
+    rotation: np.ndarray | None = None,
+    q0: np.ndarray | None = None,
+    frame: str | int = CONTACT_FRAME,
+    *,
+    tol: float = 1e-4,
+    max_iter: int = 300,
+    damping: float = 1e-3,
+    margin: float = 0.02,
+    rest_gain: float = 0.0,
+    panda: Panda | None = None,
+) -> np.ndarray:
+    """Damped-least-squares IK for a frame's position plus its z axis or its full rotation.
+
+    Parameters
+    ----------
+    position : array, shape (3,)
+        Target position in the base frame, metres.
+    axis : array, shape (3,), optional
+        Target direction of the frame's z axis (5-DoF task; rotation about it is free).
+    rotation : array, shape (3, 3), optional
+        Full target orientation (6-DoF task). Give at most one of ``axis`` and ``rotation``.
+    q0 : array, shape (7,), optional
+        Initial guess (default: :data:`HOME`).
+    tol : float
+        Accepted residual: position error in metres plus orientation error in radians.
+    margin : float
+        Iterates are kept this far (rad) inside the position limits.
+    rest_gain : float
+        Gain of a null-space pull towards ``q0`` (0 = plain damped least squares). The arm is
+        redundant for both tasks; a pull keeps the solution on the seed's branch (the elbow and
+        wrist where they were) instead of drifting along the self-motion.
+
+    Returns
+    -------
+    q : array, shape (7,), inside the joint limits.
+
+    Raises
+    ------
+    IKError
+        When the residual stays above ``tol`` (unreachable target, or a local minimum).
+    """
+    import pinocchio as pin
+
+    panda = panda or load_panda()
+    target = as_array("position", position, shape=(3,))
+    if axis is not None and rotation is not None:
+        raise ValueError("axis, rotation: give at most one of them")
+    z_des = None
+    if axis is not None:
+        z_des = as_array("axis", axis, shape=(3,))
+        nrm = np.linalg.norm(z_des)
+        if nrm < 1e-9:
+            raise ValueError("axis: expected a non-zero direction")
+        z_des = z_des / nrm
+    r_des = None if rotation is None else as_array("rotation", rotation, shape=(3, 3))
+    fid = _frame_id(panda, frame)
+    lo = panda.limits.lower + margin
+    hi = panda.limits.upper - margin
+    q = np.clip(as_array("q0", HOME if q0 is None else q0, shape=(N_JOINTS,)).copy(), lo, hi)
+    rest = q.copy()
+    model, data = panda.model, panda.model.createData()
+    err_norm = np.inf
+    for _ in range(max_iter):
+        pin.framesForwardKinematics(model, data, q)
+        m = data.oMf[fid]
+        jac = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        e_pos = target - m.translation
+        rows, errs = [jac[:3]], [e_pos]
+        if z_des is not None:
+            z = m.rotation[:, 2]
+            errs.append(np.cross(z, z_des))
+            proj = np.eye(3) - np.outer(z, z)
+            rows.append(proj @ jac[3:])
+        elif r_des is not None:
+            errs.append(m.rotation @ pin.log3(m.rotation.T @ r_des))
+            rows.append(jac[3:])
+        e = np.concatenate(errs)
+        err_norm = float(np.linalg.norm(e_pos) + (np.linalg.norm(e[3:]) if len(e) > 3 else 0.0))
+        if err_norm < tol:
+            return q
+        j = np.vstack(rows)
+        dq = j.T @ np.linalg.solve(j @ j.T + damping * np.eye(len(e)), e)
+        if rest_gain > 0:  # exact null-space projector, so the pull never fights the task
+            dq += (np.eye(N_JOINTS) - np.linalg.pinv(j, rcond=1e-6) @ j) @ (rest_gain * (rest - q))
+        step = np.max(np.abs(dq))
+        if step > 0.2:
+            dq *= 0.2 / step
+        q = np.clip(q + dq, lo, hi)
+    raise IKError(f"inverse kinematics did not converge: residual {err_norm:.2e} > {tol:.1e}", err_norm, q)

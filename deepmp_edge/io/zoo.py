@@ -1,0 +1,318 @@
+"""The torch-free runtime side of the model zoo: manifest, integrity, onnxruntime sessions.
+
+``zoo/manifest.json`` is ``{"format": 1, "models": {model_id: card}}``; each card names its
+``.onnx`` file and golden file with their sha256. :func:`load_model` checks the file's sha256
+against the card before onnxruntime ever parses it (a mismatch raises
+:class:`TamperedModelError`), refuses a model built for another preprocessing version, and
+creates one CPU session (graph optimisation ALL, settable intra-op threads) reused for every call.
+:func:`verify_model` re-runs the golden inputs and compares with the golden outputs.
+
+Nothing here imports torch (a test checks it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.resources
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deepmp_edge.core.preprocess import PREPROCESS_VERSION, image_tensor
+
+__all__ = [
+    "ZOO_DIR",
+    "TASK_MODELS",
+    "TASK_DATASET",
+    "MANIFEST_FORMAT",
+    "GOLDEN_TOL",
+    "ZooError",
+    "TamperedModelError",
+    "ZooModel",
+    "VerifyResult",
+    "sha256_file",
+    "within_tolerance",
+    "load_manifest",
+    "load_model",
+    "load_golden",
+    "verify_model",
+]
+
+#: The committed zoo: the package data ``deepmp_edge.zoo`` (``zoo/`` in a source checkout, inside
+#: the wheel after ``pip install``); the environment variable ``DEEPMP_EDGE_ZOO`` overrides it.
+ZOO_DIR = Path(os.environ.get("DEEPMP_EDGE_ZOO") or str(importlib.resources.files("deepmp_edge.zoo")))
+MANIFEST_FORMAT = 1
+#: The models of each task (the paper's Fig. 2; its WPP table has no FC or PointNet): ids are
+#: ``<model>-<task>``.
+TASK_MODELS = {"rtp": ("cnn", "cnn_residual", "fc", "pointnet", "ddmp"), "wpp": ("cnn", "cnn_residual", "ddmp")}
+#: The dataset (``deepmp_edge.sim.generate`` name) each task trains on.
+TASK_DATASET = {"rtp": "rtp-rgbd", "wpp": "wpp"}
+#: Largest difference allowed between a run and the golden outputs: absolute for outputs of
+#: magnitude up to 1 (weights, trajectories in rad, OOD scores), relative to the output's largest
+#: magnitude beyond (d-DMP forcing weights reach several hundred, where one float32 ulp is
+#: already above 1e-5), see :func:`within_tolerance`.
+GOLDEN_TOL = 1e-5
+
+_CARD_KEYS = ("file", "sha256", "inputs", "outputs", "golden", "model", "task")
+
+
+class ZooError(Exception):
+    """The zoo is missing, malformed, or a model cannot be used (wrong inputs, version)."""
+
+
+class TamperedModelError(ZooError):
+    """A zoo file's sha256 differs from the manifest's.
+
+    Attributes
+    ----------
+    path : Path
+    expected, actual : str
+        Hex digests.
+    """
+
+    def __init__(self, path: Path, expected: str, actual: str) -> None:
+        super().__init__(f"{path}: sha256 {actual[:12]}... does not match the manifest's {expected[:12]}...")
+        self.path, self.expected, self.actual = Path(path), expected, actual
+
+
+def within_tolerance(diff: float, reference: np.ndarray, tol: float = GOLDEN_TOL) -> bool:
+    """Whether a max abs difference ``diff`` from ``reference`` is within ``tol`` x max(1, max|reference|)."""
+    scale = max(1.0, float(np.max(np.abs(reference)))) if np.size(reference) else 1.0
+    return bool(diff <= tol * scale)
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_manifest(zoo_dir: str | Path = ZOO_DIR) -> dict:
+    """Read and check ``zoo_dir/manifest.json``.
+
+    Returns
+    -------
+    dict ``{"format": 1, "models": {model_id: card}}``
+
+    Raises
+    ------
+    ZooError
+        Missing file, invalid JSON, unknown format or a card without the required keys.
+    """
+    path = Path(zoo_dir) / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ZooError(f"{path}: no manifest (build the zoo with `deepmp-edge export`)") from None
+    except (OSError, ValueError) as exc:
+        raise ZooError(f"{path}: unreadable manifest ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
+        raise ZooError(f"{path}: expected format {MANIFEST_FORMAT}, got {manifest.get('format') if isinstance(manifest, dict) else type(manifest).__name__}")
+    models = manifest.get("models")
+    if not isinstance(models, dict):
+        raise ZooError(f"{path}: 'models' must be an object")
+    for mid, card in models.items():
+        missing = [k for k in _CARD_KEYS if not isinstance(card, dict) or k not in card]
+        if missing:
+            raise ZooError(f"{path}: model {mid!r} lacks {', '.join(missing)}")
+    return manifest
+
+
+def _card(model_id: str, zoo_dir: Path) -> dict:
+    models = load_manifest(zoo_dir)["models"]
+    if model_id not in models:
+        raise ZooError(f"model: {model_id!r} is not in the zoo (have {', '.join(sorted(models)) or 'none'})")
+    return models[model_id]
+
+
+def _checked_file(zoo_dir: Path, name: str, expected: str) -> Path:
+    path = Path(zoo_dir) / name
+    if not path.is_file():
+        raise ZooError(f"{path}: missing")
+    actual = sha256_file(path)
+    if actual != expected:
+        raise TamperedModelError(path, expected, actual)
+    return path
+
+
+class ZooModel:
+    """One zoo model with its onnxruntime session (created once).
+
+    Attributes
+    ----------
+    model_id : str
+    card : dict
+        The manifest card.
+    input_names, output_names : list of str
+    """
+
+    def __init__(self, model_id: str, card: dict, path: Path, threads: int | None = None) -> None:
+        import onnxruntime as ort
+
+        self.model_id, self.card, self.path = model_id, card, Path(path)
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.inter_op_num_threads = 1
+        if threads is not None:
+            if int(threads) < 1:
+                raise ZooError(f"threads: expected >= 1, got {threads}")
+            opts.intra_op_num_threads = int(threads)
+        try:
+            self.session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own error types for bad graphs
+            raise ZooError(f"{path}: onnxruntime cannot load it ({exc})") from None
+        self.input_names = [i.name for i in self.session.get_inputs()]
+        self.output_names = [o.name for o in self.session.get_outputs()]
+        declared = [i["name"] for i in card["inputs"]]
+        if declared != self.input_names:
+            raise ZooError(f"{path}: graph inputs {self.input_names} differ from the card's {declared}")
+        self._shapes = {i["name"]: tuple(i["shape"]) for i in card["inputs"]}
+
+    def __repr__(self) -> str:
+        return f"ZooModel({self.model_id!r}, inputs={self.input_names}, outputs={self.output_names})"
+
+    def _feed(self, name: str, value: object) -> np.ndarray:
+        want = self._shapes[name]  # first entry is the batch axis ("batch")
+        arr = np.asarray(value)
+        if arr.dtype.kind not in "biuf":
+            raise ZooError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
+        if arr.ndim == len(want) - 1:
+            arr = arr[None]
+        if arr.ndim != len(want) or tuple(arr.shape[1:]) != tuple(want[1:]):
+            raise ZooError(f"{name}: expected shape (B, {', '.join(map(str, want[1:]))}), got {np.shape(value)}")
+        arr = np.ascontiguousarray(arr, dtype=np.float32)
+        if not np.all(np.isfinite(arr)):
+            raise ZooError(f"{name}: contains NaN or infinite values")
+        return arr
+
+    def run(self, **inputs: np.ndarray | None) -> dict[str, np.ndarray]:
+        """Run the graph on preprocessed inputs.
+
+        Parameters
+        ----------
+        image : array, shape (B, 3, 256, 256), float32 in [0, 1] (:func:`preprocess.image_tensor`)
+        target : array, shape (B, 2) (WPP models; :func:`preprocess.target_tensor`)
+        points : array, shape (B, 1024, 3) (PointNet; :func:`preprocess.point_cloud`)
+        start : array, shape (B, 7) (d-DMP: the start joint state)
+
+        A single sample may omit the batch axis. Inputs the model does not use must be None.
+
+        Returns
+        -------
+        dict output name -> array: ``weights`` (B, 7 N) or ``dmp_params`` (B, 182),
+        ``trajectory`` (B, 150, 7), ``ood_score`` (B,)
+        """
+        unknown = [k for k, v in inputs.items() if v is not None and k not in self.input_names]
+        if unknown:
+            raise ZooError(f"{self.model_id}: does not take input(s) {', '.join(unknown)} (takes {', '.join(self.input_names)})")
+        missing = [n for n in self.input_names if inputs.get(n) is None]
+        if missing:
+            raise ZooError(f"{self.model_id}: missing input(s) {', '.join(missing)}")
+        feed = {n: self._feed(n, inputs[n]) for n in self.input_names}
+        sizes = {len(v) for v in feed.values()}
+        if len(sizes) != 1:
+            raise ZooError(f"{self.model_id}: inputs disagree on the batch size ({sorted(sizes)})")
+        return dict(zip(self.output_names, self.session.run(self.output_names, feed)))
+
+
+def load_model(model_id: str, zoo_dir: str | Path = ZOO_DIR, threads: int | None = None) -> ZooModel:
+    """Check and open one zoo model.
+
+    Raises
+    ------
+    TamperedModelError
+        The ``.onnx`` file's sha256 differs from the card's (checked before parsing).
+    ZooError
+        Unknown id, missing file, another preprocessing version, or an unloadable graph.
+    """
+    zoo_dir = Path(zoo_dir)
+    card = _card(model_id, zoo_dir)
+    path = _checked_file(zoo_dir, card["file"], card["sha256"])
+    version = card.get("preprocess_version")
+    if version != PREPROCESS_VERSION:
+        raise ZooError(f"{model_id}: built for preprocessing version {version}, this runtime has {PREPROCESS_VERSION}")
+    return ZooModel(model_id, card, path, threads)
+
+
+def load_golden(card: dict, zoo_dir: str | Path = ZOO_DIR) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Golden inputs and outputs of a card, sha256-checked.
+
+    The golden file is an ``.npz`` with ``in_<name>`` and ``out_<name>`` arrays; the image is
+    stored as uint8 RGB (G, 256, 256, 3) and turned into the network input by
+    :func:`preprocess.image_tensor`.
+    """
+    path = _checked_file(Path(zoo_dir), card["golden"]["file"], card["golden"]["sha256"])
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    inputs = {k[3:]: v for k, v in arrays.items() if k.startswith("in_")}
+    outputs = {k[4:]: v for k, v in arrays.items() if k.startswith("out_")}
+    if "image" in inputs and inputs["image"].dtype == np.uint8:
+        inputs["image"] = image_tensor(inputs["image"])
+    return inputs, outputs
+
+
+@dataclass
+class VerifyResult:
+    """Outcome of :func:`verify_model` for one model.
+
+    Attributes
+    ----------
+    model_id : str
+    ok : bool
+    sha256_ok : bool
+        Model and golden files match the manifest.
+    golden_max_abs : float or None
+        Largest |onnxruntime - golden| over all outputs (None when it could not run); each output
+        must be within :func:`within_tolerance`.
+    torch_max_abs : float or None
+        Largest |onnxruntime - torch checkpoint| (filled by the CLI when torch is present).
+    message : str
+    """
+
+    model_id: str
+    ok: bool
+    sha256_ok: bool
+    golden_max_abs: float | None
+    torch_max_abs: float | None = None
+    message: str = "ok"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def verify_model(model_id: str, zoo_dir: str | Path = ZOO_DIR, tol: float = GOLDEN_TOL) -> VerifyResult:
+    """sha256 of the model and golden files, then the golden inputs through onnxruntime.
+
+    Never raises for a bad model: the result says what failed.
+    """
+    zoo_dir = Path(zoo_dir)
+    try:
+        card = _card(model_id, zoo_dir)
+        model = load_model(model_id, zoo_dir)
+        inputs, expected = load_golden(card, zoo_dir)
+    except TamperedModelError as exc:
+        return VerifyResult(model_id, False, False, None, message=f"tampered: {exc}")
+    except ZooError as exc:
+        return VerifyResult(model_id, False, True, None, message=str(exc))
+    try:
+        got = model.run(**{n: inputs.get(n) for n in model.input_names})
+    except ZooError as exc:
+        return VerifyResult(model_id, False, True, None, message=f"golden inputs: {exc}")
+    worst, bad = 0.0, []
+    for name, ref in expected.items():
+        if name not in got or got[name].shape != ref.shape:
+            bad.append(f"{name} missing or of shape {getattr(got.get(name), 'shape', None)}")
+            continue
+        diff = float(np.max(np.abs(got[name].astype(np.float64) - ref))) if ref.size else 0.0
+        worst = max(worst, diff)
+        if not within_tolerance(diff, ref, tol):
+            bad.append(f"{name} differs by {diff:.2e} (tolerance {tol:.0e} x max(1, max|{name}|))")
+    if bad:
+        return VerifyResult(model_id, False, True, worst, message="golden mismatch: " + "; ".join(bad))
+    return VerifyResult(model_id, True, True, worst)

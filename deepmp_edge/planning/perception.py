@@ -1,0 +1,259 @@
+"""Classical perception of the phantom: nipple from depth and colour, WPP target disk, edge points.
+
+No learning: the geometry comes from the depth image through the shared camera model, the
+nipple is refined as the darkest blob near the top of the dome. Used by the planner (wedge-path
+targets relative to the detected nipple) and by the classical baseline of the benchmarks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from deepmp_edge.core.camera import Intrinsics, depth_to_points, project, transform_points
+from deepmp_edge.core.preprocess import IMAGE_SIZE, TARGET_COLOUR
+
+__all__ = [
+    "Detection",
+    "DetectionError",
+    "height_map",
+    "detect_nipple",
+    "detect_target_disk",
+    "edge_point",
+    "estimate_yaw",
+    "PhantomShape",
+    "check_phantom",
+]
+
+#: Points higher than this above the table belong to an object on it, metres.
+OBJECT_HEIGHT = 0.008
+#: The yaw is read from the outline of the dome above this height (its lower flanks are partly
+#: hidden from the camera, which skews the outline), metres.
+YAW_HEIGHT = 0.02
+
+
+class DetectionError(RuntimeError):
+    """No phantom (or no target disk) could be found in the image."""
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A detected point: pixel (u, v) in the input image and position in the base frame."""
+
+    pixel: np.ndarray
+    position: np.ndarray
+
+
+def base_grid(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, stride: int = 1) -> np.ndarray:
+    """Base-frame position of every ``stride``-th pixel, shape (H / stride, W / stride, 3).
+
+    NaN where the depth is invalid. Computed on the pixel grid directly (no point list), which
+    keeps a full 640x480 frame to a few milliseconds.
+    """
+    d = np.asarray(depth, dtype=np.float64)[::stride, ::stride]
+    v, u = np.mgrid[0 : intr.height : stride, 0 : intr.width : stride]
+    z = np.where(d > 0, d, np.nan)
+    cam = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=-1)  # [h, w, 3]
+    t = np.asarray(extrinsics, dtype=float)
+    return np.einsum("ij,hwj->hwi", t[:3, :3], cam) + t[:3, 3]
+
+
+def height_map(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> np.ndarray:
+    """Height above the table of every pixel, shape (H, W); NaN where depth is invalid."""
+    return base_grid(depth, intr, extrinsics)[..., 2] - table_height
+
+
+#: What a breast phantom looks like from the home pose (metres, and the dome's profile ratio).
+PHANTOM_HEIGHT = (0.03, 0.10)
+PHANTOM_DIAMETER = (0.08, 0.22)
+#: Area above half the height over area above a tenth of it: about 0.4 for a dome, 1 for a box.
+MAX_PROFILE_RATIO = 0.7
+
+
+@dataclass(frozen=True)
+class PhantomShape:
+    """Measured shape of the largest object on the table."""
+
+    height: float
+    diameter: float
+    profile_ratio: float
+
+
+def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> PhantomShape:
+    """Refuse a frame whose largest object on the table is not dome-shaped like a phantom.
+
+    The autoencoder's reconstruction error flags images unlike the training images, but a bare
+    table or a box is easy to reconstruct; this geometric check catches those from the depth:
+    the object must be :data:`PHANTOM_HEIGHT` high, :data:`PHANTOM_DIAMETER` across (equivalent
+    circle of its footprint) and rounded (profile ratio below :data:`MAX_PROFILE_RATIO`).
+
+    Raises
+    ------
+    DetectionError
+        With a one-line reason naming the measured value.
+    """
+    import cv2
+
+    grid = base_grid(depth, intr, extrinsics, stride=2)  # [240, 320, 3]
+    h = grid[..., 2] - table_height
+    h_filled = cv2.medianBlur(np.nan_to_num(h, nan=0.0).astype(np.float32), 3)
+    mask = (h_filled > OBJECT_HEIGHT).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask)
+    if n <= 1:
+        raise DetectionError("no phantom in view: nothing stands on the table")
+    obj = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))) & np.isfinite(h)
+    z = h[obj]
+    if len(z) < 50:
+        raise DetectionError("no phantom in view: the object on the table is too small")
+    top = float(np.percentile(z, 99.5))
+    # footprint: each pixel of the (straight-down) view covers (stride * depth / f)^2 of the table
+    d = np.asarray(depth, dtype=np.float64)[::2, ::2]
+    area = float(np.sum((2 * d[obj] / intr.fx) * (2 * d[obj] / intr.fy)))
+    diameter = float(2 * np.sqrt(area / np.pi))
+    ratio = float(np.mean(z > 0.5 * top) / max(np.mean(z > 0.1 * top), 1e-9))
+    shape = PhantomShape(height=top, diameter=diameter, profile_ratio=ratio)
+    lo, hi = PHANTOM_HEIGHT
+    if not lo <= top <= hi:
+        raise DetectionError(f"no phantom in view: the object on the table is {1000 * top:.0f} mm high "
+                             f"(a phantom is {1000 * lo:.0f}-{1000 * hi:.0f} mm)")
+    lo, hi = PHANTOM_DIAMETER
+    if not lo <= diameter <= hi:
+        raise DetectionError(f"no phantom in view: the object on the table is {1000 * diameter:.0f} mm across "
+                             f"(a phantom is {1000 * lo:.0f}-{1000 * hi:.0f} mm)")
+    if ratio > MAX_PROFILE_RATIO:
+        raise DetectionError(f"no phantom in view: the object on the table has a flat top (profile ratio "
+                             f"{ratio:.2f} > {MAX_PROFILE_RATIO}), not a dome")
+    return shape
+
+
+def detect_nipple(
+    rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0
+) -> Detection:
+    """Find the nipple: the darkest small blob among the highest pixels of the largest raised object.
+
+    Parameters
+    ----------
+    rgb : array, shape (H, W, 3), uint8
+    depth : array, shape (H, W), metres, 0 = invalid
+
+    Raises
+    ------
+    DetectionError
+        When nothing higher than :data:`OBJECT_HEIGHT` stands on the table.
+    """
+    import cv2
+
+    h = height_map(depth, intr, extrinsics, table_height)
+    h_filled = cv2.medianBlur(np.nan_to_num(h, nan=0.0).astype(np.float32), 5)
+    mask = (h_filled > OBJECT_HEIGHT).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask)
+    if n <= 1:
+        raise DetectionError("no object stands on the table")
+    biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    obj = labels == biggest
+    top = float(np.max(h_filled[obj]))
+    if top < 0.02:
+        raise DetectionError(f"the largest object is only {1000 * top:.0f} mm high: not a phantom")
+    # candidates: the upper part of the dome; nipple = darkest pixels there (grey level, blurred)
+    near_top = obj & (h_filled > top - 0.012)
+    grey = cv2.GaussianBlur(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32), (7, 7), 0)
+    vals = np.where(near_top, grey, np.inf)
+    thresh = np.percentile(grey[near_top], 5)
+    dark = near_top & (vals <= thresh)
+    v, u = np.nonzero(dark)
+    if len(u) == 0:
+        v, u = np.nonzero(near_top)
+    pix = np.array([np.median(u), np.median(v)])
+    # 3-D position: median of valid back-projected points in a small window
+    pts, uv = depth_to_points(depth, intr)
+    win = np.all(np.abs(uv - pix) <= 4, axis=1)
+    if not np.any(win):
+        raise DetectionError("no valid depth at the detected nipple")
+    pos = np.median(transform_points(extrinsics, pts[win]), axis=0)
+    return Detection(pixel=pix, position=pos)
+
+
+def estimate_yaw(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> float:
+    """Direction of the phantom footprint's major axis in the base frame, rad in (-pi/2, pi/2].
+
+    The dome is slightly elliptical, its major axis along the phantom's x axis; the outline of
+    its points higher than :data:`YAW_HEIGHT` gives that axis up to a half turn, resolved to the
+    branch nearest the robot's +x axis.
+    """
+    pts, _ = depth_to_points(depth, intr, stride=2)
+    base = transform_points(extrinsics, pts)
+    xy = base[base[:, 2] - table_height > YAW_HEIGHT, :2]
+    if len(xy) < 50:
+        raise DetectionError("no object stands on the table")
+    vals, vecs = np.linalg.eigh(np.cov(xy, rowvar=False))
+    major = vecs[:, np.argmax(vals)]
+    yaw = float(np.arctan2(major[1], major[0]))
+    if yaw <= -np.pi / 2:
+        yaw += np.pi
+    elif yaw > np.pi / 2:
+        yaw -= np.pi
+    return yaw
+
+
+def detect_target_disk(image256: np.ndarray, tol: int = 40) -> np.ndarray:
+    """Pixel (u, v) of the brown WPP target disk in a 256x256 RGB image.
+
+    Raises
+    ------
+    DetectionError
+        When no pixel is within ``tol`` of the disk's colour.
+    """
+    img = np.asarray(image256).astype(int)
+    dist = np.abs(img - np.array(TARGET_COLOUR)).sum(axis=2)
+    v, u = np.nonzero(dist < tol)
+    if len(u) < 5:
+        raise DetectionError("no target disk in the image")
+    # keep the cluster around the strongest response (robust to a few stray skin pixels)
+    best = np.argmin(dist[v, u])
+    keep = (np.abs(u - u[best]) < 12) & (np.abs(v - v[best]) < 12)
+    return np.array([u[keep].mean(), v[keep].mean()])
+
+
+def edge_point(
+    nipple: np.ndarray,
+    angle: float,
+    depth: np.ndarray,
+    intr: Intrinsics,
+    extrinsics: np.ndarray,
+    end_height: float = 0.0,
+    inset: float = 0.01,
+    table_height: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where a wedge path from the nipple along ``angle`` (base frame, rad) ends.
+
+    Walks outwards over the depth's height map: the end is the outermost point whose skin is at
+    least ``end_height`` above the table and at least ``inset`` inside the footprint's edge
+    (the rule of :func:`deepmp_edge.sim.demonstrations.wpp_end_radius`, measured instead of known).
+
+    Returns
+    -------
+    position : array (3,), base frame, on the measured skin
+    pixel256 : array (2,), its pixel in the 256x256 network image
+    """
+    h = height_map(depth, intr, extrinsics, table_height)
+    direction = np.array([np.cos(angle), np.sin(angle), 0.0])
+    steps = np.arange(0.0, 0.15, 0.001)
+    pts = nipple[None, :] * np.array([1, 1, 0]) + steps[:, None] * direction
+    pts[:, 2] = table_height
+    uv = project(transform_points(np.linalg.inv(extrinsics), pts), intr)
+    ui = np.clip(np.round(uv[:, 0]).astype(int), 0, intr.width - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(int), 0, intr.height - 1)
+    heights = np.nan_to_num(h[vi, ui], nan=np.inf)  # a hole does not end the phantom
+    outside = heights <= OBJECT_HEIGHT
+    edge = steps[int(np.argmax(outside))] if outside.any() else steps[-1]
+    measured = np.isfinite(heights)
+    high = np.flatnonzero(measured & (heights >= max(end_height, OBJECT_HEIGHT)) & (steps <= edge - inset))
+    if len(high) == 0:
+        raise DetectionError(f"no skin {1000 * end_height:.0f} mm high along the wedge direction {angle:.2f} rad")
+    k = int(high[-1])
+    pos = pts[k].copy()
+    pos[2] = table_height + float(heights[k])
+    pix = project(transform_points(np.linalg.inv(extrinsics), pos[None]), intr)[0]
+    scale = np.array([IMAGE_SIZE / intr.width, IMAGE_SIZE / intr.height])
+    return pos, (pix + 0.5) * scale - 0.5

@@ -1,0 +1,22 @@
+"""Demonstration datasets: a simulated palpation scene that writes the paper's datasets
+(RTP-RGBD, WPP, RTP-RGB) in their original on-disk layout, and readers for that layout.
+
+Modules: :mod:`.scene` (table and analytic phantom), :mod:`.render` (CPU RGB-D renderer),
+:mod:`.demos` (trajectory synthesis), :mod:`.layout` (reader), :mod:`.generate` (writer),
+:mod:`.sheet` (contact sheet).
+"""
+
+from deepmp_edge.sim.generate import GENERATOR_VERSION, PAPER_SIZES, generate, plan
+from deepmp_edge.sim.layout import KINDS, Dataset, DatasetError, detect_kind, load_dataset
+
+__all__ = [
+    "GENERATOR_VERSION",
+    "PAPER_SIZES",
+    "KINDS",
+    "Dataset",
+    "DatasetError",
+    "detect_kind",
+    "generate",
+    "load_dataset",
+    "plan",
+]

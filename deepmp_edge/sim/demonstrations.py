@@ -1,0 +1,492 @@
+"""Synthetic demonstrations: reach-to-palpate (RTP) and wedge palpation paths (WPP).
+
+Both are joint-space trajectories of the 7 arm joints, recorded at a random rate, built the same
+way: a Cartesian guide path of the tactile contact point (with the contact z axis along a
+guide direction) is sampled at knots, each knot is solved with :func:`robot.inverse_kinematics`
+warm-started from the previous knot (one consistent IK branch), the joint knots are joined by a
+natural cubic spline in path length, and the spline is timed by a (warped) minimum-jerk profile
+so every demonstration starts and stops at rest.
+
+RTP (home -> nipple, or home -> base-plate corner for RTP-RGB)
+    The guide is a cubic Bezier from the home contact point to a pre-contact point a few
+    centimetres above the target along the surface normal (a random first control point shapes
+    the path; the second lies on the normal so the hand arrives from above), then a straight
+    approach along the normal to the contact point. The contact point misses the landmark by a
+    lateral error (sd 1.2 mm, at most 3 mm) and is pressed 2-3 mm into the surface; the contact
+    z axis ends at minus the surface normal. 120-260 samples at 30-60 Hz. Small smooth joint
+    noise (about 1 mrad, zero at both ends) adds human variability.
+WPP (nipple -> edge)
+    The guide runs radially from the nipple at a path's angle (plus a trial's angle error), with
+    a slight lateral bow, on the surface pressed 2-4 mm in, the contact z axis along minus the
+    normal, to a terminal point near :func:`wpp_end_radius` (where the skin is
+    :data:`WPP_END_HEIGHT` high, at least 1 cm inside the dome's edge; trial-to-trial sd 4 mm).
+    100-220 samples at 30-60 Hz.
+
+The rate is lowered (the motion slowed) where a joint would exceed half its velocity limit.
+
+Every trajectory is checked before it is returned: inside the joint limits by
+:data:`JOINT_MARGIN`, contact point never below the surface by more than the indentation, hand
+above the surface; a failing draw is redrawn.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from deepmp_edge.core.robot import HOME, IKError, forward_kinematics, inverse_kinematics, load_panda
+from deepmp_edge.sim.phantom import Phantom, edge_distance, patch_normal, surface_height, surface_point
+
+__all__ = [
+    "Region",
+    "RTP_REGIONS",
+    "WPP_ANGLES",
+    "WPP_CONFIGURATIONS",
+    "WPP_END_HEIGHT",
+    "wpp_end_radius",
+    "JOINT_MARGIN",
+    "Demo",
+    "DemoError",
+    "rtp_demo",
+    "wpp_demo",
+    "wpp_phantom",
+    "min_jerk",
+]
+
+#: Every demonstration stays this far (rad) inside the position limits.
+JOINT_MARGIN = 0.05
+#: Hand origin (``panda_hand``) clearance above the scene's surface, metres.
+HAND_CLEARANCE = 0.03
+#: Demonstrations move no joint faster than this fraction of its velocity limit.
+VELOCITY_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class Region:
+    """A circular area of the table where the phantom (its nipple) is placed uniformly."""
+
+    name: str
+    centre: tuple[float, float]
+    radius: float
+    count: int
+
+
+#: RTP-RGBD regions of the phantom centre, base frame (the reference's RTP-RGB circles) and
+#: the paper's sample counts (545 in all).
+RTP_REGIONS: dict[str, Region] = {
+    "A": Region("A", (0.425, -0.03), 0.07, 292),
+    "B": Region("B", (0.55, 0.08), 0.05, 128),
+    "C": Region("C", (0.55, -0.10), 0.04, 73),
+    "D": Region("D", (0.40, -0.23), 0.07, 52),
+}
+
+#: Directions of the 7 wedge paths in the phantom frame (rad from its +x axis): spread evenly
+#: around the circle, path 1 along the phantom's +x axis (away from the robot at yaw 0).
+WPP_ANGLES = np.arange(7) * (2 * np.pi / 7)
+WPP_ANGLES.setflags(write=False)
+
+#: Phantom poses (x, y, yaw) of the WPP configurations I-IV on the table. The yaws are near
+#: multiples of 2 pi / 7 so that no wedge path points straight at the robot (a path towards
+#: the base needs the finger tilted away from it, at the edge of the wrist's joint range).
+WPP_CONFIGURATIONS: dict[str, tuple[float, float, float]] = {
+    "I": (0.45, -0.05, 0.0),
+    "II": (0.55, 0.04, 0.90),
+    "III": (0.42, 0.08, -0.90),
+    "IV": (0.53, -0.13, 1.80),
+}
+
+
+class DemoError(RuntimeError):
+    """No valid demonstration could be drawn (IK failed or the checks kept failing)."""
+
+
+@dataclass(frozen=True)
+class Demo:
+    """One demonstration.
+
+    Attributes
+    ----------
+    q : array, shape (T, 7)
+        Joint positions, rad.
+    time : array, shape (T,)
+        Seconds from the start (uniform, ``1 / rate_hz`` apart).
+    contact_position : array, shape (3,)
+        Where the tactile contact point ends (FK of ``q[-1]``), base frame.
+    contact_axis : array, shape (3,)
+        The contact frame's z axis at the end (minus the surface normal there).
+    target : array, shape (3,)
+        The landmark demonstrated: the nipple apex (RTP), the base-plate corner (RTP-RGB) or the
+        terminal surface point (WPP).
+    start : array, shape (3,)
+        Where the contact point starts (home contact point, or the nipple contact for WPP).
+    indentation : float
+        Depth of the final contact below the surface, metres.
+    rate_hz : float
+    """
+
+    q: np.ndarray
+    time: np.ndarray
+    contact_position: np.ndarray
+    contact_axis: np.ndarray
+    target: np.ndarray
+    start: np.ndarray
+    indentation: float
+    rate_hz: float
+
+    @property
+    def contact_error(self) -> float:
+        """Distance from the final contact point to the target, metres."""
+        return float(np.linalg.norm(self.contact_position - self.target))
+
+
+def wpp_phantom(configuration: str) -> Phantom:
+    """The phantom of WPP configuration ``'I'`` .. ``'IV'``."""
+    try:
+        x, y, yaw = WPP_CONFIGURATIONS[configuration]
+    except KeyError:
+        raise ValueError(f"configuration: expected one of {list(WPP_CONFIGURATIONS)}, got {configuration!r}") from None
+    return Phantom(x, y, yaw)
+
+
+def min_jerk(tau: np.ndarray) -> np.ndarray:
+    """Minimum-jerk profile 10 t^3 - 15 t^4 + 6 t^5 on [0, 1] (zero velocity and acceleration at both ends)."""
+    t = np.clip(tau, 0.0, 1.0)
+    return t**3 * (10.0 - 15.0 * t + 6.0 * t**2)
+
+
+def _natural_spline(x: np.ndarray, y: np.ndarray, xe: np.ndarray) -> np.ndarray:
+    """Natural cubic spline through (x (K,), y (K, D)) evaluated at xe (M,) -> (M, D)."""
+    k = len(x)
+    hseg = np.diff(x)
+    a = np.zeros((k, k))
+    rhs = np.zeros((k, y.shape[1]))
+    a[0, 0] = a[-1, -1] = 1.0
+    for i in range(1, k - 1):
+        a[i, i - 1], a[i, i], a[i, i + 1] = hseg[i - 1], 2 * (hseg[i - 1] + hseg[i]), hseg[i]
+        rhs[i] = 6 * ((y[i + 1] - y[i]) / hseg[i] - (y[i] - y[i - 1]) / hseg[i - 1])
+    m = np.linalg.solve(a, rhs)  # second derivatives at the knots
+    j = np.clip(np.searchsorted(x, xe, side="right") - 1, 0, k - 2)
+    hj = hseg[j][:, None]
+    t0 = (x[j + 1][:, None] - xe[:, None])
+    t1 = (xe[:, None] - x[j][:, None])
+    return (m[j] * t0**3 + m[j + 1] * t1**3) / (6 * hj) + (y[j] / hj - m[j] * hj / 6) * t0 + (
+        y[j + 1] / hj - m[j + 1] * hj / 6) * t1
+
+
+def _slerp_axis(a: np.ndarray, b: np.ndarray, u: float) -> np.ndarray:
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    ang = np.arccos(np.clip(a @ b, -1.0, 1.0))
+    if ang < 1e-9:
+        return a
+    return (np.sin((1 - u) * ang) * a + np.sin(u * ang) * b) / np.sin(ang)
+
+
+def _solve_knots(points: np.ndarray, axes: np.ndarray, q_seed: np.ndarray) -> np.ndarray:
+    """IK at every knot, each warm-started from the previous solution: (K, 3), (K, 3) -> (K, 7)."""
+    out = np.empty((len(points), 7))
+    q = q_seed
+    for i, (p, ax) in enumerate(zip(points, axes)):
+        q = inverse_kinematics(p, axis=ax, q0=q, margin=JOINT_MARGIN)
+        out[i] = q
+    return out
+
+
+def _timing(rng: np.random.Generator, n_range: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float]:
+    """Sample count, rate and a warped minimum-jerk phase s(t): returns (s (T,), time (T,), rate)."""
+    n = int(rng.integers(n_range[0], n_range[1] + 1))
+    rate = float(rng.uniform(30.0, 60.0))
+    tau = np.linspace(0.0, 1.0, n)
+    a = rng.uniform(-0.25, 0.25)  # monotone time warp: w' = 1 + a cos(2 pi tau) > 0
+    warp = tau + a * np.sin(2 * np.pi * tau) / (2 * np.pi)
+    return min_jerk(warp), np.arange(n) / rate, rate
+
+
+def _joint_noise(rng: np.random.Generator, tau: np.ndarray, amplitude: float) -> np.ndarray:
+    """Smooth joint perturbation (T, 7), zero in value and slope at both ends."""
+    k = np.arange(1, 4)
+    coef = rng.normal(0.0, amplitude, (3, 7)) / k[:, None]
+    base = np.sin(np.pi * tau[:, None] * k[None]) @ coef  # [T, 7]
+    return base * np.sin(np.pi * tau)[:, None] ** 2
+
+
+def _check(q: np.ndarray, phantom: Phantom | None, indentation: float, rate_hz: float) -> str | None:
+    """Why a trajectory is unacceptable, or None."""
+    lim = load_panda().limits
+    if np.any(q < lim.lower + JOINT_MARGIN - 1e-9) or np.any(q > lim.upper - JOINT_MARGIN + 1e-9):
+        return "joint limits"
+    if np.any(np.abs(np.diff(q, axis=0)) * rate_hz > VELOCITY_FRACTION * lim.velocity):
+        return "joint velocity"
+    if phantom is None:
+        return None
+    p, _ = forward_kinematics(q)
+    surf = surface_height(phantom, p[:, 0], p[:, 1])
+    # indentation is along the (tilted) normal: its vertical depth is indentation / n_z
+    n_z = patch_normal(phantom, p[:, 0], p[:, 1])[:, 2]
+    if np.any(p[:, 2] < surf - indentation / n_z - 1.5e-3):
+        return "contact point below the surface"
+    hand, _ = forward_kinematics(q, "panda_hand")
+    if np.any(hand[:, 2] < surface_height(phantom, hand[:, 0], hand[:, 1]) + HAND_CLEARANCE):
+        return "hand too close to the surface"
+    return None
+
+
+def _slow_down(q: np.ndarray, rate: float) -> tuple[np.ndarray, float]:
+    """Lower the recording rate (stretch time) until no joint exceeds 90 % of the allowed speed."""
+    frac = float(np.max(np.abs(np.diff(q, axis=0)) * rate / load_panda().limits.velocity))
+    if frac > 0.9 * VELOCITY_FRACTION:
+        rate *= 0.9 * VELOCITY_FRACTION / frac
+    return np.arange(len(q)) / rate, rate
+
+
+def _arc_param(points: np.ndarray, knots: np.ndarray | None = None) -> np.ndarray:
+    """Spline parameter of the knots in [0, 1]: Cartesian path length plus 0.08 m per radian of
+    the largest joint step, so the timing slows down where the joints move much."""
+    step = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    if knots is not None:
+        step = step + 0.08 * np.max(np.abs(np.diff(knots, axis=0)), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(step)])
+    return s / s[-1]
+
+
+def rtp_demo(
+    phantom: Phantom,
+    rng: np.random.Generator,
+    landmark: str = "nipple",
+    *,
+    n_range: tuple[int, int] = (120, 260),
+    max_tries: int = 12,
+) -> Demo:
+    """A reach-to-palpate demonstration from :data:`HOME` to the phantom's landmark.
+
+    Parameters
+    ----------
+    phantom : Phantom
+    rng : numpy Generator
+    landmark : {'nipple', 'corner'}
+        The nipple apex (RTP-RGBD), or the base plate's (+x, +y) corner in the phantom frame
+        (RTP-RGB; the phantom needs ``base_half``).
+    n_range : (int, int)
+        Inclusive range of the number of samples.
+
+    Raises
+    ------
+    DemoError
+        When ``max_tries`` draws all failed (IK or checks).
+    """
+    if landmark == "nipple":
+        target = phantom.nipple
+    elif landmark == "corner":
+        target = phantom.corners()[0]
+    else:
+        raise ValueError(f"landmark: expected 'nipple' or 'corner', got {landmark!r}")
+    p_home, r_home = forward_kinematics(HOME)
+    axis_home = r_home[:, 2]
+    reason = "no attempt"
+    for _ in range(max_tries):
+        err = rng.normal(0.0, 1.2e-3, 2)
+        if np.linalg.norm(err) > 3e-3:
+            err *= 3e-3 / np.linalg.norm(err)
+        indent = rng.uniform(2e-3, 3e-3)
+        if landmark == "nipple":
+            xy = target[:2] + err
+            n = patch_normal(phantom, xy[0], xy[1])
+            contact = surface_point(phantom, xy[0], xy[1]) - n * indent
+        else:
+            n = np.array([0.0, 0.0, 1.0])
+            contact = np.array([target[0] + err[0], target[1] + err[1], target[2] - indent])
+        approach = rng.uniform(0.03, 0.05)
+        pre = contact + n * approach
+        # cubic Bezier home -> pre: a random first control point, the second on the normal
+        c1 = p_home + (pre - p_home) * rng.uniform(0.2, 0.45)
+        c1 = c1 + np.array([*rng.normal(0.0, 0.05, 2), rng.uniform(0.0, 0.05)])
+        c2 = pre + n * rng.uniform(0.05, 0.12)
+        u = np.linspace(0.0, 1.0, 15)[:, None]
+        bez = (1 - u) ** 3 * p_home + 3 * (1 - u) ** 2 * u * c1 + 3 * (1 - u) * u**2 * c2 + u**3 * pre
+        line = pre + (contact - pre) * np.linspace(0.0, 1.0, 6)[1:, None]
+        pts = np.concatenate([bez, line])
+        axes = np.array([_slerp_axis(axis_home, -n, float(min(1.0, 1.6 * ui))) for ui in u[:, 0]]
+                        + [-n] * len(line))
+        try:
+            q_pre = inverse_kinematics(pre, axis=-n, q0=HOME, margin=JOINT_MARGIN)
+            seeds = HOME + np.minimum(1.0, _arc_param(bez)[1:, None] * 1.0) * (q_pre - HOME)
+            knots = np.array([inverse_kinematics(p, axis=ax, q0=sd, margin=JOINT_MARGIN)
+                              for p, ax, sd in zip(bez[1:-1], axes[1:len(bez) - 1], seeds[:-1])])
+            knots = np.concatenate([knots, _solve_knots(pts[len(bez) - 1:], axes[len(bez) - 1:], q_pre)])
+        except IKError as exc:
+            reason = f"IK: {exc}"
+            continue
+        if np.max(np.abs(np.diff(np.concatenate([HOME[None], knots]), axis=0))) > 0.5:
+            reason = "IK branch jump"
+            continue
+        knots = np.concatenate([HOME[None], knots])
+        s, time, rate = _timing(rng, n_range)
+        q = _natural_spline(_arc_param(pts, knots), knots, s)
+        tau = np.linspace(0.0, 1.0, len(s))
+        q = q + _joint_noise(rng, tau, 1e-3)
+        q[0], q[-1] = HOME, knots[-1]
+        time, rate = _slow_down(q, rate)
+        reason = _check(q, phantom, indent, rate)
+        if reason is not None:
+            continue
+        p_end, r_end = forward_kinematics(q[-1])
+        return Demo(q=q, time=time, contact_position=p_end, contact_axis=r_end[:, 2], target=target,
+                    start=p_home, indentation=float(indent), rate_hz=rate)
+    raise DemoError(f"rtp_demo: no valid demonstration in {max_tries} draws (last: {reason})")
+
+
+def _radial_knots(phantom: Phantom, theta: float, rho_end: float, k: int, indent: np.ndarray,
+                  start_xy: np.ndarray, bow: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Contact points (k, 3), axes (k, 3) and surface points (k, 3) of a radial surface path."""
+    d = np.array([np.cos(theta), np.sin(theta)])
+    perp = np.array([-d[1], d[0]])
+    r = np.linspace(0.0, rho_end, k)
+    xy = start_xy + r[:, None] * d + (bow * np.sin(np.pi * r / rho_end))[:, None] * perp
+    n = patch_normal(phantom, xy[:, 0], xy[:, 1])
+    surf = np.column_stack([xy, surface_height(phantom, xy[:, 0], xy[:, 1])])
+    return surf - n * indent[:, None], -n, surf
+
+
+_WPP_KNOTS = 26
+_NOMINAL_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def wpp_nominal_knots(phantom: Phantom, path: int) -> np.ndarray:
+    """IK branch of a path: joint knots (26, 7) of the nominal path (1 cm inside the edge, 3 mm deep).
+
+    The tilted end pose is solved from a fixed set of seeds (deterministic); each solution is
+    chained back to the nipple and the chain with the least joint motion wins. Trials of the
+    path seed each knot from this chain, so all trials share one branch. Cached per pose.
+    """
+    key = (round(phantom.x, 9), round(phantom.y, 9), round(phantom.yaw, 9), phantom.semi_a, phantom.semi_b,
+           phantom.height, int(path))
+    if key in _NOMINAL_CACHE:
+        return _NOMINAL_CACHE[key]
+    theta = phantom.yaw + WPP_ANGLES[path - 1]
+    rho_end = wpp_end_radius(phantom, theta)
+    pts, axes, _ = _radial_knots(phantom, theta, rho_end, _WPP_KNOTS, np.full(_WPP_KNOTS, 3e-3),
+                                 phantom.nipple[:2], 0.0)
+    q_nip = inverse_kinematics(pts[0], axis=axes[0], q0=HOME, margin=JOINT_MARGIN)
+    best, best_cost = None, np.inf
+    try:  # the forward chain from the nipple, when it gets through
+        chain = _solve_knots(pts, axes, q_nip)
+        if np.max(np.abs(np.diff(chain, axis=0))) < 0.4:
+            best, best_cost = chain, float(np.abs(np.diff(chain, axis=0)).sum())
+    except IKError:
+        pass
+    seed_rng = np.random.default_rng(7919 + path)
+    for _ in range(24):
+        q0 = HOME + seed_rng.normal(0.0, 0.6, 7)
+        try:
+            q_end = inverse_kinematics(pts[-1], axis=axes[-1], q0=q0, margin=JOINT_MARGIN)
+            chain = _solve_knots(pts[::-1], axes[::-1], q_end)[::-1]
+        except IKError:
+            continue
+        cost = float(np.abs(np.diff(chain, axis=0)).sum()) + 0.5 * float(np.abs(chain[0] - q_nip).sum())
+        if np.max(np.abs(np.diff(chain, axis=0))) < 0.4 and cost < best_cost:
+            best, best_cost = chain, cost
+    if best is None:
+        raise DemoError(f"wpp: no IK branch reaches path {path} of the phantom at ({phantom.x}, {phantom.y})")
+    best.setflags(write=False)
+    _NOMINAL_CACHE[key] = best
+    return best
+
+
+#: Wedge paths end where the skin is still this high above the phantom's support (metres):
+#: further out the dome is steep (up to 50 degrees) and low, and a finger following its normal
+#: brings the tactile patch and the hand within the safety stage's table clearance.
+WPP_END_HEIGHT = 0.026
+
+
+def wpp_end_radius(phantom: Phantom, theta: float) -> float:
+    """Distance from the nipple along ``theta`` where a wedge path ends, metres.
+
+    The outermost point whose skin is :data:`WPP_END_HEIGHT` above the support, and never less
+    than 1 cm inside the edge (bisection on the height, which falls monotonically outwards).
+    """
+    edge = float(edge_distance(phantom, np.array(theta)))
+    d = np.array([np.cos(theta), np.sin(theta)])
+
+    def height(r: float) -> float:
+        x, y = phantom.nipple[:2] + r * d
+        return float(surface_height(phantom, np.asarray(x), np.asarray(y))) - phantom.base_top
+
+    lo, hi = 0.0, edge - 0.010
+    if height(hi) >= WPP_END_HEIGHT:
+        return hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if height(mid) >= WPP_END_HEIGHT else (lo, mid)
+    return lo
+
+
+def wpp_demo(
+    phantom: Phantom,
+    path: int,
+    rng: np.random.Generator,
+    *,
+    n_range: tuple[int, int] = (100, 220),
+    max_tries: int = 20,
+) -> Demo:
+    """A wedge palpation path: from the nipple radially along the surface towards the edge.
+
+    It ends near :func:`wpp_end_radius` (the outermost skin :data:`WPP_END_HEIGHT` above the
+    support), varied by a few millimetres from trial to trial as a human's end point would.
+
+    Parameters
+    ----------
+    phantom : Phantom
+    path : int
+        Wedge path 1..7 (direction ``phantom.yaw + WPP_ANGLES[path - 1]``).
+    rng : numpy Generator
+
+    Raises
+    ------
+    DemoError
+        When ``max_tries`` draws all failed.
+    """
+    if not (isinstance(path, (int, np.integer)) and 1 <= path <= 7):
+        raise ValueError(f"path: expected an integer 1..7, got {path!r}")
+    nominal = wpp_nominal_knots(phantom, path)
+    reason = "no attempt"
+    for _ in range(max_tries):
+        theta = phantom.yaw + WPP_ANGLES[path - 1] + rng.normal(0.0, np.radians(2.0))
+        end = wpp_end_radius(phantom, theta)
+        rho_end = float(np.clip(end + rng.normal(0.0, 0.004), end - 0.010, end + 0.002))
+        start_xy = phantom.nipple[:2] + rng.normal(0.0, 0.8e-3, 2)
+        k = _WPP_KNOTS
+        r = np.linspace(0.0, 1.0, k)
+        d0, d1 = rng.uniform(2e-3, 4e-3, 2)
+        indent = d0 + (d1 - d0) * r + rng.uniform(-0.3e-3, 0.3e-3) * np.sin(2 * np.pi * r)
+        pts, axes, surf = _radial_knots(phantom, theta, rho_end, k, indent, start_xy, rng.normal(0.0, 2e-3))
+        try:
+            knots = np.empty((k, 7))
+            seed = nominal[0]
+            for i in range(k):  # follow the nominal branch's increments from the previous knot
+                try:
+                    knots[i] = inverse_kinematics(pts[i], axis=axes[i], q0=seed, margin=JOINT_MARGIN)
+                except IKError:  # fall back to the nominal knot itself as the seed
+                    knots[i] = inverse_kinematics(pts[i], axis=axes[i], q0=nominal[i], margin=JOINT_MARGIN,
+                                                  max_iter=600)
+                if i + 1 < k:
+                    seed = knots[i] + (nominal[i + 1] - nominal[i])
+        except IKError as exc:
+            reason = f"IK: {exc}"
+            continue
+        if np.max(np.abs(np.diff(knots, axis=0) - np.diff(nominal, axis=0))) > 0.15:
+            reason = "IK branch jump"
+            continue
+        s, time, rate = _timing(rng, n_range)
+        q = _natural_spline(_arc_param(pts, knots), knots, s)
+        tau = np.linspace(0.0, 1.0, len(s))
+        q = q + _joint_noise(rng, tau, 3e-4)
+        q[0], q[-1] = knots[0], knots[-1]
+        time, rate = _slow_down(q, rate)
+        reason = _check(q, phantom, float(max(d0, d1)) + 0.5e-3, rate)
+        if reason is not None:
+            continue
+        p0, _ = forward_kinematics(q[0])
+        p_end, r_end = forward_kinematics(q[-1])
+        return Demo(q=q, time=time, contact_position=p_end, contact_axis=r_end[:, 2], target=surf[-1],
+                    start=p0, indentation=float(indent[-1]), rate_hz=rate)
+    raise DemoError(f"wpp_demo: no valid demonstration of path {path} in {max_tries} draws (last: {reason})")

@@ -1,0 +1,1 @@
+"""Training, ONNX export and parity: the only place torch lives (installed as ``deepmp_edge.export``)."""

@@ -1,0 +1,1 @@
+"""The committed model zoo, shipped as package data (read through importlib.resources)."""
