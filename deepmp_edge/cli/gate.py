@@ -55,7 +55,8 @@ def verify_plan_cmd(
         verify_plan,
     )
     from deepmp_edge.core.camera import D435I, camera_extrinsics
-    from deepmp_edge.core.validate import InputError, load_npy
+    from deepmp_edge.core.validate import InputError
+    from deepmp_edge.io.files import load_npy
 
     try:
         d = read_plan(plan)

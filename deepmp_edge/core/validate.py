@@ -1,12 +1,11 @@
-"""Validation at the boundary: arrays and files checked once, with messages that name the culprit.
+"""Validation at the boundary: arrays checked once, with messages that name the culprit.
 
-Every function raises :class:`ValueError` (or :class:`InputError`, its subclass for files) with a
-one-line message naming the argument or file, what was expected and what was found.
+Every function raises :class:`ValueError` with a one-line message naming the argument, what was
+expected and what was found. Files are read (and checked) in :mod:`deepmp_edge.io.files`.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -63,45 +62,3 @@ def as_array(
         bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
         raise ValueError(f"{name}: contains {bad} NaN or infinite value(s)")
     return arr
-
-
-def load_npy(path: str | Path, *, what: str = "array") -> np.ndarray:
-    """Load a ``.npy`` file without ever unpickling; errors name the file.
-
-    Returns
-    -------
-    array : ndarray, exactly as stored (dtype and shape unchecked here).
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{what} file not found: {p}")
-    try:
-        arr = np.load(p, allow_pickle=False)
-    except ValueError as exc:  # numpy says "Object arrays cannot be loaded when allow_pickle=False"
-        if "pickle" in str(exc):
-            raise InputError(f"{p}: pickled/object arrays are refused (allow_pickle=False)") from None
-        raise InputError(f"{p}: not a valid .npy file ({exc})") from None
-    except (OSError, EOFError) as exc:
-        raise InputError(f"{p}: not a valid .npy file ({exc})") from None
-    if not isinstance(arr, np.ndarray):
-        raise InputError(f"{p}: expected a single .npy array, got an archive")
-    return arr
-
-
-def load_image(path: str | Path, *, what: str = "image") -> np.ndarray:
-    """Read a colour image file as RGB uint8, shape (H, W, 3); errors name the file."""
-    import cv2
-
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{what} file not found: {p}")
-    raw = np.fromfile(p, dtype=np.uint8)
-    img = cv2.imdecode(raw, cv2.IMREAD_UNCHANGED) if raw.size else None
-    if img is None:
-        raise InputError(f"{p}: not a readable image")
-    if img.dtype != np.uint8:
-        raise InputError(f"{p}: expected an 8-bit image, got {img.dtype}")
-    if img.ndim != 3 or img.shape[2] not in (3, 4):
-        got = 1 if img.ndim == 2 else img.shape[2]
-        raise InputError(f"{p}: expected a 3-channel colour image, got {got} channel(s)")
-    return np.ascontiguousarray(img[:, :, 2::-1])  # BGR(A) -> RGB

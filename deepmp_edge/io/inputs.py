@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.core.camera import Intrinsics
-from deepmp_edge.core.validate import InputError, load_image, load_npy
+from deepmp_edge.core.validate import InputError
+from deepmp_edge.io.files import load_image, load_npy
 
 __all__ = ["DEPTH_RANGE", "MIN_VALID_FRACTION", "check_image", "check_depth", "read_image", "read_depth"]
 

@@ -14,7 +14,7 @@ with ids ``A_001`` (RTP-RGBD: region letter, number) and ``C_P_NNN`` (WPP: confi
 path 1-7, trial). Generated sets add ``meta/ID.json`` (ground truth) and ``dataset.json``
 (kind, generator version, seed, counts); the reader treats both as optional, so real recordings
 load the same way. Every failure is a :class:`DatasetError` naming the offending file; ``.npy``
-files are read with :func:`deepmp_edge.core.validate.load_npy` (never unpickled).
+files are read with :func:`deepmp_edge.io.files.load_npy` (never unpickled).
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.core.promp import ProMPConfig, fit_weights, weights_to_trajectory
-from deepmp_edge.core.validate import InputError, load_image, load_npy
+from deepmp_edge.core.validate import InputError
+from deepmp_edge.io.files import load_image, load_npy
 
 __all__ = [
     "DatasetError",
