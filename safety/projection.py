@@ -41,13 +41,14 @@ import numpy as np
 
 from deepmp_edge.core import promp
 from deepmp_edge.core.promp import ProMPConfig
+from deepmp_edge.core.errors import Refusal
 
 __all__ = ["ProjectionResult", "project_weights", "solve_joint_qp", "curvature_constant", "QPError"]
 
 MAX_GRID_DOUBLINGS = 3
 
 
-class QPError(RuntimeError):
+class QPError(Refusal):
     """The QP solver reported failure (infeasible or not converged)."""
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from typing import Any
+from deepmp_edge.core.errors import Refusal
 
 __all__ = [
     "Check",
@@ -157,7 +158,7 @@ class SafetyReport:
         return "\n".join(lines)
 
 
-class PlanRefused(Exception):
+class PlanRefused(Refusal):
     """The safety stage refused a plan. ``report`` says what was measured; ``str(e)`` is one line."""
 
     stage = "safety"

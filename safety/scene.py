@@ -19,6 +19,7 @@ import numpy as np
 
 from deepmp_edge.core.camera import Intrinsics, depth_to_points, transform_points
 from deepmp_edge.core.validate import as_array
+from deepmp_edge.core.errors import InputError
 
 __all__ = ["Scene", "scene_from_depth", "SceneError"]
 
@@ -26,7 +27,7 @@ __all__ = ["Scene", "scene_from_depth", "SceneError"]
 RASTER_RES = 0.003
 
 
-class SceneError(ValueError):
+class SceneError(InputError):
     """The depth image does not show a usable table (and phantom)."""
 
 

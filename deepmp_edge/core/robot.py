@@ -26,6 +26,7 @@ import numpy as np
 
 from deepmp_edge.core.joints import ACCELERATION_LIMITS, JERK_LIMITS, JOINT_NAMES, N_JOINTS
 from deepmp_edge.core.validate import as_array
+from deepmp_edge.core.errors import Refusal
 
 __all__ = [
     "CAMERA_FRAME",
@@ -90,7 +91,7 @@ class Panda:
     hand_frame: int
 
 
-class IKError(RuntimeError):
+class IKError(Refusal):
     """Inverse kinematics found no joint-limit-respecting solution within tolerance."""
 
     def __init__(self, message: str, residual: float, q: np.ndarray):

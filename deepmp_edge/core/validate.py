@@ -11,8 +11,7 @@ from typing import Sequence
 import numpy as np
 
 
-class InputError(ValueError):
-    """A file or argument handed to deepmp-edge is missing, corrupt or of the wrong kind."""
+from deepmp_edge.core.errors import InputError
 
 
 def as_array(

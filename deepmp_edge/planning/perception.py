@@ -13,6 +13,7 @@ import numpy as np
 
 from deepmp_edge.core.camera import Intrinsics, depth_to_points, project, transform_points
 from deepmp_edge.core.preprocess import IMAGE_SIZE, TARGET_COLOUR
+from deepmp_edge.core.errors import Refusal
 
 __all__ = [
     "Detection",
@@ -33,7 +34,7 @@ OBJECT_HEIGHT = 0.008
 YAW_HEIGHT = 0.02
 
 
-class DetectionError(RuntimeError):
+class DetectionError(Refusal):
     """No phantom (or no target disk) could be found in the image."""
 
 

@@ -21,13 +21,14 @@ from deepmp_edge.io.inputs import check_depth, check_image
 from deepmp_edge.core.promp import ProMPConfig, trajectory_to_weights
 from deepmp_edge.core.robot import HOME, forward_kinematics, inverse_kinematics
 from deepmp_edge.core.validate import InputError, as_array
+from deepmp_edge.core.errors import Refusal
 
 __all__ = ["Planner", "Plan", "Inference", "OutOfDistribution", "SurfaceRefusal", "TASKS"]
 
 TASKS = ("rtp", "wpp")
 
 
-class OutOfDistribution(RuntimeError):
+class OutOfDistribution(Refusal):
     """The frame is unlike the model's training frames: no trajectory is produced.
 
     Two tests, both must pass: the depth shows a dome-shaped phantom on the table
@@ -44,7 +45,7 @@ class OutOfDistribution(RuntimeError):
 MAX_SURFACE_CORRECTION = 0.04
 
 
-class SurfaceRefusal(RuntimeError):
+class SurfaceRefusal(Refusal):
     """A wedge path is too far from the skin to be corrected onto it: the model is not trusted."""
 
     def __init__(self, model_id: str, correction: float):
