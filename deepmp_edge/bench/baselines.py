@@ -75,7 +75,7 @@ def find_bottleneck(model: object) -> str | None:
     """Name of the autoencoder bottleneck tensor of a zoo ONNX model, or None.
 
     The bottleneck is the output of the first ``MaxPool`` node (graph order) whose inferred
-    shape is (batch, 3, 32, 32): the encoder's third pooling (facts.md section 2).
+    shape is (batch, 3, 32, 32): the encoder's third pooling (docs/facts.md section 2).
 
     Parameters
     ----------

@@ -1,6 +1,6 @@
 """The paper's published numbers and the Markdown / JSON writers of the benchmark results.
 
-The constants are copied from ``shared/reference/facts.md`` section 4 (Sanni et al. 2022,
+The constants are copied from ``docs/facts.md`` section 4 (Sanni et al. 2022,
 Table 1: RTP-RGBD, Table 2: WPP). AveMSE in rad^2, AveED in mm.
 """
 
@@ -25,7 +25,7 @@ __all__ = [
     "write_results",
 ]
 
-PAPER_SOURCE = "Sanni et al. 2022, Tables 1 and 2, as transcribed in shared/reference/facts.md section 4"
+PAPER_SOURCE = "Sanni et al. 2022, Tables 1 and 2, as transcribed in docs/facts.md section 4"
 RTP_GROUPS = ("A", "B", "C", "D")
 WPP_GROUPS = ("I", "II", "III", "IV")
 

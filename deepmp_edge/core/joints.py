@@ -1,7 +1,7 @@
 """The Panda's joint order and Franka's published per-joint limits (the one definition).
 
 Position and velocity limits are read from the URDF by :mod:`deepmp_edge.core.robot`; acceleration and
-jerk limits are not in the URDF and come from Franka's datasheet (facts.md section 5).
+jerk limits are not in the URDF and come from Franka's datasheet (docs/facts.md section 5).
 """
 
 from __future__ import annotations

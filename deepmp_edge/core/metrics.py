@@ -7,7 +7,7 @@ AveED
     contact frame at the last sample t = T (Panda forward kinematics).
 
 Ground truth is the ProMP reconstruction Phi theta_gt of each demonstration at T samples
-(facts.md section 1); both are reported per group (region A-D for RTP, phantom configuration
+(docs/facts.md section 1); both are reported per group (region A-D for RTP, phantom configuration
 I-IV for WPP) and over all samples.
 """
 

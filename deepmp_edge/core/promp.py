@@ -13,7 +13,7 @@ with centres :math:`c_i = (i-1)/(N-1)` and width h (a variance). Weights are joi
 weights of joint 1, then joint 2, ... so a weight vector has shape ``(7 * N,)`` and a batch
 ``(B, 7 * N)``; trajectories are ``(B, T, 7)``.
 
-Conventions follow ``shared/reference/facts.md`` section 1 (Paraschos et al. 2013; Sanni et al.
+Conventions follow ``docs/facts.md`` section 1 (Paraschos et al. 2013; Sanni et al.
 2022, deep movement primitives).
 """
 
@@ -98,7 +98,7 @@ class ProMPConfig:
         """The zoo's default for ``task`` ('rtp' or 'wpp'): the paper's N, a well-conditioned width.
 
         The width is half the squared centre spacing (h = 0.5 / (N - 1)^2), which keeps the fit
-        well conditioned and the weights on the trajectory's own scale (facts.md section 1).
+        well conditioned and the weights on the trajectory's own scale (docs/facts.md section 1).
         """
         n = _task_basis(task)
         return cls(n_basis=n, width=0.5 / (n - 1) ** 2)

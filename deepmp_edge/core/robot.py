@@ -45,7 +45,7 @@ __all__ = [
 CONTACT_FRAME = "tactile_contact"
 CAMERA_FRAME = "camera_optical"
 
-#: Tactile patch centre in the ``panda_leftfinger`` frame, metres (facts.md section 5).
+#: Tactile patch centre in the ``panda_leftfinger`` frame, metres (docs/facts.md section 5).
 TACTILE_OFFSET = np.array([0.015, 0.01, 0.067])
 #: Camera optical centre in the ``panda_hand`` frame, metres: on the hand's side, 6.5 cm off
 #: the axis and 4 cm up from the flange, looking along the hand axis.

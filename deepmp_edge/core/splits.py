@@ -4,7 +4,7 @@
     The paper's protocol: 15 % of the samples for test, 25 % of the rest for validation, drawn
     per group (region A-D or configuration I-IV) so every group is represented in each part.
 ``WPP1`` ... ``WPP10``
-    The wedge-palpation experiments of the paper (facts.md section 4), by path number 1-7:
+    The wedge-palpation experiments of the paper (docs/facts.md section 4), by path number 1-7:
     WPP1-4 hold whole paths out; WPP5-8 are WPP1-4 with the held-out paths split 50/50 between
     train and test; WPP9 splits all seven paths 50/50, WPP10 paths 1-5. Validation is again 25 %
     of the training part.

@@ -1,6 +1,6 @@
 """The paper's on-disk dataset layouts: writer helpers and the reader (generated or real).
 
-Layouts (``shared/reference/facts.md`` section 3)::
+Layouts (``docs/facts.md`` section 3)::
 
     RTP-RGB   color_img/NNN.png (480x640)   trajectories/NNN.json {joint_position (T, >=7), transf_matrix (T, 4, 4)}
     RTP-RGBD  color_img/ID.png (480x640)    depth/ID.npy (480, 640) float metres, 0 = invalid
