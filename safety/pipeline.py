@@ -195,8 +195,3 @@ def make_safe(
     report.passed = True
     report.reason = None
     return SafePlan(t=timed.t, q=timed.q, qd=timed.qd, qdd=timed.qdd, s=timed.s, weights=w, report=report)
-
-
-def refusal_reason(exc: PlanRefused) -> str:
-    """One-line reason of a refusal (for CLIs and logs)."""
-    return str(exc)

@@ -32,7 +32,6 @@ from deepmp_edge.core.robot import HOME, IKError, inverse_kinematics
 from deepmp_edge.core.validate import as_array
 
 __all__ = [
-    "BASELINES",
     "APPROACH_AXIS",
     "ClassicalFailure",
     "Encoder",
@@ -45,8 +44,6 @@ __all__ = [
     "disk_position",
 ]
 
-#: Baseline names, in table order.
-BASELINES = ("mean", "nearest", "classical")
 #: Direction of the tactile contact frame's z axis at the contact (straight down, as the planner).
 APPROACH_AXIS = np.array([0.0, 0.0, -1.0])
 BOTTLENECK_SHAPE = (3, 32, 32)

@@ -16,7 +16,6 @@ __all__ = [
     "PAPER_SOURCE",
     "PAPER_TABLE1",
     "PAPER_TABLE2",
-    "PAPER_RTP_RGB",
     "PAPER_NAMES",
     "RTP_GROUPS",
     "WPP_GROUPS",
@@ -63,9 +62,6 @@ PAPER_TABLE2 = {
         "cnn": _row((0.0340, 0.0617, 0.0441, 0.0756), (63.8, 112.9, 113.5, 61.4), WPP_GROUPS),
     },
 }
-
-#: RTP-RGB (mock study), overall: AveMSE rad^2, AveED mm (not benchmarked: no zoo model for it).
-PAPER_RTP_RGB = {"cnn": {"ave_mse": 0.0108, "ave_ed_mm": 39.7}, "fc": {"ave_mse": 0.0118, "ave_ed_mm": 46.8}}
 
 
 def fmt(value: object, digits: int = 4) -> str:

@@ -36,7 +36,6 @@ __all__ = [
     "phantom_mesh",
     "box_mesh",
     "phantom_albedo",
-    "in_footprint",
 ]
 
 #: Height of the table top in the base frame (the robot stands on the table).
@@ -218,11 +217,6 @@ def edge_distance(ph: Phantom, angle: np.ndarray) -> np.ndarray:
     """Distance from the centre to the dome's edge (s = 1) along base-frame direction ``angle``."""
     a = np.asarray(angle, float) - ph.yaw
     return 1.0 / np.sqrt((np.cos(a) / ph.semi_a) ** 2 + (np.sin(a) / ph.semi_b) ** 2)
-
-
-def in_footprint(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Boolean mask of base-frame points over the dome (s < 1)."""
-    return _dome_terms(ph, x, y)[4]
 
 
 def phantom_albedo(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
