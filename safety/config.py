@@ -82,6 +82,27 @@ class SafetyConfig:
     verify_step : float
         m. Stage 6 checks collisions at 1 kHz samples spaced so that no robot point moves more
         than this (a configuration-independent bound from the kinematic chain).
+    max_plan_points, max_plan_bytes : int
+        ``verify-plan`` (the last gate) refuses a file with more points, or larger, than this.
+    derivative_tolerance : float
+        ``verify-plan``: largest gap between a file's written velocities (accelerations) and the
+        central finite differences of its positions (velocities), as a fraction of Franka's limit.
+    task_goal_tolerance : float
+        m. Task check: an RTP must end with the contact point this close to its goal (the
+        measured nipple pressed into the skin); a wedge must start this close to the nipple.
+    task_indentation_min : float
+        m. Task check: the patch counts as in contact where it is at least this deep along the
+        skin normal (and at most ``indentation_limit``).
+    task_contact_fraction : float
+        Task check: share of a wedge's length (and of an RTP's final sample) in contact.
+    task_end_tolerance : float
+        m. Task check: a wedge ends this close to its target on the skin.
+    task_lateral_tolerance : float
+        m. Task check: a wedge stays this close (plan view) to the straight nipple-to-target line.
+    task_min_length_fraction : float
+        Task check: a wedge covers at least this share of the nipple-to-target distance.
+    task_min_wedge_separation : float
+        rad. Task check of an exam: any two wedges' directions differ by at least this.
     """
 
     position_margin: float = 0.02
@@ -109,6 +130,16 @@ class SafetyConfig:
     retime_attempts: int = 3
     start_tolerance: float = 1e-6
     verify_step: float = 0.01
+    max_plan_points: int = 200_000
+    max_plan_bytes: int = 128 * 2**20
+    derivative_tolerance: float = 0.01
+    task_goal_tolerance: float = 0.004
+    task_indentation_min: float = 0.0005
+    task_contact_fraction: float = 0.9
+    task_end_tolerance: float = 0.010
+    task_lateral_tolerance: float = 0.010
+    task_min_length_fraction: float = 0.8
+    task_min_wedge_separation: float = 0.5
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -121,12 +152,13 @@ class SafetyConfig:
                 raise ValueError(f"SafetyConfig.{name}: expected > 0, got {getattr(self, name)}")
         if self.indentation_limit < 0:
             raise ValueError(f"SafetyConfig.indentation_limit: expected >= 0, got {self.indentation_limit}")
-        for name in ("velocity_scale", "acceleration_scale", "speed_cap_factor", "rtp_contact_window"):
+        for name in ("velocity_scale", "acceleration_scale", "speed_cap_factor", "rtp_contact_window",
+                     "task_contact_fraction", "task_min_length_fraction"):
             if getattr(self, name) > 1:
                 raise ValueError(f"SafetyConfig.{name}: expected <= 1, got {getattr(self, name)}")
         if self.approach_speed > self.free_speed:
             raise ValueError("SafetyConfig.approach_speed: expected <= free_speed")
-        for name in ("projection_grid", "retime_grid", "retime_attempts"):
+        for name in ("projection_grid", "retime_grid", "retime_attempts", "max_plan_points", "max_plan_bytes"):
             if int(getattr(self, name)) != getattr(self, name):
                 raise ValueError(f"SafetyConfig.{name}: expected an integer, got {getattr(self, name)}")
             object.__setattr__(self, name, int(getattr(self, name)))

@@ -15,16 +15,19 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from deepmp_edge.core.joints import JOINT_NAMES
 from deepmp_edge.core.validate import InputError
+from deepmp_edge.io.outputs import Staged
 
-__all__ = ["write_plan", "read_plan", "validate_plan_dict", "plan_to_dict", "PlanFormatError"]
+__all__ = [
+    "write_plan", "read_plan", "validate_plan_dict", "plan_to_dict", "plan_json", "plan_arrays", "plan_metadata",
+    "PlanArrays", "PlanFormatError",
+]
 
 RESERVED = ("joint_names", "points", "safety_report")
 
@@ -33,8 +36,17 @@ class PlanFormatError(InputError):
     """A plan file or dict does not follow the plan schema."""
 
 
-def plan_to_dict(plan, extra: dict | None = None) -> dict:
-    """The JSON-ready dict of a :class:`~deepmp_edge.safety.pipeline.SafePlan` plus ``extra`` keys."""
+def _untimed(report: dict) -> dict:
+    """A report dict without its wall-clock durations (they differ run to run)."""
+    return {k: v for k, v in report.items() if k != "durations_ms"}
+
+
+def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict:
+    """The JSON-ready dict of a :class:`~deepmp_edge.safety.pipeline.SafePlan` plus ``extra`` keys.
+
+    Deterministic for identical inputs: the stage durations (wall clock) are left out, or, with
+    ``timings=True``, recorded apart under the optional top-level ``timings`` key.
+    """
     extra = dict(extra or {})
     clash = sorted(set(extra) & set(RESERVED))
     if clash:
@@ -48,8 +60,14 @@ def plan_to_dict(plan, extra: dict | None = None) -> dict:
             "accelerations": [float(x) for x in ai],
             "time_from_start": {"secs": ns // 1_000_000_000, "nsecs": ns % 1_000_000_000},
         })
-    out = {"joint_names": list(JOINT_NAMES), "points": points, "safety_report": plan.report.to_dict()}
+    report = plan.report.to_dict()
+    out = {"joint_names": list(JOINT_NAMES), "points": points, "safety_report": _untimed(report)}
     out.update(_jsonable(extra))
+    for seg in out.get("segments", []) or []:
+        if isinstance(seg, dict) and isinstance(seg.get("safety_report"), dict):
+            seg["safety_report"] = _untimed(seg["safety_report"])
+    if timings:
+        out["timings"] = {"durations_ms": report.get("durations_ms", {})}
     return out
 
 
@@ -65,34 +83,62 @@ def _jsonable(v):
     return v
 
 
-def write_plan(path: str | Path, plan, extra: dict | None = None) -> None:
-    """Write ``plan`` to ``path`` atomically (temporary file in the same folder + os.replace)."""
+def plan_json(d: dict) -> bytes:
+    """The bytes of a plan file: compact JSON, no NaN, key order as built (deterministic)."""
+    return json.dumps(d, allow_nan=False, separators=(",", ":")).encode()
+
+
+def write_plan(path: str | Path, plan, extra: dict | None = None, timings: bool = False) -> None:
+    """Write ``plan`` to ``path`` atomically (temporary file in the same folder + os.replace), 0644."""
     p = Path(path)
-    d = plan_to_dict(plan, extra)
+    d = plan_to_dict(plan, extra, timings)
     validate_plan_dict(d)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(d, fh, allow_nan=False, separators=(",", ":"))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with Staged() as st:
+        st.write_bytes(p, plan_json(d))
+        st.commit()
 
 
-def read_plan(path: str | Path) -> dict:
-    """Read and validate a plan file; errors are one line naming the file and the problem."""
+@dataclass(frozen=True)
+class PlanArrays:
+    """The trajectory of a plan file: t (K,) s, q, qd, qdd (K, 7) rad, rad/s, rad/s^2."""
+
+    t: object
+    q: object
+    qd: object
+    qdd: object
+
+
+def plan_arrays(d: dict) -> PlanArrays:
+    """Arrays of a validated plan dict (see :func:`validate_plan_dict`)."""
+    pts = d["points"]
+    t = np.array([p["time_from_start"]["secs"] + 1e-9 * p["time_from_start"]["nsecs"] for p in pts])
+    return PlanArrays(
+        t,
+        np.array([p["positions"] for p in pts], dtype=float),
+        np.array([p["velocities"] for p in pts], dtype=float),
+        np.array([p["accelerations"] for p in pts], dtype=float),
+    )
+
+
+def plan_metadata(d: dict) -> dict:
+    """What a validated plan dict records beside its trajectory (report, model, segments, ...)."""
+    return {k: v for k, v in d.items() if k not in ("joint_names", "points")}
+
+
+def read_plan(path: str | Path, max_bytes: int | None = None) -> dict:
+    """Read and validate a plan file; errors are one line naming the file and the problem.
+
+    ``max_bytes`` bounds the file size before anything is read (:class:`PlanFormatError`).
+    """
     p = Path(path)
     if not p.is_file():
         raise PlanFormatError(f"plan file not found: {p}")
+    size = p.stat().st_size
+    if max_bytes is not None and size > max_bytes:
+        raise PlanFormatError(f"{p}: {size / 2**20:.1f} MiB is over the {max_bytes / 2**20:.1f} MiB plan size bound")
     try:
-        d = json.loads(p.read_text())
+        d = json.loads(p.read_bytes())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise PlanFormatError(f"{p}: not valid JSON ({exc})") from None
     try:

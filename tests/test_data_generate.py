@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from deepmp_edge.core.camera import D435I, camera_extrinsics, project, transform_points
-from deepmp_edge.sim import generate, load_dataset, plan
+from deepmp_edge.sim import generate, load_dataset, sample_specs
 from deepmp_edge.sim.demonstrations import (
     JOINT_MARGIN,
     RTP_REGIONS,
@@ -186,12 +186,12 @@ def test_same_seed_gives_identical_files_and_another_seed_differs(tmp_path):
 
 
 def test_plan_spreads_small_sets_over_every_group():
-    assert [len(plan(k)) for k in ("rtp-rgbd", "wpp", "rtp-rgb")] == [545, 868, 500]
-    assert {s.group for s in plan("rtp-rgbd", 4)} == {"A", "B", "C", "D"}
-    assert [sum(s.group == g for s in plan("rtp-rgbd")) for g in "ABCD"] == [292, 128, 73, 52]
-    full = plan("wpp")
+    assert [len(sample_specs(k)) for k in ("rtp-rgbd", "wpp", "rtp-rgb")] == [545, 868, 500]
+    assert {s.group for s in sample_specs("rtp-rgbd", 4)} == {"A", "B", "C", "D"}
+    assert [sum(s.group == g for s in sample_specs("rtp-rgbd")) for g in "ABCD"] == [292, 128, 73, 52]
+    full = sample_specs("wpp")
     assert all(sum(s.group == c and s.path == p for s in full) == 31 for c in WPP_CONFIGURATIONS for p in range(1, 8))
-    small = plan("wpp", 4)
+    small = sample_specs("wpp", 4)
     assert {s.group for s in small} == set(WPP_CONFIGURATIONS)
     assert len({s.id for s in full}) == PAPER_SIZES["wpp"]
     assert allocate(4, [292, 128, 73, 52]) == [1, 1, 1, 1]

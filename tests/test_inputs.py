@@ -48,7 +48,7 @@ def mostly_invalid():
 @pytest.mark.parametrize(
     "depth, match",
     [
-        (nan_depth(), "NaN"),
+        (np.full((480, 640), np.nan, dtype=np.float32), "valid"),
         (np.full((480, 640), 500.0, dtype=np.float32), r"millimetres stored as float"),
         (mostly_invalid(), "valid"),
         (np.zeros((480, 639), dtype=np.float32) + 0.5, "shape"),
@@ -82,3 +82,65 @@ def test_files_are_read_safely_and_errors_name_the_file(tmp_path):
     truncated.write_bytes(truncated.read_bytes()[:1000])
     with pytest.raises(InputError, match="truncated.npy"):
         read_depth(truncated, D435I)
+
+
+def test_ros_depth_conventions_nan_and_inf_are_invalid_pixels_rep118():
+    d = nan_depth()
+    d[20, 20], d[30, 30] = np.inf, -np.inf
+    out = check_depth(d, D435I)
+    assert out[10, 10] == 0 and out[20, 20] == 0 and out[30, 30] == 0 and np.all(np.isfinite(out))
+    assert np.count_nonzero(out == 0) == 3
+    mm = (good_depth() * 1000).astype(np.uint16)
+    mm[0, 0] = 0
+    np.testing.assert_allclose(check_depth(mm, D435I)[0, :2], [0.0, 0.5])
+
+
+def test_bgr8_arrays_are_reordered_and_unknown_encodings_refused():
+    img = np.zeros((480, 640, 3), dtype=np.uint8)
+    img[..., 0] = 200  # red in RGB, blue in BGR
+    assert check_image(img, D435I)[0, 0].tolist() == [200, 0, 0]
+    assert check_image(img, D435I, encoding="bgr8")[0, 0].tolist() == [0, 0, 200]
+    with pytest.raises(InputError, match="encoding"):
+        check_image(img, D435I, encoding="mono8")
+
+
+def test_npy_header_is_bounded_before_loading(tmp_path):
+    from numpy.lib import format as npf
+
+    huge = tmp_path / "huge.npy"
+    with open(huge, "wb") as fh:  # a header claiming 100000 x 100000 float32 (40 GB), no data
+        npf.write_array_header_1_0(fh, {"descr": "<f4", "fortran_order": False, "shape": (100000, 100000)})
+    with pytest.raises(InputError, match="huge.npy"):
+        read_depth(huge, D435I)
+    big = tmp_path / "big.npy"
+    with open(big, "wb") as fh:  # the right shape, but far too short for it
+        npf.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (480, 640)})
+        fh.write(b"\0" * 100)
+    with pytest.raises(InputError, match="truncated"):
+        read_depth(big, D435I)
+
+
+def test_image_size_is_read_from_the_header_before_decoding(tmp_path, monkeypatch):
+    import struct
+    import zlib
+
+    import cv2
+
+    from deepmp_edge.io.files import image_header
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    bomb = tmp_path / "bomb.png"  # 25000 x 25000 RGB header with a tiny (invalid) body
+    bomb.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 25000, 25000, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(b"\0" * 1000)) + chunk(b"IEND", b""))
+    assert image_header(bomb)[1:3] == (25000, 25000)
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: pytest.fail("decoded before the size check"))
+    with pytest.raises(InputError, match="25000x25000"):
+        read_image(bomb, D435I)
+    jpg = tmp_path / "small.jpg"
+    monkeypatch.undo()
+    cv2.imwrite(str(jpg), np.zeros((240, 320, 3), dtype=np.uint8))
+    assert image_header(jpg) == ("jpeg", 320, 240, 3)
+    with pytest.raises(InputError, match="640x480"):
+        read_image(jpg, D435I)

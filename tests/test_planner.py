@@ -138,7 +138,7 @@ def write_bad(folder, kind):
         cv2.imwrite(str(img), np.zeros((240, 320, 3), np.uint8))
     elif kind == "nan depth":
         d = good_depth.copy()
-        d[5, 5] = np.nan
+        d[:] = np.nan  # REP 118: NaN marks invalid pixels; all invalid is refused
         np.save(dep, d)
     elif kind == "pickled depth":
         np.save(dep, np.array([{"depth": 1}], dtype=object), allow_pickle=True)
@@ -156,7 +156,7 @@ BAD = {
     "corrupt image": "not a readable image",
     "grey image": "3-channel",
     "small image": "640x480",
-    "nan depth": "NaN",
+    "nan depth": "valid",
     "pickled depth": "pickled",
     "depth shape": "shape",
     "depth in mm as float": "millimetres",

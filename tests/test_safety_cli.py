@@ -26,7 +26,7 @@ def plan_file(tmp_path_factory):
 
 
 def test_verify_plan_accepts_a_safe_plan(plan_file):
-    res = CliRunner().invoke(app, ["verify-plan", str(plan_file), "--json"])
+    res = CliRunner().invoke(app, ["verify-plan", str(plan_file), "--table-only", "--json"])
     assert res.exit_code == 0, res.output
     rep = json.loads(res.stdout)
     assert rep["passed"] and any(c["name"] == "verify.jerk_ratio" for c in rep["checks"])
@@ -38,16 +38,16 @@ def test_verify_plan_refuses_a_tampered_plan_with_exit_3(plan_file, tmp_path):
         p["positions"][0] += 0.01
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(d))
-    res = CliRunner().invoke(app, ["verify-plan", str(bad)])
+    res = CliRunner().invoke(app, ["verify-plan", str(bad), "--table-only"])
     assert res.exit_code == EXIT_REFUSED
     assert "velocity_ratio" in res.output
 
 
 def test_verify_plan_rejects_missing_and_malformed_files(plan_file, tmp_path):
-    res = CliRunner().invoke(app, ["verify-plan", str(tmp_path / "none.json")])
+    res = CliRunner().invoke(app, ["verify-plan", str(tmp_path / "none.json"), "--table-only"])
     assert res.exit_code == EXIT_BAD_INPUT and "not found" in res.output
     (tmp_path / "x.json").write_text(json.dumps({"joint_names": []}))
-    res = CliRunner().invoke(app, ["verify-plan", str(tmp_path / "x.json")])
+    res = CliRunner().invoke(app, ["verify-plan", str(tmp_path / "x.json"), "--table-only"])
     assert res.exit_code == EXIT_BAD_INPUT and "x.json" in res.output
     np.save(tmp_path / "d.npy", np.zeros((4, 4), np.float32))
     res = CliRunner().invoke(app, ["verify-plan", str(plan_file), "--depth", str(tmp_path / "d.npy")])

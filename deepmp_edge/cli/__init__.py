@@ -5,17 +5,19 @@ this module (or what it imports at start-up) may import torch: the training comm
 ``export`` package inside their functions.
 
 Exit codes: 0 success; 1 internal error; 2 bad input or usage; 3 refused (unsafe, infeasible,
-out of distribution) or verification failed.
+out of distribution) or verification failed. Commands raise the classes of
+:mod:`deepmp_edge.core.errors`; :mod:`deepmp_edge.cli.errors` maps them to these codes in one place
+(one stderr line; the traceback only under the global ``--debug``).
 """
 
 from __future__ import annotations
 
 import typer
 
-EXIT_OK = 0
-EXIT_ERROR = 1
-EXIT_BAD_INPUT = 2
-EXIT_REFUSED = 3
+from deepmp_edge.cli.errors import MappedGroup
+from deepmp_edge.core.errors import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_OK, EXIT_REFUSED
+
+__all__ = ["app", "main", "fail", "EXIT_OK", "EXIT_ERROR", "EXIT_BAD_INPUT", "EXIT_REFUSED"]
 
 app = typer.Typer(
     name="deepmp-edge",
@@ -26,11 +28,17 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=MappedGroup,
 )
 
 
 @app.callback()
-def _root() -> None:
+def _root(
+    debug: bool = typer.Option(
+        False, "--debug", envvar="DEEPMP_EDGE_DEBUG",
+        help="Print the full traceback of an error (default: one line on stderr). Env: DEEPMP_EDGE_DEBUG=1.",
+    ),
+) -> None:
     """Deep movement primitives for robotic breast palpation."""
 
 

@@ -35,9 +35,9 @@ def generate_cmd(
     workers: int | None = typer.Option(None, "--workers", min=1, help="Worker processes (default: up to 2)."),
 ) -> None:
     """Simulate a dataset in the paper's layout (atomically: nothing is left on failure)."""
-    from deepmp_edge.sim import generate, plan
+    from deepmp_edge.sim import generate, sample_specs
 
-    total = len(plan(name.value, samples))
+    total = len(sample_specs(name.value, samples))
     with typer.progressbar(length=total, label=f"{name.value}") as bar:
         try:
             path = generate(name.value, out, seed=seed, samples=samples, progress=lambda done, _t: bar.update(1),

@@ -1,4 +1,9 @@
-"""``deepmp-edge verify-plan``: re-run the independent safety verification (stage 6) on a plan file."""
+"""``deepmp-edge verify-plan``: the last gate before a motor (:mod:`deepmp_edge.safety.gate`).
+
+The file is judged by the installed safety config (or ``--config``), never by the one it
+records, in the scene of ``--depth`` read by the same loader as ``plan``; without a depth image
+the command refuses to run unless ``--table-only`` is given, and then says what it did not check.
+"""
 
 from __future__ import annotations
 
@@ -8,87 +13,79 @@ from typing import Optional
 
 import typer
 
-from deepmp_edge.cli import EXIT_BAD_INPUT, EXIT_REFUSED, fail
+from deepmp_edge.core.errors import InputError
+
+#: Where the planning layer's task checks live, and the function the gate calls (see
+#: :func:`_task_check`); until that module exists the report notes that the task was not checked.
+TASK_CHECKS_MODULE = "deepmp_edge.planning.task_checks"
+TASK_CHECK_FUNCTION = "check_plan_task"
+TASK_NOT_CHECKED = f"task rules NOT checked: {TASK_CHECKS_MODULE}.{TASK_CHECK_FUNCTION} is not available"
 
 
 def register(app: typer.Typer) -> None:
     app.command("verify-plan")(verify_plan_cmd)
 
 
-def _verify_exam(d: dict, scene, cfg):
-    """Verify every segment of an examination on its own, each from its recorded start state."""
-    import numpy as np
+def _task_check():
+    """The planning layer's task check ``f(metadata, arrays, scene) -> [(name, value, limit, ok, detail)]``.
 
-    from deepmp_edge.safety import SafetyReport, verify_plan
+    HOOK: the lead's ``deepmp_edge.planning.task_checks`` provides it; None while it is absent.
+    """
+    import importlib
 
-    combined = SafetyReport("exam", cfg.to_dict(), d["safety_report"].get("start_state", []))
-    for k, seg in enumerate(d["segments"]):
-        pts = d["points"][seg["start_index"] : seg["end_index"] + 1]
-        t = np.array([p["time_from_start"]["secs"] + 1e-9 * p["time_from_start"]["nsecs"] for p in pts])
-        q = np.array([p["positions"] for p in pts])
-        rec = seg["safety_report"]
-        part = SafetyReport(rec["task"], cfg.to_dict(), rec["start_state"])
-        verify_plan((t - t[0], q), scene, rec["task"], cfg, np.asarray(rec["start_state"]), part)
-        for c in part.checks:
-            combined.add(f"seg{k:02d}.{c.name}", c.value, c.limit, c.passed, c.detail)
-    combined.passed = True
-    return combined
+    try:
+        mod = importlib.import_module(TASK_CHECKS_MODULE)
+    except ModuleNotFoundError as exc:
+        if exc.name != TASK_CHECKS_MODULE:
+            raise
+        return None
+    return getattr(mod, TASK_CHECK_FUNCTION, None)
 
 
 def verify_plan_cmd(
-    plan: Path = typer.Argument(..., help="Plan JSON written by the planner (JointTrajectory layout)."),
-    depth: Optional[Path] = typer.Option(None, "--depth", help="Depth image (.npy, 480x640 metres) for the phantom; "
-                                         "without it only the table at z = 0 is checked."),
-    config: Optional[Path] = typer.Option(None, "--config", help="SafetyConfig JSON (default: the plan's recorded one)."),
-    as_json: bool = typer.Option(False, "--json", help="Print the verification report as JSON."),
+    plan: Path = typer.Argument(..., help="Plan file written by 'deepmp-edge plan' (JSON)."),
+    depth: Optional[Path] = typer.Option(
+        None, "--depth", help="Depth image of the scene (.npy, 480x640; float metres with 0/NaN invalid, or uint16 "
+                              "millimetres), read exactly as 'plan' reads it."),
+    table_only: bool = typer.Option(
+        False, "--table-only", help="Check against the table plane alone (no depth): phantom clearance, indentation "
+                                    "and contact rules are then NOT checked, and the report says so."),
+    config: Optional[Path] = typer.Option(
+        None, "--config", help="SafetyConfig JSON to judge by (default: the installed safety/defaults.json; never "
+                               "the config recorded in the file)."),
+    start: Optional[str] = typer.Option(
+        None, help="The robot's measured joint state 'q1,...,q7' (rad); the plan must start there."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ) -> None:
-    """Re-check a plan at 1 kHz with pinocchio + coal. Exit 0 verified, 2 bad input, 3 refused."""
-    import numpy as np
+    """Re-check a plan file at 1 kHz before it is executed (pinocchio + coal, independent of the planner).
 
-    from deepmp_edge.safety import (
-        PlanRefused,
-        SafetyConfig,
-        SafetyReport,
-        Scene,
-        read_plan,
-        scene_from_depth,
-        verify_plan,
-    )
+    Example: deepmp-edge verify-plan plan.json --depth depth.npy --start 0,-0.785,0,-2.356,0,1.571,0.785
+
+    Exit codes: 0 verified; 2 bad input or usage; 3 refused (the first failed check on stderr).
+    """
+    from deepmp_edge.cli.plan import _parse_floats
     from deepmp_edge.core.camera import D435I, camera_extrinsics
-    from deepmp_edge.core.validate import InputError
-    from deepmp_edge.io.files import load_npy
+    from deepmp_edge.io.inputs import read_depth
+    from deepmp_edge.safety import SafetyConfig, scene_from_depth
+    from deepmp_edge.safety.gate import GateRefused, gate_plan_file
 
-    try:
-        d = read_plan(plan)
-        rec = d["safety_report"]
-        cfg = SafetyConfig.load(config) if config else SafetyConfig.from_dict(rec["config"])
-        start = np.asarray(rec.get("start_state", []), dtype=float)
-        if start.shape != (7,):
-            raise InputError(f"{plan}: safety_report.start_state: expected 7 numbers")
-        if depth is not None:
-            scene = scene_from_depth(load_npy(depth, what="depth"), D435I, camera_extrinsics())
-        else:
-            scene = Scene(0.0, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), source="table only")
-    except (InputError, ValueError) as exc:
-        raise fail(str(exc), EXIT_BAD_INPUT) from None
-    report = SafetyReport(rec["task"], cfg.to_dict(), start.tolist())
-    try:
-        if rec["task"] == "exam":
-            report = _verify_exam(d, scene, cfg)
-        else:
-            verify_plan(d, scene, rec["task"], cfg, start, report)
-        code = 0
-    except PlanRefused as exc:
-        report, code = exc.report, EXIT_REFUSED
-    except ValueError as exc:
-        raise fail(f"{plan}: {exc}", EXIT_BAD_INPUT) from None
+    if depth is None and not table_only:
+        raise InputError("give --depth DEPTH.npy (the scene the plan runs in) or, explicitly, --table-only")
+    if depth is not None and table_only:
+        raise InputError("--depth and --table-only exclude each other")
+    cfg = SafetyConfig.load(config)  # the installed defaults unless --config
+    s0 = None if start is None else _parse_floats(start, 7, "--start")
+    scene = None if depth is None else scene_from_depth(read_depth(depth, D435I), D435I, camera_extrinsics())
+    check = _task_check()
+    result = gate_plan_file(plan, scene, cfg, start_state=s0, task_check=check)
+    if check is None:
+        result.notes.append(TASK_NOT_CHECKED)
+    rep = result.report
     if as_json:
-        typer.echo(json.dumps(report.to_dict(), indent=1))
+        typer.echo(json.dumps(rep.to_dict() | {"notes": result.notes}, indent=1))
     else:
-        typer.echo(report.summary())
-        if depth is None:
-            typer.echo("note: no --depth given; phantom clearance and contact rules were not checked")
-    if code:
-        if not as_json:
-            typer.echo(f"error: {report.reason}", err=True)
-        raise typer.Exit(code)
+        typer.echo(rep.summary())
+        for note in result.notes:
+            typer.echo(f"note: {note}")
+    if not result.passed:
+        raise GateRefused(rep.reason.removeprefix("gate: "), rep)

@@ -1,4 +1,10 @@
-"""``deepmp-edge plan`` and ``deepmp-edge demo``: thin layers over :class:`deepmp_edge.Planner`."""
+"""``deepmp-edge plan`` and ``deepmp-edge demo``: thin layers over :class:`deepmp_edge.Planner`.
+
+Contract of ``plan`` (exit codes mapped in :mod:`deepmp_edge.cli.errors`): every argument and
+output path is checked before any work (``--out``/``--plot`` distinct, not a folder, in an
+existing writable folder, not an input); the plan and the plot are staged as temporary files and
+renamed together only once the whole plan succeeded, so a failure writes and replaces nothing.
+"""
 
 from __future__ import annotations
 
@@ -8,104 +14,120 @@ from typing import Optional
 
 import typer
 
-from deepmp_edge.cli import EXIT_BAD_INPUT, EXIT_REFUSED, fail
+from deepmp_edge.core.errors import InputError
+
+#: Tasks of ``plan --task``.
+PLAN_TASKS = ("rtp", "wpp", "exam")
 
 
 def _parse_floats(text: str, n: int, name: str) -> list[float]:
+    import math
+
     try:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
-        raise fail(f"{name}: expected {n} comma-separated numbers, got {text!r}") from None
+        raise InputError(f"{name}: expected {n} comma-separated numbers, got {text!r}") from None
     if len(vals) != n:
-        raise fail(f"{name}: expected {n} comma-separated numbers, got {len(vals)}")
+        raise InputError(f"{name}: expected {n} comma-separated numbers, got {len(vals)}")
+    if not all(math.isfinite(v) for v in vals):
+        raise InputError(f"{name}: expected finite numbers, got {text!r}")
     return vals
 
 
-def _summary(plan, out: Path | None) -> str:
+def _summary(plan) -> str:
     rep = plan.safe.report
     c = plan.contact_end * 1000
     lines = [
         f"{plan.task.upper()} plan by {plan.model_id}: {'SAFE' if rep.passed else 'REFUSED'}",
         f"  duration        {plan.duration:.2f} s at 1 kHz ({len(plan.safe.t)} points)",
         f"  contact point   ({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) mm in the base frame",
-        f"  OOD score       {plan.ood_score:.5f} (threshold {plan.ood_threshold:.5f})",
     ]
+    if plan.ood_score is not None:
+        lines.append(f"  OOD score       {plan.ood_score:.5f} (threshold {plan.ood_threshold:.5f})")
     for chk in rep.checks:
         if "clearance" in chk.name or "indentation" in chk.name:
             lines.append(f"  {chk.name:<15} {chk.value:.4g} (limit {chk.limit:.4g}) {'ok' if chk.passed else 'FAIL'}")
-    if out is not None:
-        lines.append(f"  written         {out}")
     return "\n".join(lines)
 
 
 def plan_command(
-    image: Path = typer.Argument(..., help="RGB image from the wrist camera at the home pose (PNG)."),
-    depth: Path = typer.Argument(..., help="Depth image (.npy, float metres or uint16 mm), same size."),
+    image: Path = typer.Argument(..., help="Colour image (PNG or JPEG, 640x480) from the wrist camera at the home pose."),
+    depth: Path = typer.Argument(..., help="Depth image (.npy, 480x640): float metres (0/NaN/Inf invalid, ROS REP 118) "
+                                           "or uint16 millimetres (0 invalid)."),
     model: str = typer.Option("cnn_residual", help="Zoo model: cnn_residual, cnn, fc, pointnet, ddmp."),
     task: str = typer.Option("rtp", help="rtp (home -> nipple), wpp (wedge path) or exam (RTP + 7 wedges)."),
-    target: Optional[str] = typer.Option(None, help="WPP target pixel 'U,V' in the 256x256 network image."),
+    target: Optional[str] = typer.Option(None, help="WPP target pixel 'U,V' in the 256x256 network image (pixels)."),
     path: Optional[int] = typer.Option(None, help="WPP wedge path 1-7, relative to the detected nipple."),
-    start: Optional[str] = typer.Option(None, help="Current joint state 'q1,...,q7' (default: home / nipple)."),
-    out: Path = typer.Option(Path("plan.json"), help="Where to write the plan (atomically)."),
-    plot: Optional[Path] = typer.Option(None, help="Also draw the plan into this PNG."),
-    threads: Optional[int] = typer.Option(None, help="onnxruntime intra-op threads."),
-    zoo: Optional[Path] = typer.Option(None, help="Zoo folder (default: the committed zoo)."),
+    start: Optional[str] = typer.Option(
+        None, help="The robot's MEASURED joint state 'q1,...,q7' in rad (e.g. from /joint_states). Default: "
+                   "HOME for rtp/exam (a warning is printed), the nipple contact pose for wpp."),
+    encoding: str = typer.Option("rgb8", help="Channel order of the image file: rgb8 (a normal PNG/JPEG) or bgr8 "
+                                              "(channels saved swapped)."),
+    out: Path = typer.Option(Path("plan.json"), help="Where to write the plan (atomically, mode 0644)."),
+    plot: Optional[Path] = typer.Option(None, help="Also draw the plan into this PNG (written only with the plan)."),
+    threads: Optional[int] = typer.Option(None, min=1, help="onnxruntime intra-op threads (>= 1; default: its own)."),
+    zoo: Optional[Path] = typer.Option(None, help="Zoo folder (default: the committed zoo; env DEEPMP_EDGE_ZOO)."),
+    timings: bool = typer.Option(False, "--timings", help="Record the stage durations (ms) in the file's optional "
+                                                          "'timings' field (the file is otherwise deterministic)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Plan a verified, timed trajectory from one RGB-D frame.
 
+    Example: deepmp-edge plan frame.png depth.npy --start 0,-0.785,0,-2.356,0,1.571,0.785 --out plan.json
+
     Exit codes: 0 safe plan written; 2 bad input or usage; 3 refused (unsafe, infeasible, out of
-    distribution). A refused or failed run writes no file.
+    distribution). A refused or failed run writes and replaces no file.
     """
     import numpy as np
 
-    from deepmp_edge.planning.perception import DetectionError
-    from deepmp_edge.planning.planner import OutOfDistribution, Planner
-    from deepmp_edge.core.robot import IKError
-    from deepmp_edge.core.validate import InputError
-    from deepmp_edge.io.zoo import ZooError
+    from deepmp_edge.io.inputs import ENCODINGS, read_depth, read_image
+    from deepmp_edge.io.outputs import Staged, check_outputs
+    from deepmp_edge.planning.planner import Planner
 
-    from deepmp_edge import safety
+    # everything the caller gave is checked before any work
+    if task not in PLAN_TASKS:
+        raise InputError(f"--task: expected one of {', '.join(PLAN_TASKS)}, got {task!r}")
+    if encoding not in ENCODINGS:
+        raise InputError(f"--encoding: expected one of {', '.join(ENCODINGS)}, got {encoding!r}")
+    check_outputs({"--out": out, "--plot": plot}, inputs=(image, depth), suffixes={"--plot": (".png",)})
+    start_state = None if start is None else np.array(_parse_floats(start, 7, "--start"))
+    tgt = None if target is None else np.array(_parse_floats(target, 2, "--target"))
+    if task != "wpp" and (target is not None or path is not None):
+        raise InputError("--target and --path apply to --task wpp only")
+    if task == "exam" and start is not None:
+        raise InputError("--start: the exam starts at HOME (its first segment reaches from there)")
 
-    try:
-        planner = Planner(model=model, zoo_dir=zoo, threads=threads)
-        intr = planner.intrinsics("rtp")
-        from deepmp_edge.io.inputs import read_depth, read_image
+    planner = Planner(model=model, zoo_dir=zoo, threads=threads)
+    intr = planner.intrinsics("rtp")
+    img = read_image(image, intr, encoding=encoding)
+    dep = read_depth(depth, intr)
+    if task == "exam":
+        from deepmp_edge.planning.exam import plan_exam
 
-        img = read_image(image, intr)
-        dep = read_depth(depth, intr)
-        start_state = None if start is None else np.array(_parse_floats(start, 7, "start"))
-        tgt = None if target is None else np.array(_parse_floats(target, 2, "target"))
-        if task == "exam":
-            from deepmp_edge.planning.exam import plan_exam
+        plans, skipped = plan_exam(planner, img, dep)
+    else:
+        plans, skipped = [planner.plan(img, dep, task=task, target=tgt, path=path, start_state=start_state)], []
 
-            plans, skipped = plan_exam(planner, img, dep)
-        else:
-            plans, skipped = [planner.plan(img, dep, task=task, target=tgt, path=path, start_state=start_state)], []
-    except (InputError, ValueError) as exc:
-        raise fail(str(exc), EXIT_BAD_INPUT) from None
-    except OutOfDistribution as exc:
-        raise fail(f"refused: {exc}", EXIT_REFUSED) from None
-    except safety.PlanRefused as exc:
-        raise fail(f"refused: {exc}", EXIT_REFUSED) from None
-    except (DetectionError, IKError) as exc:
-        raise fail(f"refused: {exc}", EXIT_REFUSED) from None
-    except ZooError as exc:  # a missing or tampered model file: nothing may be planned with it
-        raise fail(f"refused: {exc}", EXIT_REFUSED) from None
+    from deepmp_edge.planning.plan_file import plans_document
+    from deepmp_edge.safety.plan_io import plan_json
 
-    from deepmp_edge.planning.plan_file import write_plans
+    data = plan_json(plans_document(plans, skipped, timings=timings))
+    with Staged() as st:  # nothing is renamed into place unless every output was made
+        st.write_bytes(out, data)
+        if plot is not None:
+            from deepmp_edge.planning.plot import plot_plan
 
-    write_plans(out, plans, skipped)
-    if plot is not None:
-        from deepmp_edge.planning.plot import plot_plan
-
-        plot_plan(plot, img, plans)
+            plot_plan(st.temp(plot), img, plans)
+        st.commit()
+    if start is None and task in ("rtp", "exam"):  # after success: a failure prints its one line only
+        typer.echo("warning: no --start given: planned from HOME; on a robot pass its measured joint state",
+                   err=True)
     if as_json:
         typer.echo(json.dumps({"out": str(out), "segments": [p.extra() | {"duration": p.duration} for p in plans],
-                                "skipped": skipped}))
+                               "skipped": skipped}))
     else:
         for p in plans:
-            typer.echo(_summary(p, None))
+            typer.echo(_summary(p))
         for s in skipped:
             typer.echo(f"wedge path {s['path']} left out: {s['reason']}")
         typer.echo(f"written {out}" + (f" and {plot}" if plot else ""))
@@ -116,14 +138,13 @@ def demo_command(
     seed: int = typer.Option(7, help="Seed of the simulated scenes."),
     model: str = typer.Option("cnn_residual", help="Zoo model to plan with."),
 ) -> None:
-    """Simulate one scene of each task with the dataset renderer and plan it: the embedded default."""
+    """Simulate one scene of each task with the dataset renderer and plan it: the embedded default.
+
+    Example: deepmp-edge demo --out out/demo --seed 7
+    """
     from deepmp_edge.demo import run_demo
 
-    try:
-        lines = run_demo(out, seed=seed, model=model)
-    except Exception as exc:  # a demo that fails must say why in one line
-        raise fail(f"demo failed: {type(exc).__name__}: {exc}", 1) from None
-    for line in lines:
+    for line in run_demo(out, seed=seed, model=model):
         typer.echo(line)
 
 

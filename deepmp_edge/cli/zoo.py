@@ -1,7 +1,10 @@
-"""``deepmp-edge export`` and ``deepmp-edge verify``: build and check the model zoo.
+"""``deepmp-edge export``, ``deepmp-edge verify`` and ``deepmp-edge zoo``: build, check and trust a zoo.
 
-``export`` needs the training extra (torch), imported inside the command; ``verify`` runs on the
-torch-free runtime and adds a torch comparison when torch and the model's checkpoint are present.
+``export`` needs the training extra (torch), imported inside the command; it writes a new zoo
+folder, or installs into an existing one only with ``--replace`` after the quality gate of
+:mod:`deepmp_edge.export.zoo_install`. ``verify`` runs on the torch-free runtime and adds a torch
+comparison when torch and the model's checkpoint are present. ``zoo keygen|sign|embed-cards``
+manage the Ed25519 signature of the manifest (:mod:`deepmp_edge.io.signing`).
 """
 
 from __future__ import annotations
@@ -14,11 +17,12 @@ import typer
 
 from deepmp_edge.io.zoo import TASK_DATASET as _DATASET
 from deepmp_edge.io.zoo import TASK_MODELS as _MODELS
-from deepmp_edge.io.zoo import ZOO_DIR, ZooError, load_manifest, verify_model
+from deepmp_edge.io import signing
+from deepmp_edge.io.zoo import ZOO_DIR, UntrustedZooError, ZooError, load_manifest, verify_model
 
 __all__ = ["register"]
 
-EXIT_REFUSED = 3  # deepmp_edge.cli.EXIT_REFUSED (not imported here: cli imports this module)
+from deepmp_edge.core.errors import EXIT_REFUSED  # noqa: E402 (the one definition of the exit codes)
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
@@ -40,22 +44,74 @@ def _list_models(zoo_dir: Path) -> None:
             typer.echo(f"{name:<14} {task:<5} {mid:<18} {'yes' if mid in have else 'no'}")
 
 
-def export(
-    model: Optional[str] = typer.Option(None, "--model", "-m", help="cnn, cnn_residual, fc, pointnet, ddmp, or all"),
-    task: str = typer.Option("rtp", "--task", "-t", help="rtp (RTP-RGBD) or wpp"),
-    data: Optional[Path] = typer.Option(None, "--data", help="dataset folder (generated into data/ when omitted)"),
-    epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="maximum epochs (default 150 rtp / 200 wpp)"),
-    seed: int = typer.Option(0, "--seed", help="seed of the split and the training"),
-    split: str = typer.Option("random", "--split", help="random (85/15) or WPP1 ... WPP10"),
-    minutes: Optional[float] = typer.Option(4.0, "--minutes", help="wall-time cap per network (0: none)"),
-    ae_epochs: int = typer.Option(60, "--ae-epochs", min=1, help="maximum autoencoder epochs"),
-    zoo_dir: Path = typer.Option(ZOO_DIR, "--zoo", help="zoo folder to update"),
-    checkpoints: Optional[Path] = typer.Option(None, "--checkpoints", help="checkpoint folder (default checkpoints/)"),
-    list_: bool = typer.Option(False, "--list", help="list the model names and exit"),
-) -> None:
-    """Train a model (its task's autoencoder first), export it to ONNX, verify it, update the zoo.
+#: Where ``export`` writes by default: a new zoo folder, never the committed zoo.
+DEFAULT_EXPORT_DIR = Path("zoo-new")
 
-    Exit codes: 0 ok; 2 bad input; 3 the exported graph failed its checks.
+
+def _new_metrics(prepared, opts, onnx_path: Path) -> dict:  # noqa: ANN001 (export.zoo_build.TaskData)
+    """Test metrics of ``onnx_path`` on the split ``build`` used (the same held-out samples)."""
+    from deepmp_edge.core.splits import make_split
+    from deepmp_edge.export.zoo_install import evaluate_onnx
+
+    test = make_split(opts.split, prepared.groups, prepared.paths, opts.seed).test
+    src = {"image": prepared.images, "target": prepared.targets, "points": prepared.points, "start": prepared.starts}
+    inputs = {k: v[test] for k, v in src.items() if v is not None}
+    return evaluate_onnx(onnx_path, inputs, prepared.truth[test], prepared.groups[test])
+
+
+def _install_gated(name: str, task: str, prepared, opts, target: Path, build_into) -> dict:  # noqa: ANN001
+    """Build into a staging zoo beside ``target``, gate against ``target``'s model, install."""
+    import shutil
+    import tempfile
+
+    from deepmp_edge.export.zoo_install import install, quality_gate
+    from deepmp_edge.io.zoo import load_model
+
+    mid = f"{name}-{task}"
+    old_card = load_manifest(target, check_signature=False)["models"].get(mid)
+    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}-staging-", dir=target.resolve().parent))
+    try:
+        card = build_into(staging)
+        new_m = old_m = None
+        try:
+            new_m = _new_metrics(prepared, opts, staging / card["file"])
+            if old_card is not None:
+                load_model(mid, target)  # sha256 (and signature) checked before it is run
+                old_m = _new_metrics(prepared, opts, target / old_card["file"])
+        except (ValueError, ZooError) as exc:  # the old model cannot run on these samples
+            typer.echo(f"{mid}: comparing the cards' own test metrics ({exc})", err=True)
+            new_m = old_m = None
+        result = quality_gate(card, old_card, new_m, old_m)
+        typer.echo(result.table())
+        if not result.passed:
+            raise fail(f"{mid}: quality gate failed, {target} left unchanged: " + "; ".join(result.failures), EXIT_REFUSED)
+        return install(staging, target, mid)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def export(
+    model: Optional[str] = typer.Option(None, "--model", "-m", help="Network: cnn, cnn_residual, fc, pointnet, ddmp, or all (fc and pointnet: rtp only). Required unless --list."),
+    task: str = typer.Option("rtp", "--task", "-t", help="Task: rtp (RTP-RGBD, home -> nipple) or wpp (wedge paths)."),
+    data: Optional[Path] = typer.Option(None, "--data", help="Dataset folder (default: data/rtp-rgbd or data/wpp, generated there (paper size) when absent)."),
+    epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Maximum training epochs of the head (default: 150 rtp / 200 wpp)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the split and the training."),
+    split: str = typer.Option("random", "--split", help="Train/test split: random (85/15, stratified) or WPP1 ... WPP10 (wpp only)."),
+    minutes: Optional[float] = typer.Option(4.0, "--minutes", min=0, help="Wall-time cap per network, minutes (0: none)."),
+    ae_epochs: int = typer.Option(60, "--ae-epochs", min=1, help="Maximum autoencoder epochs."),
+    zoo_dir: Path = typer.Option(DEFAULT_EXPORT_DIR, "--zoo", help="Zoo folder to write. A new folder unless --replace."),
+    replace: bool = typer.Option(False, "--replace", help="Install into the existing zoo --zoo, replacing the model there if it passes the quality gate (test AveED and AveMSE no worse than the replaced model's +10 % + 2 mm / + 1e-4 rad^2 on the same test samples, OOD threshold finite, <= 0.05 and <= 3 x the replaced one)."),
+    key: Optional[Path] = typer.Option(None, "--key", envvar=signing.SIGNING_KEY_ENV, help=f"Ed25519 private key (PEM) to sign the written zoo with (env {signing.SIGNING_KEY_ENV}; default: leave it unsigned, which plan and verify refuse)."),
+    checkpoints: Optional[Path] = typer.Option(None, "--checkpoints", help="Checkpoint folder for the torch side of verify (default: checkpoints/)."),
+    list_: bool = typer.Option(False, "--list", help="List the model names and exit."),
+) -> None:
+    """Train a model (its task's autoencoder first), export it to ONNX, verify it, write a zoo.
+
+    Writes a NEW zoo folder (default zoo-new/); an existing zoo is only changed with --replace, after the quality gate passes (otherwise nothing is changed and the comparison is printed). Every .onnx carries its card in metadata_props. Sign the result with --key (or later with `deepmp-edge zoo sign`) and point DEEPMP_EDGE_ZOO at it to plan with it.
+
+    Example: deepmp-edge export -m cnn_residual -t rtp --data data/rtp-rgbd --zoo zoo-lab --key lab.pem
+
+    Exit codes: 0 ok; 2 bad input (an existing zoo without --replace); 3 the graph failed its checks or the quality gate.
     """
     if list_:
         _list_models(zoo_dir)
@@ -68,6 +124,16 @@ def export(
     for name in names:
         if name not in _MODELS[task]:
             raise fail(f"--model: {name!r} is not trained for task {task} (have {', '.join(_MODELS[task])}, or all)")
+    existing = (zoo_dir / "manifest.json").is_file()
+    if existing and not replace:
+        raise fail(
+            f"--zoo: {zoo_dir} is an existing zoo; export writes a new folder (pass --zoo NEW_DIR), "
+            "or pass --replace to install into it after the quality gate"
+        )
+    if not existing and zoo_dir.is_dir() and any(zoo_dir.iterdir()):
+        raise fail(f"--zoo: {zoo_dir} is a non-empty folder without a manifest (not a zoo); name a new folder")
+    if key is not None:
+        signing.load_private_key(key)  # a bad key fails before any training
     try:
         from deepmp_edge.export.onnx_export import ExportError
         from deepmp_edge.export.zoo_build import CHECKPOINT_DIR, BuildOptions, build, prepare
@@ -105,8 +171,15 @@ def export(
         bar.update(1)
 
     for name in names:
+
+        def build_into(folder: Path, name: str = name) -> dict:
+            return build(name, prepared, opts, zoo_dir=folder, checkpoint_dir=checkpoints or CHECKPOINT_DIR, on_epoch=on_epoch)
+
         try:
-            card = build(name, prepared, opts, zoo_dir=zoo_dir, checkpoint_dir=checkpoints or CHECKPOINT_DIR, on_epoch=on_epoch)
+            if existing:
+                card = _install_gated(name, task, prepared, opts, zoo_dir, build_into)
+            else:
+                card = build_into(zoo_dir)
         except ExportError as exc:
             raise fail(str(exc), EXIT_REFUSED)
         except ValueError as exc:
@@ -122,22 +195,60 @@ def export(
             f"{t['epochs_run']} epochs (best {t['best_epoch']}, {t['stopped']}), {t['wall_s']:.0f} s; "
             f"parity {card['parity_max_abs']:.1e}; wrote {zoo_dir / card['file']}"
         )
+    if key is not None:
+        signing.sign_manifest(zoo_dir, key)
+        typer.echo(f"signed {zoo_dir / signing.SIGNATURE_FILE} with key {signing.key_id(signing.load_private_key(key).public_key())}")
+    else:
+        typer.echo(
+            f"{zoo_dir} is unsigned: plan and verify refuse it until `deepmp-edge zoo sign --key KEYFILE --zoo {zoo_dir}` "
+            f"and the key is trusted (${signing.ZOO_KEY_ENV})"
+        )
+
+
+def _trust(zoo_keys: Optional[List[str]]) -> None:
+    """Add ``--zoo-key`` values to the trusted keys of this process (``$DEEPMP_EDGE_ZOO_KEY``)."""
+    import os
+
+    if zoo_keys:
+        for k in zoo_keys:
+            signing.load_public_key(k)  # a bad key is bad input, before anything is read
+        os.environ[signing.ZOO_KEY_ENV] = os.pathsep.join([*zoo_keys, os.environ.get(signing.ZOO_KEY_ENV, "")]).strip(os.pathsep)
+
+
+_ZOO_KEY_HELP = (
+    "Trust this lab public key (file: PEM or one base64 line, or the base64 key itself) besides "
+    f"the project's key and ${signing.ZOO_KEY_ENV}; repeatable."
+)
 
 
 def verify(
-    names: Optional[List[str]] = typer.Argument(None, help="model ids (default: every model in the manifest)"),
-    zoo_dir: Path = typer.Option(ZOO_DIR, "--zoo", help="zoo folder"),
-    as_json: bool = typer.Option(False, "--json", help="print JSON instead of a table"),
-    no_torch: bool = typer.Option(False, "--no-torch", help="skip the torch comparison even when torch is installed"),
+    names: Optional[List[str]] = typer.Argument(None, help="Model ids, e.g. cnn_residual-rtp (default: every model in the manifest)."),
+    zoo_dir: Path = typer.Option(ZOO_DIR, "--zoo", help="Zoo folder (default: $DEEPMP_EDGE_ZOO or the committed zoo)."),
+    zoo_key: Optional[List[str]] = typer.Option(None, "--zoo-key", help=_ZOO_KEY_HELP),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    no_torch: bool = typer.Option(False, "--no-torch", help="Skip the torch comparison even when torch is installed."),
 ) -> None:
-    """Check every model's sha256, run its golden inputs through onnxruntime, compare with torch.
+    """Check a zoo: manifest signature, sha256s, embedded cards, golden outputs, torch.
 
-    Exit codes: 0 all ok; 2 bad input (no manifest, unknown id); 3 a mismatch or a tampered file.
+    Checks the manifest's Ed25519 signature (project key, $DEEPMP_EDGE_ZOO_KEY, --zoo-key), every model's sha256 and the card inside its .onnx, runs its golden inputs through onnxruntime (within 1e-5, relative above magnitude 1) and, where torch and checkpoints/<id>.pt exist, compares with torch.
+
+    Example: deepmp-edge verify cnn_residual-rtp --zoo zoo-lab --zoo-key lab.pem.pub
+
+    Exit codes: 0 all ok; 2 bad input (no manifest, unknown id, bad key); 3 unsigned, untrusted or tampered zoo, or a mismatch.
     """
     try:
+        _trust(zoo_key)
+    except Exception as exc:  # InputError from the key loader
+        raise fail(str(exc))
+    try:
         have = load_manifest(zoo_dir)["models"]
+    except UntrustedZooError as exc:
+        raise fail(f"refused: {exc}", EXIT_REFUSED)
     except ZooError as exc:
         raise fail(str(exc))
+    signer = signing.check_manifest_signature(zoo_dir)
+    if not as_json:
+        typer.echo(f"manifest signed by key {signer.key_id} ({'the project key' if signer.project else 'a trusted lab key'})")
     ids = list(names) if names else sorted(have)
     unknown = [i for i in ids if i not in have]
     if unknown:
@@ -173,7 +284,90 @@ def verify(
         raise typer.Exit(EXIT_REFUSED)
 
 
+zoo_app = typer.Typer(
+    help=(
+        "Trust in a model zoo: Ed25519 keys and manifest signatures, cards inside the .onnx files.\n\n"
+        f"plan and verify refuse a zoo whose manifest.json is not signed (manifest.sig.json) by the project key "
+        f"or a lab key named by ${signing.ZOO_KEY_ENV}.\n\n"
+        "Exit codes: 0 ok; 2 bad input (missing key or manifest); 3 refused (untrusted zoo)."
+    ),
+    no_args_is_help=True,
+)
+
+
+@zoo_app.command("keygen")
+def keygen_cmd(
+    out: Path = typer.Argument(..., help="Private-key file to create (PEM, mode 0600); the public key goes to OUT.pub."),
+) -> None:
+    """Make a lab's Ed25519 key pair (never overwrites).
+
+    Example: deepmp-edge zoo keygen ~/.config/deepmp-edge/lab.pem
+    """
+    try:
+        key, pub = signing.generate_key(out)
+    except Exception as exc:  # InputError: exists
+        raise fail(str(exc))
+    typer.echo(f"private key {key} (keep it off the robot PC)\npublic key  {pub}: trust it with {signing.ZOO_KEY_ENV}={pub}")
+
+
+@zoo_app.command("sign")
+def sign_cmd(
+    key: Path = typer.Option(..., "--key", help="Ed25519 private key (PKCS#8 PEM, e.g. from `zoo keygen` or `openssl genpkey -algorithm ed25519`)."),
+    zoo_dir: Path = typer.Option(ZOO_DIR, "--zoo", help="Zoo folder whose manifest.json is signed (default: $DEEPMP_EDGE_ZOO or the committed zoo)."),
+) -> None:
+    """Sign a zoo's manifest.json with a lab key: writes manifest.sig.json beside it.
+
+    Every model file's sha256 is checked against the manifest first: only a consistent zoo is signed. The robot then trusts the lab's public key through DEEPMP_EDGE_ZOO_KEY.
+
+    Example: deepmp-edge zoo sign --key lab.pem --zoo zoo-lab
+    """
+    from deepmp_edge.io.zoo import TamperedModelError, sha256_file
+
+    try:
+        priv = signing.load_private_key(key)
+        cards = load_manifest(zoo_dir, check_signature=False)["models"]
+    except Exception as exc:  # InputError, ZooError: nothing to sign
+        raise fail(str(exc))
+    for mid, card in cards.items():
+        for name, sha in ((card["file"], card["sha256"]), (card["golden"]["file"], card["golden"]["sha256"])):
+            path = zoo_dir / name
+            actual = sha256_file(path) if path.is_file() else "missing"
+            if actual != sha:
+                raise fail(f"refused: {TamperedModelError(path, sha, actual)}; not signed", EXIT_REFUSED)
+    out = signing.sign_manifest(zoo_dir, priv)
+    typer.echo(f"signed {len(cards)} model(s): {out} (key {signing.key_id(priv.public_key())})")
+
+
+@zoo_app.command("embed-cards")
+def embed_cards_cmd(
+    zoo_dir: Path = typer.Option(ZOO_DIR, "--zoo", help="Zoo folder (default: $DEEPMP_EDGE_ZOO or the committed zoo)."),
+    key: Optional[Path] = typer.Option(None, "--key", envvar=signing.SIGNING_KEY_ENV, help=f"Private key to re-sign the updated manifest with (env {signing.SIGNING_KEY_ENV})."),
+) -> None:
+    """Write every model's card into its .onnx metadata_props and update the sha256s (needs onnx).
+
+    The manifest must be trusted first; it changes, so it is re-signed with --key (or must be signed again with `zoo sign`).
+
+    Example: deepmp-edge zoo embed-cards --zoo zoo-lab --key lab.pem
+    """
+    try:
+        from deepmp_edge.export.zoo_install import embed_cards
+    except ImportError as exc:
+        raise fail(f"embed-cards needs the training extra (onnx): {exc}")
+    try:
+        ids = embed_cards(zoo_dir)
+    except UntrustedZooError as exc:
+        raise fail(f"refused: {exc}", EXIT_REFUSED)
+    except ZooError as exc:
+        raise fail(str(exc))
+    typer.echo(f"embedded the cards of {', '.join(ids)}")
+    if key is not None:
+        typer.echo(f"signed {signing.sign_manifest(zoo_dir, key)}")
+    else:
+        typer.echo(f"{zoo_dir / 'manifest.json'} changed: sign it again with `deepmp-edge zoo sign --key KEYFILE`")
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``export`` and ``verify`` to the ``deepmp-edge`` app."""
+    """Add ``export``, ``verify`` and the ``zoo`` group to the ``deepmp-edge`` app."""
     app.command("export")(export)
     app.command("verify")(verify)
+    app.add_typer(zoo_app, name="zoo")

@@ -76,7 +76,7 @@ def load_npy(
     p = Path(path)
     hshape, dtype, _ = npy_header(p, what=what)
     if shape is not None and hshape != tuple(shape):
-        raise InputError(f"{p}: expected shape {tuple(shape)}, got {hshape} (from the .npy header)")
+        raise InputError(f"{p}: expected {what} shape {tuple(shape)}, got {hshape} (from the .npy header)")
     nbytes = int(np.prod(hshape, dtype=np.float64)) * dtype.itemsize
     if nbytes > max_bytes:
         raise InputError(f"{p}: {what} of shape {hshape} {dtype} is {nbytes / 2**20:.0f} MiB, over the "

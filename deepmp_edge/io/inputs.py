@@ -3,13 +3,18 @@
 Rules (each failure raises :class:`~deepmp_edge.core.validate.InputError` with a one-line message
 naming the file or argument):
 
-- image: a readable 8-bit colour file (PNG, JPEG, ...) or an array, 3 channels (an alpha channel is
-  dropped), exactly the resolution of the camera intrinsics in use (640x480 for the zoo's D435i;
-  other cameras need their own intrinsics, since the models were trained on that view).
-- depth: a ``.npy`` loaded with ``allow_pickle=False``, 2-D and the image's size, either float
-  metres or uint16 millimetres (the RealSense raw format, converted with a 1 mm scale); finite;
-  0 marks invalid pixels; valid pixels within ``DEPTH_RANGE`` metres; at least
-  ``MIN_VALID_FRACTION`` of pixels valid.
+- image: an 8-bit colour PNG or JPEG file or an array, 3 channels (an alpha channel is dropped),
+  exactly the resolution of the camera intrinsics in use (640x480 for the zoo's D435i; other
+  cameras need their own intrinsics, since the models were trained on that view). A file's size
+  and format are read from its header before any pixel is decoded. Arrays are RGB (ROS
+  ``rgb8``) unless ``encoding="bgr8"`` (cv_bridge's default for RealSense colour) is given;
+  files are decoded to true colours, ``encoding="bgr8"`` for a file whose channels were saved
+  swapped.
+- depth: a ``.npy`` whose header is read and bounded first (shape must be the image's), loaded
+  with ``allow_pickle=False``; 2-D, either float metres or uint16 millimetres (the RealSense raw
+  format, converted with a 1 mm scale). Invalid pixels follow ROS (REP 118): 0 in either format,
+  and NaN / +-Inf in float depth; all become 0 (invalid) in the result. Valid pixels lie within
+  ``DEPTH_RANGE`` metres; at least ``MIN_VALID_FRACTION`` of pixels are valid.
 """
 
 from __future__ import annotations
@@ -22,16 +27,25 @@ from deepmp_edge.core.camera import Intrinsics
 from deepmp_edge.core.validate import InputError
 from deepmp_edge.io.files import load_image, load_npy
 
-__all__ = ["DEPTH_RANGE", "MIN_VALID_FRACTION", "check_image", "check_depth", "read_image", "read_depth"]
+__all__ = [
+    "DEPTH_RANGE", "MIN_VALID_FRACTION", "ENCODINGS", "check_image", "check_depth", "read_image", "read_depth",
+]
 
 #: Plausible depth of valid pixels, metres (the D435i's working range at the home pose).
 DEPTH_RANGE = (0.1, 3.0)
 #: Fewer valid depth pixels than this fraction means a blocked or broken sensor.
 MIN_VALID_FRACTION = 0.3
+#: ROS ``sensor_msgs/Image`` colour encodings accepted.
+ENCODINGS = ("rgb8", "bgr8")
 
 
-def check_image(image: np.ndarray, intr: Intrinsics, name: str = "image") -> np.ndarray:
-    """Validate an RGB image array; returns uint8 (H, W, 3) (alpha dropped)."""
+def check_image(image: np.ndarray, intr: Intrinsics, name: str = "image", encoding: str = "rgb8") -> np.ndarray:
+    """Validate a colour image array (H, W, 3|4) uint8; returns RGB uint8 (H, W, 3) (alpha dropped).
+
+    ``encoding`` is the channel order of ``image``: 'rgb8' (default) or 'bgr8' (reordered to RGB).
+    """
+    if encoding not in ENCODINGS:
+        raise InputError(f"encoding: expected one of {', '.join(ENCODINGS)}, got {encoding!r}")
     img = np.asarray(image)
     if img.dtype != np.uint8:
         raise InputError(f"{name}: expected an 8-bit colour image, got dtype {img.dtype}")
@@ -42,11 +56,14 @@ def check_image(image: np.ndarray, intr: Intrinsics, name: str = "image") -> np.
             f"{name}: expected {intr.width}x{intr.height} (the camera's resolution), "
             f"got {img.shape[1]}x{img.shape[0]}"
         )
-    return np.ascontiguousarray(img[:, :, :3])
+    return np.ascontiguousarray(img[:, :, 2::-1] if encoding == "bgr8" else img[:, :, :3])
 
 
 def check_depth(depth: np.ndarray, intr: Intrinsics, name: str = "depth") -> np.ndarray:
-    """Validate a depth array; returns float32 metres (H, W) with 0 for invalid pixels."""
+    """Validate a depth array (H, W); returns float32 metres (H, W) with 0 for invalid pixels.
+
+    uint16 is millimetres (0 invalid); float is metres with 0, NaN and +-Inf invalid (REP 118).
+    """
     d = np.asarray(depth)
     if d.dtype == np.uint16:
         d = d.astype(np.float32) / 1000.0
@@ -56,8 +73,7 @@ def check_depth(depth: np.ndarray, intr: Intrinsics, name: str = "depth") -> np.
         raise InputError(f"{name}: expected float metres or uint16 millimetres, got dtype {d.dtype}")
     if d.shape != (intr.height, intr.width):
         raise InputError(f"{name}: expected shape ({intr.height}, {intr.width}) like the image, got {d.shape}")
-    if not np.all(np.isfinite(d)):
-        raise InputError(f"{name}: contains {int(np.size(d) - np.isfinite(d).sum())} NaN or infinite value(s)")
+    d = np.where(np.isfinite(d), d, np.float32(0.0))  # REP 118: NaN / +-Inf mark invalid pixels
     if np.any(d < 0):
         raise InputError(f"{name}: contains negative depth values")
     valid = d > 0
@@ -73,13 +89,20 @@ def check_depth(depth: np.ndarray, intr: Intrinsics, name: str = "depth") -> np.
     return d
 
 
-def read_image(path: str | Path, intr: Intrinsics) -> np.ndarray:
-    """Read and validate an RGB image file; errors name the file."""
+def read_image(path: str | Path, intr: Intrinsics, encoding: str = "rgb8") -> np.ndarray:
+    """Read and validate a PNG/JPEG colour file (size from its header first); RGB uint8 (H, W, 3).
+
+    ``encoding='bgr8'`` swaps the channels of a file whose colours were written swapped.
+    """
     p = Path(path)
-    return check_image(load_image(p), intr, name=str(p))
+    img = load_image(p, size=(intr.width, intr.height))
+    return check_image(img, intr, name=str(p), encoding=encoding)
 
 
 def read_depth(path: str | Path, intr: Intrinsics) -> np.ndarray:
-    """Read (never unpickling) and validate a depth ``.npy``; errors name the file."""
+    """Read and validate a depth ``.npy`` (header shape checked first, never unpickled); (H, W) metres.
+
+    The one depth loader of ``plan`` and ``verify-plan``; errors name the file.
+    """
     p = Path(path)
-    return check_depth(load_npy(p, what="depth"), intr, name=str(p))
+    return check_depth(load_npy(p, what="depth", shape=(intr.height, intr.width)), intr, name=str(p))

@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["write_plans", "concatenate"]
+__all__ = ["write_plans", "plans_document", "concatenate"]
 
 
 @dataclass(frozen=True)
@@ -63,12 +63,31 @@ def concatenate(plans: Sequence[object]) -> tuple[_Timeline, list[dict]]:
     return timeline, segs
 
 
-def write_plans(path: str | Path, plans: Sequence[object], skipped: Sequence[dict] = ()) -> None:
-    """Write one segment, or an examination's segments (and the wedge paths it left out), atomically."""
+def plans_document(plans: Sequence[object], skipped: Sequence[dict] = (), timings: bool = False) -> dict:
+    """The plan-file dict of one segment, or of an examination's segments and left-out wedge paths.
+
+    Deterministic for identical inputs (stage durations only under ``timings``, apart).
+    """
     from deepmp_edge import safety
 
+    if not plans:
+        raise ValueError("plans: expected at least one segment")
     if len(plans) == 1 and not skipped:
-        safety.write_plan(path, plans[0].safe, plans[0].extra())
-        return
-    timeline, segments = concatenate(plans)
-    safety.write_plan(path, timeline, {"task": "exam", "segments": segments, "skipped": list(skipped)})
+        d = safety.plan_io.plan_to_dict(plans[0].safe, plans[0].extra(), timings)
+    else:
+        timeline, segments = concatenate(plans)
+        d = safety.plan_io.plan_to_dict(timeline, {"task": "exam", "segments": segments, "skipped": list(skipped)},
+                                        timings)
+    safety.validate_plan_dict(d)
+    return d
+
+
+def write_plans(path: str | Path, plans: Sequence[object], skipped: Sequence[dict] = (), timings: bool = False) -> None:
+    """Write one segment, or an examination's segments (and the wedge paths it left out), atomically."""
+    from deepmp_edge import safety
+    from deepmp_edge.io.outputs import Staged
+
+    data = safety.plan_io.plan_json(plans_document(plans, skipped, timings))
+    with Staged() as st:
+        st.write_bytes(path, data)
+        st.commit()

@@ -1,12 +1,12 @@
 """Demonstration datasets: a simulated palpation scene that writes the paper's datasets
 (RTP-RGBD, WPP, RTP-RGB) in their original on-disk layout, and readers for that layout.
 
-Modules: :mod:`.scene` (table and analytic phantom), :mod:`.render` (CPU RGB-D renderer),
-:mod:`.demos` (trajectory synthesis), :mod:`.layout` (reader), :mod:`.generate` (writer),
-:mod:`.sheet` (contact sheet).
+Modules: :mod:`.phantom` (table and analytic phantom), :mod:`.render` (CPU RGB-D renderer),
+:mod:`.demonstrations` (trajectory synthesis), :mod:`.layout` (reader), :mod:`.generate` (writer),
+:mod:`.sheet` (contact sheet), :mod:`.dome` (the synthetic dome scene of the safety tests).
 """
 
-from deepmp_edge.sim.generate import GENERATOR_VERSION, PAPER_SIZES, generate, plan
+from deepmp_edge.sim.generate import GENERATOR_VERSION, PAPER_SIZES, generate, sample_specs
 from deepmp_edge.sim.layout import KINDS, Dataset, DatasetError, detect_kind, load_dataset
 
 __all__ = [
@@ -18,5 +18,5 @@ __all__ = [
     "detect_kind",
     "generate",
     "load_dataset",
-    "plan",
+    "sample_specs",
 ]

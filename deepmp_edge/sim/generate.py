@@ -45,7 +45,7 @@ from deepmp_edge.sim.layout import ROMAN
 from deepmp_edge.sim.render import render
 from deepmp_edge.sim.phantom import Phantom
 
-__all__ = ["GENERATOR_VERSION", "PAPER_SIZES", "SampleSpec", "plan", "generate", "allocate"]
+__all__ = ["GENERATOR_VERSION", "PAPER_SIZES", "SampleSpec", "sample_specs", "generate", "allocate"]
 
 #: Bump when any generated file changes for the same (name, seed, samples).
 GENERATOR_VERSION = "1.1"
@@ -92,7 +92,7 @@ def allocate(total: int, weights: list[float]) -> list[int]:
     return out.tolist()
 
 
-def plan(name: str, samples: int | None = None) -> list[SampleSpec]:
+def sample_specs(name: str, samples: int | None = None) -> list[SampleSpec]:
     """The samples of dataset ``name`` (paper sizes by default), spread over all groups."""
     if name not in PAPER_SIZES:
         raise ValueError(f"name: expected one of {sorted(PAPER_SIZES)}, got {name!r}")
@@ -323,7 +323,7 @@ def generate(
     -------
     path : the written directory
     """
-    specs = plan(name, samples)
+    specs = sample_specs(name, samples)
     out = Path(out_dir)
     if out.exists() and not overwrite and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"out_dir: {out} already exists and is not empty (pass overwrite)")
