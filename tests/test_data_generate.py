@@ -185,7 +185,7 @@ def test_same_seed_gives_identical_files_and_another_seed_differs(tmp_path):
     assert (a / "color_img" / "A_001.png").read_bytes() != (c / "color_img" / "A_001.png").read_bytes()
 
 
-def test_plan_spreads_small_sets_over_every_group():
+def test_sample_specs_spread_small_sets_over_every_group():
     assert [len(sample_specs(k)) for k in ("rtp-rgbd", "wpp", "rtp-rgb")] == [545, 868, 500]
     assert {s.group for s in sample_specs("rtp-rgbd", 4)} == {"A", "B", "C", "D"}
     assert [sum(s.group == g for s in sample_specs("rtp-rgbd")) for g in "ABCD"] == [292, 128, 73, 52]
