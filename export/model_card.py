@@ -212,7 +212,7 @@ def render_model_card(manifest: dict) -> str:
 def write_model_card(zoo_dir: str | Path = ZOO_DIR) -> Path:
     """Render the card from ``zoo_dir/manifest.json`` into ``zoo_dir/README.md`` (between the markers)."""
     zoo_dir = Path(zoo_dir)
-    card = render_model_card(load_manifest(zoo_dir))
+    card = render_model_card(load_manifest(zoo_dir, check_signature=False))
     path = zoo_dir / "README.md"
     text = path.read_text() if path.is_file() else "# deepmp-edge model zoo\n\n"
     if BEGIN in text and END in text:

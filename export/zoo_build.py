@@ -40,8 +40,10 @@ from deepmp_edge.core.promp import (
 from deepmp_edge.core.robot import HOME
 from deepmp_edge.core.splits import Split, make_split
 from deepmp_edge.io.zoo import TASK_DATASET, TASK_MODELS, ZOO_DIR, load_manifest, sha256_file
+from deepmp_edge.io.signing import SIGNING_KEY_ENV, sign_manifest
 
 from deepmp_edge.export.model_card import write_model_card
+from deepmp_edge.export.zoo_install import embed_card
 from deepmp_edge.export.losses import dmp_map, mse, promp_map, trajectory_rmse
 from deepmp_edge.export.models import DEPARTURES, Autoencoder, ZooGraph, build_head
 from deepmp_edge.export.onnx_export import (
@@ -416,12 +418,14 @@ def _inputs_of(data: TaskData, onnx_path: Path, idx: np.ndarray) -> dict[str, np
 
 def _update_manifest(zoo_dir: Path, model_id: str, card: dict) -> None:
     path = zoo_dir / "manifest.json"
-    manifest = load_manifest(zoo_dir) if path.is_file() else {"format": 1, "models": {}}
+    manifest = load_manifest(zoo_dir, check_signature=False) if path.is_file() else {"format": 1, "models": {}}
     manifest["models"][model_id] = card
     manifest["models"] = dict(sorted(manifest["models"].items()))
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=1) + "\n")
     tmp.replace(path)
+    if os.environ.get(SIGNING_KEY_ENV):  # a lab that trains on a trusted machine signs as it builds
+        sign_manifest(zoo_dir, os.environ[SIGNING_KEY_ENV])
 
 
 @dataclass(frozen=True)
@@ -568,6 +572,7 @@ def build(
     card["promp_fit"] = promp_fit_summary(data)
     if model != "ddmp":  # d-DMP rolls out from the start state already
         card["metrics_start_conditioned"] = start_conditioned_metrics(onnx_path, data, split)
+    embed_card(onnx_path, model_id, card)  # the file carries its card; sets sha256 and size
     os.replace(onnx_path, onnx_final)
     os.replace(golden_path, golden_final)
     _update_manifest(zoo_dir, model_id, card)

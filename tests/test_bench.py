@@ -9,6 +9,7 @@ max-pooled (3, 32, 32) "bottleneck". Results go to tmp dirs, never to benchmarks
 from __future__ import annotations
 
 import json
+import os
 import re
 from pathlib import Path
 
@@ -128,6 +129,9 @@ def bench_env(tmp_path_factory, tiny_rtp_dir, tiny_wpp_dir) -> dict:
     zoo.mkdir()
     _add_model(zoo, tiny_rtp_dir, "cnn_residual", "rtp")
     _add_model(zoo, tiny_wpp_dir, "cnn", "wpp")
+    from deepmp_edge.io.signing import SIGNING_KEY_ENV, sign_manifest
+
+    sign_manifest(zoo, os.environ[SIGNING_KEY_ENV])  # the test lab's key (conftest), trusted
     return {"root": root, "data": data, "zoo": zoo}
 
 

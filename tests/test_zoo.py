@@ -66,6 +66,14 @@ def built_zoo(tmp_path_factory) -> Path:
     return root
 
 
+def _forge(zoo: Path, manifest: dict, lab_key: Path) -> None:
+    """Write a changed manifest and re-sign it with the trusted lab key (an insider's forgery)."""
+    from deepmp_edge.io.signing import sign_manifest
+
+    (zoo / "manifest.json").write_text(json.dumps(manifest))
+    sign_manifest(zoo, lab_key)
+
+
 @pytest.fixture
 def zoo(built_zoo, tmp_path) -> Path:
     dst = tmp_path / "zoo"
@@ -123,17 +131,22 @@ def test_flipped_byte_in_a_model_file_is_caught(zoo):
     assert verify_model("ddmp-wpp", zoo).ok  # the other model is untouched
 
 
-def test_manifest_sha256_mismatch_is_caught(zoo):
+def test_manifest_sha256_mismatch_is_caught(zoo, lab_zoo_key):
+    from deepmp_edge.io.zoo import UntrustedZooError
+
     manifest = json.loads((zoo / "manifest.json").read_text())
     sha = manifest["models"]["ddmp-wpp"]["sha256"]
     manifest["models"]["ddmp-wpp"]["sha256"] = ("0" if sha[0] != "0" else "1") + sha[1:]
     (zoo / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(UntrustedZooError, match="does not match its signature"):
+        load_model("ddmp-wpp", zoo)
+    _forge(zoo, manifest, lab_zoo_key)  # signed, but the file still differs from its card
     with pytest.raises(TamperedModelError):
         load_model("ddmp-wpp", zoo)
     assert not verify_model("ddmp-wpp", zoo).sha256_ok
 
 
-def test_changed_golden_outputs_fail_verification(zoo):
+def test_changed_golden_outputs_fail_verification(zoo, lab_zoo_key):
     card = load_manifest(zoo)["models"]["cnn_residual-rtp"]
     gpath = zoo / card["golden"]["file"]
     with np.load(gpath) as z:
@@ -142,7 +155,7 @@ def test_changed_golden_outputs_fail_verification(zoo):
     np.savez_compressed(gpath, **arrays)
     manifest = json.loads((zoo / "manifest.json").read_text())
     manifest["models"]["cnn_residual-rtp"]["golden"]["sha256"] = sha256_file(gpath)  # a consistent forgery
-    (zoo / "manifest.json").write_text(json.dumps(manifest))
+    _forge(zoo, manifest, lab_zoo_key)
     res = verify_model("cnn_residual-rtp", zoo)
     assert not res.ok and res.sha256_ok and "trajectory" in res.message
 
@@ -162,10 +175,10 @@ def test_run_validates_its_inputs(zoo):
         load_model("nope-rtp", zoo)
 
 
-def test_other_preprocessing_version_is_refused(zoo):
+def test_other_preprocessing_version_is_refused(zoo, lab_zoo_key):
     manifest = json.loads((zoo / "manifest.json").read_text())
     manifest["models"]["ddmp-wpp"]["preprocess_version"] = -1
-    (zoo / "manifest.json").write_text(json.dumps(manifest))
+    _forge(zoo, manifest, lab_zoo_key)
     with pytest.raises(ZooError, match="preprocessing version"):
         load_model("ddmp-wpp", zoo)
 

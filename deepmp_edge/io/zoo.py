@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.core.preprocess import PREPROCESS_VERSION, image_tensor
+from deepmp_edge.core.errors import Refusal
+from deepmp_edge.io import signing as _signing
 
 __all__ = [
     "ZOO_DIR",
@@ -31,6 +33,7 @@ __all__ = [
     "GOLDEN_TOL",
     "ZooError",
     "TamperedModelError",
+    "UntrustedZooError",
     "ZooModel",
     "VerifyResult",
     "sha256_file",
@@ -39,6 +42,7 @@ __all__ = [
     "load_model",
     "load_golden",
     "verify_model",
+    "embedded_card",
 ]
 
 #: The committed zoo: the package data ``deepmp_edge.zoo`` (``zoo/`` in a source checkout, inside
@@ -59,8 +63,13 @@ GOLDEN_TOL = 1e-5
 _CARD_KEYS = ("file", "sha256", "inputs", "outputs", "golden", "model", "task")
 
 
-class ZooError(Exception):
+class ZooError(Refusal):
     """The zoo is missing, malformed, or a model cannot be used (wrong inputs, version)."""
+
+
+class UntrustedZooError(ZooError, _signing.UntrustedZooError):
+    """The manifest is unsigned, signed by an untrusted key, or changed after signing
+    (:func:`deepmp_edge.io.signing.check_manifest_signature`)."""
 
 
 class TamperedModelError(ZooError):
@@ -93,8 +102,15 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def load_manifest(zoo_dir: str | Path = ZOO_DIR) -> dict:
-    """Read and check ``zoo_dir/manifest.json``.
+def load_manifest(zoo_dir: str | Path = ZOO_DIR, check_signature: bool = True) -> dict:
+    """Read and check ``zoo_dir/manifest.json`` and its Ed25519 signature.
+
+    Parameters
+    ----------
+    check_signature : bool
+        Require ``manifest.sig.json`` by a trusted key (:mod:`deepmp_edge.io.signing`: the
+        project's key or one named by ``$DEEPMP_EDGE_ZOO_KEY``). Only the zoo writers (export,
+        ``zoo sign``) read a manifest without it.
 
     Returns
     -------
@@ -102,15 +118,26 @@ def load_manifest(zoo_dir: str | Path = ZOO_DIR) -> dict:
 
     Raises
     ------
+    UntrustedZooError
+        Unsigned, signed by an untrusted key, or changed after signing.
     ZooError
         Missing file, invalid JSON, unknown format or a card without the required keys.
     """
     path = Path(zoo_dir) / "manifest.json"
     try:
-        manifest = json.loads(path.read_text())
+        data = path.read_bytes()
     except FileNotFoundError:
         raise ZooError(f"{path}: no manifest (build the zoo with `deepmp-edge export`)") from None
-    except (OSError, ValueError) as exc:
+    except OSError as exc:
+        raise ZooError(f"{path}: unreadable manifest ({exc})") from None
+    if check_signature:
+        try:
+            _signing.check_manifest_signature(zoo_dir, data)
+        except _signing.UntrustedZooError as exc:
+            raise UntrustedZooError(str(exc)) from None
+    try:
+        manifest = json.loads(data)
+    except ValueError as exc:
         raise ZooError(f"{path}: unreadable manifest ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
         raise ZooError(f"{path}: expected format {MANIFEST_FORMAT}, got {manifest.get('format') if isinstance(manifest, dict) else type(manifest).__name__}")
@@ -315,4 +342,26 @@ def verify_model(model_id: str, zoo_dir: str | Path = ZOO_DIR, tol: float = GOLD
             bad.append(f"{name} differs by {diff:.2e} (tolerance {tol:.0e} x max(1, max|{name}|))")
     if bad:
         return VerifyResult(model_id, False, True, worst, message="golden mismatch: " + "; ".join(bad))
+    card_problem = _embedded_card_problem(model, card)
+    if card_problem:
+        return VerifyResult(model_id, False, True, worst, message=card_problem)
     return VerifyResult(model_id, True, True, worst)
+
+
+def embedded_card(model: ZooModel) -> dict | None:
+    """The card a model's ``.onnx`` carries in ``metadata_props`` (``deepmp_edge.card``), or None."""
+    text = model.session.get_modelmeta().custom_metadata_map.get("deepmp_edge.card")
+    try:
+        return None if text is None else json.loads(text)
+    except ValueError:
+        return None
+
+
+def _embedded_card_problem(model: ZooModel, card: dict) -> str | None:
+    """Why the file's own card disagrees with the manifest's (None when it agrees)."""
+    inside = embedded_card(model)
+    if inside is None:
+        return "the .onnx carries no readable card (metadata_props deepmp_edge.card)"
+    expected = json.loads(json.dumps({k: v for k, v in card.items() if k not in ("sha256", "size_bytes")}))
+    differ = sorted(k for k in set(inside) | set(expected) if inside.get(k) != expected.get(k))
+    return f"the card inside the .onnx differs from the manifest's in {', '.join(differ)}" if differ else None
