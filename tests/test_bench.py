@@ -184,15 +184,6 @@ def test_nearest_neighbour_copies_the_closest_training_weights():
     np.testing.assert_allclose(bl.mean_promp(weights, 3), np.repeat(weights.mean(0, keepdims=True), 3, 0))
 
 
-def test_min_jerk_motion_starts_and_stops_at_rest():
-    q0, q1 = np.zeros(7), np.linspace(-1, 1, 7)
-    q = bl.min_jerk_motion(q0, q1, 150)
-    np.testing.assert_allclose(q[0], q0)
-    np.testing.assert_allclose(q[-1], q1)
-    v = np.diff(q, axis=0)
-    assert np.abs(v[0]).max() < 1e-4 and np.abs(v[-1]).max() < 1e-4 and np.abs(v).max() > 1e-2
-
-
 def test_bottleneck_is_read_from_the_onnx_graph(bench_env):
     path = bench_env["zoo"] / "cnn_residual-rtp.onnx"
     assert bl.find_bottleneck(onnx.load(str(path))) == "bottleneck"

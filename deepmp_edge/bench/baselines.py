@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.core.camera import Intrinsics, backproject, transform_points
-from deepmp_edge.sim.demonstrations import min_jerk
+from deepmp_edge.core.geometry import min_jerk_motion
 from deepmp_edge.planning.perception import DetectionError, detect_nipple, detect_target_disk
 from deepmp_edge.core.preprocess import IMAGE_SIZE, image_tensor
-from deepmp_edge.core.promp import ProMPConfig, phase
+from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import HOME, IKError, inverse_kinematics
 from deepmp_edge.core.validate import as_array
 
@@ -38,7 +38,6 @@ __all__ = [
     "find_bottleneck",
     "mean_promp",
     "nearest_neighbour",
-    "min_jerk_motion",
     "classical_rtp",
     "classical_wpp",
     "disk_position",
@@ -184,19 +183,6 @@ def nearest_neighbour(train_features: np.ndarray, test_features: np.ndarray, tra
     d2 = (b**2).sum(1)[:, None] - 2.0 * b @ a.T + (a**2).sum(1)[None, :]
     idx = np.argmin(d2, axis=1)
     return w[idx], idx
-
-
-def min_jerk_motion(q_start: np.ndarray, q_goal: np.ndarray, n_samples: int = 150) -> np.ndarray:
-    """Joint-space minimum-jerk motion (zero velocity and acceleration at both ends).
-
-    Returns
-    -------
-    trajectory : array, shape (n_samples, 7)
-    """
-    q0 = as_array("q_start", q_start, shape=(7,))
-    q1 = as_array("q_goal", q_goal, shape=(7,))
-    s = min_jerk(phase(int(n_samples)))  # [T]
-    return q0[None, :] + s[:, None] * (q1 - q0)[None, :]
 
 
 def _contact_pose(position: np.ndarray, q0: np.ndarray) -> np.ndarray:

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from deepmp_edge.core.geometry import min_jerk
 from deepmp_edge.core.robot import HOME, IKError, forward_kinematics, inverse_kinematics, load_panda
 from deepmp_edge.sim.phantom import Phantom, edge_distance, patch_normal, surface_height, surface_point
 
@@ -51,7 +52,6 @@ __all__ = [
     "rtp_demo",
     "wpp_demo",
     "wpp_phantom",
-    "min_jerk",
 ]
 
 #: Every demonstration stays this far (rad) inside the position limits.
@@ -147,12 +147,6 @@ def wpp_phantom(configuration: str) -> Phantom:
     except KeyError:
         raise ValueError(f"configuration: expected one of {list(WPP_CONFIGURATIONS)}, got {configuration!r}") from None
     return Phantom(x, y, yaw)
-
-
-def min_jerk(tau: np.ndarray) -> np.ndarray:
-    """Minimum-jerk profile 10 t^3 - 15 t^4 + 6 t^5 on [0, 1] (zero velocity and acceleration at both ends)."""
-    t = np.clip(tau, 0.0, 1.0)
-    return t**3 * (10.0 - 15.0 * t + 6.0 * t**2)
 
 
 def _natural_spline(x: np.ndarray, y: np.ndarray, xe: np.ndarray) -> np.ndarray:

@@ -7,7 +7,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from deepmp_edge.core import promp
+from deepmp_edge.core.geometry import min_jerk_motion
 from deepmp_edge.core.robot import HOME, inverse_kinematics
 
 DOME_CENTRE = np.array([0.5, -0.08])
@@ -39,11 +39,6 @@ def dome_height(xy: np.ndarray) -> np.ndarray:
     return np.where(r2 < 1, DOME_HEIGHT * (1 - r2), 0.0)
 
 
-def min_jerk(n: int) -> np.ndarray:
-    z = promp.phase(n)
-    return 10 * z**3 - 15 * z**4 + 6 * z**5
-
-
 @lru_cache(maxsize=8)
 def contact_pose(press: float = 0.002, dx: float = 0.0) -> np.ndarray:
     """Joint state pressing ``press`` along the normal into the dome at centre + (dx, 0), the
@@ -57,4 +52,4 @@ def contact_pose(press: float = 0.002, dx: float = 0.0) -> np.ndarray:
 
 def reach(q_goal: np.ndarray, n: int = 150, start: np.ndarray = HOME) -> np.ndarray:
     """Joint-space minimum-jerk reach start -> goal, shape (n, 7)."""
-    return start + np.outer(min_jerk(n), np.asarray(q_goal) - start)
+    return min_jerk_motion(start, q_goal, n)
