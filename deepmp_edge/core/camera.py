@@ -17,6 +17,7 @@ __all__ = [
     "Intrinsics",
     "D435I",
     "project",
+    "pixel_rays",
     "backproject",
     "depth_to_points",
     "transform_points",
@@ -78,6 +79,15 @@ def project(points: np.ndarray, intr: Intrinsics) -> np.ndarray:
     return uv
 
 
+def pixel_rays(u: np.ndarray, v: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised image coordinates ``((u - cx) / fx, (v - cy) / fy)`` of pixels (the one inverse pinhole).
+
+    ``u`` and ``v`` are arrays of any one shape (a pixel list, a grid); a camera-frame point at
+    depth ``z`` along the optical axis is ``(x z, y z, z)``.
+    """
+    return (np.asarray(u, dtype=float) - intr.cx) / intr.fx, (np.asarray(v, dtype=float) - intr.cy) / intr.fy
+
+
 def backproject(uv: np.ndarray, depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Camera-frame points of pixels with known depth.
 
@@ -92,7 +102,8 @@ def backproject(uv: np.ndarray, depth: np.ndarray, intr: Intrinsics) -> np.ndarr
     """
     uv = as_array("uv", uv, shape=(None, 2))
     z = as_array("depth", depth, shape=(len(uv),))
-    return np.column_stack([(uv[:, 0] - intr.cx) * z / intr.fx, (uv[:, 1] - intr.cy) * z / intr.fy, z])
+    x, y = pixel_rays(uv[:, 0], uv[:, 1], intr)
+    return np.column_stack([x * z, y * z, z])
 
 
 def depth_to_points(depth: np.ndarray, intr: Intrinsics, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmp_edge.core.camera import D435I, camera_extrinsics, project, transform_points
+from deepmp_edge.core.camera import D435I, backproject, camera_extrinsics, project, transform_points
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import forward_kinematics
 from deepmp_edge.sim.demonstrations import RTP_REGIONS, WPP_CONFIGURATIONS
@@ -68,10 +68,8 @@ def contact_sheet(data: Dataset | str | Path, out: str | Path, n_images: int = 1
         ax.set_title(f"{title}  ({len(ds.trajectories[i])} samples)", fontsize=9)
         ax.axis("off")
     ax = fig.add_subplot(gs[rows:, :2])
-    view = transform_points(camera_extrinsics(), np.array(
-        [[(u - D435I.cx) / D435I.fx, (v - D435I.cy) / D435I.fy, 1.0] for u, v in
-         [(0, 0), (D435I.width - 1, 0), (D435I.width - 1, D435I.height - 1), (0, D435I.height - 1)]])
-        * camera_extrinsics()[2, 3])
+    corners = np.array([(0, 0), (D435I.width - 1, 0), (D435I.width - 1, D435I.height - 1), (0, D435I.height - 1)], float)
+    view = transform_points(camera_extrinsics(), backproject(corners, np.full(4, camera_extrinsics()[2, 3]), D435I))
     ax.fill(view[:, 1], view[:, 0], color="0.93", label="camera view")
     if ds.kind == "rtp-rgbd":
         for r in RTP_REGIONS.values():
