@@ -43,7 +43,7 @@ from deepmp_edge.io.zoo import TASK_DATASET, TASK_MODELS, ZOO_DIR, load_manifest
 from deepmp_edge.io.signing import SIGNING_KEY_ENV, sign_manifest
 
 from deepmp_edge.export.model_card import write_model_card
-from deepmp_edge.export.zoo_install import embed_card
+from deepmp_edge.export.zoo_install import embed_card, write_manifest
 from deepmp_edge.export.losses import dmp_map, mse, promp_map, trajectory_rmse
 from deepmp_edge.export.models import DEPARTURES, Autoencoder, ZooGraph, build_head
 from deepmp_edge.export.onnx_export import (
@@ -420,10 +420,7 @@ def _update_manifest(zoo_dir: Path, model_id: str, card: dict) -> None:
     path = zoo_dir / "manifest.json"
     manifest = load_manifest(zoo_dir, check_signature=False) if path.is_file() else {"format": 1, "models": {}}
     manifest["models"][model_id] = card
-    manifest["models"] = dict(sorted(manifest["models"].items()))
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(manifest, indent=1) + "\n")
-    tmp.replace(path)
+    write_manifest(zoo_dir, manifest)
     if os.environ.get(SIGNING_KEY_ENV):  # a lab that trains on a trusted machine signs as it builds
         sign_manifest(zoo_dir, os.environ[SIGNING_KEY_ENV])
 

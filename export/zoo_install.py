@@ -24,6 +24,7 @@ import numpy as np
 
 from deepmp_edge.core.metrics import group_metrics
 from deepmp_edge.core.errors import Refusal
+from deepmp_edge.io.files import write_json
 from deepmp_edge.io.zoo import load_manifest, sha256_file
 
 __all__ = [
@@ -106,10 +107,7 @@ def write_manifest(zoo_dir: str | Path, manifest: dict) -> Path:
     no longer matches: sign it again."""
     path = Path(zoo_dir) / "manifest.json"
     manifest = dict(manifest, models=dict(sorted(manifest["models"].items())))
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(manifest, indent=1) + "\n")
-    tmp.replace(path)
-    return path
+    return write_json(path, manifest)
 
 
 def embed_cards(zoo_dir: str | Path) -> list[str]:

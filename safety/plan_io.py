@@ -22,6 +22,7 @@ import numpy as np
 
 from deepmp_edge.core.joints import JOINT_NAMES
 from deepmp_edge.core.validate import InputError
+from deepmp_edge.io.files import jsonable
 from deepmp_edge.io.outputs import Staged
 
 __all__ = [
@@ -62,25 +63,13 @@ def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict
         })
     report = plan.report.to_dict()
     out = {"joint_names": list(JOINT_NAMES), "points": points, "safety_report": _untimed(report)}
-    out.update(_jsonable(extra))
+    out.update(jsonable(extra))
     for seg in out.get("segments", []) or []:
         if isinstance(seg, dict) and isinstance(seg.get("safety_report"), dict):
             seg["safety_report"] = _untimed(seg["safety_report"])
     if timings:
         out["timings"] = {"durations_ms": report.get("durations_ms", {})}
     return out
-
-
-def _jsonable(v):
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, (np.floating, np.integer)):
-        return v.item()
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    return v
 
 
 def plan_json(d: dict) -> bytes:

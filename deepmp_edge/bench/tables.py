@@ -6,11 +6,11 @@ Table 1: RTP-RGBD, Table 2: WPP). AveMSE in rad^2, AveED in mm.
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from pathlib import Path
 from typing import Iterable, Sequence
+
+from deepmp_edge.io.files import jsonable, write_json, write_text
 
 __all__ = [
     "PAPER_SOURCE",
@@ -101,24 +101,6 @@ def markdown_table(headers: Sequence[str], rows: Iterable[Sequence[object]]) -> 
     return "\n".join(lines)
 
 
-def _jsonable(v: object) -> object:
-    import numpy as np
-
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, np.generic):
-        return _jsonable(v.item())
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, Path):
-        return str(v)
-    return v
-
-
 def write_results(out_dir: str | Path, name: str, markdown: str, data: dict) -> tuple[Path, Path]:
     """Write ``name.md`` and ``name.json`` into ``out_dir`` (each atomically).
 
@@ -130,14 +112,8 @@ def write_results(out_dir: str | Path, name: str, markdown: str, data: dict) -> 
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for suffix, text in ((".md", markdown.rstrip() + "\n"), (".json", json.dumps(_jsonable(data), indent=1, allow_nan=False) + "\n")):
-        path = out / f"{name}{suffix}"
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        tmp.write_text(text)
-        tmp.replace(path)
-        paths.append(path)
-    return paths[0], paths[1]
+    md = write_text(out / f"{name}.md", markdown.rstrip() + "\n")
+    return md, write_json(out / f"{name}.json", jsonable(data, nonfinite_as_null=True))
 
 
 def zoo_cards(zoo_dir: Path, notes: list[str]) -> dict:

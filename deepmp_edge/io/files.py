@@ -12,8 +12,19 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.core.validate import InputError
+from deepmp_edge.io.outputs import Staged
 
-__all__ = ["load_npy", "load_image", "npy_header", "image_header", "MAX_NPY_BYTES", "MAX_IMAGE_PIXELS"]
+__all__ = [
+    "load_npy",
+    "load_image",
+    "npy_header",
+    "image_header",
+    "MAX_NPY_BYTES",
+    "MAX_IMAGE_PIXELS",
+    "jsonable",
+    "write_text",
+    "write_json",
+]
 
 
 #: Largest ``.npy`` payload read at all, bytes (a 480x640 float64 depth is 2.4 MB); the header
@@ -172,3 +183,43 @@ def load_image(
     if img.shape[:2] != (h, w):
         raise InputError(f"{p}: decoded size {img.shape[1]}x{img.shape[0]} differs from its header {w}x{h}")
     return np.ascontiguousarray(img[:, :, 2::-1])  # BGR(A) -> RGB
+
+
+def jsonable(value: object, *, nonfinite_as_null: bool = False) -> object:
+    """``value`` with numpy arrays and scalars as plain lists and numbers (dict keys as str).
+
+    ``nonfinite_as_null`` writes NaN and infinities as ``None`` (JSON null) and paths as strings,
+    for result tables; otherwise they are kept, so ``json.dumps(..., allow_nan=False)`` refuses them.
+    """
+    if isinstance(value, dict):
+        return {str(k): jsonable(x, nonfinite_as_null=nonfinite_as_null) for k, x in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(x, nonfinite_as_null=nonfinite_as_null) for x in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist(), nonfinite_as_null=nonfinite_as_null)
+    if isinstance(value, np.generic):
+        return jsonable(value.item(), nonfinite_as_null=nonfinite_as_null)
+    if nonfinite_as_null and isinstance(value, float) and not np.isfinite(value):
+        return None
+    if nonfinite_as_null and isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (a temporary file beside it, fsynced, then renamed; 0644).
+
+    The parent folder must exist; on any failure ``path`` is left as it was.
+    """
+    p = Path(path)
+    with Staged() as staged:
+        staged.write_bytes(p, text.encode())
+        staged.commit()
+    return p
+
+
+def write_json(path: str | Path, obj: object, *, indent: int | None = 1) -> Path:
+    """Write ``obj`` as JSON (``indent``, a final newline, no NaN) atomically; see :func:`write_text`."""
+    import json
+
+    return write_text(path, json.dumps(obj, indent=indent, allow_nan=False) + "\n")

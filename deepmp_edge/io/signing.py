@@ -36,6 +36,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from deepmp_edge.core.errors import InputError, Refusal
+from deepmp_edge.io.files import write_json
 
 __all__ = [
     "PROJECT_PUBLIC_KEY",
@@ -215,10 +216,7 @@ def sign_manifest(zoo_dir: str | Path, key: Ed25519PrivateKey | str | Path) -> P
     except OSError as exc:
         raise InputError(f"{manifest}: cannot read the manifest ({exc.strerror or exc})") from None
     out = zoo_dir / SIGNATURE_FILE
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(sign_bytes(data, key), indent=1) + "\n")
-    tmp.replace(out)
-    return out
+    return write_json(out, sign_bytes(data, key))
 
 
 def check_manifest_signature(

@@ -1,0 +1,149 @@
+"""What the rehearsal assumes about the phantom and the controller, and what it accepts.
+
+Silicone stiffness
+------------------
+The phantom is cast silicone. Its Young's modulus ``E`` is taken as the 100 % tensile modulus
+of the manufacturer's technical bulletins (Smooth-On, "Ecoflex Series" and "Dragon Skin Series"
+technical bulletins: Ecoflex 00-10 8 psi, 00-30 10 psi, 00-50 12 psi; Dragon Skin 10 22 psi,
+20 49 psi, 30 86 psi; 1 psi = 6.895 kPa). A secant modulus at 100 % strain is a coarse stand-in
+for the small-strain modulus (published indentation and tensile tests of Ecoflex 00-30 give
+roughly 50-130 kPa); the robustness sweep scales it by 0.5..2 for that reason.
+
+The patch pressing on the skin is a rigid flat punch on an elastic half-space (Boussinesq; K. L.
+Johnson, *Contact Mechanics*, Cambridge 1985, section 3.8): the normal force is linear in the
+indentation ``delta``,
+
+.. math:: F = K \\delta, \\qquad K = \\frac{2 a E}{1 - \\nu^2},
+
+with ``a`` the radius of the circle of the patch's area (the 20 x 24 mm patch face of
+:data:`deepmp_edge.safety.robot_geometry.PATCH_HALF`: a = 12.4 mm) and ``nu`` = 0.49 (silicone
+is nearly incompressible). Ecoflex 00-30 gives K = 2.25 N/mm, Dragon Skin 10 4.96 N/mm. The
+half-space ignores the phantom's finite thickness on the rigid table (which stiffens it) and
+the curvature of the skin (which softens the contact at first touch); the sweep covers both.
+
+Acceptance (:class:`RehearsalConfig`)
+-------------------------------------
+* Patch force: ISO/TS 15066 (Annex A) allows 140 N quasi-static on the chest; that is a ceiling for
+  a pain threshold of adults, not a palpation target. Clinical and robotic palpation forces
+  reported in the literature are a few newtons. The limit, 15 N, is about a tenth of the ISO
+  ceiling and a few times the palpation forces, so a plan that presses like a palpating hand
+  passes while one that presses several times harder than intended is refused.
+* No contact on any link other than the tactile finger (patch and left finger), and no contact of
+  the tactile finger with the table.
+* Tracking: the Franka-like joint impedance (gains of franka_ros' ``joint_impedance_example``)
+  follows the 1 kHz plan within ``tracking_joint`` rad on every joint and ``tracking_patch`` m
+  at the contact point, measured outside contact (in contact the patch is held back by the
+  skin by design; that deflection is what produces the force).
+* Torque: no joint torque (controller plus gravity compensation) above ``torque_fraction`` of
+  Franka's limits [87, 87, 87, 87, 12, 12, 12] Nm (facts.md section 5); the simulated
+  controller saturates at the limits themselves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from deepmp_edge.core.errors import InputError
+
+__all__ = ["RehearsalConfig", "SILICONES", "TORQUE_LIMITS", "PATCH_RADIUS", "POISSON", "silicone_modulus",
+           "patch_stiffness"]
+
+PSI = 6894.76
+#: Young's modulus (Pa) of the phantom silicones: the 100 % modulus of the technical bulletins.
+SILICONES = {
+    "ecoflex-0010": 8 * PSI,
+    "ecoflex-0030": 10 * PSI,
+    "ecoflex-0050": 12 * PSI,
+    "dragonskin-10": 22 * PSI,
+    "dragonskin-20": 49 * PSI,
+    "dragonskin-30": 86 * PSI,
+}
+#: Franka Panda joint torque limits, Nm (facts.md section 5).
+TORQUE_LIMITS = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+#: Radius of the circle with the area of the 20 x 24 mm patch face, m.
+PATCH_RADIUS = float(np.sqrt(0.020 * 0.024 / np.pi))
+#: Poisson's ratio of silicone (nearly incompressible).
+POISSON = 0.49
+
+
+def silicone_modulus(stiffness: str | float) -> float:
+    """Young's modulus in Pa from a silicone name (:data:`SILICONES`) or a number in kPa."""
+    if isinstance(stiffness, str):
+        key = stiffness.strip().lower()
+        if key in SILICONES:
+            return float(SILICONES[key])
+        try:
+            value = float(key)
+        except ValueError:
+            raise InputError(
+                f"stiffness: expected a silicone ({', '.join(SILICONES)}) or a modulus in kPa, got {stiffness!r}"
+            ) from None
+    else:
+        value = float(stiffness)
+    if not np.isfinite(value) or not 1.0 <= value <= 10_000.0:
+        raise InputError(f"stiffness: expected a modulus between 1 and 10000 kPa, got {value}")
+    return value * 1000.0
+
+
+def patch_stiffness(modulus: float, radius: float = PATCH_RADIUS, poisson: float = POISSON) -> float:
+    """Flat-punch normal stiffness K = 2 a E / (1 - nu^2), N/m, of a patch on a silicone half-space."""
+    return 2.0 * radius * float(modulus) / (1.0 - poisson**2)
+
+
+@dataclass(frozen=True)
+class RehearsalConfig:
+    """Phantom, controller and acceptance numbers of a rehearsal (recorded in every report).
+
+    Attributes
+    ----------
+    force_limit : float
+        N. Largest net contact force on the tactile patch (see the module docstring).
+    contact_threshold : float
+        N. A link counts as touching when its net contact force exceeds this.
+    tracking_joint : float
+        rad. Largest joint tracking error outside contact.
+    tracking_patch : float
+        m. Largest contact-point position error outside contact.
+    torque_fraction : float
+        Largest joint torque as a fraction of Franka's limits.
+    stiffness : str
+        Default silicone (a key of :data:`SILICONES`).
+    friction : float
+        Coulomb friction between the patch and the skin (silicone on silicone, lubricated).
+    damping_time : float
+        s. The skin's viscous damping as a time constant: damping = stiffness * damping_time.
+    kp, kd : tuple of 7 floats
+        Joint impedance gains, Nm/rad and Nm s/rad (franka_ros joint_impedance_example).
+    armature : float
+        kg m^2. Reflected rotor inertia added to every joint (as in MuJoCo Menagerie's Panda).
+    settle : float
+        s. Hold at the first sample before the plan starts (not measured) and at the last one
+        after it ends (measured: a plan that ends in contact keeps pressing).
+    timestep : float
+        s. Simulation step (the plan's 1 kHz rate).
+    max_compression : float
+        m. The skin under the patch bottoms out (becomes rigid) beyond this indentation.
+    """
+
+    force_limit: float = 15.0
+    contact_threshold: float = 0.05
+    tracking_joint: float = 0.03
+    tracking_patch: float = 0.010
+    torque_fraction: float = 0.9
+    stiffness: str = "ecoflex-0030"
+    friction: float = 0.5
+    damping_time: float = 0.01
+    kp: tuple = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
+    kd: tuple = (50.0, 50.0, 50.0, 20.0, 20.0, 20.0, 10.0)
+    armature: float = 0.1
+    settle: float = 0.3
+    timestep: float = 0.001
+    max_compression: float = 0.03
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["kp"], d["kd"] = list(self.kp), list(self.kd)
+        d["torque_limits"] = TORQUE_LIMITS.tolist()
+        return d

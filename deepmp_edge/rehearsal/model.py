@@ -1,0 +1,225 @@
+"""The MuJoCo scene of a rehearsal: table, the phantom from the depth image, the Panda.
+
+* Table: a plane at the scene's table height.
+* Phantom: a MuJoCo height field sampled from :meth:`deepmp_edge.safety.Scene.surface_height`
+  on the scene's own 3 mm raster (optionally raised by a skin offset where the phantom is).
+* Panda: example-robot-data's URDF (located by :func:`deepmp_edge.core.robot.panda_files`) with
+  its collision STLs and boxes, fingers locked closed (as :func:`deepmp_edge.core.robot.load_panda`
+  does), every link gravity-compensated through its actuator (so compensation counts against
+  the torque limits), a position-and-velocity joint impedance actuator per joint, no
+  self-collision.
+* Tactile patch: the safety stage's patch box (:data:`deepmp_edge.safety.robot_geometry.PATCH_CENTRE`,
+  ``PATCH_HALF``) on the left finger, its outer face through the contact point
+  (:data:`deepmp_edge.core.robot.TACTILE_OFFSET`), carried by a slide joint along the finger axis
+  whose spring is the silicone under the patch.
+
+Why the compliance sits in the patch and not in the height field's solref/solimp: MuJoCo
+collides a geom with a height field prism by prism, one contact per prism up to 50 per geom
+pair, and each soft contact is a spring of its own. Measured here on a 3 mm field, a 10 mm
+sphere 1 mm deep makes 18-30 contacts whose summed depth is twice the displaced volume, and
+from 4 mm on the count saturates at 50, so a soft height field gives a force that depends on
+the grid and the contact count, not on the silicone. The skin's compliance is therefore a
+linear spring K (:func:`deepmp_edge.rehearsal.config.patch_stiffness`, N/m) with damping
+K * ``damping_time`` in series with a stiff contact (solref timeconst 2 ms, solimp 0.95-0.99):
+the net contact force is K times the indentation whatever the number of contacts, the phantom
+keeps the exact raster geometry for every other link, and a skin offset or a stiffness factor
+changes the scene, not the solver. Beyond ``max_compression`` the skin bottoms out.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from deepmp_edge.core.robot import TACTILE_OFFSET, panda_files
+from deepmp_edge.rehearsal.config import TORQUE_LIMITS, RehearsalConfig
+
+__all__ = ["SimModel", "build_model", "require_mujoco", "ROBOT_BODIES", "PATCH_MASS"]
+
+#: Robot bodies carrying collision geometry that may move (panda_link0 is welded to the table).
+ROBOT_BODIES = ("panda_link1", "panda_link2", "panda_link3", "panda_link4", "panda_link5", "panda_link6",
+                "panda_link7", "panda_hand", "panda_leftfinger", "panda_rightfinger")
+#: Mass of the patch and its mount on the spring, kg.
+PATCH_MASS = 0.05
+#: Radius of the patch's domed contact surface, m: the sphere inscribed in the safety stage's
+#: patch box (half width 10 mm), its tip at the contact point.
+PATCH_SPHERE = 0.010
+#: Stiff contact of the patch and the links with the table and the phantom's surface.
+HARD_SOLREF = (0.002, 1.0)
+HARD_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
+
+
+def require_mujoco():
+    """Import mujoco, or say how to install it (an InputError: the environment lacks the extra)."""
+    try:
+        import mujoco
+    except ImportError:
+        from deepmp_edge.core.errors import InputError
+
+        raise InputError("rehearsal needs MuJoCo: pip install 'deepmp-edge[sim]'") from None
+    return mujoco
+
+
+@dataclass(frozen=True)
+class SimModel:
+    """A compiled rehearsal scene and where to find things in its state and sensor arrays.
+
+    Attributes
+    ----------
+    model : mujoco.MjModel
+    arm_qpos, arm_dof : array of int (7,), qpos / dof addresses of the arm joints
+    patch_qpos : int, qpos address of the patch spring (indentation, m)
+    stiffness : float, N/m, the patch spring;  damping : float, N s/m
+    sensors : dict name -> slice into sensordata
+    contact_bodies : tuple of str, the bodies with an 'other contact' sensor
+    """
+
+    model: object
+    arm_qpos: np.ndarray
+    arm_dof: np.ndarray
+    patch_qpos: int
+    stiffness: float
+    damping: float
+    sensors: dict
+    contact_bodies: tuple
+
+
+@lru_cache(maxsize=1)
+def _urdf_text() -> str:
+    urdf, _, share = panda_files()
+    txt = urdf.read_text()
+    txt = re.sub(r"<visual>.*?</visual>", "", txt, flags=re.S)  # DAE visuals: not needed, not loadable
+    txt = txt.replace("package://", str(share) + "/")
+    txt = re.sub(r'(<joint name="panda_finger_joint\d" type=")prismatic(")', r"\1fixed\2", txt)
+    return re.sub(r"<mimic[^>]*/>", "", txt)
+
+
+def phantom_raster(scene, skin_offset: float = 0.0, res: float | None = None):
+    """Heights of the phantom above the table on a regular grid, for a MuJoCo height field.
+
+    Returns
+    -------
+    centre : array (2,), xy of the grid centre, m
+    half : array (2,), half extents in x and y, m
+    heights : array (ny, nx), height above the table, m, >= 0 (row = y, column = x)
+    """
+    from deepmp_edge.safety.scene import RASTER_RES
+
+    res = RASTER_RES if res is None else res
+    lo, hi = scene.phantom_bounds
+    lo, hi = lo[:2] - 3 * res, hi[:2] + 3 * res
+    n = np.ceil((hi - lo) / res).astype(int) + 1
+    xs, ys = lo[0] + res * np.arange(n[0]), lo[1] + res * np.arange(n[1])
+    gx, gy = np.meshgrid(xs, ys)  # [ny, nx]
+    h = scene.surface_height(np.column_stack([gx.ravel(), gy.ravel()])).reshape(gy.shape) - scene.table_height
+    h = np.where(h > 1e-4, h + skin_offset, 0.0)
+    h = np.clip(h, 0.0, None)
+    return np.array([(xs[0] + xs[-1]) / 2, (ys[0] + ys[-1]) / 2]), np.array([(xs[-1] - xs[0]) / 2, (ys[-1] - ys[0]) / 2]), h
+
+
+def build_model(scene, stiffness: float, skin_offset: float = 0.0, config: RehearsalConfig | None = None) -> SimModel:
+    """Compile the rehearsal scene.
+
+    Parameters
+    ----------
+    scene : deepmp_edge.safety.Scene (base frame, metres)
+    stiffness : float, N/m, the silicone spring under the patch
+    skin_offset : float, m, raise (> 0) or lower the phantom's surface where the phantom is
+    config : RehearsalConfig (gains, friction, damping, armature, timestep)
+    """
+    mujoco = require_mujoco()
+    cfg = config or RehearsalConfig()
+    spec = mujoco.MjSpec.from_string(_urdf_text())
+    spec.compiler.fusestatic = False
+    spec.option.timestep = cfg.timestep
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    for g in spec.geoms:  # the robot touches the world, never itself
+        g.contype, g.conaffinity = 2, 0
+    for b in spec.bodies:
+        if b.name.startswith("panda_"):
+            b.gravcomp = 1.0
+    joints = [spec.joint(f"panda_joint{i}") for i in range(1, 8)]
+    for j, tau, kp, kd in zip(joints, TORQUE_LIMITS, cfg.kp, cfg.kd):
+        j.armature = cfg.armature
+        j.actgravcomp = True
+        j.actfrclimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        j.actfrcrange = [-tau, tau]
+        a = spec.add_actuator()
+        a.name, a.target, a.trntype = f"imp_{j.name}", j.name, mujoco.mjtTrn.mjTRN_JOINT
+        a.gaintype, a.biastype = mujoco.mjtGain.mjGAIN_FIXED, mujoco.mjtBias.mjBIAS_AFFINE
+        a.gainprm[0] = kp
+        a.biasprm[:3] = [0.0, -kp, -kd]
+        a.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+
+    finger = spec.body("panda_leftfinger")
+    finger.add_site(name="tactile_contact", pos=TACTILE_OFFSET.tolist(), size=[0.002])
+    patch = finger.add_body(name="tactile_patch", gravcomp=1.0)
+    patch.add_joint(name="skin", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, -1], stiffness=[stiffness, 0, 0],
+                    damping=stiffness * cfg.damping_time, range=[0.0, cfg.max_compression],
+                    limited=mujoco.mjtLimited.mjLIMITED_TRUE)
+    centre = TACTILE_OFFSET - np.array([0.0, 0.0, PATCH_SPHERE])  # its tip is the contact point
+    patch.add_geom(name="patch", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[PATCH_SPHERE, 0, 0], pos=centre.tolist(),
+                   mass=PATCH_MASS, contype=2, conaffinity=0)
+
+    world = spec.worldbody
+    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 0.1],
+                   pos=[0.0, 0.0, scene.table_height], contype=0, conaffinity=2, priority=1,
+                   solref=list(HARD_SOLREF), solimp=list(HARD_SOLIMP), friction=[0.5, 0.005, 0.0001])
+    heights = None
+    if scene.has_phantom:
+        centre, half, heights = phantom_raster(scene, skin_offset)
+        top = max(float(heights.max()), 1e-3)
+        hf = spec.add_hfield(name="phantom", nrow=heights.shape[0], ncol=heights.shape[1],
+                             size=[half[0], half[1], top, 0.005], userdata=(heights / top).ravel().tolist())
+        world.add_geom(name="phantom", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname=hf.name,
+                       pos=[centre[0], centre[1], scene.table_height], contype=0, conaffinity=2, priority=1,
+                       solref=list(HARD_SOLREF), solimp=list(HARD_SOLIMP), friction=[cfg.friction, 0.005, 0.0001])
+
+    def contact_sensor(name, objtype, objname, reftype, refname):
+        s = spec.add_sensor(name=name, type=mujoco.mjtSensor.mjSENS_CONTACT)
+        s.objtype, s.objname, s.reftype, s.refname = objtype, objname, reftype, refname
+        s.intprm[:3] = [1 | 2, 3, 1]  # data: found, force (global frame); reduce: net force; one slot
+
+    G, B = mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_BODY
+    if heights is not None:
+        contact_sensor("patch_phantom", G, "patch", G, "phantom")
+    contact_sensor("patch_table", G, "patch", G, "table")
+    for b in ROBOT_BODIES:
+        contact_sensor(f"table_{b}", B, b, G, "table")
+        if heights is not None:
+            contact_sensor(f"phantom_{b}", B, b, G, "phantom")
+    s = spec.add_sensor(name="contact_pos", type=mujoco.mjtSensor.mjSENS_FRAMEPOS)
+    s.objtype, s.objname = mujoco.mjtObj.mjOBJ_SITE, "tactile_contact"
+    for j in joints + [spec.joint("skin")]:
+        s = spec.add_sensor(name=f"q_{j.name}", type=mujoco.mjtSensor.mjSENS_JOINTPOS)
+        s.objtype, s.objname = mujoco.mjtObj.mjOBJ_JOINT, j.name
+    s = spec.add_sensor(name="qd_skin", type=mujoco.mjtSensor.mjSENS_JOINTVEL)
+    s.objtype, s.objname = mujoco.mjtObj.mjOBJ_JOINT, "skin"
+    for j in joints:
+        s = spec.add_sensor(name=f"tau_{j.name}", type=mujoco.mjtSensor.mjSENS_JOINTACTFRC)
+        s.objtype, s.objname = mujoco.mjtObj.mjOBJ_JOINT, j.name
+
+    model = spec.compile()
+    if heights is not None:
+        hid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_HFIELD, "phantom")
+        adr = model.hfield_adr[hid]
+        model.hfield_data[adr : adr + heights.size] = (heights / model.hfield_size[hid, 2]).ravel()
+    sensors, adr = {}, 0
+    for i in range(model.nsensor):
+        sensors[model.sensor(i).name] = slice(adr, adr + int(model.sensor_dim[i]))
+        adr += int(model.sensor_dim[i])
+    arm = [model.joint(f"panda_joint{i}") for i in range(1, 8)]
+    return SimModel(
+        model=model,
+        arm_qpos=np.array([int(j.qposadr[0]) for j in arm]),
+        arm_dof=np.array([int(j.dofadr[0]) for j in arm]),
+        patch_qpos=int(model.joint("skin").qposadr[0]),
+        stiffness=float(stiffness),
+        damping=float(stiffness * cfg.damping_time),
+        sensors=sensors,
+        contact_bodies=ROBOT_BODIES,
+    )

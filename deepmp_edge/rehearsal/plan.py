@@ -1,0 +1,102 @@
+"""The one place the rehearsal reads a plan: what :func:`deepmp_edge.safety.read_plan` returns -> arrays.
+
+Plan files are read only through :func:`deepmp_edge.safety.read_plan` (which validates them);
+:func:`plan_timeline` is the single adapter from its dict to the rehearsal's arrays, so a change
+of the file layout is absorbed here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from deepmp_edge.core.errors import InputError
+
+__all__ = ["PlanTimeline", "Segment", "plan_timeline", "load_plan"]
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Samples ``start``..``end`` (inclusive) of a plan; ``task`` is 'rtp', 'wpp' or 'transfer'."""
+
+    index: int
+    task: str
+    start: int
+    end: int
+    model: str | None = None
+
+
+@dataclass(frozen=True)
+class PlanTimeline:
+    """A plan as arrays.
+
+    Attributes
+    ----------
+    t : array (K,), seconds from the start, strictly increasing
+    q, qd : arrays (K, 7), joint positions (rad) and velocities (rad/s)
+    segments : tuple of Segment covering 0..K-1 (consecutive segments share their junction)
+    task : 'rtp', 'wpp', 'transfer' or 'exam'
+    model : the model of a single-segment plan (None for an exam or a geometric segment)
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    segments: tuple
+    task: str
+    model: str | None = None
+
+    @property
+    def models(self) -> list[str]:
+        return [s.model for s in self.segments if s.model and s.model != "transfer"]
+
+
+def _time(tfs) -> float:
+    if isinstance(tfs, dict):  # ROS 1 / the current files: {secs, nsecs}; ROS 2: {sec, nanosec}
+        s = tfs.get("secs", tfs.get("sec", 0))
+        ns = tfs.get("nsecs", tfs.get("nanosec", 0))
+        return float(s) + 1e-9 * float(ns)
+    return float(tfs)
+
+
+def plan_timeline(plan: dict) -> PlanTimeline:
+    """Extract (t, q, qd, segments) from a plan dict as returned by ``safety.read_plan``.
+
+    Accepts the JointTrajectory layout with the points either at the top level (``points``) or
+    under a ``trajectory`` / ``joint_trajectory`` object, ``time_from_start`` as {secs, nsecs} or
+    {sec, nanosec}; an exam's ``segments`` give the per-segment sample ranges.
+    """
+    traj = plan
+    for key in ("joint_trajectory", "trajectory"):
+        if isinstance(plan.get(key), dict) and "points" in plan[key]:
+            traj = plan[key]
+    pts = traj.get("points")
+    if not isinstance(pts, list) or len(pts) < 2:
+        raise InputError("plan: expected a trajectory with at least 2 points")
+    t = np.array([_time(p["time_from_start"]) for p in pts], dtype=float)
+    q = np.array([p["positions"] for p in pts], dtype=float)
+    qd = np.array([p.get("velocities") or [0.0] * q.shape[1] for p in pts], dtype=float)
+    if q.ndim != 2 or q.shape[1] != 7 or qd.shape != q.shape:
+        raise InputError(f"plan: expected 7 joint positions and velocities per point, got {q.shape}")
+    report = plan.get("safety_report") or {}
+    task = str(plan.get("task") or report.get("task") or "unknown")
+    segs = plan.get("segments")
+    if isinstance(segs, list) and segs:
+        segments = tuple(
+            Segment(k, str(s.get("task") or (s.get("safety_report") or {}).get("task") or "segment"),
+                    int(s["start_index"]), int(s["end_index"]), s.get("model"))
+            for k, s in enumerate(segs)
+        )
+        task = "exam"
+    else:
+        segments = (Segment(0, task, 0, len(t) - 1, plan.get("model")),)
+    return PlanTimeline(t - t[0], q, qd, segments, task, plan.get("model"))
+
+
+def load_plan(path: str | Path) -> PlanTimeline:
+    """Read a plan file through ``safety.read_plan`` and adapt it."""
+    from deepmp_edge.safety import read_plan
+
+    return plan_timeline(read_plan(path))
