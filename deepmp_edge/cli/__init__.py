@@ -65,9 +65,9 @@ def info() -> None:
 
 
 def _register() -> None:
-    from deepmp_edge.cli import bench, dataset, gate, plan, zoo
+    from deepmp_edge.cli import bench, dataset, gate, plan, rehearse, zoo
 
-    for mod in (dataset, zoo, gate, plan, bench):
+    for mod in (dataset, zoo, gate, plan, bench, rehearse):
         mod.register(app)
 
 

@@ -10,8 +10,8 @@ Public API::
     report = rehearse_plan("plan.json", depth=depth)        # raises RehearsalRefusal (exit 3)
     report = rehearse_plan(safe_plan, scene=scene, sweep=True, raise_on_fail=False)
 
-The scene is built from the depth image by :func:`deepmp_edge.safety.scene_from_depth` (camera
-from the zoo manifest, as the planner does) or passed in. See :mod:`.config` for the silicone
+The scene is built from the depth image by :func:`deepmp_edge.safety.scene_from_depth` (camera:
+the D435i at the home pose, as `plan` and `verify-plan` read it) or passed in. See :mod:`.config` for the silicone
 model and the acceptance rules, :mod:`.model` for the MuJoCo scene, :mod:`.run` for the
 controller and the measurements, :mod:`.plan` for how plan files are read.
 """
@@ -52,7 +52,6 @@ __all__ = [
     "TorqueRefusal",
     "TrackingRefusal",
     "as_timeline",
-    "camera_for_plan",
     "load_plan",
     "plan_timeline",
     "rehearse_plan",
@@ -94,35 +93,24 @@ def as_timeline(plan, segments: list | None = None) -> PlanTimeline:
     return PlanTimeline(t - t[0], q, qd, segs, task)
 
 
-def camera_for_plan(timeline: PlanTimeline | None = None, zoo_dir: str | Path | None = None):
-    """Intrinsics and extrinsics (base <- camera) of the model that made the plan, from the zoo manifest."""
-    from deepmp_edge.core.camera import Intrinsics
-    from deepmp_edge.io.zoo import ZOO_DIR, load_manifest
+def scene_for_depth(depth):
+    """The safety stage's scene (table and phantom, base frame) from a depth image or .npy path.
 
-    manifest = load_manifest(Path(zoo_dir) if zoo_dir is not None else ZOO_DIR)
-    models = manifest["models"]
-    wanted = [m for m in (timeline.models if timeline is not None else []) if m in models]
-    wanted += [m for m in models if m.endswith("-rtp") and not m.startswith("ae-")]
-    if not wanted:
-        raise InputError("zoo: no model in the manifest records a camera")
-    card = models[wanted[0]]
-    return Intrinsics.from_dict(card["intrinsics"]), np.asarray(card["extrinsics"], dtype=float)
-
-
-def scene_for_depth(depth, timeline: PlanTimeline | None = None, zoo_dir: str | Path | None = None):
-    """The safety stage's scene (table and phantom, base frame) from a depth image or .npy path."""
+    Read as ``plan`` and ``verify-plan`` read it: the D435i intrinsics and the wrist camera at
+    the home pose (:func:`deepmp_edge.core.camera.camera_extrinsics`).
+    """
     from deepmp_edge import safety
+    from deepmp_edge.core.camera import D435I, camera_extrinsics
 
-    intr, ext = camera_for_plan(timeline, zoo_dir)
     if isinstance(depth, (str, Path)):
         from deepmp_edge.io.inputs import read_depth
 
-        depth = read_depth(depth, intr)
+        depth = read_depth(depth, D435I)
     else:
         from deepmp_edge.io.inputs import check_depth
 
-        depth = check_depth(depth, intr)
-    return safety.scene_from_depth(depth, intr, ext)
+        depth = check_depth(depth, D435I)
+    return safety.scene_from_depth(depth, D435I, camera_extrinsics())
 
 
 def _run_cases(timeline: PlanTimeline, scene, cases: list[tuple[float, float]], modulus: float,
@@ -156,7 +144,6 @@ def rehearse_plan(
     sweep: bool = False,
     threads: int = 2,
     raise_on_fail: bool = True,
-    zoo_dir: str | Path | None = None,
 ) -> RehearsalReport:
     """Rehearse a plan in MuJoCo and check it against the acceptance rules.
 
@@ -192,7 +179,7 @@ def rehearse_plan(
     if scene is None:
         if depth is None:
             raise InputError("rehearsal: give the depth image the plan was made from, or a scene")
-        scene = scene_for_depth(depth, timeline, zoo_dir)
+        scene = scene_for_depth(depth)
     modulus = silicone_modulus(stiffness if stiffness is not None else cfg.stiffness)
     off = float(skin_offset)
     if not np.isfinite(off) or abs(off) > 0.02:

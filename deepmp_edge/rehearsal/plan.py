@@ -61,13 +61,15 @@ def _time(tfs) -> float:
     return float(tfs)
 
 
-def plan_timeline(plan: dict) -> PlanTimeline:
-    """Extract (t, q, qd, segments) from a plan dict as returned by ``safety.read_plan``.
-
-    Accepts the JointTrajectory layout with the points either at the top level (``points``) or
-    under a ``trajectory`` / ``joint_trajectory`` object, ``time_from_start`` as {secs, nsecs} or
-    {sec, nanosec}; an exam's ``segments`` give the per-segment sample ranges.
-    """
+def _arrays(plan: dict):
+    """t, q, qd of a validated plan dict: the plan-file module's own reader where it has one."""
+    try:
+        from deepmp_edge.safety.plan_io import plan_arrays
+    except ImportError:  # an older plan_io without it
+        plan_arrays = None
+    if plan_arrays is not None:
+        a = plan_arrays(plan)
+        return np.asarray(a.t, dtype=float), np.asarray(a.q, dtype=float), np.asarray(a.qd, dtype=float)
     traj = plan
     for key in ("joint_trajectory", "trajectory"):
         if isinstance(plan.get(key), dict) and "points" in plan[key]:
@@ -78,11 +80,34 @@ def plan_timeline(plan: dict) -> PlanTimeline:
     t = np.array([_time(p["time_from_start"]) for p in pts], dtype=float)
     q = np.array([p["positions"] for p in pts], dtype=float)
     qd = np.array([p.get("velocities") or [0.0] * q.shape[1] for p in pts], dtype=float)
-    if q.ndim != 2 or q.shape[1] != 7 or qd.shape != q.shape:
-        raise InputError(f"plan: expected 7 joint positions and velocities per point, got {q.shape}")
-    report = plan.get("safety_report") or {}
-    task = str(plan.get("task") or report.get("task") or "unknown")
-    segs = plan.get("segments")
+    return t, q, qd
+
+
+def _metadata(plan: dict) -> dict:
+    try:
+        from deepmp_edge.safety.plan_io import plan_metadata
+    except ImportError:
+        return plan
+    return plan_metadata(plan)
+
+
+def plan_timeline(plan: dict) -> PlanTimeline:
+    """Extract (t, q, qd, segments) from a plan dict as returned by ``safety.read_plan``.
+
+    The arrays come from ``safety.plan_io.plan_arrays`` (so they follow the plan-file layout,
+    ROS 1 or ROS 2 ``JointTrajectory``); without it, points at the top level or under a
+    ``trajectory`` / ``joint_trajectory`` object, ``time_from_start`` as {secs, nsecs} or
+    {sec, nanosec}. An exam's ``segments`` give the per-segment sample ranges.
+    """
+    t, q, qd = _arrays(plan)
+    if q.ndim != 2 or q.shape[1] != 7 or qd.shape != q.shape or len(t) < 2 or t.shape != (len(q),):
+        raise InputError(f"plan: expected at least 2 points of 7 joint positions and velocities, got {q.shape}")
+    if not np.all(np.diff(t) > 0):
+        raise InputError("plan: times must increase strictly")
+    meta = _metadata(plan)
+    report = meta.get("safety_report") or {}
+    task = str(meta.get("task") or report.get("task") or "unknown")
+    segs = meta.get("segments")
     if isinstance(segs, list) and segs:
         segments = tuple(
             Segment(k, str(s.get("task") or (s.get("safety_report") or {}).get("task") or "segment"),
@@ -91,8 +116,8 @@ def plan_timeline(plan: dict) -> PlanTimeline:
         )
         task = "exam"
     else:
-        segments = (Segment(0, task, 0, len(t) - 1, plan.get("model")),)
-    return PlanTimeline(t - t[0], q, qd, segments, task, plan.get("model"))
+        segments = (Segment(0, task, 0, len(t) - 1, meta.get("model")),)
+    return PlanTimeline(t - t[0], q, qd, segments, task, meta.get("model"))
 
 
 def load_plan(path: str | Path) -> PlanTimeline:

@@ -1,0 +1,87 @@
+"""``deepmp-edge rehearse``: execute a plan in MuJoCo against a soft phantom (:mod:`deepmp_edge.rehearsal`).
+
+Needs the ``sim`` extra (mujoco); without it the command exits 2 saying how to install it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    app.command("rehearse")(rehearse_cmd)
+
+
+def _lines(report) -> list[str]:
+    sc = report.scene
+    lines = [
+        f"rehearsal: {'PASSED' if report.passed else 'REFUSED'}  (silicone {sc.get('stiffness')}, "
+        f"patch spring {sc.get('patch_stiffness_n_per_m', 0) / 1000:.2f} N/mm, skin offset "
+        f"{1000 * sc.get('skin_offset_m', 0):+.1f} mm, {sc.get('wall_s', 0):.2f} s)",
+        "  seg task      peak N  mean N  indent mm  q err rad  patch err mm  torque %  other contacts",
+    ]
+    for s in report.segments:
+        others = ", ".join(f"{o['body']}/{o['with']}" for o in s["other_contacts"]) or "-"
+        lines.append(
+            f"  {s['index']:>3} {s['task']:<9} {s['peak_patch_force']:>6.2f}  {s['mean_patch_force']:>6.2f}  "
+            f"{1000 * s['peak_indentation']:>9.1f}  {s['tracking_joint_free']:>9.4f}  {1000 * s['tracking_patch_free']:>12.2f}"
+            f"  {100 * s['peak_torque_fraction']:>8.0f}  {others}"
+        )
+    for c in report.checks:
+        lines.append(f"  {'ok  ' if c['passed'] else 'FAIL'} {c['rule']:<14} {c['detail']}")
+    if report.sweep:
+        sw = report.sweep
+        wc = sw["worst_case"]
+        lines.append(
+            f"  sweep: {len(sw['cases'])} cases, worst patch force {sw['worst_patch_force']:.2f} N at stiffness "
+            f"x{wc['stiffness_factor']:g}, skin offset {1000 * wc['skin_offset_m']:+.0f} mm; "
+            f"{'every case passes' if sw['all_passed'] else 'NOT every case passes'} ({sw['wall_s']:.2f} s)"
+        )
+        for c in sw["cases"]:
+            lines.append(f"    x{c['stiffness_factor']:<4g} {1000 * c['skin_offset_m']:+4.0f} mm  {c['peak_patch_force']:6.2f} N  "
+                         f"{'ok' if c['passed'] else 'FAIL ' + ','.join(c['failed'])}")
+    return lines
+
+
+def rehearse_cmd(
+    plan: Path = typer.Argument(..., help="Plan file written by 'deepmp-edge plan' (JSON)."),
+    depth: Path = typer.Option(..., "--depth", help="Depth image the plan was made from (.npy, read as 'plan' reads it)."),
+    stiffness: Optional[str] = typer.Option(
+        None, "--stiffness", help="Phantom silicone: ecoflex-0010, ecoflex-0030 (default), ecoflex-0050, dragonskin-10, "
+                                  "dragonskin-20, dragonskin-30, or a Young's modulus in kPa."),
+    skin_offset: float = typer.Option(0.0, "--skin-offset", help="The skin this many mm higher (negative: lower) than the depth says."),
+    sweep: bool = typer.Option(False, "--sweep", help="Also rehearse stiffness x0.5/x1/x2 and skin offset -3/0/+3 mm; every case must pass."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write the full report (JSON: per-segment numbers, force profiles, config)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+) -> None:
+    """Rehearse a plan in a physics simulator before the robot executes it.
+
+    MuJoCo scene: the table, the phantom from the depth image as a height field with the silicone's
+    compliance under the tactile patch, the Panda tracking the 1 kHz plan with a Franka-like joint
+    impedance controller within its torque limits. Reports per segment the patch force (peak,
+    mean, along each wedge path), contacts of other links, tracking error and torque.
+
+    Example: deepmp-edge rehearse plan.json --depth depth.npy --sweep
+
+    Exit codes: 0 every rule passed; 2 bad input (or mujoco not installed); 3 refused: a rule
+    (patch_force, other_contact, tracking, torque) was violated, named on stderr.
+    """
+    from deepmp_edge.rehearsal import rehearse_plan
+
+    report = rehearse_plan(plan, depth, stiffness=stiffness, skin_offset=skin_offset / 1000.0, sweep=sweep,
+                           raise_on_fail=False)
+    if out is not None:
+        from deepmp_edge.io.files import jsonable
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(jsonable(report.to_dict()), allow_nan=False, indent=1))
+    if as_json:
+        typer.echo(json.dumps(report.to_dict()))
+    else:
+        for line in _lines(report):
+            typer.echo(line)
+    report.raise_if_failed()
