@@ -35,7 +35,7 @@ Acceptance (:class:`RehearsalConfig`)
   at the contact point, measured outside contact (in contact the patch is held back by the
   skin by design; that deflection is what produces the force).
 * Torque: no joint torque (controller plus gravity compensation) above ``torque_fraction`` of
-  Franka's limits [87, 87, 87, 87, 12, 12, 12] Nm (facts.md section 5); the simulated
+  Franka's limits [87, 87, 87, 87, 12, 12, 12] Nm (docs/facts.md section 5); the simulated
   controller saturates at the limits themselves.
 """
 
@@ -60,7 +60,7 @@ SILICONES = {
     "dragonskin-20": 49 * PSI,
     "dragonskin-30": 86 * PSI,
 }
-#: Franka Panda joint torque limits, Nm (facts.md section 5).
+#: Franka Panda joint torque limits, Nm (docs/facts.md section 5).
 TORQUE_LIMITS = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
 #: Radius of the circle with the area of the 20 x 24 mm patch face, m.
 PATCH_RADIUS = float(np.sqrt(0.020 * 0.024 / np.pi))
