@@ -1,0 +1,271 @@
+"""Rehearsal in MuJoCo (:mod:`deepmp_edge.rehearsal`): force, contact, tracking, the analytic press.
+
+Skipped as a whole when mujoco (the ``sim`` extra) is not installed.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+
+from typer.testing import CliRunner  # noqa: E402
+
+from deepmp_edge.cli import EXIT_BAD_INPUT, EXIT_REFUSED, app  # noqa: E402
+from deepmp_edge.core.geometry import min_jerk_motion  # noqa: E402
+from deepmp_edge.core.robot import HOME, forward_kinematics, inverse_kinematics, load_panda  # noqa: E402
+from deepmp_edge.rehearsal import (  # noqa: E402
+    ContactRefusal,
+    PatchForceRefusal,
+    RehearsalConfig,
+    as_timeline,
+    load_plan,
+    rehearse_plan,
+)
+from deepmp_edge.rehearsal.config import patch_stiffness, silicone_modulus  # noqa: E402
+from deepmp_edge.rehearsal.model import build_model  # noqa: E402
+from deepmp_edge.rehearsal.run import simulate  # noqa: E402
+from deepmp_edge.safety import SafetyConfig, SafetyReport, Scene, write_plan  # noqa: E402
+from deepmp_edge.sim.dome import DOME_CENTRE, DOME_HEIGHT, contact_pose, dome_height, dome_mesh  # noqa: E402
+
+DT = 0.001
+
+
+class _Plan:
+    """A hand-made 1 kHz plan (not through the safety stage) that write_plan accepts."""
+
+    def __init__(self, q: np.ndarray, task: str = "rtp"):
+        self.t = DT * np.arange(len(q))
+        self.q = q
+        self.qd = np.gradient(q, DT, axis=0)
+        self.qdd = np.gradient(self.qd, DT, axis=0)
+        self.report = SafetyReport(task=task, config=SafetyConfig().to_dict(), start_state=q[0].tolist())
+
+
+def _motion(knots: list[np.ndarray], seconds: list[float]) -> np.ndarray:
+    """Minimum-jerk joint motion through ``knots``, each leg ``seconds[i]`` long (a hold: same knot)."""
+    legs = [min_jerk_motion(a, b, int(round(s / DT)) + 1) for a, b, s in zip(knots[:-1], knots[1:], seconds)]
+    return np.vstack([legs[0]] + [leg[1:] for leg in legs[1:]])
+
+
+@pytest.fixture(scope="module")
+def dome():
+    v, f = dome_mesh()
+    return Scene(0.0, v, f)
+
+
+@pytest.fixture(scope="module")
+def dome_depth():
+    """Depth image of the dome scene as the wrist camera at home sees it (ray-marched)."""
+    from deepmp_edge.core.camera import D435I, camera_extrinsics, pixel_rays
+
+    t = camera_extrinsics()
+    u, v = np.meshgrid(np.arange(D435I.width), np.arange(D435I.height))
+    x, y = pixel_rays(u, v, D435I)
+    rays = np.stack([x, y, np.ones_like(x)], axis=-1) @ t[:3, :3].T  # base-frame ray per unit depth
+    o = t[:3, 3]
+    lo, hi = np.full(x.shape, 0.2), np.full(x.shape, 1.5)
+    for _ in range(40):  # bisection on z(depth) - surface(xy(depth)) = 0
+        mid = (lo + hi) / 2
+        p = o + mid[..., None] * rays
+        above = p[..., 2] > dome_height(p[..., :2])
+        lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
+    return ((lo + hi) / 2).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def above():
+    return contact_pose(-0.03)  # contact point 30 mm above the dome's apex, pointing down its normal
+
+
+def _write(tmp_path, name, q, task="rtp"):
+    path = tmp_path / f"{name}.json"
+    write_plan(path, _Plan(q, task), {"model": "test"})
+    return path
+
+
+def test_a_gentle_press_passes_and_a_20_mm_press_is_refused_on_force(dome, above, tmp_path):
+    gentle = _write(tmp_path, "gentle", _motion([above, contact_pose(0.002), contact_pose(0.002)], [1.5, 0.5]))
+    rep = rehearse_plan(gentle, scene=dome)
+    assert rep.passed
+    seg = rep.segments[0]
+    assert 0.5 < seg["peak_patch_force"] < 15.0 and seg["other_contacts"] == []
+    deep = _write(tmp_path, "deep", _motion([above, contact_pose(0.020), contact_pose(0.020)], [1.5, 0.5]))
+    with pytest.raises(PatchForceRefusal) as exc:
+        rehearse_plan(deep, scene=dome)
+    assert exc.value.rule == "patch_force" and "patch_force" in str(exc.value)
+    deep_seg = exc.value.report.segments[0]
+    assert deep_seg["peak_patch_force"] > RehearsalConfig().force_limit > seg["peak_patch_force"]
+    assert deep_seg["peak_indentation"] > 3 * seg["peak_indentation"]
+
+
+@pytest.fixture(scope="module")
+def plateau():
+    """A flat-topped phantom: 50 mm high over 16 x 16 cm around (0.5, -0.08), on a 5 mm grid."""
+    xs, ys = np.arange(0.40, 0.6001, 0.005), np.arange(-0.18, 0.0201, 0.005)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    top = (np.abs(gx - 0.5) <= 0.08) & (np.abs(gy + 0.08) <= 0.08)
+    v = np.column_stack([gx.ravel(), gy.ravel(), np.where(top, 0.05, 0.0).ravel()])
+    n = len(ys)
+    i, j = np.meshgrid(np.arange(len(xs) - 1), np.arange(n - 1), indexing="ij")
+    a, b, c, e = (i * n + j).ravel(), (i * n + j + 1).ravel(), ((i + 1) * n + j).ravel(), ((i + 1) * n + j + 1).ravel()
+    return Scene(0.0, v, np.concatenate([np.column_stack([a, c, b]), np.column_stack([b, c, e])]))
+
+
+def test_static_press_force_matches_the_series_spring_estimate(plateau):
+    """Hold the contact point ``d`` below a flat skin (frictionless): the skin's spring K in series
+    with the controller's Cartesian compliance c_zz = J_z Kp^-1 J_z^T at the reached pose gives
+    F = K d / (1 + K c_zz). Tolerance 3 %: the stiff contact behind the spring and the
+    linearisation of the compliance are neglected."""
+    import pinocchio as pin
+
+    cfg = replace(RehearsalConfig(), friction=0.0)
+    down = np.array([0.0, 0.0, -1.0])
+    q_above = inverse_kinematics(np.array([0.5, -0.08, 0.08]), axis=down, q0=HOME)
+    panda = load_panda()
+    data = panda.model.createData()
+    for modulus, press in (("ecoflex-0030", 0.010), ("dragonskin-10", 0.004)):
+        q_press = inverse_kinematics(np.array([0.5, -0.08, 0.05 - press]), axis=down, q0=q_above)
+        q = _motion([q_above, q_press, q_press], [1.0, 1.5])
+        k = patch_stiffness(silicone_modulus(modulus))
+        sim = build_model(plateau, k, 0.0, cfg)
+        tr = simulate(sim, DT * np.arange(len(q)), q, np.gradient(q, DT, axis=0), cfg)
+        last = slice(len(tr.t) - 200, None)  # the final 0.2 s of the hold: at rest
+        f_sim = float(tr.patch_force[last].mean())
+        assert np.ptp(tr.patch_force[last]) < 0.01 * f_sim  # static
+        q_end = tr.q[-1]
+        pin.framesForwardKinematics(panda.model, data, q_end)
+        jac = pin.computeFrameJacobian(panda.model, data, q_end, panda.contact_frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        c = jac[:3] @ np.diag(1.0 / np.asarray(cfg.kp)) @ jac[:3].T
+        f_est = k * press / (1.0 + k * c[2, 2])
+        assert f_sim == pytest.approx(f_est, rel=0.03), modulus
+        # the spring carries exactly what the contact does: K x at rest
+        assert f_sim == pytest.approx(k * tr.indentation[last].mean(), rel=1e-3)
+
+
+def test_stiffer_skin_and_higher_skin_press_harder_across_the_sweep(dome, above, tmp_path):
+    path = _write(tmp_path, "sweep", _motion([above, contact_pose(0.005), contact_pose(0.005)], [1.5, 0.5]))
+    rep = rehearse_plan(path, scene=dome, sweep=True, raise_on_fail=False)
+    cases = {(c["stiffness_factor"], round(1000 * c["skin_offset_m"])): c["peak_patch_force"] for c in rep.sweep["cases"]}
+    assert len(cases) == 9
+    for off in (-3, 0, 3):
+        assert cases[(0.5, off)] < cases[(1.0, off)] < cases[(2.0, off)]
+    for f in (0.5, 1.0, 2.0):
+        assert cases[(f, -3)] < cases[(f, 0)] < cases[(f, 3)]
+    assert rep.sweep["worst_patch_force"] == max(cases.values())
+    assert rep.sweep["all_passed"] == all(c["passed"] for c in rep.sweep["cases"])
+    assert rep.passed == rep.sweep["all_passed"]
+
+
+def test_grazing_the_table_with_the_hand_is_refused_on_contact(tmp_path):
+    """The hand on its side (its wide y axis down) lowered until its edge is 3 mm below the table."""
+    rot = np.column_stack([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # hand x, y, z in the base frame
+    xy = np.array([0.55, -0.30])
+    table = Scene(0.0, np.zeros((0, 3)), np.zeros((0, 3), dtype=int))
+    q_hi = inverse_kinematics(np.array([*xy, 0.15]), rotation=rot, frame="panda_hand", q0=HOME)
+    sim = build_model(table, 2000.0)
+    m, d = sim.model, mujoco.MjData(sim.model)
+    d.qpos[sim.arm_qpos] = q_hi
+    mujoco.mj_kinematics(m, d)
+    hand = [g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name == "panda_hand"][0]
+    verts = m.mesh_vert[m.mesh_vertadr[m.geom_dataid[hand]]: m.mesh_vertadr[m.geom_dataid[hand]] + m.mesh_vertnum[m.geom_dataid[hand]]]
+    low = float((verts @ d.geom_xmat[hand].reshape(3, 3).T + d.geom_xpos[hand])[:, 2].min())
+    q_graze = inverse_kinematics(np.array([*xy, 0.15 - low - 0.003]), rotation=rot, frame="panda_hand", q0=q_hi)
+    q_near = inverse_kinematics(np.array([*xy, 0.15 - low + 0.03]), rotation=rot, frame="panda_hand", q0=q_hi)
+    path = _write(tmp_path, "graze", _motion([HOME, q_near, q_graze, q_graze], [4.0, 1.0, 0.3]))
+    with pytest.raises(ContactRefusal) as exc:
+        rehearse_plan(path, scene=table)
+    assert exc.value.rule == "other_contact"
+    assert "panda_hand touches the table" in str(exc.value)
+    assert exc.value.report.checks[0]["passed"]  # no force on the patch: it is the hand
+
+
+def test_the_contact_site_is_the_reference_kinematics_contact_frame(dome):
+    sim = build_model(dome, 2000.0)
+    m, d = sim.model, mujoco.MjData(sim.model)
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tactile_contact")
+    rng = np.random.default_rng(0)
+    lim = load_panda().limits
+    for _ in range(20):
+        q = rng.uniform(lim.lower, lim.upper)
+        d.qpos[sim.arm_qpos] = q
+        mujoco.mj_kinematics(m, d)
+        np.testing.assert_allclose(d.site_xpos[site], forward_kinematics(q)[0], atol=1e-6)
+
+
+def test_the_phantom_height_field_is_the_scene_surface(dome):
+    sim = build_model(dome, 2000.0)
+    m, d = sim.model, mujoco.MjData(sim.model)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(1)
+    xy = np.vstack([DOME_CENTRE, DOME_CENTRE + rng.uniform(-0.06, 0.06, size=(100, 2))])
+    geom = np.zeros(1, dtype=np.int32)
+    z = np.array([1.0 - mujoco.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0.0, 0.0, -1.0]), None, 1, -1, geom)
+                  for x, y in xy])
+    np.testing.assert_allclose(z, dome.surface_height(xy), atol=5e-4)
+    assert abs(z[0] - DOME_HEIGHT) < 5e-4
+
+
+def test_plan_adapter_reads_exam_segments(dome, above, tmp_path):
+    q = _motion([above, contact_pose(0.002), contact_pose(0.002)], [1.0, 0.2])
+    path = _write(tmp_path, "one", q)
+    tl = load_plan(path)
+    assert tl.task == "rtp" and len(tl.segments) == 1 and tl.segments[0].end == len(q) - 1
+    np.testing.assert_allclose(tl.q, q, atol=1e-12)
+    d = json.loads(path.read_text())
+    split = as_timeline(_Plan(q), segments=[{"start_index": 0, "end_index": 500, "task": "rtp"},
+                                            {"start_index": 500, "end_index": len(q) - 1, "task": "wpp"}])
+    assert [s.task for s in split.segments] == ["rtp", "wpp"] and d["points"]
+    rep = rehearse_plan(split, scene=dome, raise_on_fail=False)
+    assert [s["task"] for s in rep.segments] == ["rtp", "wpp"] and "force_profile" in rep.segments[1]
+    assert len(rep.segments[1]["force_profile"]) == 25
+
+
+def test_cli_rehearse_exit_codes(dome_depth, above, tmp_path):
+    depth = tmp_path / "depth.npy"
+    np.save(depth, dome_depth)
+    gentle = _write(tmp_path, "gentle", _motion([above, contact_pose(0.002), contact_pose(0.002)], [1.5, 0.3]))
+    deep = _write(tmp_path, "deep", _motion([above, contact_pose(0.020), contact_pose(0.020)], [1.5, 0.3]))
+    runner = CliRunner()
+    ok = runner.invoke(app, ["rehearse", str(gentle), "--depth", str(depth), "--out", str(tmp_path / "r.json")])
+    assert ok.exit_code == 0, ok.output
+    assert json.loads((tmp_path / "r.json").read_text())["config"]["force_limit"] == RehearsalConfig().force_limit
+    bad = runner.invoke(app, ["rehearse", str(deep), "--depth", str(depth)])
+    assert bad.exit_code == EXIT_REFUSED and "rule 'patch_force' violated" in bad.stderr
+    wrong = runner.invoke(app, ["rehearse", str(gentle), "--depth", str(depth), "--stiffness", "jelly"])
+    assert wrong.exit_code == EXIT_BAD_INPUT and "stiffness" in wrong.stderr
+
+
+@pytest.mark.slow
+def test_a_plan_made_by_the_planner_passes(tmp_path):
+    from deepmp_edge.planning.plan_file import write_plans
+    from deepmp_edge.planning.planner import Planner
+    from deepmp_edge.sim.demonstrations import RTP_REGIONS
+    from deepmp_edge.sim.phantom import Phantom
+    from deepmp_edge.sim.render import render_scene
+
+    rng = np.random.default_rng(7)
+    reg = RTP_REGIONS["A"]
+    phantom = Phantom(reg.centre[0], reg.centre[1], 0.3)
+    rgb, depth = render_scene(phantom, rng)
+    planner = Planner()
+    plan = planner.plan(rgb, depth, task="rtp")
+    path = tmp_path / "plan.json"
+    write_plans(path, [plan])
+    rep = rehearse_plan(path, depth, sweep=False)
+    assert rep.passed, rep.failed()
+    seg = rep.segments[0]
+    assert seg["other_contacts"] == [] and seg["peak_patch_force"] < RehearsalConfig().force_limit
+
+
+def test_the_cli_and_the_planner_do_not_import_mujoco():
+    import subprocess
+    import sys
+
+    code = ("import sys, deepmp_edge.cli, deepmp_edge.planning.planner, deepmp_edge.rehearsal; "
+            "assert 'mujoco' not in sys.modules, 'mujoco imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)
