@@ -54,10 +54,7 @@ ALLOWED: dict[str, set[str]] = {
 
 #: Known violations waiting on their owner's rewrite: {(importer, imported): why}. Each entry must
 #: still be violated (a fixed one fails the test until it is removed here), and nothing else may be.
-PENDING: dict[tuple[str, str], str] = {
-    ("deepmp_edge.planning.planner", "deepmp_edge.sim.demonstrations"):
-        "issue 10 (lead): the WPP task constants move to core (a TaskSpec per task)",
-}
+PENDING: dict[tuple[str, str], str] = {}
 
 #: Known import cycles waiting on their owner: edges left out of the cycle check (remove when fixed).
 PENDING_CYCLE_EDGES: dict[tuple[str, str], str] = {
