@@ -179,3 +179,23 @@ def test_a_good_plan_is_written_0644_deterministically_with_its_plot(frame, tmp_
 
     assert "timings" in json.loads((tmp_path / "c.json").read_text())
     assert "timings" not in json.loads((tmp_path / "a.json").read_text())
+
+
+def test_s2_a_plain_grey_image_with_the_real_depth_is_refused(frame, work):
+    grey = work / "grey.png"
+    cv2.imwrite(str(grey), np.full((480, 640, 3), 128, np.uint8))
+    before = snapshot(work)
+    res = runner.invoke(app, ["plan", str(grey), str(frame.dep), "--out", str(work / "plan.json")])
+    assert_failed(res, res.stderr.strip().splitlines(), 3, "texture-free", work, before)
+
+
+def test_s3_the_image_of_one_scene_with_the_depth_of_another_is_refused(frame, work):
+    from deepmp_edge.sim.phantom import Phantom
+    from deepmp_edge.sim.render import render_scene
+
+    rgb, _ = render_scene(Phantom(0.39, -0.07, 2.0), np.random.default_rng(8))  # 5.7 cm from the frame's phantom
+    other = work / "other.png"
+    cv2.imwrite(str(other), rgb[:, :, ::-1])
+    before = snapshot(work)
+    res = runner.invoke(app, ["plan", str(other), str(frame.dep), "--out", str(work / "plan.json")])
+    assert_failed(res, res.stderr.strip().splitlines(), 3, "image and depth disagree", work, before)

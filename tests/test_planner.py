@@ -175,7 +175,7 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(kind, tmp_path):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("scene, reason", [("bare", "nothing stands"), ("box", "flat top"), ("black", "reconstruction")])
+@pytest.mark.parametrize("scene, reason", [("bare", "nothing stands"), ("box", "flat top"), ("black", "texture-free")])
 def test_out_of_distribution_frames_exit_3_and_write_nothing(frames, tmp_path, scene, reason):
     img, dep = frames[scene]
     out = tmp_path / "plan.json"

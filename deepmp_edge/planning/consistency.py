@@ -1,0 +1,206 @@
+"""Does the colour image show the scene the depth image measured? Pure checks, no learning.
+
+The planner takes its geometry from the depth and its trajectory from the image; if the two
+come from different scenes (a stale frame, a swapped topic, a wrong file) the model plans in the
+image's world while the safety stage checks the depth's, so a contact can land anywhere. Two
+refusals, both :class:`InconsistentFrame` (a :class:`~deepmp_edge.core.errors.Refusal`, exit 3,
+worded "out of distribution"):
+
+1. :func:`texture_stats` -- a uniform or texture-free image (a plain grey frame, a lens cap, a
+   dead sensor) carries no scene: refused when its grey-level spread is below
+   :data:`MIN_GREY_STD` or fewer than :data:`MIN_TEXTURE_FRACTION` of its pixels have any
+   local contrast (|Laplacian| > :data:`LAPLACIAN_LEVEL`). Rendered and real frames have sensor
+   noise and table grain everywhere (measured on rendered frames: std >= 7, fraction >= 0.77).
+2. :func:`consistency` -- the nipple seen in the IMAGE (the darkest blob at the areola's scale,
+   a difference of Gaussians, searched within :data:`SEARCH_MARGIN` pixels of the depth's dome
+   but located from the image alone) must project onto the top of the dome
+   seen in the DEPTH (centroid of the pixels within :data:`APEX_BAND` of its highest point),
+   within :data:`MAX_NIPPLE_OFFSET` metres at the apex's range. Measured on 12 rendered frames:
+   at most 6 px (about 5 mm) for matching pairs, at least 24 px (about 20 mm) for 24 pairs of
+   one scene's image with another's depth; on 24 generated dataset frames (distractors, gripper,
+areola-free phantoms) no false refusal. A phantom without a confidently visible areola (blob weaker than
+   :data:`MIN_BLOB_CONTRAST`) is checked by its body instead: the image over the dome must differ
+   in colour from the table ring around it (:data:`MIN_BODY_CONTRAST`).
+
+Shapes: ``rgb`` (H, W, 3) uint8 RGB; ``depth`` (H, W) float metres, 0 invalid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from deepmp_edge.core.camera import Intrinsics
+from deepmp_edge.core.errors import Refusal
+from deepmp_edge.planning.perception import OBJECT_HEIGHT, height_map
+
+__all__ = [
+    "InconsistentFrame", "TextureStats", "Consistency", "texture_stats", "consistency", "check_frame_consistency",
+    "MIN_GREY_STD", "MIN_TEXTURE_FRACTION", "MAX_NIPPLE_OFFSET", "MIN_BLOB_CONTRAST", "MIN_BODY_CONTRAST",
+]
+
+MIN_GREY_STD = 2.0
+LAPLACIAN_LEVEL = 4.0
+MIN_TEXTURE_FRACTION = 0.05
+#: Difference-of-Gaussians scales of the areola blob, pixels (areola about 40 px across).
+BLOB_SIGMAS = (5.0, 15.0)
+#: A blob darker than this (grey levels of the DoG response) is a confidently visible nipple/areola
+#: (rendered nipples 15-34; the shaded flank of an areola-free dome up to 16).
+MIN_BLOB_CONTRAST = 20.0
+#: Largest image-nipple to depth-apex distance, metres at the apex's range.
+MAX_NIPPLE_OFFSET = 0.012
+#: Pixels within this of the dome's highest point form its apex, metres.
+APEX_BAND = 0.004
+#: Smallest colour contrast (pooled-std units, Lab) between the dome and the table ring.
+MIN_BODY_CONTRAST = 0.15
+#: Pixels along the border ignored by the blob search (vignetting, partial objects).
+BORDER = 30
+#: The blob is searched within this many pixels of the depth's dome (about 25 mm at 0.55 m).
+SEARCH_MARGIN = 30
+
+
+class InconsistentFrame(Refusal):
+    """The colour image does not show the scene the depth measured, or shows no scene at all."""
+
+    def __init__(self, reason: str):
+        super().__init__(f"out of distribution: {reason}")
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class TextureStats:
+    """grey_std: grey-level standard deviation; texture_fraction: share of pixels with local contrast."""
+
+    grey_std: float
+    texture_fraction: float
+
+    @property
+    def texture_free(self) -> bool:
+        return self.grey_std < MIN_GREY_STD or self.texture_fraction < MIN_TEXTURE_FRACTION
+
+
+@dataclass(frozen=True)
+class Consistency:
+    """Image vs depth: nipple pixel (u, v) in the image (None if no visible blob), dome apex pixel,
+    their offset in metres at the apex's range, the blob's contrast, and the body contrast."""
+
+    nipple_pixel: np.ndarray | None
+    apex_pixel: np.ndarray
+    offset: float | None
+    blob_contrast: float
+    body_contrast: float
+
+    @property
+    def consistent(self) -> bool:
+        if self.nipple_pixel is not None:
+            return self.offset is not None and self.offset <= MAX_NIPPLE_OFFSET
+        return self.body_contrast >= MIN_BODY_CONTRAST
+
+
+def _grey(rgb: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
+
+
+def texture_stats(rgb: np.ndarray) -> TextureStats:
+    """Grey-level spread and the share of pixels with local contrast of an image (H, W, 3)."""
+    import cv2
+
+    g = _grey(rgb)
+    lap = np.abs(cv2.Laplacian(g, cv2.CV_32F))
+    return TextureStats(float(g.std()), float(np.mean(lap > LAPLACIAN_LEVEL)))
+
+
+def _dome(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float):
+    """(mask (H, W) of the largest raised object, apex pixel (2,), apex range m, above-apex mask) or None.
+
+    The above-apex mask marks what is well above the dome or unmeasured (the gripper fingers in
+    front of the camera): no nipple is searched there.
+    """
+    import cv2
+
+    h = height_map(depth, intr, extrinsics, table_height)
+    hf = cv2.medianBlur(np.nan_to_num(h, nan=0.0).astype(np.float32), 5)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((hf > OBJECT_HEIGHT).astype(np.uint8))
+    if n <= 1:
+        return None
+    mask = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    top = float(np.percentile(hf[mask], 99.5))
+    v, u = np.nonzero(mask & (hf > top - APEX_BAND))
+    apex = np.array([u.mean(), v.mean()])
+    rng = float(np.median(depth[v, u][depth[v, u] > 0])) if np.any(depth[v, u] > 0) else float(np.median(depth[depth > 0]))
+    holes = cv2.morphologyEx((~np.isfinite(h)).astype(np.uint8), cv2.MORPH_OPEN, np.ones((9, 9), np.uint8))
+    above = (holes > 0) | (hf > top + 0.02)
+    return mask, apex, rng, cv2.dilate(above.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+
+
+def _body_contrast(rgb: np.ndarray, mask: np.ndarray) -> float:
+    """Colour distance (Lab, pooled-std units) between the dome's inside and the table ring around it."""
+    import cv2
+
+    def disk(r):
+        return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+    m = mask.astype(np.uint8)
+    inner = cv2.erode(m, disk(6)).astype(bool)
+    ring = (cv2.dilate(m, disk(20)) > 0) & ~(cv2.dilate(m, disk(5)) > 0)
+    if inner.sum() < 20 or ring.sum() < 20:
+        return 0.0
+    lab = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2LAB).astype(np.float32)
+    a, b = lab[inner], lab[ring]
+    pooled = np.sqrt((a.var(axis=0) + b.var(axis=0)) / 2) + 1.0
+    return float(np.linalg.norm((a.mean(axis=0) - b.mean(axis=0)) / pooled))
+
+
+def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
+                table_height: float = 0.0) -> Consistency | None:
+    """Measure whether the image's nipple lies on the depth's dome (module docstring); None if no dome."""
+    import cv2
+
+    dome = _dome(depth, intr, extrinsics, table_height)
+    if dome is None:
+        return None
+    mask, apex, rng, above = dome
+    g = _grey(rgb)
+    dog = cv2.GaussianBlur(g, (0, 0), BLOB_SIGMAS[0]) - cv2.GaussianBlur(g, (0, 0), BLOB_SIGMAS[1])
+    # search the image near where the depth has its dome (the gripper fingers and distractors
+    # elsewhere in the frame are dark too), never at the border
+    window = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(
+        cv2.MORPH_ELLIPSE, (2 * SEARCH_MARGIN + 1, 2 * SEARCH_MARGIN + 1))).astype(bool)
+    b = min(BORDER, g.shape[0] // 4, g.shape[1] // 4)
+    window[:b], window[-b:], window[:, :b], window[:, -b:] = False, False, False, False
+    window &= ~above
+    masked = np.where(window, dog, np.inf)
+    k = int(np.argmin(masked))
+    v, u = np.unravel_index(k, masked.shape)
+    strength = float(-masked.flat[k]) if np.isfinite(masked.flat[k]) else 0.0
+    nipple = np.array([u, v], dtype=float) if strength >= MIN_BLOB_CONTRAST else None
+    offset = None
+    if nipple is not None:
+        offset = float(np.linalg.norm(nipple - apex) * rng / np.sqrt(intr.fx * intr.fy))
+    return Consistency(nipple, apex, offset, strength, _body_contrast(rgb, mask))
+
+
+def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
+                            table_height: float = 0.0) -> Consistency | None:
+    """Raise :class:`InconsistentFrame` for a texture-free image or an image/depth mismatch.
+
+    Returns the measurement (None when the depth shows no dome: the phantom check refuses that).
+    """
+    tex = texture_stats(rgb)
+    if tex.texture_free:
+        raise InconsistentFrame(
+            f"the image is uniform or texture-free (grey std {tex.grey_std:.1f} < {MIN_GREY_STD} or "
+            f"{100 * tex.texture_fraction:.1f}% textured pixels < {100 * MIN_TEXTURE_FRACTION:.0f}%)")
+    c = consistency(rgb, depth, intr, extrinsics, table_height)
+    if c is None or c.consistent:
+        return c
+    if c.nipple_pixel is not None:
+        raise InconsistentFrame(
+            f"image and depth disagree: the nipple seen in the image is {1000 * c.offset:.0f} mm from the top of "
+            f"the dome in the depth (at most {1000 * MAX_NIPPLE_OFFSET:.0f} mm)")
+    raise InconsistentFrame(
+        f"image and depth disagree: the image shows no phantom where the depth has its dome (colour contrast "
+        f"{c.body_contrast:.2f} < {MIN_BODY_CONTRAST})")
