@@ -59,7 +59,7 @@ def _new_metrics(prepared, opts, onnx_path: Path) -> dict:  # noqa: ANN001 (expo
     return evaluate_onnx(onnx_path, inputs, prepared.truth[test], prepared.groups[test])
 
 
-def _install_gated(name: str, task: str, prepared, opts, target: Path, build_into) -> dict:  # noqa: ANN001
+def _install_gated(name: str, task: str, prepared, opts, target: Path, build_into, gate) -> dict:  # noqa: ANN001
     """Build into a staging zoo beside ``target``, gate against ``target``'s model, install."""
     import shutil
     import tempfile
@@ -81,7 +81,7 @@ def _install_gated(name: str, task: str, prepared, opts, target: Path, build_int
         except (ValueError, ZooError) as exc:  # the old model cannot run on these samples
             typer.echo(f"{mid}: comparing the cards' own test metrics ({exc})", err=True)
             new_m = old_m = None
-        result = quality_gate(card, old_card, new_m, old_m)
+        result = quality_gate(card, old_card, new_m, old_m, gate)
         typer.echo(result.table())
         if not result.passed:
             raise fail(f"{mid}: quality gate failed, {target} left unchanged: " + "; ".join(result.failures), EXIT_REFUSED)
@@ -101,6 +101,7 @@ def export(
     ae_epochs: int = typer.Option(60, "--ae-epochs", min=1, help="Maximum autoencoder epochs."),
     zoo_dir: Path = typer.Option(DEFAULT_EXPORT_DIR, "--zoo", help="Zoo folder to write. A new folder unless --replace."),
     replace: bool = typer.Option(False, "--replace", help="Install into the existing zoo --zoo, replacing the model there if it passes the quality gate (test AveED and AveMSE no worse than the replaced model's +10 % + 2 mm / + 1e-4 rad^2 on the same test samples, OOD threshold finite, <= 0.05 and <= 3 x the replaced one)."),
+    ood_max: float = typer.Option(0.05, "--gate-ood-max", min=0, help="Quality gate: the largest OOD threshold accepted (mean squared reconstruction error of an image in [0, 1]; the committed models' are about 0.01)."),
     key: Optional[Path] = typer.Option(None, "--key", envvar=signing.SIGNING_KEY_ENV, help=f"Ed25519 private key (PEM) to sign the written zoo with (env {signing.SIGNING_KEY_ENV}; default: leave it unsigned, which plan and verify refuse)."),
     checkpoints: Optional[Path] = typer.Option(None, "--checkpoints", help="Checkpoint folder for the torch side of verify (default: checkpoints/)."),
     list_: bool = typer.Option(False, "--list", help="List the model names and exit."),
@@ -134,6 +135,7 @@ def export(
         raise fail(f"--zoo: {zoo_dir} is a non-empty folder without a manifest (not a zoo); name a new folder")
     if key is not None:
         signing.load_private_key(key)  # a bad key fails before any training
+    from deepmp_edge.export.zoo_install import GateConfig
     try:
         from deepmp_edge.export.onnx_export import ExportError
         from deepmp_edge.export.zoo_build import CHECKPOINT_DIR, BuildOptions, build, prepare
@@ -177,7 +179,7 @@ def export(
 
         try:
             if existing:
-                card = _install_gated(name, task, prepared, opts, zoo_dir, build_into)
+                card = _install_gated(name, task, prepared, opts, zoo_dir, build_into, GateConfig(ood_max=ood_max))
             else:
                 card = build_into(zoo_dir)
         except ExportError as exc:
