@@ -22,7 +22,8 @@ from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
 from deepmp_edge.bench import baselines as bl  # noqa: E402
 from deepmp_edge.bench.latency import count_flops  # noqa: E402
-from deepmp_edge.bench.tables import PAPER_TABLE1, markdown_table, write_results  # noqa: E402
+from deepmp_edge.bench.tables import markdown_table, write_results  # noqa: E402
+from deepmp_edge.core.paper import PAPER_TABLE1  # noqa: E402
 from deepmp_edge.cli import app  # noqa: E402
 from deepmp_edge.sim import load_dataset  # noqa: E402
 from deepmp_edge.core.preprocess import PREPROCESS_VERSION, resize_image  # noqa: E402

@@ -3,11 +3,12 @@
 Modules: :mod:`.accuracy` (Table 1 / Table 2 on the held-out test splits, with the safety stage),
 :mod:`.baselines` (mean ProMP, nearest neighbour in bottleneck space, classical detection + IK),
 :mod:`.latency` (onnxruntime vs torch eager, int8, safety stage, warm and cold planning, FLOP
-floor), :mod:`.tables` (the paper's numbers, Markdown and JSON writers), :mod:`.machine` (what
+floor), :mod:`.tables` (Markdown and JSON writers; the paper's numbers are :mod:`deepmp_edge.core.paper`), :mod:`.machine` (what
 the numbers were measured on). Torch-free: the torch timing lives in ``export/bench_torch.py``
 and is imported only when asked for.
 """
 
-from deepmp_edge.bench.tables import PAPER_SOURCE, write_results
+from deepmp_edge.bench.tables import write_results
+from deepmp_edge.core.paper import PAPER_SOURCE
 
 __all__ = ["PAPER_SOURCE", "write_results"]

@@ -40,16 +40,8 @@ from deepmp_edge.core.robot import HOME
 from deepmp_edge.core.splits import Split, make_split
 from deepmp_edge.io.zoo import TASK_DATASET, TASK_MODELS, ZooError, load_model
 from deepmp_edge.bench import baselines as bl
-from deepmp_edge.bench.tables import (
-    PAPER_NAMES,
-    PAPER_SOURCE,
-    PAPER_TABLE1,
-    PAPER_TABLE2,
-    RTP_GROUPS,
-    WPP_GROUPS,
-    markdown_table,
-    zoo_cards,
-)
+from deepmp_edge.bench.tables import markdown_table, zoo_cards
+from deepmp_edge.core.paper import PAPER_NAMES, PAPER_SOURCE, PAPER_TABLE1, PAPER_TABLE2, RTP_GROUPS, WPP_GROUPS
 
 __all__ = ["AccuracyOptions", "EvalSet", "run_accuracy", "accuracy_markdown", "select_models"]
 
