@@ -52,6 +52,9 @@ def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict
     clash = sorted(set(extra) & set(RESERVED))
     if clash:
         raise ValueError(f"extra: keys {clash} are reserved by the plan format")
+    lengths = {len(plan.t), len(plan.q), len(plan.qd), len(plan.qdd)}
+    if len(lengths) != 1:
+        raise ValueError(f"plan: t, q, qd and qdd differ in length ({sorted(lengths)})")
     points = []
     for ti, qi, vi, ai in zip(plan.t, plan.q, plan.qd, plan.qdd):
         ns = int(round(float(ti) * 1e9))
