@@ -59,7 +59,7 @@ PENDING: dict[tuple[str, str], str] = {}
 #: Known import cycles waiting on their owner: edges left out of the cycle check (remove when fixed).
 PENDING_CYCLE_EDGES: dict[tuple[str, str], str] = {
     (f"deepmp_edge.cli.{m}", "deepmp_edge.cli"): "issue 13 (A): commands import `fail`/EXIT_* from cli/__init__"
-    for m in ("bench", "dataset", "gate", "plan", "zoo")
+    for m in ("bench", "dataset", "zoo")
 }
 
 
