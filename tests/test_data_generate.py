@@ -40,8 +40,18 @@ def wpp(tiny_wpp_dir):
     return load_dataset(tiny_wpp_dir, WPP)
 
 
-def _cam_points(points: np.ndarray) -> np.ndarray:
-    return transform_points(np.linalg.inv(camera_extrinsics()), np.atleast_2d(points))
+def _cam_points(points: np.ndarray, meta: dict | None = None) -> np.ndarray:
+    """Camera-frame points of the camera the frame was rendered from (generator 2.0 records the
+    true pose in the meta; the nominal one otherwise)."""
+    ext = camera_extrinsics() if meta is None else np.asarray(meta["camera"]["true_extrinsics"])
+    return transform_points(np.linalg.inv(ext), np.atleast_2d(points))
+
+
+def _image_pixel(point, meta: dict, intr=D435I) -> np.ndarray:
+    """Where ``point`` appears in the sample's image: true camera pose, distorted lens."""
+    from deepmp_edge.sim.render import distort_pixels
+
+    return distort_pixels(project(_cam_points(point, meta), intr), intr, meta["camera"]["distortion"])[0]
 
 
 def test_rtp_trajectories_start_at_home_and_end_on_the_nipple(rtp):
@@ -75,26 +85,34 @@ def test_rtp_regions_and_counts_follow_the_plan(rtp):
 
 
 def test_nipple_projects_to_the_recorded_pixel_and_is_visible_there(rtp):
+    checked = 0
     for img, m in zip(rtp.images, rtp.meta):
-        uv = project(_cam_points(m["nipple"]), D435I)[0]
+        uv = _image_pixel(m["nipple"], m)
         np.testing.assert_allclose(uv, m["target_pixel"], atol=1e-6)
+        # the calibrated (nominal) camera sees it elsewhere: the calibration error is real
+        assert 0 < np.linalg.norm(uv - np.asarray(m["target_pixel_nominal"])) < 40
+        if m["phantom"]["areola_contrast"] < 0.7:  # faint or no areola (one-colour silicone): nothing dark to see
+            continue
+        checked += 1
         u, v = np.rint(uv).astype(int)
         lum = img.astype(float).mean(axis=2)
         centre = lum[v - 2 : v + 3, u - 2 : u + 3].mean()
         # skin on a ring 4.5 cm from the nipple in the image (about 55 px at 0.5 m)
         ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
         ring = [lum[int(v + 55 * np.sin(a)), int(u + 55 * np.cos(a))] for a in ang]
-        assert centre < 0.8 * np.median(ring), (centre, np.median(ring))
+        assert centre < 0.9 * np.median(ring), (centre, np.median(ring))
+    assert checked >= len(rtp) // 4
 
 
 def test_depth_at_the_nipple_equals_the_rendered_distance(rtp):
     for d, m in zip(rtp.depth, rtp.meta):
-        cam = _cam_points(m["nipple"])[0]
-        u, v = np.rint(project(cam[None], D435I)[0]).astype(int)
+        cam = _cam_points(m["nipple"], m)[0]
+        u, v = np.rint(_image_pixel(m["nipple"], m)).astype(int)
         win = d[v - 1 : v + 2, u - 1 : u + 2]
         assert np.count_nonzero(win) >= 3
         sigma = 0.003 * cam[2] ** 2
-        assert abs(np.median(win[win > 0]) - cam[2]) < 4 * sigma + 1e-3
+        bias = m["style"]["silicone_bias"]  # the D435i reads silicone a little too far
+        assert abs(np.median(win[win > 0]) - cam[2] - bias) < 4 * sigma + 1e-3
 
 
 def test_depth_is_noisy_with_holes_and_table_is_flat(rtp):
@@ -134,7 +152,7 @@ def test_wpp_paths_run_from_the_nipple_to_the_terminal_point(wpp):
         phantom = Phantom.from_dict(ph)
         theta = phantom.yaw + WPP_ANGLES[m["path"] - 1]
         r = np.hypot(m["target"][0] - ph["x"], m["target"][1] - ph["y"])
-        assert abs(r - wpp_end_radius(phantom, theta)) < 0.014
+        assert abs(r - wpp_end_radius(phantom, theta, m["wpp_end_height_m"])) < 0.014
         assert r < edge_distance(phantom, theta) - 0.002
         inward = np.array([ph["x"], ph["y"]]) - np.asarray(m["target"][:2])
         assert rot[:2, 2] @ inward > 0
@@ -143,7 +161,7 @@ def test_wpp_paths_run_from_the_nipple_to_the_terminal_point(wpp):
 def test_wpp_target_pixel_is_the_projected_terminal_point_and_is_drawn(wpp):
     intr = D435I.scaled(IMAGE_SIZE, IMAGE_SIZE)
     for img, uv, m in zip(wpp.images, wpp.targets, wpp.meta):
-        np.testing.assert_allclose(uv, project(_cam_points(m["target"]), intr)[0], atol=1e-4)
+        np.testing.assert_allclose(uv, _image_pixel(m["target"], m, intr), atol=1e-4)
         u, v = np.rint(uv).astype(int)
         np.testing.assert_allclose(img[v, u], TARGET_COLOUR, atol=12)
 

@@ -33,15 +33,18 @@ def generate_cmd(
     samples: int | None = typer.Option(None, "--samples", min=1, help="Sample count (default: the paper's 545/868/500)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset directory."),
     workers: int | None = typer.Option(None, "--workers", min=1, help="Worker processes (default: up to 2)."),
+    domain: str = typer.Option("train", "--domain", help="Scene domain: 'train', or 'shift' (held out: parameters outside the training ranges)."),
 ) -> None:
     """Simulate a dataset in the paper's layout (atomically: nothing is left on failure)."""
     from deepmp_edge.sim import generate, sample_specs
 
+    if domain not in ("train", "shift"):
+        raise fail(f"--domain: expected 'train' or 'shift', got {domain!r}", EXIT_BAD_INPUT)
     total = len(sample_specs(name.value, samples))
     with typer.progressbar(length=total, label=f"{name.value}") as bar:
         try:
             path = generate(name.value, out, seed=seed, samples=samples, progress=lambda done, _t: bar.update(1),
-                            overwrite=overwrite, workers=workers)
+                            overwrite=overwrite, workers=workers, domain=domain)
         except FileExistsError as exc:
             raise fail(str(exc), EXIT_BAD_INPUT) from None
     typer.echo(f"wrote {total} samples to {path}")

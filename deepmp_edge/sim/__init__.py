@@ -3,7 +3,8 @@
 
 Modules: :mod:`.phantom` (table and analytic phantom), :mod:`.render` (CPU RGB-D renderer),
 :mod:`.demonstrations` (trajectory synthesis), :mod:`.layout` (reader), :mod:`.generate` (writer),
-:mod:`.sheet` (contact sheet), :mod:`.dome` (the synthetic dome scene of the safety tests).
+:mod:`.sheet` (contact sheet), :mod:`.dome` (the synthetic dome scene of the safety tests),
+:mod:`.domain` (generator 2.0's domain randomisation and the held-out ``shift`` domain).
 """
 
 from deepmp_edge.sim.generate import GENERATOR_VERSION, PAPER_SIZES, generate, sample_specs

@@ -31,7 +31,7 @@ above the surface; a failing draw is redrawn.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -45,7 +45,10 @@ __all__ = [
     "WPP_ANGLES",
     "WPP_CONFIGURATIONS",
     "WPP_END_HEIGHT",
+    "WPP_EDGE_HEIGHT",
+    "WPP_MAX_TILT_DEG",
     "wpp_end_radius",
+    "reach_end_posture",
     "JOINT_MARGIN",
     "Demo",
     "DemoError",
@@ -58,6 +61,13 @@ __all__ = [
 JOINT_MARGIN = 0.05
 #: Hand origin (``panda_hand``) clearance above the scene's surface, metres.
 HAND_CLEARANCE = 0.03
+#: Link origins (``panda_link4`` .. ``panda_link7``) clearance above the scene's surface, metres.
+LINK_CLEARANCE = 0.05
+#: Null-space pull of the reach's IK towards its (drifted) seed: the teacher's elbow and wrist stay
+#: where they were held instead of wherever damped least squares happens to leave them.
+REST_GAIN = 0.5
+#: Amplitude of the demonstrations' monotone time warp (speed profile; 0.25 in generator 1.x).
+TIME_WARP = 0.12
 #: Demonstrations move no joint faster than this fraction of its velocity limit.
 VELOCITY_FRACTION = 0.5
 
@@ -123,6 +133,8 @@ class Demo:
     indentation : float
         Depth of the final contact below the surface, metres.
     rate_hz : float
+    info : dict
+        What this demonstration's teacher did (finger tilt, elbow drift, pause), for the meta.
     """
 
     q: np.ndarray
@@ -133,6 +145,7 @@ class Demo:
     start: np.ndarray
     indentation: float
     rate_hz: float
+    info: dict = field(default_factory=dict)
 
     @property
     def contact_error(self) -> float:
@@ -186,14 +199,34 @@ def _solve_knots(points: np.ndarray, axes: np.ndarray, q_seed: np.ndarray) -> np
     return out
 
 
-def _timing(rng: np.random.Generator, n_range: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float]:
-    """Sample count, rate and a warped minimum-jerk phase s(t): returns (s (T,), time (T,), rate)."""
+def _timing(rng: np.random.Generator, n_range: tuple[int, int], pause_at: float | None = None,
+            p_pause: float = 0.0) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Sample count, rate and a warped minimum-jerk phase s(t).
+
+    With probability ``p_pause`` the teacher dwells near phase ``pause_at``: the time warp's rate
+    dips smoothly (Gaussian, width 4-6 % of the duration) to 40-70 % of its mean, so the motion
+    slows down there (a hover or a feel) without a kink a ProMP could not follow.
+
+    Returns (s (T,), time (T,), rate, depth of the dwell in [0, 1] (0 without one)).
+    """
     n = int(rng.integers(n_range[0], n_range[1] + 1))
     rate = float(rng.uniform(30.0, 60.0))
     tau = np.linspace(0.0, 1.0, n)
-    a = rng.uniform(-0.25, 0.25)  # monotone time warp: w' = 1 + a cos(2 pi tau) > 0
+    a = rng.uniform(-TIME_WARP, TIME_WARP)  # monotone time warp: w' = 1 + a cos(2 pi tau) > 0
     warp = tau + a * np.sin(2 * np.pi * tau) / (2 * np.pi)
-    return min_jerk(warp), np.arange(n) / rate, rate
+    if pause_at is None or not (rng.random() < p_pause):
+        return min_jerk(warp), np.arange(n) / rate, rate, 0.0
+    fine = np.linspace(0.0, 1.0, 2001)
+    tp = float(np.interp(pause_at, min_jerk(fine), fine))  # warp value where s = pause_at
+    depth = float(rng.uniform(0.3, 0.6))
+    width = float(rng.uniform(0.04, 0.06))
+    # a second warp u(w) whose rate dips at w = tp: u' = 1 - depth exp(-(w - tp)^2 / 2 width^2), rescaled
+    rate_u = 1.0 - depth * np.exp(-0.5 * ((fine - tp) / width) ** 2)
+    u = np.concatenate([[0.0], np.cumsum(0.5 * (rate_u[1:] + rate_u[:-1]) * np.diff(fine))])
+    u /= u[-1]
+    # time runs at the dipped rate: the phase w(t) is the inverse of u
+    w = np.interp(warp, u, fine)
+    return min_jerk(w), np.arange(n) / rate, rate, depth
 
 
 def _joint_noise(rng: np.random.Generator, tau: np.ndarray, amplitude: float) -> np.ndarray:
@@ -222,6 +255,10 @@ def _check(q: np.ndarray, phantom: Phantom | None, indentation: float, rate_hz: 
     hand, _ = forward_kinematics(q, "panda_hand")
     if np.any(hand[:, 2] < surface_height(phantom, hand[:, 0], hand[:, 1]) + HAND_CLEARANCE):
         return "hand too close to the surface"
+    for link in ("panda_link4", "panda_link5", "panda_link6", "panda_link7"):  # every link clear of the scene
+        lp, _ = forward_kinematics(q[:: max(1, len(q) // 24)], link)
+        if np.any(lp[:, 2] < surface_height(phantom, lp[:, 0], lp[:, 1]) + LINK_CLEARANCE):
+            return f"{link} too close to the surface"
     return None
 
 
@@ -243,6 +280,59 @@ def _arc_param(points: np.ndarray, knots: np.ndarray | None = None) -> np.ndarra
     return s / s[-1]
 
 
+def _cone_axis(rng: np.random.Generator, n: np.ndarray, max_deg: float, sd_deg: float) -> tuple[np.ndarray, float]:
+    """``n`` tilted by a random angle (|N(0, sd)|, at most ``max_deg``) towards a random side."""
+    ang = float(min(abs(rng.normal(0.0, np.radians(sd_deg))), np.radians(max_deg)))
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    phi = rng.uniform(0, 2 * np.pi)
+    out = np.cos(ang) * n + np.sin(ang) * (np.cos(phi) * e1 + np.sin(phi) * e2)
+    return out / np.linalg.norm(out), float(np.degrees(ang))
+
+
+def _robot_side(target: np.ndarray) -> np.ndarray:
+    """Unit (3,) horizontal direction from ``target`` towards the robot's base."""
+    b = -np.asarray(target[:2], float)
+    return np.array([*(b / max(np.linalg.norm(b), 1e-9)), 0.0])
+
+
+def _elbow_drift(rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+    """A seed offset (7,) along the arm's self-motion (joints 3, 5, 7): the elbow and wrist a
+    teacher happens to hold; the IK keeps the task and lands near the shifted seed."""
+    d = np.zeros(7)
+    d[[2, 4, 6]] = rng.normal(0.0, [0.03, 0.03, 0.05]) * scale
+    return d
+
+
+_REACH_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def reach_end_posture(phantom: Phantom, landmark: str = "nipple") -> np.ndarray:
+    """Joint posture (7,) where the nominal reach ends: the contact point 3 mm into the landmark
+    (nipple, or the base plate's corner), the finger along minus the surface normal, solved from
+    a pre-contact pose 4 cm above it that is itself solved from :data:`HOME`. Every RTP
+    demonstration of the scene is seeded here (the teacher's elbow drifts about it) and WPP
+    trials start here, so a wedge path continues the reach. Cached per phantom."""
+    key = (landmark, *sorted((k, str(v)) for k, v in phantom.to_dict().items()))
+    if key in _REACH_CACHE:
+        return _REACH_CACHE[key]
+    if landmark == "nipple":
+        n = patch_normal(phantom, phantom.x, phantom.y)
+        contact = surface_point(phantom, phantom.x, phantom.y) - n * 3e-3
+    else:
+        n = np.array([0.0, 0.0, 1.0])
+        contact = phantom.corners()[0] - n * 3e-3
+    q_pre = inverse_kinematics(contact + n * 0.04, axis=-n, q0=HOME, margin=JOINT_MARGIN)
+    q = inverse_kinematics(contact, axis=-n, q0=q_pre, margin=JOINT_MARGIN)
+    q.setflags(write=False)
+    if len(_REACH_CACHE) > 256:
+        _REACH_CACHE.clear()
+    _REACH_CACHE[key] = q
+    return q
+
+
 def rtp_demo(
     phantom: Phantom,
     rng: np.random.Generator,
@@ -252,6 +342,14 @@ def rtp_demo(
     max_tries: int = 12,
 ) -> Demo:
     """A reach-to-palpate demonstration from :data:`HOME` to the phantom's landmark.
+
+    The path's shape follows from the scene: a cubic Bezier from the home contact point that
+    bows towards the robot's side of the target and descends onto a pre-contact point above the
+    landmark, clearing the phantom's top by 5-8 cm on the way, then a straight approach along
+    the finger. The teacher's variability: lateral miss (sd 1.2 mm, at most 3 mm), indentation
+    1.5-3.5 mm, the finger tilted within a cone about the surface normal (sd 1.5 degrees, at
+    most 4: the wrist is near-redundant there, 3 degrees of tilt move joints 5 and 6 by ~0.1 rad), elbow/wrist drift along the arm's self-motion, a speed profile with a time warp and, in
+    half the demonstrations, a dwell (slow-down) above the target before the final approach.
 
     Parameters
     ----------
@@ -276,12 +374,13 @@ def rtp_demo(
         raise ValueError(f"landmark: expected 'nipple' or 'corner', got {landmark!r}")
     p_home, r_home = forward_kinematics(HOME)
     axis_home = r_home[:, 2]
+    side = _robot_side(target)
     reason = "no attempt"
     for _ in range(max_tries):
         err = rng.normal(0.0, 1.2e-3, 2)
         if np.linalg.norm(err) > 3e-3:
             err *= 3e-3 / np.linalg.norm(err)
-        indent = rng.uniform(2e-3, 3e-3)
+        indent = rng.uniform(1.5e-3, 3.5e-3)
         if landmark == "nipple":
             xy = target[:2] + err
             n = patch_normal(phantom, xy[0], xy[1])
@@ -289,20 +388,29 @@ def rtp_demo(
         else:
             n = np.array([0.0, 0.0, 1.0])
             contact = np.array([target[0] + err[0], target[1] + err[1], target[2] - indent])
-        approach = rng.uniform(0.03, 0.05)
-        pre = contact + n * approach
-        # cubic Bezier home -> pre: a random first control point, the second on the normal
-        c1 = p_home + (pre - p_home) * rng.uniform(0.2, 0.45)
-        c1 = c1 + np.array([*rng.normal(0.0, 0.05, 2), rng.uniform(0.0, 0.05)])
-        c2 = pre + n * rng.uniform(0.05, 0.12)
+        f_up, tilt = _cone_axis(rng, n, 4.0, 1.5)  # the finger's direction (pointing out of the skin)
+        pre = contact + f_up * rng.uniform(0.025, 0.045)
+        clear = phantom.top + rng.uniform(0.05, 0.08)
+        # the Bezier's second control point: above the pre-contact pose, back towards the robot
+        c2 = pre + f_up * rng.uniform(0.05, 0.09) + side * rng.uniform(0.03, 0.07)
+        c2[2] = max(c2[2], clear)
+        c1 = p_home + (pre - p_home) * rng.uniform(0.25, 0.4) + side * rng.uniform(0.0, 0.04)
+        c1 = c1 + np.array([*rng.normal(0.0, 0.01, 2), rng.uniform(0.0, 0.03)])
+        c1[2] = max(c1[2], clear)
         u = np.linspace(0.0, 1.0, 15)[:, None]
         bez = (1 - u) ** 3 * p_home + 3 * (1 - u) ** 2 * u * c1 + 3 * (1 - u) * u**2 * c2 + u**3 * pre
         line = pre + (contact - pre) * np.linspace(0.0, 1.0, 6)[1:, None]
         pts = np.concatenate([bez, line])
-        axes = np.array([_slerp_axis(axis_home, -n, float(min(1.0, 1.6 * ui))) for ui in u[:, 0]]
-                        + [-n] * len(line))
+        axes = np.array([_slerp_axis(axis_home, -f_up, float(min(1.0, 1.6 * ui))) for ui in u[:, 0]]
+                        + [-f_up] * len(line))
+        drift = _elbow_drift(rng)
         try:
-            q_pre = inverse_kinematics(pre, axis=-n, q0=HOME, margin=JOINT_MARGIN)
+            # seeded at the scene's nominal reach posture (plus the teacher's drift): the arm's
+            # self-motion stays where the teacher holds it instead of where damped least squares
+            # from HOME happens to leave it (the wrist is near-redundant there, joints 5 and 7)
+            q_nom = reach_end_posture(phantom, landmark)
+            q_pre = inverse_kinematics(pre, axis=-f_up, q0=q_nom + drift, margin=JOINT_MARGIN,
+                                       rest_gain=REST_GAIN, max_iter=600)
             seeds = HOME + np.minimum(1.0, _arc_param(bez)[1:, None] * 1.0) * (q_pre - HOME)
             knots = np.array([inverse_kinematics(p, axis=ax, q0=sd, margin=JOINT_MARGIN)
                               for p, ax, sd in zip(bez[1:-1], axes[1:len(bez) - 1], seeds[:-1])])
@@ -314,8 +422,9 @@ def rtp_demo(
             reason = "IK branch jump"
             continue
         knots = np.concatenate([HOME[None], knots])
-        s, time, rate = _timing(rng, n_range)
-        q = _natural_spline(_arc_param(pts, knots), knots, s)
+        arc = _arc_param(pts, knots)
+        s, time, rate, pause = _timing(rng, n_range, pause_at=float(arc[len(bez)]), p_pause=0.5)
+        q = _natural_spline(arc, knots, s)
         tau = np.linspace(0.0, 1.0, len(s))
         q = q + _joint_noise(rng, tau, 1e-3)
         q[0], q[-1] = HOME, knots[-1]
@@ -324,79 +433,31 @@ def rtp_demo(
         if reason is not None:
             continue
         p_end, r_end = forward_kinematics(q[-1])
+        info = {"finger_tilt_deg": round(tilt, 4), "dwell_depth": round(pause, 4),
+                "elbow_drift": np.round(drift[[2, 4, 6]], 6).tolist(), "approach_side": np.round(side[:2], 6).tolist()}
         return Demo(q=q, time=time, contact_position=p_end, contact_axis=r_end[:, 2], target=target,
-                    start=p_home, indentation=float(indent), rate_hz=rate)
+                    start=p_home, indentation=float(indent), rate_hz=rate, info=info)
     raise DemoError(f"rtp_demo: no valid demonstration in {max_tries} draws (last: {reason})")
 
 
-def _radial_knots(phantom: Phantom, theta: float, rho_end: float, k: int, indent: np.ndarray,
-                  start_xy: np.ndarray, bow: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Contact points (k, 3), axes (k, 3) and surface points (k, 3) of a radial surface path."""
-    d = np.array([np.cos(theta), np.sin(theta)])
-    perp = np.array([-d[1], d[0]])
-    r = np.linspace(0.0, rho_end, k)
-    xy = start_xy + r[:, None] * d + (bow * np.sin(np.pi * r / rho_end))[:, None] * perp
-    n = patch_normal(phantom, xy[:, 0], xy[:, 1])
-    surf = np.column_stack([xy, surface_height(phantom, xy[:, 0], xy[:, 1])])
-    return surf - n * indent[:, None], -n, surf
-
-
-_WPP_KNOTS = 26
-_NOMINAL_CACHE: dict[tuple, np.ndarray] = {}
-
-
-def wpp_nominal_knots(phantom: Phantom, path: int) -> np.ndarray:
-    """IK branch of a path: joint knots (26, 7) of the nominal path (1 cm inside the edge, 3 mm deep).
-
-    The tilted end pose is solved from a fixed set of seeds (deterministic); each solution is
-    chained back to the nipple and the chain with the least joint motion wins. Trials of the
-    path seed each knot from this chain, so all trials share one branch. Cached per pose.
-    """
-    key = (round(phantom.x, 9), round(phantom.y, 9), round(phantom.yaw, 9), phantom.semi_a, phantom.semi_b,
-           phantom.height, int(path))
-    if key in _NOMINAL_CACHE:
-        return _NOMINAL_CACHE[key]
-    theta = phantom.yaw + WPP_ANGLES[path - 1]
-    rho_end = wpp_end_radius(phantom, theta)
-    pts, axes, _ = _radial_knots(phantom, theta, rho_end, _WPP_KNOTS, np.full(_WPP_KNOTS, 3e-3),
-                                 phantom.nipple[:2], 0.0)
-    q_nip = inverse_kinematics(pts[0], axis=axes[0], q0=HOME, margin=JOINT_MARGIN)
-    best, best_cost = None, np.inf
-    try:  # the forward chain from the nipple, when it gets through
-        chain = _solve_knots(pts, axes, q_nip)
-        if np.max(np.abs(np.diff(chain, axis=0))) < 0.4:
-            best, best_cost = chain, float(np.abs(np.diff(chain, axis=0)).sum())
-    except IKError:
-        pass
-    seed_rng = np.random.default_rng(7919 + path)
-    for _ in range(24):
-        q0 = HOME + seed_rng.normal(0.0, 0.6, 7)
-        try:
-            q_end = inverse_kinematics(pts[-1], axis=axes[-1], q0=q0, margin=JOINT_MARGIN)
-            chain = _solve_knots(pts[::-1], axes[::-1], q_end)[::-1]
-        except IKError:
-            continue
-        cost = float(np.abs(np.diff(chain, axis=0)).sum()) + 0.5 * float(np.abs(chain[0] - q_nip).sum())
-        if np.max(np.abs(np.diff(chain, axis=0))) < 0.4 and cost < best_cost:
-            best, best_cost = chain, cost
-    if best is None:
-        raise DemoError(f"wpp: no IK branch reaches path {path} of the phantom at ({phantom.x}, {phantom.y})")
-    best.setflags(write=False)
-    _NOMINAL_CACHE[key] = best
-    return best
-
-
-#: Wedge paths end where the skin is still this high above the phantom's support (metres):
-#: further out the dome is steep (up to 50 degrees) and low, and a finger following its normal
-#: brings the tactile patch and the hand within the safety stage's table clearance.
+#: Wedge paths of the 1.x generator ended where the skin is still this high above the phantom's
+#: support (metres). The committed zoo models were trained on such paths and the planner's wedge
+#: targets and surface following use this rule; generator 2.0 runs to :data:`WPP_EDGE_HEIGHT`.
 WPP_END_HEIGHT = 0.026
+#: Generator 2.0's wedge paths run to the phantom's edge: the outermost point where the skin is
+#: this high above the support (about 86 % of the radius on the default dome, 1 cm inside its
+#: rim), the finger's tilt capped at :data:`WPP_MAX_TILT_DEG` from the vertical there.
+WPP_EDGE_HEIGHT = 0.004
+#: Most a teacher tilts the palpating finger from the vertical on the dome's steep flank
+#: (degrees; drawn per trial between 25 and this).
+WPP_MAX_TILT_DEG = 35.0
 
 
-def wpp_end_radius(phantom: Phantom, theta: float) -> float:
+def wpp_end_radius(phantom: Phantom, theta: float, end_height: float = WPP_END_HEIGHT, inside: float = 0.010) -> float:
     """Distance from the nipple along ``theta`` where a wedge path ends, metres.
 
-    The outermost point whose skin is :data:`WPP_END_HEIGHT` above the support, and never less
-    than 1 cm inside the edge (bisection on the height, which falls monotonically outwards).
+    The outermost point whose skin is ``end_height`` above the support, and never less than
+    ``inside`` inside the edge (bisection on the height, which falls monotonically outwards).
     """
     edge = float(edge_distance(phantom, np.array(theta)))
     d = np.array([np.cos(theta), np.sin(theta)])
@@ -405,13 +466,37 @@ def wpp_end_radius(phantom: Phantom, theta: float) -> float:
         x, y = phantom.nipple[:2] + r * d
         return float(surface_height(phantom, np.asarray(x), np.asarray(y))) - phantom.base_top
 
-    lo, hi = 0.0, edge - 0.010
-    if height(hi) >= WPP_END_HEIGHT:
+    lo, hi = 0.0, edge - inside
+    if height(hi) >= end_height:
         return hi
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if height(mid) >= WPP_END_HEIGHT else (lo, mid)
+        lo, hi = (mid, hi) if height(mid) >= end_height else (lo, mid)
     return lo
+
+
+def _capped(n: np.ndarray, max_tilt: float) -> np.ndarray:
+    """Normals (K, 3) tilted back towards the vertical to at most ``max_tilt`` rad."""
+    tilt = np.arccos(np.clip(n[:, 2], -1.0, 1.0))
+    horiz = n[:, :2] / np.maximum(np.linalg.norm(n[:, :2], axis=1, keepdims=True), 1e-12)
+    t = np.minimum(tilt, max_tilt)
+    return np.column_stack([horiz * np.sin(t)[:, None], np.cos(t)])
+
+
+def _radial_knots(phantom: Phantom, theta: float, rho_end: float, k: int, indent: np.ndarray,
+                  start_xy: np.ndarray, bow: float, max_tilt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Contact points (k, 3), finger axes (k, 3) and surface points (k, 3) of a radial surface path
+    (pressed ``indent`` along the normal, the finger along the normal capped at ``max_tilt``)."""
+    d = np.array([np.cos(theta), np.sin(theta)])
+    perp = np.array([-d[1], d[0]])
+    r = np.linspace(0.0, rho_end, k)
+    xy = start_xy + r[:, None] * d + (bow * np.sin(np.pi * r / rho_end))[:, None] * perp
+    n = patch_normal(phantom, xy[:, 0], xy[:, 1])
+    surf = np.column_stack([xy, surface_height(phantom, xy[:, 0], xy[:, 1])])
+    return surf - n * indent[:, None], -_capped(n, max_tilt), surf
+
+
+_WPP_KNOTS = 26
 
 
 def wpp_demo(
@@ -422,10 +507,14 @@ def wpp_demo(
     n_range: tuple[int, int] = (100, 220),
     max_tries: int = 20,
 ) -> Demo:
-    """A wedge palpation path: from the nipple radially along the surface towards the edge.
+    """A wedge palpation path: from the nipple radially along the surface to the phantom's edge.
 
-    It ends near :func:`wpp_end_radius` (the outermost skin :data:`WPP_END_HEIGHT` above the
-    support), varied by a few millimetres from trial to trial as a human's end point would.
+    It starts from :func:`reach_end_posture` (where the reach ended; the teacher's elbow may
+    drift a little) and follows the surface, every knot warm-started from the previous one, to
+    near :func:`wpp_end_radius` with ``end_height=WPP_EDGE_HEIGHT`` (trial-to-trial sd 4 mm,
+    direction sd 2 degrees, a slight lateral bow), pressed 2-4 mm in with a varying profile, the
+    finger following the normal up to a tilt of 25-35 degrees, with a dwell (feeling a spot) in
+    30 % of the trials.
 
     Parameters
     ----------
@@ -441,37 +530,43 @@ def wpp_demo(
     """
     if not (isinstance(path, (int, np.integer)) and 1 <= path <= 7):
         raise ValueError(f"path: expected an integer 1..7, got {path!r}")
-    nominal = wpp_nominal_knots(phantom, path)
+    try:
+        q_reach = reach_end_posture(phantom)
+    except IKError as exc:
+        raise DemoError(f"wpp_demo: the reach onto the nipple has no IK solution ({exc})") from None
     reason = "no attempt"
-    for _ in range(max_tries):
+    for attempt in range(max_tries):
         theta = phantom.yaw + WPP_ANGLES[path - 1] + rng.normal(0.0, np.radians(2.0))
-        end = wpp_end_radius(phantom, theta)
-        rho_end = float(np.clip(end + rng.normal(0.0, 0.004), end - 0.010, end + 0.002))
+        end = wpp_end_radius(phantom, theta, WPP_EDGE_HEIGHT)
+        rho_end = float(np.clip(end + rng.normal(0.0, 0.004), end - 0.010, end + 0.003))
         start_xy = phantom.nipple[:2] + rng.normal(0.0, 0.8e-3, 2)
         k = _WPP_KNOTS
         r = np.linspace(0.0, 1.0, k)
         d0, d1 = rng.uniform(2e-3, 4e-3, 2)
         indent = d0 + (d1 - d0) * r + rng.uniform(-0.3e-3, 0.3e-3) * np.sin(2 * np.pi * r)
-        pts, axes, surf = _radial_knots(phantom, theta, rho_end, k, indent, start_xy, rng.normal(0.0, 2e-3))
+        # a teacher whose finger cannot follow the flank (the wrist at its range) tilts it less
+        max_tilt = np.radians(max(8.0, rng.uniform(25.0, WPP_MAX_TILT_DEG) - 5.0 * attempt))
+        pts, axes, surf = _radial_knots(phantom, theta, rho_end, k, indent, start_xy, rng.normal(0.0, 2e-3), max_tilt)
+        drift = _elbow_drift(rng, 0.5)
         try:
             knots = np.empty((k, 7))
-            seed = nominal[0]
-            for i in range(k):  # follow the nominal branch's increments from the previous knot
+            knots[0] = inverse_kinematics(pts[0], axis=axes[0], q0=q_reach + drift, margin=JOINT_MARGIN)
+            for i in range(1, k):
                 try:
-                    knots[i] = inverse_kinematics(pts[i], axis=axes[i], q0=seed, margin=JOINT_MARGIN)
-                except IKError:  # fall back to the nominal knot itself as the seed
-                    knots[i] = inverse_kinematics(pts[i], axis=axes[i], q0=nominal[i], margin=JOINT_MARGIN,
+                    knots[i] = inverse_kinematics(pts[i], axis=axes[i], q0=knots[i - 1], margin=JOINT_MARGIN,
+                                                  rest_gain=0.5)
+                except IKError:
+                    knots[i] = inverse_kinematics(pts[i], axis=axes[i], q0=knots[i - 1], margin=JOINT_MARGIN,
                                                   max_iter=600)
-                if i + 1 < k:
-                    seed = knots[i] + (nominal[i + 1] - nominal[i])
         except IKError as exc:
             reason = f"IK: {exc}"
             continue
-        if np.max(np.abs(np.diff(knots, axis=0) - np.diff(nominal, axis=0))) > 0.15:
+        if np.max(np.abs(np.diff(knots, axis=0))) > 0.35:
             reason = "IK branch jump"
             continue
-        s, time, rate = _timing(rng, n_range)
-        q = _natural_spline(_arc_param(pts, knots), knots, s)
+        arc = _arc_param(pts, knots)
+        s, time, rate, pause = _timing(rng, n_range, pause_at=float(rng.uniform(0.3, 0.7)), p_pause=0.3)
+        q = _natural_spline(arc, knots, s)
         tau = np.linspace(0.0, 1.0, len(s))
         q = q + _joint_noise(rng, tau, 3e-4)
         q[0], q[-1] = knots[0], knots[-1]
@@ -481,6 +576,9 @@ def wpp_demo(
             continue
         p0, _ = forward_kinematics(q[0])
         p_end, r_end = forward_kinematics(q[-1])
+        info = {"max_tilt_deg": round(float(np.degrees(max_tilt)), 4), "dwell_depth": round(pause, 4),
+                "elbow_drift": np.round(drift[[2, 4, 6]], 6).tolist(), "end_height_m": WPP_EDGE_HEIGHT,
+                "start_deviation_rad": round(float(np.max(np.abs(q[0] - q_reach))), 6)}
         return Demo(q=q, time=time, contact_position=p_end, contact_axis=r_end[:, 2], target=surf[-1],
-                    start=p0, indentation=float(indent[-1]), rate_hz=rate)
+                    start=p0, indentation=float(indent[-1]), rate_hz=rate, info=info)
     raise DemoError(f"wpp_demo: no valid demonstration of path {path} in {max_tries} draws (last: {reason})")

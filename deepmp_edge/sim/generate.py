@@ -17,6 +17,16 @@ Choices (recorded in ``dataset.json``):
   uniformly where the whole plate is in view.
 - Point clouds: the depth image back-projected every 4th pixel (camera optical frame, metres)
   with RGB in [0, 1], float32.
+
+Generator 2.0 (:data:`GENERATOR_VERSION`) adds, per sample, the domain randomisation of
+:mod:`deepmp_edge.sim.domain` (phantom shape and looks, true camera pose and lens, sensor effects,
+distractors; ``domain='shift'`` draws the held-out domain) and the teacher's variability of
+:mod:`deepmp_edge.sim.demonstrations`. WPP phantoms keep their configuration's pose up to a jitter
+(sd 12 mm, 0.1 rad) and their paths continue the reach (start where an RTP demonstration ends)
+to the edge (:data:`demonstrations.WPP_EDGE_HEIGHT`). Every pixel recorded (``target_pixel``,
+``image_2d_point_resized_end``) is where the point appears in the image (true pose, distorted
+lens); ``extrinsics`` stays the calibrated nominal pose the runtime uses, the true one is in the
+meta's ``camera``. A draw whose demonstration fails (IK, checks) is redrawn (new scene).
 """
 
 from __future__ import annotations
@@ -36,21 +46,26 @@ from deepmp_edge.core.robot import CONTACT_FRAME, HOME, forward_kinematics
 from deepmp_edge.sim.demonstrations import (
     RTP_REGIONS,
     WPP_CONFIGURATIONS,
+    WPP_EDGE_HEIGHT,
     Demo,
+    DemoError,
     rtp_demo,
     wpp_demo,
-    wpp_phantom,
 )
+from deepmp_edge.sim.domain import DOMAINS, Domain, SceneDraw, dataset_calibration, draw_phantom, draw_scene
 from deepmp_edge.sim.layout import ROMAN
-from deepmp_edge.sim.render import render
+from deepmp_edge.sim.render import distort_pixels, render
 from deepmp_edge.sim.phantom import Phantom
 
 __all__ = ["GENERATOR_VERSION", "PAPER_SIZES", "SampleSpec", "sample_specs", "generate", "allocate"]
 
 #: Bump when any generated file changes for the same (name, seed, samples).
-GENERATOR_VERSION = "1.1"
+GENERATOR_VERSION = "2.0"
 PAPER_SIZES = {"rtp-rgbd": 545, "wpp": 868, "rtp-rgb": 500}
 _KIND_CODE = {"rtp-rgbd": 1, "wpp": 2, "rtp-rgb": 3}
+_DOMAIN_CODE = {"train": 0, "shift": 1}
+#: Scene redraws allowed when a sample's demonstration cannot be made.
+SCENE_TRIES = 6
 WPP_TRIALS = 31
 POINTCLOUD_STRIDE = 4
 RGB_BASE_HALF = 0.085
@@ -117,16 +132,17 @@ def sample_specs(name: str, samples: int | None = None) -> list[SampleSpec]:
     return specs
 
 
-def _rng(seed: int, name: str, spec: SampleSpec) -> np.random.Generator:
+def _rng(seed: int, name: str, spec: SampleSpec, domain: str = "train") -> np.random.Generator:
     # keyed by the id (not the running index) so a sample does not change with the set's size
     key = [int(b) for b in spec.id.encode()]
-    return np.random.default_rng(np.random.SeedSequence([int(seed), _KIND_CODE[name], *key]))
+    extra = [] if domain == "train" else [100 + _DOMAIN_CODE[domain]]
+    return np.random.default_rng(np.random.SeedSequence([int(seed), _KIND_CODE[name], *extra, *key]))
 
 
-def _in_view(points: np.ndarray, ext_inv: np.ndarray) -> bool:
+def _in_view(points: np.ndarray, ext_inv: np.ndarray, margin: int = _MARGIN_PX) -> bool:
     uv = project(transform_points(ext_inv, points), D435I)
-    return bool(np.all(np.isfinite(uv)) and np.all(uv >= _MARGIN_PX)
-                and np.all(uv[:, 0] <= D435I.width - 1 - _MARGIN_PX) and np.all(uv[:, 1] <= D435I.height - 1 - _MARGIN_PX))
+    return bool(np.all(np.isfinite(uv)) and np.all(uv >= margin)
+                and np.all(uv[:, 0] <= D435I.width - 1 - margin) and np.all(uv[:, 1] <= D435I.height - 1 - margin))
 
 
 def _outline(ph: Phantom) -> np.ndarray:
@@ -135,27 +151,48 @@ def _outline(ph: Phantom) -> np.ndarray:
         c = ph.corners()
         return np.concatenate([c, c * [1, 1, 0], ph.nipple[None]])
     th = np.linspace(0, 2 * np.pi, 24, endpoint=False)
-    xy = np.column_stack([ph.semi_a * np.cos(th), ph.semi_b * np.sin(th)]) @ ph.rotation.T + [ph.x, ph.y]
+    semi = np.where(np.cos(th) >= 0, ph.semi_a, ph.semi_back)
+    xy = np.column_stack([semi * np.cos(th), ph.semi_b * np.sin(th)]) @ ph.rotation.T + [ph.x, ph.y]
     return np.concatenate([np.column_stack([xy, np.zeros(len(th))]), ph.nipple[None]])
 
 
-def _rtp_phantom(rng: np.random.Generator, region: str, ext_inv: np.ndarray) -> Phantom:
+def _scene_in_view(scene: SceneDraw, margin_extra: int = 0) -> bool:
+    margin = _MARGIN_PX + margin_extra + int(np.ceil(300 * abs(scene.style.distortion[0])))
+    return _in_view(_outline(scene.phantom), np.linalg.inv(scene.true_extrinsics), margin)
+
+
+def _rtp_scene(rng: np.random.Generator, region: str, dom: Domain, ext: np.ndarray, calib) -> SceneDraw:
     reg = RTP_REGIONS[region]
     for _ in range(1000):
         r, a = reg.radius * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
-        ph = Phantom(reg.centre[0] + r * np.cos(a), reg.centre[1] + r * np.sin(a), rng.uniform(-np.pi, np.pi))
-        if _in_view(_outline(ph), ext_inv):
-            return ph
+        ph, params = draw_phantom(rng, dom, reg.centre[0] + r * np.cos(a), reg.centre[1] + r * np.sin(a),
+                                  rng.uniform(-np.pi, np.pi))
+        scene = draw_scene(rng, dom, ph, ext, params, calib)
+        if _scene_in_view(scene):
+            return scene
     raise RuntimeError(f"region {region}: no phantom pose fits in the camera view")
 
 
-def _rgb_phantom(rng: np.random.Generator, ext_inv: np.ndarray) -> Phantom:
+def _rgb_scene(rng: np.random.Generator, dom: Domain, ext: np.ndarray, calib) -> SceneDraw:
     for _ in range(1000):
-        ph = Phantom(rng.uniform(0.30, 0.66), rng.uniform(-0.33, 0.17), rng.uniform(-np.pi / 6, np.pi / 6),
-                     base_half=RGB_BASE_HALF)
-        if _in_view(_outline(ph), ext_inv):
-            return ph
+        ph, params = draw_phantom(rng, dom, rng.uniform(0.30, 0.66), rng.uniform(-0.33, 0.17),
+                                  rng.uniform(-np.pi / 6, np.pi / 6), base_half=RGB_BASE_HALF)
+        scene = draw_scene(rng, dom, ph, ext, params, calib)
+        if _scene_in_view(scene):
+            return scene
     raise RuntimeError("rtp-rgb: no phantom pose fits in the camera view")
+
+
+def _wpp_scene(rng: np.random.Generator, configuration: str, dom: Domain, ext: np.ndarray, calib) -> SceneDraw:
+    x, y, yaw = WPP_CONFIGURATIONS[configuration]
+    for _ in range(1000):
+        j = np.clip(rng.normal(0.0, dom.wpp_pose_jitter, 2), -2.5 * dom.wpp_pose_jitter, 2.5 * dom.wpp_pose_jitter)
+        dyaw = float(np.clip(rng.normal(0.0, dom.wpp_yaw_jitter), -2.5 * dom.wpp_yaw_jitter, 2.5 * dom.wpp_yaw_jitter))
+        ph, params = draw_phantom(rng, dom, x + j[0], y + j[1], yaw + dyaw)
+        scene = draw_scene(rng, dom, ph, ext, params, calib)
+        if _scene_in_view(scene):
+            return scene
+    raise RuntimeError(f"wpp configuration {configuration}: no phantom pose fits in the camera view")
 
 
 def _quat_xyzw(rot: np.ndarray) -> np.ndarray:
@@ -199,8 +236,10 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
     path.write_bytes(buf.tobytes())
 
 
-def _pixel(point: np.ndarray, ext_inv: np.ndarray, intr=D435I) -> list:
-    return project(transform_points(ext_inv, point[None]), intr)[0].tolist()
+def _pixel(point: np.ndarray, ext_inv: np.ndarray, intr=D435I, distortion=(0.0, 0.0)) -> list:
+    """Where ``point`` (3,) appears in the image of a camera at ``inv(ext_inv)`` with ``distortion``."""
+    uv = project(transform_points(ext_inv, point[None]), intr)
+    return distort_pixels(uv, intr, distortion)[0].tolist()
 
 
 def _demo_meta(demo: Demo) -> dict:
@@ -213,18 +252,47 @@ def _demo_meta(demo: Demo) -> dict:
         "rate_hz": round(demo.rate_hz, 6),
         "n_samples": int(len(demo.q)),
         "ee_frame": CONTACT_FRAME,
+        "teacher": demo.info,
     }
 
 
-def _sample(name: str, spec: SampleSpec, seed: int, root: Path, ext: np.ndarray, ext_inv: np.ndarray) -> dict:
+def _draw(name: str, spec: SampleSpec, rng: np.random.Generator, dom: Domain, ext: np.ndarray, calib):
+    """Scene and demonstration of one sample (a failing demonstration redraws the scene)."""
+    reason = ""
+    for _ in range(SCENE_TRIES):
+        if name == "rtp-rgbd":
+            scene = _rtp_scene(rng, spec.group, dom, ext, calib)
+        elif name == "wpp":
+            scene = _wpp_scene(rng, spec.group, dom, ext, calib)
+        else:
+            scene = _rgb_scene(rng, dom, ext, calib)
+        try:
+            if name == "wpp":
+                demo = wpp_demo(scene.phantom, spec.path, rng)
+            else:
+                demo = rtp_demo(scene.phantom, rng, landmark="nipple" if name == "rtp-rgbd" else "corner")
+        except DemoError as exc:
+            reason = str(exc)
+            continue
+        return scene, demo
+    raise DemoError(f"{spec.id}: no demonstration in {SCENE_TRIES} scenes (last: {reason})")
+
+
+def _sample(name: str, spec: SampleSpec, seed: int, root: Path, ext: np.ndarray, ext_inv: np.ndarray,
+            domain: str = "train") -> dict:
     """Generate and write one sample; returns its summary for ``dataset.json``."""
-    rng = _rng(seed, name, spec)
+    rng = _rng(seed, name, spec, domain)
+    dom = DOMAINS[domain]
+    calib = dataset_calibration(seed, dom)
     common = {"id": spec.id, "kind": name, "seed": int(seed), "generator_version": GENERATOR_VERSION,
-              "intrinsics": D435I.to_dict(), "extrinsics": _r(ext, 10), "home": _r(HOME, 10)}
+              "domain": domain, "intrinsics": D435I.to_dict(), "extrinsics": _r(ext, 10), "home": _r(HOME, 10)}
+    scene, demo = _draw(name, spec, rng, dom, ext, calib)
+    ph = scene.phantom
+    frame = render(ph, rng, extrinsics=scene.true_extrinsics, clutter=list(scene.distractors), style=scene.style)
+    true_inv = np.linalg.inv(scene.true_extrinsics)
+    dist = scene.style.distortion
+    common.update(scene.meta())
     if name == "rtp-rgbd":
-        ph = _rtp_phantom(rng, spec.group, ext_inv)
-        frame = render(ph, rng)
-        demo = rtp_demo(ph, rng)
         q = np.round(demo.q, 8)
         pos, rot = forward_kinematics(q)
         pts, px = depth_to_points(frame.depth, D435I, stride=POINTCLOUD_STRIDE)
@@ -240,15 +308,13 @@ def _sample(name: str, spec: SampleSpec, seed: int, root: Path, ext: np.ndarray,
             "time_from_start": _r(demo.time, 6),
         })
         meta = {**common, "region": spec.group, "phantom": ph.to_dict(), "nipple": _r(ph.nipple),
-                "target": _r(demo.target), "target_pixel": _pixel(ph.nipple, ext_inv),
-                **_demo_meta(demo), "light": frame.light}
+                "target": _r(demo.target), "target_pixel": _pixel(ph.nipple, true_inv, D435I, dist),
+                "target_pixel_nominal": _pixel(ph.nipple, ext_inv), **_demo_meta(demo), "light": frame.light}
     elif name == "wpp":
-        ph = wpp_phantom(spec.group)
-        frame = render(ph, rng)
-        demo = wpp_demo(ph, spec.path, rng)
         q = np.round(demo.q, 8)
         pos, _ = forward_kinematics(q)
-        uv = _pixel(demo.target, ext_inv, D435I.scaled(IMAGE_SIZE, IMAGE_SIZE))
+        small = D435I.scaled(IMAGE_SIZE, IMAGE_SIZE)
+        uv = _pixel(demo.target, true_inv, small, dist)
         img = draw_target(resize_image(frame.rgb), np.array(uv))
         _write_png(root / "img_resized" / f"{spec.id}.png", img)
         _write_json(root / "trajectories" / f"{spec.id}.json", {
@@ -257,14 +323,14 @@ def _sample(name: str, spec: SampleSpec, seed: int, root: Path, ext: np.ndarray,
             "base_to_eef_position": _r(pos),
             "time_from_start": _r(demo.time, 6),
         })
+        nip = _pixel(ph.nipple, true_inv, small, dist)
         meta = {**common, "configuration": spec.group, "path": spec.path, "trial": spec.trial,
                 "phantom": ph.to_dict(), "nipple": _r(ph.nipple), "target": _r(demo.target),
                 "target_pixel_256": [round(uv[0], 6), round(uv[1], 6)],
-                "target_pixel": _pixel(demo.target, ext_inv), **_demo_meta(demo), "light": frame.light}
+                "nipple_pixel_256": [round(nip[0], 6), round(nip[1], 6)],
+                "wpp_end_height_m": WPP_EDGE_HEIGHT,
+                "target_pixel": _pixel(demo.target, true_inv, D435I, dist), **_demo_meta(demo), "light": frame.light}
     else:
-        ph = _rgb_phantom(rng, ext_inv)
-        frame = render(ph, rng)
-        demo = rtp_demo(ph, rng, landmark="corner")
         q = np.round(demo.q, 8)
         pos, rot = forward_kinematics(q)
         tf = np.tile(np.eye(4), (len(q), 1, 1))
@@ -277,7 +343,7 @@ def _sample(name: str, spec: SampleSpec, seed: int, root: Path, ext: np.ndarray,
             "time_from_start": _r(demo.time, 6),
         })
         meta = {**common, "region": "all", "phantom": ph.to_dict(), "nipple": _r(ph.nipple),
-                "target": _r(demo.target), "target_pixel": _pixel(demo.target, ext_inv),
+                "target": _r(demo.target), "target_pixel": _pixel(demo.target, true_inv, D435I, dist),
                 **_demo_meta(demo), "light": frame.light}
     _write_json(root / "meta" / f"{spec.id}.json", meta)
     return {"n": int(len(demo.q)), "error": demo.contact_error}
@@ -299,6 +365,7 @@ def generate(
     *,
     overwrite: bool = False,
     workers: int | None = None,
+    domain: str = "train",
 ) -> Path:
     """Generate dataset ``name`` into the new directory ``out_dir``.
 
@@ -318,12 +385,17 @@ def generate(
     workers : int, optional
         Worker processes (default: up to 2, the CPUs of the target machine); sets smaller than
         :data:`PARALLEL_MIN_SAMPLES` are generated in-process. The files do not depend on it.
+    domain : {'train', 'shift'}
+        The training domain, or the held-out one with parameters outside its ranges
+        (:mod:`deepmp_edge.sim.domain`).
 
     Returns
     -------
     path : the written directory
     """
     specs = sample_specs(name, samples)
+    if domain not in DOMAINS:
+        raise ValueError(f"domain: expected one of {sorted(DOMAINS)}, got {domain!r}")
     out = Path(out_dir)
     if out.exists() and not overwrite and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"out_dir: {out} already exists and is not empty (pass overwrite)")
@@ -343,7 +415,7 @@ def generate(
             from concurrent.futures import ProcessPoolExecutor
             from functools import partial
 
-            job = partial(_sample, name, seed=seed, root=tmp, ext=ext, ext_inv=ext_inv)
+            job = partial(_sample, name, seed=seed, root=tmp, ext=ext, ext_inv=ext_inv, domain=domain)
             # spawn: no fork of a process that may hold threads (torch, BLAS)
             with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn")) as pool:
                 results = pool.map(job, specs, chunksize=4)
@@ -354,7 +426,7 @@ def generate(
                         progress(k + 1, len(specs))
         else:
             for k, spec in enumerate(specs):
-                res = _sample(name, spec, seed, tmp, ext, ext_inv)
+                res = _sample(name, spec, seed, tmp, ext, ext_inv, domain)
                 lengths.append(res["n"])
                 errors.append(res["error"])
                 if progress is not None:
@@ -365,6 +437,7 @@ def generate(
         info = {
             "kind": name,
             "generator_version": GENERATOR_VERSION,
+            "domain": domain,
             "seed": int(seed),
             "n_samples": len(specs),
             "counts": counts,
@@ -381,6 +454,7 @@ def generate(
         }
         if name == "wpp":
             info["configurations"] = {c: list(p) for c, p in WPP_CONFIGURATIONS.items()}
+            info["wpp_end_height_m"] = WPP_EDGE_HEIGHT
         _write_json(tmp / "dataset.json", info)
         if out.exists():
             trash = out.parent / f".{out.name}.old-{os.getpid()}"

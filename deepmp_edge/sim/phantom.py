@@ -8,12 +8,15 @@ ray-cast it:
 .. math::
 
     h(x, y) = z_0 + H (1 - s^2)^2 + h_n \\exp(-r^2 / (2 \\sigma_n^2)), \\qquad
-    s^2 = (x_l / a)^2 + (y_l / b)^2 \\le 1
+    s^2 = (x_l / a(x_l))^2 + (y_l / b)^2 \\le 1
 
-with ``(x_l, y_l)`` the point in the phantom frame (origin at the dome centre, rotated by the
-phantom's yaw), ``a, b`` the dome's semi-axes, ``H`` its height, ``z_0`` the base-plate
-thickness (0 without a plate) and the Gaussian the nipple bump at the apex. The dome meets its
-support tangentially at ``s = 1``. The slight ellipticity (a != b) makes the yaw visible.
+with ``(x_l, y_l)`` the point in the phantom frame (origin at the apex, rotated by the
+phantom's yaw), ``a(x_l)`` the dome's semi-axis along x (``semi_a`` in front, ``semi_a_back``
+behind the apex: an asymmetric, ptotic breast whose apex sits off the footprint's centre; the
+two halves meet with a continuous gradient), ``b`` the semi-axis along y, ``H`` its height,
+``z_0`` the base-plate thickness (0 without a plate) and the Gaussian the nipple bump at the
+apex. The dome meets its support tangentially at ``s = 1``. The slight ellipticity (a != b)
+makes the yaw visible.
 
 All lengths are metres, angles radians.
 """
@@ -53,13 +56,20 @@ class Phantom:
     yaw : float
         Rotation of the phantom frame about the base z axis, radians.
     semi_a, semi_b : float
-        Dome semi-axes along the phantom's x and y axes (14 x 13 cm footprint by default).
+        Dome semi-axes along the phantom's +x and y axes (14 x 13 cm footprint by default).
+    semi_a_back : float or None
+        Semi-axis along the phantom's -x axis (None: ``semi_a``, a symmetric dome).
     height : float
         Dome height H above its support, without the nipple.
     nipple_height, nipple_sigma : float
         Height and Gaussian radius of the nipple bump.
     areola_radius : float
         Radius of the darker areola around the apex (3.5 cm across by default).
+    areola_contrast : float
+        How much darker the areola and nipple are than the skin, 1 = the default brown areola,
+        0 = none (one-colour silicone).
+    areola_tone : tuple of 3 float
+        Areola albedo as a fraction of the skin's at full contrast.
     base_half : float or None
         Half side of a square base plate under the dome (the RTP-RGB "corner" landmark); None
         for a dome directly on the table.
@@ -78,6 +88,9 @@ class Phantom:
     nipple_height: float = 0.005
     nipple_sigma: float = 0.0045
     areola_radius: float = 0.0175
+    semi_a_back: float | None = None
+    areola_contrast: float = 1.0
+    areola_tone: tuple[float, float, float] = (0.62, 0.45, 0.40)
     base_half: float | None = None
     base_thickness: float = 0.012
     skin: tuple[float, float, float] = (0.80, 0.57, 0.45)
@@ -88,9 +101,24 @@ class Phantom:
                 raise ValueError(f"Phantom.{name}: expected a finite value, got {getattr(self, name)}")
         if min(self.semi_a, self.semi_b, self.height, self.nipple_sigma) <= 0:
             raise ValueError("Phantom: semi_a, semi_b, height and nipple_sigma must be positive")
-        if self.base_half is not None and self.base_half < max(self.semi_a, self.semi_b):
+        if self.semi_a_back is not None and not (np.isfinite(self.semi_a_back) and self.semi_a_back > 0):
+            raise ValueError(f"Phantom.semi_a_back: expected a positive value or None, got {self.semi_a_back}")
+        if not 0.0 <= self.areola_contrast <= 1.0:
+            raise ValueError(f"Phantom.areola_contrast: expected a value in [0, 1], got {self.areola_contrast}")
+        if self.base_half is not None and self.base_half < max(self.semi_a, self.semi_b, self.semi_back):
             raise ValueError(f"Phantom.base_half: expected >= the dome's semi-axes, got {self.base_half}")
         object.__setattr__(self, "skin", tuple(float(c) for c in self.skin))
+        object.__setattr__(self, "areola_tone", tuple(float(c) for c in self.areola_tone))
+
+    @property
+    def semi_back(self) -> float:
+        """Semi-axis along the phantom's -x axis."""
+        return float(self.semi_a if self.semi_a_back is None else self.semi_a_back)
+
+    @property
+    def max_semi(self) -> float:
+        """The largest semi-axis (a circle of this radius about the apex holds the dome)."""
+        return float(max(self.semi_a, self.semi_b, self.semi_back))
 
     @property
     def base_top(self) -> float:
@@ -118,7 +146,7 @@ class Phantom:
         """Radius of a circle about (x, y) containing the whole phantom."""
         if self.base_half is not None:
             return float(self.base_half * np.sqrt(2.0))
-        return float(max(self.semi_a, self.semi_b))
+        return self.max_semi
 
     def corners(self) -> np.ndarray:
         """Top corners of the base plate in the base frame, shape (4, 3), counter-clockwise from
@@ -139,22 +167,24 @@ class Phantom:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["skin"] = list(self.skin)
+        d["areola_tone"] = list(self.areola_tone)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Phantom":
         known = set(cls.__dataclass_fields__)
-        return cls(**{k: (tuple(v) if k == "skin" else v) for k, v in d.items() if k in known})
+        return cls(**{k: (tuple(v) if k in ("skin", "areola_tone") else v) for k, v in d.items() if k in known})
 
 
 def _dome_terms(ph: Phantom, x: np.ndarray, y: np.ndarray):
     xl, yl = ph.to_local(x, y)
-    s2 = (xl / ph.semi_a) ** 2 + (yl / ph.semi_b) ** 2
+    a = np.where(xl >= 0.0, ph.semi_a, ph.semi_back)
+    s2 = (xl / a) ** 2 + (yl / ph.semi_b) ** 2
     inside = s2 < 1.0
     one = np.where(inside, 1.0 - s2, 0.0)
     r2 = xl**2 + yl**2
     nip = ph.nipple_height * np.exp(-r2 / (2.0 * ph.nipple_sigma**2))
-    return xl, yl, one, nip, inside
+    return xl, yl, one, nip, inside, a
 
 
 def surface_height(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -168,7 +198,7 @@ def surface_height(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     -------
     z : array of that shape, metres (``TABLE_HEIGHT`` off the phantom)
     """
-    xl, yl, one, nip, inside = _dome_terms(ph, x, y)
+    xl, yl, one, nip, inside, _ = _dome_terms(ph, x, y)
     z = ph.base_top + ph.height * one**2 + nip
     if ph.base_half is None:
         return np.where(inside, z, TABLE_HEIGHT)
@@ -178,8 +208,8 @@ def surface_height(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def surface_gradient(ph: Phantom, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Analytic gradient (dz/dx, dz/dy) of :func:`surface_height` in the base frame."""
-    xl, yl, one, nip, inside = _dome_terms(ph, x, y)
-    gxl = -4.0 * ph.height * one * xl / ph.semi_a**2 - nip * xl / ph.nipple_sigma**2
+    xl, yl, one, nip, inside, a = _dome_terms(ph, x, y)
+    gxl = -4.0 * ph.height * one * xl / a**2 - nip * xl / ph.nipple_sigma**2
     gyl = -4.0 * ph.height * one * yl / ph.semi_b**2 - nip * yl / ph.nipple_sigma**2
     gxl, gyl = np.where(inside, gxl, 0.0), np.where(inside, gyl, 0.0)
     c, s = np.cos(ph.yaw), np.sin(ph.yaw)
@@ -200,8 +230,8 @@ def patch_normal(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     contact frame's z axis follows this normal (it equals :func:`surface_normal` away from the
     nipple and at its apex).
     """
-    xl, yl, one, _, inside = _dome_terms(ph, x, y)
-    gxl = np.where(inside, -4.0 * ph.height * one * xl / ph.semi_a**2, 0.0)
+    xl, yl, one, _, inside, a = _dome_terms(ph, x, y)
+    gxl = np.where(inside, -4.0 * ph.height * one * xl / a**2, 0.0)
     gyl = np.where(inside, -4.0 * ph.height * one * yl / ph.semi_b**2, 0.0)
     c, s = np.cos(ph.yaw), np.sin(ph.yaw)
     n = np.stack([-(c * gxl - s * gyl), -(s * gxl + c * gyl), np.ones_like(gxl)], axis=-1)
@@ -216,20 +246,24 @@ def surface_point(ph: Phantom, x: float, y: float) -> np.ndarray:
 def edge_distance(ph: Phantom, angle: np.ndarray) -> np.ndarray:
     """Distance from the centre to the dome's edge (s = 1) along base-frame direction ``angle``."""
     a = np.asarray(angle, float) - ph.yaw
-    return 1.0 / np.sqrt((np.cos(a) / ph.semi_a) ** 2 + (np.sin(a) / ph.semi_b) ** 2)
+    semi = np.where(np.cos(a) >= 0.0, ph.semi_a, ph.semi_back)
+    return 1.0 / np.sqrt((np.cos(a) / semi) ** 2 + (np.sin(a) / ph.semi_b) ** 2)
 
 
 def phantom_albedo(ph: Phantom, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Linear RGB albedo of the phantom surface at base-frame (x, y), shape (..., 3).
 
-    Skin everywhere, blending smoothly into a darker brown areola within ``areola_radius`` and a
-    darker nipple on the bump.
+    Skin everywhere, blending smoothly into a darker areola (``areola_tone``) within
+    ``areola_radius`` and a darker nipple on the bump, both scaled by ``areola_contrast``
+    (0: one colour).
     """
     xl, yl = ph.to_local(x, y)
     r = np.sqrt(xl**2 + yl**2)
     skin = np.asarray(ph.skin)
-    areola = skin * np.array([0.62, 0.45, 0.40])
-    nipple = skin * np.array([0.48, 0.32, 0.29])
+    c = ph.areola_contrast
+    tone = np.asarray(ph.areola_tone)
+    areola = skin * (1.0 - c * (1.0 - tone))
+    nipple = skin * (1.0 - c * (1.0 - tone * np.array([0.48, 0.32, 0.29]) / np.array([0.62, 0.45, 0.40])))
     wa = 1.0 / (1.0 + np.exp((r - ph.areola_radius) / 0.0012))
     wn = 1.0 / (1.0 + np.exp((r - 1.1 * ph.nipple_sigma) / 0.0008))
     col = skin * (1 - wa)[..., None] + areola * wa[..., None]
@@ -249,7 +283,7 @@ def phantom_mesh(ph: Phantom, rings: int = 24, segments: int = 64) -> tuple[np.n
     """
     s = np.linspace(0.0, 1.0, rings + 1)[1:] ** 1.4  # ring parameters, apex excluded
     th = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
-    xl = (s[:, None] * ph.semi_a) * np.cos(th)[None]
+    xl = (s[:, None] * np.where(np.cos(th) >= 0.0, ph.semi_a, ph.semi_back)[None]) * np.cos(th)[None]
     yl = (s[:, None] * ph.semi_b) * np.sin(th)[None]
     rot = ph.rotation
     xy = np.stack([xl, yl], -1) @ rot.T + [ph.x, ph.y]  # [rings, seg, 2]
