@@ -117,7 +117,7 @@ def plan_command(
         if plot is not None:
             from deepmp_edge.planning.plot import plot_plan
 
-            plot_plan(st.temp(plot), img, plans)
+            plot_plan(st.temp(plot), img, plans, depth=dep)
         st.commit()
     if start is None and task in ("rtp", "exam"):  # after success: a failure prints its one line only
         typer.echo("warning: no --start given: planned from HOME; on a robot pass its measured joint state",

@@ -67,6 +67,13 @@ def contact_sheet(data: Dataset | str | Path, out: str | Path, n_images: int = 1
         title = ds.ids[i] + (f"  path {ds.paths[i]}" if ds.paths is not None else "")
         ax.set_title(f"{title}  ({len(ds.trajectories[i])} samples)", fontsize=9)
         ax.axis("off")
+    from matplotlib.lines import Line2D  # the image markers' legend, above the sample images
+
+    marks = [Line2D([], [], marker="x", color="red", ls="", ms=9, mew=2,
+                    label="recorded WPP target pixel" if ds.kind == "wpp" else "demonstration end (FK of its last sample, projected)")]
+    if ds.kind != "wpp" and any("target_pixel" in (m or {}) for m in ds.meta):
+        marks.append(Line2D([], [], marker="o", mfc="none", mec="lime", ls="", ms=12, mew=1.5, label="ground-truth target pixel (meta/)"))
+    fig.legend(handles=marks, loc="upper center", ncol=len(marks), fontsize=10, frameon=False, bbox_to_anchor=(0.5, 1.0))
     ax = fig.add_subplot(gs[rows:, :2])
     corners = np.array([(0, 0), (D435I.width - 1, 0), (D435I.width - 1, D435I.height - 1), (0, D435I.height - 1)], float)
     view = transform_points(camera_extrinsics(), backproject(corners, np.full(4, camera_extrinsics()[2, 3]), D435I))
@@ -84,7 +91,7 @@ def contact_sheet(data: Dataset | str | Path, out: str | Path, n_images: int = 1
         sel = ds.groups == g
         ax.scatter(ends[sel, 1], ends[sel, 0], s=10, label=f"{g} end points")
     ax.plot(0, 0, "ks")
-    ax.text(0.01, 0.0, "robot base", va="center")
+    ax.text(0.015, 0.0, "robot base", va="center", ha="right")
     ax.set_xlabel("base y (m)")
     ax.set_ylabel("base x (m)")
     ax.invert_xaxis()  # as seen from above, looking along +x
@@ -100,7 +107,7 @@ def contact_sheet(data: Dataset | str | Path, out: str | Path, n_images: int = 1
     lengths = [len(t) for t in ds.trajectories]
     ax.set_title(f"{ds.kind}: {len(ds)} samples, trajectory length {min(lengths)}-{max(lengths)}")
     ax.set_ylabel("samples per " + {"rtp-rgbd": "region", "wpp": "configuration"}.get(ds.kind, "group"))
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=80)
