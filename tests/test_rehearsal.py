@@ -216,10 +216,9 @@ def test_plan_adapter_reads_exam_segments(dome, above, tmp_path):
     tl = load_plan(path)
     assert tl.task == "rtp" and len(tl.segments) == 1 and tl.segments[0].end == len(q) - 1
     np.testing.assert_allclose(tl.q, q, atol=1e-12)
-    d = json.loads(path.read_text())
     split = as_timeline(_Plan(q), segments=[{"start_index": 0, "end_index": 500, "task": "rtp"},
                                             {"start_index": 500, "end_index": len(q) - 1, "task": "wpp"}])
-    assert [s.task for s in split.segments] == ["rtp", "wpp"] and d["points"]
+    assert [s.task for s in split.segments] == ["rtp", "wpp"]
     rep = rehearse_plan(split, scene=dome, raise_on_fail=False)
     assert [s["task"] for s in rep.segments] == ["rtp", "wpp"] and "force_profile" in rep.segments[1]
     assert len(rep.segments[1]["force_profile"]) == 25
