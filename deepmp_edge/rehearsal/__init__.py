@@ -192,6 +192,8 @@ def rehearse_plan(
         t1 = time.perf_counter()
         cases = [(f, off + o) for f in SWEEP_STIFFNESS for o in SWEEP_OFFSETS]
         reps = _run_cases(timeline, scene, cases, modulus, cfg, threads)
+        for r in reps:
+            r.trace = None
         rows = [{"stiffness_factor": f, "skin_offset_m": o, "passed": r.passed,
                  "peak_patch_force": max(s["peak_patch_force"] for s in r.segments),
                  "failed": [c["rule"] for c in r.failed()], "detail": "; ".join(c["detail"] for c in r.failed())}

@@ -30,10 +30,14 @@ Acceptance (:class:`RehearsalConfig`)
   passes while one that presses several times harder than intended is refused.
 * No contact on any link other than the tactile finger (patch and left finger), and no contact of
   the tactile finger with the table.
-* Tracking: the Franka-like joint impedance (gains of franka_ros' ``joint_impedance_example``)
-  follows the 1 kHz plan within ``tracking_joint`` rad on every joint and ``tracking_patch`` m
-  at the contact point, measured outside contact (in contact the patch is held back by the
-  skin by design; that deflection is what produces the force).
+* Tracking: the Franka-like joint impedance (gains of franka_ros' ``joint_impedance_example``,
+  no inertia feed-forward, so it lags in free motion) follows the 1 kHz plan within
+  ``tracking_joint`` = 0.03 rad on every joint and ``tracking_patch`` = 10 mm at the contact
+  point, measured outside contact (in contact the skin holds the patch back by design: that
+  deflection is what produces the force). The planner's reach, retimed to the safety stage's
+  0.25 m/s free-motion cap, lags by at most 0.008 rad / 6 mm (measured on simulated scenes), so
+  the bound leaves room for a plan that is fast but feasible and refuses one the controller
+  cannot follow.
 * Torque: no joint torque (controller plus gravity compensation) above ``torque_fraction`` of
   Franka's limits [87, 87, 87, 87, 12, 12, 12] Nm (docs/facts.md section 5); the simulated
   controller saturates at the limits themselves.

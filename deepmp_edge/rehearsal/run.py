@@ -26,6 +26,8 @@ __all__ = ["Trace", "simulate", "simulate_many", "evaluate", "RehearsalReport", 
 RULES = ("patch_force", "other_contact", "tracking", "torque")
 #: Wedge-path force profile: bins along the path's arc length.
 PROFILE_BINS = 25
+#: Sample spacing of the force-over-time trace kept in the report, s.
+TRACE_DT = 0.01
 
 
 class RehearsalRefusal(Refusal):
@@ -203,13 +205,14 @@ class RehearsalReport:
     checks: list = field(default_factory=list)
     passed: bool = True
     sweep: dict | None = None
+    trace: dict | None = None
 
     def failed(self) -> list[dict]:
         return [c for c in self.checks if not c["passed"]]
 
     def to_dict(self) -> dict:
         return {"passed": self.passed, "checks": self.checks, "segments": self.segments, "config": self.config,
-                "scene": self.scene, "sweep": self.sweep}
+                "scene": self.scene, "sweep": self.sweep, "trace": self.trace}
 
     def raise_if_failed(self) -> None:
         bad = self.failed()
@@ -328,5 +331,9 @@ def evaluate(trace: Trace, timeline, config: RehearsalConfig | None = None, scen
     checks.append({"rule": "torque", "value": tf, "limit": cfg.torque_fraction, "passed": tf <= cfg.torque_fraction,
                    "detail": f"peak torque {tv:.2f} Nm on joint {tj} = {100 * tf:.0f} % of its limit "
                              f"(at most {100 * cfg.torque_fraction:.0f} %) in {where(tseg)}"})
+    step = max(1, int(round(TRACE_DT / dt)))
+    trace_rec = {"dt": step * dt, "patch_force": np.round(trace.patch_force[::step], 3).tolist(),
+                 "indentation": np.round(trace.indentation[::step], 6).tolist(),
+                 "segment": seg_of[::step].tolist()}
     return RehearsalReport(config=cfg.to_dict(), scene=dict(scene_info or {}), segments=segments, checks=checks,
-                           passed=all(c["passed"] for c in checks))
+                           passed=all(c["passed"] for c in checks), trace=trace_rec)
