@@ -1,14 +1,23 @@
-"""Plan files: JSON shaped like ROS ``trajectory_msgs/JointTrajectory``, written atomically.
+"""Plan files: a ROS 2 ``trajectory_msgs/msg/JointTrajectory`` in JSON, metadata beside it, atomic.
 
-Layout::
+Layout (``format_version`` 2)::
 
     {
-      "joint_names": ["panda_joint1", ... "panda_joint7"],
-      "points": [{"positions": [7], "velocities": [7], "accelerations": [7],
-                  "time_from_start": {"secs": int, "nsecs": int}}, ...],
-      "safety_report": {...},          # SafetyReport.to_dict()
-      ... extra keys (model, sha256, weights, ood_score, ...)
+      "format": "deepmp-edge/plan", "format_version": 2,
+      "trajectory": {                                  # trajectory_msgs/msg/JointTrajectory
+        "header": {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": "panda_link0"},
+        "joint_names": ["panda_joint1", ... "panda_joint7"],
+        "points": [{"positions": [7], "velocities": [7], "accelerations": [7], "effort": [],
+                    "time_from_start": {"sec": int, "nanosec": int}}, ...]   # 1 kHz
+      },
+      "metadata": {"safety_report": {...}, ... model, model_sha256, weights, segments, ...},
+      "timings": {"durations_ms": {...}}              # optional (--timings): wall clock
     }
+
+``trajectory`` loads as the message as it is (rosbags' typestores, ``rclpy``'s
+``set_message_fields``); the header stamp is 0 ("start when received", as ROS controllers read
+it). Everything but ``timings`` is a function of the inputs, so identical inputs give identical
+files.
 """
 
 from __future__ import annotations
@@ -30,7 +39,10 @@ __all__ = [
     "PlanArrays", "PlanFormatError",
 ]
 
-RESERVED = ("joint_names", "points", "safety_report")
+RESERVED = ("safety_report",)
+FORMAT, FORMAT_VERSION = "deepmp-edge/plan", 2
+#: The frame the joint trajectory's header names (the Panda's base).
+FRAME_ID = "panda_link0"
 
 
 class PlanFormatError(InputError):
@@ -62,12 +74,20 @@ def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict
             "positions": [float(x) for x in qi],
             "velocities": [float(x) for x in vi],
             "accelerations": [float(x) for x in ai],
-            "time_from_start": {"secs": ns // 1_000_000_000, "nsecs": ns % 1_000_000_000},
+            "effort": [],
+            "time_from_start": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000},
         })
     report = plan.report.to_dict()
-    out = {"joint_names": list(JOINT_NAMES), "points": points, "safety_report": _untimed(report)}
-    out.update(jsonable(extra))
-    for seg in out.get("segments", []) or []:
+    meta = {"safety_report": _untimed(report)}
+    meta.update(jsonable(extra))
+    out = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "trajectory": {"header": {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": FRAME_ID},
+                       "joint_names": list(JOINT_NAMES), "points": points},
+        "metadata": meta,
+    }
+    for seg in meta.get("segments", []) or []:
         if isinstance(seg, dict) and isinstance(seg.get("safety_report"), dict):
             seg["safety_report"] = _untimed(seg["safety_report"])
     if timings:
@@ -103,8 +123,8 @@ class PlanArrays:
 
 def plan_arrays(d: dict) -> PlanArrays:
     """Arrays of a validated plan dict (see :func:`validate_plan_dict`)."""
-    pts = d["points"]
-    t = np.array([p["time_from_start"]["secs"] + 1e-9 * p["time_from_start"]["nsecs"] for p in pts])
+    pts = d["trajectory"]["points"]
+    t = np.array([p["time_from_start"]["sec"] + 1e-9 * p["time_from_start"]["nanosec"] for p in pts])
     return PlanArrays(
         t,
         np.array([p["positions"] for p in pts], dtype=float),
@@ -115,7 +135,7 @@ def plan_arrays(d: dict) -> PlanArrays:
 
 def plan_metadata(d: dict) -> dict:
     """What a validated plan dict records beside its trajectory (report, model, segments, ...)."""
-    return {k: v for k, v in d.items() if k not in ("joint_names", "points")}
+    return d["metadata"]
 
 
 def read_plan(path: str | Path, max_bytes: int | None = None) -> dict:
@@ -148,18 +168,33 @@ def _finite_list(x, n: int, what: str) -> None:
             raise PlanFormatError(f"{what}: expected finite numbers, got {v!r}")
 
 
+def _int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 def validate_plan_dict(d: object) -> None:
-    """Raise :class:`PlanFormatError` (one line) unless ``d`` follows the plan schema."""
+    """Raise :class:`PlanFormatError` (one line) unless ``d`` follows the plan schema (module docstring)."""
     if not isinstance(d, dict):
         raise PlanFormatError("plan: expected a JSON object")
-    for key in RESERVED:
-        if key not in d:
-            raise PlanFormatError(f"plan: missing key {key!r}")
-    if d["joint_names"] != list(JOINT_NAMES):
-        raise PlanFormatError(f"joint_names: expected {list(JOINT_NAMES)}, got {d['joint_names']!r}")
-    pts = d["points"]
+    if d.get("format") != FORMAT or d.get("format_version") != FORMAT_VERSION:
+        if "points" in d and "trajectory" not in d:
+            raise PlanFormatError("plan: the pre-ROS-2 layout (top-level points, secs/nsecs) is no longer read; "
+                                  "plan again")
+        raise PlanFormatError(f"plan: expected format {FORMAT!r} version {FORMAT_VERSION}, got "
+                              f"{d.get('format')!r} version {d.get('format_version')!r}")
+    for key in ("trajectory", "metadata"):
+        if not isinstance(d.get(key), dict):
+            raise PlanFormatError(f"plan: missing object {key!r}")
+    traj = d["trajectory"]
+    hdr = traj.get("header")
+    if (not isinstance(hdr, dict) or hdr.get("frame_id") != FRAME_ID or not isinstance(hdr.get("stamp"), dict)
+            or not all(_int(hdr["stamp"].get(k)) for k in ("sec", "nanosec"))):
+        raise PlanFormatError(f"trajectory.header: expected {{stamp: {{sec, nanosec}}, frame_id: {FRAME_ID!r}}}")
+    if traj.get("joint_names") != list(JOINT_NAMES):
+        raise PlanFormatError(f"trajectory.joint_names: expected {list(JOINT_NAMES)}, got {traj.get('joint_names')!r}")
+    pts = traj.get("points")
     if not isinstance(pts, list) or len(pts) < 2:
-        raise PlanFormatError("points: expected a list of at least 2 points")
+        raise PlanFormatError("trajectory.points: expected a list of at least 2 points")
     n = len(JOINT_NAMES)
     prev = -1
     for i, pt in enumerate(pts):
@@ -169,23 +204,25 @@ def validate_plan_dict(d: object) -> None:
             if key not in pt:
                 raise PlanFormatError(f"points[{i}]: missing {key!r}")
             _finite_list(pt[key], n, f"points[{i}].{key}")
+        if pt.get("effort", []) != []:
+            raise PlanFormatError(f"points[{i}].effort: expected an empty list (position/velocity control)")
         tfs = pt.get("time_from_start")
-        if not isinstance(tfs, dict) or not all(isinstance(tfs.get(k), int) and not isinstance(tfs.get(k), bool)
-                                                for k in ("secs", "nsecs")):
-            raise PlanFormatError(f"points[{i}].time_from_start: expected {{secs: int, nsecs: int}}")
-        if not 0 <= tfs["nsecs"] < 1_000_000_000 or tfs["secs"] < 0:
+        if not isinstance(tfs, dict) or not all(_int(tfs.get(k)) for k in ("sec", "nanosec")):
+            raise PlanFormatError(f"points[{i}].time_from_start: expected {{sec: int, nanosec: int}}")
+        if not 0 <= tfs["nanosec"] < 1_000_000_000 or tfs["sec"] < 0:
             raise PlanFormatError(f"points[{i}].time_from_start: out of range {tfs}")
-        ns = tfs["secs"] * 1_000_000_000 + tfs["nsecs"]
+        ns = tfs["sec"] * 1_000_000_000 + tfs["nanosec"]
         if ns <= prev:
             raise PlanFormatError(f"points[{i}].time_from_start: times must increase strictly")
         prev = ns
-    rep = d["safety_report"]
+    meta = d["metadata"]
+    rep = meta.get("safety_report")
     if not isinstance(rep, dict) or not all(k in rep for k in ("task", "passed", "checks", "config")):
-        raise PlanFormatError("safety_report: expected an object with task, passed, checks and config")
+        raise PlanFormatError("metadata.safety_report: expected an object with task, passed, checks and config")
     if rep["task"] not in ("rtp", "wpp", "transfer", "exam"):
         raise PlanFormatError(f"safety_report.task: expected 'rtp', 'wpp', 'transfer' or 'exam', got {rep['task']!r}")
     if rep["task"] == "exam":
-        _validate_segments(d.get("segments"), len(pts))
+        _validate_segments(meta.get("segments"), len(pts))
 
 
 def _validate_segments(segs: object, n_points: int) -> None:

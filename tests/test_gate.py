@@ -74,7 +74,7 @@ def test_v1_a_plan_made_under_a_relaxed_config_is_refused_naming_the_difference(
 
 
 def test_v1_a_relaxed_config_relabelled_as_the_default_is_still_too_deep(world, tmp_path):
-    p = edited(world, tmp_path, "deep", lambda d: d["safety_report"].update(config=SafetyConfig().to_dict()))
+    p = edited(world, tmp_path, "deep", lambda d: d["metadata"]["safety_report"].update(config=SafetyConfig().to_dict()))
     res, lines = gate(p, "--depth", world["dir"] / "depth_m.npy")
     assert res.exit_code == 3 and len(lines) == 1 and "recorded_config" not in lines[0], res.output
     assert "indentation" in lines[0] or "contact.depth" in lines[0]
@@ -112,7 +112,7 @@ def test_v2_without_depth_the_gate_needs_table_only_and_says_what_it_did_not_che
 ])
 def test_v3_written_velocities_and_accelerations_are_checked(world, tmp_path, edit, check):
     def fn(d):
-        for p in d["points"]:
+        for p in d["trajectory"]["points"]:
             edit(p)
 
     res, lines = gate(edited(world, tmp_path, "ok", fn), "--depth", world["dir"] / "depth_m.npy")
@@ -121,7 +121,7 @@ def test_v3_written_velocities_and_accelerations_are_checked(world, tmp_path, ed
 
 def test_v3_x10_written_velocities_also_break_the_limit(world, tmp_path):
     def fn(d):
-        for p in d["points"]:
+        for p in d["trajectory"]["points"]:
             p["velocities"] = [10 * v for v in p["velocities"]]
 
     res, _ = gate(edited(world, tmp_path, "ok", fn), "--table-only")

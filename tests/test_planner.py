@@ -81,22 +81,22 @@ def test_cli_plan_writes_a_schema_valid_plan_within_every_limit(frames, tmp_path
     assert res.exit_code == 0, res.output
     assert "SAFE" in res.output and "contact point" in res.output
     d = safety.read_plan(out)  # raises on any schema violation
-    assert d["model"] == f"{MODEL}-rtp" and len(d["model_sha256"]) == 64
-    cfg = safety.SafetyConfig.from_dict(d["safety_report"]["config"])
-    q = np.array([p["positions"] for p in d["points"]])
-    qd = np.array([p["velocities"] for p in d["points"]])
-    qdd = np.array([p["accelerations"] for p in d["points"]])
-    t = np.array([p["time_from_start"]["secs"] + 1e-9 * p["time_from_start"]["nsecs"] for p in d["points"]])
+    assert d["metadata"]["model"] == f"{MODEL}-rtp" and len(d["metadata"]["model_sha256"]) == 64
+    cfg = safety.SafetyConfig.from_dict(d["metadata"]["safety_report"]["config"])
+    q = np.array([p["positions"] for p in d["trajectory"]["points"]])
+    qd = np.array([p["velocities"] for p in d["trajectory"]["points"]])
+    qdd = np.array([p["accelerations"] for p in d["trajectory"]["points"]])
+    t = np.array([p["time_from_start"]["sec"] + 1e-9 * p["time_from_start"]["nanosec"] for p in d["trajectory"]["points"]])
     lim = load_panda().limits
     np.testing.assert_allclose(np.diff(t), 1e-3, atol=1e-9)
     assert np.all(q >= lim.lower + 0.5 * cfg.position_margin) and np.all(q <= lim.upper - 0.5 * cfg.position_margin)
     assert np.all(np.abs(qd) <= lim.velocity) and np.all(np.abs(qdd) <= lim.acceleration)
     np.testing.assert_allclose(q[0], HOME, atol=1e-6)
-    assert d["safety_report"]["passed"] is True
+    assert d["metadata"]["safety_report"]["passed"] is True
     assert (tmp_path / "p.png").stat().st_size > 10_000
     # the independent verifier accepts it, and refuses it once a point is moved
     assert runner.invoke(app, ["verify-plan", str(out), "--depth", str(dep)]).exit_code == 0
-    d["points"][len(d["points"]) // 2]["positions"][3] += 0.05
+    d["trajectory"]["points"][len(d["trajectory"]["points"]) // 2]["positions"][3] += 0.05
     bad = tmp_path / "tampered.json"
     bad.write_text(json.dumps(d))
     assert runner.invoke(app, ["verify-plan", str(bad), "--depth", str(dep)]).exit_code == 3
@@ -239,8 +239,8 @@ def test_exam_chains_every_segment_and_the_file_verifies_segment_by_segment(plan
     out = tmp_path / "exam.json"
     write_plans(out, segments, skipped)
     d = safety.read_plan(out)
-    assert d["safety_report"]["task"] == "exam" and len(d["segments"]) == len(segments)
-    assert len(d["points"]) == sum(len(s.safe.t) for s in segments) - (len(segments) - 1)
+    assert d["metadata"]["safety_report"]["task"] == "exam" and len(d["metadata"]["segments"]) == len(segments)
+    assert len(d["trajectory"]["points"]) == sum(len(s.safe.t) for s in segments) - (len(segments) - 1)
     res = runner.invoke(app, ["verify-plan", str(out), "--depth", str(dep)])
     assert res.exit_code == 0, res.output
 
@@ -252,6 +252,6 @@ def test_cli_exam_writes_one_plan_and_reports_left_out_paths(frames, tmp_path):
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
     d = safety.read_plan(out)
-    assert d["safety_report"]["task"] == "exam"
-    assert len(summary["segments"]) == len(d["segments"]) and len(summary["skipped"]) == len(d["skipped"])
+    assert d["metadata"]["safety_report"]["task"] == "exam"
+    assert len(summary["segments"]) == len(d["metadata"]["segments"]) and len(summary["skipped"]) == len(d["metadata"]["skipped"])
     assert summary["segments"][0]["task"] == "rtp"

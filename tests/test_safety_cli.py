@@ -34,7 +34,7 @@ def test_verify_plan_accepts_a_safe_plan(plan_file):
 
 def test_verify_plan_refuses_a_tampered_plan_with_exit_3(plan_file, tmp_path):
     d = json.loads(plan_file.read_text())
-    for p in d["points"][1000:1100]:
+    for p in d["trajectory"]["points"][1000:1100]:
         p["positions"][0] += 0.01
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(d))

@@ -172,24 +172,24 @@ def test_plan_file_round_trip_and_schema(tmp_path):
     path = tmp_path / "plan.json"
     write_plan(path, plan, {"model": "cnn", "weights": plan.weights})
     d = read_plan(path)
-    assert d["model"] == "cnn" and len(d["points"]) == len(plan.t)
-    q = np.array([p["positions"] for p in d["points"]])
+    assert d["metadata"]["model"] == "cnn" and len(d["trajectory"]["points"]) == len(plan.t)
+    q = np.array([p["positions"] for p in d["trajectory"]["points"]])
     np.testing.assert_allclose(q, plan.q)
-    assert d["safety_report"]["passed"] and d["safety_report"]["config"] == SafetyConfig().to_dict()
+    assert d["metadata"]["safety_report"]["passed"] and d["metadata"]["safety_report"]["config"] == SafetyConfig().to_dict()
     assert not list(tmp_path.glob(".*tmp"))  # no temporary file left behind
     broken = json.loads(path.read_text())
-    broken["points"][3]["positions"] = broken["points"][3]["positions"][:6]
+    broken["trajectory"]["points"][3]["positions"] = broken["trajectory"]["points"][3]["positions"][:6]
     with pytest.raises(PlanFormatError, match=r"points\[3\]\.positions"):
         validate_plan_dict(broken)
     broken = json.loads(path.read_text())
-    broken["points"][5]["time_from_start"] = broken["points"][4]["time_from_start"]
+    broken["trajectory"]["points"][5]["time_from_start"] = broken["trajectory"]["points"][4]["time_from_start"]
     with pytest.raises(PlanFormatError, match="increase"):
         validate_plan_dict(broken)
     (tmp_path / "x.json").write_text("{")
     with pytest.raises(PlanFormatError, match="x.json"):
         read_plan(tmp_path / "x.json")
     with pytest.raises(ValueError, match="reserved"):
-        write_plan(path, plan, {"points": []})
+        write_plan(path, plan, {"safety_report": {}})
 
 
 def test_normal_depth_is_the_distance_to_the_sloped_plane():
