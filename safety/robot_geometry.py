@@ -27,7 +27,7 @@ import numpy as np
 
 from deepmp_edge.core.robot import TACTILE_OFFSET, load_panda
 
-__all__ = ["RobotGeometry", "robot_geometry", "read_stl", "box_mesh", "PATCH_CENTRE", "PATCH_HALF"]
+__all__ = ["RobotGeometry", "robot_geometry", "read_stl", "box_mesh", "joint_poses", "PATCH_CENTRE", "PATCH_HALF"]
 
 #: Tactile patch box in the ``panda_leftfinger`` frame: centre and half sides, metres. Its +z face
 #: is at the contact point's z, so the contact point lies on the patch surface.
@@ -168,3 +168,38 @@ def robot_geometry() -> RobotGeometry:
         self_pairs=np.array(pairs, dtype=np.int64),
         contact_point=contact,
     )
+
+
+@lru_cache(maxsize=1)
+def _joint_placements() -> np.ndarray:
+    """parent joint <- joint j at q = 0, shape (7, 4, 4); every Panda arm joint turns about its z."""
+    model = load_panda().model
+    out = np.empty((7, 4, 4))
+    for j in range(1, 8):
+        if model.joints[j].shortname() != "JointModelRZ" or model.parents[j] != j - 1:
+            raise RuntimeError(f"joint {j}: expected a revolute z joint on joint {j - 1}, got {model.joints[j].shortname()}")
+        out[j - 1] = np.array(model.jointPlacements[j].homogeneous)
+    out.setflags(write=False)
+    return out
+
+
+def joint_poses(q: np.ndarray) -> np.ndarray:
+    """base <- joint placements for all configurations at once, shape (K, 8, 4, 4) for q (K, 7).
+
+    Index 0 is the fixed base. The same product of the URDF's placements and z rotations that
+    pinocchio's ``forwardKinematics`` computes (a test compares them), batched over K in numpy:
+    about a microsecond per configuration instead of a pinocchio call per configuration.
+    """
+    q = np.asarray(q, dtype=float)
+    place = _joint_placements()
+    k = len(q)
+    out = np.empty((k, 8, 4, 4))
+    out[:, 0] = np.eye(4)
+    c, s = np.cos(q), np.sin(q)
+    for j in range(7):
+        m = (out[:, j].reshape(-1, 4) @ place[j]).reshape(k, 4, 4)  # one gemm for all K
+        # right-multiply by Rz(q_j): columns 0 and 1 rotate, 2 and 3 stay
+        out[:, j + 1, :, 0] = m[:, :, 0] * c[:, j, None] + m[:, :, 1] * s[:, j, None]
+        out[:, j + 1, :, 1] = m[:, :, 1] * c[:, j, None] - m[:, :, 0] * s[:, j, None]
+        out[:, j + 1, :, 2:] = m[:, :, 2:]
+    return out
