@@ -65,9 +65,9 @@ def info() -> None:
 
 
 def _register() -> None:
-    from deepmp_edge.cli import bench, dataset, gate, plan, rehearse, zoo
+    from deepmp_edge.cli import bench, dataset, gate, plan, rehearse, view, zoo
 
-    for mod in (dataset, zoo, gate, plan, bench, rehearse):
+    for mod in (dataset, zoo, gate, plan, bench, rehearse, view):
         mod.register(app)
 
 
