@@ -17,7 +17,8 @@ from deepmp_edge.cli import app
 from deepmp_edge.sim.demonstrations import wpp_phantom
 from deepmp_edge.sim.render import Box, render_scene
 from deepmp_edge.sim.phantom import Phantom
-from deepmp_edge.planning.planner import OutOfDistribution, Planner, SurfaceRefusal
+from deepmp_edge.core.errors import Refusal
+from deepmp_edge.planning.planner import OutOfDistribution, Planner
 from deepmp_edge.core.robot import HOME, load_panda
 from deepmp_edge.io.zoo import ZOO_DIR
 
@@ -108,7 +109,7 @@ def test_wpp_plan_from_a_wedge_path_number(planner, frames):
     for path in range(1, 8):
         try:
             plans.append(planner.plan(rgb, depth, task="wpp", path=path))
-        except (safety.PlanRefused, SurfaceRefusal) as exc:
+        except Refusal as exc:  # every refusal is typed and one line
             refusals.append(str(exc))
     assert plans, refusals
     assert all(r and "\n" not in r for r in refusals)
@@ -228,16 +229,20 @@ def test_exam_chains_every_segment_and_the_file_verifies_segment_by_segment(plan
     from deepmp_edge.planning.plan_file import write_plans
 
     ph, rgb, depth, img, dep = frames["wpp"]
-    segments, skipped = plan_exam(planner, rgb, depth)
-    names = [s.model_id for s in segments]
-    assert names[0] == f"{MODEL}-rtp" and len(names) % 2 == 1
-    assert names[1::2] == ["transfer"] * (len(names) // 2) and set(names[2::2]) == {f"{MODEL}-wpp"}
-    assert len(names) // 2 + len(skipped) == 7  # every wedge path is either planned or reported
+    exam = plan_exam(planner, rgb, depth, allow_partial=True)
+    segments, skipped = exam.segments, exam.skipped
+    tasks = [s.task for s in segments]
+    assert tasks[0] == "rtp" and tasks[1] == "wpp"
+    assert set(tasks[1:]) <= {"wpp", "transfer"} and "transfer" in tasks
+    # a wedge always follows a transfer (or the reach), and every transfer leads to a wedge
+    for a, b in zip(tasks, tasks[1:]):
+        assert (a, b) in {("rtp", "wpp"), ("rtp", "transfer"), ("wpp", "transfer"), ("transfer", "wpp")}
+    assert len(exam.wedges) + len(skipped) == 7  # every wedge path is either planned or reported
     assert all(s["reason"] for s in skipped)
     for a, b in zip(segments, segments[1:]):
         np.testing.assert_allclose(b.safe.q[0], a.safe.q[-1], atol=1e-6)  # each starts where the last ended
     out = tmp_path / "exam.json"
-    write_plans(out, segments, skipped)
+    write_plans(out, segments, skipped, exam=exam.summary())
     d = safety.read_plan(out)
     assert d["metadata"]["safety_report"]["task"] == "exam" and len(d["metadata"]["segments"]) == len(segments)
     assert len(d["trajectory"]["points"]) == sum(len(s.safe.t) for s in segments) - (len(segments) - 1)
@@ -248,7 +253,8 @@ def test_exam_chains_every_segment_and_the_file_verifies_segment_by_segment(plan
 def test_cli_exam_writes_one_plan_and_reports_left_out_paths(frames, tmp_path):
     _, _, _, img, dep = frames["wpp"]
     out = tmp_path / "exam.json"
-    res = runner.invoke(app, ["plan", str(img), str(dep), "--task", "exam", "--out", str(out), "--json"])
+    res = runner.invoke(app, ["plan", str(img), str(dep), "--task", "exam", "--allow-partial", "--out", str(out),
+                              "--json"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
     d = safety.read_plan(out)

@@ -60,13 +60,19 @@ def plan_command(
     path: Optional[int] = typer.Option(None, help="WPP wedge path 1-7, relative to the detected nipple."),
     start: Optional[str] = typer.Option(
         None, help="The robot's MEASURED joint state 'q1,...,q7' in rad (e.g. from /joint_states). Default: "
-                   "HOME for rtp/exam (a warning is printed), the nipple contact pose for wpp."),
+                   "HOME for rtp/exam (a warning is printed); for wpp the contact at the detected nipple "
+                   "where the reach would end (a wedge starts at the nipple)."),
     encoding: str = typer.Option("rgb8", help="Channel order of the image file: rgb8 (a normal PNG/JPEG) or bgr8 "
                                               "(channels saved swapped)."),
     out: Path = typer.Option(Path("plan.json"), help="Where to write the plan (atomically, mode 0644)."),
     plot: Optional[Path] = typer.Option(None, help="Also draw the plan into this PNG (written only with the plan)."),
     threads: Optional[int] = typer.Option(None, min=1, help="onnxruntime intra-op threads (>= 1; default: its own)."),
     zoo: Optional[Path] = typer.Option(None, help="Zoo folder (default: the committed zoo; env DEEPMP_EDGE_ZOO)."),
+    allow_partial: bool = typer.Option(False, "--allow-partial", help="exam: write the plan even when a wedge path "
+                                                                      "is left out (default: refuse, exit 3)."),
+    no_conditioning: bool = typer.Option(False, "--no-conditioning", help="The paper's pure-model setting: the "
+                                         "network's trajectory through the safety stage only, no measured "
+                                         "via-points and no task checks (rtp, wpp)."),
     timings: bool = typer.Option(False, "--timings", help="Record the stage durations (ms) in the file's optional "
                                                           "'timings' field (the file is otherwise deterministic)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -94,8 +100,10 @@ def plan_command(
     tgt = None if target is None else np.array(_parse_floats(target, 2, "--target"))
     if task != "wpp" and (target is not None or path is not None):
         raise InputError("--target and --path apply to --task wpp only")
-    if task == "exam" and start is not None:
-        raise InputError("--start: the exam starts at HOME (its first segment reaches from there)")
+    if task == "exam" and no_conditioning:
+        raise InputError("--no-conditioning applies to --task rtp or wpp (an exam needs its task checks)")
+    if allow_partial and task != "exam":
+        raise InputError("--allow-partial applies to --task exam only")
 
     planner = Planner(model=model, zoo_dir=zoo, threads=threads)
     intr = planner.intrinsics("rtp")
@@ -104,14 +112,17 @@ def plan_command(
     if task == "exam":
         from deepmp_edge.planning.exam import plan_exam
 
-        plans, skipped = plan_exam(planner, img, dep)
+        exam = plan_exam(planner, img, dep, start_state=start_state, allow_partial=allow_partial)
+        plans, skipped = exam.segments, exam.skipped
     else:
-        plans, skipped = [planner.plan(img, dep, task=task, target=tgt, path=path, start_state=start_state)], []
+        plans = [planner.plan(img, dep, task=task, target=tgt, path=path, start_state=start_state,
+                              conditioning=not no_conditioning)]
+        skipped = []
 
     from deepmp_edge.planning.plan_file import plans_document
     from deepmp_edge.safety.plan_io import plan_json
 
-    data = plan_json(plans_document(plans, skipped, timings=timings))
+    data = plan_json(plans_document(plans, skipped, timings=timings, exam=exam.summary() if task == "exam" else None))
     with Staged() as st:  # nothing is renamed into place unless every output was made
         st.write_bytes(out, data)
         if plot is not None:
@@ -130,6 +141,9 @@ def plan_command(
             typer.echo(_summary(p))
         for s in skipped:
             typer.echo(f"wedge path {s['path']} left out: {s['reason']}")
+        if task == "exam":
+            typer.echo(f"exam: {len(exam.wedges)} of 7 wedge paths, {100 * exam.coverage:.0f} % of the skin within "
+                       "10 mm of a palpated path")
         typer.echo(f"written {out}" + (f" and {plot}" if plot else ""))
 
 

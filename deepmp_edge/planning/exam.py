@@ -1,46 +1,85 @@
 """The whole examination as one plan: reach the nipple, then the seven wedge paths.
 
-Sequence: RTP (home -> nipple), then for each wedge path k = 1..7 a transfer (lift off where the
-finger is, travel hovering ``HOVER`` above the skin, come down where path k starts) and WPP k
-(from the model, put onto the skin). Every segment starts exactly where the previous one ended
-and passes the full safety stage on its own; transfers are geometric (no model) and are checked
-under the 'transfer' contact rules (the tactile finger may touch only in the first and last
-window of the segment, nothing else touching). A wedge path the safety stage refuses is left
-out and reported.
+Sequence: RTP (robot state -> contact at the nipple), then for each wedge path k = 1..7 the wedge
+itself (from the nipple along the skin towards the phantom's edge) and, before every wedge but
+the first, a transfer back to the nipple (lift off where the finger is, travel hovering
+``PlanningConfig.hover`` above the skin, come down on the nipple). One rule for the start: every
+segment starts exactly where the previous one ended, and every wedge starts where the robot is
+(the nipple, on the posture the reach ended in). Every segment passes the full safety stage and
+its task checks on its own; transfers are geometric (no model) and are checked under the
+'transfer' contact rules (the tactile finger may touch only at both ends). The exam checks that
+every wedge is in and that their directions are distinct, and reports the share of the skin
+within 10 mm of a palpated path.
+
+A wedge that cannot be planned is reported with its reason; :func:`plan_exam` then refuses the
+exam unless ``allow_partial``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
+from deepmp_edge import safety
+from deepmp_edge.core.errors import Refusal
+from deepmp_edge.core.geometry import min_jerk
 from deepmp_edge.core.promp import ProMPConfig
-from deepmp_edge.core.robot import forward_kinematics, inverse_kinematics
+from deepmp_edge.core.robot import IKError, forward_kinematics, inverse_kinematics
+from deepmp_edge.core.tasks import N_WEDGES
+from deepmp_edge.planning.config import PlanningConfig
+from deepmp_edge.planning.planner import Perception, Plan, Planner, plan_prediction, wedge_goal, wedge_start_state
+from deepmp_edge.safety.task import TaskRefusal, coverage, exam_checks
 
-__all__ = ["HOVER", "RETURN_KNOTS", "return_trajectory", "plan_exam"]
-
-#: Height of a transfer above the skin at its middle, metres.
-HOVER = 0.010
-#: Cartesian knots solved by IK along a transfer.
-RETURN_KNOTS = 16
-
-
-def _min_jerk(u: np.ndarray) -> np.ndarray:
-    return 10 * u**3 - 15 * u**4 + 6 * u**5
+__all__ = ["Exam", "transfer_trajectory", "plan_transfer", "plan_exam"]
 
 
-def return_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, n_samples: int = 150) -> np.ndarray:
-    """Joint trajectory between two contacts on the skin: lift, travel hovering, come down.
+@dataclass
+class Exam:
+    """A planned examination.
 
-    The contact point moves along the straight line (in plan view) between the two contacts,
-    ``HOVER * sin(pi u)`` above the higher of that line and the scene's skin; the finger's
-    orientation turns from the start's to the goal's along the geodesic; 6-DoF IK solves
-    ``RETURN_KNOTS`` knots, each seeded by the previous one and pulled towards the straight joint
-    path, and a minimum-jerk time law samples the piecewise-linear joint path.
-
-    Parameters
+    Attributes
     ----------
-    q_from, q_to : array (7,), joint states in contact (end of a path, start of the next)
-    scene : safety.Scene (its ``surface_height`` gives the skin below the path)
+    segments : list of Plan, in execution order (RTP, wedge 1, transfer, wedge 2, ...)
+    skipped : list of dict (path, reason): wedge paths left out
+    checks : list of safety.Check, the exam's own checks (every wedge in, distinct directions)
+    coverage : float, share of the phantom's skin within 10 mm of a palpated wedge
+    """
+
+    segments: list
+    skipped: list = field(default_factory=list)
+    checks: list = field(default_factory=list)
+    coverage: float = 0.0
+    expected_wedges: int = N_WEDGES
+    allow_partial: bool = False
+
+    @property
+    def wedges(self) -> list:
+        return [s for s in self.segments if s.task == "wpp"]
+
+    def summary(self) -> dict:
+        return {"wedges": len(self.wedges), "expected_wedges": self.expected_wedges,
+                "allow_partial": self.allow_partial, "coverage": self.coverage,
+                "checks": [c.to_dict() for c in self.checks]}
+
+
+def _ramp(u: np.ndarray, a: float, b: float) -> np.ndarray:
+    """0 before ``a``, 1 after ``b``, minimum-jerk in between."""
+    return min_jerk(np.clip((u - a) / (b - a), 0.0, 1.0))
+
+
+def transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config: PlanningConfig,
+                        n_samples: int = 150, lift: float = 0.15) -> np.ndarray:
+    """Joint trajectory between two contacts on the skin: lift off, travel hovering, come down.
+
+    Over the first ``lift`` of the path the finger rises ``hover`` along the vertical where it
+    is; in the middle the contact point travels along the straight plan-view line between the
+    two contacts, ``hover`` above the higher of that line and the skin, while the finger's
+    orientation turns from the start's to the goal's along the geodesic; over the last ``lift``
+    it comes down. So it touches the skin only at both ends (the 'transfer' contact rule) and
+    never turns the wrist while touching. 6-DoF IK solves ``transfer_knots`` knots, each seeded
+    by the previous one and pulled towards the straight joint path; the joints are linear
+    between knots on a uniform phase (the safety stage's retiming sets the time law).
 
     Returns
     -------
@@ -48,89 +87,107 @@ def return_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, n_samples: in
     """
     import pinocchio as pin
 
+    k = config.transfer_knots
     (p0, r0), (p1, r1) = forward_kinematics(q_from), forward_kinematics(q_to)
-    u = np.linspace(0.0, 1.0, RETURN_KNOTS)
-    xy = p0[None, :2] + u[:, None] * (p1[:2] - p0[:2])
+    u = np.linspace(0.0, 1.0, k)
+    m = _ramp(u, lift, 1.0 - lift)  # travel and turn, while up
+    up = _ramp(u, 0.0, lift) * (1.0 - _ramp(u, 1.0 - lift, 1.0))  # 0 at both ends, 1 in the middle
+    xy = p0[None, :2] + m[:, None] * (p1[:2] - p0[:2])
     skin = np.asarray(scene.surface_height(xy), dtype=float)
-    z_line = p0[2] + u * (p1[2] - p0[2])  # keeps the contacts' own indentation at both ends
-    z = z_line + np.clip(skin - z_line, 0.0, None) + HOVER * np.sin(np.pi * u)
+    z_line = p0[2] + m * (p1[2] - p0[2])  # keeps the contacts' own indentation at both ends
+    z = z_line + up * (np.clip(skin - z_line, 0.0, None) + config.hover)
     turn = pin.log3(r0.T @ r1)
     knots = [np.asarray(q_from, dtype=float)]
-    for k in range(1, RETURN_KNOTS - 1):
-        rot = r0 @ pin.exp3(u[k] * turn)
-        seed = knots[-1] + (q_to - q_from) / (RETURN_KNOTS - 1)
-        knots.append(inverse_kinematics(np.array([xy[k, 0], xy[k, 1], z[k]]), rotation=rot, q0=seed, rest_gain=0.5))
+    for i in range(1, k - 1):
+        rot = r0 @ pin.exp3(m[i] * turn)
+        seed = knots[-1] + (q_to - q_from) * (m[i] - m[i - 1])
+        knots.append(inverse_kinematics(np.array([xy[i, 0], xy[i, 1], z[i]]), rotation=rot, q0=seed,
+                                        rest_gain=config.rest_gain))
     knots.append(np.asarray(q_to, dtype=float))
     knots = np.array(knots)  # [K, 7]
-    s = _min_jerk(np.linspace(0.0, 1.0, n_samples)) * (RETURN_KNOTS - 1)
-    return np.column_stack([np.interp(s, np.arange(RETURN_KNOTS), knots[:, j]) for j in range(7)])
+    s = np.linspace(0.0, k - 1, n_samples)
+    return np.column_stack([np.interp(s, np.arange(k), knots[:, j]) for j in range(7)])
 
 
-def _transfer(planner, q_from: np.ndarray, q_to: np.ndarray, scene):
+def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: safety.SafetyConfig,
+                  config: PlanningConfig) -> Plan:
     """A verified geometric segment between two contacts (no model)."""
-    from deepmp_edge import safety
-
-    from deepmp_edge.planning.planner import Plan
-
     cfg = ProMPConfig.for_task("wpp")
-    back = return_trajectory(q_from, q_to, scene, cfg.n_samples)
+    back = transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples)
     cov = np.eye(cfg.n_weights) * 1e-4
-    safe = safety.make_safe(back, q_from, scene, "transfer", planner.safety_config, promp_config=cfg, weight_cov=cov)
-    return Plan(
-        task="transfer",
-        model_id="transfer",
-        sha256="",
-        safe=safe,
-        weights=safe.weights,
-        weight_cov=cov,
-        promp=cfg,
-        raw_trajectory=back,
-        ood_score=None,
-        ood_threshold=None,
-        contact_end=forward_kinematics(safe.q[-1])[0],
-    )
+    safe = safety.make_safe(back, q_from, scene, "transfer", safety_config, promp_config=cfg, weight_cov=cov)
+    return Plan(task="transfer", model_id="transfer", sha256="", safe=safe, weights=safe.weights, weight_cov=cov,
+                promp=cfg, raw_trajectory=back, ood_score=None, ood_threshold=None,
+                contact_end=forward_kinematics(safe.q[-1])[0], planning=config.to_dict())
 
 
-def plan_exam(planner, image: np.ndarray, depth: np.ndarray, paths=range(1, 8)) -> tuple[list, list]:
-    """Plan RTP, then every wedge path that can be made safe, chained by transfer segments.
+def _wedge_from(planner: Planner, perception: Perception, pixel: np.ndarray, goal_skin: np.ndarray,
+                target_q: np.ndarray, q_now: np.ndarray) -> list[Plan]:
+    """A transfer from ``q_now`` to ``target_q`` (none if already there), then the wedge from
+    exactly where the transfer ends."""
+    out = []
+    start = q_now
+    if np.max(np.abs(q_now - target_q)) > 1e-9:
+        out.append(plan_transfer(q_now, target_q, perception.scene, planner.safety_config, planner.config))
+        start = out[-1].safe.q[-1]
+    pred = planner.predict(perception, "wpp", pixel, start)
+    out.append(plan_prediction(pred, perception, start, planner.safety_config, planner.config, goal_skin))
+    return out
 
-    Each wedge path k: the model predicts it, a transfer brings the finger from where it is
-    (the nipple, or the end of the previous path) to the path's start on the skin, then the path
-    itself; every segment passes the full safety stage and starts where the previous one ended.
-    A wedge path that is refused (or whose transfer is) is left out and reported.
 
-    Returns
-    -------
-    segments : list of planner.Plan, in execution order
-    skipped : list of dict (path, reason), the wedge paths left out
+def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.ndarray,
+           q_now: np.ndarray) -> list[Plan]:
+    """Wedge ``path`` and the transfer before it: from the nipple posture the reach ended in,
+    or, when the wedge cannot be followed from there, from a posture solved backwards from its
+    end (:func:`wedge_start_state`)."""
+    goal_skin, pixel = wedge_goal(perception, path)
+    try:
+        return _wedge_from(planner, perception, pixel, goal_skin, nipple_q, q_now)
+    except (IKError, safety.PlanRefused) as first:
+        pred = planner.predict(perception, "wpp", pixel, nipple_q)
+        try:
+            alt = wedge_start_state(pred, perception, goal_skin, planner.config)
+            return _wedge_from(planner, perception, pixel, goal_skin, alt, q_now)
+        except Refusal as second:
+            raise second from first
+
+
+def plan_exam(planner: Planner, image: np.ndarray, depth: np.ndarray, start_state: np.ndarray | None = None,
+              paths=range(1, N_WEDGES + 1), allow_partial: bool = False) -> Exam:
+    """Plan RTP and every wedge path, chained on one timeline (see the module docstring).
 
     Raises
     ------
-    OutOfDistribution, safety.PlanRefused, ...
-        When the reach (RTP) itself is refused, or no wedge path at all can be planned.
+    OutOfDistribution, ConditioningRefusal, IKError, safety.PlanRefused
+        When the reach (RTP) itself is refused.
+    safety.task.TaskRefusal
+        When a wedge is missing (unless ``allow_partial``; then only when none is in), or two
+        wedges point the same way. Its report lists every segment's reason.
     """
-    from deepmp_edge import safety
-
-    from deepmp_edge.planning.perception import DetectionError
-    from deepmp_edge.planning.planner import SurfaceRefusal
-    from deepmp_edge.core.robot import IKError
-
-    scene = planner.scene(depth, "rtp")
-    rtp = planner.plan(image, depth, task="rtp", scene=scene)
+    perception = planner.perceive(planner.frame(image, depth, "rtp"), "rtp")
+    rtp = planner.plan(image, depth, "rtp", start_state=start_state, perception=perception)
+    nipple_q = rtp.safe.q[-1]
     segments, skipped = [rtp], []
-    q_now = rtp.safe.q[-1]
+    q_now = nipple_q
     for k in paths:
         try:
-            inf = planner.infer(image, depth, task="wpp", path=k, start_state=q_now)
-            start = planner.wpp_start_state(inf, scene)
-            transfer = _transfer(planner, q_now, start, scene)
-            wpp = planner.plan_inference(inf, transfer.safe.q[-1], scene)
-        except (safety.PlanRefused, SurfaceRefusal, IKError, DetectionError) as exc:
+            planned = _wedge(planner, perception, int(k), nipple_q, q_now)
+        except Refusal as exc:
             skipped.append({"path": int(k), "reason": str(exc)})
             continue
-        segments += [transfer, wpp]
-        q_now = wpp.safe.q[-1]
-    if len(segments) == 1:
+        segments += planned
+        q_now = planned[-1].safe.q[-1]
+    wedges = [s for s in segments if s.task == "wpp"]
+    checks = exam_checks([w.goal for w in wedges], len(list(paths)), planner.safety_config, allow_partial)
+    paths_xyz = [forward_kinematics(w.safe.q[::20])[0] for w in wedges]
+    exam = Exam(segments=segments, skipped=skipped, checks=checks, coverage=coverage(paths_xyz, perception.scene),
+                expected_wedges=len(list(paths)), allow_partial=allow_partial)
+    failed = [c for c in checks if not c.passed]
+    if failed or not wedges:
+        report = safety.SafetyReport(task="exam", config=planner.safety_config.to_dict(),
+                                     start_state=rtp.safe.report.start_state)
         why = "; ".join(f"path {s['path']}: {s['reason']}" for s in skipped)
-        raise safety.PlanRefused(f"no wedge path could be made safe ({why[:400]})", rtp.safe.report)
-    return segments, skipped
+        c = failed[0] if failed else checks[0]
+        raise TaskRefusal(f"exam incomplete: {c.name} = {c.value:g} against {c.limit:g}"
+                          + (f" ({why[:600]})" if why else ""), report)
+    return exam

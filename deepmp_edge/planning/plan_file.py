@@ -63,8 +63,12 @@ def concatenate(plans: Sequence[object]) -> tuple[_Timeline, list[dict]]:
     return timeline, segs
 
 
-def plans_document(plans: Sequence[object], skipped: Sequence[dict] = (), timings: bool = False) -> dict:
+def plans_document(plans: Sequence[object], skipped: Sequence[dict] = (), timings: bool = False,
+                   exam: dict | None = None) -> dict:
     """The plan-file dict of one segment, or of an examination's segments and left-out wedge paths.
+
+    ``exam`` (:meth:`deepmp_edge.planning.exam.Exam.summary`) marks the file as an exam and is
+    recorded under ``exam`` (expected wedges, coverage, its checks), for ``verify-plan``.
 
     Deterministic for identical inputs (stage durations only under ``timings``, apart).
     """
@@ -72,22 +76,25 @@ def plans_document(plans: Sequence[object], skipped: Sequence[dict] = (), timing
 
     if not plans:
         raise ValueError("plans: expected at least one segment")
-    if len(plans) == 1 and not skipped:
+    if len(plans) == 1 and not skipped and exam is None:
         d = safety.plan_io.plan_to_dict(plans[0].safe, plans[0].extra(), timings)
     else:
         timeline, segments = concatenate(plans)
-        d = safety.plan_io.plan_to_dict(timeline, {"task": "exam", "segments": segments, "skipped": list(skipped)},
-                                        timings)
+        extra = {"task": "exam", "segments": segments, "skipped": list(skipped)}
+        if exam is not None:
+            extra["exam"] = exam
+        d = safety.plan_io.plan_to_dict(timeline, extra, timings)
     safety.validate_plan_dict(d)
     return d
 
 
-def write_plans(path: str | Path, plans: Sequence[object], skipped: Sequence[dict] = (), timings: bool = False) -> None:
+def write_plans(path: str | Path, plans: Sequence[object], skipped: Sequence[dict] = (), timings: bool = False,
+                exam: dict | None = None) -> None:
     """Write one segment, or an examination's segments (and the wedge paths it left out), atomically."""
     from deepmp_edge import safety
     from deepmp_edge.io.outputs import Staged
 
-    data = safety.plan_io.plan_json(plans_document(plans, skipped, timings))
+    data = safety.plan_io.plan_json(plans_document(plans, skipped, timings, exam))
     with Staged() as st:
         st.write_bytes(path, data)
         st.commit()

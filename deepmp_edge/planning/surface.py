@@ -1,13 +1,10 @@
-"""Surface following for wedge paths: the model gives the path, the depth gives the skin.
+"""Contact on the measured skin: where the tactile patch presses, along which axis, in which joints.
 
-A learned WPP trajectory is tens of millimetres off in places (the paper's AveED is 50-60 mm, ours
-is of that order), far more than the few millimetres of indentation a palpation needs: executed
-as predicted, it would press too deep in one place and lift off in another, and the safety stage
-refuses it. The planner therefore keeps what the model is good at (the direction and end of the
-path, its timing, the wrist's branch) and takes the contact from the measured surface: each knot's
-contact point is moved vertically onto the scene's skin minus a stated indentation, the tactile
-finger is turned along the skin's normal, and inverse kinematics, seeded from the model's own
-joints, gives the joint knots. The size of that correction is reported, and bounded by the caller.
+The depth image gives the skin (the scene's height raster, base frame). A contact at plan-view
+point ``xy`` is the skin point there moved ``indentation`` into the skin along its outward
+normal, with the finger's approach axis (the contact frame's z) along minus that normal; the
+rotation about the axis is left to the inverse kinematics, which stays near its seed (the
+model's joints), so the model decides the wrist's branch and the camera decides the contact.
 """
 
 from __future__ import annotations
@@ -16,41 +13,31 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepmp_edge.core.robot import forward_kinematics, inverse_kinematics
+from deepmp_edge.core.robot import IKError, forward_kinematics, inverse_kinematics
 from deepmp_edge.core.validate import as_array
 
-__all__ = ["INDENTATION", "KNOTS", "NORMAL_SPAN", "SurfacePath", "contact_state", "follow_surface", "skin_normal"]
-
-#: Indentation of the tactile patch into the skin along the path, metres (the demonstrations: 2-4 mm).
-INDENTATION = 0.003
-#: Knots solved by inverse kinematics along a path.
-KNOTS = 24
-#: Null-space pull of the IK towards its seed (the model's joints), see robot.inverse_kinematics.
-REST_GAIN = 0.5
-#: Half-width of the patch whose fitted plane gives the skin's normal, metres (smooths sensor noise
-#: and the nipple's bump, as the demonstrations' patch normal does).
-NORMAL_SPAN = 0.015
+__all__ = ["Contact", "align_z", "skin_normal", "skin_contact", "contact_state", "wedge_line", "surface_knots",
+           "smooth_normals", "cap_tilt", "level_y", "wedge_rotations",
+           "contact_points"]
 
 
 @dataclass(frozen=True)
-class SurfacePath:
-    """A surface-following joint trajectory.
+class Contact:
+    """Contact points on the skin.
 
     Attributes
     ----------
-    q : array, shape (T, 7), starting exactly at the start state
-    correction : float
-        Largest vertical distance between a knot's predicted contact point and the skin (minus
-        the indentation), metres: how far the model was off the surface.
-    contact : array, shape (KNOTS, 3), corrected contact points (base frame)
+    point : array, shape (P, 3), the patch's target, base frame
+    normal : array, shape (P, 3), outward unit skin normal there
+    skin : array, shape (P, 3), the skin point above ``point`` along the normal
     """
 
-    q: np.ndarray
-    correction: float
-    contact: np.ndarray
+    point: np.ndarray
+    normal: np.ndarray
+    skin: np.ndarray
 
 
-def skin_normal(scene, xy: np.ndarray, span: float = NORMAL_SPAN) -> np.ndarray:
+def skin_normal(scene, xy: np.ndarray, span: float) -> np.ndarray:
     """Outward unit normal of the scene's skin above points ``xy`` (P, 2), shape (P, 3).
 
     The normal of the least-squares plane through the surface heights on a 7 x 7 grid within
@@ -67,8 +54,16 @@ def skin_normal(scene, xy: np.ndarray, span: float = NORMAL_SPAN) -> np.ndarray:
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
-def _align_z(rot: np.ndarray, z_des: np.ndarray) -> np.ndarray:
-    """``rot`` turned by the smallest rotation that takes its z axis onto ``z_des`` (unit)."""
+def skin_contact(scene, xy: np.ndarray, indentation: float, span: float) -> Contact:
+    """Contacts pressed ``indentation`` into the skin along its normal above ``xy`` (P, 2)."""
+    xy = as_array("xy", xy, shape=(None, 2))
+    n = skin_normal(scene, xy, span)
+    skin = np.column_stack([xy, scene.surface_height(xy)])
+    return Contact(point=skin - indentation * n, normal=n, skin=skin)
+
+
+def align_z(rot: np.ndarray, z_des: np.ndarray) -> np.ndarray:
+    """``rot`` (3, 3) turned by the smallest rotation that takes its z axis onto unit ``z_des``."""
     z = rot[:, 2]
     axis = np.cross(z, z_des)
     s, c = np.linalg.norm(axis), float(np.clip(z @ z_des, -1.0, 1.0))
@@ -76,84 +71,165 @@ def _align_z(rot: np.ndarray, z_des: np.ndarray) -> np.ndarray:
         return rot.copy()
     k = axis / s
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    turn = np.eye(3) + s * kx + (1 - c) * kx @ kx  # Rodrigues
-    return turn @ rot
+    return (np.eye(3) + s * kx + (1 - c) * kx @ kx) @ rot  # Rodrigues
 
 
-def contact_state(q_seed: np.ndarray, xy: np.ndarray, scene, indentation: float = INDENTATION) -> np.ndarray:
-    """Joints with the tactile point pressed into the skin above ``xy`` along its normal.
+def contact_state(q_seed: np.ndarray, contact: Contact, k: int = 0, rest_gain: float = 0.5) -> np.ndarray:
+    """Joints (7,) with the tactile patch at ``contact.point[k]`` along ``-contact.normal[k]``.
 
-    The orientation is ``q_seed``'s, turned minimally onto the normal (the rule every knot of
-    :func:`follow_surface` uses), solved by IK from ``q_seed``.
-
-    Returns
-    -------
-    q : array (7,)
-    """
-    xy = as_array("xy", xy, shape=(2,))
-    z = float(scene.surface_height(xy[None])[0]) - indentation
-    _, rot = forward_kinematics(as_array("q_seed", q_seed, shape=(7,)))
-    target = _align_z(rot, -skin_normal(scene, xy[None])[0])
-    return inverse_kinematics(np.array([xy[0], xy[1], z]), rotation=target, q0=q_seed, rest_gain=REST_GAIN)
-
-
-def follow_surface(
-    q_pred: np.ndarray,
-    start_state: np.ndarray,
-    scene,
-    indentation: float = INDENTATION,
-    knots: int = KNOTS,
-    min_height: float | None = None,
-) -> SurfacePath:
-    """Put a predicted wedge path onto the measured skin.
-
-    Parameters
-    ----------
-    q_pred : array, shape (T, 7), the model's trajectory on a uniform phase grid
-    start_state : array, shape (7,), the robot's joints in contact at the path's start
-    scene : safety.Scene (``surface_height`` of the skin, base frame)
-    indentation : float, metres below the skin (vertical)
-    min_height : float, optional
-        The path stops where the skin is lower than this above the table (metres); the
-        demonstrations end where it is ``data.demos.WPP_END_HEIGHT`` high.
-
-    Returns
-    -------
-    SurfacePath whose ``q`` has T samples on the same phase grid, linear between knots.
+    5-DoF inverse kinematics from ``q_seed``, pulled towards it in the null space.
 
     Raises
     ------
     IKError
-        When a corrected knot has no joint-limit-respecting solution.
     """
-    q_pred = as_array("q_pred", q_pred, shape=(None, 7))
-    start = as_array("start_state", start_state, shape=(7,))
-    n_t = len(q_pred)
-    idx = np.unique(np.round(np.linspace(0, n_t - 1, knots)).astype(int))
-    pred_pos, pred_rot = forward_kinematics(q_pred[idx])
-    xy = pred_pos[:, :2].copy()
-    xy[0] = forward_kinematics(start)[0][:2]
-    skin = np.asarray(scene.surface_height(xy), dtype=float)
-    # how far the model's contact is off the skin (vertically), before any truncation
-    off = np.abs(pred_pos[1:, 2] - (skin[1:] - indentation))
-    correction = float(off.max()) if len(off) else 0.0
-    if min_height is not None:
-        # the path ends where the skin first falls below min_height: later knots hold there
-        low = np.flatnonzero(skin - scene.table_height < min_height)
-        low = low[low > 0]
-        if len(low):
-            xy[low[0]:] = xy[max(low[0] - 1, 0)]
-            skin[low[0]:] = skin[max(low[0] - 1, 0)]
-    z = skin - indentation
-    contact = np.column_stack([xy, z])
-    normals = skin_normal(scene, xy)
-    out = np.empty((len(idx), 7))
-    out[0] = start
-    for k in range(1, len(idx)):
-        # the model's orientation, turned minimally so the finger presses along the normal: the
-        # rotation about the approach axis (the wrist) stays the model's, so no branch flips
-        rot = _align_z(pred_rot[k], -normals[k])
-        seed = out[k - 1] + (q_pred[idx[k]] - q_pred[idx[k - 1]])
-        out[k] = inverse_kinematics(contact[k], rotation=rot, q0=seed, rest_gain=REST_GAIN)
-    q = np.column_stack([np.interp(np.arange(n_t), idx, out[:, j]) for j in range(7)])
-    return SurfacePath(q=q, correction=correction, contact=contact)
+    q_seed = as_array("q_seed", q_seed, shape=(7,))
+    return inverse_kinematics(contact.point[k], axis=-contact.normal[k], q0=q_seed, rest_gain=rest_gain)
+
+
+def wedge_line(start_xy: np.ndarray, end_xy: np.ndarray, model_xy: np.ndarray,
+               max_lateral: float) -> tuple[np.ndarray, float]:
+    """Plan-view knots of a wedge: the straight line from start to end, plus the model's bow.
+
+    Knots are spaced evenly along the line (the safety stage's retiming decides the time law);
+    the model's contact path (K, 2) contributes its sideways deviation from its own chord,
+    clipped to ``max_lateral`` and zero at both ends.
+
+    Returns
+    -------
+    xy : array, shape (K, 2), from ``start_xy`` to ``end_xy``
+    clipped : float, largest sideways deviation removed, metres
+    """
+    start_xy = as_array("start_xy", start_xy, shape=(2,))
+    end_xy = as_array("end_xy", end_xy, shape=(2,))
+    model_xy = as_array("model_xy", model_xy, shape=(None, 2))
+    chord = end_xy - start_xy
+    length = float(np.linalg.norm(chord))
+    k = len(model_xy)
+    u = np.linspace(0.0, 1.0, k)
+    if length < 1e-6:
+        return np.repeat(start_xy[None], k, axis=0), 0.0
+    m_chord = model_xy[-1] - model_xy[0]
+    m_len = float(np.linalg.norm(m_chord))
+    if m_len < 1e-6:
+        lat = np.zeros(k)
+    else:
+        m_perp = np.array([-m_chord[1], m_chord[0]]) / m_len
+        lat = (model_xy - model_xy[0]) @ m_perp  # the model's bow off its own chord [K]
+    lat_c = np.clip(lat, -max_lateral, max_lateral)
+    lat_c[0] = lat_c[-1] = 0.0
+    d = chord / length
+    perp = np.array([-d[1], d[0]])
+    xy = start_xy + u[:, None] * chord + lat_c[:, None] * perp
+    return xy, float(np.max(np.abs(lat - lat_c)))
+
+
+def smooth_normals(normals: np.ndarray, first: np.ndarray | None = None, degree: int = 2) -> np.ndarray:
+    """Normals along a path (K, 3) smoothed by a low-order polynomial in the knot index.
+
+    The measured skin's normal turns by 5-10 degrees between neighbouring knots near the
+    nipple's bump and then steadies; a finger that followed it exactly would kink the wrist
+    (joint second differences of 0.3 rad), which a ProMP of 10 basis functions cannot follow.
+    The polynomial keeps the overall turn (within about 10 degrees of the measured normal) and
+    removes the kinks. ``first`` (3,), when given, is held exactly at knot 0 (the robot's axis).
+    """
+    normals = as_array("normals", normals, shape=(None, 3))
+    k = len(normals)
+    if k <= degree + 1:
+        return normals.copy()
+    u = np.linspace(0.0, 1.0, k)
+    w = np.ones(k)
+    target = normals.copy()
+    if first is not None:
+        target[0] = as_array("first", first, shape=(3,))
+        w[0] = 1e3
+    coef = [np.polyfit(u, target[:, j], degree, w=w) for j in range(3)]
+    out = np.column_stack([np.polyval(c, u) for c in coef])
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def cap_tilt(normals: np.ndarray, max_tilt: float) -> np.ndarray:
+    """Unit normals (K, 3) leaned back towards vertical so none is tilted more than ``max_tilt`` (rad).
+
+    The finger then presses slightly off the normal on the phantom's steep outer slope (50
+    degrees at the wedge's end), which keeps the hand and the wrist up, away from the table.
+    """
+    n = as_array("normals", normals, shape=(None, 3))
+    tilt = np.arccos(np.clip(n[:, 2], -1.0, 1.0))
+    over = tilt > max_tilt
+    if not np.any(over):
+        return n.copy()
+    out = n.copy()
+    h = np.linalg.norm(n[over, :2], axis=1, keepdims=True)
+    out[over, :2] = n[over, :2] / h * np.sin(max_tilt)
+    out[over, 2] = np.cos(max_tilt)
+    return out
+
+
+def level_y(direction: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """The horizontal unit vector (3,) across a wedge's plan-view ``direction`` (2,), on the side
+    of ``reference`` (3,): the hand's y axis that keeps the hand level while the finger tilts
+    along the wedge (its wide side then never dips towards the table)."""
+    d = as_array("direction", direction, shape=(2,))
+    y = np.array([-d[1], d[0], 0.0]) / max(float(np.linalg.norm(d)), 1e-12)
+    return y if float(y @ reference) >= 0 else -y
+
+
+def wedge_rotations(start_rot: np.ndarray, normals: np.ndarray, direction: np.ndarray,
+                    turn_fraction: float = 0.5) -> np.ndarray:
+    """Finger orientations (K, 3, 3) along a wedge: z along minus the skin normal, the hand level.
+
+    The hand's y axis turns from the start's (the robot's wrist) to :func:`level_y` over the
+    first ``turn_fraction`` of the knots, and is kept orthogonal to the finger's axis.
+    """
+    normals = as_array("normals", normals, shape=(None, 3))
+    y0 = np.asarray(start_rot, dtype=float)[:, 1]
+    yt = level_y(direction, y0)
+    k = len(normals)
+    out = np.empty((k, 3, 3))
+    for i in range(k):
+        w = min(1.0, (i / max(k - 1, 1)) / turn_fraction)
+        z = -normals[i]
+        y = (1 - w) * y0 + w * yt
+        y = y - (y @ z) * z
+        y /= np.linalg.norm(y)
+        out[i] = np.column_stack([np.cross(y, z), y, z])
+    return out
+
+
+def surface_knots(q_start: np.ndarray, contact: Contact, rotations: np.ndarray, rest_gain: float,
+                  max_jump: float = 0.5) -> np.ndarray:
+    """Joint knots (K, 7) through contacts ``contact`` (K points) at ``rotations`` (K, 3, 3),
+    starting exactly at ``q_start``.
+
+    Knot k is solved by 6-DoF IK from knot k-1, pulled towards it in the null space (the elbow
+    stays where the robot has it); where that orientation is out of the wrist's range, by 5-DoF
+    IK (the finger's axis only).
+
+    Raises
+    ------
+    IKError : a contact has no joint-limit-respecting solution near the chain, or the chain
+        jumps more than ``max_jump`` (rad) between knots (another IK branch)
+    """
+    out = np.empty((len(contact.point), 7))
+    out[0] = as_array("q_start", q_start, shape=(7,))
+    for k in range(1, len(out)):
+        try:
+            out[k] = inverse_kinematics(contact.point[k], rotation=rotations[k], q0=out[k - 1], rest_gain=rest_gain,
+                                        max_iter=600)
+        except IKError:  # the level hand is out of the wrist's range here: let it turn about the finger
+            try:
+                out[k] = inverse_kinematics(contact.point[k], axis=rotations[k][:, 2], q0=out[k - 1],
+                                            rest_gain=rest_gain, max_iter=600)
+            except IKError as exc:
+                raise IKError(f"wedge knot {k} of {len(out) - 1}: no joint-limit-respecting posture continues the "
+                              f"chain ({exc})", exc.residual, exc.q) from None
+        jump = float(np.max(np.abs(out[k] - out[k - 1])))
+        if jump > max_jump:
+            raise IKError(f"wedge knot {k}: the joint chain jumps by {jump:.2f} rad (another IK branch)", 0.0, out[k])
+    return out
+
+
+def contact_points(q: np.ndarray) -> np.ndarray:
+    """Contact-point positions (T, 3) of joint states (T, 7)."""
+    return forward_kinematics(as_array("q", q, shape=(None, 7)))[0]

@@ -1,0 +1,84 @@
+"""The planner's numbers, in one frozen config recorded in every plan.
+
+Everything here can change a plan or refuse one before the safety stage sees it; the safety
+stage's own limits (and the task checks a plan must pass) live in
+:class:`deepmp_edge.safety.SafetyConfig`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+__all__ = ["PlanningConfig"]
+
+
+@dataclass(frozen=True)
+class PlanningConfig:
+    """Planner settings (SI units: metres, radians).
+
+    Attributes
+    ----------
+    indentation : float
+        Planned depth of the tactile patch into the skin along its normal (the demonstrations
+        press 2-4 mm).
+    normal_span : float
+        Half-width of the skin patch whose fitted plane gives the normal (smooths the depth's
+        noise and the nipple's bump).
+    max_finger_tilt : float
+        rad. A wedge's finger leans at most this far from vertical (the skin normal beyond it).
+    wedge_basis : int
+        Basis functions per joint of a conditioned wedge's ProMP (the model's 10 cannot follow
+        the wrist along the measured skin; see :func:`conditioning.refine`).
+    wedge_knots : int
+        Contact points along a wedge solved by inverse kinematics (via-points of the ProMP).
+    rest_gain : float
+        Null-space pull of the IK towards its seed (the model's joints): keeps the model's
+        elbow and wrist branch.
+    prior_floor_std, prior_length : float
+        Regularisation of the card's covariance (:func:`conditioning.prior_covariance`):
+        rad, and phase units.
+    via_std : float
+        rad. How tightly the conditioned ProMP holds a via-point.
+    max_lateral : float
+        A wedge keeps the model's sideways deviation from the straight nipple-to-target line
+        up to this much; more is clipped (and recorded).
+    rtp_max_goal_disagreement : float
+        Refuse an RTP when the model's final contact is further than this from the measured
+        nipple contact (the model predicts another phantom).
+    wpp_max_start_disagreement, wpp_max_end_disagreement : float
+        Refuse a wedge when the model's first (last) contact is further than this from the
+        measured nipple (wedge end). The end bound is loose (about three wedge lengths): the
+        committed WPP models end 45-65 mm from their targets on held-out data (their target
+        encoding is weak, see the zoo card), while their start shows whether they see this
+        phantom at all.
+    max_goal_joint_change : float
+        Refuse when the goal's IK moves a joint further than this from the model's q(T).
+    wpp_max_start_offset : float
+        A wedge path starts where the robot is; refuse when that contact point is further than
+        this from the measured nipple contact.
+    hover : float
+        Height of a transfer above the skin at its middle.
+    transfer_knots : int
+        Cartesian knots solved by IK along a transfer.
+    """
+
+    indentation: float = 0.003
+    normal_span: float = 0.015
+    max_finger_tilt: float = 0.7
+    wedge_basis: int = 20
+    wedge_knots: int = 24
+    rest_gain: float = 0.5
+    prior_floor_std: float = 0.05
+    prior_length: float = 0.25
+    via_std: float = 1e-4
+    max_lateral: float = 0.005
+    rtp_max_goal_disagreement: float = 0.07
+    wpp_max_start_disagreement: float = 0.08
+    wpp_max_end_disagreement: float = 0.15
+    max_goal_joint_change: float = 1.2
+    wpp_max_start_offset: float = 0.006
+    hover: float = 0.015
+    transfer_knots: int = 24
+
+    def to_dict(self) -> dict:
+        return asdict(self)
