@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP_RUN   := $(VENV)/.installed-runtime
 STAMP_TRAIN := $(VENV)/.installed-train
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench mutation clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,11 @@ test: $(STAMP_TRAIN)
 bench: $(STAMP_TRAIN)
 	$(BIN)/deepmp-edge bench latency --quick
 	$(BIN)/deepmp-edge bench accuracy --quick
+
+## mutation: mutation testing of safety/ and the gate with mutmut (long, not in CI; see the timings in the results),
+## writes benchmarks/results/mutation.md. Narrow it: make mutation MUTATION_ARGS="--files verify.py start.py"
+mutation: $(STAMP_TRAIN)
+	$(BIN)/python benchmarks/mutation.py --fuzz $(MUTATION_ARGS)
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -216,6 +216,20 @@ def test_start_state_outside_the_margin(scene, side):
     accepted(make_safe(traj, inside, scene, "rtp", SAFETY, RTP))
 
 
+def test_start_state_margin_boundary():
+    """The band is closed: a start exactly at limit + margin may start a plan, one ulp beyond not."""
+    from deepmp_edge.safety.start import check_start_state
+
+    lo, hi = LIM.lower + SAFETY.position_margin, LIM.upper - SAFETY.position_margin
+    for j in (0, 6):
+        for edge, out in ((lo, -np.inf), (hi, np.inf)):
+            s = HOME.copy()
+            s[j] = edge[j]
+            assert check_start_state(s, LIM.lower, LIM.upper, SAFETY.position_margin) is None
+            s[j] = np.nextafter(edge[j], out)
+            assert f"joint {j + 1}" in check_start_state(s, LIM.lower, LIM.upper, SAFETY.position_margin)
+
+
 def test_start_deviation(scene):
     def offset(d):
         s = HOME.copy()

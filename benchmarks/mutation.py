@@ -1,0 +1,237 @@
+"""Mutation testing of the motion-safety stage and the verify-plan gate (issue 16): ``make mutation``.
+
+mutmut cannot run in the repository itself: ``safety/`` is installed as ``deepmp_edge.safety``
+through a setuptools package-dir mapping, and mutmut imports mutated code by the module name of
+its path (``safety/verify.py`` would be ``safety.verify``, which no test imports). So this script
+
+1. stages a copy of the COMMITTED tree (``git archive HEAD``; work in progress never enters a
+   score) under ``out/mutation/stage`` with the installed layout: ``safety/`` ->
+   ``deepmp_edge/safety/`` (``export/`` and ``zoo/`` likewise), the repository never touched;
+2. writes the ``[tool.mutmut]`` section into the stage's ``pyproject.toml``: the whole package is
+   copied (``source_paths``), only the chosen ``deepmp_edge/safety/*.py`` files are mutated
+   (``only_mutate``), and only the safety and gate tests run (each mutant runs just the tests
+   that executed its function in mutmut's stats run, fastest first, stopping at the first fail);
+3. runs ``mutmut run --max-children JOBS`` under ``nice``, reads ``mutmut results --all true``
+   and ``mutmut show`` for each survivor, and writes ``benchmarks/results/mutation.md``: scope,
+   date, commit, counts, score (killed / (all - equivalent)), every surviving mutant with its diff
+   and, where it is listed in :data:`EQUIVALENT`, the reason it cannot be killed;
+4. with ``--fuzz``, also runs the property-based tests with hypothesis statistics and records how
+   many cases each ran and that none failed.
+
+Usage::
+
+    .venv/bin/python benchmarks/mutation.py                        # safety/ and the gate, ~1 h on 2 cores
+    .venv/bin/python benchmarks/mutation.py --files verify.py start.py --jobs 2 --fuzz
+
+Not part of CI (long); ``make test`` runs the tests that kill the mutants.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tarfile
+import time
+from io import BytesIO
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGE = ROOT / "out" / "mutation" / "stage"
+RESULT = ROOT / "benchmarks" / "results" / "mutation.md"
+
+#: The safety stage and the gate: every file of safety/ with rules in it (scene.py, report.py,
+#: config.py, plan_io.py and robot_geometry.py hold data and I/O, mutated only when named).
+DEFAULT_FILES = ("start.py", "projection.py", "collision.py", "spheres.py", "retime.py", "verify.py",
+                 "pipeline.py", "gate.py", "task.py")
+
+#: The fast subset: the safety and gate tests (no dataset, zoo or training tests).
+DEFAULT_TESTS = ("tests/test_safety_rules.py", "tests/test_safety_pipeline.py", "tests/test_safety_parts.py",
+                 "tests/test_safety_cli.py", "tests/test_gate_rules.py", "tests/test_gate.py")
+
+#: Not generated: string-literal mutations (XX-wrapped, case, method swaps) change messages and
+#: details, not rules; the check names the tests assert are strings too and are scored only by
+#: the name-asserting tests when a run enables them (``--disable`` with no types).
+DISABLED_TYPES = ("string.wrap", "string.upper", "string.lower", "string.method.swap")
+
+#: The property-based tests whose case counts ``--fuzz`` records.
+FUZZ_TESTS = ("tests/test_safety_pipeline.py::test_every_accepted_plan_is_executable_and_every_refusal_names_a_reason",
+              "tests/test_safety_parts.py::test_projection_is_the_qp_optimum", "tests/test_gate_property.py")
+
+#: Surviving mutants that no test can kill, keyed by (file, the mutated line as ``mutmut show``
+#: prints it after "+", stripped): the reason. Keyed by the line, not the mutant number, which
+#: changes whenever the file does.
+EQUIVALENT: dict[tuple[str, str], str] = {}
+
+
+def sh(cmd: list[str], cwd: Path, env: dict | None = None, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=cwd, env=env, check=check, text=True, capture_output=True)
+
+
+def commit_of_head() -> str:
+    return sh(["git", "rev-parse", "--short", "HEAD"], ROOT).stdout.strip()
+
+
+def stage(files: list[str], tests: list[str], disable: list[str]) -> None:
+    """The committed tree at HEAD in the installed layout, with the mutmut section."""
+    if STAGE.exists():
+        shutil.rmtree(STAGE)
+    STAGE.mkdir(parents=True)
+    tar = subprocess.run(["git", "archive", "--format=tar", "HEAD"], cwd=ROOT, check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=BytesIO(tar)) as t:
+        t.extractall(STAGE, filter="data")
+    for name in ("safety", "export", "zoo"):
+        if (STAGE / name).is_dir():
+            shutil.move(str(STAGE / name), str(STAGE / "deepmp_edge" / name))
+    missing = [f for f in files if not (STAGE / "deepmp_edge" / "safety" / f).is_file()]
+    if missing:
+        raise SystemExit(f"not in safety/ at HEAD: {missing}")
+    tests = [t for t in tests if (STAGE / t.split("::")[0]).is_file()]
+
+    def toml_list(xs):
+        return "[" + ", ".join(f'"{x}"' for x in xs) + "]"
+
+    section = "\n".join([
+        "", "[tool.mutmut]",
+        'source_paths = ["deepmp_edge/"]',
+        f"only_mutate = {toml_list('deepmp_edge/safety/' + f for f in files)}",
+        f"pytest_add_cli_args_test_selection = {toml_list(tests)}",
+        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q"]',
+        "timeout_multiplier = 5.0",
+        f"disable_mutation_types = {toml_list(disable)}",
+        "use_git_change_detection = false",
+        "",
+    ])
+    with open(STAGE / "pyproject.toml", "a") as fh:
+        fh.write(section)
+
+
+def run_mutmut(jobs: int, nice: int, patterns: list[str]) -> float:
+    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
+    mutmut = str(Path(sys.executable).with_name("mutmut"))
+    t0 = time.time()
+    log = open(STAGE.parent / "mutmut-run.log", "w")
+    subprocess.run(["nice", "-n", str(nice), mutmut, "run", "--max-children", str(jobs)], cwd=STAGE, env=env,
+                   stdout=log, stderr=subprocess.STDOUT, check=False)
+    return time.time() - t0
+
+
+def collect() -> tuple[dict, dict]:
+    mutmut = str(Path(sys.executable).with_name("mutmut"))
+    out = sh([mutmut, "results", "--all", "true"], STAGE).stdout
+    status = {}
+    for line in out.splitlines():
+        m = re.match(r"\s+(\S+): (.+)$", line)
+        if m:
+            status[m.group(1)] = m.group(2).strip()
+    diffs = {}
+    for name, st in status.items():
+        if st != "killed":
+            diffs[name] = sh([mutmut, "show", name], STAGE, check=False).stdout
+    return status, diffs
+
+
+def _file_of(name: str) -> str:
+    return name.split(".x_")[0].split(".xǁ")[0].rsplit(".", 1)[-1] + ".py"
+
+
+def _mutated_line(diff: str) -> str:
+    plus = [ln[1:].strip() for ln in diff.splitlines() if ln.startswith("+") and not ln.startswith("+++")]
+    return plus[0] if plus else ""
+
+
+def fuzz_counts() -> list[tuple[str, str, str]]:
+    """(test, hypothesis cases, outcome) of each property-based test."""
+    res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--hypothesis-show-statistics",
+                          *FUZZ_TESTS], cwd=ROOT, text=True, capture_output=True)
+    rows, test = [], None
+    for line in res.stdout.splitlines():
+        m = re.match(r"^(tests/\S+::\S+):", line.strip())
+        if m:
+            test = m.group(1)
+        m = re.search(r"(\d+) passing examples?, (\d+) failing examples?, (\d+) invalid", line)
+        if m and test and "generate phase" in line:
+            rows.append((test, f"{m.group(1)} passing, {m.group(2)} failing, {m.group(3)} invalid", ""))
+    tail = res.stdout.strip().splitlines()[-1] if res.stdout.strip() else res.stderr.strip()[-200:]
+    return rows + [("(pytest)", tail, f"exit {res.returncode}")]
+
+
+def write(files, tests, jobs, seconds, status, diffs, commit, fuzz, scope, disabled) -> None:
+    counts: dict[str, int] = {}
+    for st in status.values():
+        counts[st] = counts.get(st, 0) + 1
+    survivors = {n: s for n, s in status.items() if s != "killed"}
+    equivalent = {n: EQUIVALENT.get((_file_of(n), _mutated_line(diffs.get(n, "")))) for n in survivors}
+    n_eq = sum(1 for r in equivalent.values() if r)
+    killed = counts.get("killed", 0)
+    denom = len(status) - n_eq
+    score = 100.0 * killed / denom if denom else float("nan")
+    per_file: dict[str, list[int]] = {}
+    for n, st in status.items():
+        k = per_file.setdefault(_file_of(n), [0, 0, 0])
+        k[0] += 1
+        k[1] += st == "killed"
+        k[2] += bool(equivalent.get(n))
+    lines = [
+        "# Mutation testing of the safety stage (issue 16)", "",
+        f"Generated by `benchmarks/mutation.py` (`make mutation`) on {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, "
+        f"commit `{commit}` (the committed tree; work in progress is not scored), mutmut "
+        f"{sh([sys.executable, '-c', 'import mutmut; print(mutmut.__version__)'], ROOT, check=False).stdout.strip()}, "
+        f"{jobs} workers, {seconds / 60:.0f} min wall (2 shared cores, nice).", "",
+        f"**Scope:** `safety/` files {', '.join(f'`{f}`' for f in files)}; mutants: {scope}; tests "
+        f"{', '.join(f'`{t}`' for t in tests)}; mutation types not generated: {', '.join(disabled) or 'none'}.", "",
+        f"**Score:** {killed} killed / ({len(status)} mutants - {n_eq} equivalent) = **{score:.1f} %**; "
+        + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())), "",
+        "| file | mutants | killed | equivalent | score |", "|---|---:|---:|---:|---:|",
+    ]
+    for f, (n, k, e) in sorted(per_file.items()):
+        lines.append(f"| {f} | {n} | {k} | {e} | {100.0 * k / (n - e) if n > e else float('nan'):.1f} % |")
+    lines += ["", "## Surviving mutants", ""]
+    if not survivors:
+        lines.append("None.")
+    for n, st in sorted(survivors.items()):
+        why = equivalent.get(n)
+        lines += [f"### `{n}` ({st})", "", f"Equivalent: {why}" if why else "Not classified: a test should kill it.",
+                  "", "```diff", diffs.get(n, "").strip(), "```", ""]
+    if fuzz:
+        lines += ["## Property-based fuzz (hypothesis)", "", "| test | cases | note |", "|---|---|---|"]
+        lines += [f"| `{a}` | {b} | {c} |" for a, b, c in fuzz]
+        lines.append("")
+    RESULT.write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--files", nargs="+", default=list(DEFAULT_FILES), help="files of safety/ to mutate")
+    ap.add_argument("--tests", nargs="+", default=list(DEFAULT_TESTS), help="the test subset")
+    ap.add_argument("--mutants", nargs="+", default=[],
+                    help="mutmut name globs to run, e.g. 'deepmp_edge.safety.verify.x_verify_plan__mutmut_*' (default all)")
+    ap.add_argument("--disable", nargs="*", default=list(DISABLED_TYPES), help="mutmut mutation types not generated")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--nice", type=int, default=15)
+    ap.add_argument("--fuzz", action="store_true", help="also record the hypothesis case counts")
+    ap.add_argument("--report-only", action="store_true", help="rewrite the report from the last run's stage")
+    a = ap.parse_args(argv)
+    info = STAGE.parent / "run-info.txt"  # commit and wall time of the staged run
+    if not a.report_only:
+        commit = commit_of_head()
+        stage(a.files, a.tests, a.disable)
+        seconds = run_mutmut(a.jobs, a.nice, a.mutants)
+        (STAGE.parent / "run-scope.txt").write_text(" ".join(a.mutants) or "all mutants of the files")
+        info.write_text(f"{commit} {seconds:.0f}\n")
+    commit, secs = info.read_text().split()
+    seconds = float(secs)
+    status, diffs = collect()
+    fuzz = fuzz_counts() if a.fuzz else []
+    scope_file = STAGE.parent / "run-scope.txt"
+    scope = scope_file.read_text() if scope_file.exists() else "all mutants of the files"
+    write(a.files, a.tests, a.jobs, seconds, status, diffs, commit, fuzz, f"`{scope}`", a.disable)
+    print(RESULT.read_text().split("## Surviving")[0])
+
+
+if __name__ == "__main__":
+    main()
