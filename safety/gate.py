@@ -15,8 +15,9 @@ what the file says about itself:
    feed-forward, so a file with zeros or x10 values is refused even if its positions are fine);
 4. stage 6 (:func:`deepmp_edge.safety.verify.verify_plan`, independent of the planner) on every
    segment from its recorded start (an exam: segment by segment), in the given scene;
-5. the task, when the file declares one, by a caller-supplied check (``task_check``; the
-   planning layer's task rules, which this layer may not import).
+5. the task, when the file declares one (:func:`deepmp_edge.safety.task.plan_file_checks`: the
+   contact reaches its goal, wedges stay on their line, an exam holds its wedges), in the scene
+   of the depth image; with ``table_only`` they cannot be checked, and the notes say so.
 
 The scene is the depth image read by the one loader ``plan`` uses
 (:func:`deepmp_edge.io.inputs.read_depth`), or the table alone when the caller explicitly asked
@@ -64,6 +65,9 @@ NEUTRAL = ("projection_grid", "prior_std", "retime_grid", "filter_window", "reti
 
 TABLE_ONLY_NOTE = ("table only (--table-only): no depth given, so phantom clearance, indentation and the "
                    "contact rules were NOT checked")
+
+TASK_NOT_CHECKED = "task rules NOT checked: {why}"
+_DEFAULT = object()
 
 #: Written velocity / acceleration at the first and last point must be at most this (rad/s, rad/s^2).
 END_VELOCITY, END_ACCELERATION = 1e-3, 0.5
@@ -156,12 +160,25 @@ def _segments(meta: dict, n_points: int) -> list[tuple[str, int, int, list]]:
     return [(rep["task"], 0, n_points - 1, rep.get("start_state", []))]
 
 
+def _task_checks(config: SafetyConfig) -> Callable | None:
+    """The task rules of :mod:`deepmp_edge.safety.task` as ``f(metadata, arrays, scene)``, or None."""
+    try:
+        from deepmp_edge.safety.task import plan_file_checks
+    except ImportError:
+        return None
+
+    def run(meta: dict, arr: PlanArrays, scene: Scene) -> list:
+        return [(c.name, c.value, c.limit, c.passed, c.detail) for c in plan_file_checks(meta, arr.q, scene, config)]
+
+    return run
+
+
 def gate_plan_file(
-    path: str | Path,
+    path: str | Path,  # a JSON plan file or a rosbag2 plan folder
     scene: Scene | None,
     config: SafetyConfig | None = None,
     start_state: np.ndarray | None = None,
-    task_check: Callable[[dict, PlanArrays, Scene], list] | None = None,
+    task_check: Callable[[dict, PlanArrays, Scene], list] | None = _DEFAULT,  # type: ignore[assignment]
 ) -> GateResult:
     """Judge a plan file (module docstring); never raises for a failed check.
 
@@ -172,7 +189,8 @@ def gate_plan_file(
     config : the judging config (default: the installed ``safety/defaults.json``)
     start_state : array (7,), the robot's measured joints; q(0) must match it (optional)
     task_check : called as ``task_check(metadata, arrays, scene)`` when the file declares a
-        task; returns a list of (name, value, limit, passed, detail)
+        task; returns a list of (name, value, limit, passed, detail). Default: the rules of
+        :mod:`deepmp_edge.safety.task`; None skips them (stated in the notes).
 
     Returns
     -------
@@ -185,14 +203,22 @@ def gate_plan_file(
     from deepmp_edge.safety.verify import verify_plan
 
     cfg = config if config is not None else SafetyConfig.load()
+    if task_check is _DEFAULT:
+        task_check = _task_checks(cfg)
     p = Path(path)
     notes: list[str] = []
+    table_only = scene is None
     if scene is None:
         scene = Scene(0.0, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), source="table only")
         notes.append(TABLE_ONLY_NOTE)
-    if not p.is_file():
+    if not p.is_file() and not p.is_dir():
         raise InputError(f"plan file not found: {p}")
-    size = p.stat().st_size
+    if p.is_dir():  # a rosbag2 plan
+        from deepmp_edge.safety.plan_bag import bag_bytes
+
+        size = bag_bytes(p)
+    else:
+        size = p.stat().st_size
     report = SafetyReport("unknown", cfg.to_dict(), [])
     res = GateResult(report, notes)
     first: list[str] = []
@@ -253,7 +279,12 @@ def gate_plan_file(
             pass  # the failed checks are in ``part``
         for c in part.checks:
             check(prefix + c.name, c.value, c.limit, c.passed, c.detail)
-    if task_check is not None and meta.get("task") is not None:
-        for name, value, limit, ok, detail in task_check(meta, arr, scene):
-            check(f"task.{name}", value, limit, ok, detail)
+    if meta.get("task") is not None:
+        if table_only:
+            notes.append(TASK_NOT_CHECKED.format(why="no depth, so no skin to measure the task against"))
+        elif task_check is None:
+            notes.append(TASK_NOT_CHECKED.format(why="the task rules (deepmp_edge.safety.task) are not available"))
+        else:
+            for name, value, limit, ok, detail in task_check(meta, arr, scene):
+                check(name, value, limit, ok, detail)
     return done()

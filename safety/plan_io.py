@@ -139,11 +139,17 @@ def plan_metadata(d: dict) -> dict:
 
 
 def read_plan(path: str | Path, max_bytes: int | None = None) -> dict:
-    """Read and validate a plan file; errors are one line naming the file and the problem.
+    """Read and validate a plan file (JSON, or a rosbag2 folder); errors are one line naming it.
 
     ``max_bytes`` bounds the file size before anything is read (:class:`PlanFormatError`).
     """
     p = Path(path)
+    if p.is_dir():  # a rosbag2 plan (plan --format ros2-bag)
+        from deepmp_edge.safety.plan_bag import bag_bytes, read_plan_bag
+
+        if max_bytes is not None and bag_bytes(p) > max_bytes:
+            raise PlanFormatError(f"{p}: {bag_bytes(p) / 2**20:.1f} MiB is over the plan size bound")
+        return read_plan_bag(p)
     if not p.is_file():
         raise PlanFormatError(f"plan file not found: {p}")
     size = p.stat().st_size

@@ -36,7 +36,7 @@ def world(tmp_path_factory):
     for name, press, cfg in (("ok", 0.002, SafetyConfig()), ("deep", 0.019, SafetyConfig().with_(**RELAXED))):
         q = inverse_kinematics(ph.nipple - np.array([0, 0, press]), axis=np.array([0, 0, -1.0]), q0=HOME)
         plan = make_safe(reach(q), HOME, scene, "rtp", cfg, promp.ProMPConfig.for_task("rtp"))
-        write_plan(folder / f"{name}.json", plan, {"task": "rtp", "model": "test"})
+        write_plan(folder / f"{name}.json", plan, {"model": "test"})
         out[name] = folder / f"{name}.json"
     np.save(folder / "depth_m.npy", depth)
     np.save(folder / "depth_mm.npy", np.round(depth * 1000).astype(np.uint16))
@@ -158,3 +158,41 @@ def test_the_measured_start_state_must_match(world):
     assert res.exit_code == 3 and "measured_start" in lines[0]
     res, _ = gate(world["ok"], "--table-only", "--start", ",".join(map(str, HOME)))
     assert res.exit_code == 0
+
+
+def test_a_declared_task_is_checked_and_a_failed_task_rule_refuses(world, tmp_path):
+    from deepmp_edge.safety.gate import gate_plan_file
+
+    p = edited(world, tmp_path, "ok", lambda d: d["metadata"].update(task="rtp"))
+    scene = scene_from_depth(np.load(world["dir"] / "depth_m.npy"), D435I, camera_extrinsics())
+    calls = []
+
+    def missed(meta, arr, scn):
+        calls.append(meta["task"])
+        return [("task.rtp.goal_distance", 0.05, 0.01, False, "final contact to the goal, m")]
+
+    res = gate_plan_file(p, scene, SafetyConfig(), task_check=missed)
+    assert calls == ["rtp"] and not res.passed and res.report.reason.startswith("gate: task.rtp.goal_distance")
+    res = gate_plan_file(p, None, SafetyConfig(), task_check=missed)  # table only: cannot be checked, and says so
+    assert len(calls) == 1 and any("task rules NOT checked" in n for n in res.notes)
+    res = gate_plan_file(world["ok"], scene, SafetyConfig(), task_check=missed)  # no task declared
+    assert res.passed and len(calls) == 1
+
+
+def test_a_declared_task_without_its_goal_is_refused_by_the_task_rules(world, tmp_path):
+    pytest.importorskip("deepmp_edge.safety.task")
+    p = edited(world, tmp_path, "ok", lambda d: d["metadata"].update(task="rtp"))
+    res, lines = gate(p, "--depth", world["dir"] / "depth_m.npy")
+    assert res.exit_code == 3 and len(lines) == 1 and "task" in lines[0], res.output
+
+
+def test_verify_plan_reads_a_rosbag2_plan_like_the_json_file(world, tmp_path):
+    pytest.importorskip("rosbags")
+    from deepmp_edge.safety.plan_bag import write_plan_bag
+
+    ok = write_plan_bag(tmp_path / "ok.bag", json.loads(world["ok"].read_text()))
+    res, lines = gate(ok, "--depth", world["dir"] / "depth_m.npy")
+    assert res.exit_code == 0 and "verify.contact.depth" in res.stdout, res.output
+    deep = write_plan_bag(tmp_path / "deep.bag", json.loads(world["deep"].read_text()))
+    res, lines = gate(deep, "--depth", world["dir"] / "depth_m.npy")
+    assert res.exit_code == 3 and "indentation_limit 0.03 > 0.008" in lines[0]

@@ -159,7 +159,7 @@ def test_the_gate_never_accepts_an_unsafe_mutant(base, tmp_path):
         kind, t, q, qd, qdd = m
         mutant = type("P", (), {"t": t, "q": q, "qd": qd, "qdd": qdd, "report": plan.report})()
         path = tmp_path / "mutant.json"
-        write_plan(path, mutant, {"task": "rtp"})
+        write_plan(path, mutant, {})
         res = gate_plan_file(path, scene, CFG)
         bad = independent_violations(t, q, qd, qdd)
         seen["accepted" if res.passed else "refused"] += 1

@@ -199,3 +199,16 @@ def test_s3_the_image_of_one_scene_with_the_depth_of_another_is_refused(frame, w
     before = snapshot(work)
     res = runner.invoke(app, ["plan", str(other), str(frame.dep), "--out", str(work / "plan.json")])
     assert_failed(res, res.stderr.strip().splitlines(), 3, "image and depth disagree", work, before)
+
+
+def test_plan_writes_a_rosbag2_folder_that_verify_plan_reads(frame, work):
+    pytest.importorskip("rosbags")
+    before = snapshot(work)
+    res, lines = plan(frame, "--format", "ros2-bag", out=work / "plan.json")  # exists: a bag folder must be new
+    assert_failed(res, lines, 2, "must be new", work, before)
+    res, _ = plan(frame, "--format", "ros2-bag", "--start", "0,-0.785398,0,-2.356194,0,1.570796,0.785398",
+                  out=work / "bag")
+    assert res.exit_code == 0, res.output
+    assert (work / "bag" / "metadata.yaml").is_file() and snapshot(work) == before
+    res = runner.invoke(app, ["verify-plan", str(work / "bag"), "--depth", str(frame.dep)])
+    assert res.exit_code == 0, res.output

@@ -102,3 +102,28 @@ def test_ros1_names_and_the_old_layout_are_refused_naming_the_field(tmp_path):
     (tmp_path / "frame.json").write_text(json.dumps(d))
     with pytest.raises(PlanFormatError, match="panda_link0"):
         read_plan(tmp_path / "frame.json")
+
+
+def test_a_rosbag2_plan_holds_the_trajectory_and_metadata_topics_and_reads_back(tmp_path):
+    from rosbags.rosbag2 import Reader
+
+    from deepmp_edge.safety.plan_bag import METADATA_TOPIC, TRAJECTORY_TOPIC, write_plan_bag
+    from deepmp_edge.safety.plan_io import plan_to_dict
+
+    doc = plan_to_dict(small_plan(), {"task": "rtp", "model": "test"})
+    bag = write_plan_bag(tmp_path / "bag", doc)
+    ts = get_typestore(Stores.ROS2_JAZZY)  # written with Humble's definitions, read with Jazzy's
+    with Reader(bag) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        msgs = {c.topic: ts.deserialize_cdr(raw, c.msgtype) for c, _, raw in reader.messages()}
+    assert topics == {TRAJECTORY_TOPIC: "trajectory_msgs/msg/JointTrajectory", METADATA_TOPIC: "std_msgs/msg/String"}
+    assert json.loads(msgs[METADATA_TOPIC].data)["metadata"]["model"] == "test"
+    np.testing.assert_array_equal(np.array([p.positions for p in msgs[TRAJECTORY_TOPIC].points]), small_plan().q)
+    back = read_plan(bag)  # the same reader as for JSON files
+    assert back["trajectory"] == doc["trajectory"] and back["metadata"] == doc["metadata"]
+    assert not [p for p in tmp_path.iterdir() if p.name != "bag"]  # no temporary folder left
+    with pytest.raises(Exception, match="exists"):
+        write_plan_bag(tmp_path / "bag", doc)  # never replaced
+    (bag / "metadata.yaml").write_text("not: [a bag")
+    with pytest.raises(PlanFormatError, match="bag"):
+        read_plan(bag)

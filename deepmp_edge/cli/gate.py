@@ -15,31 +15,9 @@ import typer
 
 from deepmp_edge.core.errors import InputError
 
-#: Where the planning layer's task checks live, and the function the gate calls (see
-#: :func:`_task_check`); until that module exists the report notes that the task was not checked.
-TASK_CHECKS_MODULE = "deepmp_edge.planning.task_checks"
-TASK_CHECK_FUNCTION = "check_plan_task"
-TASK_NOT_CHECKED = f"task rules NOT checked: {TASK_CHECKS_MODULE}.{TASK_CHECK_FUNCTION} is not available"
-
 
 def register(app: typer.Typer) -> None:
     app.command("verify-plan")(verify_plan_cmd)
-
-
-def _task_check():
-    """The planning layer's task check ``f(metadata, arrays, scene) -> [(name, value, limit, ok, detail)]``.
-
-    HOOK: the lead's ``deepmp_edge.planning.task_checks`` provides it; None while it is absent.
-    """
-    import importlib
-
-    try:
-        mod = importlib.import_module(TASK_CHECKS_MODULE)
-    except ModuleNotFoundError as exc:
-        if exc.name != TASK_CHECKS_MODULE:
-            raise
-        return None
-    return getattr(mod, TASK_CHECK_FUNCTION, None)
 
 
 def verify_plan_cmd(
@@ -76,10 +54,9 @@ def verify_plan_cmd(
     cfg = SafetyConfig.load(config)  # the installed defaults unless --config
     s0 = None if start is None else _parse_floats(start, 7, "--start")
     scene = None if depth is None else scene_from_depth(read_depth(depth, D435I), D435I, camera_extrinsics())
-    check = _task_check()
-    result = gate_plan_file(plan, scene, cfg, start_state=s0, task_check=check)
-    if check is None:
-        result.notes.append(TASK_NOT_CHECKED)
+    result = gate_plan_file(plan, scene, cfg, start_state=s0)
+    result.notes.insert(0, f"judged by {'the installed safety config' if config is None else config} "
+                           f"(never the config recorded in the file)")
     rep = result.report
     if as_json:
         typer.echo(json.dumps(rep.to_dict() | {"notes": result.notes}, indent=1))

@@ -64,7 +64,11 @@ def plan_command(
                    "where the reach would end (a wedge starts at the nipple)."),
     encoding: str = typer.Option("rgb8", help="Channel order of the image file: rgb8 (a normal PNG/JPEG) or bgr8 "
                                               "(channels saved swapped)."),
-    out: Path = typer.Option(Path("plan.json"), help="Where to write the plan (atomically, mode 0644)."),
+    out: Path = typer.Option(Path("plan.json"), help="Where to write the plan (atomically, mode 0644); with "
+                                                     "--format ros2-bag a new folder."),
+    fmt: str = typer.Option("json", "--format", help="json (a ROS 2 JointTrajectory with its metadata beside it) or "
+                                                     "ros2-bag (a rosbag2 folder: /deepmp_edge/plan and "
+                                                     "/deepmp_edge/plan_metadata); verify-plan reads both."),
     plot: Optional[Path] = typer.Option(None, help="Also draw the plan into this PNG (written only with the plan)."),
     threads: Optional[int] = typer.Option(None, min=1, help="onnxruntime intra-op threads (>= 1; default: its own)."),
     zoo: Optional[Path] = typer.Option(None, help="Zoo folder (default: the committed zoo; env DEEPMP_EDGE_ZOO)."),
@@ -95,7 +99,14 @@ def plan_command(
         raise InputError(f"--task: expected one of {', '.join(PLAN_TASKS)}, got {task!r}")
     if encoding not in ENCODINGS:
         raise InputError(f"--encoding: expected one of {', '.join(ENCODINGS)}, got {encoding!r}")
-    check_outputs({"--out": out, "--plot": plot}, inputs=(image, depth), suffixes={"--plot": (".png",)})
+    if fmt not in ("json", "ros2-bag"):
+        raise InputError(f"--format: expected json or ros2-bag, got {fmt!r}")
+    check_outputs({"--out": out, "--plot": plot}, inputs=(image, depth), suffixes={"--plot": (".png",)},
+                  new_folders=("--out",) if fmt == "ros2-bag" else ())
+    if fmt == "ros2-bag":
+        from deepmp_edge.safety.plan_bag import require_rosbags
+
+        require_rosbags()
     start_state = None if start is None else np.array(_parse_floats(start, 7, "--start"))
     tgt = None if target is None else np.array(_parse_floats(target, 2, "--target"))
     if task != "wpp" and (target is not None or path is not None):
@@ -122,13 +133,18 @@ def plan_command(
     from deepmp_edge.planning.plan_file import plans_document
     from deepmp_edge.safety.plan_io import plan_json
 
-    data = plan_json(plans_document(plans, skipped, timings=timings, exam=exam.summary() if task == "exam" else None))
+    doc = plans_document(plans, skipped, timings=timings, exam=exam.summary() if task == "exam" else None)
     with Staged() as st:  # nothing is renamed into place unless every output was made
-        st.write_bytes(out, data)
+        if fmt == "json":
+            st.write_bytes(out, plan_json(doc))
         if plot is not None:
             from deepmp_edge.planning.plot import plot_plan
 
             plot_plan(st.temp(plot), img, plans, depth=dep)
+        if fmt == "ros2-bag":  # the bag is renamed into place whole; then the plot
+            from deepmp_edge.safety.plan_bag import write_plan_bag
+
+            write_plan_bag(out, doc)
         st.commit()
     if start is None and task in ("rtp", "exam"):  # after success: a failure prints its one line only
         typer.echo("warning: no --start given: planned from HOME; on a robot pass its measured joint state",

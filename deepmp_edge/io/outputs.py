@@ -39,6 +39,7 @@ def check_outputs(
     outputs: Mapping[str, str | Path | None],
     inputs: Iterable[str | Path] = (),
     suffixes: Mapping[str, Sequence[str]] | None = None,
+    new_folders: Sequence[str] = (),
 ) -> dict[str, Path]:
     """Validate output paths before any work; raise :class:`InputError` naming the option.
 
@@ -47,6 +48,7 @@ def check_outputs(
     outputs : {option name: path or None}; None entries are skipped
     inputs : paths the command reads; no output may be one of them
     suffixes : {option name: allowed suffixes}, e.g. ``{"--plot": (".png",)}``
+    new_folders : option names whose output is a folder to be created (it must not exist yet)
 
     Returns
     -------
@@ -59,7 +61,10 @@ def check_outputs(
         if str(raw).strip() == "":
             raise InputError(f"{name}: expected a file path, got an empty string")
         p = Path(raw)
-        if str(raw).endswith(os.sep) or p.is_dir():
+        if name in new_folders:
+            if p.exists() or p.is_symlink():
+                raise InputError(f"{name}: {p} exists; the output folder must be new")
+        elif str(raw).endswith(os.sep) or p.is_dir():
             raise InputError(f"{name}: {p} is a directory, expected a file path")
         if p.exists() and not p.is_file():
             raise InputError(f"{name}: {p} exists and is not a regular file")
