@@ -140,7 +140,9 @@ class CNNHead(_Head):
     n_out : int
         7 N ProMP weights.
     with_target : bool
-        Concatenate the target pixel (B, 2) to the 64 features (WPP).
+        Concatenate the encoded target (B, target_dim) to the 64 features (WPP).
+    target_dim : int
+        Width of the target input (:func:`deepmp_edge.core.preprocess.target_width`; 2 = pixel).
     mean : array, shape (n_out,), optional
         Residual form: output = mean + network residual (a constant of the graph).
     init_bias : array, shape (n_out,), optional
@@ -148,12 +150,13 @@ class CNNHead(_Head):
     """
 
     def __init__(
-        self, n_out: int, with_target: bool = False, mean: np.ndarray | None = None, init_bias: np.ndarray | None = None
+        self, n_out: int, with_target: bool = False, mean: np.ndarray | None = None, init_bias: np.ndarray | None = None,
+        target_dim: int = 2,
     ) -> None:
         super().__init__()
         self.uses_target = with_target
         self.trunk = ConvTrunk()
-        self.dense = nn.Sequential(nn.Linear(64 + (2 if with_target else 0), 64), nn.ReLU())
+        self.dense = nn.Sequential(nn.Linear(64 + (target_dim if with_target else 0), 64), nn.ReLU())
         self.out = nn.Linear(64, n_out)
         self.residual = mean is not None
         m = np.zeros(n_out) if mean is None else np.asarray(mean, dtype=np.float64)
@@ -241,11 +244,12 @@ class DDMPHead(_Head):
 
     uses_start = True
 
-    def __init__(self, n_out: int, mean: np.ndarray, std: np.ndarray, with_target: bool = False) -> None:
+    def __init__(self, n_out: int, mean: np.ndarray, std: np.ndarray, with_target: bool = False,
+                 target_dim: int = 2) -> None:
         super().__init__()
         self.uses_target = with_target
         self.trunk = ConvTrunk()
-        self.dense = nn.Sequential(nn.Linear(64 + (2 if with_target else 0), 64), nn.ReLU())
+        self.dense = nn.Sequential(nn.Linear(64 + (target_dim if with_target else 0), 64), nn.ReLU())
         self.out = nn.Linear(64, n_out)
         nn.init.zeros_(self.out.bias)
         self.out.weight.data.mul_(0.1)
@@ -350,6 +354,7 @@ def build_head(
     n_out: int,
     mean: np.ndarray | None = None,
     std: np.ndarray | None = None,
+    target_dim: int = 2,
 ) -> _Head:
     """The head ``name`` for ``task`` ('rtp' or 'wpp').
 
@@ -359,11 +364,11 @@ def build_head(
     """
     wpp = task == "wpp"
     if name == "cnn":
-        return CNNHead(n_out, with_target=wpp, init_bias=mean)
+        return CNNHead(n_out, with_target=wpp, init_bias=mean, target_dim=target_dim)
     if name == "cnn_residual":
         if mean is None:
             raise ValueError("cnn_residual: needs the training-split mean weights")
-        return CNNHead(n_out, with_target=wpp, mean=mean)
+        return CNNHead(n_out, with_target=wpp, mean=mean, target_dim=target_dim)
     if name == "fc":
         if wpp:
             raise ValueError("fc: only trained for the rtp task")
@@ -377,5 +382,5 @@ def build_head(
     if name == "ddmp":
         if mean is None or std is None:
             raise ValueError("ddmp: needs the training-split DMP parameter mean and std")
-        return DDMPHead(n_out, mean, std, with_target=wpp)
+        return DDMPHead(n_out, mean, std, with_target=wpp, target_dim=target_dim)
     raise ValueError(f"model: expected one of {', '.join(HEADS)}, got {name!r}")

@@ -89,7 +89,8 @@ class TaskData:
     ----------
     task : str
     images : (B, 3, 256, 256) float32; images_u8 : (B, 256, 256, 3) uint8 (the same, resized)
-    targets : (B, 2) or None; points : (B, 1024, 3) or None; starts : (B, 7)
+    targets : (B, target_width) encoded WPP targets or None; points : (B, 1024, 3) or None; starts : (B, 7)
+    target_encoding : str, the :data:`preprocess.TARGET_ENCODINGS` entry of ``targets``
     weights : (B, 7 N) ground-truth ProMP weights; truth : (B, T, 7) their reconstruction
     dmp_params : (B, 7 + 7 K) DMP fits of the demos (scaling statistics of the d-DMP)
     groups : (B,) str; paths : (B,) int or None
@@ -113,6 +114,7 @@ class TaskData:
     dmp: DMPConfig
     meta: dict
     trajectories: list = field(default_factory=list)
+    target_encoding: str = "pixel"
 
     def __len__(self) -> int:
         return len(self.images)
@@ -127,13 +129,15 @@ def _fingerprint(ids: np.ndarray, trajectories: list, images: np.ndarray) -> str
     return h.hexdigest()[:16]
 
 
-def prepare(dataset: object, task: str, promp: ProMPConfig | None = None, dmp: DMPConfig | None = None) -> TaskData:
+def prepare(dataset: object, task: str, promp: ProMPConfig | None = None, dmp: DMPConfig | None = None,
+            target_encoding: str = "pixel") -> TaskData:
     """Network inputs and targets of a loaded dataset (``deepmp_edge.sim.load_dataset``).
 
     Images go through :func:`preprocess.image_tensor` (WPP images already carry the disk),
     targets through :func:`preprocess.target_tensor`, depth through :func:`preprocess.point_cloud`
     with the D435i and the home camera pose. The start state is HOME for RTP and the demo's
-    first sample for WPP.
+    first sample for WPP. ``target_encoding`` ('pixel', 'fourier', 'nipple-polar') is recorded in
+    the card; 'nipple-polar' needs each sample's ``nipple_pixel_256`` (generated meta).
     """
     if task not in MODELS:
         raise ValueError(f"task: expected 'rtp' or 'wpp', got {task!r}")
@@ -148,7 +152,12 @@ def prepare(dataset: object, task: str, promp: ProMPConfig | None = None, dmp: D
     if task == "wpp":
         if ds.targets is None:
             raise ValueError("dataset: a WPP dataset needs target pixels")
-        targets = target_tensor(ds.targets)
+        nipples = None
+        if target_encoding == "nipple-polar":
+            if any(m is None or "nipple_pixel_256" not in m for m in ds.meta):
+                raise ValueError("dataset: the nipple-polar encoding needs every sample's meta nipple_pixel_256")
+            nipples = np.array([m["nipple_pixel_256"] for m in ds.meta], dtype=float)
+        targets = target_tensor(ds.targets, target_encoding, nipples)
     points = None
     if task == "rtp" and getattr(ds, "depth", None) is not None:
         ext = camera_extrinsics()
@@ -179,6 +188,7 @@ def prepare(dataset: object, task: str, promp: ProMPConfig | None = None, dmp: D
         dmp=dmp,
         meta=meta,
         trajectories=trajectories,
+        target_encoding=target_encoding,
     )
 
 
@@ -287,15 +297,20 @@ def train_autoencoder(
 # heads
 
 
+def _target_dim(data: TaskData) -> int:
+    return 2 if data.targets is None else int(data.targets.shape[1])
+
+
 def _graph(model: str, data: TaskData, ae: Autoencoder, split: Split) -> ZooGraph:
     tr = split.train
     if model == "ddmp":
         mean = data.dmp_params[tr].mean(axis=0)
         std = data.dmp_params[tr].std(axis=0) + 1e-3
-        head = build_head(model, data.task, data.dmp.n_params, mean, std)
+        head = build_head(model, data.task, data.dmp.n_params, mean, std, target_dim=_target_dim(data))
         tmap = dmp_map(data.dmp)
     else:
-        head = build_head(model, data.task, data.promp.n_weights, data.weights[tr].mean(axis=0))
+        head = build_head(model, data.task, data.promp.n_weights, data.weights[tr].mean(axis=0),
+                          target_dim=_target_dim(data))
         tmap = promp_map(data.promp)
     for p in ae.parameters():
         p.requires_grad_(False)
@@ -566,6 +581,11 @@ def build(
     }
     if model == "ddmp":
         card["promp"] = data.promp.to_dict()  # the weight space of residual_cov
+    if task == "wpp":
+        from deepmp_edge.core.preprocess import target_width
+
+        card["target_encoding"] = {"name": data.target_encoding, "width": target_width(data.target_encoding),
+                                   "function": "deepmp_edge.core.preprocess.target_tensor"}
     card["promp_fit"] = promp_fit_summary(data)
     if model != "ddmp":  # d-DMP rolls out from the start state already
         card["metrics_start_conditioned"] = start_conditioned_metrics(onnx_path, data, split)
@@ -590,11 +610,15 @@ def checkpoint_graph(path: str | Path) -> ZooGraph:
     dmp = DMPConfig.from_dict(json.loads(ck["dmp"]))
     model, task = ck["model"], ck["task"]
     if model == "ddmp":
-        head = build_head(model, task, dmp.n_params, sd["head.mean"].numpy(), sd["head.std"].numpy())
+        tdim = int(sd["head.dense.0.weight"].shape[1]) - 64
+        head = build_head(model, task, dmp.n_params, sd["head.mean"].numpy(), sd["head.std"].numpy(),
+                          target_dim=max(tdim, 2))
         tmap = dmp_map(dmp)
     else:
         mean = sd.get("head.mean")
-        head = build_head(model, task, promp.n_weights, None if mean is None else mean.numpy())
+        tdim = int(sd["head.dense.0.weight"].shape[1]) - 64 if "head.dense.0.weight" in sd else 2
+        head = build_head(model, task, promp.n_weights, None if mean is None else mean.numpy(),
+                          target_dim=max(tdim, 2))
         tmap = promp_map(promp)
     graph = ZooGraph(Autoencoder(), head, tmap)
     graph.load_state_dict(sd)

@@ -2,7 +2,15 @@
 
 Images: RGB uint8 (H, W, 3) -> float32 (3, 256, 256) in [0, 1], channels first, resized with
 area averaging. WPP target: a brown disk drawn on the 256x256 image at the target pixel, and the
-pixel itself scaled to [0, 1] as an extra network input. Point clouds: the depth image
+pixel itself as an extra network input, encoded as the model card records
+(:data:`TARGET_ENCODINGS`; cards without a record use ``'pixel'``, the pixel scaled to [0, 1]):
+
+``pixel``         (u, v) / 256, width 2 (the paper's input; the committed zoo's WPP models)
+``fourier``       (u, v) / 256 and sin/cos of 2 pi f (u, v) / 256 for f in :data:`FOURIER_FREQUENCIES`,
+                  width 18 (a ReLU head cannot fit a sharp function of a raw [0, 1] input)
+``nipple-polar``  the target relative to the nipple's pixel: offset / :data:`POLAR_SCALE`, its
+                  length, and cos/sin of k times its angle for k = 1, 2, 3, width 9 (the wedge
+                  path's direction and reach, independent of where the phantom lies) Point clouds: the depth image
 back-projected with the shared camera model into the base frame, cropped to the workspace above
 the table and subsampled deterministically to a fixed number of points.
 
@@ -27,6 +35,12 @@ __all__ = [
     "resize_image",
     "image_tensor",
     "target_tensor",
+    "target_width",
+    "target_encoding_of",
+    "TARGET_ENCODINGS",
+    "DEFAULT_TARGET_ENCODING",
+    "FOURIER_FREQUENCIES",
+    "POLAR_SCALE",
     "point_cloud",
 ]
 
@@ -100,10 +114,69 @@ def image_tensor(images: np.ndarray) -> np.ndarray:
     return out
 
 
-def target_tensor(target_uv: np.ndarray) -> np.ndarray:
-    """Network target input: pixels (B, 2) in the 256x256 image -> float32 (B, 2) in [0, 1]."""
+#: Target encodings (see the module docstring) and their input widths.
+TARGET_ENCODINGS = {"pixel": 2, "fourier": 18, "nipple-polar": 9}
+#: The encoding of a model card that records none (every model trained before the record existed).
+DEFAULT_TARGET_ENCODING = "pixel"
+#: Frequencies (cycles per image width) of the ``fourier`` encoding.
+FOURIER_FREQUENCIES = (1, 2, 4, 8)
+#: Offsets of the ``nipple-polar`` encoding are divided by this (256-image pixels; about a
+#: phantom radius at the home pose).
+POLAR_SCALE = 64.0
+
+
+def target_width(encoding: str = DEFAULT_TARGET_ENCODING) -> int:
+    """Width of the target input of ``encoding``."""
+    try:
+        return TARGET_ENCODINGS[encoding]
+    except KeyError:
+        raise ValueError(f"encoding: expected one of {sorted(TARGET_ENCODINGS)}, got {encoding!r}") from None
+
+
+def target_encoding_of(card: dict) -> str:
+    """The target encoding a model card records (``target_encoding.name``), else the default."""
+    rec = card.get("target_encoding") if isinstance(card, dict) else None
+    name = rec.get("name") if isinstance(rec, dict) else rec
+    name = DEFAULT_TARGET_ENCODING if name is None else str(name)
+    target_width(name)
+    return name
+
+
+def target_tensor(target_uv: np.ndarray, encoding: str = DEFAULT_TARGET_ENCODING,
+                  nipple_uv: np.ndarray | None = None) -> np.ndarray:
+    """Network target input from target pixels.
+
+    Parameters
+    ----------
+    target_uv : array, shape (2,) or (B, 2), pixels in the 256x256 image
+    encoding : one of :data:`TARGET_ENCODINGS` (the model card's; default ``'pixel'``)
+    nipple_uv : array, shape (2,) or (B, 2), the nipple's pixel (``nipple-polar`` only)
+
+    Returns
+    -------
+    x : array, shape (B, target_width(encoding)), float32
+    """
+    width = target_width(encoding)
     uv = as_array("target_uv", target_uv, ndim=(1, 2)).reshape(-1, 2)
-    return (uv / IMAGE_SIZE).astype(np.float32)
+    x = uv / IMAGE_SIZE
+    if encoding == "pixel":
+        out = x
+    elif encoding == "fourier":
+        ang = 2 * np.pi * x[:, None, :] * np.asarray(FOURIER_FREQUENCIES, float)[None, :, None]  # (B, F, 2)
+        out = np.concatenate([x, np.sin(ang).reshape(len(x), -1), np.cos(ang).reshape(len(x), -1)], axis=1)
+    else:
+        if nipple_uv is None:
+            raise ValueError("nipple_uv: the nipple-polar target encoding needs the nipple's pixel")
+        nip = as_array("nipple_uv", nipple_uv, ndim=(1, 2)).reshape(-1, 2)
+        if len(nip) not in (1, len(uv)):
+            raise ValueError(f"nipple_uv: expected 1 or {len(uv)} pixels, got {len(nip)}")
+        d = (uv - nip) / POLAR_SCALE
+        r = np.linalg.norm(d, axis=1, keepdims=True)
+        th = np.arctan2(d[:, 1], d[:, 0])[:, None]
+        k = np.array([1.0, 2.0, 3.0])[None]
+        out = np.concatenate([d, r, np.cos(k * th), np.sin(k * th)], axis=1)
+    assert out.shape[1] == width
+    return out.astype(np.float32)
 
 
 def point_cloud(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, n_points: int = N_POINTS) -> np.ndarray:
