@@ -215,7 +215,7 @@ class GateResult:
             f"  {'':<22} {'new':>12} {'replaced':>12}",
             f"  {'test AveED (mm)':<22} {f(self.new.get('ave_ed_mm'), '.1f'):>12} {f(self.old.get('ave_ed_mm'), '.1f'):>12}",
             f"  {'test AveMSE (rad^2)':<22} {f(self.new.get('ave_mse'), '.5f'):>12} {f(self.old.get('ave_mse'), '.5f'):>12}",
-            f"  {'test samples':<22} {f(self.new.get('n'), 'd'):>12} {f(self.old.get('n'), 'd'):>12}",
+            f"  {'test samples (cards)':<22} {f(self.new.get('n'), 'd'):>12} {f(self.old.get('n'), 'd'):>12}",
             f"  {'OOD threshold':<22} {f(self.new.get('ood_threshold'), '.5f'):>12} {f(self.old.get('ood_threshold'), '.5f'):>12}",
         ]
         rows += [f"  FAIL {x}" for x in self.failures]

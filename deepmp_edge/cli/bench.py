@@ -29,14 +29,20 @@ def _log(msg: str) -> None:
 
 @bench_app.command("accuracy")
 def accuracy(
-    quick: bool = typer.Option(False, "--quick", help="CI mode: 8 test samples per split, 2 models."),
-    out: Optional[Path] = typer.Option(None, "--out", help="results folder (default benchmarks/results, out/bench with --quick)"),
-    zoo: Optional[Path] = typer.Option(None, "--zoo", help="zoo folder (default: the committed zoo)"),
-    data: Path = typer.Option(Path("data"), "--data", help="folder holding rtp-rgbd/ and wpp/ (generated there when absent)"),
-    no_safety: bool = typer.Option(False, "--no-safety", help="skip the safety stage"),
-    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="onnxruntime intra-op threads"),
+    quick: bool = typer.Option(False, "--quick", help="CI mode: 8 test samples per split, 2 models (cnn_residual-rtp, cnn-wpp), results to out/bench."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Results folder for accuracy.md and accuracy.json (default: benchmarks/results; out/bench with --quick)."),
+    zoo: Optional[Path] = typer.Option(None, "--zoo", help="Zoo folder (default: $DEEPMP_EDGE_ZOO or the committed zoo); its signature is checked ($DEEPMP_EDGE_ZOO_KEY)."),
+    data: Path = typer.Option(Path("data"), "--data", help="Folder holding rtp-rgbd/ and wpp/ (default: data; generated there at paper size when absent)."),
+    no_safety: bool = typer.Option(False, "--no-safety", help="Skip the safety stage (default: every prediction also goes through it, and its acceptance is reported)."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="onnxruntime intra-op threads (default: onnxruntime's choice)."),
 ) -> None:
     """Table 1 (RTP-RGBD) and Table 2 (WPP9, WPP4) beside the paper, baselines, safety acceptance.
+
+    AveMSE in rad^2, AveED (end-point distance) in mm, on the held-out test splits.
+
+    Example: deepmp-edge bench accuracy --quick --data data
+
+    An unsigned, untrusted or tampered zoo is not used: its models are reported missing, with the reason in the notes (the baselines still run).
 
     Exit codes: 0 ok; 2 bad input (unreadable dataset or zoo).
     """
@@ -45,13 +51,13 @@ def accuracy(
     from deepmp_edge.bench.tables import write_results
     from deepmp_edge.cli import fail
     from deepmp_edge.core.validate import InputError
-    from deepmp_edge.io.zoo import ZOO_DIR, ZooError
+    from deepmp_edge.io.zoo import ZOO_DIR, TamperedModelError, UntrustedZooError, ZooError
 
     opts = AccuracyOptions(quick=quick, with_safety=not no_safety, threads=threads)
     try:
         res = run_accuracy(zoo or ZOO_DIR, data, opts, log=_log)
     except (InputError, ZooError) as exc:
-        raise fail(str(exc))
+        raise fail(str(exc), 3 if isinstance(exc, (UntrustedZooError, TamperedModelError)) else 2)
     machine = describe(measure_peak=False)
     res["machine"] = machine
     md = accuracy_markdown(res, machine)
@@ -62,30 +68,36 @@ def accuracy(
 
 @bench_app.command("latency")
 def latency(
-    quick: bool = typer.Option(False, "--quick", help="CI mode: 20 runs, 2 models, one cold run."),
-    out: Optional[Path] = typer.Option(None, "--out", help="results folder (default benchmarks/results, out/bench with --quick)"),
-    zoo: Optional[Path] = typer.Option(None, "--zoo", help="zoo folder (default: the committed zoo)"),
-    torch: Optional[bool] = typer.Option(None, "--torch/--no-torch", help="compare with torch eager (default: when installed)"),
-    checkpoints: Optional[Path] = typer.Option(None, "--checkpoints", help="torch checkpoints of the zoo (default checkpoints/)"),
-    runs: int = typer.Option(200, "--runs", min=1, help="timed calls per measurement"),
+    quick: bool = typer.Option(False, "--quick", help="CI mode: 20 runs, 2 models, one cold run, results to out/bench."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Results folder for latency.md and latency.json (default: benchmarks/results; out/bench with --quick)."),
+    zoo: Optional[Path] = typer.Option(None, "--zoo", help="Zoo folder (default: $DEEPMP_EDGE_ZOO or the committed zoo); its signature is checked ($DEEPMP_EDGE_ZOO_KEY)."),
+    torch: Optional[bool] = typer.Option(None, "--torch/--no-torch", help="Compare with torch eager (default: when torch is installed)."),
+    checkpoints: Optional[Path] = typer.Option(None, "--checkpoints", help="Torch checkpoints of the zoo (default: checkpoints/)."),
+    runs: int = typer.Option(200, "--runs", min=1, help="Timed calls per measurement (default: 200)."),
 ) -> None:
     """onnxruntime vs torch eager, int8, safety stage, warm and cold planning, FLOP floor.
 
-    Numbers are printed and written, never asserted. Exit codes: 0 ok; 2 bad input.
+    Times in ms (median and spread over --runs calls), memory in MiB. Numbers are printed and written, never asserted.
+
+    Example: deepmp-edge bench latency --quick --no-torch
+
+    An unsigned, untrusted or tampered zoo is not used: its models are reported missing, with the reason in the notes.
+
+    Exit codes: 0 ok; 2 bad input.
     """
     from deepmp_edge.bench.latency import LatencyOptions, latency_markdown, run_latency
     from deepmp_edge.bench.machine import describe
     from deepmp_edge.bench.tables import write_results
     from deepmp_edge.cli import fail
     from deepmp_edge.core.validate import InputError
-    from deepmp_edge.io.zoo import ZOO_DIR, ZooError
+    from deepmp_edge.io.zoo import ZOO_DIR, TamperedModelError, UntrustedZooError, ZooError
 
     machine = describe(measure_peak=True)
     opts = LatencyOptions(quick=quick, torch=torch, checkpoint_dir=None if checkpoints is None else str(checkpoints), runs=runs)
     try:
         res = run_latency(zoo or ZOO_DIR, opts, log=_log, peak_gflops=machine["matmul_gflops"])
     except (InputError, ZooError) as exc:
-        raise fail(str(exc))
+        raise fail(str(exc), 3 if isinstance(exc, (UntrustedZooError, TamperedModelError)) else 2)
     res["machine"] = machine
     md = latency_markdown(res, machine)
     typer.echo(md)

@@ -27,15 +27,20 @@ class Kind(str, Enum):
 
 @dataset_app.command("generate")
 def generate_cmd(
-    name: Kind = typer.Argument(..., help="Which dataset to simulate."),
-    out: Path = typer.Option(..., "--out", help="Directory to create (must not exist or be empty)."),
-    seed: int = typer.Option(0, "--seed", help="Random seed: same seed, same files."),
-    samples: int | None = typer.Option(None, "--samples", min=1, help="Sample count (default: the paper's 545/868/500)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset directory."),
-    workers: int | None = typer.Option(None, "--workers", min=1, help="Worker processes (default: up to 2)."),
+    name: Kind = typer.Argument(..., help="Which dataset to simulate: rtp-rgbd (RGB-D frames, home -> nipple), wpp (wedge paths, 256x256 images with the target disk) or rtp-rgb (RGB, phantom on a base plate)."),
+    out: Path = typer.Option(..., "--out", help="Directory to create (must not exist or be empty, unless --overwrite)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed: same seed, same files (default: 0)."),
+    samples: int | None = typer.Option(None, "--samples", min=1, help="Sample count (default: the paper's 545 rtp-rgbd / 868 wpp / 500 rtp-rgb)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset directory (default: refuse, exit 2)."),
+    workers: int | None = typer.Option(None, "--workers", min=1, help="Worker processes (default: up to 2, the CPU count)."),
     domain: str = typer.Option("train", "--domain", help="Scene domain: 'train', or 'shift' (held out: parameters outside the training ranges)."),
 ) -> None:
-    """Simulate a dataset in the paper's layout (atomically: nothing is left on failure)."""
+    """Simulate a dataset in the paper's layout (atomically: nothing is left on failure).
+
+    Example: deepmp-edge dataset generate rtp-rgbd --out data/rtp-rgbd --samples 100 --seed 1
+
+    Exit codes: 0 written; 2 bad input (existing output without --overwrite, bad option).
+    """
     from deepmp_edge.sim import generate, sample_specs
 
     if domain not in ("train", "shift"):
@@ -83,10 +88,15 @@ def _summary(path: Path) -> dict:
 
 @dataset_app.command("check")
 def check_cmd(
-    path: Path = typer.Argument(..., help="Dataset directory."),
+    path: Path = typer.Argument(..., help="Dataset directory (generated or recorded, in the paper's layout)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
-    """Validate every file of a dataset directory (generated or real) and summarise it."""
+    """Validate every file of a dataset directory (generated or real) and summarise it.
+
+    Example: deepmp-edge dataset check data/wpp --json
+
+    Exit codes: 0 valid; 2 a malformed dataset (the first problem, naming the file).
+    """
     from deepmp_edge.sim import DatasetError
 
     try:
@@ -104,11 +114,18 @@ def check_cmd(
 
 @dataset_app.command("show")
 def show_cmd(
-    path: Path = typer.Argument(..., help="Dataset directory."),
-    out: Path = typer.Option(..., "--out", help="PNG file to write."),
-    images: int = typer.Option(12, "--images", min=1, max=48, help="Number of sample images."),
+    path: Path = typer.Argument(..., help="Dataset directory (generated or recorded, in the paper's layout)."),
+    out: Path = typer.Option(..., "--out", help="PNG file to write (1280 px wide)."),
+    images: int = typer.Option(12, "--images", min=1, max=48, help="Number of sample images, spread over the groups (default: 12)."),
 ) -> None:
-    """Draw a contact sheet: images with the landmark marked, end points over the table, counts."""
+    """Draw a contact sheet: images with the landmark marked, end points over the table, counts.
+
+    The legend above the images names the markers: red cross = the demonstration's end (forward kinematics of its last sample projected into the image; for WPP the recorded target pixel), green ring = the ground-truth target pixel from meta/.
+
+    Example: deepmp-edge dataset show data/rtp-rgbd --out sheet.png --images 8
+
+    Exit codes: 0 written; 2 a malformed dataset.
+    """
     from deepmp_edge.sim import DatasetError
     from deepmp_edge.sim.sheet import contact_sheet
 
