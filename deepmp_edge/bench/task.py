@@ -1,0 +1,225 @@
+"""Task success on unseen scenes: does a safe plan actually palpate? (``deepmp-edge bench task``)
+
+Scenes are drawn fresh from a seed (phantom anywhere in the RTP regions A-D, any yaw), rendered
+by the simulator and planned through the public API exactly as ``deepmp-edge plan`` does. What
+the plan does is then measured INDEPENDENTLY of the planner, against the simulator's true
+phantom (its analytic surface, not the depth the planner saw):
+
+- RTP: where the tactile patch ends against the true nipple pressed ``indentation`` into the true
+  skin along its normal; whether it is in contact there (depth along the true normal).
+- WPP (every wedge of every exam): accepted or refused; its end against the ideal wedge end on
+  the true skin in the wedge's own direction (the dataset's end rule); the share of its length
+  in contact with the true skin (0.5-8 mm along the true normal); its start against the robot's
+  state (it must start exactly there).
+- Exam: all seven wedges in; the share of the true skin within 10 mm of a palpated path;
+  warm planning time.
+- Raw networks (``conditioning=False``, the paper's setting) beside the conditioned plans.
+
+Every rate and quantile comes with a bootstrap 95% confidence interval over scenes.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["TaskOptions", "run_task", "task_markdown", "bootstrap_ci"]
+
+
+@dataclass(frozen=True)
+class TaskOptions:
+    """Benchmark size: ``rtp`` reach scenes and ``exams`` full examinations, from ``seed``."""
+
+    seed: int = 2026
+    rtp: int = 40
+    exams: int = 10
+    model: str = "cnn_residual"
+    threads: int = 1
+
+
+def bootstrap_ci(values: np.ndarray, stat, n: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """``stat(values)`` and its percentile-bootstrap 95% interval (NaN for an empty sample)."""
+    v = np.asarray(values, dtype=float)
+    if len(v) == 0:
+        return float("nan"), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    boots = np.array([stat(v[rng.integers(0, len(v), len(v))]) for _ in range(n)])
+    return float(stat(v)), float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))
+
+
+def _scene(rng: np.random.Generator):
+    from deepmp_edge.sim.demonstrations import RTP_REGIONS
+    from deepmp_edge.sim.phantom import Phantom
+    from deepmp_edge.sim.render import render_scene
+
+    reg = RTP_REGIONS["ABCD"[int(rng.integers(0, 4))]]
+    r, a = reg.radius * np.sqrt(rng.random()), rng.uniform(0.0, 2 * np.pi)
+    ph = Phantom(reg.centre[0] + r * np.cos(a), reg.centre[1] + r * np.sin(a), rng.uniform(-np.pi, np.pi))
+    rgb, depth = render_scene(ph, rng)
+    return ph, rgb, depth
+
+
+def _true_depth(ph, p: np.ndarray) -> np.ndarray:
+    """Depth of points (P, 3) into the TRUE skin along its normal (patch scale), metres."""
+    from deepmp_edge.sim.phantom import patch_normal, surface_height
+
+    h = surface_height(ph, p[:, 0], p[:, 1])
+    n = patch_normal(ph, p[:, 0], p[:, 1])
+    return (h - p[:, 2]) * n[:, 2]
+
+
+def _true_contact_target(ph, xy: np.ndarray, indentation: float) -> np.ndarray:
+    from deepmp_edge.sim.phantom import patch_normal, surface_height
+
+    x, y = np.array([xy[0]]), np.array([xy[1]])
+    skin = np.array([xy[0], xy[1], float(surface_height(ph, x, y)[0])])
+    return skin - indentation * patch_normal(ph, x, y)[0]
+
+
+def _wedge_metrics(ph, wedge, indentation: float) -> dict:
+    from deepmp_edge.core.robot import forward_kinematics
+    from deepmp_edge.sim.demonstrations import wpp_end_radius
+
+    p = forward_kinematics(wedge.safe.q[::10])[0]
+    d = _true_depth(ph, p)
+    touching = (d >= 0.0005) & (d <= 0.008)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    frac = float((seg * (touching[1:] & touching[:-1])).sum() / max(seg.sum(), 1e-12))
+    theta = float(np.arctan2(p[-1, 1] - ph.nipple[1], p[-1, 0] - ph.nipple[0]))
+    rho = wpp_end_radius(ph, theta)
+    ideal = _true_contact_target(ph, ph.nipple[:2] + rho * np.array([np.cos(theta), np.sin(theta)]), indentation)
+    return {"end_mm": 1000 * float(np.linalg.norm(p[-1] - ideal)), "contact_fraction": frac,
+            "length_mm": 1000 * float(seg.sum()), "theta": theta}
+
+
+def run_task(opts: TaskOptions, log=print) -> dict:
+    """Run the benchmark; returns a JSON-able dict (see the module docstring)."""
+    from deepmp_edge.core.errors import Refusal
+    from deepmp_edge.planning.exam import plan_exam
+    from deepmp_edge.planning.planner import Planner
+    from deepmp_edge.sim.phantom import surface_height
+
+    planner = Planner(model=opts.model, threads=opts.threads)
+    ind = planner.config.indentation
+    rng = np.random.default_rng(opts.seed)
+    rtp = {"conditioned": [], "raw": [], "refused": [], "raw_refused": [], "in_contact": []}
+    for i in range(opts.rtp):
+        ph, rgb, depth = _scene(rng)
+        goal = _true_contact_target(ph, ph.nipple[:2], ind)
+        for mode in ("conditioned", "raw"):
+            try:
+                plan = planner.plan(rgb, depth, "rtp", conditioning=mode == "conditioned")
+            except Refusal as exc:
+                rtp["refused" if mode == "conditioned" else "raw_refused"].append(str(exc)[:160])
+                continue
+            rtp[mode].append(1000 * float(np.linalg.norm(plan.contact_end - goal)))
+            if mode == "conditioned":
+                rtp["in_contact"].append(float(_true_depth(ph, plan.contact_end[None])[0]) >= 0.0005)
+        log(f"rtp {i + 1}/{opts.rtp}: conditioned {len(rtp['conditioned'])} ok, raw {len(rtp['raw'])} ok")
+    wedges, exams = [], []
+    for i in range(opts.exams):
+        ph, rgb, depth = _scene(rng)
+        t0 = time.perf_counter()
+        try:
+            exam = plan_exam(planner, rgb, depth, allow_partial=True)
+        except Refusal as exc:
+            exams.append({"ok": False, "wedges": 0, "reason": str(exc)[:200], "seconds": time.perf_counter() - t0})
+            wedges += [{"accepted": False, "reason": "exam refused"}] * 7
+            continue
+        dt = time.perf_counter() - t0
+        for w in exam.wedges:
+            m = _wedge_metrics(ph, w, ind)
+            m["accepted"] = True
+            m["start_offset_rad"] = float(np.max(np.abs(w.safe.q[0] - w.safe.report.start_state)))
+            wedges.append(m)
+        wedges += [{"accepted": False, "reason": s["reason"][:200]} for s in exam.skipped]
+        # true coverage: the true skin within 10 mm of the wedges' contact points
+        from deepmp_edge.core.robot import forward_kinematics
+
+        pts = np.concatenate([forward_kinematics(w.safe.q[::20])[0][:, :2] for w in exam.wedges]) if exam.wedges else np.zeros((0, 2))
+        gx, gy = np.meshgrid(np.arange(ph.x - 0.12, ph.x + 0.12, 0.003), np.arange(ph.y - 0.12, ph.y + 0.12, 0.003))
+        xy = np.column_stack([gx.ravel(), gy.ravel()])
+        skin = xy[surface_height(ph, xy[:, 0], xy[:, 1]) - ph.base_top > 0.005]
+        near = np.zeros(len(skin), bool)
+        for chunk in np.array_split(np.arange(len(pts)), max(1, len(pts) // 200)):
+            near |= (((skin[:, None] - pts[None, chunk]) ** 2).sum(-1) <= 0.01**2).any(1)
+        exams.append({"ok": len(exam.wedges) == 7, "wedges": len(exam.wedges), "coverage": float(near.mean()),
+                      "coverage_planner": exam.coverage, "seconds": dt})
+        log(f"exam {i + 1}/{opts.exams}: {len(exam.wedges)}/7 wedges, coverage {near.mean():.2f}, {dt:.1f} s")
+    acc = [w for w in wedges if w["accepted"]]
+    res = {
+        "options": opts.__dict__,
+        "rtp": {
+            "scenes": opts.rtp,
+            "accepted": bootstrap_ci(np.r_[np.ones(len(rtp["conditioned"])), np.zeros(len(rtp["refused"]))], np.mean),
+            "end_mm_p50": bootstrap_ci(rtp["conditioned"], np.median),
+            "end_mm_p95": bootstrap_ci(rtp["conditioned"], lambda v: np.percentile(v, 95)),
+            "end_mm_max": float(np.max(rtp["conditioned"])) if rtp["conditioned"] else float("nan"),
+            "in_contact": bootstrap_ci(np.asarray(rtp["in_contact"], float), np.mean),
+            "raw_end_mm_p50": bootstrap_ci(rtp["raw"], np.median),
+            "raw_end_mm_p95": bootstrap_ci(rtp["raw"], lambda v: np.percentile(v, 95)),
+            "raw_accepted": bootstrap_ci(np.r_[np.ones(len(rtp["raw"])), np.zeros(len(rtp["raw_refused"]))], np.mean),
+            "refusals": rtp["refused"],
+        },
+        "wpp": {
+            "wedges": len(wedges),
+            "accepted": bootstrap_ci(np.array([w["accepted"] for w in wedges], float), np.mean),
+            "end_mm_p95": bootstrap_ci([w["end_mm"] for w in acc], lambda v: np.percentile(v, 95)),
+            "end_mm_p50": bootstrap_ci([w["end_mm"] for w in acc], np.median),
+            "contact_fraction_min": float(min((w["contact_fraction"] for w in acc), default=float("nan"))),
+            "contact_fraction_p05": bootstrap_ci([w["contact_fraction"] for w in acc], lambda v: np.percentile(v, 5)),
+            "length_mm_p50": bootstrap_ci([w["length_mm"] for w in acc], np.median),
+            "start_offset_rad_max": float(max((w["start_offset_rad"] for w in acc), default=float("nan"))),
+            "refusals": [w["reason"] for w in wedges if not w["accepted"]],
+        },
+        "exam": {
+            "exams": opts.exams,
+            "all_seven": bootstrap_ci(np.array([e["ok"] for e in exams], float), np.mean),
+            "coverage_p50": bootstrap_ci([e["coverage"] for e in exams if "coverage" in e], np.median),
+            "seconds_p50": bootstrap_ci([e["seconds"] for e in exams], np.median),
+            "per_exam": exams,
+        },
+    }
+    return res
+
+
+def _ci(t) -> str:
+    v, lo, hi = t
+    return "n/a" if not np.isfinite(v) else f"{v:.3g} [{lo:.3g}, {hi:.3g}]"
+
+
+def task_markdown(res: dict, machine: str = "") -> str:
+    """The results as a Markdown page."""
+    r, w, e = res["rtp"], res["wpp"], res["exam"]
+    o = res["options"]
+    lines = [
+        "# Task success on unseen scenes (`deepmp-edge bench task`)",
+        "",
+        f"Model `{o['model']}`, seed {o['seed']} (scenes never used in development), {o['rtp']} reach scenes and "
+        f"{o['exams']} exams; measured against the simulator's true phantom, not the planner's depth. Values are "
+        "`estimate [95% bootstrap CI]`." + (f" Machine: {machine}." if machine else ""),
+        "",
+        "| measure | conditioned (the planner) | raw network (paper setting) | target |",
+        "|---|---|---|---|",
+        f"| RTP accepted | {_ci(r['accepted'])} | {_ci(r['raw_accepted'])} | >= 0.98 |",
+        f"| RTP end to true nipple contact p50, mm | {_ci(r['end_mm_p50'])} | {_ci(r['raw_end_mm_p50'])} | <= 4 |",
+        f"| RTP end to true nipple contact p95, mm | {_ci(r['end_mm_p95'])} | {_ci(r['raw_end_mm_p95'])} | <= 8 |",
+        f"| RTP in contact with the true skin | {_ci(r['in_contact'])} | | |",
+        f"| WPP wedges accepted (of {w['wedges']}) | {_ci(w['accepted'])} | | >= 0.95 |",
+        f"| WPP end to ideal wedge end p50, mm | {_ci(w['end_mm_p50'])} | | |",
+        f"| WPP end to ideal wedge end p95, mm | {_ci(w['end_mm_p95'])} | | <= 10 |",
+        f"| WPP share of length in contact, p5 (min {w['contact_fraction_min']:.3g}) | {_ci(w['contact_fraction_p05'])} | | >= 0.90 |",
+        f"| WPP length p50, mm | {_ci(w['length_mm_p50'])} | | |",
+        f"| WPP start vs robot state, max rad | {w['start_offset_rad_max']:.2g} | | 0 |",
+        f"| exams with all seven wedges | {_ci(e['all_seven'])} | | >= 0.90 |",
+        f"| coverage (true skin within 10 mm of a wedge) p50 | {_ci(e['coverage_p50'])} | | reported |",
+        f"| exam planning time p50, s (this machine, shared) | {_ci(e['seconds_p50'])} | | < 2 warm |",
+        "",
+    ]
+    if r["refusals"]:
+        lines += ["RTP refusals:", ""] + [f"- {x}" for x in r["refusals"]] + [""]
+    if w["refusals"]:
+        lines += ["Wedges left out:", ""] + [f"- {x}" for x in w["refusals"]] + [""]
+    return "\n".join(lines)
