@@ -105,6 +105,37 @@ def latency(
     _log(f"wrote {paths[0]} and {paths[1]}")
 
 
+@bench_app.command("task")
+def task(
+    quick: bool = typer.Option(False, "--quick", help="CI mode: 6 reach scenes and 1 exam, results to out/bench."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Results folder for task.md and task.json (default: benchmarks/results; out/bench with --quick)."),
+    seed: int = typer.Option(2026, "--seed", help="Seed of the fresh scenes (default 2026; never a development seed)."),
+    rtp: int = typer.Option(40, "--rtp", min=1, help="Reach scenes (default 40)."),
+    exams: int = typer.Option(10, "--exams", min=0, help="Full examinations (default 10)."),
+    model: str = typer.Option("cnn_residual", "--model", help="Zoo model (default cnn_residual)."),
+) -> None:
+    """Task success on unseen scenes: does a safe plan reach the nipple and palpate each wedge?
+
+    Measured against the simulator's true phantom: RTP end error (mm), wedges accepted, wedge end
+    error (mm), share of each wedge in contact, exams with all seven wedges, skin coverage, exam
+    planning time; conditioned plans beside the raw networks, each with a bootstrap 95% CI.
+
+    Example: deepmp-edge bench task --rtp 40 --exams 10 --seed 2026
+    """
+    from deepmp_edge.bench.machine import describe
+    from deepmp_edge.bench.tables import write_results
+    from deepmp_edge.bench.task import TaskOptions, run_task, task_markdown
+
+    opts = TaskOptions(seed=seed, rtp=6 if quick else rtp, exams=1 if quick else exams, model=model)
+    res = run_task(opts, log=_log)
+    machine = describe(measure_peak=False)
+    res["machine"] = machine
+    md = task_markdown(res, f"{machine.get('cpu', '')}, {machine.get('cores', '')} cores")
+    typer.echo(md)
+    paths = write_results(_out(out, quick), "task", md, res)
+    _log(f"wrote {paths[0]} and {paths[1]}")
+
+
 def register(app: typer.Typer) -> None:
     """Add the ``bench`` group to the ``deepmp-edge`` app."""
     app.add_typer(bench_app, name="bench")
