@@ -346,7 +346,8 @@ def _select_phases(
     """Sample phases plus the intermediate phases the displacement bound asks for."""
     t = cfg.n_samples
     fine = np.linspace(0.0, 1.0, FINE * (t - 1) + 1)
-    qf = promp.weights_to_trajectory(weights, cfg, z=fine)  # [F, 7]
+    # the fine grid's basis is built once per config (cached), only the weights change per plan
+    qf = promp.basis_on_grid(cfg, len(fine)) @ np.asarray(weights, dtype=float).reshape(cfg.n_joints, cfg.n_basis).T
     zs = fine[::FINE]
     poses = _batched_joint_poses(qf[::FINE])  # [T, 8, 4, 4]
     # distance from joint j's origin to the farthest point it moves, via bounding spheres

@@ -186,7 +186,7 @@ def make_safe(
     lap("collision")
 
     # 4 + 5. retiming, jerk and end conditions
-    timed = retime(w, cfg, col.phases, col.contact_gap, config, report, lim)
+    timed = retime(w, cfg, col.phases, col.contact_gap, config, report, lim, check_poses=col.poses)
     lap("retime")
 
     # 6. independent verification

@@ -10,6 +10,14 @@ Stage 4 (TOPP-RA)
     |q_j'(s)| sdot <= |q_j'(s)| v_cap / |p'(s)|, which bounds sdot by v_cap / |p'(s)| exactly.
     A None result of TOPP-RA is a refusal.
 
+    Why ``retime_grid`` points (150, the ProMP's own sample grid): TOPP-RA holds its constraints
+    at the gridpoints only, and stage 5 re-measures every 1 kHz sample against the full limits
+    anyway, so the grid needs only to be fine enough that the first attempt passes within the
+    slack of ``velocity_scale`` / ``acceleration_scale`` (0.5): with N <= 10 basis functions of
+    width 0.5 / (N - 1)^2 the path's derivatives change little between 150 points. It is also a
+    grid stage 3 always checks, so its forward kinematics are reused (``check_poses``), and the
+    path and its derivatives are evaluated on it once for all attempts.
+
 Stage 5 (jerk and end conditions)
     TOPP-RA's time law s0(t) (piecewise-constant sddot, sdot = 0 at both ends) is sampled at
     1 kHz, padded with s = 0 before and s = 1 after, and filtered twice with a moving average of
@@ -34,6 +42,7 @@ from deepmp_edge.core.robot import JointLimits, load_panda
 
 from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.report import RetimingRefusal, SafetyReport
+from deepmp_edge.safety.robot_geometry import joint_poses, robot_geometry
 
 __all__ = ["TimedTrajectory", "retime", "contact_speed_profile", "speed_caps"]
 
@@ -61,20 +70,20 @@ class TimedTrajectory:
     attempts: int
 
 
-def contact_speed_profile(weights: np.ndarray, cfg: ProMPConfig, s: np.ndarray) -> np.ndarray:
-    """|dp/ds| of the contact point along the curve, shape (S,) (pinocchio frame Jacobian)."""
-    import pinocchio as pin
+def contact_speed_profile(weights: np.ndarray, cfg: ProMPConfig, s: np.ndarray, poses: np.ndarray | None = None) -> np.ndarray:
+    """|dp/ds| of the contact point along the curve, shape (S,).
 
-    panda = load_panda()
-    model, data = panda.model, panda.model.createData()
-    q = promp.weights_to_trajectory(weights, cfg, z=s)
-    dq = promp.weights_to_trajectory(weights, cfg, z=s, order=1)
-    out = np.empty(len(s))
-    fid = panda.contact_frame
-    for i in range(len(s)):
-        jac = pin.computeFrameJacobian(model, data, q[i], fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-        out[i] = np.linalg.norm(jac[:3] @ dq[i])
-    return out
+    dp/ds = sum_j z_j x (p - o_j) dq_j/ds with z_j, o_j joint j's axis and origin: the linear
+    part of the contact frame's Jacobian, for all S phases in one batched pass. ``poses``
+    (S, 8, 4, 4), the joint placements at ``s``, are reused when given (stage 3's FK pass).
+    """
+    q, dq = promp.trajectory_derivatives(weights, cfg, s, 1)
+    if poses is None:
+        poses = joint_poses(q)
+    p = poses[:, 7, :3, :3] @ robot_geometry().contact_point + poses[:, 7, :3, 3]  # [S, 3]
+    axes, origins = poses[:, 1:, :3, 2], poses[:, 1:, :3, 3]  # [S, 7, 3]
+    dp = np.einsum("sjc,sj->sc", np.cross(axes, p[:, None] - origins), dq)
+    return np.linalg.norm(dp, axis=1)
 
 
 def speed_caps(s: np.ndarray, gap_phases: np.ndarray, gap: np.ndarray, config: SafetyConfig) -> np.ndarray:
@@ -120,17 +129,22 @@ def _smooth(s0: np.ndarray, window: int) -> np.ndarray:
     return y
 
 
-def _run_toppra(weights, cfg, limits, caps_scaled, dp_ds, grid, vscale, ascale):
+def _run_toppra(weights, cfg, limits, caps_scaled, dp_ds, grid, vscale, ascale, on_grid=None):
     import toppra.algorithm as algo
     import toppra.constraint as constraint
     from toppra.interpolator import AbstractGeometricPath
 
+    on_grid = on_grid if on_grid is not None else promp.trajectory_derivatives(weights, cfg, grid, 2)
+
     class ProMPPath(AbstractGeometricPath):
-        """q(s) = Psi(s) w with exact phase derivatives."""
+        """q(s) = Psi(s) w with exact phase derivatives (evaluated once on the grid TOPP-RA asks for)."""
 
         def __call__(self, path_positions, order=0):
             s = np.atleast_1d(np.asarray(path_positions, dtype=float))
-            out = promp.weights_to_trajectory(weights, cfg, z=s, order=order)
+            if order <= 2 and s.shape == grid.shape and np.array_equal(s, grid):
+                out = on_grid[order]
+            else:
+                out = promp.weights_to_trajectory(weights, cfg, z=s, order=order)
             return out[0] if np.ndim(path_positions) == 0 else out
 
         @property
@@ -172,6 +186,7 @@ def retime(
     config: SafetyConfig,
     report: SafetyReport,
     limits: JointLimits | None = None,
+    check_poses: np.ndarray | None = None,
 ) -> TimedTrajectory:
     """Stages 4 and 5 on the ProMP curve of ``weights``.
 
@@ -180,6 +195,9 @@ def retime(
     weights : array, shape (7 * N,)
     gap_phases, gap : arrays, shape (C,)
         Stage 3's check phases and the tactile finger's vertical gap to the phantom there.
+    check_poses : array, shape (C, 8, 4, 4), optional
+        Stage 3's joint placements at ``gap_phases``: reused where the retiming grid is among
+        them (the default grid is the ProMP's own sample grid, which stage 3 always checks).
 
     Raises
     ------
@@ -191,13 +209,19 @@ def retime(
     rate = CONTROL_RATE_HZ
     dt = 1.0 / rate
     grid = np.linspace(0.0, 1.0, config.retime_grid)
-    dp_ds = contact_speed_profile(weights, cfg, grid)
+    grid_poses = None
+    if check_poses is not None and len(check_poses) == len(gap_phases):
+        idx = np.clip(np.searchsorted(gap_phases, grid - 1e-12), 0, len(gap_phases) - 1)
+        if np.all(np.abs(gap_phases[idx] - grid) <= 1e-12):
+            grid_poses = check_poses[idx]
+    dp_ds = contact_speed_profile(weights, cfg, grid, grid_poses)
+    on_grid = promp.trajectory_derivatives(weights, cfg, grid, 2)
     caps = speed_caps(grid, gap_phases, gap, config)
     vscale, ascale, fscale, window = (config.velocity_scale, config.acceleration_scale,
                                       config.speed_cap_factor, config.filter_window)
     reason = "not attempted"
     for attempt in range(1, config.retime_attempts + 1):
-        sd = _run_toppra(weights, cfg, limits, caps * fscale, dp_ds, grid, vscale, ascale)
+        sd = _run_toppra(weights, cfg, limits, caps * fscale, dp_ds, grid, vscale, ascale, on_grid)
         if sd is None or not np.all(np.isfinite(sd)):
             reason = "TOPP-RA found no feasible parameterisation (returned None)"
             vscale, ascale, fscale = 0.5 * vscale, 0.5 * ascale, 0.5 * fscale
@@ -210,9 +234,7 @@ def retime(
         sddot = np.gradient(sdot, dt)
         sdot[[0, -1]] = 0.0
         sddot[[0, -1]] = 0.0
-        q = promp.weights_to_trajectory(weights, cfg, z=s)
-        d1 = promp.weights_to_trajectory(weights, cfg, z=s, order=1)
-        d2 = promp.weights_to_trajectory(weights, cfg, z=s, order=2)
+        q, d1, d2 = promp.trajectory_derivatives(weights, cfg, s, 2)  # one basis pass at 1 kHz
         qd = d1 * sdot[:, None]
         qdd = d2 * (sdot**2)[:, None] + d1 * sddot[:, None]
         # measure the 1 kHz samples (finite differences of positions) against the full limits

@@ -10,7 +10,13 @@ Check samples are spaced so that no robot point moves more than ``verify_step`` 
 from a configuration-independent bound: a point moved by joint j lies within R_j (the sum of the
 kinematic chain's link offsets after j plus the farthest geometry vertex from joint 7) of its
 axis. Margins are the clearances minus stage 3's ``check_step`` (what stage 3 guarantees between
-its own checks).
+its own checks). Why this grid: the re-check must hold between its samples too; with samples
+``verify_step`` apart every clearance holds there up to ``clearance - check_step - verify_step / 2``,
+and the bound needs no kinematics of its own (nothing from stages 3-5), so the grid is as
+independent as the check. A broadphase of this module's own (one ball per geometry object, the
+table as a half-space, the phantom as its box) drops, per sample, the pairs whose ball bound
+exceeds the pair's security margin by 1 mm; coal decides every other pair, as
+``computeCollisions`` would (a test compares them).
 
 Contact rules: the tactile finger lifted back along its approach axis by the indentation limit
 must not intersect the phantom (no point deeper than the limit); for RTP the tactile finger must
@@ -244,36 +250,45 @@ def verify_plan(
         gd.collisionRequests[i].security_margin = margin
     data = panda.model.createData()
     first_hit: dict[str, tuple[int, str]] = {}
-    lift_ids = set(lifted)
+    lift_ids = list(lifted)
     geo_names = [o.name for o in gm.geometryObjects]
-    touch_allowed = False
-    for k in sel:
+    n_pairs = len(gm.collisionPairs)
+    touch_ids = np.arange(n_main, n_main + n_tact)
+    # which pairs coal must see at which sample: a conservative broadphase of our own (one ball
+    # per geometry object); every pair it keeps is decided by coal with its security margin
+    oMi = np.empty((len(sel), 8, 4, 4))
+    approach = np.empty((len(sel), 3))
+    for n, k in enumerate(sel):
+        pin.forwardKinematics(panda.model, data, q[k])
+        for j in range(8):
+            oMi[n, j] = data.oMi[j].homogeneous
+        approach[n] = pin.updateFramePlacement(panda.model, data, panda.contact_frame).rotation[:, 2]
+    margins = np.array([gd.collisionRequests[i].security_margin for i in range(n_pairs)])
+    near = _broadphase(gm, scene, oMi, -config.indentation_limit * approach, lift_ids, margins)  # [S, P]
+    allow = np.array([task == "wpp" or phase[k] >= window_start or (task == "transfer" and phase[k] <= 1 - window_start)
+                      for k in sel])
+    near[np.ix_(allow, touch_ids)] = False  # the touch-window pairs are off where touching is allowed
+    for n in np.flatnonzero(near.any(axis=1)):
+        k = sel[n]
         pin.forwardKinematics(panda.model, data, q[k])
         pin.updateGeometryPlacements(panda.model, data, gm, gd)
         if lift_ids:
             # lift the tactile finger back along its approach axis (the skin's normal when it
             # presses straight): touching the phantom then means deeper than the limit
-            approach = pin.updateFramePlacement(panda.model, data, panda.contact_frame).rotation[:, 2]
-            lift = pin.SE3(np.eye(3), -config.indentation_limit * approach)
+            lift = pin.SE3(np.eye(3), -config.indentation_limit * approach[n])
             for g in lift_ids:  # in the world frame: oMg <- T(lift) * oMg
                 gd.oMg[g] = lift * gd.oMg[g]
-        allow_touch = task == "wpp" or phase[k] >= window_start or (task == "transfer" and phase[k] <= 1 - window_start)
-        if allow_touch != touch_allowed:
-            for i in range(n_main, n_main + n_tact):
-                (gd.deactivateCollisionPair if allow_touch else gd.activateCollisionPair)(i)
-            touch_allowed = allow_touch
-        if not pin.computeCollisions(gm, gd, False):
-            continue
-        for i in range(len(gm.collisionPairs)):
-            if gd.activeCollisionPairs[i] and gd.collisionResults[i].isCollision():
-                cp = gm.collisionPairs[i]
-                if i < n_main:
-                    kind = pairs[i][3]
-                elif i < n_main + n_tact:
-                    kind = "early_touch"
-                else:
-                    kind = "indentation"
-                first_hit.setdefault(kind, (int(k), f"{geo_names[cp.first]} x {geo_names[cp.second]}"))
+        for i in np.flatnonzero(near[n]):
+            if not pin.computeCollision(gm, gd, int(i)):
+                continue
+            cp = gm.collisionPairs[int(i)]
+            if i < n_main:
+                kind = pairs[i][3]
+            elif i < n_main + n_tact:
+                kind = "early_touch"
+            else:
+                kind = "indentation"
+            first_hit.setdefault(kind, (int(k), f"{geo_names[cp.first]} x {geo_names[cp.second]}"))
     for kind in ("table", "phantom", "self") + (("indentation",) if scene.has_phantom else ()) + (
             ("early_touch",) if scene.has_phantom and task in ("rtp", "transfer") else ()):
         hit = first_hit.get(kind)
@@ -293,6 +308,70 @@ def verify_plan(
     rep.passed = True
     rep.reason = None
     return rep
+
+
+@lru_cache(maxsize=4)
+def _balls(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One ball per geometry object of ``gm`` in its parent joint's frame: centres (G, 3), radii
+    (G,), parent joints (G,), kind (G,: 0 ball, 1 table box, 2 phantom mesh)."""
+    import coal
+
+    n = len(gm.geometryObjects)
+    centres, radii = np.zeros((n, 3)), np.zeros(n)
+    joints, kind = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    for g, o in enumerate(gm.geometryObjects):
+        joints[g] = o.parentJoint
+        if o.name == "table":
+            kind[g] = 1
+            continue
+        if o.name == "phantom":
+            kind[g] = 2
+            continue
+        geom = o.geometry
+        if isinstance(geom, coal.Box):
+            corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * np.asarray(geom.halfSide)
+        else:
+            geom.computeLocalAABB()
+            lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        m = np.asarray(o.placement.homogeneous)
+        pts = corners @ m[:3, :3].T + m[:3, 3]  # the object's local box in its joint frame
+        centres[g] = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        radii[g] = np.linalg.norm(pts - centres[g], axis=1).max() * (1 + 1e-9) + 1e-9
+    return centres, radii, joints, kind
+
+
+def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: list, margins: np.ndarray) -> np.ndarray:
+    """Pairs that may be closer than their security margin, shape (S, P) bool.
+
+    One ball per robot object (around its local bounding box), the table as the half-space
+    below its top, the phantom as its axis-aligned box; a pair is dropped only where the
+    ball lower bound of its distance exceeds its margin by 1 mm.
+    """
+    centres, radii, joints, kind = _balls(gm)
+    s_n = len(oMi)
+    m = oMi[:, joints]  # [S, G, 4, 4]
+    c = np.einsum("sgab,gb->sga", m[:, :, :3, :3], centres) + m[:, :, :3, 3]  # [S, G, 3]
+    if lifted:
+        c[:, lifted] += lift[:, None]
+    first = np.array([cp.first for cp in gm.collisionPairs])
+    second = np.array([cp.second for cp in gm.collisionPairs])
+    lb = np.empty((s_n, len(first)))
+    for p, (a, b) in enumerate(zip(first, second)):
+        ka, kb = kind[a], kind[b]
+        if ka and kb:
+            lb[:, p] = -np.inf
+            continue
+        if ka:
+            a, b, ka, kb = b, a, kb, ka
+        if kb == 0:
+            lb[:, p] = np.linalg.norm(c[:, a] - c[:, b], axis=1) - radii[a] - radii[b]
+        elif kb == 1:
+            lb[:, p] = c[:, a, 2] - radii[a] - scene.table_height
+        else:
+            lo, hi = scene.phantom_bounds
+            lb[:, p] = np.linalg.norm(np.maximum(np.maximum(lo - c[:, a], c[:, a] - hi), 0.0), axis=1) - radii[a]
+    return lb <= margins[None] + 1e-3
 
 
 def _arrays(plan) -> tuple[np.ndarray, np.ndarray]:

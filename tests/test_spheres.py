@@ -222,3 +222,38 @@ def test_two_tiers_and_the_previous_filter_agree_on_refusals(scene):
                 outcome[tiers] = (type(exc), [c.name for c in rep.checks], {c.name for c in rep.checks if not c.passed})
         assert outcome["spheres"] == outcome["boxes"]
         assert outcome["spheres"][0] is expect
+
+
+def test_verify_broadphase_keeps_every_pair_coal_finds(scene):
+    """Stage 6's own broadphase only drops pairs coal would not report: random configurations
+    near the table and the dome, every pair coal reports colliding (with its margin) is kept."""
+    import pinocchio as pin
+
+    from deepmp_edge.safety import verify as vf
+
+    panda = load_panda()
+    gm, pairs, n_main, n_tact, lifted, _ = vf._geometry(scene, SAFETY)
+    gd = pin.GeometryData(gm)
+    for i, (_, _, margin, _) in enumerate(pairs):
+        gd.collisionRequests[i].security_margin = margin
+    margins = np.array([gd.collisionRequests[i].security_margin for i in range(len(gm.collisionPairs))])
+    data = panda.model.createData()
+    q = _random_poses(60, seed=5)
+    oMi, lift = np.empty((len(q), 8, 4, 4)), np.empty((len(q), 3))
+    for n in range(len(q)):
+        pin.forwardKinematics(panda.model, data, q[n])
+        oMi[n] = [data.oMi[j].homogeneous for j in range(8)]
+        lift[n] = -SAFETY.indentation_limit * pin.updateFramePlacement(panda.model, data, panda.contact_frame).rotation[:, 2]
+    near = vf._broadphase(gm, scene, oMi, lift, list(lifted), margins)
+    hits = 0
+    for n in range(len(q)):
+        pin.forwardKinematics(panda.model, data, q[n])
+        pin.updateGeometryPlacements(panda.model, data, gm, gd)
+        for g in lifted:
+            gd.oMg[g] = pin.SE3(np.eye(3), lift[n]) * gd.oMg[g]
+        pin.computeCollisions(gm, gd, False)
+        for i in range(len(gm.collisionPairs)):
+            if gd.collisionResults[i].isCollision():
+                hits += 1
+                assert near[n, i], (n, i)
+    assert hits > 20 and near.mean() < 0.5  # it is exercised, and it does drop pairs

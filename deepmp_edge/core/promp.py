@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field, replace
+from functools import lru_cache
 from typing import Sequence
 
 import numpy as np
@@ -32,9 +33,12 @@ __all__ = [
     "ProMPConfig",
     "ProMPDistribution",
     "basis",
+    "basis_derivatives",
+    "basis_on_grid",
     "basis_matrix",
     "observation_matrix",
     "weights_to_trajectory",
+    "trajectory_derivatives",
     "trajectory_to_weights",
     "fit_weights",
     "fit_distribution",
@@ -162,6 +166,15 @@ def basis(z: np.ndarray, config: ProMPConfig, order: int = 0) -> np.ndarray:
     """
     if order not in (0, 1, 2, 3):
         raise ValueError(f"order: expected 0, 1, 2 or 3, got {order}")
+    return basis_derivatives(z, config, order)[order]
+
+
+def basis_derivatives(z: np.ndarray, config: ProMPConfig, max_order: int = 2) -> tuple[np.ndarray, ...]:
+    """The basis and its derivatives up to ``max_order`` in one pass: a tuple of (T, N) arrays
+    ``(psi, psi', ...)`` (what :func:`basis` returns for each order, at the cost of one call)."""
+    if max_order not in (0, 1, 2, 3):
+        raise ValueError(f"max_order: expected 0, 1, 2 or 3, got {max_order}")
+    order = max_order
     z = as_array("z", z, ndim=1)
     h = config.width
     d = z[:, None] - config.centres[None, :]  # [T, N]
@@ -184,12 +197,30 @@ def basis(z: np.ndarray, config: ProMPConfig, order: int = 0) -> np.ndarray:
         psi.append((b[2] - 2 * psi[1] * s[1] - psi[0] * s[2]) / s[0])
     if order >= 3:
         psi.append((b[3] - 3 * psi[2] * s[1] - 3 * psi[1] * s[2] - psi[0] * s[3]) / s[0])
-    return psi[order]
+    return tuple(psi)
+
+
+@lru_cache(maxsize=64)
+def _grid_basis(config: ProMPConfig, n_samples: int, order: int) -> np.ndarray:
+    out = basis(phase(n_samples), config, order)
+    out.setflags(write=False)
+    return out
+
+
+def basis_on_grid(config: ProMPConfig, n_samples: int, order: int = 0) -> np.ndarray:
+    """Psi on the uniform grid of ``n_samples`` phases, shape (T, N): computed once per
+    (config, grid size, order) and shared (a read-only array; copy it to modify)."""
+    if order not in (0, 1, 2, 3):
+        raise ValueError(f"order: expected 0, 1, 2 or 3, got {order}")
+    if int(n_samples) < 1:
+        raise ValueError(f"n_samples: expected >= 1, got {n_samples}")
+    return _grid_basis(config, int(n_samples), int(order))
 
 
 def basis_matrix(config: ProMPConfig, n_samples: int | None = None, order: int = 0) -> np.ndarray:
-    """Phi on the config's uniform phase grid: shape (T, N) with T = ``n_samples`` or config's."""
-    return basis(phase(config.n_samples if n_samples is None else n_samples), config, order)
+    """Phi on the config's uniform phase grid: shape (T, N) with T = ``n_samples`` or config's
+    (cached, read-only: see :func:`basis_on_grid`)."""
+    return basis_on_grid(config, config.n_samples if n_samples is None else n_samples, order)
 
 
 def observation_matrix(z: np.ndarray, config: ProMPConfig, order: int = 0) -> np.ndarray:
@@ -234,15 +265,41 @@ def weights_to_trajectory(
     q : array, shape (B, T, 7) or (T, 7) for a single weight vector
     """
     w, single = _weights_blocks(weights, config)  # [B, 7, N]
-    psi = basis(phase(config.n_samples) if z is None else z, config, order)  # [T, N]
+    psi = basis_on_grid(config, config.n_samples, order) if z is None else basis(z, config, order)  # [T, N]
     q = np.einsum("tn,bjn->btj", psi, w)  # [B, T, 7]
     return q[0] if single else q
+
+
+def trajectory_derivatives(weights: np.ndarray, config: ProMPConfig, z: np.ndarray, max_order: int = 2) -> tuple[np.ndarray, ...]:
+    """q(z) and its phase derivatives up to ``max_order`` from one basis evaluation.
+
+    Parameters
+    ----------
+    weights : array, shape (7 * N,)
+    z : array, shape (T,)
+
+    Returns
+    -------
+    tuple of arrays, each shape (T, 7): ``(q, dq/dz, ...)``
+    """
+    w, single = _weights_blocks(weights, config)
+    if not single:
+        raise ValueError(f"weights: expected one weight vector ({config.n_weights},), got {np.shape(weights)}")
+    return tuple(psi @ w[0].T for psi in basis_derivatives(z, config, max_order))
 
 
 def _ridge_projector(psi: np.ndarray, ridge: float) -> np.ndarray:
     """(lambda I + Psi^T Psi)^-1 Psi^T, shape (N, T)."""
     n = psi.shape[1]
     return np.linalg.solve(ridge * np.eye(n) + psi.T @ psi, psi.T)
+
+
+@lru_cache(maxsize=32)
+def _grid_projector(config: ProMPConfig, n_samples: int) -> np.ndarray:
+    """The ridge projector of the uniform grid of ``n_samples`` phases (cached, read-only)."""
+    out = _ridge_projector(basis_on_grid(config, n_samples), config.ridge)
+    out.setflags(write=False)
+    return out
 
 
 def trajectory_to_weights(trajectory: np.ndarray, config: ProMPConfig) -> np.ndarray:
@@ -264,7 +321,7 @@ def trajectory_to_weights(trajectory: np.ndarray, config: ProMPConfig) -> np.nda
         raise ValueError(f"trajectory: expected {config.n_joints} joint columns, got {q3.shape[2]}")
     if q3.shape[1] < 2:
         raise ValueError(f"trajectory: expected at least 2 samples, got {q3.shape[1]}")
-    proj = _ridge_projector(basis(phase(q3.shape[1]), config), config.ridge)  # [N, T]
+    proj = _grid_projector(config, q3.shape[1])  # [N, T]
     w = np.einsum("nt,btj->bjn", proj, q3).reshape(len(q3), config.n_weights)
     return w[0] if single else w
 
