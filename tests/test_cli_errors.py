@@ -127,3 +127,26 @@ def test_usage_errors_exit_2_with_one_line(args, needle):
     assert res.exit_code == 2, res.output
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], res.stderr
+
+
+@pytest.mark.parametrize("name", ["plan", "verify-plan"])
+def test_plan_and_verify_plan_help_and_readme_synopsis_match_their_options(name):
+    import re
+
+    import typer.main
+
+    cmd = typer.main.get_command(app).commands[name]
+    own = {o for p in cmd.params for o in getattr(p, "opts", []) + getattr(p, "secondary_opts", [])
+           if o.startswith("--")}
+    for p in cmd.params:
+        if getattr(p, "help", None) is not None or p.param_type_name == "option":
+            assert p.help and len(p.help) > 10, f"{name} {p.opts[0]}: no help"
+    block = (Path(__file__).resolve().parent.parent / "README.md").read_text().split("## The command line", 1)[1]
+    block = block.split("```", 2)[1]
+    mine = [c for c in block.split("deepmp-edge ")[1:] if c.startswith(name + " ")]
+    assert mine, f"README synopsis lacks {name}"
+    opts = set(re.findall(r"(?<![\w-])(--[a-z][a-z-]*)", " ".join(mine)))
+    assert opts <= own, opts - own
+    assert own - {"--help"} <= opts, f"README synopsis of {name} misses {sorted(own - {'--help'} - opts)}"
+    res = runner.invoke(app, [name, "--help"], terminal_width=200)
+    assert res.exit_code == 0 and f"Example: deepmp-edge {name}" in res.output

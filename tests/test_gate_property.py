@@ -152,6 +152,7 @@ def mutants(draw, plan):
 def test_the_gate_never_accepts_an_unsafe_mutant(base, tmp_path):
     scene, plan = base
     seen = {"accepted": 0, "refused": 0}
+    by_kind: dict = {}
 
     @settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
     @given(m=mutants(plan))
@@ -163,7 +164,11 @@ def test_the_gate_never_accepts_an_unsafe_mutant(base, tmp_path):
         res = gate_plan_file(path, scene, CFG)
         bad = independent_violations(t, q, qd, qdd)
         seen["accepted" if res.passed else "refused"] += 1
+        k = by_kind.setdefault(kind, [0, 0, 0])  # accepted, refused, unsafe by the checker
+        k[0 if res.passed else 1] += 1
+        k[2] += bool(bad)
         assert not (res.passed and bad), f"gate accepted an unsafe {kind} mutant: {bad}"
 
     run()
+    print(f"\ngate fuzz: {sum(seen.values())} cases, {seen}; per kind [accepted, refused, unsafe]: {by_kind}")
     assert seen["refused"] > 0 and seen["accepted"] > 0, seen  # both verdicts exercised
