@@ -60,6 +60,9 @@ PENDING: dict[tuple[str, str], str] = {}
 PENDING_CYCLE_EDGES: dict[tuple[str, str], str] = {
     (f"deepmp_edge.cli.{m}", "deepmp_edge.cli"): "issue 13 (A): commands import `fail`/EXIT_* from cli/__init__"
     for m in ("bench", "dataset", "zoo")
+} | {
+    ("deepmp_edge.safety.plan_io", "deepmp_edge.safety.plan_bag"):
+        "A: read_plan imports plan_bag lazily, plan_bag imports plan_io (validate_plan_dict, PlanFormatError)",
 }
 
 
@@ -212,3 +215,28 @@ def test_the_checker_sees_imports_inside_functions_and_resolves_submodules():
     assert found == [("deepmp_edge.core.promp", 2), ("deepmp_edge.planning.planner", 4),
                      ("deepmp_edge.safety.scene", 5)]
     assert [layer(t) in ALLOWED["safety"] for t, _ in found] == [True, False, True]
+
+
+#: Modules whose import means touching the file system or a runtime session.
+IO_MODULES = {"os", "io", "pathlib", "shutil", "tempfile", "glob", "pickle", "onnxruntime", "importlib.metadata",
+              "importlib.resources"}
+#: core modules allowed some I/O, and why.
+CORE_IO = {"deepmp_edge.core.robot": "load_panda reads the Panda URDF shipped by example-robot-data"}
+
+
+def test_core_does_no_io():
+    found = {}
+    for name, path in modules().items():
+        if layer(name) != "core":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module] if isinstance(node, ast.ImportFrom) and node.module else [])
+            hits = [n for n in names if n in IO_MODULES or n.split(".")[0] in IO_MODULES - {"importlib"}]
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "open":
+                hits.append("open()")
+            for h in hits:
+                found.setdefault(name, []).append(f"{path.relative_to(ROOT)}:{node.lineno}: {h}")
+    bad = [w for m, where in found.items() if m not in CORE_IO for w in where]
+    assert not bad, "core does no I/O (files belong in deepmp_edge.io):\n" + "\n".join(bad)
+    assert set(CORE_IO) <= set(found), f"no longer doing I/O, remove from CORE_IO: {set(CORE_IO) - set(found)}"
