@@ -120,19 +120,28 @@ def run_mutmut(jobs: int, nice: int, patterns: list[str]) -> float:
     return time.time() - t0
 
 
-def collect() -> tuple[dict, dict]:
+def collect(patterns: list[str]) -> tuple[dict, dict]:
+    """Status of every mutant in scope (name globs; all when empty) that the run checked, and the
+    diff of each one not killed."""
+    import fnmatch
+
     mutmut = str(Path(sys.executable).with_name("mutmut"))
     out = sh([mutmut, "results", "--all", "true"], STAGE).stdout
     status = {}
     for line in out.splitlines():
         m = re.match(r"\s+(\S+): (.+)$", line)
-        if m:
+        if m and m.group(2).strip() != "not checked" and (
+                not patterns or any(fnmatch.fnmatch(m.group(1), p) for p in patterns)):
             status[m.group(1)] = m.group(2).strip()
     diffs = {}
     for name, st in status.items():
-        if st != "killed":
+        if st not in DETECTED:
             diffs[name] = sh([mutmut, "show", name], STAGE, check=False).stdout
     return status, diffs
+
+
+#: mutmut outcomes that count as killed (a timeout: the mutant made the tests hang or crawl).
+DETECTED = ("killed", "timeout")
 
 
 def _file_of(name: str) -> str:
@@ -144,37 +153,51 @@ def _mutated_line(diff: str) -> str:
     return plus[0] if plus else ""
 
 
-def fuzz_counts() -> list[tuple[str, str, str]]:
-    """(test, hypothesis cases, outcome) of each property-based test."""
+FUZZ_OUT = STAGE.parent / "fuzz-output.txt"
+
+
+def run_fuzz() -> None:
+    """Run the property-based tests with hypothesis statistics (working tree), output kept."""
     res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--hypothesis-show-statistics",
                           *FUZZ_TESTS], cwd=ROOT, text=True, capture_output=True)
+    FUZZ_OUT.parent.mkdir(parents=True, exist_ok=True)
+    FUZZ_OUT.write_text(f"# {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, commit {commit_of_head()} "
+                        f"(working tree), exit {res.returncode}\n" + res.stdout + res.stderr)
+
+
+def fuzz_counts() -> list[tuple[str, str, str]]:
+    """(test, hypothesis cases, note) of each property-based test, from the last ``run_fuzz``."""
+    if not FUZZ_OUT.exists():
+        return []
+    text = FUZZ_OUT.read_text()
     rows, test = [], None
-    for line in res.stdout.splitlines():
+    for line in text.splitlines():
         m = re.match(r"^(tests/\S+::\S+):", line.strip())
         if m:
             test = m.group(1)
         m = re.search(r"(\d+) passing examples?, (\d+) failing examples?, (\d+) invalid", line)
         if m and test and "generate phase" in line:
-            rows.append((test, f"{m.group(1)} passing, {m.group(2)} failing, {m.group(3)} invalid", ""))
-    tail = res.stdout.strip().splitlines()[-1] if res.stdout.strip() else res.stderr.strip()[-200:]
-    return rows + [("(pytest)", tail, f"exit {res.returncode}")]
+            rows.append((test, f"{m.group(1)} passing, {m.group(2)} failing, {m.group(3)} invalid", "generate phase"))
+    summary = [ln for ln in text.splitlines() if re.search(r"\d+ (passed|failed)", ln)]
+    rows.append(("(pytest summary)", summary[-1].strip("= ") if summary else "?", text.splitlines()[0].lstrip("# ")))
+    return rows
 
 
 def write(files, tests, jobs, seconds, status, diffs, commit, fuzz, scope, disabled) -> None:
     counts: dict[str, int] = {}
     for st in status.values():
         counts[st] = counts.get(st, 0) + 1
-    survivors = {n: s for n, s in status.items() if s != "killed"}
+    survivors = {n: s for n, s in status.items() if s not in DETECTED}
     equivalent = {n: EQUIVALENT.get((_file_of(n), _mutated_line(diffs.get(n, "")))) for n in survivors}
     n_eq = sum(1 for r in equivalent.values() if r)
-    killed = counts.get("killed", 0)
+    killed = sum(counts.get(k, 0) for k in DETECTED)
     denom = len(status) - n_eq
     score = 100.0 * killed / denom if denom else float("nan")
     per_file: dict[str, list[int]] = {}
     for n, st in status.items():
         k = per_file.setdefault(_file_of(n), [0, 0, 0])
         k[0] += 1
-        k[1] += st == "killed"
+        k[1] += st in DETECTED
         k[2] += bool(equivalent.get(n))
     lines = [
         "# Mutation testing of the safety stage (issue 16)", "",
@@ -184,7 +207,8 @@ def write(files, tests, jobs, seconds, status, diffs, commit, fuzz, scope, disab
         f"{jobs} workers, {seconds / 60:.0f} min wall (2 shared cores, nice).", "",
         f"**Scope:** `safety/` files {', '.join(f'`{f}`' for f in files)}; mutants: {scope}; tests "
         f"{', '.join(f'`{t}`' for t in tests)}; mutation types not generated: {', '.join(disabled) or 'none'}.", "",
-        f"**Score:** {killed} killed / ({len(status)} mutants - {n_eq} equivalent) = **{score:.1f} %**; "
+        f"**Score:** {killed} killed (timeouts included) / ({len(status)} mutants checked - {n_eq} equivalent) = "
+        f"**{score:.1f} %**; "
         + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())), "",
         "| file | mutants | killed | equivalent | score |", "|---|---:|---:|---:|---:|",
     ]
@@ -209,26 +233,37 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--files", nargs="+", default=list(DEFAULT_FILES), help="files of safety/ to mutate")
     ap.add_argument("--tests", nargs="+", default=list(DEFAULT_TESTS), help="the test subset")
     ap.add_argument("--mutants", nargs="+", default=[],
-                    help="mutmut name globs to run, e.g. 'deepmp_edge.safety.verify.x_verify_plan__mutmut_*' (default all)")
+                    help="mutmut names or globs to run, e.g. 'deepmp_edge.safety.verify.x_verify_plan__mutmut_*' "
+                         "(default all); a sample: --mutants $(cat benchmarks/results/mutation-sample.txt)")
     ap.add_argument("--disable", nargs="*", default=list(DISABLED_TYPES), help="mutmut mutation types not generated")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--nice", type=int, default=15)
-    ap.add_argument("--fuzz", action="store_true", help="also record the hypothesis case counts")
+    ap.add_argument("--fuzz", action="store_true", help="also run the property tests and record their case counts")
+    ap.add_argument("--fuzz-only", action="store_true", help="only run the property tests (output kept for the report)")
     ap.add_argument("--report-only", action="store_true", help="rewrite the report from the last run's stage")
     a = ap.parse_args(argv)
+    if a.fuzz_only:
+        run_fuzz()
+        print(FUZZ_OUT.read_text()[-2000:])
+        return
     info = STAGE.parent / "run-info.txt"  # commit and wall time of the staged run
     if not a.report_only:
         commit = commit_of_head()
         stage(a.files, a.tests, a.disable)
         seconds = run_mutmut(a.jobs, a.nice, a.mutants)
         (STAGE.parent / "run-scope.txt").write_text(" ".join(a.mutants) or "all mutants of the files")
+        (STAGE.parent / "run-scope-desc.txt").unlink(missing_ok=True)
         info.write_text(f"{commit} {seconds:.0f}\n")
     commit, secs = info.read_text().split()
     seconds = float(secs)
-    status, diffs = collect()
-    fuzz = fuzz_counts() if a.fuzz else []
     scope_file = STAGE.parent / "run-scope.txt"
-    scope = scope_file.read_text() if scope_file.exists() else "all mutants of the files"
+    patterns = scope_file.read_text().split() if scope_file.exists() and scope_file.read_text().startswith("deepmp") else []
+    status, diffs = collect(patterns)
+    if a.fuzz:
+        run_fuzz()
+    fuzz = fuzz_counts()
+    desc = STAGE.parent / "run-scope-desc.txt"  # a human description of a long name list
+    scope = desc.read_text().strip() if desc.exists() else " ".join(patterns) or "all mutants of the files"
     write(a.files, a.tests, a.jobs, seconds, status, diffs, commit, fuzz, f"`{scope}`", a.disable)
     print(RESULT.read_text().split("## Surviving")[0])
 

@@ -34,6 +34,8 @@ transfer contact windows                IndentationRefusal          contact.rtp_
 self-collision                          CollisionRefusal            collision.self                            test_self_collision
 plan duration <= max_duration           RetimingRefusal             retime.feasible ("max_duration")          test_retime_duration
 1 kHz jerk after retiming               RetimingRefusal             retime.feasible ("jerk limit")            test_retime_jerk
+1 kHz acceleration after retiming       RetimingRefusal             retime.feasible ("acceleration limit")    test_retime_acceleration
+contact-speed caps (1 kHz re-measure)   RetimingRefusal             retime.feasible ("contact_speed limit")   test_retime_contact_speed
 verify: 1 ms sample period              VerificationRefusal         verify.sample_period                      test_verify_sample_period
 verify: q(0) = start state              VerificationRefusal         verify.start_state                        test_verify_start_state
 verify: position limits                 VerificationRefusal         verify.position                           test_verify_position
@@ -57,10 +59,10 @@ after the wrong kind. The ``_penetration`` / ``_refused`` tests pin what still h
 real collision is refused by some ``verify.collision.*`` check); the strict xfails turn red
 (XPASS) once the bug is fixed, and their marks must then go.
 
-Not reached by a single-fault input (stated, not hidden): stage 4's velocity, acceleration and
-contact-speed re-measurements and "TOPP-RA returned None" (TOPP-RA is given those very
-constraints, scaled down, so only the jerk and the duration can fail after it; the independent
-stage-6 velocity and acceleration checks are pinned above). The verify-plan gate's own rules
+Not reached by a single-fault input (stated, not hidden): stage 4's velocity re-measurement
+(full velocity scale with every other limit out of the way still leaves 0.7 of the limit) and
+"TOPP-RA returned None"; the independent stage-6 velocity check is pinned above. The slow
+approach itself (the cap near the skin) is asserted in ``tests/test_safety_pipeline.py``. The verify-plan gate's own rules
 (file bounds, recorded config, written derivatives) are in ``tests/test_gate_rules.py``.
 """
 
@@ -484,6 +486,28 @@ def test_retime_duration(scene, reach_w, base_plan):
     exc = refusal(RetimingRefusal, make_safe, reach_w, HOME, scene, "rtp", SAFETY.with_(max_duration=limit), RTP)
     assert failed(exc.report) == {"retime.feasible"} and "max_duration" in str(exc)
     accepted(make_safe(reach_w, HOME, scene, "rtp", SAFETY.with_(max_duration=base_plan.duration + 0.5), RTP))
+
+
+def test_retime_contact_speed(scene, reach_w):
+    """TOPP-RA given the full contact-speed cap (factor 1) and one attempt: the jerk filter then
+    overshoots the cap and the 1 kHz re-measurement refuses; a second attempt (halved scales)
+    recovers, as the default three do with the default factor."""
+    one = SAFETY.with_(speed_cap_factor=1.0, retime_attempts=1)
+    exc = refusal(RetimingRefusal, make_safe, reach_w, HOME, scene, "rtp", one, RTP)
+    assert failed(exc.report) == {"retime.feasible"} and "contact_speed limit" in str(exc)
+    plan = make_safe(reach_w, HOME, scene, "rtp", one.with_(retime_attempts=2), RTP)
+    accepted(plan)
+    assert "attempt 2" in plan.report.check("retime.duration").detail
+
+
+def test_retime_acceleration(scene, reach_w):
+    """Full velocity and acceleration scales, contact-speed caps out of the way, one attempt: the
+    filtered time law overshoots the acceleration limit (5 %); with a second attempt it passes."""
+    one = SAFETY.with_(velocity_scale=1.0, acceleration_scale=1.0, speed_cap_factor=1.0, free_speed=5.0,
+                       approach_speed=5.0, retime_attempts=1)
+    exc = refusal(RetimingRefusal, make_safe, reach_w, HOME, scene, "rtp", one, RTP)
+    assert failed(exc.report) == {"retime.feasible"} and "acceleration limit" in str(exc)
+    accepted(make_safe(reach_w, HOME, scene, "rtp", one.with_(retime_attempts=2), RTP))
 
 
 def test_retime_jerk(scene, reach_w):
