@@ -41,6 +41,7 @@ __all__ = [
     "load_manifest",
     "load_model",
     "load_golden",
+    "session_options",
     "verify_model",
     "embedded_card",
 ]
@@ -168,6 +169,34 @@ def _checked_file(zoo_dir: Path, name: str, expected: str) -> Path:
     return path
 
 
+def session_options(threads: int | None = None):
+    """onnxruntime options for the robot PC (a few cores shared with the safety stage).
+
+    Graph optimisation ALL (constant folding, Conv+BN/activation fusion, layout transforms), one
+    sequential inter-op thread, ``threads`` intra-op threads (onnxruntime's default, one per
+    physical core, when None), no spin-waiting between operators (an idle spinning thread takes
+    a core the safety stage needs; measured on 2 loaded cores it was slower, not faster),
+    denormals flushed to zero, the CPU memory arena and memory-pattern planning on (every call
+    has the same shapes, so buffers are planned once and reused).
+    """
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.inter_op_num_threads = 1
+    if threads is not None:
+        if int(threads) < 1:
+            raise ZooError(f"threads: expected >= 1, got {threads}")
+        opts.intra_op_num_threads = int(threads)
+    opts.enable_cpu_mem_arena = True
+    opts.enable_mem_pattern = True
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+    return opts
+
+
 class ZooModel:
     """One zoo model with its onnxruntime session (created once).
 
@@ -183,13 +212,7 @@ class ZooModel:
         import onnxruntime as ort
 
         self.model_id, self.card, self.path = model_id, card, Path(path)
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.inter_op_num_threads = 1
-        if threads is not None:
-            if int(threads) < 1:
-                raise ZooError(f"threads: expected >= 1, got {threads}")
-            opts.intra_op_num_threads = int(threads)
+        opts = session_options(threads)
         try:
             self.session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own error types for bad graphs
