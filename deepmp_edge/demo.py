@@ -1,10 +1,14 @@
-"""The embedded default (``deepmp-edge demo`` / ``make demo``): simulate, plan, compare with truth.
+"""The embedded default (``deepmp-edge demo`` / ``make demo``): simulate, examine, check against truth.
 
-One RTP scene (a phantom drawn in region A) and one WPP scene (configuration I, the first wedge
-path the safety stage accepts) are rendered by the dataset simulator, written as the robot's camera would deliver them
-(``*-image.png``, ``*-depth.npy``), planned by the zoo model through the safety stage exactly as
-``deepmp-edge plan`` does, and the planned contact point is compared with the scene's ground
-truth. Every number printed is measured in this run.
+One scene (a phantom drawn in region A) is rendered by the dataset simulator and written as the
+robot's camera would deliver it (``exam-image.png``, ``exam-depth.npy``); the whole examination
+(the reach to the nipple, then the seven wedge paths with the transfers between them) is planned
+by the zoo model through conditioning, the safety stage and the task checks exactly as
+``deepmp-edge plan --task exam`` does, and written as one plan file with its picture. What the
+plan does is then measured against the simulator's true phantom (not the depth the planner
+saw): where the finger ends after the reach, how much of each wedge stays in contact with the
+true skin, and how much of the skin the wedges cover. Every number printed is measured in this
+run.
 """
 
 from __future__ import annotations
@@ -31,16 +35,20 @@ def run_demo(out: str | Path, seed: int = 7, model: str = "cnn_residual") -> lis
 
     Raises
     ------
-    OutOfDistribution, safety.PlanRefused : if the planner refuses a simulated scene (reported,
-        not hidden: the demo then fails).
+    Refusal : if the planner refuses the simulated scene (reported, not hidden: the demo then
+        fails with the reason)
     """
-    from deepmp_edge.sim.demonstrations import RTP_REGIONS, WPP_ANGLES, wpp_end_radius, wpp_phantom
-    from deepmp_edge.sim.render import render_scene
-    from deepmp_edge.sim.phantom import Phantom, surface_point
+    import time
+
     from deepmp_edge.io.inputs import read_depth, read_image
+    from deepmp_edge.planning.exam import plan_exam
     from deepmp_edge.planning.plan_file import write_plans
     from deepmp_edge.planning.planner import Planner
     from deepmp_edge.planning.plot import plot_plan
+    from deepmp_edge.sim.demonstrations import RTP_REGIONS
+    from deepmp_edge.sim.phantom import Phantom
+    from deepmp_edge.sim.render import render_scene
+    from deepmp_edge.sim.truth import true_contact_target, wedge_truth
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -49,63 +57,39 @@ def run_demo(out: str | Path, seed: int = 7, model: str = "cnn_residual") -> lis
     intr = planner.intrinsics("rtp")
     lines = [f"deepmp-edge demo: model {model}, seed {seed}, output in {out}/"]
 
-    # RTP: home -> nipple, phantom somewhere in region A
     reg = RTP_REGIONS["A"]
     r, a = 0.6 * reg.radius * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
     phantom = Phantom(reg.centre[0] + r * np.cos(a), reg.centre[1] + r * np.sin(a), rng.uniform(-np.pi, np.pi))
     rgb, depth = render_scene(phantom, rng)
-    img_path, depth_path = _save_inputs(out, "rtp", rgb, depth)
+    img_path, depth_path = _save_inputs(out, "exam", rgb, depth)
     img, dep = read_image(img_path, intr), read_depth(depth_path, intr)
-    rtp = planner.plan(img, dep, task="rtp")
-    write_plans(out / "plan-rtp.json", [rtp])
-    plot_plan(out / "plan-rtp.png", img, [rtp])
-    err = 1000 * np.linalg.norm(rtp.contact_end - phantom.nipple)
+    t0 = time.perf_counter()
+    exam = plan_exam(planner, img, dep, allow_partial=True)
+    dt = time.perf_counter() - t0
+    write_plans(out / "plan-exam.json", exam.segments, exam.skipped, exam=exam.summary())
+    plot_plan(out / "plan-exam.png", img, exam.segments, depth=dep)
+    rtp = exam.segments[0]
+    goal = true_contact_target(phantom, phantom.nipple[:2], planner.config.indentation)
+    duration = sum(s.duration for s in exam.segments)
     lines += [
-        f"RTP  phantom at ({phantom.x:.3f}, {phantom.y:.3f}) m, yaw {phantom.yaw:+.2f} rad (region A)",
-        f"     safe plan: {rtp.duration:.2f} s, {len(rtp.safe.t)} points at 1 kHz, "
+        f"scene: phantom at ({phantom.x:.3f}, {phantom.y:.3f}) m, yaw {phantom.yaw:+.2f} rad (region A)",
+        f"exam:  {len(exam.segments)} segments, {duration:.1f} s at 1 kHz, planned in {dt:.1f} s; "
         f"OOD score {rtp.ood_score:.4f} (threshold {rtp.ood_threshold:.4f})",
-        f"     contact point {err:.1f} mm from the true nipple "
-        f"(model test AveED: {_card_ed(planner, 'rtp')})",
-        f"     -> {out / 'plan-rtp.json'}, {out / 'plan-rtp.png'}",
+        f"reach: the tactile patch ends {1000 * np.linalg.norm(rtp.contact_end - goal):.1f} mm from the true "
+        f"nipple pressed {1000 * planner.config.indentation:.0f} mm into the true skin "
+        f"(raw model test AveED: {_card_ed(planner, 'rtp')})",
     ]
-
-    # WPP: configuration I; the first wedge path (1..7, targets from the detected nipple) that
-    # the safety stage accepts; the refused ones are reported with their reasons
-    from deepmp_edge import safety
-
-    from deepmp_edge.planning.planner import SurfaceRefusal
-    from deepmp_edge.core.robot import IKError
-
-    ph = wpp_phantom("I")
-    rgb, depth = render_scene(ph, rng)
-    img_path, depth_path = _save_inputs(out, "wpp", rgb, depth)
-    img, dep = read_image(img_path, intr), read_depth(depth_path, intr)
-    refused: list[str] = []
-    wpp = None
-    for path in range(1, len(WPP_ANGLES) + 1):
-        try:
-            wpp = planner.plan(img, dep, task="wpp", path=path)
-            break
-        except (safety.PlanRefused, SurfaceRefusal, IKError) as exc:
-            refused.append(f"     path {path} refused: {exc}")
-    lines.append("WPP  configuration I, wedge paths from the detected nipple")
-    lines += refused
-    if wpp is None:
-        lines.append("     no wedge path was accepted by the safety stage (nothing written)")
-        return lines
-    write_plans(out / "plan-wpp.json", [wpp])
-    plot_plan(out / "plan-wpp.png", img, [wpp])
-    theta = ph.yaw + float(WPP_ANGLES[path - 1])
-    rho = wpp_end_radius(ph, theta)
-    truth = surface_point(ph, ph.x + rho * np.cos(theta), ph.y + rho * np.sin(theta))
-    err = 1000 * np.linalg.norm(wpp.contact_end - truth)
+    for w in exam.wedges:
+        m = wedge_truth(phantom, w.safe.q, planner.config.indentation)
+        lines.append(f"wedge: {m['length_mm']:.0f} mm long towards {np.degrees(m['theta']):+.0f} deg, "
+                     f"{100 * m['contact_fraction']:.0f} % of it in contact with the true skin, ending "
+                     f"{m['end_mm']:.1f} mm from the ideal wedge end")
+    for s in exam.skipped:
+        lines.append(f"wedge path {s['path']} left out: {s['reason']}")
     lines += [
-        f"     path {path}: safe plan {wpp.duration:.2f} s, {len(wpp.safe.t)} points, "
-        f"OOD score {wpp.ood_score:.4f} (threshold {wpp.ood_threshold:.4f}), "
-        f"model {1000 * wpp.surface_correction:.0f} mm off the skin before surface following",
-        f"     end point {err:.1f} mm from the ideal terminal point "
-        f"(model test AveED: {_card_ed(planner, 'wpp')})",
-        f"     -> {out / 'plan-wpp.json'}, {out / 'plan-wpp.png'}",
+        f"exam:  {len(exam.wedges)} of 7 wedge paths, {100 * exam.coverage:.0f} % of the skin within 10 mm of a "
+        f"palpated path",
+        f"       -> {out / 'plan-exam.json'}, {out / 'plan-exam.png'}",
     ]
     return lines
 

@@ -1,7 +1,10 @@
 """Task success on unseen scenes: does a safe plan actually palpate? (``deepmp-edge bench task``)
 
-Scenes are drawn fresh from a seed (phantom anywhere in the RTP regions A-D, any yaw), rendered
-by the simulator and planned through the public API exactly as ``deepmp-edge plan`` does. What
+Scenes are drawn fresh from a seed, rendered by the simulator and planned through the public API
+exactly as ``deepmp-edge plan`` does: reach scenes put the phantom anywhere in the RTP regions
+A-D at any yaw (the RTP models' domain); exam scenes take one of the WPP configurations I-IV
+moved up to 15 mm and turned up to 0.15 rad (the WPP models were trained on those four poses
+only: elsewhere their predictions are refused as disagreeing with the measurement). What
 the plan does is then measured INDEPENDENTLY of the planner, against the simulator's true
 phantom (its analytic surface, not the depth the planner saw):
 
@@ -49,6 +52,19 @@ def bootstrap_ci(values: np.ndarray, stat, n: int = 2000, seed: int = 0) -> tupl
     return float(stat(v)), float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))
 
 
+def _exam_scene(rng: np.random.Generator):
+    """A scene of the WPP models' domain: one of the dataset's configurations I-IV, moved up to
+    15 mm and turned up to 0.15 rad, freshly rendered (noise, lighting)."""
+    from deepmp_edge.sim.demonstrations import WPP_CONFIGURATIONS
+    from deepmp_edge.sim.phantom import Phantom
+    from deepmp_edge.sim.render import render_scene
+
+    x, y, yaw = list(WPP_CONFIGURATIONS.values())[int(rng.integers(0, 4))]
+    ph = Phantom(x + rng.uniform(-0.015, 0.015), y + rng.uniform(-0.015, 0.015), yaw + rng.uniform(-0.15, 0.15))
+    rgb, depth = render_scene(ph, rng)
+    return ph, rgb, depth
+
+
 def _scene(rng: np.random.Generator):
     from deepmp_edge.sim.demonstrations import RTP_REGIONS
     from deepmp_edge.sim.phantom import Phantom
@@ -61,45 +77,13 @@ def _scene(rng: np.random.Generator):
     return ph, rgb, depth
 
 
-def _true_depth(ph, p: np.ndarray) -> np.ndarray:
-    """Depth of points (P, 3) into the TRUE skin along its normal (patch scale), metres."""
-    from deepmp_edge.sim.phantom import patch_normal, surface_height
-
-    h = surface_height(ph, p[:, 0], p[:, 1])
-    n = patch_normal(ph, p[:, 0], p[:, 1])
-    return (h - p[:, 2]) * n[:, 2]
-
-
-def _true_contact_target(ph, xy: np.ndarray, indentation: float) -> np.ndarray:
-    from deepmp_edge.sim.phantom import patch_normal, surface_height
-
-    x, y = np.array([xy[0]]), np.array([xy[1]])
-    skin = np.array([xy[0], xy[1], float(surface_height(ph, x, y)[0])])
-    return skin - indentation * patch_normal(ph, x, y)[0]
-
-
-def _wedge_metrics(ph, wedge, indentation: float) -> dict:
-    from deepmp_edge.core.robot import forward_kinematics
-    from deepmp_edge.sim.demonstrations import wpp_end_radius
-
-    p = forward_kinematics(wedge.safe.q[::10])[0]
-    d = _true_depth(ph, p)
-    touching = (d >= 0.0005) & (d <= 0.008)
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    frac = float((seg * (touching[1:] & touching[:-1])).sum() / max(seg.sum(), 1e-12))
-    theta = float(np.arctan2(p[-1, 1] - ph.nipple[1], p[-1, 0] - ph.nipple[0]))
-    rho = wpp_end_radius(ph, theta)
-    ideal = _true_contact_target(ph, ph.nipple[:2] + rho * np.array([np.cos(theta), np.sin(theta)]), indentation)
-    return {"end_mm": 1000 * float(np.linalg.norm(p[-1] - ideal)), "contact_fraction": frac,
-            "length_mm": 1000 * float(seg.sum()), "theta": theta}
-
-
 def run_task(opts: TaskOptions, log=print) -> dict:
     """Run the benchmark; returns a JSON-able dict (see the module docstring)."""
     from deepmp_edge.core.errors import Refusal
     from deepmp_edge.planning.exam import plan_exam
     from deepmp_edge.planning.planner import Planner
     from deepmp_edge.sim.phantom import surface_height
+    from deepmp_edge.sim.truth import CONTACT_RANGE, true_contact_target, true_depth, wedge_truth
 
     planner = Planner(model=opts.model, threads=opts.threads)
     ind = planner.config.indentation
@@ -107,7 +91,7 @@ def run_task(opts: TaskOptions, log=print) -> dict:
     rtp = {"conditioned": [], "raw": [], "refused": [], "raw_refused": [], "in_contact": []}
     for i in range(opts.rtp):
         ph, rgb, depth = _scene(rng)
-        goal = _true_contact_target(ph, ph.nipple[:2], ind)
+        goal = true_contact_target(ph, ph.nipple[:2], ind)
         for mode in ("conditioned", "raw"):
             try:
                 plan = planner.plan(rgb, depth, "rtp", conditioning=mode == "conditioned")
@@ -116,11 +100,11 @@ def run_task(opts: TaskOptions, log=print) -> dict:
                 continue
             rtp[mode].append(1000 * float(np.linalg.norm(plan.contact_end - goal)))
             if mode == "conditioned":
-                rtp["in_contact"].append(float(_true_depth(ph, plan.contact_end[None])[0]) >= 0.0005)
+                rtp["in_contact"].append(float(true_depth(ph, plan.contact_end[None])[0]) >= CONTACT_RANGE[0])
         log(f"rtp {i + 1}/{opts.rtp}: conditioned {len(rtp['conditioned'])} ok, raw {len(rtp['raw'])} ok")
     wedges, exams = [], []
     for i in range(opts.exams):
-        ph, rgb, depth = _scene(rng)
+        ph, rgb, depth = _exam_scene(rng)
         t0 = time.perf_counter()
         try:
             exam = plan_exam(planner, rgb, depth, allow_partial=True)
@@ -130,7 +114,7 @@ def run_task(opts: TaskOptions, log=print) -> dict:
             continue
         dt = time.perf_counter() - t0
         for w in exam.wedges:
-            m = _wedge_metrics(ph, w, ind)
+            m = wedge_truth(ph, w.safe.q, ind)
             m["accepted"] = True
             m["start_offset_rad"] = float(np.max(np.abs(w.safe.q[0] - w.safe.report.start_state)))
             wedges.append(m)

@@ -72,13 +72,16 @@ def transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config: Pla
                         n_samples: int = 150, lift: float = 0.15) -> np.ndarray:
     """Joint trajectory between two contacts on the skin: lift off, travel hovering, come down.
 
-    Over the first ``lift`` of the path the finger rises ``hover`` along the vertical where it
+    Over the first ``lift`` of the path the finger rises ``hover`` (plus up to 6 cm when the wrist
+    turns by up to half a turn, since a turning finger sweeps its body) along the vertical where it
     is; in the middle the contact point travels along the straight plan-view line between the
     two contacts, ``hover`` above the higher of that line and the skin, while the finger's
     orientation turns from the start's to the goal's along the geodesic; over the last ``lift``
     it comes down. So it touches the skin only at both ends (the 'transfer' contact rule) and
     never turns the wrist while touching. 6-DoF IK solves ``transfer_knots`` knots, each seeded
-    by the previous one and pulled towards the straight joint path; the joints are linear
+    by the previous one and pulled towards the straight joint path (where the interpolated
+    orientation is out of the wrist's reach, position-only IK near the straight joint path: the
+    finger is off the skin there, and the safety stage checks it); the joints are linear
     between knots on a uniform phase (the safety stage's retiming sets the time law).
 
     Returns
@@ -95,14 +98,24 @@ def transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config: Pla
     xy = p0[None, :2] + m[:, None] * (p1[:2] - p0[:2])
     skin = np.asarray(scene.surface_height(xy), dtype=float)
     z_line = p0[2] + m * (p1[2] - p0[2])  # keeps the contacts' own indentation at both ends
-    z = z_line + up * (np.clip(skin - z_line, 0.0, None) + config.hover)
     turn = pin.log3(r0.T @ r1)
+    # a large turn of the wrist sweeps the finger's body: hover higher (up to 6 cm more for a half turn)
+    hover = config.hover + 0.06 * min(1.0, float(np.linalg.norm(turn)) / np.pi)
+    z = z_line + up * (np.clip(skin - z_line, 0.0, None) + hover)
     knots = [np.asarray(q_from, dtype=float)]
     for i in range(1, k - 1):
         rot = r0 @ pin.exp3(m[i] * turn)
+        p = np.array([xy[i, 0], xy[i, 1], z[i]])
         seed = knots[-1] + (q_to - q_from) * (m[i] - m[i - 1])
-        knots.append(inverse_kinematics(np.array([xy[i, 0], xy[i, 1], z[i]]), rotation=rot, q0=seed,
-                                        rest_gain=config.rest_gain))
+        try:
+            knots.append(inverse_kinematics(p, rotation=rot, q0=seed, rest_gain=config.rest_gain))
+        except IKError:  # the interpolated orientation is out of reach: keep the finger's axis only,
+            try:  # then only the point, the wrist following the straight joint path (null-space pull)
+                knots.append(inverse_kinematics(p, axis=rot[:, 2], q0=seed, rest_gain=config.rest_gain,
+                                                max_iter=600))
+            except IKError:
+                knots.append(inverse_kinematics(p, q0=q_from + m[i] * (q_to - q_from),
+                                                rest_gain=config.rest_gain, max_iter=600))
     knots.append(np.asarray(q_to, dtype=float))
     knots = np.array(knots)  # [K, 7]
     s = np.linspace(0.0, k - 1, n_samples)
@@ -112,7 +125,8 @@ def transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config: Pla
 def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: safety.SafetyConfig,
                   config: PlanningConfig) -> Plan:
     """A verified geometric segment between two contacts (no model)."""
-    cfg = ProMPConfig.for_task("wpp")
+    base = ProMPConfig.for_task("wpp")  # in the wedges' fine basis: 10 functions cannot follow lift-travel-lower
+    cfg = base.with_(n_basis=config.wedge_basis, width=base.width * ((base.n_basis - 1) / (config.wedge_basis - 1)) ** 2)
     back = transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples)
     cov = np.eye(cfg.n_weights) * 1e-4
     safe = safety.make_safe(back, q_from, scene, "transfer", safety_config, promp_config=cfg, weight_cov=cov)
