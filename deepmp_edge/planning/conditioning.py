@@ -53,12 +53,14 @@ class ConditioningStep:
 
 
 def prior_covariance(card_cov: np.ndarray | None, config: ProMPConfig, floor_std: float,
-                     length: float) -> np.ndarray:
+                     length: float, nugget: float = 0.1) -> np.ndarray:
     """Regularised weight covariance: the card's plus a smooth per-joint kernel.
 
-    ``Sigma = Sigma_card + floor_std^2 * blockdiag_j(K)`` with ``K_ik = exp(-(c_i - c_k)^2 / (2 l^2))``
-    over the basis centres ``c`` (phase units), so it is positive definite and correlates
-    neighbouring weights.
+    ``Sigma = Sigma_card + floor_std^2 * blockdiag_j(K + nugget I)`` with
+    ``K_ik = exp(-(c_i - c_k)^2 / (2 l^2))`` over the basis centres ``c`` (phase units): the
+    kernel correlates neighbouring weights (a correction spreads smoothly), the nugget keeps it
+    well conditioned (a Gaussian kernel alone is numerically singular) and leaves every weight
+    some freedom of its own.
 
     Parameters
     ----------
@@ -73,7 +75,7 @@ def prior_covariance(card_cov: np.ndarray | None, config: ProMPConfig, floor_std
     """
     n, j = config.n_basis, config.n_joints
     c = np.linspace(0.0, 1.0, n)
-    k = np.exp(-((c[:, None] - c[None, :]) ** 2) / (2.0 * length**2))  # [N, N]
+    k = np.exp(-((c[:, None] - c[None, :]) ** 2) / (2.0 * length**2)) + nugget * np.eye(n)  # [N, N]
     smooth = np.kron(np.eye(j), k) * floor_std**2  # joint-major blocks [7N, 7N]
     if card_cov is None:
         return smooth
