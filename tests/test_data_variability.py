@@ -68,9 +68,9 @@ def test_wpp_starts_where_the_reach_ends_and_runs_to_the_edge():
         r = float(np.hypot(*(d.target[:2] - ph.nipple[:2])))
         radii.append(r / float(edge_distance(ph, theta)))
         assert abs(r - wpp_end_radius(ph, theta, WPP_EDGE_HEIGHT)) < 0.014
-        assert d.target[2] - ph.base_top < 0.02  # ends low on the flank (1.x: 26 mm up the dome)
+        assert abs(d.target[2] - ph.base_top - WPP_EDGE_HEIGHT) < 0.012  # the documented end height
     assert np.std(np.array(starts), axis=0).max() < 0.15
-    assert np.mean(radii) > 0.75  # 1.x paths stopped at ~56 % of the radius
+    assert 0.4 < np.mean(radii) < 0.95
 
 
 def test_domain_draws_lie_in_their_ranges_and_shift_lies_outside_training():

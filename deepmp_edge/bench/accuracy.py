@@ -33,13 +33,14 @@ from typing import Callable
 import numpy as np
 
 from deepmp_edge.core.camera import D435I, camera_extrinsics
-from deepmp_edge.core.metrics import end_distances_mm, group_metrics
-from deepmp_edge.core.preprocess import image_tensor, point_cloud, resize_image, target_tensor
+from deepmp_edge.core.metrics import end_distances_mm, group_metrics, squared_errors
+from deepmp_edge.core.preprocess import image_tensor, point_cloud, resize_image, target_encoding_of, target_tensor
 from deepmp_edge.core.promp import ProMPConfig, fit_weights, trajectory_to_weights, weights_to_trajectory
 from deepmp_edge.core.robot import HOME
 from deepmp_edge.core.splits import Split, make_split
 from deepmp_edge.io.zoo import TASK_DATASET, TASK_MODELS, ZooError, load_model
 from deepmp_edge.bench import baselines as bl
+from deepmp_edge.bench import stats
 from deepmp_edge.bench.tables import markdown_table, zoo_cards
 from deepmp_edge.core.paper import PAPER_NAMES, PAPER_SOURCE, PAPER_TABLE1, PAPER_TABLE2, RTP_GROUPS, WPP_GROUPS
 
@@ -77,6 +78,9 @@ class AccuracyOptions:
     safety_samples: int | None = 48
     threads: int | None = None
     chunk: int = 16
+    floor_samples: int = 24
+    ood_frames: int = 6
+    shift_samples: dict = field(default_factory=lambda: {"rtp": 48, "wpp": 56})
 
 
 @dataclass
@@ -116,6 +120,12 @@ class EvalSet:
     train_weights: np.ndarray
     train_images256: np.ndarray
     frame_note: str = ""
+    train_groups: np.ndarray | None = None
+    train_paths: np.ndarray | None = None
+    train_targets: np.ndarray | None = None
+    paths: np.ndarray | None = None
+    meta: list = field(default_factory=list)
+    true_extrinsics: list = field(default_factory=list)
     _points: np.ndarray | None = field(default=None, repr=False)
     _scenes: dict = field(default_factory=dict, repr=False)
 
@@ -135,8 +145,8 @@ class EvalSet:
             self._points = np.stack([point_cloud(d, D435I, ext) for d in self.depth])
         return self._points
 
-    def feeds(self, names: list[str], s: slice) -> dict[str, np.ndarray]:
-        """Network inputs ``names`` of samples ``s``."""
+    def feeds(self, names: list[str], s: slice, target_encoding: str = "pixel") -> dict[str, np.ndarray]:
+        """Network inputs ``names`` of samples ``s`` (the target in the card's encoding)."""
         out: dict[str, np.ndarray] = {}
         for n in names:
             if n == "image":
@@ -144,7 +154,13 @@ class EvalSet:
             elif n == "target":
                 if self.targets is None:
                     raise ZooError("target: this evaluation set has no target pixels")
-                out[n] = target_tensor(self.targets[s])
+                nip = None
+                if target_encoding == "nipple-polar":
+                    ms = self.meta[s]
+                    if any(m is None or "nipple_pixel_256" not in m for m in ms):
+                        raise ZooError("target: the nipple-polar encoding needs the samples' nipple pixels (meta)")
+                    nip = np.array([m["nipple_pixel_256"] for m in ms], float)
+                out[n] = target_tensor(self.targets[s], target_encoding, nip)
             elif n == "points":
                 out[n] = self.points()[s]
             elif n == "start":
@@ -256,9 +272,13 @@ def build_eval_set(ds, task: str, split: Split, config: ProMPConfig, n_samples: 
         train_w = ds.weights[split.train]
     else:
         truth = weights_to_trajectory(fit_weights(trajs, config), config)
-        train_w = fit_weights([ds.trajectories[i] for i in split.train], config)
+        train_w = (fit_weights([ds.trajectories[i] for i in split.train], config) if len(split.train)
+                   else np.zeros((0, config.n_weights)))
     images256 = np.stack([resize_image(ds.images[i]) for i in idx])
-    train256 = np.stack([resize_image(ds.images[i]) for i in split.train])
+    train256 = (np.stack([resize_image(ds.images[i]) for i in split.train]) if len(split.train)
+                else np.zeros((0, 256, 256, 3), np.uint8))
+    meta = [ds.meta[i] for i in idx]
+    true_ext = [np.asarray(m["camera"]["true_extrinsics"]) if m and "camera" in m else None for m in meta]
     if task == "rtp":
         rgb = [ds.images[i] for i in idx]
         depth = [read_depth(ds.root / "depth" / f"{ds.ids[i]}.npy", D435I) for i in idx] if ds.root is not None else [None] * len(idx)
@@ -273,6 +293,10 @@ def build_eval_set(ds, task: str, split: Split, config: ProMPConfig, n_samples: 
         task=task, split=split, index=idx, ids=ids, groups=np.asarray(ds.groups)[idx].astype(str), config=config,
         trajectories=trajs, truth=truth, starts=starts, images256=images256, targets=targets, rgb=rgb, depth=depth,
         train_weights=train_w, train_images256=train256, frame_note=note,
+        train_groups=np.asarray(ds.groups)[split.train].astype(str),
+        train_paths=None if ds.paths is None else np.asarray(ds.paths)[split.train],
+        train_targets=None if ds.targets is None else np.asarray(ds.targets)[split.train],
+        paths=None if ds.paths is None else np.asarray(ds.paths)[idx], meta=meta, true_extrinsics=true_ext,
     )
 
 
@@ -309,10 +333,11 @@ def run_model(zm, ev: EvalSet, chunk: int = 16) -> MethodOutput:
     """A zoo model's ONNX outputs on every sample of ``ev``."""
     card = zm.card
     cfg = ProMPConfig.from_dict(card["promp"]) if "promp" in card else ProMPConfig.for_task(ev.task)
+    enc = target_encoding_of(card)
     trajs, weights, ood = [], [], []
     for s in range(0, len(ev), chunk):
         sl = slice(s, s + chunk)
-        out = zm.run(**ev.feeds(zm.input_names, sl))
+        out = zm.run(**ev.feeds(zm.input_names, sl, enc))
         t = np.asarray(out["trajectory"], dtype=float)
         trajs.append(t)
         weights.append(np.asarray(out["weights"], dtype=float) if "weights" in out else trajectory_to_weights(t, cfg))
@@ -337,13 +362,55 @@ def run_nearest(ev: EvalSet, encoder: bl.Encoder) -> MethodOutput:
                         note=f"{len(ev.train_weights)} training samples; features: {encoder.kind}")
 
 
-def run_classical(ev: EvalSet) -> MethodOutput:
-    ext = camera_extrinsics()
+def run_stay(ev: EvalSet) -> MethodOutput:
+    """Trivial baseline: stay at the start state (HOME for RTP, the nipple posture for WPP)."""
+    traj = np.repeat(ev.starts[:, None, :].astype(float), ev.config.n_samples, axis=1)
+    return MethodOutput(traj, None, np.ones(len(ev), bool), ev.config, note="the start state held for the whole motion")
+
+
+def run_cell_mean(ev: EvalSet) -> MethodOutput:
+    """Trivial baseline: the mean training weights of the sample's cell (WPP: configuration and
+    path; RTP: region), the overall mean where a cell has no training sample."""
+    if ev.train_groups is None:
+        raise ZooError("cell mean: the evaluation set has no training groups")
+    test_key = [(g, None if ev.paths is None else int(p)) for g, p in zip(ev.groups, ev.paths if ev.paths is not None else [None] * len(ev))]
+    train_key = [(g, None if ev.train_paths is None else int(p)) for g, p in
+                 zip(ev.train_groups, ev.train_paths if ev.train_paths is not None else [None] * len(ev.train_groups))]
+    overall = ev.train_weights.mean(axis=0)
+    w = np.empty((len(ev), ev.train_weights.shape[1]))
+    for i, k in enumerate(test_key):
+        m = np.array([t == k for t in train_key])
+        w[i] = ev.train_weights[m].mean(axis=0) if m.any() else overall
+    cell = "configuration x path" if ev.paths is not None else "region"
+    return MethodOutput(weights_to_trajectory(w, ev.config), w, np.ones(len(ev), bool), ev.config,
+                        note=f"mean training weights of the sample's {cell}")
+
+
+def run_target_lookup(ev: EvalSet) -> MethodOutput:
+    """Trivial baseline (WPP): the weights of the training sample whose target pixel is nearest."""
+    if ev.targets is None or ev.train_targets is None:
+        raise ZooError("target lookup: needs target pixels")
+    w, _ = bl.nearest_neighbour(ev.train_targets.astype(float), ev.targets.astype(float), ev.train_weights)
+    return MethodOutput(weights_to_trajectory(w, ev.config), w, np.ones(len(ev), bool), ev.config,
+                        note="weights of the training sample with the nearest target pixel (the image unused)")
+
+
+def run_classical_exact(ev: EvalSet) -> MethodOutput:
+    """The classical pipeline with the exact (true) camera pose of each frame instead of the
+    calibrated one (RTP samples whose meta records it)."""
+    return run_classical(ev, exact=True)
+
+
+def run_classical(ev: EvalSet, exact: bool = False) -> MethodOutput:
+    nominal = camera_extrinsics()
     t_len = ev.config.n_samples
     traj = np.full((len(ev), t_len, 7), np.nan)
     ok = np.zeros(len(ev), bool)
     fails: Counter = Counter()
     for i in range(len(ev)):
+        ext = nominal
+        if exact and ev.task == "rtp" and i < len(ev.true_extrinsics) and ev.true_extrinsics[i] is not None:
+            ext = ev.true_extrinsics[i]
         try:
             if ev.rgb[i] is None or ev.depth[i] is None:
                 raise bl.ClassicalFailure("no home RGB-D frame")
@@ -367,7 +434,16 @@ def _metrics(out: MethodOutput, ev: EvalSet) -> dict | None:
         raise ZooError(f"trajectory: expected shape {truth.shape}, got {out.trajectory.shape}")
     if not out.ok.any():
         return None
-    return group_metrics(out.trajectory[out.ok], truth[out.ok], ev.groups[out.ok])
+    m = group_metrics(out.trajectory[out.ok], truth[out.ok], ev.groups[out.ok])
+    mse = np.full(len(ev), np.nan)
+    ed = np.full(len(ev), np.nan)
+    mse[out.ok] = squared_errors(out.trajectory[out.ok], truth[out.ok])
+    ed[out.ok] = end_distances_mm(out.trajectory[out.ok], truth[out.ok])
+    m["overall"]["ci95"] = {"ave_mse": stats.bootstrap_ci(mse), "ave_ed_mm": stats.bootstrap_ci(ed),
+                            "ed_p50_mm": float(np.nanmedian(ed))}
+    m["per_sample"] = {"mse": [None if not np.isfinite(v) else float(v) for v in mse],
+                       "ed_mm": [None if not np.isfinite(v) else float(v) for v in ed]}
+    return m
 
 
 def run_safety_stage(out: MethodOutput, ev: EvalSet, safety_config, limit: int | None = None) -> dict:
@@ -385,8 +461,12 @@ def run_safety_stage(out: MethodOutput, ev: EvalSet, safety_config, limit: int |
     from deepmp_edge import safety
 
     from deepmp_edge.sim.demonstrations import WPP_END_HEIGHT
-    from deepmp_edge.planning.planner import MAX_SURFACE_CORRECTION
-    from deepmp_edge.planning.surface import follow_surface
+
+    try:  # the planner's surface following (its API is being rewritten: use it where it exists)
+        from deepmp_edge.planning.planner import MAX_SURFACE_CORRECTION
+        from deepmp_edge.planning.surface import follow_surface
+    except ImportError:
+        follow_surface = None
 
     truth = ev.truth_for(out.config)
     chosen = np.zeros(len(ev), bool)
@@ -407,7 +487,7 @@ def run_safety_stage(out: MethodOutput, ev: EvalSet, safety_config, limit: int |
         x = out.weights[i] if out.weights is not None else out.trajectory[i]
         t0 = time.perf_counter()
         try:
-            if ev.task == "wpp":  # as the planner does: the path is put onto the measured skin first
+            if ev.task == "wpp" and follow_surface is not None:  # as the planner did: onto the measured skin first
                 surf = follow_surface(out.trajectory[i], ev.starts[i], scene, min_height=WPP_END_HEIGHT)
                 if surf.correction > MAX_SURFACE_CORRECTION:
                     reasons["surface"] += 1
@@ -452,6 +532,191 @@ def run_safety_stage(out: MethodOutput, ev: EvalSet, safety_config, limit: int |
 
 
 # ------------------------------------------------------------------------------------------
+# statistics: noise floor, paired claims, OOD gate, held-out domain
+
+
+def noise_floor(ds, ev: EvalSet, k: int) -> dict:
+    """Demo-to-demo spread: a second demonstration of ``k`` test scenes (the phantom of their
+    meta, a new teacher draw) against the recorded one.
+
+    The pair's AveMSE is twice the per-demonstration variance, the error of an ideal model that
+    predicts the conditional mean; AveED of the pair bounds the end error any model can be
+    scored at against one demonstration.
+    """
+    from deepmp_edge.sim.demonstrations import DemoError, rtp_demo, wpp_demo
+    from deepmp_edge.sim.phantom import Phantom
+
+    have = np.array([i for i in range(len(ev)) if ev.meta[i] and "phantom" in ev.meta[i]], int)
+    if len(have) == 0 or k <= 0:
+        return {"n": 0, "note": "no ground-truth meta (real recordings): scenes cannot be re-demonstrated"}
+    trajs, keep = [], []
+    for i in _pick(have, k):
+        m = ev.meta[int(i)]
+        rng = np.random.default_rng([QUICK_SEED, 77, int(i)])
+        try:
+            ph = Phantom.from_dict(m["phantom"])
+            d = rtp_demo(ph, rng) if ev.task == "rtp" else wpp_demo(ph, int(m["path"]), rng)
+        except (DemoError, ValueError, KeyError):
+            continue
+        trajs.append(d.q)
+        keep.append(int(i))
+    if not keep:
+        return {"n": 0, "note": "no scene could be re-demonstrated"}
+    second = weights_to_trajectory(fit_weights(trajs, ev.config), ev.config)
+    first = ev.truth[keep]
+    mse = squared_errors(second, first)
+    ed = end_distances_mm(second, first)
+    pair_mse = stats.bootstrap_ci(mse)
+    return {"n": len(keep), "pair_mse": pair_mse, "pair_ed_mm": stats.bootstrap_ci(ed),
+            "per_demo_mse": pair_mse["mean"] / 2.0,
+            "note": "a second teacher draw of the same scene against the recorded demonstration"}
+
+
+def _per_sample(methods: dict, name: str, metric: str) -> np.ndarray | None:
+    m = methods.get(name, {}).get("metrics")
+    if not m or "per_sample" not in m:
+        return None
+    return np.array([np.nan if v is None else v for v in m["per_sample"][metric]], float)
+
+
+def paired_claims(methods: dict, task: str) -> list[dict]:
+    """Paired tests of the claims: residual vs plain CNN, deep-MP vs d-DMP, and every model
+    against every trivial and learned baseline (per-sample end distance and MSE; A - B < 0
+    means A is better)."""
+    pairs = [(f"cnn_residual-{task}", f"cnn-{task}", "residual vs plain CNN"),
+             (f"cnn_residual-{task}", f"ddmp-{task}", "deep-MP (residual CNN) vs d-DMP"),
+             (f"cnn-{task}", f"ddmp-{task}", "deep-MP (CNN) vs d-DMP")]
+    models = [k for k, v in methods.items() if v.get("kind") == "model"]
+    for mid in models:
+        for b in ("stay", "cell_mean", "target_lookup", "mean", "nearest", "classical"):
+            pairs.append((mid, f"baseline:{b}", f"{mid} vs baseline {b}"))
+    out = []
+    for a, b, claim in pairs:
+        for metric in ("ed_mm", "mse"):
+            xa, xb = _per_sample(methods, a, metric), _per_sample(methods, b, metric)
+            if xa is None or xb is None:
+                continue
+            out.append({"a": a, "b": b, "claim": claim, "metric": metric, **stats.paired_test(xa, xb)})
+    return out
+
+
+OOD_KINDS = ("table only", "a box", "hand-like blob")
+
+
+def non_phantom_frames(n: int, seed: int) -> dict[str, list[np.ndarray]]:
+    """``n`` RGB frames (480x640) of each of :data:`OOD_KINDS` from the home camera: the bare
+    table, a box where the phantom would be, and a hand-like blob (a flat skin-coloured palm
+    with four fingers, no nipple or areola)."""
+    from deepmp_edge.sim.phantom import Phantom
+    from deepmp_edge.sim.render import Box, render_scene
+
+    out: dict[str, list[np.ndarray]] = {k: [] for k in OOD_KINDS}
+    for j in range(n):
+        rng = np.random.default_rng([int(seed), 31, j])
+        x, y, yaw = rng.uniform(0.40, 0.52), rng.uniform(-0.15, 0.0), rng.uniform(-np.pi, np.pi)
+        out["table only"].append(render_scene(None, rng)[0])
+        colour = tuple(float(c) for c in rng.uniform(0.1, 0.9, 3))
+        box = Box(x, y, yaw, (rng.uniform(0.08, 0.14), rng.uniform(0.06, 0.12), rng.uniform(0.03, 0.07)), colour)
+        out["a box"].append(render_scene(None, rng, clutter=[box])[0])
+        skin = (rng.uniform(0.6, 0.9), 0.0, 0.0)
+        skin = (skin[0], skin[0] * rng.uniform(0.66, 0.76), skin[0] * rng.uniform(0.5, 0.62))
+        palm = Phantom(x, y, yaw, semi_a=0.05, semi_b=0.045, height=0.025, nipple_height=1e-6, areola_contrast=0.0,
+                       skin=skin)
+        c, sn = np.cos(yaw), np.sin(yaw)
+        fingers = [Box(x + c * 0.075 - sn * off, y + sn * 0.075 + c * off, yaw, (0.07, 0.017, 0.018),
+                       tuple(np.asarray(skin) * 0.97)) for off in (-0.027, -0.009, 0.009, 0.027)]
+        out["hand-like blob"].append(render_scene(palm, rng, clutter=fingers)[0])
+    return out
+
+
+def _frame_feeds(zm, task: str, rgb: list[np.ndarray], start: np.ndarray, encoding: str) -> dict[str, np.ndarray]:
+    from deepmp_edge.core.preprocess import IMAGE_SIZE, draw_target
+
+    centre = np.array([IMAGE_SIZE / 2.0, IMAGE_SIZE / 2.0])
+    small = [resize_image(im) for im in rgb]
+    if task == "wpp":
+        small = [draw_target(im, centre) for im in small]
+    feeds: dict[str, np.ndarray] = {}
+    for n in zm.input_names:
+        if n == "image":
+            feeds[n] = image_tensor(np.stack(small))
+        elif n == "target":
+            nip = np.repeat(centre[None], len(rgb), axis=0)
+            feeds[n] = target_tensor(np.repeat(centre[None], len(rgb), axis=0), encoding, nip)
+        elif n == "start":
+            feeds[n] = np.repeat(np.asarray(start, np.float32)[None], len(rgb), axis=0)
+        elif n == "points":
+            feeds[n] = np.zeros((len(rgb), 1024, 3), np.float32)  # no depth of these frames: an empty cloud
+    return feeds
+
+
+def ood_gate(zoo_dir: Path, manifest: dict, mids: list[str], task: str, ev: EvalSet, methods: dict,
+             opts: "AccuracyOptions") -> dict:
+    """AUROC of each model's OOD score separating non-phantom frames from this evaluation's test
+    frames, and the share of each kind the gate (score > the card's threshold) refuses."""
+    n = opts.ood_frames if not opts.quick else min(opts.ood_frames, 2)
+    if n <= 0:
+        return {}
+    frames = non_phantom_frames(n, QUICK_SEED)
+    res: dict = {"frames_per_kind": n}
+    for mid in mids:
+        neg = methods.get(mid, {}).get("ood_scores")
+        if neg is None:
+            continue
+        zm = load_model(mid, zoo_dir, threads=opts.threads)
+        thr = manifest[mid].get("ood", {}).get("threshold")
+        enc = target_encoding_of(manifest[mid])
+        entry = {"threshold": thr, "in_domain_refused": None if thr is None else float(np.mean(np.asarray(neg) > thr)),
+                 "auroc": {}, "refused": {}}
+        allpos = []
+        for kind, rgb in frames.items():
+            scores = np.asarray(zm.run(**_frame_feeds(zm, task, rgb, ev.starts[0], enc))["ood_score"], float).ravel()
+            allpos.append(scores)
+            entry["auroc"][kind] = stats.auroc(scores, neg)
+            entry["refused"][kind] = None if thr is None else float(np.mean(scores > thr))
+        entry["auroc"]["all"] = stats.auroc(np.concatenate(allpos), neg)
+        res[mid] = entry
+    return res
+
+
+def shift_domain(zoo_dir: Path, data_root: Path, manifest: dict, mids: list[str], task: str, cfg: ProMPConfig,
+                 in_domain: dict, opts: "AccuracyOptions", log: Log) -> dict:
+    """Every model on a fresh held-out-domain set (``dataset generate --domain shift``): its end
+    error (all samples, and those its OOD gate lets through), the gate's refusal rate, and the
+    ratio to its in-domain error (the target: within 2x, or refused)."""
+    from deepmp_edge.sim import generate, load_dataset
+
+    n = opts.shift_samples.get(task, 0)
+    if n <= 0 or not mids:
+        return {}
+    name = TASK_DATASET[task]
+    path = Path(data_root) / "shift" / name
+    if not path.is_dir():
+        log(f"generating the held-out (shift) {name} set into {path} ({n} samples) ...")
+        generate(name, path, seed=QUICK_SEED + 1, samples=n, domain="shift")
+    ds = load_dataset(path, cfg, load_depth=False)
+    everything = Split("all", 0, np.zeros(0, int), np.zeros(0, int), np.arange(len(ds)))
+    ev = build_eval_set(ds, task, everything, cfg)
+    res: dict = {"dataset": str(path), "n": len(ev), "domain": ds.info.get("domain"), "models": {}}
+    for mid in mids:
+        zm = load_model(mid, zoo_dir, threads=opts.threads)
+        out = run_model(zm, ev, opts.chunk)
+        m = _metrics(out, ev)
+        ed = np.array([np.nan if v is None else v for v in m["per_sample"]["ed_mm"]])
+        thr = out.ood_threshold
+        passed = np.ones(len(ev), bool) if thr is None else out.ood <= thr
+        ind = in_domain.get(mid, {}).get("metrics") or {}
+        ind_ed = ind.get("overall", {}).get("ave_ed_mm")
+        res["models"][mid] = {
+            "ed_mm": stats.bootstrap_ci(ed), "ed_accepted_mm": stats.bootstrap_ci(ed[passed]),
+            "refused": float(1.0 - passed.mean()), "in_domain_ed_mm": ind_ed,
+            "ratio": None if not ind_ed else float(np.nanmean(ed) / ind_ed),
+            "within_2x_or_refused": bool(ind_ed and (np.nanmean(ed[passed]) <= 2 * ind_ed if passed.any() else True)),
+        }
+    return res
+
+
+# ------------------------------------------------------------------------------------------
 # driver
 
 
@@ -475,6 +740,7 @@ def _method_result(kind: str, out: MethodOutput, ev: EvalSet, safety_config, lim
            "failures": dict(out.failures), "note": out.note}
     if out.ood is not None:
         res["ood_refused"] = int(np.sum(~(out.ood <= out.ood_threshold))) if out.ood_threshold is not None else None
+        res["ood_scores"] = [float(v) for v in out.ood]
     if safety_config is not None:
         res["safety"] = run_safety_stage(out, ev, safety_config, limit)
     res.update(extra or {})
@@ -546,7 +812,14 @@ def run_accuracy(zoo_dir: Path, data_root: Path, opts: AccuracyOptions = Accurac
                 out = run_model(zm, ev, opts.chunk)
                 methods[mid] = _method_result("model", out, ev, safety_config, limit, {"model": card.get("model"), **check})
                 log(f"  {mid}: {time.perf_counter() - t0:.1f} s")
-            for name, fn in (("mean", lambda: run_mean(ev)), ("nearest", lambda: run_nearest(ev, encoder)), ("classical", lambda: run_classical(ev))):
+            base_fns = [("mean", lambda: run_mean(ev)), ("nearest", lambda: run_nearest(ev, encoder)),
+                        ("classical", lambda: run_classical(ev)), ("stay", lambda: run_stay(ev)),
+                        ("cell_mean", lambda: run_cell_mean(ev))]
+            if task == "wpp":
+                base_fns.append(("target_lookup", lambda: run_target_lookup(ev)))
+            if task == "rtp" and any(e is not None for e in ev.true_extrinsics):
+                base_fns.append(("classical_exact", lambda: run_classical_exact(ev)))
+            for name, fn in base_fns:
                 t0 = time.perf_counter()
                 methods[f"baseline:{name}"] = _method_result("baseline", fn(), ev, safety_config, limit)
                 log(f"  baseline {name}: {time.perf_counter() - t0:.1f} s")
@@ -555,8 +828,15 @@ def run_accuracy(zoo_dir: Path, data_root: Path, opts: AccuracyOptions = Accurac
                                     note="the ProMP reconstruction of each demonstration (ground truth)")
                 methods["reference:demo"] = {"kind": "reference", "metrics": None, "n": int(len(ev)), "failed": 0, "failures": {},
                                              "note": demo.note, "safety": run_safety_stage(demo, ev, safety_config, limit)}
+            floor = noise_floor(ds, ev, opts.floor_samples if not opts.quick else min(opts.floor_samples, 4))
+            log(f"  noise floor: {floor.get('n', 0)} re-demonstrated scenes")
+            ood = ood_gate(zoo_dir, manifest, mids, task, ev, methods, opts) if mids else {}
             evaluations.append({
                 "task": task,
+                "noise_floor": floor,
+                "paired_tests": paired_claims(methods, task),
+                "ood": ood,
+                "shift": shift_domain(zoo_dir, data_root, manifest, mids, task, cfg, methods, opts, log) if not opts.quick else {},
                 "dataset": str(ds.root),
                 "dataset_info": {k: ds.info.get(k) for k in ("kind", "generator_version", "seed", "n_samples")},
                 "split": split.to_dict(),
@@ -602,7 +882,9 @@ def _label(method: str) -> str:
     if method == "reference:demo":
         return "reference: the demonstration"
     if method.startswith("baseline:"):
-        return {"mean": "baseline: mean ProMP", "nearest": "baseline: nearest neighbour", "classical": "baseline: classical"}[method[9:]]
+        return {"mean": "baseline: mean ProMP", "nearest": "baseline: nearest neighbour", "classical": "baseline: classical",
+                "classical_exact": "baseline: classical, exact camera pose", "stay": "baseline: stay at the start",
+                "cell_mean": "baseline: per-cell mean", "target_lookup": "baseline: target-pixel lookup"}.get(method[9:], method)
     return method
 
 
@@ -637,6 +919,59 @@ def _safety_table(ev: dict) -> str:
         rows.append([_label(m), raw_all, s["ed_raw_mm"]["overall"], s["ed_safe_mm"]["overall"], f"{s['accepted']}/{s['n']}",
                      s["share"], reasons, res["failed"]])
     return markdown_table(headers, rows)
+
+
+def _ci(c: dict | None, digits: int = 1) -> str:
+    if not c or c.get("mean") is None:
+        return "-"
+    f = f"{{:.{digits}f}}" if digits < 5 else "{:.5f}"
+    return f"{f.format(c['mean'])} [{f.format(c['lo'])}, {f.format(c['hi'])}]"
+
+
+def _statistics_markdown(ev: dict) -> list[str]:
+    """Per-evaluation statistics: CIs, noise floor, paired claims, OOD gate, held-out domain."""
+    task, split = ev["task"], ev["split"]["name"]
+    out = [f"## Statistics: {task.upper()} split {split} (95% bootstrap CIs of the mean over test samples)", ""]
+    rows = []
+    for m, r in ev["methods"].items():
+        met = r.get("metrics")
+        if not met or "ci95" not in met["overall"]:
+            continue
+        ci = met["overall"]["ci95"]
+        rows.append([_label(m), _ci(ci["ave_ed_mm"]), ci["ed_p50_mm"], _ci(ci["ave_mse"], 5), met["overall"]["n"]])
+    fl = ev.get("noise_floor") or {}
+    if fl.get("n"):
+        rows.append(["noise floor: a 2nd demonstration of the scene", _ci(fl["pair_ed_mm"]), None,
+                     _ci(fl["pair_mse"], 5) + f" (per demo {fl['per_demo_mse']:.5f})", fl["n"]])
+    out += [markdown_table(["Method", "AveED mm [95% CI]", "ED p50 mm", "AveMSE rad^2 [95% CI]", "n"], rows), ""]
+    if not fl.get("n"):
+        out += [f"Noise floor: {fl.get('note', 'not measured')}.", ""]
+    tests = ev.get("paired_tests") or []
+    if tests:
+        out += ["Paired tests (A - B per sample; negative = A better; bootstrap 95% CI, sign-flip p):", ""]
+        trs = [[t["claim"], t["metric"], t["mean_diff"], f"[{stats_fmt(t['lo'])}, {stats_fmt(t['hi'])}]", t["p"], t["n"], t["verdict"]]
+               for t in tests if t["metric"] == "ed_mm" or not t["b"].startswith("baseline:")]
+        out += [markdown_table(["Claim", "metric", "A - B", "95% CI", "p", "n", "verdict"], trs), ""]
+    ood = {k: v for k, v in (ev.get("ood") or {}).items() if isinstance(v, dict)}
+    if ood:
+        kinds = list(OOD_KINDS)
+        out += [f"OOD gate on non-phantom frames ({ev['ood'].get('frames_per_kind')} per kind) against this split's test frames:", ""]
+        orows = [[m, *(v["auroc"].get(k) for k in kinds), v["auroc"].get("all"),
+                  ", ".join(f"{k}: {v['refused'].get(k):.2f}" for k in kinds if v["refused"].get(k) is not None) or "-",
+                  v.get("in_domain_refused")] for m, v in ood.items()]
+        out += [markdown_table(["Model", *(f"AUROC {k}" for k in kinds), "AUROC all", "refused share", "in-domain refused"], orows), ""]
+    sh = ev.get("shift") or {}
+    if sh.get("models"):
+        out += [f"Held-out domain (`{sh['dataset']}`, {sh['n']} scenes, parameters outside the training ranges):", ""]
+        srows = [[m, _ci(v["ed_mm"]), _ci(v["ed_accepted_mm"]), v["refused"], v["in_domain_ed_mm"], v["ratio"],
+                  "yes" if v["within_2x_or_refused"] else "NO"] for m, v in sh["models"].items()]
+        out += [markdown_table(["Model", "AveED all mm", "AveED passed by the gate", "refused", "in-domain AveED",
+                                "ratio", "within 2x or refused"], srows), ""]
+    return out
+
+
+def stats_fmt(v) -> str:
+    return "-" if v is None else f"{v:.4g}"
 
 
 def accuracy_markdown(res: dict, machine: dict | None = None) -> str:
@@ -691,6 +1026,8 @@ def accuracy_markdown(res: dict, machine: dict | None = None) -> str:
             lines.append("")
             lines.append(_safety_table(ev))
             lines.append("")
+    for ev in res["evaluations"]:
+        lines += _statistics_markdown(ev)
     if res["notes"]:
         lines += ["## Notes", ""] + [f"- {n}" for n in res["notes"]] + [""]
     if machine:

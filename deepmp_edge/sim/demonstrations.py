@@ -444,13 +444,17 @@ def rtp_demo(
 #: support (metres). The committed zoo models were trained on such paths and the planner's wedge
 #: targets and surface following use this rule; generator 2.0 runs to :data:`WPP_EDGE_HEIGHT`.
 WPP_END_HEIGHT = 0.026
-#: Generator 2.0's wedge paths run to the phantom's edge: the outermost point where the skin is
-#: this high above the support (about 86 % of the radius on the default dome, 1 cm inside its
-#: rim), the finger's tilt capped at :data:`WPP_MAX_TILT_DEG` from the vertical there.
-WPP_EDGE_HEIGHT = 0.004
+#: Generator 2.0's wedge paths run towards the phantom's edge as far as the safety stage lets a
+#: plan go: the outermost point where the skin is this high above the support. Measured on 16
+#: demonstrations (4 configurations x 4 paths, training-domain phantoms) through
+#: ``safety.make_safe``: ending 18 mm high, 2/16 pass (the 2 cm tactile patch and the gripper
+#: fingers come within the table clearances of ``safety/defaults.json``); 22 mm, 7-8/16; 26 mm
+#: with the finger following the normal up to 35-45 degrees, 14/16 (a cap of 25-35: 9/16). Going
+#: to the rim (4 mm) needs a smaller patch or other clearances.
+WPP_EDGE_HEIGHT = 0.026
 #: Most a teacher tilts the palpating finger from the vertical on the dome's steep flank
-#: (degrees; drawn per trial between 25 and this).
-WPP_MAX_TILT_DEG = 35.0
+#: (degrees; drawn per trial between 35 and this).
+WPP_MAX_TILT_DEG = 45.0
 
 
 def wpp_end_radius(phantom: Phantom, theta: float, end_height: float = WPP_END_HEIGHT, inside: float = 0.010) -> float:
@@ -513,7 +517,7 @@ def wpp_demo(
     drift a little) and follows the surface, every knot warm-started from the previous one, to
     near :func:`wpp_end_radius` with ``end_height=WPP_EDGE_HEIGHT`` (trial-to-trial sd 4 mm,
     direction sd 2 degrees, a slight lateral bow), pressed 2-4 mm in with a varying profile, the
-    finger following the normal up to a tilt of 25-35 degrees, with a dwell (feeling a spot) in
+    finger following the normal up to a tilt of 35-45 degrees, with a dwell (feeling a spot) in
     30 % of the trials.
 
     Parameters
@@ -545,7 +549,7 @@ def wpp_demo(
         d0, d1 = rng.uniform(2e-3, 4e-3, 2)
         indent = d0 + (d1 - d0) * r + rng.uniform(-0.3e-3, 0.3e-3) * np.sin(2 * np.pi * r)
         # a teacher whose finger cannot follow the flank (the wrist at its range) tilts it less
-        max_tilt = np.radians(max(8.0, rng.uniform(25.0, WPP_MAX_TILT_DEG) - 5.0 * attempt))
+        max_tilt = np.radians(max(8.0, rng.uniform(35.0, WPP_MAX_TILT_DEG) - 5.0 * attempt))
         pts, axes, surf = _radial_knots(phantom, theta, rho_end, k, indent, start_xy, rng.normal(0.0, 2e-3), max_tilt)
         drift = _elbow_drift(rng, 0.5)
         try:

@@ -23,7 +23,7 @@ Generator 2.0 (:data:`GENERATOR_VERSION`) adds, per sample, the domain randomisa
 distractors; ``domain='shift'`` draws the held-out domain) and the teacher's variability of
 :mod:`deepmp_edge.sim.demonstrations`. WPP phantoms keep their configuration's pose up to a jitter
 (sd 12 mm, 0.1 rad) and their paths continue the reach (start where an RTP demonstration ends)
-to the edge (:data:`demonstrations.WPP_EDGE_HEIGHT`). Every pixel recorded (``target_pixel``,
+towards the edge as far as the safety stage allows (:data:`demonstrations.WPP_EDGE_HEIGHT`). Every pixel recorded (``target_pixel``,
 ``image_2d_point_resized_end``) is where the point appears in the image (true pose, distorted
 lens); ``extrinsics`` stays the calibrated nominal pose the runtime uses, the true one is in the
 meta's ``camera``. A draw whose demonstration fails (IK, checks) is redrawn (new scene).
