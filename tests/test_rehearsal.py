@@ -22,6 +22,8 @@ from deepmp_edge.rehearsal import (  # noqa: E402
     ContactRefusal,
     PatchForceRefusal,
     RehearsalConfig,
+    TorqueRefusal,
+    TrackingRefusal,
     as_timeline,
     load_plan,
     rehearse_plan,
@@ -182,6 +184,33 @@ def test_grazing_the_table_with_the_hand_is_refused_on_contact(tmp_path):
     assert exc.value.rule == "other_contact"
     assert "panda_hand touches the table" in str(exc.value)
     assert exc.value.report.checks[0]["passed"]  # no force on the patch: it is the hand
+
+
+def test_a_swing_too_fast_for_the_controller_is_refused_on_tracking_and_torque_is_checked(dome, tmp_path):
+    turn = HOME + np.array([0.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # swing the base joint, high above everything
+    slow = _write(tmp_path, "slow", _motion([HOME, turn], [3.0]))
+    rep = rehearse_plan(slow, scene=dome)
+    assert rep.segments[0]["tracking_joint_free"] < RehearsalConfig().tracking_joint
+    fast = _write(tmp_path, "fast", _motion([HOME, turn], [0.35]))
+    with pytest.raises(TrackingRefusal) as exc:
+        rehearse_plan(fast, scene=dome)
+    assert exc.value.report.segments[0]["tracking_joint_free"] > 3 * rep.segments[0]["tracking_joint_free"]
+    # the torque rule on its own: the slow reach needs more than 20 % of some joint's limit (gravity)
+    strict = replace(RehearsalConfig(), torque_fraction=0.2)
+    with pytest.raises(TorqueRefusal, match="rule 'torque' violated"):
+        rehearse_plan(slow, scene=dome, config=strict)
+    assert 0.2 < rep.segments[0]["peak_torque_fraction"] < 0.9
+
+
+def test_without_mujoco_the_rehearsal_says_how_to_install_it(monkeypatch, dome, above, tmp_path):
+    import sys
+
+    from deepmp_edge.core.errors import InputError
+
+    path = _write(tmp_path, "p", _motion([HOME, above], [1.0]))
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # import mujoco -> ImportError
+    with pytest.raises(InputError, match=r"deepmp-edge\[sim\]"):
+        rehearse_plan(path, scene=dome)
 
 
 def test_the_contact_site_is_the_reference_kinematics_contact_frame(dome):
