@@ -7,17 +7,18 @@ The public Python surface (stable; everything else is reached through its sub-pa
     planner = Planner()                      # the zoo shipped inside the package
     plan = planner.plan(image, depth, "rtp")  # -> Plan (verified 1 kHz joint trajectory)
 
-=================  ==========================================================
-name               what
-=================  ==========================================================
-``Planner``        RGB-D frame -> zoo model -> ProMP -> safety stage -> Plan
-``Plan``           one verified segment (joint trajectory, safety report)
-``SafetyConfig``   every threshold of the motion-safety stage (frozen)
-``ProMPConfig``    the ProMP basis (frozen)
-``DeepMPError``    root of every error raised on purpose (exit 1)
-``InputError``     a bad file, array or argument (exit 2)
-``Refusal``        valid input, but no plan may be emitted (exit 3)
-=================  ==========================================================
+==================  ============================================================
+name                what
+==================  ============================================================
+``Planner``         RGB-D frame -> zoo model -> ProMP -> safety stage -> Plan
+``Plan``            one verified segment (joint trajectory, safety report)
+``SafetyConfig``    every threshold of the motion-safety stage (frozen)
+``PlanningConfig``  every number of the planner before the safety stage (frozen)
+``ProMPConfig``     the ProMP basis (frozen)
+``DeepMPError``     root of every error raised on purpose (exit 1)
+``InputError``      a bad file, array or argument (exit 2)
+``Refusal``         valid input, but no plan may be emitted (exit 3)
+==================  ============================================================
 
 The names are imported lazily (module ``__getattr__``), so ``import deepmp_edge`` and
 ``deepmp-edge --help`` load neither the planner's dependencies nor torch.
@@ -35,6 +36,7 @@ _EXPORTS = {
     "Planner": "deepmp_edge.planning.planner",
     "Plan": "deepmp_edge.planning.planner",
     "SafetyConfig": "deepmp_edge.safety.config",
+    "PlanningConfig": "deepmp_edge.planning.config",
     "ProMPConfig": "deepmp_edge.core.promp",
     "DeepMPError": "deepmp_edge.core.errors",
     "InputError": "deepmp_edge.core.errors",
@@ -46,6 +48,7 @@ __all__ = ["__version__", *_EXPORTS]
 if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
     from deepmp_edge.core.errors import DeepMPError, InputError, Refusal
     from deepmp_edge.core.promp import ProMPConfig
+    from deepmp_edge.planning.config import PlanningConfig
     from deepmp_edge.planning.planner import Plan, Planner
     from deepmp_edge.safety.config import SafetyConfig
 

@@ -10,11 +10,13 @@ import deepmp_edge
 
 def test_every_public_name_resolves_to_its_defining_module():
     from deepmp_edge.core import errors, promp
+    from deepmp_edge.planning import config as planning_config
     from deepmp_edge.planning import planner
     from deepmp_edge.safety import config
 
     expected = {
         "Planner": planner.Planner, "Plan": planner.Plan, "SafetyConfig": config.SafetyConfig,
+        "PlanningConfig": planning_config.PlanningConfig,
         "ProMPConfig": promp.ProMPConfig, "DeepMPError": errors.DeepMPError,
         "InputError": errors.InputError, "Refusal": errors.Refusal,
     }
