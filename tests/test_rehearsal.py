@@ -71,7 +71,7 @@ def dome_depth():
     rays = np.stack([x, y, np.ones_like(x)], axis=-1) @ t[:3, :3].T  # base-frame ray per unit depth
     o = t[:3, 3]
     lo, hi = np.full(x.shape, 0.2), np.full(x.shape, 1.5)
-    for _ in range(40):  # bisection on z(depth) - surface(xy(depth)) = 0
+    for _ in range(26):  # bisection (1.3 m / 2^26 = 0.02 um) on z(depth) - surface(xy(depth)) = 0
         mid = (lo + hi) / 2
         p = o + mid[..., None] * rays
         above = p[..., 2] > dome_height(p[..., :2])

@@ -58,18 +58,14 @@ def rehearse_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="Write the full report (JSON: per-segment numbers, force profiles, config)."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ) -> None:
-    """Rehearse a plan in a physics simulator before the robot executes it.
+    """Rehearse a plan in a physics simulator (MuJoCo) before the robot executes it.
 
-    MuJoCo scene: the table, the phantom from the depth image as a height field with the silicone's
-    compliance under the tactile patch, the Panda tracking the 1 kHz plan with a Franka-like joint
-    impedance controller within its torque limits. Reports per segment the patch force (peak,
-    mean, along each wedge path), contacts of other links, tracking error and torque.
+    The table, the phantom from the depth image with the silicone's compliance under the patch, and the Panda tracking the 1 kHz plan with a Franka-like joint impedance controller within its torque limits. Per segment: patch force (peak, mean, along each wedge path), other links' contacts, tracking error, torque.
 
     Example: deepmp-edge rehearse plan.json --depth depth.npy --sweep
 
-    Exit codes: 0 every rule passed; 2 bad input (or mujoco not installed); 3 refused: a rule
-    (patch_force, other_contact, tracking, torque) was violated, named on stderr.
-    """
+    Exit codes: 0 every rule passed; 2 bad input (or mujoco, the sim extra, not installed); 3 refused: a rule (patch_force, other_contact, tracking, torque) was violated, named on stderr.
+    """  # noqa: E501 (one line per paragraph: the help text is wrapped by the terminal)
     from deepmp_edge.rehearsal import rehearse_plan
 
     report = rehearse_plan(plan, depth, stiffness=stiffness, skin_offset=skin_offset / 1000.0, sweep=sweep,

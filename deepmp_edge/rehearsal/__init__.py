@@ -10,6 +10,15 @@ Public API::
     report = rehearse_plan("plan.json", depth=depth)        # raises RehearsalRefusal (exit 3)
     report = rehearse_plan(safe_plan, scene=scene, sweep=True, raise_on_fail=False)
 
+As the seventh stage of ``plan --rehearse`` (in the CLI layer: planning may not import
+rehearsal), after the planner returns ``plans`` and before the file is written::
+
+    from deepmp_edge.planning.plan_file import concatenate
+    from deepmp_edge.rehearsal import rehearse_plan
+
+    timeline, segs = concatenate(plans) if len(plans) > 1 else (plans[0].safe, None)
+    rehearse_plan(timeline, scene=scene, segments=segs)   # RehearsalRefusal -> exit 3, no file
+
 The scene is built from the depth image by :func:`deepmp_edge.safety.scene_from_depth` (camera:
 the D435i at the home pose, as `plan` and `verify-plan` read it) or passed in. See :mod:`.config` for the silicone
 model and the acceptance rules, :mod:`.model` for the MuJoCo scene, :mod:`.run` for the
