@@ -12,7 +12,8 @@ file size bound (before reading)       gate.file_bytes                      test
 point count bound                      gate.points                          test_points_bound
 longest segment <= max_duration        gate.duration                        test_duration_bound
 recorded config not looser (each       gate.recorded_config (names field)   test_recorded_config_looser[field],
-field, unknown / missing / NaN)                                             test_recorded_config_malformed[case]
+field, unknown / missing / NaN)                                             test_recorded_config_malformed[case],
+                                                                            test_recorded_config_names_every_difference
 written qd = FD of q (tolerance)       gate.velocity_consistency            test_velocity_consistency
 written qdd = FD of qd                 gate.acceleration_consistency        test_acceleration_consistency
 written qd / qdd within Franka         gate.written_velocity_ratio, ..acc.  test_written_ratio[velocity|acceleration]
@@ -147,6 +148,20 @@ def test_recorded_config_malformed(plan_doc, scene, tmp_path, case):
 
     res = judge(edited(plan_doc, tmp_path, fn), scene)
     assert failed(res) == {"gate.recorded_config"}
+
+
+def test_recorded_config_names_every_difference(plan_doc, scene, tmp_path):
+    """A missing field does not stop the comparison: a looser field after it is still named."""
+    first, later = LOOSER_IF_LARGER[0], "indentation_limit"
+    assert LOOSER_IF_LARGER.index(later) > 0
+
+    def fn(d):
+        cfg = report_of(d)["config"]
+        del cfg[first]
+        cfg[later] *= 1.1
+
+    detail = judge(edited(plan_doc, tmp_path, fn), scene).report.check("gate.recorded_config").detail
+    assert f"{first} not recorded" in detail and f"{later} " in detail
 
 
 def _bump(n: int) -> np.ndarray:

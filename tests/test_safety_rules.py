@@ -537,6 +537,13 @@ def _tampered(plan, joint: int, offset: np.ndarray) -> tuple[np.ndarray, np.ndar
     return plan.t, q
 
 
+def test_verify_rejects_a_malformed_start_state(scene, base_plan):
+    """A start state that is not 7 joints is an input error, never broadcast against q(0)."""
+    for bad in (HOME[:1], HOME[:6], HOME[None]):
+        with pytest.raises(ValueError, match="start_state"):
+            verify_plan((base_plan.t, base_plan.q), scene, "rtp", SAFETY, bad)
+
+
 def test_verify_sample_period(scene, base_plan):
     t = base_plan.t.copy()
     t[len(t) // 2 :] += 0.5e-3  # one 1.5 ms step
