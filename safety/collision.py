@@ -342,8 +342,9 @@ def _distance(a, b) -> float:
 
 def _select_phases(
     weights: np.ndarray, cfg: ProMPConfig, geo: RobotGeometry, scene: Scene, config: SafetyConfig
-) -> np.ndarray:
-    """Sample phases plus the intermediate phases the displacement bound asks for."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sample phases (T,), their q (T, 7) and joint poses (T, 8, 4, 4), and the intermediate
+    phases (E,) the displacement bound asks for."""
     t = cfg.n_samples
     fine = np.linspace(0.0, 1.0, FINE * (t - 1) + 1)
     # the fine grid's basis is built once per config (cached), only the weights change per plan
@@ -370,7 +371,8 @@ def _select_phases(
     n_sub = np.maximum(1, np.ceil(bound / step).astype(np.int64))
     seg = np.repeat(np.arange(t - 1), n_sub - 1)
     frac = np.concatenate([np.arange(1, n) / n for n in n_sub if n > 1]) if np.any(n_sub > 1) else np.zeros(0)
-    return np.sort(np.concatenate([zs, zs[seg] + frac / (t - 1)]))
+    extra = zs[seg] + frac / (t - 1)
+    return zs, qf[::FINE], poses, extra
 
 
 def _first(mask: np.ndarray) -> int | None:
@@ -405,9 +407,14 @@ def check_collisions(
         raise ValueError(f"tiers: expected 'spheres' or 'boxes', got {tiers!r}")
     geo = robot_geometry()
     model = sphere_model(geo)
-    phases = _select_phases(weights, promp_config, geo, scene, config)
-    q = promp.weights_to_trajectory(weights, promp_config, z=phases)
-    poses = _batched_joint_poses(q)  # [K, 8, 4, 4]: the one FK pass of the check grid
+    zs, qs, ps, extra = _select_phases(weights, promp_config, geo, scene, config)
+    # one FK pass over the check grid: the sample poses are posed once, only the inserted
+    # phases are added
+    qe = promp.weights_to_trajectory(weights, promp_config, z=extra) if len(extra) else np.zeros((0, qs.shape[1]))
+    order = np.argsort(np.concatenate([zs, extra]), kind="stable")
+    phases = np.concatenate([zs, extra])[order]
+    q = np.concatenate([qs, qe])[order]
+    poses = np.concatenate([ps, _batched_joint_poses(qe)])[order]  # [K, 8, 4, 4]
     groups = np.array(geo.groups)
     ng, k_n = len(geo.names), len(phases)
     table_limit = np.where(groups == "arm", config.clearance_table, config.clearance_table_tool)
