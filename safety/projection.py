@@ -31,9 +31,10 @@ basis (h = 0.07, weights spanning +-35 rad): the grid is used.
 
 from __future__ import annotations
 
+import io
 import os
 import sys
-from contextlib import contextmanager
+from contextlib import contextmanager, redirect_stdout
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -102,14 +103,15 @@ _QUIETED: set = set()
 
 @contextmanager
 def _quiet_stdout(key: tuple):
-    """Silence file descriptor 1 around the first call of each qpOASES solver (its banner)."""
+    """Silence file descriptor 1 around the first call of each qpOASES solver (its banner), and
+    Python's ``sys.stdout`` too (CasADi forwards C output there, e.g. into a test's CliRunner)."""
     if key in _QUIETED:
         yield
         return
     sys.stdout.flush()
     saved = os.dup(1)
     try:
-        with open(os.devnull, "w") as null:
+        with open(os.devnull, "w") as null, redirect_stdout(io.StringIO()):
             os.dup2(null.fileno(), 1)
             yield
     finally:
