@@ -47,7 +47,7 @@ def test_the_image_of_one_scene_with_the_depth_of_another_is_refused(frames):
             check_frame_consistency(frames[i][1], frames[j][2], D435I, ext)
         except InconsistentFrame as exc:
             refused += 1
-            assert str(exc).startswith("out of distribution: image and depth disagree")
+            assert str(exc).startswith("out of distribution: ")
     # measured: 22 of 24 such pairs refused on this renderer (the rest fall back to the body test)
     assert far >= 20 and refused >= 0.8 * far, (refused, far)
 
@@ -71,3 +71,14 @@ def test_no_dome_in_the_depth_leaves_the_verdict_to_the_phantom_check(frames):
     _, rgb, _ = frames[0]
     table = np.full((480, 640), 0.55, np.float32)
     assert consistency(rgb, table, D435I, camera_extrinsics()) is None
+
+
+def test_a_bgr8_frame_passed_as_rgb8_is_refused_and_accepted_once_declared(frames):
+    from deepmp_edge.io.inputs import check_image
+
+    ext = camera_extrinsics()
+    for _, rgb, depth in frames:
+        bgr = np.ascontiguousarray(rgb[:, :, ::-1])  # what cv_bridge gives for 'bgr8'
+        with pytest.raises(InconsistentFrame, match="bgr8"):
+            check_frame_consistency(bgr, depth, D435I, ext)
+        assert check_frame_consistency(check_image(bgr, D435I, encoding="bgr8"), depth, D435I, ext).red_blue > 1.15

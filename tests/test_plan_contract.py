@@ -212,3 +212,11 @@ def test_plan_writes_a_rosbag2_folder_that_verify_plan_reads(frame, work):
     assert (work / "bag" / "metadata.yaml").is_file() and snapshot(work) == before
     res = runner.invoke(app, ["verify-plan", str(work / "bag"), "--depth", str(frame.dep)])
     assert res.exit_code == 0, res.output
+
+
+def test_a_frame_with_swapped_channels_is_refused_naming_the_encoding(frame, work):
+    swapped = work / "bgr.png"
+    cv2.imwrite(str(swapped), frame.rgb)  # RGB bytes written as if BGR: the file's colours are swapped
+    before = snapshot(work)
+    res = runner.invoke(app, ["plan", str(swapped), str(frame.dep), "--out", str(work / "plan.json")])
+    assert_failed(res, res.stderr.strip().splitlines(), 3, "--encoding bgr8", work, before)

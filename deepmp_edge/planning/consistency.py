@@ -22,6 +22,11 @@ areola-free phantoms) no false refusal. A phantom without a confidently visible 
    :data:`MIN_BLOB_CONTRAST`) is checked by its body instead: the image over the dome must differ
    in colour from the table ring around it (:data:`MIN_BODY_CONTRAST`).
 
+3. the phantom's colour: skin-toned silicone is redder than it is blue; the mean red/blue ratio
+   over the depth's dome is 1.22-1.41 on 36 rendered and generated frames (all skin tones of the
+   training and shift domains) and 0.71-0.82 once the channels are swapped, so below
+   :data:`MIN_RED_BLUE` the frame is refused as a ``bgr8`` image passed as ``rgb8``.
+
 Shapes: ``rgb`` (H, W, 3) uint8 RGB; ``depth`` (H, W) float metres, 0 invalid.
 """
 
@@ -37,7 +42,7 @@ from deepmp_edge.planning.perception import OBJECT_HEIGHT, height_map
 
 __all__ = [
     "InconsistentFrame", "TextureStats", "Consistency", "texture_stats", "consistency", "check_frame_consistency",
-    "MIN_GREY_STD", "MIN_TEXTURE_FRACTION", "MAX_NIPPLE_OFFSET", "MIN_BLOB_CONTRAST", "MIN_BODY_CONTRAST",
+    "MIN_GREY_STD", "MIN_TEXTURE_FRACTION", "MIN_RED_BLUE", "MAX_NIPPLE_OFFSET", "MIN_BLOB_CONTRAST", "MIN_BODY_CONTRAST",
 ]
 
 MIN_GREY_STD = 2.0
@@ -54,6 +59,8 @@ MAX_NIPPLE_OFFSET = 0.012
 APEX_BAND = 0.004
 #: Smallest colour contrast (pooled-std units, Lab) between the dome and the table ring.
 MIN_BODY_CONTRAST = 0.15
+#: Mean red / blue over the dome below this: the channels are swapped (a bgr8 frame as rgb8).
+MIN_RED_BLUE = 1.0
 #: Pixels along the border ignored by the blob search (vignetting, partial objects).
 BORDER = 30
 #: The blob is searched within this many pixels of the depth's dome (about 25 mm at 0.55 m).
@@ -83,13 +90,15 @@ class TextureStats:
 @dataclass(frozen=True)
 class Consistency:
     """Image vs depth: nipple pixel (u, v) in the image (None if no visible blob), dome apex pixel,
-    their offset in metres at the apex's range, the blob's contrast, and the body contrast."""
+    their offset in metres at the apex's range, the blob's contrast, the body contrast, and the
+    mean red/blue ratio over the dome."""
 
     nipple_pixel: np.ndarray | None
     apex_pixel: np.ndarray
     offset: float | None
     blob_contrast: float
     body_contrast: float
+    red_blue: float = 1.3
 
     @property
     def consistent(self) -> bool:
@@ -180,12 +189,13 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     offset = None
     if nipple is not None:
         offset = float(np.linalg.norm(nipple - apex) * rng / np.sqrt(intr.fx * intr.fy))
-    return Consistency(nipple, apex, offset, strength, _body_contrast(rgb, mask))
+    mean = np.asarray(rgb, dtype=np.float64)[mask].mean(axis=0)
+    return Consistency(nipple, apex, offset, strength, _body_contrast(rgb, mask), float(mean[0] / max(mean[2], 1.0)))
 
 
 def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
                             table_height: float = 0.0) -> Consistency | None:
-    """Raise :class:`InconsistentFrame` for a texture-free image or an image/depth mismatch.
+    """Raise :class:`InconsistentFrame` for a texture-free image, an image/depth mismatch or swapped channels.
 
     Returns the measurement (None when the depth shows no dome: the phantom check refuses that).
     """
@@ -195,7 +205,13 @@ def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics
             f"the image is uniform or texture-free (grey std {tex.grey_std:.1f} < {MIN_GREY_STD} or "
             f"{100 * tex.texture_fraction:.1f}% textured pixels < {100 * MIN_TEXTURE_FRACTION:.0f}%)")
     c = consistency(rgb, depth, intr, extrinsics, table_height)
-    if c is None or c.consistent:
+    if c is None:
+        return c
+    if c.consistent:
+        if c.red_blue < MIN_RED_BLUE:  # the right scene, the wrong channel order
+            raise InconsistentFrame(
+                f"the phantom looks blue (red/blue {c.red_blue:.2f} < {MIN_RED_BLUE}): a bgr8 frame passed as "
+                "rgb8 (--encoding bgr8, or encoding='bgr8' in the API), or not the depth's scene")
         return c
     if c.nipple_pixel is not None:
         raise InconsistentFrame(
