@@ -28,7 +28,6 @@ controller and the measurements, :mod:`.plan` for how plan files are read.
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -167,7 +166,7 @@ def rehearse_plan(
     stiffness : silicone name (:data:`SILICONES`) or Young's modulus in kPa (default: the config's)
     skin_offset : float, m, the skin this much higher (> 0) than the depth image says
     sweep : also rehearse every combination of :data:`SWEEP_STIFFNESS` x :data:`SWEEP_OFFSETS`
-        (around the given stiffness and offset); every case must pass
+        (around the given stiffness and offset; the nominal case is reused); every case must pass
     threads : sweep cases simulated in parallel
     raise_on_fail : raise the first failed rule's :class:`RehearsalRefusal` (else return the report)
 
@@ -200,8 +199,10 @@ def rehearse_plan(
     if sweep:
         t1 = time.perf_counter()
         cases = [(f, off + o) for f in SWEEP_STIFFNESS for o in SWEEP_OFFSETS]
-        reps = _run_cases(timeline, scene, cases, modulus, cfg, threads)
-        for r in reps:
+        todo = [c for c in cases if c != (1.0, off)]  # the nominal case is already rehearsed
+        done = dict(zip(todo, _run_cases(timeline, scene, todo, modulus, cfg, threads)))
+        reps = [done.get(c, report) for c in cases]
+        for r in done.values():
             r.trace = None
         rows = [{"stiffness_factor": f, "skin_offset_m": o, "passed": r.passed,
                  "peak_patch_force": max(s["peak_patch_force"] for s in r.segments),

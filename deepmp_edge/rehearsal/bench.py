@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
         sim_s = float(timeline.t[-1])
         for sweep in (False, True) if a.sweep else (False,):
             t = np.array(_time(lambda: fn(sweep), a.repeat))
-            label = name + (" + sweep (1 + 9 cases)" if sweep else "")
+            label = name + (" + sweep (9 cases, 8 new)" if sweep else "")
             print(f"{label:<42} plan {sim_s:6.2f} s: wall median {np.median(t[:, 0]):6.2f} s "
                   f"(range {t[:, 0].min():.2f}-{t[:, 0].max():.2f}), cpu median {np.median(t[:, 1]):6.2f} s, "
                   f"{sim_s / np.median(t[:, 0]):5.1f} x real time, n = {a.repeat}")
