@@ -199,6 +199,7 @@ def test_the_unmodified_inputs_are_accepted(base_plan):
     """The 'violation removed' side of the config faults below: the default config passes."""
     accepted(base_plan)
     assert base_plan.report.config == SAFETY.to_dict()
+    assert all(c.detail for c in base_plan.report.checks)  # each check says what it measured, in which unit
 
 
 # ----------------------------------------------------------------------------- stage 1
@@ -566,7 +567,10 @@ def test_verify_position(scene, reach_w):
     n = len(plan.t)
     gap = LIM.upper[6] - plan.q[:, 6].max()
     bump = np.sin(np.pi * np.arange(n) / (n - 1)) ** 2
-    assert verify_refusal(_tampered(plan, 6, (gap + 0.005) * bump), scene, "rtp", HOME) == {"verify.position"}
+    exc = refusal(VerificationRefusal, verify_plan, _tampered(plan, 6, (gap + 0.005) * bump), scene, "rtp", SAFETY, HOME)
+    assert failed(exc.report) == {"verify.position"}
+    c = exc.report.check("verify.position")
+    assert c.limit == 0.0 and -0.005 - 1e-9 <= c.value < 0  # the URDF limit itself, up to 5 mrad past it
     verify_ok(_tampered(plan, 6, (gap - 0.003) * bump), scene, "rtp", HOME)
 
 
@@ -609,17 +613,24 @@ def test_verify_jerk_ratio(scene, base_plan):
     verify_ok(plan, scene, "rtp", HOME)
 
 
+def _end_offset(n: int, v: list, end: str) -> np.ndarray:
+    """Position offset (n,) whose step velocities are ``v`` at the start (then 0), or ``v`` reversed
+    at the end (before it 0)."""
+    steps = np.zeros(n - 1)
+    if end == "first":
+        steps[: len(v)] = v
+    else:
+        steps[len(steps) - len(v):] = v[::-1]
+    return np.concatenate([[0.0], np.cumsum(steps) * DT])
+
+
 @pytest.mark.parametrize("end", ["first", "last"])
 def test_verify_end_velocity(scene, base_plan, end):
-    """3 mm/s at the first / last step, reached with an acceleration below the end bound."""
+    """1.2 mrad/s on the first / last step only (the next steps 0.8, 0.4 mrad/s: an acceleration of
+    0.4 rad/s^2, inside the end bound), against 0.8 mrad/s there."""
     n = len(base_plan.t)
-    for v_end, ok in ((3e-3, False), (0.5e-3, True)):
-        acc = v_end / (10 * DT)
-        if end == "last":
-            offset = double_integral(np.full(10, acc), n, n - 12)
-        else:  # moving at v_end from the start, braking over 10 ms
-            offset = np.concatenate([[0.0], np.cumsum(np.concatenate([np.full(10, v_end), v_end - acc * DT * np.arange(1, 11), np.zeros(n - 21)]) * DT)])
-        plan = _tampered(base_plan, 0, offset)
+    for v_end, ok in ((1.2e-3, False), (0.8e-3, True)):
+        plan = _tampered(base_plan, 0, _end_offset(n, list(np.linspace(v_end, 0.0, 4)[:-1]), end))
         if ok:
             verify_ok(plan, scene, "rtp", HOME)
         else:
@@ -628,15 +639,13 @@ def test_verify_end_velocity(scene, base_plan, end):
 
 @pytest.mark.parametrize("end", ["first", "last"])
 def test_verify_end_acceleration(scene, base_plan, end):
-    """A one-step kink of 0.8 rad/s^2 at the first / last step (velocity 0.8 mrad/s)."""
+    """0.8 rad/s^2 over the first / last step only (velocity 0.8 mrad/s, then held and braked at
+    0.4 rad/s^2), against 0.3 rad/s^2."""
     n = len(base_plan.t)
     for a_end, ok in ((0.8, False), (0.3, True)):
-        offset = np.zeros(n)
-        if end == "last":
-            offset[-1] = a_end * DT**2
-        else:
-            offset[2:] = a_end * DT**2
-        plan = _tampered(base_plan, 0, offset)
+        v1 = a_end * DT
+        v = [0.0, v1, v1, 0.5 * v1] if end == "first" else [v1]
+        plan = _tampered(base_plan, 0, _end_offset(n, v, end))
         if ok:
             verify_ok(plan, scene, "rtp", HOME)
         else:
