@@ -224,40 +224,117 @@ def test_plan_path_never_imports_torch(frames):
     assert res.returncode == 0 and "OK" in res.stdout, res.stderr[-2000:]
 
 
-def test_exam_chains_every_segment_and_the_file_verifies_segment_by_segment(planner, frames, tmp_path):
-    from deepmp_edge.planning.exam import plan_exam
-    from deepmp_edge.planning.plan_file import write_plans
-
-    ph, rgb, depth, img, dep = frames["wpp"]
-    exam = plan_exam(planner, rgb, depth, allow_partial=True)
-    segments, skipped = exam.segments, exam.skipped
-    tasks = [s.task for s in segments]
-    assert tasks[0] == "rtp" and tasks[1] == "wpp"
-    assert set(tasks[1:]) <= {"wpp", "transfer"} and "transfer" in tasks
-    # a wedge always follows a transfer (or the reach), and every transfer leads to a wedge
-    for a, b in zip(tasks, tasks[1:]):
-        assert (a, b) in {("rtp", "wpp"), ("rtp", "transfer"), ("wpp", "transfer"), ("transfer", "wpp")}
-    assert len(exam.wedges) + len(skipped) == 7  # every wedge path is either planned or reported
-    assert all(s["reason"] for s in skipped)
-    for a, b in zip(segments, segments[1:]):
-        np.testing.assert_allclose(b.safe.q[0], a.safe.q[-1], atol=1e-6)  # each starts where the last ended
-    out = tmp_path / "exam.json"
-    write_plans(out, segments, skipped, exam=exam.summary())
-    d = safety.read_plan(out)
-    assert d["metadata"]["safety_report"]["task"] == "exam" and len(d["metadata"]["segments"]) == len(segments)
-    assert len(d["trajectory"]["points"]) == sum(len(s.safe.t) for s in segments) - (len(segments) - 1)
-    res = runner.invoke(app, ["verify-plan", str(out), "--depth", str(dep)])
-    assert res.exit_code == 0, res.output
-
-
-def test_cli_exam_writes_one_plan_and_reports_left_out_paths(frames, tmp_path):
+@pytest.fixture(scope="module")
+def cli_exam(frames, tmp_path_factory):
+    """``deepmp-edge plan --task exam --allow-partial`` on the WPP frame, once for the module."""
     _, _, _, img, dep = frames["wpp"]
-    out = tmp_path / "exam.json"
+    out = tmp_path_factory.mktemp("exam") / "exam.json"
     res = runner.invoke(app, ["plan", str(img), str(dep), "--task", "exam", "--allow-partial", "--out", str(out),
                               "--json"])
     assert res.exit_code == 0, res.output
-    summary = json.loads(res.stdout)
-    d = safety.read_plan(out)
-    assert d["metadata"]["safety_report"]["task"] == "exam"
-    assert len(summary["segments"]) == len(d["metadata"]["segments"]) and len(summary["skipped"]) == len(d["metadata"]["skipped"])
-    assert summary["segments"][0]["task"] == "rtp"
+    return json.loads(res.stdout), safety.read_plan(out), out, dep
+
+
+def test_exam_chains_every_segment_and_starts_each_wedge_where_the_robot_is(cli_exam):
+    summary, d, _, _ = cli_exam
+    segs = d["metadata"]["segments"]
+    tasks = [s["task"] for s in segs]
+    assert tasks[0] == "rtp" and tasks[1] == "wpp" and set(tasks[1:]) <= {"wpp", "transfer"}
+    for a, b in zip(tasks, tasks[1:]):  # a wedge follows the reach or a transfer; a transfer leads to a wedge
+        assert (a, b) in {("rtp", "wpp"), ("rtp", "transfer"), ("wpp", "transfer"), ("transfer", "wpp")}
+    wedges = [s for s in segs if s["task"] == "wpp"]
+    assert len(wedges) + len(d["metadata"]["skipped"]) == 7  # every wedge path is either planned or reported
+    assert all(s["reason"] and "\n" not in s["reason"] for s in d["metadata"]["skipped"])
+    q = np.array([p["positions"] for p in d["trajectory"]["points"]])
+    for a, b in zip(segs, segs[1:]):
+        assert b["start_index"] == a["end_index"]  # one timeline: each starts where the last ended
+    for w in wedges:  # ... and a wedge starts exactly at the robot's state, in contact at the nipple
+        np.testing.assert_allclose(q[w["start_index"]], w["safety_report"]["start_state"], atol=1e-9)
+        names = {c["name"]: c for c in w["safety_report"]["checks"]}
+        assert names["task.wpp.contact_fraction"]["passed"] and names["task.wpp.end_distance"]["passed"]
+        assert w["conditioning"] and w["conditioning"][0]["name"] == "surface"
+    exam = d["metadata"]["exam"]
+    assert exam["wedges"] == len(wedges) and exam["allow_partial"] is True and 0 < exam["coverage"] <= 1
+    assert len(summary["segments"]) == len(segs) and summary["segments"][0]["task"] == "rtp"
+
+
+def test_exam_file_passes_the_gate_and_a_moved_task_goal_does_not(cli_exam, tmp_path):
+    _, d, out, dep = cli_exam
+    res = runner.invoke(app, ["verify-plan", str(out), "--depth", str(dep)])
+    assert res.exit_code == 0, res.output
+    # the gate redoes the task checks from the file: a wedge whose declared goal is moved 3 cm
+    # no longer reaches it, and the file is refused naming the check
+    w = next(s for s in d["metadata"]["segments"] if s["task"] == "wpp")
+    w["task_goal"]["goal"][1] += 0.03
+    bad = tmp_path / "moved-goal.json"
+    bad.write_text(json.dumps(d))
+    res = runner.invoke(app, ["verify-plan", str(bad), "--depth", str(dep)])
+    assert res.exit_code == 3 and "task" in res.stderr, res.output
+
+
+def _one_line_refusal(res, *words):
+    assert res.exit_code == 3, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("refused:"), res.stderr
+    assert all(w in lines[0] for w in words), lines[0]
+
+
+def test_cli_refuses_a_wedge_away_from_the_nipple_with_one_line(frames, tmp_path):
+    _, _, _, img, dep = frames["wpp"]
+    out = tmp_path / "wpp.json"
+    home = ",".join(f"{v:.6f}" for v in HOME)
+    res = runner.invoke(app, ["plan", str(img), str(dep), "--task", "wpp", "--path", "1", "--start", home,
+                              "--out", str(out)])
+    _one_line_refusal(res, "from the nipple")
+    assert not out.exists()
+
+
+def test_cli_refuses_an_incomplete_exam_unless_partial_is_allowed(frames, tmp_path, monkeypatch):
+    from deepmp_edge.core.errors import Refusal
+    from deepmp_edge.planning import exam as exam_mod
+
+    calls = []
+
+    def no_wedge(planner, perception, path, nipple_q, q_now):
+        calls.append(path)
+        raise Refusal(f"wedge {path} refused for the test")
+
+    monkeypatch.setattr(exam_mod, "_wedge", no_wedge)
+    _, _, _, img, dep = frames["wpp"]
+    out = tmp_path / "exam.json"
+    res = runner.invoke(app, ["plan", str(img), str(dep), "--task", "exam", "--out", str(out)])
+    _one_line_refusal(res, "exam incomplete", "exam.wedges", "wedge 1 refused")
+    assert calls == list(range(1, 8)) and not out.exists()
+    res = runner.invoke(app, ["plan", str(img), str(dep), "--task", "exam", "--allow-partial", "--out", str(out)])
+    _one_line_refusal(res, "exam incomplete")  # not even partial: no wedge at all
+    assert not out.exists()
+
+
+def test_pure_model_mode_keeps_the_papers_setting(planner, frames):
+    ph, rgb, depth, *_ = frames["rtp"][0]
+    raw = planner.plan(rgb, depth, task="rtp", conditioning=False)
+    cond = planner.plan(rgb, depth, task="rtp")
+    assert raw.conditioning == [] and raw.goal is None
+    assert not any(c.name.startswith("task.") for c in raw.safe.report.checks)
+    assert any(c.name == "task.rtp.goal_distance" and c.passed for c in cond.safe.report.checks)
+    # conditioning on the measured nipple lands closer to the true nipple than the raw network
+    err = [np.linalg.norm(p.contact_end[:2] - ph.nipple[:2]) for p in (raw, cond)]
+    assert err[1] < 0.008 and err[1] <= err[0] + 1e-3, err
+
+
+def test_a_model_that_predicts_another_scene_is_refused_not_bent(planner, frames, monkeypatch):
+    from deepmp_edge.planning import planner as planner_mod
+
+    ph, rgb, depth, *_ = frames["rtp"][0]
+    real = planner_mod.Planner.predict
+
+    def elsewhere(self, perception, task, target_pixel=None, start_state=None):
+        pred = real(self, perception, task, target_pixel, start_state)
+        traj = pred.trajectory.copy()
+        traj[:, 0] += np.linspace(0.0, 0.35, len(traj))  # the base turns 0.35 rad further: ~15 cm away
+        return planner_mod.Prediction(pred.card, traj, planner_mod.promp.trajectory_to_weights(traj, pred.card.promp),
+                                      pred.ood_score, pred.target_pixel)
+
+    monkeypatch.setattr(planner_mod.Planner, "predict", elsewhere)
+    with pytest.raises(planner_mod.ConditioningRefusal, match="does not predict this scene"):
+        planner.plan(rgb, depth, task="rtp")
