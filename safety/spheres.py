@@ -251,34 +251,52 @@ def encloses_vertices(model: "SphereModel", geo: RobotGeometry) -> float:
 def sphere_model(geo: RobotGeometry | None = None, use_cache: bool = True) -> SphereModel:
     """The sphere model of ``geo`` (default: the Panda's); read-only arrays.
 
-    Built from the meshes at first use (a few seconds), then kept in memory and in
-    :func:`cache_dir` under the sha256 of its inputs; a cached file is used only if every mesh
-    vertex lies inside its spheres (checked at load), otherwise it is rebuilt.
+    Read from the packaged :data:`PACKAGED` file or :func:`cache_dir` when one was built from
+    exactly these inputs (sha256 of meshes, boxes and parameters) and every mesh vertex lies
+    inside its spheres (checked at load); otherwise built from the meshes (a few seconds) and
+    written to :func:`cache_dir`. Kept in memory after the first call.
     """
     geo = robot_geometry() if geo is None else geo
     return _sphere_model(geo, use_cache)
+
+
+#: The Panda's sphere model as built by this module, shipped with the package (a test rebuilds
+#: it from the meshes and compares), so a first plan on a fresh machine does not build it.
+PACKAGED = Path(__file__).with_name("spheres_panda.npz")
+
+
+def _load(path: Path, key: str, geo: RobotGeometry) -> SphereModel | None:
+    """A stored model if it is for exactly these inputs and holds every mesh vertex, else None."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            stored = str(z["key"])
+            model = _finish(z["centres"], z["radii"], z["geometry"], np.asarray(geo.joints))
+    except (OSError, ValueError, KeyError):
+        return None
+    return model if stored == key and encloses_vertices(model, geo) <= 0.0 else None
+
+
+def save(model: SphereModel, geo: RobotGeometry, path: Path) -> Path:
+    """Write ``model`` with the key of ``geo`` (atomically)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+    np.savez(tmp, centres=model.centres, radii=model.radii, geometry=model.geometry, key=np.array(_geometry_key(geo)))
+    os.replace(tmp, path)
+    return path
 
 
 @lru_cache(maxsize=4)
 def _sphere_model(geo: RobotGeometry, use_cache: bool) -> SphereModel:
     key = _geometry_key(geo)
     path = cache_dir() / f"spheres-{key[:24]}.npz"
-    if use_cache and path.is_file():
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                stored = str(z["key"])
-                model = _finish(z["centres"], z["radii"], z["geometry"], np.asarray(geo.joints))
-            if stored == key and encloses_vertices(model, geo) <= 0.0:
+    if use_cache:
+        for candidate in (PACKAGED, path):
+            if candidate.is_file() and (model := _load(candidate, key, geo)) is not None:
                 return model
-        except (OSError, ValueError, KeyError):
-            pass
     model = _build(geo)
     if use_cache:
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-            np.savez(tmp, centres=model.centres, radii=model.radii, geometry=model.geometry, key=np.array(key))
-            os.replace(tmp, path)
+            save(model, geo, path)
         except OSError:
             pass  # a read-only home: keep the model in memory only
     return model

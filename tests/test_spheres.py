@@ -97,17 +97,18 @@ def test_cached_model_equals_a_fresh_build(model, tmp_path, monkeypatch):
     np.testing.assert_array_equal(fresh.radii, model.radii)
     # a cache file that no longer encloses the meshes is rebuilt, not used
     monkeypatch.setenv("DEEPMP_EDGE_CACHE", str(tmp_path))
+    monkeypatch.setattr(sp, "PACKAGED", tmp_path / "absent.npz")
+    path = tmp_path / f"spheres-{sp._geometry_key(GEO)[:24]}.npz"
+    sp.save(fresh, GEO, path)
+    with np.load(path) as z:
+        data = dict(z)
+    data["radii"] = data["radii"] * 0.5
+    np.savez(path, **data)
     sp._sphere_model.cache_clear()
     try:
-        built = sp.sphere_model(GEO)
-        (path,) = list(tmp_path.glob("spheres-*.npz"))
-        with np.load(path) as z:
-            data = dict(z)
-        data["radii"] = data["radii"] * 0.5
-        np.savez(path, **data)
-        sp._sphere_model.cache_clear()
         again = sp.sphere_model(GEO)
-        np.testing.assert_array_equal(again.radii, built.radii)
+        np.testing.assert_array_equal(again.radii, fresh.radii)
+        assert sp._load(path, sp._geometry_key(GEO), GEO) is not None  # and the rebuilt one was written
     finally:
         sp._sphere_model.cache_clear()
 
@@ -257,3 +258,11 @@ def test_verify_broadphase_keeps_every_pair_coal_finds(scene):
                 hits += 1
                 assert near[n, i], (n, i)
     assert hits > 20 and near.mean() < 0.5  # it is exercised, and it does drop pairs
+
+
+def test_the_packaged_model_is_for_these_meshes(model):
+    """The shipped sphere file matches the meshes' key and holds every vertex (so a first plan
+    on a fresh machine loads it instead of building); the slow test rebuilds it and compares."""
+    packaged = sp._load(sp.PACKAGED, sp._geometry_key(GEO), GEO)
+    assert packaged is not None
+    np.testing.assert_array_equal(packaged.radii, model.radii)
