@@ -53,11 +53,13 @@ LOOSER_IF_LARGER = (
     "max_projection_correction", "max_start_deviation", "check_step", "indentation_limit", "wpp_max_lift",
     "rtp_contact_window", "velocity_scale", "acceleration_scale", "free_speed", "approach_speed",
     "speed_cap_factor", "max_duration", "start_tolerance", "verify_step",
+    "task_goal_tolerance", "task_end_tolerance", "task_lateral_tolerance",
 )
 #: Recorded values below the judging config's are looser (margins, clearances, slow zone).
 LOOSER_IF_SMALLER = (
     "position_margin", "clearance_table", "clearance_table_tool", "clearance_phantom", "clearance_phantom_tool",
-    "approach_distance",
+    "approach_distance", "task_indentation_min", "task_contact_fraction", "task_min_length_fraction",
+    "task_min_wedge_separation",
 )
 #: Fields that do not loosen a plan (solver settings, and the gate's own bounds, applied here).
 NEUTRAL = ("projection_grid", "prior_std", "retime_grid", "filter_window", "retime_attempts",

@@ -196,3 +196,12 @@ def test_verify_plan_reads_a_rosbag2_plan_like_the_json_file(world, tmp_path):
     deep = write_plan_bag(tmp_path / "deep.bag", json.loads(world["deep"].read_text()))
     res, lines = gate(deep, "--depth", world["dir"] / "depth_m.npy")
     assert res.exit_code == 3 and "indentation_limit 0.03 > 0.008" in lines[0]
+
+
+def test_every_config_field_is_classified_for_the_looseness_rule():
+    from dataclasses import fields
+
+    from deepmp_edge.safety.gate import LOOSER_IF_LARGER, LOOSER_IF_SMALLER, NEUTRAL
+
+    lists = list(LOOSER_IF_LARGER) + list(LOOSER_IF_SMALLER) + list(NEUTRAL)
+    assert sorted(lists) == sorted(f.name for f in fields(SafetyConfig)), "a SafetyConfig field needs a direction"
