@@ -545,6 +545,18 @@ def test_verify_rejects_a_malformed_start_state(scene, base_plan):
             verify_plan((base_plan.t, base_plan.q), scene, "rtp", SAFETY, bad)
 
 
+def test_verify_lists_only_the_rules_it_checked(scene, base_plan):
+    """Without a phantom no phantom or contact rule is listed as checked; WPP has no contact window."""
+    plan = (base_plan.t, base_plan.q)
+    table_only = Scene(0.0, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
+    names = {c.name for c in verify_plan(plan, table_only, "rtp", SAFETY, HOME).checks}
+    assert "verify.collision.table" in names
+    assert not names & {"verify.collision.indentation", "verify.collision.early_touch", "verify.contact.depth"}
+    t, q = timed(promp.trajectory_to_weights(wpp_path(wpp_points()), WPP), WPP, 8.0)
+    names = {c.name for c in verify_plan((t, q), scene, "wpp", SAFETY, q[0]).checks}
+    assert "verify.contact.lift" in names and "verify.collision.early_touch" not in names
+
+
 def test_verify_sample_period(scene, base_plan):
     t = base_plan.t.copy()
     t[len(t) // 2 :] += 0.5e-3  # one 1.5 ms step
@@ -750,7 +762,10 @@ def test_verify_contact_depth(scene):
 
 def test_verify_early_touch(scene):
     t, q = timed(_early(True), RTP, 8.0)
-    assert verify_refusal((t, q), scene, "rtp", q[0]) == {"verify.collision.early_touch"}
+    exc = refusal(VerificationRefusal, verify_plan, (t, q), scene, "rtp", SAFETY, q[0])
+    assert failed(exc.report) == {"verify.collision.early_touch"}
+    c = exc.report.check("verify.collision.early_touch")
+    assert c.value == 1.0 and " x " in c.detail and "at t = " in c.detail  # a hit, naming the pair and when
     t, q = timed(_early(False), RTP, 8.0)
     verify_ok((t, q), scene, "rtp", q[0])
 
