@@ -257,6 +257,10 @@ def gate_plan_file(
     check("gate.recorded_config", float(len(diffs)), 0.0, not diffs,
           "recorded config looser than the judging one: " + "; ".join(diffs) if diffs else
           "recorded config at least as strict as the judging one")
+    verdicts = [rec.get("passed")] + ([sg["safety_report"].get("passed") for sg in meta["segments"]]
+                                      if rec["task"] == "exam" else [])
+    check("gate.recorded_verdict", float(sum(v is not True for v in verdicts)), 0.0, all(v is True for v in verdicts),
+          "segments whose recorded safety report is not a pass")
     for name, value, limit, ok, detail in derivative_checks(arr, cfg.derivative_tolerance):
         check(f"gate.{name}", value, limit, ok, detail)
     if start_state is not None:

@@ -205,3 +205,9 @@ def test_every_config_field_is_classified_for_the_looseness_rule():
 
     lists = list(LOOSER_IF_LARGER) + list(LOOSER_IF_SMALLER) + list(NEUTRAL)
     assert sorted(lists) == sorted(f.name for f in fields(SafetyConfig)), "a SafetyConfig field needs a direction"
+
+
+def test_a_file_recording_its_own_refusal_is_refused(world, tmp_path):
+    p = edited(world, tmp_path, "ok", lambda d: d["metadata"]["safety_report"].update(passed=False))
+    res, lines = gate(p, "--depth", world["dir"] / "depth_m.npy")
+    assert res.exit_code == 3 and "recorded_verdict" in lines[0]
