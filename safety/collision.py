@@ -40,6 +40,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 
@@ -47,7 +48,7 @@ from deepmp_edge.core import promp
 from deepmp_edge.core.promp import ProMPConfig
 
 from deepmp_edge.safety.config import SafetyConfig
-from deepmp_edge.safety.report import CollisionRefusal, IndentationRefusal, SafetyReport
+from deepmp_edge.safety.report import Check, CollisionRefusal, IndentationRefusal, SafetyReport
 from deepmp_edge.safety.robot_geometry import RobotGeometry, robot_geometry
 from deepmp_edge.safety.robot_geometry import joint_poses as _batched_joint_poses
 from deepmp_edge.safety.scene import Scene
@@ -61,7 +62,7 @@ from deepmp_edge.safety.spheres import (
     sphere_model,
 )
 
-__all__ = ["CollisionResult", "SphereBounds", "box_bounds", "check_collisions", "joint_poses", "posed_vertices", "sphere_bounds"]
+__all__ = ["CollisionResult", "CollisionStage", "StageOutcome", "SphereBounds", "box_bounds", "check_collisions", "joint_poses", "posed_vertices", "sphere_bounds"]
 
 #: Subdivision of each trajectory segment used to measure joint total variation.
 FINE = 4
@@ -380,6 +381,41 @@ def _first(mask: np.ndarray) -> int | None:
     return int(idx[0]) if len(idx) else None
 
 
+@dataclass(frozen=True)
+class StageOutcome:
+    """What a safety stage found: its result, its checks in order, and its refusal if any.
+
+    Attributes
+    ----------
+    result : object
+        The stage's output for the next stages (here a :class:`CollisionResult`).
+    checks : tuple of Check
+    refusal : (PlanRefused subclass, one-line reason) or None
+    """
+
+    result: object
+    checks: tuple
+    refusal: tuple | None
+
+
+@dataclass(frozen=True)
+class CollisionStage:
+    """Stage 3 as a value: ``run`` returns a :class:`StageOutcome` and writes nowhere.
+
+    Attributes
+    ----------
+    tiers : 'spheres' (tier one on) or 'boxes' (the previous filter, the benchmark's reference)
+    """
+
+    tiers: str = "spheres"
+    name: ClassVar[str] = "collision"
+
+    def run(self, weights: np.ndarray, promp_config: ProMPConfig, scene: Scene, task: str,
+            config: SafetyConfig) -> StageOutcome:
+        """Check the ProMP curve of ``weights``: see the module docstring for the rules."""
+        return _run_collision(weights, promp_config, scene, task, config, self.tiers)
+
+
 def check_collisions(
     weights: np.ndarray,
     promp_config: ProMPConfig,
@@ -403,6 +439,20 @@ def check_collisions(
     IndentationRefusal
         A contact rule is violated (depth, early touch for RTP, lift-off for WPP).
     """
+    outcome = CollisionStage(tiers).run(weights, promp_config, scene, task, config)
+    report.checks.extend(outcome.checks)
+    if outcome.refusal is not None:
+        cls, reason = outcome.refusal
+        raise cls(reason, report)
+    return outcome.result
+
+
+def _run_collision(weights, promp_config, scene, task, config, tiers) -> StageOutcome:
+    checks: list[Check] = []
+
+    def add(name: str, value: float, limit: float, passed: bool, detail: str = "") -> None:
+        checks.append(Check(name, float(value), float(limit), bool(passed), detail))
+
     if tiers not in ("spheres", "boxes"):
         raise ValueError(f"tiers: expected 'spheres' or 'boxes', got {tiers!r}")
     geo = robot_geometry()
@@ -459,7 +509,7 @@ def check_collisions(
         limit = float(table_limit[gs[0]])
         c = table_clear[:, gs].min(axis=1)
         k = _first(c < limit)
-        report.add(f"collision.table.{link}", c.min(), limit, k is None, f"min height above table, m; {where(k)}")
+        add(f"collision.table.{link}", c.min(), limit, k is None, f"min height above table, m; {where(k)}")
         if k is not None:
             refusals.append((CollisionRefusal, f"{link} comes {c.min() * 1000:.1f} mm above the table "
                              f"(clearance {limit * 1000:.0f} mm) {where(k)}"))
@@ -505,7 +555,7 @@ def check_collisions(
             value = float(per_geo_min[gs].min())
             firsts = [int(per_geo_first[g]) for g in gs if per_geo_first[g] >= 0]
             k = min(firsts) if firsts else None
-            report.add(f"collision.phantom.{link}", value, limit, k is None,
+            add(f"collision.phantom.{link}", value, limit, k is None,
                        f"min distance to phantom, m (fcl distance near, sphere lower bound far, up to "
                        f"{reach:g} m); {where(k)}")
             if k is not None:
@@ -522,7 +572,7 @@ def check_collisions(
         deepest = depth.max(axis=1)
         contact_gap = -deepest
         k = _first(deepest > config.indentation_limit)
-        report.add("contact.indentation", deepest.max(), config.indentation_limit, k is None,
+        add("contact.indentation", deepest.max(), config.indentation_limit, k is None,
                    f"deepest tactile-finger point below the phantom surface (along its normal), m; {where(k)}")
         if k is not None:
             refusals.append((IndentationRefusal, f"tactile finger {deepest.max() * 1000:.1f} mm below the phantom "
@@ -542,24 +592,24 @@ def check_collisions(
                     break
             k = _first(touch)
             early_depth = float(deepest[early].max()) if early.any() else -np.inf
-            report.add("contact.rtp_early_touch", early_depth, 0.0, k is None,
+            add("contact.rtp_early_touch", early_depth, 0.0, k is None,
                        f"deepest tactile point before {1 - config.rtp_contact_window:g} of the path (must not touch), m; "
                        f"{where(k)}")
             if k is not None:
                 refusals.append((IndentationRefusal, f"tactile finger touches the phantom outside the contact "
                                  f"window ({config.rtp_contact_window:g} of the path) {where(k)}"))
-            report.add("contact.rtp_end_depth", cdepth[-1], config.indentation_limit, True,
+            add("contact.rtp_end_depth", cdepth[-1], config.indentation_limit, True,
                        "contact-point depth at the end (info; > 0 = pressing), m")
         else:
             lift = -cdepth
             k = _first(lift > config.wpp_max_lift)
-            report.add("contact.wpp_lift", lift.max(), config.wpp_max_lift, k is None,
+            add("contact.wpp_lift", lift.max(), config.wpp_max_lift, k is None,
                        f"highest contact point above the surface along the path, m; {where(k)}")
             if k is not None:
                 refusals.append((IndentationRefusal, f"contact point lifts {lift.max() * 1000:.1f} mm off the surface "
                                  f"(limit {config.wpp_max_lift * 1000:.0f} mm) {where(k)}"))
     else:
-        report.add("contact.phantom_present", 0.0, 1.0, True,
+        add("contact.phantom_present", 0.0, 1.0, True,
                    "no phantom in the scene: phantom and contact rules not checked")
 
     # --- self-collision on the SRDF pairs whose spheres overlap
@@ -574,12 +624,12 @@ def check_collisions(
             if first_self is None:
                 first_self = (int(kk), geo.names[a], geo.names[b])
                 break
-    report.add("collision.self", hits, 0, hits == 0,
+    add("collision.self", hits, 0, hits == 0,
                f"self-collisions on {len(pa)} SRDF pairs" + ("" if first_self is None else
                f"; {first_self[1]} x {first_self[2]} {where(first_self[0])}"))
     if first_self is not None:
         refusals.append((CollisionRefusal, f"self-collision {first_self[1]} x {first_self[2]} {where(first_self[0])}"))
-    report.add("collision.check_poses", k_n, 0, True,
+    add("collision.check_poses", k_n, 0, True,
                f"poses checked (no point moves more than {config.check_step * 1000:g} mm between two); "
                f"tier one ({tiers}) left {stats['table']} table, {stats['phantom']} phantom and "
                f"{stats['self']} pair checks to the meshes")
@@ -592,5 +642,6 @@ def check_collisions(
         refusals.sort(key=lambda r: rank.get(r[0], 2) if deep else (0 if r[0] is CollisionRefusal else 1))
         cls, reason = refusals[0]
         more = len(refusals) - 1
-        raise cls(reason + (f" (and {more} more violation(s) in the report)" if more else ""), report)
-    return CollisionResult(phases=phases, contact_gap=contact_gap, n_checks=k_n, q=q, poses=poses, tier_two=stats)
+        return StageOutcome(None, tuple(checks), (cls, reason + (f" (and {more} more violation(s) in the report)" if more else "")))
+    result = CollisionResult(phases=phases, contact_gap=contact_gap, n_checks=k_n, q=q, poses=poses, tier_two=stats)
+    return StageOutcome(result, tuple(checks), None)
