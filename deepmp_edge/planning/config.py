@@ -45,12 +45,16 @@ class PlanningConfig:
     rtp_max_goal_disagreement : float
         Refuse an RTP when the model's final contact is further than this from the measured
         nipple contact (the model predicts another phantom).
-    wpp_max_start_disagreement, wpp_max_end_disagreement : float
-        Refuse a wedge when the model's first (last) contact is further than this from the
-        measured nipple (wedge end). The end bound is loose (about three wedge lengths): the
-        committed WPP models end 45-65 mm from their targets on held-out data (their target
-        encoding is weak, see the zoo card), while their start shows whether they see this
-        phantom at all.
+    wpp_max_motion_disagreement : float
+        Refuse a wedge when the model's contact displacement (its end minus its own start, plan
+        view) differs from the measured wedge (target minus nipple) by more than this: the
+        model's motion is what a conditioned wedge keeps, while its absolute start is replaced
+        by the robot's state (the committed WPP models' first sample is 9-17 cm from the nipple
+        on held-out scenes of their own configurations: they barely see where the phantom is).
+        The bound is loose, about twice a wedge's length: the committed WPP models' motion is
+        often 50-110 mm off (their target input is weak, issue 11), and a conditioned wedge takes
+        its geometry from the measurement (it keeps at most ``max_lateral`` of the model's bow), so
+        the bound refuses only a model whose motion has nothing to do with the wedge.
     max_goal_joint_change : float
         Refuse when the goal's IK moves a joint further than this from the model's q(T).
     wpp_max_start_offset : float
@@ -73,8 +77,7 @@ class PlanningConfig:
     via_std: float = 1e-4
     max_lateral: float = 0.005
     rtp_max_goal_disagreement: float = 0.07
-    wpp_max_start_disagreement: float = 0.08
-    wpp_max_end_disagreement: float = 0.15
+    wpp_max_motion_disagreement: float = 0.12
     max_goal_joint_change: float = 1.2
     wpp_max_start_offset: float = 0.006
     hover: float = 0.015

@@ -24,9 +24,11 @@ import numpy as np
 from deepmp_edge import safety
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.core.geometry import min_jerk
+from deepmp_edge.core import promp
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import IKError, forward_kinematics, inverse_kinematics
 from deepmp_edge.core.tasks import N_WEDGES
+from deepmp_edge.planning.conditioning import condition_on_via_points, prior_covariance
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.planner import Perception, Plan, Planner, plan_prediction, wedge_goal, wedge_start_state
 from deepmp_edge.safety.task import TaskRefusal, coverage, exam_checks
@@ -128,8 +130,11 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
     base = ProMPConfig.for_task("wpp")  # in the wedges' fine basis: 10 functions cannot follow lift-travel-lower
     cfg = base.with_(n_basis=config.wedge_basis, width=base.width * ((base.n_basis - 1) / (config.wedge_basis - 1)) ** 2)
     back = transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples)
-    cov = np.eye(cfg.n_weights) * 1e-4
-    safe = safety.make_safe(back, q_from, scene, "transfer", safety_config, promp_config=cfg, weight_cov=cov)
+    # the ProMP of the path, held exactly at both contacts (a plain fit would end beside the next one)
+    cov = prior_covariance(None, cfg, config.prior_floor_std, config.prior_length * 10 / config.wedge_basis)
+    w = condition_on_via_points(promp.trajectory_to_weights(back, cfg), cov, np.array([0.0, 1.0]),
+                                np.stack([q_from, q_to]), 1e-5, cfg)
+    safe = safety.make_safe(w, q_from, scene, "transfer", safety_config, promp_config=cfg, weight_cov=cov)
     return Plan(task="transfer", model_id="transfer", sha256="", safe=safe, weights=safe.weights, weight_cov=cov,
                 promp=cfg, raw_trajectory=back, ood_score=None, ood_threshold=None,
                 contact_end=forward_kinematics(safe.q[-1])[0], planning=config.to_dict())

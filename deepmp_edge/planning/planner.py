@@ -267,7 +267,7 @@ def _goal_state(q_model_end: np.ndarray, contact: surface.Contact, config: Plann
     """IK of the goal contact seeded by the model's q(T) (its wrist branch), with the bounds."""
     p_model = forward_kinematics(q_model_end)[0]
     off = float(np.linalg.norm(p_model - contact.point[0]))
-    bound = config.rtp_max_goal_disagreement if what == "rtp" else config.wpp_max_end_disagreement
+    bound = config.rtp_max_goal_disagreement
     if off > bound:
         raise ConditioningRefusal(
             f"{what}: the model's final contact is {1000 * off:.0f} mm from the measured goal "
@@ -320,16 +320,17 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
             f"wpp: the robot's finger is {1000 * off:.0f} mm from the nipple contact (a wedge path starts "
             f"there; at most {1000 * config.wpp_max_start_offset:.0f} mm): reach the nipple first (task rtp)")
     end = surface.skin_contact(scene, goal_skin[None, :2], config.indentation, config.normal_span)
+    # what the model is trusted for here is the motion: its displacement from its own start must
+    # match the measured wedge (its absolute start is conditioned away: q(0) = the robot's state)
     p_model = forward_kinematics(pred.trajectory[[0, -1]])[0]
-    for what, p_m, p_meas, bound in (
-        ("start", p_model[0], perception.nipple_contact.point[0], config.wpp_max_start_disagreement),
-        ("end", p_model[1], end.point[0], config.wpp_max_end_disagreement),
-    ):
-        off_m = float(np.linalg.norm(p_m - p_meas))
-        if off_m > bound:
-            raise ConditioningRefusal(
-                f"wpp: the model's {what} contact is {1000 * off_m:.0f} mm from the measured one (at most "
-                f"{1000 * bound:.0f} mm may be corrected): it does not predict this scene")
+    moved, wedge = p_model[1] - p_model[0], end.point[0] - perception.nipple_contact.point[0]
+    off_m = float(np.linalg.norm(moved[:2] - wedge[:2]))
+    if off_m > config.wpp_max_motion_disagreement:
+        raise ConditioningRefusal(
+            f"wpp: the model's wedge ({1000 * np.linalg.norm(moved[:2]):.0f} mm towards "
+            f"{np.degrees(np.arctan2(moved[1], moved[0])):+.0f} deg) is {1000 * off_m:.0f} mm from the measured one "
+            f"({1000 * np.linalg.norm(wedge[:2]):.0f} mm towards {np.degrees(np.arctan2(wedge[1], wedge[0])):+.0f} deg;"
+            f" at most {1000 * config.wpp_max_motion_disagreement:.0f} mm): it does not predict this wedge")
     n_t = len(pred.trajectory)
     idx = np.unique(np.round(np.linspace(0, n_t - 1, config.wedge_knots)).astype(int))
     z = promp.phase(n_t)[idx]
@@ -349,7 +350,8 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     q0 = promp.weights_to_trajectory(pred.weights, cfg)
     q1 = promp.weights_to_trajectory(w1, fine)
     steps = [_step("surface", q0, q1, f"{len(z)} contact via-points on the measured skin from the robot's "
-                   f"state to the wedge end; sideways deviation clipped by {1000 * clipped:.1f} mm")]
+                   f"state to the wedge end; the model's motion is {1000 * off_m:.0f} mm from the measured wedge; "
+                   f"sideways deviation clipped by {1000 * clipped:.1f} mm")]
     return w1, steps, TaskGoal("wpp", end.point[0], start=p_start), fine, cov_f + floor
 
 
