@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from deepmp_edge.core import tasks as _tasks
 from deepmp_edge.core.geometry import min_jerk
 from deepmp_edge.core.robot import HOME, IKError, forward_kinematics, inverse_kinematics, load_panda
 from deepmp_edge.sim.phantom import Phantom, edge_distance, patch_normal, surface_height, surface_point
@@ -91,10 +92,8 @@ RTP_REGIONS: dict[str, Region] = {
     "D": Region("D", (0.40, -0.23), 0.07, 52),
 }
 
-#: Directions of the 7 wedge paths in the phantom frame (rad from its +x axis): spread evenly
-#: around the circle, path 1 along the phantom's +x axis (away from the robot at yaw 0).
-WPP_ANGLES = np.arange(7) * (2 * np.pi / 7)
-WPP_ANGLES.setflags(write=False)
+#: Directions of the 7 wedge paths in the phantom frame: defined once, in deepmp_edge.core.tasks.
+WPP_ANGLES = _tasks.WPP_ANGLES
 
 #: Phantom poses (x, y, yaw) of the WPP configurations I-IV on the table. The yaws are near
 #: multiples of 2 pi / 7 so that no wedge path points straight at the robot (a path towards
@@ -441,9 +440,10 @@ def rtp_demo(
 
 
 #: Wedge paths of the 1.x generator ended where the skin is still this high above the phantom's
-#: support (metres). The committed zoo models were trained on such paths and the planner's wedge
-#: targets and surface following use this rule; generator 2.0 runs to :data:`WPP_EDGE_HEIGHT`.
-WPP_END_HEIGHT = 0.026
+#: support (metres; defined once, in deepmp_edge.core.tasks). The committed zoo models were trained
+#: on such paths and the planner's wedge targets use this rule; generator 2.0 runs to
+#: :data:`WPP_EDGE_HEIGHT`.
+WPP_END_HEIGHT = _tasks.WPP_END_HEIGHT
 #: Generator 2.0's wedge paths run towards the phantom's edge as far as the safety stage lets a
 #: plan go: the outermost point where the skin is this high above the support. Measured on 16
 #: demonstrations (4 configurations x 4 paths, training-domain phantoms) through
