@@ -44,7 +44,10 @@ class PlanningConfig:
         up to this much; more is clipped (and recorded).
     rtp_max_goal_disagreement : float
         Refuse an RTP when the model's final contact is further than this from the measured
-        nipple contact (the model predicts another phantom).
+        nipple contact (the model predicts another phantom). The committed RTP model ends 17-22
+        mm (p50) and up to 91 mm from the nipple on held-out scenes; the regions A-D where a
+        phantom stands are 15-20 cm apart, so 10 cm keeps the model's own error and refuses a
+        prediction of a phantom elsewhere.
     wpp_max_motion_disagreement : float
         Refuse a wedge when the model's contact displacement (its end minus its own start, plan
         view) differs from the measured wedge (target minus nipple) by more than this: the
@@ -76,7 +79,7 @@ class PlanningConfig:
     prior_length: float = 0.25
     via_std: float = 1e-4
     max_lateral: float = 0.005
-    rtp_max_goal_disagreement: float = 0.07
+    rtp_max_goal_disagreement: float = 0.10
     wpp_max_motion_disagreement: float = 0.12
     max_goal_joint_change: float = 1.2
     wpp_max_start_offset: float = 0.006
