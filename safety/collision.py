@@ -189,12 +189,13 @@ def sphere_bounds(poses: np.ndarray, scene: Scene, geo: RobotGeometry, model: Sp
         Phantom distances are bounded up to this (>= every phantom threshold).
     """
     k_n, ng = len(poses), len(geo.names)
-    centres = posed_centres(model.centres, model.joints, poses)  # [K, S, 3], every sphere at once
+    c3 = _posed_by_joint(model, poses)  # [K, 3, S], every sphere at once
+    centres = c3.transpose(0, 2, 1)  # [K, S, 3] (a view)
     r = model.radii
     bc = posed_centres(model.bound_centres, np.asarray(geo.joints), poses)  # [K, G, 3]
     br = model.bound_radii
-    lo = np.minimum.reduceat(centres - r[None, :, None], model.starts, axis=1)  # [K, G, 3] sphere-set boxes
-    hi = np.maximum.reduceat(centres + r[None, :, None], model.starts, axis=1)
+    lo = np.minimum.reduceat(c3 - r, model.starts, axis=2).transpose(0, 2, 1)  # [K, G, 3] sphere-set boxes
+    hi = np.maximum.reduceat(c3 + r, model.starts, axis=2).transpose(0, 2, 1)
     table = lo[:, :, 2] - scene.table_height  # [K, G] lowest sphere point above the table
     phantom = np.full((k_n, ng), np.inf)
     if scene.has_phantom:
@@ -223,6 +224,18 @@ def sphere_bounds(poses: np.ndarray, scene: Scene, geo: RobotGeometry, model: Sp
     return SphereBounds(table=table, phantom=phantom, self_pairs=selfg, reach=float(reach))
 
 
+def _posed_by_joint(model: SphereModel, poses: np.ndarray) -> np.ndarray:
+    """World sphere centres (K, 3, S): one (3K x 3) x (3 x S_j) product per joint (spheres are
+    grouped by geometry and geometries by joint, so each joint's spheres are one slice)."""
+    k = len(poses)
+    out = np.empty((k, 3, len(model.radii)))
+    edges = np.flatnonzero(np.diff(model.joints)) + 1
+    for a, b in zip(np.r_[0, edges], np.r_[edges, len(model.joints)]):
+        m = poses[:, model.joints[a], :3]  # [K, 3, 4]
+        out[:, :, a:b] = (m[:, :, :3].reshape(-1, 3) @ model.centres[a:b].T).reshape(k, 3, b - a) + m[:, :, 3:]
+    return out
+
+
 def box_bounds(poses: np.ndarray, scene: Scene, geo: RobotGeometry) -> SphereBounds:
     """The previous filter, kept as the reference: every vertex posed at every pose; exact table
     heights, the gap between each geometry's and the phantom's axis-aligned boxes, box overlap
@@ -242,7 +255,7 @@ def box_bounds(poses: np.ndarray, scene: Scene, geo: RobotGeometry) -> SphereBou
     return SphereBounds(table=table, phantom=phantom, self_pairs=np.where(overlap, -1.0, 1.0), reach=np.inf)
 
 
-def _far_bound(geo: RobotGeometry, g: int, poses: np.ndarray, bound: np.ndarray, scene: Scene,
+def _far_bound(geo: RobotGeometry, g: int, poses: np.ndarray, bound: np.ndarray, box: tuple,
                chunk: int = 32, max_chunks: int = 2) -> float:
     """A lower bound of geometry g's smallest distance to the phantom over all poses, as tight as
     the previous implementation's vertex-box gap where that decides it.
@@ -250,8 +263,9 @@ def _far_bound(geo: RobotGeometry, g: int, poses: np.ndarray, bound: np.ndarray,
     min over poses of max(bound, gap between g's posed-vertex box and the phantom's box), both
     lower bounds of the distance; vertices are posed at the poses of smallest ``bound`` only, at
     most ``chunk * max_chunks`` of them: the poses left out count with their ``bound``.
+    ``box`` is the phantom's (lo (3,), hi (3,)).
     """
-    plo, phi_ = scene.phantom_bounds
+    plo, phi_ = box
     order = np.argsort(bound, kind="stable")
     best = np.inf
     for i in range(0, min(len(order), chunk * max_chunks), chunk):
@@ -518,6 +532,7 @@ def _run_collision(weights, promp_config, scene, task, config, tiers) -> StageOu
     contact_gap = np.full(k_n, np.inf)
     if scene.has_phantom:
         phantom = _fcl_phantom(scene)
+        pbox = scene.phantom_bounds
         per_geo_min = np.full(ng, np.inf)
         per_geo_first = np.full(ng, -1)
         for g in np.flatnonzero(groups != "tactile"):
@@ -546,7 +561,7 @@ def _run_collision(weights, promp_config, scene, task, config, tiers) -> StageOu
                     if kb not in measured:
                         per_geo_min[g] = min(per_geo_min[g], _distance(_place(plain[g], poses[kb, j]), phantom))
                 else:  # far: a lower bound, the smallest over poses of max(tier one, vertex-box gap)
-                    per_geo_min[g] = min(per_geo_min[g], _far_bound(geo, g, poses, pbnd[:, g], scene))
+                    per_geo_min[g] = min(per_geo_min[g], _far_bound(geo, g, poses, pbnd[:, g], pbox))
         for link in links:
             gs = [g for g in range(ng) if geo.links[g] == link and groups[g] != "tactile"]
             if not gs:
