@@ -557,7 +557,7 @@ def _pipeline(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOptions, t
     cfg_safety = safety.SafetyConfig.load()
     inputs = []
     try:
-        plan = planner.plan(rgb, depth, "rtp", scene=scene)
+        plan = planner.plan(rgb, depth, "rtp")
         inputs.append(("the model's plan for the frame", plan.weights, plan.weight_cov, plan.promp))
     except Exception as exc:  # refused or crashed: time the stage on the classical baseline instead
         notes.append(f"safety stage alone: the {model} plan of the rendered frame failed ({type(exc).__name__}: {str(exc)[:160]}); "
@@ -841,8 +841,10 @@ def _targets_12(res: dict) -> list[str]:
     wpp = min((v["p50_ms"] for k, v in wp.items() if k.startswith("wpp/") and "p50_ms" in v), default=None)
     c = res.get("cold_plan") or {}
     cnn = [r for r in res["models"].values() if r.get("model") in CNN_MODELS]
-    speed = max((tr.get("speedup_ort", 0) for r in cnn for tr in r["torch"].values()), default=None) if any(r["torch"] for r in cnn) else None
-    floor = min(((o["p50_ms"] / r["floor_ms"][th]) for r in cnn for th, o in r["ort"].items() if r.get("floor_ms")), default=None)
+    # both sides single-threaded: with 2 threads on a loaded machine torch's spinning pool makes
+    # the ratio meaningless
+    speed = max((r["torch"]["1"].get("speedup_ort", 0) for r in cnn if "1" in r["torch"]), default=None)
+    floor = min(((r["ort"]["1"]["p50_ms"] / r["floor_ms"]["1"]) for r in cnn if "1" in r["ort"] and r.get("floor_ms")), default=None)
     st = [r["int8_static"] for r in res["models"].values() if r.get("int8_static") and "error" not in r["int8_static"]]
     rows = [
         ["safety stage RTP p50 ms", (res.get("safety") or {}).get("p50_ms"), f"<= {t['safety_rtp_ms']:g}"],
@@ -851,8 +853,8 @@ def _targets_12(res: dict) -> list[str]:
         ["warm plan WPP p50 ms", wpp, f"<= {t['warm_plan_wpp_ms']:g}"],
         ["cold plan s", c.get("wall_s"), f"<= {t['cold_plan_s']:g}"],
         ["cold plan peak RSS MB", c.get("peak_rss_mb"), f"<= {t['peak_rss_mb']:g}"],
-        ["ORT / torch eager (best CNN)", speed, f">= {t['ort_vs_torch']:g}"],
-        ["ORT / FLOP floor (best CNN)", floor, f"<= {t['ort_vs_floor']:g}"],
+        ["torch eager / ORT, 1 thread (best CNN)", speed, f">= {t['ort_vs_torch']:g}"],
+        ["ORT / FLOP floor, 1 thread (best CNN)", floor, f"<= {t['ort_vs_floor']:g}"],
         ["static int8 speedup (best)", max((q["speedup"] for q in st), default=None), f">= {t['int8_speedup']:g}"],
         ["static int8 contact shift max mm (best)", min((q["contact_shift_mm"]["max"] for q in st), default=None), f"<= {t['int8_contact_mm']:g}"],
     ]
