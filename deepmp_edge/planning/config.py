@@ -63,6 +63,9 @@ class PlanningConfig:
     wpp_max_start_offset : float
         A wedge path starts where the robot is; refuse when that contact point is further than
         this from the measured nipple contact.
+    wedge_end_retreat : float
+        An exam retries a refused wedge ending where the skin is this much higher (closer to
+        the nipple) before it leaves the wedge out.
     hover : float
         Height of a transfer above the skin at its middle.
     transfer_knots : int
@@ -83,6 +86,7 @@ class PlanningConfig:
     wpp_max_motion_disagreement: float = 0.12
     max_goal_joint_change: float = 1.2
     wpp_max_start_offset: float = 0.006
+    wedge_end_retreat: float = 0.006
     hover: float = 0.015
     transfer_knots: int = 24
 

@@ -27,7 +27,7 @@ from deepmp_edge.core.geometry import min_jerk
 from deepmp_edge.core import promp
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import IKError, forward_kinematics, inverse_kinematics
-from deepmp_edge.core.tasks import N_WEDGES
+from deepmp_edge.core.tasks import N_WEDGES, WPP_END_HEIGHT
 from deepmp_edge.planning.conditioning import condition_on_via_points, prior_covariance
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.planner import Perception, Plan, Planner, plan_prediction, wedge_goal, wedge_start_state
@@ -158,17 +158,24 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
            q_now: np.ndarray) -> list[Plan]:
     """Wedge ``path`` and the transfer before it: from the nipple posture the reach ended in,
     or, when the wedge cannot be followed from there, from a posture solved backwards from its
-    end (:func:`wedge_start_state`)."""
-    goal_skin, pixel = wedge_goal(perception, path)
-    try:
-        return _wedge_from(planner, perception, pixel, goal_skin, nipple_q, q_now)
-    except (IKError, safety.PlanRefused) as first:
-        pred = planner.predict(perception, "wpp", pixel, nipple_q)
+    end (:func:`wedge_start_state`); when neither is safe, the same two with the wedge ending
+    where the skin is ``PlanningConfig.wedge_end_retreat`` higher (a few millimetres shorter,
+    where the steep outer slope brings the hand too close to the table). The wedge's task goal
+    is the end it was planned to, and the plan records it."""
+    first: Refusal | None = None
+    for end_height in (WPP_END_HEIGHT, WPP_END_HEIGHT + planner.config.wedge_end_retreat):
+        goal_skin, pixel = wedge_goal(perception, path, end_height)
         try:
+            return _wedge_from(planner, perception, pixel, goal_skin, nipple_q, q_now)
+        except (IKError, safety.PlanRefused) as exc:
+            first = first or exc
+        try:
+            pred = planner.predict(perception, "wpp", pixel, nipple_q)
             alt = wedge_start_state(pred, perception, goal_skin, planner.config)
             return _wedge_from(planner, perception, pixel, goal_skin, alt, q_now)
-        except Refusal as second:
-            raise second from first
+        except (IKError, safety.PlanRefused) as exc:
+            last = exc
+    raise last from first
 
 
 def plan_exam(planner: Planner, image: np.ndarray, depth: np.ndarray, start_state: np.ndarray | None = None,

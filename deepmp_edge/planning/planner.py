@@ -234,18 +234,19 @@ def perceive(frame: Frame, config: PlanningConfig) -> Perception:
     return Perception(frame=frame, scene=scene, shape=shape, nipple=nip, nipple_contact=contact, yaw=yaw)
 
 
-def wedge_goal(perception: Perception, path: int) -> tuple[np.ndarray, np.ndarray]:
+def wedge_goal(perception: Perception, path: int, end_height: float = WPP_END_HEIGHT) -> tuple[np.ndarray, np.ndarray]:
     """Target of wedge path ``path`` (1-7): its end on the skin (3,) and its 256x256 pixel (2,).
 
     Path k runs from the detected nipple at ``yaw + WPP_ANGLES[k - 1]`` to where the skin is
-    ``WPP_END_HEIGHT`` above the table (the dataset's rule, measured on the depth).
+    ``end_height`` above the table (default ``WPP_END_HEIGHT``: the dataset's rule, measured on
+    the depth).
     """
     if not 1 <= int(path) <= len(WPP_ANGLES):
         raise InputError(f"path: expected 1..{len(WPP_ANGLES)}, got {path}")
     f = perception.frame
     angle = perception.yaw + float(WPP_ANGLES[int(path) - 1])
     pos, pix = edge_point(perception.nipple.position, angle, f.depth, f.intrinsics, f.extrinsics,
-                          end_height=WPP_END_HEIGHT)
+                          end_height=end_height)
     return pos, pix
 
 

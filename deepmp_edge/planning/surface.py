@@ -198,7 +198,7 @@ def wedge_rotations(start_rot: np.ndarray, normals: np.ndarray, direction: np.nd
 
 
 def surface_knots(q_start: np.ndarray, contact: Contact, rotations: np.ndarray, rest_gain: float,
-                  max_jump: float = 0.5) -> np.ndarray:
+                  max_jump: float = 0.7) -> np.ndarray:
     """Joint knots (K, 7) through contacts ``contact`` (K points) at ``rotations`` (K, 3, 3),
     starting exactly at ``q_start``.
 
