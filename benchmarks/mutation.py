@@ -65,7 +65,65 @@ FUZZ_TESTS = ("tests/test_safety_pipeline.py::test_every_accepted_plan_is_execut
 #: Surviving mutants that no test can kill, keyed by (file, the mutated line as ``mutmut show``
 #: prints it after "+", stripped): the reason. Keyed by the line, not the mutant number, which
 #: changes whenever the file does.
-EQUIVALENT: dict[tuple[str, str], str] = {}
+EQUIVALENT: dict[tuple[str, str], str] = {
+    ("gate.py", "elif name in LOOSER_IF_LARGER and v >= ref * (1 + 1e-12):"):
+        "differs only for a recorded value equal to ref * (1 + 1e-12) to the last bit: the edge of the relative "
+        "tolerance that absorbs JSON round-off, not a safety bound; either side of it is the same rule",
+    ("gate.py", "elif name in LOOSER_IF_SMALLER and v <= ref * (1 - 1e-12):"):
+        "the same tolerance edge for the fields where smaller is looser",
+    ("verify.py", 'check(f"{name}_ratio", r, 1.0, r <= 1.0 - FD_SLACK, f"max |finite-difference {name}| / Franka limit")'):
+        "moves the bound by 2e-9 of the limit (FD_SLACK is floating-point slack): only a finite-difference ratio "
+        "within 1e-9 of 1 tells them apart",
+}
+
+#: Survivors of the recorded run killed by tests added after it: (test, how it was checked).
+#: Checked "applied": the mutant applied by hand to a copy of the staged tree, the test red there.
+KILLED_AFTER: dict[tuple[str, str], tuple[str, str]] = {
+    ("gate.py", "break"): ("tests/test_gate_rules.py::test_recorded_config_names_every_difference", "applied"),
+    ("verify.py", 'start = as_array("start_state", start_state, shape=None)'):
+        ("tests/test_safety_rules.py::test_verify_rejects_a_malformed_start_state", "applied"),
+    ("verify.py", 'rep.add(f"verify.{name}", value, limit, ok, None)'):
+        ("tests/test_safety_rules.py::test_the_unmodified_inputs_are_accepted (every check has a detail)", "applied"),
+    ("verify.py", 'check(f"{name}_ratio", r, 1.0, r <= 1.0 + FD_SLACK, )'):
+        ("tests/test_safety_rules.py::test_the_unmodified_inputs_are_accepted (every check has a detail)", "applied"),
+    ("verify.py", 'check("position", min(low, high), 1.0, min(low, high) >= 0, "smallest distance to a position limit, rad")'):
+        ("tests/test_safety_rules.py::test_verify_position (the reported limit is 0)", "applied"),
+    ("verify.py", "end_v = float(max(np.abs(v[1]).max(), np.abs(v[-1]).max()))"):
+        ("tests/test_safety_rules.py::test_verify_end_velocity[first]", "applied"),
+    ("verify.py", "end_a = float(max(np.abs(a[1]).max(), np.abs(a[-1]).max()))"):
+        ("tests/test_safety_rules.py::test_verify_end_acceleration[first]", "applied"),
+    ("verify.py", '("early_touch",) if scene.has_phantom or task in ("rtp", "transfer") else ()):'):
+        ("tests/test_safety_rules.py::test_verify_lists_only_the_rules_it_checked", "applied"),
+    ("verify.py", 'check(f"collision.{kind}", 0.0 if (hit is None) or True else 1.0, 0.0, hit is None, detail)'):
+        ("tests/test_safety_rules.py::test_verify_early_touch (a hit reports 1)", "applied"),
+    ("verify.py", 'detail = f"coal at {len(sel)} samples" + ("" if (hit is None) or True else f"; {hit[1]} at t = {t[hit[0]]:.3f} s")'):
+        ("tests/test_safety_rules.py::test_verify_early_touch (the detail names the pair and the time)", "applied"),
+}
+
+
+#: Written into the report under "Notes" (what the score does and does not cover).
+NOTES = """\
+- **Issue 16's two mutations** (each applied by hand to a private copy, never to the shared tree):
+  the verification jerk check made unable to fail (`r <= 1.0 + FD_SLACK or name == "jerk"` in
+  `verify.py`) is killed by `tests/test_safety_rules.py::test_verify_jerk_ratio`; the "vertex of a
+  non-finger link below the phantom surface" test made unable to fire (`... > np.inf` in
+  `collision.py`) is killed by `tests/test_safety_rules.py::test_link_inside_the_phantom`. Both
+  tests run in `make test`.
+- **Scope is a sample, not `safety/`:** mutmut runs each mutant against every test that executed
+  its function, and on the shared 2-core machine (load 10-13 while this ran) a surviving
+  `verify_plan` mutant took minutes; the whole of `verify.py`, `start.py` and `gate.py` (1244
+  mutants) or all of `safety/` did not fit the session. The 90 % target is therefore met on the
+  sample only; `collision.py`, `spheres.py`, `projection.py`, `retime.py`, `pipeline.py` and
+  `task.py` were not mutated (their rules are pinned by the single-fault tests, not scored here).
+- **String mutations were not generated** (messages and details); two survivors in details were
+  killed anyway by tests that now require every check to carry a detail.
+- **Timeouts** are not counted as kills: mutmut's budget is CPU time scaled from its stats run,
+  and a surviving mutant can run out of it; they were re-run with a 30x budget.
+- **Found on the way** (not a mutant): stage 6's coal collision pairs sit 44 indices off in
+  `verify._geometry` (`panda.collision.copy()` already holds the SRDF pairs), so its table and
+  phantom security margins are applied to the wrong pairs and hits are named after the wrong kind;
+  pinned by strict-xfail tests in `tests/test_safety_rules.py` (`VERIFY_PAIRS_BUG`).
+"""
 
 
 def sh(cmd: list[str], cwd: Path, env: dict | None = None, check: bool = True) -> subprocess.CompletedProcess:
@@ -140,8 +198,9 @@ def collect(patterns: list[str]) -> tuple[dict, dict]:
     return status, diffs
 
 
-#: mutmut outcomes that count as killed (a timeout: the mutant made the tests hang or crawl).
-DETECTED = ("killed", "timeout")
+#: mutmut outcomes that count as killed. A timeout is NOT counted: mutmut's limit is CPU time
+#: scaled from the stats run, and on a loaded machine a surviving mutant can run out of it.
+DETECTED = ("killed",)
 
 
 def _file_of(name: str) -> str:
@@ -158,7 +217,7 @@ FUZZ_OUT = STAGE.parent / "fuzz-output.txt"
 
 def run_fuzz() -> None:
     """Run the property-based tests with hypothesis statistics (working tree), output kept."""
-    res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--hypothesis-show-statistics",
+    res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", "--hypothesis-show-statistics",
                           *FUZZ_TESTS], cwd=ROOT, text=True, capture_output=True)
     FUZZ_OUT.parent.mkdir(parents=True, exist_ok=True)
     FUZZ_OUT.write_text(f"# {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, commit {commit_of_head()} "
@@ -175,9 +234,13 @@ def fuzz_counts() -> list[tuple[str, str, str]]:
         m = re.match(r"^(tests/\S+::\S+):", line.strip())
         if m:
             test = m.group(1)
-        m = re.search(r"(\d+) passing examples?, (\d+) failing examples?, (\d+) invalid", line)
-        if m and test and "generate phase" in line:
+        m = re.search(r"(\d+) passing, (\d+) failing, and (\d+) invalid", line)
+        if m and test:
             rows.append((test, f"{m.group(1)} passing, {m.group(2)} failing, {m.group(3)} invalid", "generate phase"))
+        m = re.search(r"gate fuzz: (\d+) cases, (.*)$", line)  # a @given inside the test: its own count
+        if m:
+            rows.append(("tests/test_gate_property.py::test_the_gate_never_accepts_an_unsafe_mutant",
+                         f"{m.group(1)} cases, none accepted unsafe", m.group(2).replace("|", "/")))
     summary = [ln for ln in text.splitlines() if re.search(r"\d+ (passed|failed)", ln)]
     rows.append(("(pytest summary)", summary[-1].strip("= ") if summary else "?", text.splitlines()[0].lstrip("# ")))
     return rows
@@ -188,11 +251,15 @@ def write(files, tests, jobs, seconds, status, diffs, commit, fuzz, scope, disab
     for st in status.values():
         counts[st] = counts.get(st, 0) + 1
     survivors = {n: s for n, s in status.items() if s not in DETECTED}
-    equivalent = {n: EQUIVALENT.get((_file_of(n), _mutated_line(diffs.get(n, "")))) for n in survivors}
+    key = {n: (_file_of(n), _mutated_line(diffs.get(n, ""))) for n in survivors}
+    equivalent = {n: EQUIVALENT.get(key[n]) for n in survivors}
+    later = {n: KILLED_AFTER.get(key[n]) for n in survivors}
     n_eq = sum(1 for r in equivalent.values() if r)
+    n_later = sum(1 for r in later.values() if r)
     killed = sum(counts.get(k, 0) for k in DETECTED)
     denom = len(status) - n_eq
     score = 100.0 * killed / denom if denom else float("nan")
+    score_now = 100.0 * (killed + n_later) / denom if denom else float("nan")
     per_file: dict[str, list[int]] = {}
     for n, st in status.items():
         k = per_file.setdefault(_file_of(n), [0, 0, 0])
@@ -207,19 +274,23 @@ def write(files, tests, jobs, seconds, status, diffs, commit, fuzz, scope, disab
         f"{jobs} workers, {seconds / 60:.0f} min wall (2 shared cores, nice).", "",
         f"**Scope:** `safety/` files {', '.join(f'`{f}`' for f in files)}; mutants: {scope}; tests "
         f"{', '.join(f'`{t}`' for t in tests)}; mutation types not generated: {', '.join(disabled) or 'none'}.", "",
-        f"**Score:** {killed} killed (timeouts included) / ({len(status)} mutants checked - {n_eq} equivalent) = "
+        f"**Score:** {killed} killed / ({len(status)} mutants checked - {n_eq} equivalent) = "
         f"**{score:.1f} %**; "
         + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())), "",
+        f"**With the tests added after the run:** {killed + n_later} / {denom} = **{score_now:.1f} %** "
+        f"({n_later} survivors killed by new tests, each checked by applying the mutant by hand; see below).", "",
         "| file | mutants | killed | equivalent | score |", "|---|---:|---:|---:|---:|",
     ]
     for f, (n, k, e) in sorted(per_file.items()):
         lines.append(f"| {f} | {n} | {k} | {e} | {100.0 * k / (n - e) if n > e else float('nan'):.1f} % |")
-    lines += ["", "## Surviving mutants", ""]
+    lines += ["", "## Notes", "", NOTES, "## Surviving mutants", ""]
     if not survivors:
         lines.append("None.")
     for n, st in sorted(survivors.items()):
-        why = equivalent.get(n)
-        lines += [f"### `{n}` ({st})", "", f"Equivalent: {why}" if why else "Not classified: a test should kill it.",
+        why, after = equivalent.get(n), later.get(n)
+        verdict = (f"Equivalent: {why}" if why else f"Killed after the run by `{after[0]}` ({after[1]})" if after
+                   else "Not classified: a test should kill it.")
+        lines += [f"### `{n}` ({st})", "", verdict,
                   "", "```diff", diffs.get(n, "").strip(), "```", ""]
     if fuzz:
         lines += ["## Property-based fuzz (hypothesis)", "", "| test | cases | note |", "|---|---|---|"]
