@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepmp_edge.core.camera import Intrinsics, depth_to_points, project, transform_points
+from deepmp_edge.core.camera import depth_to_points, Intrinsics, pixel_rays, project, transform_points
 from deepmp_edge.core.preprocess import IMAGE_SIZE, TARGET_COLOUR
 from deepmp_edge.core.errors import Refusal
 
@@ -55,7 +55,8 @@ def base_grid(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, strid
     d = np.asarray(depth, dtype=np.float64)[::stride, ::stride]
     v, u = np.mgrid[0 : intr.height : stride, 0 : intr.width : stride]
     z = np.where(d > 0, d, np.nan)
-    cam = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=-1)  # [h, w, 3]
+    x, y = pixel_rays(u, v, intr)
+    cam = np.stack([x * z, y * z, z], axis=-1)  # [h, w, 3]
     t = np.asarray(extrinsics, dtype=float)
     return np.einsum("ij,hwj->hwi", t[:3, :3], cam) + t[:3, 3]
 

@@ -38,6 +38,7 @@ from deepmp_edge.io.zoo import ZOO_DIR, load_manifest, load_model
 from deepmp_edge.planning import surface
 from deepmp_edge.planning.conditioning import ConditioningStep, condition_on_via_points, prior_covariance, refine
 from deepmp_edge.planning.config import PlanningConfig
+from deepmp_edge.planning.consistency import check_frame_consistency
 from deepmp_edge.planning.perception import DetectionError, Detection, PhantomShape, check_phantom, detect_nipple, \
     edge_point, estimate_yaw
 from deepmp_edge.safety.task import TaskGoal, require, task_checks
@@ -221,12 +222,11 @@ def perceive(frame: Frame, config: PlanningConfig) -> Perception:
 
     Raises
     ------
-    DetectionError : no phantom-shaped object on the table, or no nipple
+    DetectionError : no phantom-shaped object on the table, or no nipple; the image is
+        texture-free or disagrees with the depth (:mod:`deepmp_edge.planning.consistency`)
     """
     shape = check_phantom(frame.depth, frame.intrinsics, frame.extrinsics)
-    from deepmp_edge.planning.consistency import check_frame_consistency  # engineer A, issue 13: image vs depth
-
-    check_frame_consistency(frame.image, frame.depth, frame.intrinsics, frame.extrinsics)
+    check_frame_consistency(frame.image, frame.depth, frame.intrinsics, frame.extrinsics)  # image vs depth
     scene = safety.scene_from_depth(frame.depth, frame.intrinsics, frame.extrinsics)
     nip = detect_nipple(frame.image, frame.depth, frame.intrinsics, frame.extrinsics)
     contact = surface.skin_contact(scene, nip.position[None, :2], config.indentation, config.normal_span)
