@@ -1,0 +1,153 @@
+"""Conditioning a prediction on the measured via-points: the goal contact, the wedge on the skin.
+
+The numbers (bounds, knots, tilt) are :class:`~deepmp_edge.planning.config.PlanningConfig`'s;
+the Gaussian conditioning itself is :mod:`deepmp_edge.planning.conditioning`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from deepmp_edge.core import promp
+from deepmp_edge.core.robot import HOME, IKError, forward_kinematics, inverse_kinematics
+from deepmp_edge.planning import surface
+from deepmp_edge.planning.conditioning import ConditioningStep, condition_on_via_points, prior_covariance, refine
+from deepmp_edge.planning.config import PlanningConfig
+from deepmp_edge.planning.values import ConditioningRefusal, Perception, Prediction
+from deepmp_edge.safety.task import TaskGoal
+
+__all__ = ["condition_rtp", "condition_wpp", "wedge_start_state"]
+
+
+def _goal_state(q_model_end: np.ndarray, contact: surface.Contact, config: PlanningConfig, what: str) -> np.ndarray:
+    """IK of the goal contact seeded by the model's q(T) (its wrist branch), with the bounds."""
+    p_model = forward_kinematics(q_model_end)[0]
+    off = float(np.linalg.norm(p_model - contact.point[0]))
+    bound = config.rtp_max_goal_disagreement
+    if off > bound:
+        raise ConditioningRefusal(
+            f"{what}: the model's final contact is {1000 * off:.0f} mm from the measured goal "
+            f"(at most {1000 * bound:.0f} mm may be corrected): it does not predict this scene")
+    q_goal = surface.contact_state(q_model_end, contact, 0, config.rest_gain)
+    move = float(np.max(np.abs(q_goal - q_model_end)))
+    if move > config.max_goal_joint_change:
+        raise ConditioningRefusal(
+            f"{what}: the goal's inverse kinematics moves a joint {move:.2f} rad from the model's final "
+            f"posture (at most {config.max_goal_joint_change} rad)")
+    return q_goal
+
+
+def _step(name: str, before: np.ndarray, after: np.ndarray, detail: str) -> ConditioningStep:
+    """How far a conditioning step moved the trajectory (T, 7) and its contact point."""
+    dj = float(np.max(np.abs(after - before)))
+    idx = np.linspace(0, len(before) - 1, 16).astype(int)
+    dc = float(np.max(np.linalg.norm(forward_kinematics(after[idx])[0] - forward_kinematics(before[idx])[0], axis=1)))
+    return ConditioningStep(name, dj, dc, detail)
+
+
+def condition_rtp(pred: Prediction, perception: Perception, start: np.ndarray, config: PlanningConfig,
+                  cov: np.ndarray) -> tuple[np.ndarray, list[ConditioningStep], TaskGoal]:
+    """RTP weights conditioned on q(0) = ``start`` and q(T) = IK of the measured nipple contact."""
+    cfg = pred.card.promp
+    q_goal = _goal_state(pred.trajectory[-1], perception.nipple_contact, config, "rtp")
+    w1 = condition_on_via_points(pred.weights, cov, np.array([0.0, 1.0]), np.stack([start, q_goal]), 1e-5, cfg)
+    q0 = promp.weights_to_trajectory(pred.weights, cfg)
+    q1 = promp.weights_to_trajectory(w1, cfg)
+    steps = [_step("start+goal", q0, q1, f"q(0) = robot state, q(T) = IK of the nipple contact "
+                   f"({1000 * np.linalg.norm(forward_kinematics(pred.trajectory[-1])[0] - perception.nipple_contact.point[0]):.1f}"
+                   f" mm from the model's)")]
+    return w1, steps, TaskGoal("rtp", perception.nipple_contact.point[0]), cfg, cov
+
+
+def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, goal_skin: np.ndarray,
+                  config: PlanningConfig, cov: np.ndarray) -> tuple[np.ndarray, list[ConditioningStep], TaskGoal]:
+    """WPP weights conditioned on the robot's state, the measured wedge end and the skin between.
+
+    The contact path runs on the measured skin from where the robot's finger is (it must be at
+    the nipple) to the target's point, paced like the model; IK knots seeded by the model's
+    joint increments are the ProMP's via-points.
+    """
+    cfg = pred.card.promp
+    scene = perception.scene
+    p_start = forward_kinematics(start)[0]
+    off = float(np.linalg.norm(p_start - perception.nipple_contact.point[0]))
+    if off > config.wpp_max_start_offset:
+        raise ConditioningRefusal(
+            f"wpp: the robot's finger is {1000 * off:.0f} mm from the nipple contact (a wedge path starts "
+            f"there; at most {1000 * config.wpp_max_start_offset:.0f} mm): reach the nipple first (task rtp)")
+    end = surface.skin_contact(scene, goal_skin[None, :2], config.indentation, config.normal_span)
+    # what the model is trusted for here is the motion: its displacement from its own start must
+    # match the measured wedge (its absolute start is conditioned away: q(0) = the robot's state)
+    p_model = forward_kinematics(pred.trajectory[[0, -1]])[0]
+    moved, wedge = p_model[1] - p_model[0], end.point[0] - perception.nipple_contact.point[0]
+    off_m = float(np.linalg.norm(moved[:2] - wedge[:2]))
+    if off_m > config.wpp_max_motion_disagreement:
+        raise ConditioningRefusal(
+            f"wpp: the model's wedge ({1000 * np.linalg.norm(moved[:2]):.0f} mm towards "
+            f"{np.degrees(np.arctan2(moved[1], moved[0])):+.0f} deg) is {1000 * off_m:.0f} mm from the measured one "
+            f"({1000 * np.linalg.norm(wedge[:2]):.0f} mm towards {np.degrees(np.arctan2(wedge[1], wedge[0])):+.0f} deg;"
+            f" at most {1000 * config.wpp_max_motion_disagreement:.0f} mm): it does not predict this wedge")
+    n_t = len(pred.trajectory)
+    idx = np.unique(np.round(np.linspace(0, n_t - 1, config.wedge_knots)).astype(int))
+    z = promp.phase(n_t)[idx]
+    model_xy = forward_kinematics(pred.trajectory[idx])[0][:, :2]
+    xy, clipped = surface.wedge_line(p_start[:2], end.point[0, :2], model_xy, config.max_lateral)
+    measured = surface.skin_contact(scene, xy, config.indentation, config.normal_span)
+    axis0 = -forward_kinematics(start)[1][:, 2]  # the finger's axis where the robot is
+    normal = surface.cap_tilt(surface.smooth_normals(measured.normal, first=axis0), config.max_finger_tilt)
+    contact = surface.Contact(point=np.vstack([p_start, (measured.skin - config.indentation * normal)[1:]]),
+                              normal=normal, skin=measured.skin)
+    rotations = surface.wedge_rotations(forward_kinematics(start)[1], normal, end.point[0, :2] - p_start[:2])
+    knots = surface.surface_knots(start, contact, rotations, config.rest_gain)
+    mean_f, cov_f, fine = refine(pred.weights, cov, cfg, config.wedge_basis)
+    floor = prior_covariance(None, fine, config.prior_floor_std, config.prior_length * 10 / config.wedge_basis)
+    w1 = condition_on_via_points(mean_f, cov_f + floor, z, knots,
+                                 np.r_[1e-5, np.full(len(z) - 2, config.via_std), 1e-5], fine)
+    q0 = promp.weights_to_trajectory(pred.weights, cfg)
+    q1 = promp.weights_to_trajectory(w1, fine)
+    steps = [_step("surface", q0, q1, f"{len(z)} contact via-points on the measured skin from the robot's "
+                   f"state to the wedge end; the model's motion is {1000 * off_m:.0f} mm from the measured wedge; "
+                   f"sideways deviation clipped by {1000 * clipped:.1f} mm")]
+    return w1, steps, TaskGoal("wpp", end.point[0], start=p_start), fine, cov_f + floor
+
+
+def wedge_start_state(pred: Prediction, perception: Perception, goal_skin: np.ndarray,
+                      config: PlanningConfig, extra_seeds: int = 16) -> np.ndarray:
+    """A posture at the nipple (7,) from which wedge ``goal_skin`` can be followed.
+
+    Solved backwards: the wedge's end posture by IK from the model's own q(T) (its wrist
+    branch) or, failing that, from a fixed set of seeds around HOME, then the contact chain
+    from the end back to the nipple. An exam transfers the robot to this posture (lifting off
+    the nipple and coming down again) when the wedge cannot be followed from where it is.
+
+    Raises
+    ------
+    IKError : no seed gives a chain from the wedge's end back to the nipple
+    """
+    scene = perception.scene
+    p0 = perception.nipple_contact.point[0]
+    end = surface.skin_contact(scene, goal_skin[None, :2], config.indentation, config.normal_span).point[0]
+    d = end[:2] - p0[:2]
+    xy = p0[:2] + np.linspace(0.0, 1.0, config.wedge_knots)[:, None] * d
+    measured = surface.skin_contact(scene, xy, config.indentation, config.normal_span)
+    normal = surface.cap_tilt(surface.smooth_normals(measured.normal), config.max_finger_tilt)
+    points = measured.skin - config.indentation * normal
+    points[0] = p0
+    back = surface.Contact(point=points[::-1], normal=normal[::-1], skin=measured.skin[::-1])
+    rng = np.random.default_rng(7919)
+    seeds = [pred.trajectory[-1]] + [HOME + rng.normal(0.0, 0.6, 7) for _ in range(extra_seeds)]
+    for seed in seeds:
+        z = -normal[-1]
+        y = surface.level_y(d, forward_kinematics(np.clip(seed, -2.8, 2.8))[1][:, 1])
+        y = y - (y @ z) * z
+        y /= np.linalg.norm(y)
+        r_end = np.column_stack([np.cross(y, z), y, z])
+        try:
+            q_end = inverse_kinematics(points[-1], rotation=r_end, q0=seed, rest_gain=config.rest_gain)
+            rots = surface.wedge_rotations(r_end, back.normal, -d)
+            return surface.surface_knots(q_end, back, rots, config.rest_gain)[-1]
+        except IKError:
+            continue
+    raise IKError(f"no posture at the nipple follows the wedge to ({end[0]:.3f}, {end[1]:.3f}) m", 0.0, seeds[0])
+
+
