@@ -16,14 +16,14 @@ $(STAMP_RUN): pyproject.toml | $(BIN)/python
 	touch $@
 
 $(STAMP_TRAIN): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q -e '.[train,dev]'
+	$(BIN)/pip install -q -e '.[train,dev,sim]'
 	touch $@ $(STAMP_RUN)
 
 ## demo: install the runtime (no torch) and run the main job on the embedded default
 demo: $(STAMP_RUN)
 	$(BIN)/deepmp-edge demo --out out/demo
 
-## test: install runtime + training extras, print the quick benchmarks, run the whole test suite
+## test: install runtime + training, test and simulator (MuJoCo) extras, print the quick benchmarks, run the whole test suite
 test: $(STAMP_TRAIN)
 	$(BIN)/deepmp-edge bench latency --quick --out out/bench-quick
 	$(BIN)/deepmp-edge bench accuracy --quick --out out/bench-quick
