@@ -77,6 +77,10 @@ def plan_command(
     no_conditioning: bool = typer.Option(False, "--no-conditioning", help="The paper's pure-model setting: the "
                                          "network's trajectory through the safety stage only, no measured "
                                          "via-points and no task checks (rtp, wpp)."),
+    rehearse: bool = typer.Option(False, "--rehearse", help="A seventh stage: execute the plan in MuJoCo against a "
+                                  "soft phantom made from the depth (Franka-like impedance control) and refuse it "
+                                  "(exit 3, nothing written) when a rehearsal rule fails: patch force, other-link "
+                                  "contact, tracking, torque. Needs the 'sim' extra (pip install 'deepmp-edge[sim]')."),
     timings: bool = typer.Option(False, "--timings", help="Record the stage durations (ms) in the file's optional "
                                                           "'timings' field (the file is otherwise deterministic)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -130,8 +134,14 @@ def plan_command(
                               conditioning=not no_conditioning)]
         skipped = []
 
-    from deepmp_edge.planning.plan_file import plans_document
+    from deepmp_edge.planning.plan_file import concatenate, plans_document
     from deepmp_edge.safety.plan_io import plan_json
+
+    if rehearse:  # before anything is written: a refused rehearsal leaves no file
+        from deepmp_edge.rehearsal import rehearse_plan
+
+        timeline, segs = concatenate(plans) if len(plans) > 1 else (plans[0].safe, None)
+        rehearse_plan(timeline, depth=dep, segments=segs)
 
     doc = plans_document(plans, skipped, timings=timings, exam=exam.summary() if task == "exam" else None)
     with Staged() as st:  # nothing is renamed into place unless every output was made
