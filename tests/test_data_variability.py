@@ -132,7 +132,7 @@ def test_generate_shift_domain_records_it_and_differs(tmp_path):
                                    "--domain", "shift"])
     assert res.exit_code == 0, res.output
     info = json.loads((tmp_path / "s" / "dataset.json").read_text())
-    assert info["domain"] == "shift" and info["generator_version"] == GENERATOR_VERSION == "2.0"
+    assert info["domain"] == "shift" and info["generator_version"] == GENERATOR_VERSION == "2.1"
     meta = json.loads((tmp_path / "s" / "meta" / "A_001.json").read_text())
     assert meta["domain"] == "shift" and meta["domain_params"]["calib_rot_deg"] >= 1.5
     train = generate("rtp-rgbd", tmp_path / "t", samples=2)

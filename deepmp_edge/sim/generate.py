@@ -60,7 +60,7 @@ from deepmp_edge.sim.phantom import Phantom
 __all__ = ["GENERATOR_VERSION", "PAPER_SIZES", "SampleSpec", "sample_specs", "generate", "allocate"]
 
 #: Bump when any generated file changes for the same (name, seed, samples).
-GENERATOR_VERSION = "2.0"
+GENERATOR_VERSION = "2.1"
 PAPER_SIZES = {"rtp-rgbd": 545, "wpp": 868, "rtp-rgb": 500}
 _KIND_CODE = {"rtp-rgbd": 1, "wpp": 2, "rtp-rgb": 3}
 _DOMAIN_CODE = {"train": 0, "shift": 1}
