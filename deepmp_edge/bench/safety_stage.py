@@ -1,7 +1,9 @@
 """Benchmark of the motion-safety stage: one 150-sample RTP trajectory, one core.
 
-Prints p50/p99 of ``make_safe`` end to end and each stage's share (durations recorded in the
-report), plus the projection QP when it has work to do. Speed is printed, never asserted.
+Prints p50/p90/p99 of ``make_safe`` end to end (wall and CPU time: on a shared machine the CPU
+time is the steadier figure) and each stage's share (durations recorded in the report), plus
+the projection QP when it has work to do, and stage 3 with its sphere tier beside the previous
+box filter (calls alternated). Speed is printed, never asserted.
 
     taskset -c 0 .venv/bin/python python -m deepmp_edge.bench.safety_stage [--runs 50]
 """
@@ -25,6 +27,8 @@ from deepmp_edge.sim.dome import contact_pose, dome_mesh, reach  # noqa: E402
 from deepmp_edge.core import promp  # noqa: E402
 from deepmp_edge.core.robot import HOME, load_panda  # noqa: E402
 from deepmp_edge.safety import SafetyConfig, Scene, make_safe  # noqa: E402
+from deepmp_edge.safety.collision import check_collisions  # noqa: E402
+from deepmp_edge.safety.report import SafetyReport  # noqa: E402
 
 
 def _pct(x, q):
@@ -48,19 +52,30 @@ def main() -> None:
     cases["reach past joint-7 limit (QP)"] = q
     for name, traj in cases.items():
         make_safe(traj, HOME, scene, "rtp", safety, cfg)  # warm-up: imports, caches, solver
-        totals, stages = [], {}
+        totals, cpu, stages = [], [], {}
         for _ in range(args.runs):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             plan = make_safe(traj, HOME, scene, "rtp", safety, cfg)
             totals.append((time.perf_counter() - t0) * 1e3)
+            cpu.append((time.process_time() - c0) * 1e3)
             for k, d in plan.report.durations.items():
                 stages.setdefault(k, []).append(d)
         total50 = _pct(totals, 50)
         print(f"{name}: {len(plan.t)} samples at 1 kHz ({plan.duration:.2f} s), "
               f"{int(plan.report.check('collision.check_poses').value)} collision poses, {args.runs} runs, 1 core")
-        print(f"  make_safe    p50 {total50:7.2f} ms   p99 {_pct(totals, 99):7.2f} ms   (target < 30 ms p50)")
+        print(f"  make_safe    p50 {total50:7.2f} ms   p90 {_pct(totals, 90):7.2f} ms   p99 {_pct(totals, 99):7.2f} ms   "
+              f"(target <= 10 ms p50, issue 12)")
+        print(f"  make_safe    CPU p50 {_pct(cpu, 50):7.2f} ms   p90 {_pct(cpu, 90):7.2f} ms")
         for k, d in stages.items():
-            print(f"  {k:<12} p50 {_pct(d, 50):7.2f} ms   p99 {_pct(d, 99):7.2f} ms   share {100 * _pct(d, 50) / total50:5.1f}%")
+            print(f"  {k:<12} p50 {_pct(d, 50):7.2f} ms   p90 {_pct(d, 90):7.2f} ms   share {100 * _pct(d, 50) / total50:5.1f}%")
+        new, old = [], []
+        for _ in range(max(5, args.runs // 2)):
+            for tiers, out in (("spheres", new), ("boxes", old)):
+                c0 = time.process_time()
+                check_collisions(plan.weights, cfg, scene, "rtp", safety, SafetyReport("rtp", safety.to_dict()), tiers=tiers)
+                out.append((time.process_time() - c0) * 1e3)
+        print(f"  stage 3 CPU: sphere tier p50 {_pct(new, 50):7.2f} ms (p90 {_pct(new, 90):.2f})   previous box filter "
+              f"p50 {_pct(old, 50):7.2f} ms (p90 {_pct(old, 90):.2f})   {_pct(old, 50) / _pct(new, 50):.1f}x")
 
 
 if __name__ == "__main__":
