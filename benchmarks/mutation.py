@@ -71,6 +71,10 @@ EQUIVALENT: dict[tuple[str, str], str] = {
         "tolerance that absorbs JSON round-off, not a safety bound; either side of it is the same rule",
     ("gate.py", "elif name in LOOSER_IF_SMALLER and v <= ref * (1 - 1e-12):"):
         "the same tolerance edge for the fields where smaller is looser",
+    ("verify.py", 'tip = _contact_points(q, sel if task == "wpp" else np.array([0, len(q) - 2]) if task == "transfer"'):
+        "a transfer's end depth taken one 1 ms sample early: the same check requires the plan at rest there "
+        "(|qdot| <= 1 mrad/s over the last step), so the two contact points are < 1 um apart; only a plan that "
+        "also breaks verify.end_velocity could tell them apart",
     ("verify.py", 'check(f"{name}_ratio", r, 1.0, r <= 1.0 - FD_SLACK, f"max |finite-difference {name}| / Franka limit")'):
         "moves the bound by 2e-9 of the limit (FD_SLACK is floating-point slack): only a finite-difference ratio "
         "within 1e-9 of 1 tells them apart",
@@ -335,7 +339,8 @@ def main(argv: list[str] | None = None) -> None:
     fuzz = fuzz_counts()
     desc = STAGE.parent / "run-scope-desc.txt"  # a human description of a long name list
     scope = desc.read_text().strip() if desc.exists() else " ".join(patterns) or "all mutants of the files"
-    write(a.files, a.tests, a.jobs, seconds, status, diffs, commit, fuzz, f"`{scope}`", a.disable)
+    write(a.files, a.tests, a.jobs, seconds, status, diffs, commit, fuzz, scope if desc.exists() else f"`{scope}`",
+          a.disable)
     print(RESULT.read_text().split("## Surviving")[0])
 
 
