@@ -127,6 +127,7 @@ def _geometry(scene: Scene, config: SafetyConfig):
     panda = load_panda()
     geo = robot_geometry()
     gm = panda.collision.copy()
+    gm.removeAllCollisionPairs()  # the copy carries the SRDF's pairs: ours below must index from 0
     robot_ids = list(range(len(gm.geometryObjects)))
     patch_pose = pin.SE3(geo.box_poses[-1][:3, :3], geo.box_poses[-1][:3, 3])
     patch = gm.addGeometryObject(pin.GeometryObject("tactile_patch", 7, patch_pose, coal.Box(*(2 * geo.boxes[-1]))))

@@ -44,20 +44,18 @@ verify: acceleration ratio              VerificationRefusal         verify.accel
 verify: jerk ratio                      VerificationRefusal         verify.jerk_ratio                         test_verify_jerk_ratio
 verify: rest at both ends (velocity)    VerificationRefusal         verify.end_velocity                       test_verify_end_velocity[first|last]
 verify: rest at both ends (accel.)      VerificationRefusal         verify.end_acceleration                   test_verify_end_acceleration[first|last]
-verify: table clearance (coal)          VerificationRefusal         verify.collision.table                    test_verify_table (xfail*), _penetration
-verify: phantom clearance (coal)        VerificationRefusal         verify.collision.phantom                  test_verify_phantom (xfail*), _penetration
-verify: self-collision (coal)           VerificationRefusal         verify.collision.self                     test_verify_self_collision (xfail*), _refused
+verify: table clearance (coal)          VerificationRefusal         verify.collision.table                    test_verify_table, _penetration
+verify: phantom clearance (coal)        VerificationRefusal         verify.collision.phantom                  test_verify_phantom, _penetration
+verify: self-collision (coal)           VerificationRefusal         verify.collision.self                     test_verify_self_collision, _refused
 verify: lifted finger (indentation)     VerificationRefusal         verify.collision.indentation              test_verify_transient_indentation
 verify: contact depth (ray cast)        VerificationRefusal         verify.contact.depth (+ indentation)      test_verify_contact_depth
 verify: RTP / transfer contact window   VerificationRefusal         verify.collision.early_touch              test_verify_early_touch, test_verify_transfer_windows
 verify: WPP lift                        VerificationRefusal         verify.contact.lift                       test_verify_wpp_lift
 ======================================  ==========================  ========================================  ==========================================
 
-(xfail*) strict xfail: a bug in stage 6 found here (see ``VERIFY_PAIRS_BUG``): its coal pairs
-sit 44 indices off, so the table / phantom clearance margins are not held and hits are named
-after the wrong kind. The ``_penetration`` / ``_refused`` tests pin what still holds today (a
-real collision is refused by some ``verify.collision.*`` check); the strict xfails turn red
-(XPASS) once the bug is fixed, and their marks must then go.
+Stage 6's coal pairs once sat 44 indices off (the copied SRDF pairs came first), so its table /
+phantom clearance margins were not held and hits were named after the wrong kind; these tests
+found it, and ``test_verify_table`` / ``_phantom`` / ``_self_collision`` pin the fix.
 
 Not reached by a single-fault input (stated, not hidden): stage 4's velocity re-measurement
 (full velocity scale with every other limit out of the way still leaves 0.7 of the limit) and
@@ -670,9 +668,6 @@ def test_verify_end_acceleration(scene, base_plan, end):
 #: Security margins are set on the wrong pairs (the table and phantom clearances are not held:
 #: a plan 0.5 mm above the table, or 11 mm from the phantom under a 50 mm tool clearance, passes)
 #: and hits are named after the wrong kind (a table hit is reported as ``collision.self``).
-VERIFY_PAIRS_BUG = ("safety/verify.py _geometry: collision-pair indices offset by the copied SRDF pairs "
-                    "(margins on the wrong pairs, hits named after the wrong kind)")
-
 
 def _raised_table(scene: Scene, base_plan, above_patch: float) -> Scene:
     low = base_plan.report.check("collision.table.tactile_patch").value
@@ -681,14 +676,13 @@ def _raised_table(scene: Scene, base_plan, above_patch: float) -> Scene:
 
 def test_verify_table_penetration(scene, base_plan):
     """The accepted plan checked against a table raised 2 mm above its lowest tool point: refused
-    by a stage-6 collision check (which one is named wrongly today, see VERIFY_PAIRS_BUG)."""
+    by a stage-6 collision check."""
     plan = (base_plan.t, base_plan.q)
     bad = verify_refusal(plan, _raised_table(scene, base_plan, 0.002), "rtp", HOME)
     assert bad and all(n.startswith("verify.collision.") for n in bad)
     verify_ok(plan, _raised_table(scene, base_plan, -0.02), "rtp", HOME)
 
 
-@pytest.mark.xfail(strict=True, reason=VERIFY_PAIRS_BUG)
 def test_verify_table(scene, base_plan):
     """Stage 6 holds the tool to clearance_table_tool - check_step above the table."""
     margin = SAFETY.clearance_table_tool - SAFETY.check_step
@@ -698,7 +692,6 @@ def test_verify_table(scene, base_plan):
         "verify.collision.table"}
 
 
-@pytest.mark.xfail(strict=True, reason=VERIFY_PAIRS_BUG)
 @pytest.mark.parametrize("group", ["arm", "tool"])
 def test_verify_phantom(scene, base_plan, group):
     name, field = {"arm": ("collision.phantom.panda_link7", "clearance_phantom"),
@@ -731,7 +724,6 @@ def test_verify_self_collision_refused(scene):
     verify_ok((t, q), scene, "rtp", q[0])
 
 
-@pytest.mark.xfail(strict=True, reason=VERIFY_PAIRS_BUG)
 def test_verify_self_collision(scene):
     t, q = _fold(1.0)
     assert verify_refusal((t, q), scene, "rtp", q[0]) == {"verify.collision.self"}
