@@ -123,10 +123,11 @@ NOTES = """\
   killed anyway by tests that now require every check to carry a detail.
 - **Timeouts** are not counted as kills: mutmut's budget is CPU time scaled from its stats run,
   and a surviving mutant can run out of it; they were re-run with a 30x budget.
-- **Found on the way** (not a mutant): stage 6's coal collision pairs sit 44 indices off in
-  `verify._geometry` (`panda.collision.copy()` already holds the SRDF pairs), so its table and
-  phantom security margins are applied to the wrong pairs and hits are named after the wrong kind;
-  pinned by strict-xfail tests in `tests/test_safety_rules.py` (`VERIFY_PAIRS_BUG`).
+- **Found on the way** (not a mutant): stage 6's coal collision pairs sat 44 indices off in
+  `verify._geometry` (`panda.collision.copy()` already held the SRDF pairs), so its table and
+  phantom security margins were applied to the wrong pairs and hits named after the wrong kind.
+  The single-fault tests caught it (as strict xfails); fixed in 992e942, after the recorded run,
+  and the tests `test_verify_table`, `test_verify_phantom`, `test_verify_self_collision` now pin it.
 """
 
 

@@ -662,12 +662,11 @@ def test_verify_end_acceleration(scene, base_plan, end):
             assert verify_refusal(plan, scene, "rtp", HOME) == {"verify.end_acceleration"}
 
 
-#: Stage 6 bug found by these tests (reported, not fixed here: safety/verify.py is not ours):
-#: ``_geometry`` starts from ``panda.collision.copy()``, which already holds the 44 SRDF pairs, so
-#: the pairs it adds sit 44 indices later in ``gm.collisionPairs`` than in its ``pairs`` list.
-#: Security margins are set on the wrong pairs (the table and phantom clearances are not held:
-#: a plan 0.5 mm above the table, or 11 mm from the phantom under a 50 mm tool clearance, passes)
-#: and hits are named after the wrong kind (a table hit is reported as ``collision.self``).
+# Stage 6 bug these tests found (fixed in 992e942): ``_geometry`` started from
+# ``panda.collision.copy()``, which already holds the 44 SRDF pairs, so the pairs it added sat 44
+# indices off its ``pairs`` list: margins on the wrong pairs (a plan 0.5 mm above the table, or
+# 11 mm from the phantom under a 50 mm tool clearance, passed) and hits named after the wrong kind.
+
 
 def _raised_table(scene: Scene, base_plan, above_patch: float) -> Scene:
     low = base_plan.report.check("collision.table.tactile_patch").value
