@@ -112,7 +112,8 @@ NOTES = """\
   `verify.py`) is killed by `tests/test_safety_rules.py::test_verify_jerk_ratio`; the "vertex of a
   non-finger link below the phantom surface" test made unable to fire (`... > np.inf` in
   `collision.py`) is killed by `tests/test_safety_rules.py::test_link_inside_the_phantom`. Both
-  tests run in `make test`.
+  tests run in `make test`; re-checked the same way on commit 7daa06c (the two-tier collision
+  stage and the stage-6 pair fix), both still red under the mutation.
 - **Scope is a sample, not `safety/`:** mutmut runs each mutant against every test that executed
   its function, and on the shared 2-core machine (load 10-13 while this ran) a surviving
   `verify_plan` mutant took minutes; the whole of `verify.py`, `start.py` and `gate.py` (1244
