@@ -130,7 +130,7 @@ def task(
     res = run_task(opts, log=_log)
     machine = describe(measure_peak=False)
     res["machine"] = machine
-    md = task_markdown(res, f"{machine.get('cpu', '')}, {machine.get('cores', '')} cores")
+    md = task_markdown(res, f"{machine.get('cpu', '')}, {machine.get('usable_cores', '?')} usable cores, shared with other jobs")
     typer.echo(md)
     paths = write_results(_out(out, quick), "task", md, res)
     _log(f"wrote {paths[0]} and {paths[1]}")
