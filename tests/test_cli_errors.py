@@ -82,7 +82,7 @@ def test_every_error_class_maps_to_its_exit_code_and_one_line(cls, monkeypatch, 
         next((b for b in cls.__mro__ if b in (InputError, Refusal)), None), 1), res.output
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1, res.stderr
-    assert lines[0].startswith("refused: " if issubclass(cls, Refusal) else "error: ")
+    assert lines[0].startswith("refused: " if cls.exit_code == 3 else "error: ")
     assert "boom second" in lines[0] or not issubclass(cls, DeepMPError)
     assert "Traceback" not in res.output
     assert out.read_text() == "old"  # nothing replaced

@@ -25,7 +25,7 @@ import typer
 from typer import _click
 from typer.core import TyperGroup
 
-from deepmp_edge.core.errors import EXIT_BAD_INPUT, EXIT_ERROR, DeepMPError, Refusal
+from deepmp_edge.core.errors import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_REFUSED, DeepMPError, Refusal
 
 __all__ = ["MappedGroup", "one_line", "error_line", "exit_code"]
 
@@ -45,7 +45,7 @@ def exit_code(exc: BaseException) -> int:
 def error_line(exc: BaseException) -> str:
     """The single stderr line printed for ``exc`` (see the module table)."""
     msg = one_line(exc)
-    if isinstance(exc, Refusal):
+    if isinstance(exc, Refusal) and exit_code(exc) == EXIT_REFUSED:
         return f"refused: {msg}"
     if isinstance(exc, DeepMPError):
         return f"error: {msg}"

@@ -242,12 +242,7 @@ def verify(
         _trust(zoo_key)
     except Exception as exc:  # InputError from the key loader
         raise fail(str(exc))
-    try:
-        have = load_manifest(zoo_dir)["models"]
-    except UntrustedZooError as exc:
-        raise fail(f"refused: {exc}", EXIT_REFUSED)
-    except ZooError as exc:
-        raise fail(str(exc))
+    have = load_manifest(zoo_dir)["models"]  # no manifest: exit 2; untrusted: exit 3 (cli.errors)
     signer = signing.check_manifest_signature(zoo_dir)
     if not as_json:
         typer.echo(f"manifest signed by key {signer.key_id} ({'the project key' if signer.project else 'a trusted lab key'})")

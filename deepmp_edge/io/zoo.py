@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.core.preprocess import PREPROCESS_VERSION, image_tensor
-from deepmp_edge.core.errors import Refusal
+from deepmp_edge.core.errors import InputError, Refusal
 from deepmp_edge.io import signing as _signing
 
 __all__ = [
@@ -66,6 +66,11 @@ _CARD_KEYS = ("file", "sha256", "inputs", "outputs", "golden", "model", "task")
 
 class ZooError(Refusal):
     """The zoo is missing, malformed, or a model cannot be used (wrong inputs, version)."""
+
+
+class ZooNotFoundError(InputError, ZooError):
+    """The folder named as the zoo holds no (readable) manifest: the caller's mistake (an
+    InputError first: exit 2 from every command alike), still a ZooError to its callers."""
 
 
 class UntrustedZooError(ZooError, _signing.UntrustedZooError):
@@ -128,9 +133,9 @@ def load_manifest(zoo_dir: str | Path = ZOO_DIR, check_signature: bool = True) -
     try:
         data = path.read_bytes()
     except FileNotFoundError:
-        raise ZooError(f"{path}: no manifest (build the zoo with `deepmp-edge export`)") from None
+        raise ZooNotFoundError(f"{path}: no manifest (build the zoo with `deepmp-edge export`)") from None
     except OSError as exc:
-        raise ZooError(f"{path}: unreadable manifest ({exc})") from None
+        raise ZooNotFoundError(f"{path}: unreadable manifest ({exc})") from None
     if check_signature:
         try:
             _signing.check_manifest_signature(zoo_dir, data)
