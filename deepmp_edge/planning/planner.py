@@ -245,7 +245,8 @@ class Planner:
         if task == "wpp":
             small = preprocess.draw_target(preprocess.resize_image(f.image), target_pixel)
             feeds["image"] = preprocess.image_tensor(small)
-            feeds["target"] = preprocess.target_tensor(target_pixel)
+            nipple256 = perception.nipple.pixel * preprocess.IMAGE_SIZE / np.array([f.intrinsics.width, f.intrinsics.height])
+            feeds["target"] = preprocess.target_tensor(target_pixel, preprocess.target_encoding_of(zm.card), nipple256)
         else:
             feeds["image"] = preprocess.image_tensor(f.image)
         names = set(zm.input_names)
