@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
@@ -25,6 +26,29 @@ def _out(out: Optional[Path], quick: bool) -> Path:
 
 def _log(msg: str) -> None:
     typer.echo(msg, err=True)
+
+
+@contextmanager
+def _zoo_errors():
+    """A bad dataset or zoo exits 2, an untrusted or tampered zoo 3 (one line)."""
+    from deepmp_edge.cli import fail
+    from deepmp_edge.core.validate import InputError
+    from deepmp_edge.io.zoo import TamperedModelError, UntrustedZooError, ZooError
+
+    try:
+        yield
+    except (InputError, ZooError) as exc:
+        raise fail(str(exc), 3 if isinstance(exc, (UntrustedZooError, TamperedModelError)) else 2)
+
+
+def _publish(name: str, res: dict, machine: dict, md: str, out: Optional[Path], quick: bool) -> None:
+    """Print the Markdown and write ``name.{md,json}`` (the machine recorded in the JSON)."""
+    from deepmp_edge.bench.tables import write_results
+
+    res["machine"] = machine
+    typer.echo(md)
+    paths = write_results(_out(out, quick), name, md, res)
+    _log(f"wrote {paths[0]} and {paths[1]}")
 
 
 @bench_app.command("accuracy")
@@ -48,22 +72,13 @@ def accuracy(
     """
     from deepmp_edge.bench.accuracy import AccuracyOptions, accuracy_markdown, run_accuracy
     from deepmp_edge.bench.machine import describe
-    from deepmp_edge.bench.tables import write_results
-    from deepmp_edge.cli import fail
-    from deepmp_edge.core.validate import InputError
-    from deepmp_edge.io.zoo import ZOO_DIR, TamperedModelError, UntrustedZooError, ZooError
+    from deepmp_edge.io.zoo import ZOO_DIR
 
     opts = AccuracyOptions(quick=quick, with_safety=not no_safety, threads=threads)
-    try:
+    with _zoo_errors():
         res = run_accuracy(zoo or ZOO_DIR, data, opts, log=_log)
-    except (InputError, ZooError) as exc:
-        raise fail(str(exc), 3 if isinstance(exc, (UntrustedZooError, TamperedModelError)) else 2)
     machine = describe(measure_peak=False)
-    res["machine"] = machine
-    md = accuracy_markdown(res, machine)
-    typer.echo(md)
-    paths = write_results(_out(out, quick), "accuracy", md, res)
-    _log(f"wrote {paths[0]} and {paths[1]}")
+    _publish("accuracy", res, machine, accuracy_markdown(res, machine), out, quick)
 
 
 @bench_app.command("latency")
@@ -87,22 +102,13 @@ def latency(
     """
     from deepmp_edge.bench.latency import LatencyOptions, latency_markdown, run_latency
     from deepmp_edge.bench.machine import describe
-    from deepmp_edge.bench.tables import write_results
-    from deepmp_edge.cli import fail
-    from deepmp_edge.core.validate import InputError
-    from deepmp_edge.io.zoo import ZOO_DIR, TamperedModelError, UntrustedZooError, ZooError
+    from deepmp_edge.io.zoo import ZOO_DIR
 
     machine = describe(measure_peak=True)
     opts = LatencyOptions(quick=quick, torch=torch, checkpoint_dir=None if checkpoints is None else str(checkpoints), runs=runs)
-    try:
+    with _zoo_errors():
         res = run_latency(zoo or ZOO_DIR, opts, log=_log, peak_gflops=machine["matmul_gflops"])
-    except (InputError, ZooError) as exc:
-        raise fail(str(exc), 3 if isinstance(exc, (UntrustedZooError, TamperedModelError)) else 2)
-    res["machine"] = machine
-    md = latency_markdown(res, machine)
-    typer.echo(md)
-    paths = write_results(_out(out, quick), "latency", md, res)
-    _log(f"wrote {paths[0]} and {paths[1]}")
+    _publish("latency", res, machine, latency_markdown(res, machine), out, quick)
 
 
 @bench_app.command("task")
@@ -123,17 +129,14 @@ def task(
     Example: deepmp-edge bench task --rtp 40 --exams 10 --seed 2026
     """
     from deepmp_edge.bench.machine import describe
-    from deepmp_edge.bench.tables import write_results
     from deepmp_edge.bench.task import TaskOptions, run_task, task_markdown
 
     opts = TaskOptions(seed=seed, rtp=6 if quick else rtp, exams=1 if quick else exams, model=model)
-    res = run_task(opts, log=_log)
+    with _zoo_errors():
+        res = run_task(opts, log=_log)
     machine = describe(measure_peak=False)
-    res["machine"] = machine
-    md = task_markdown(res, f"{machine.get('cpu', '')}, {machine.get('usable_cores', '?')} usable cores, shared with other jobs")
-    typer.echo(md)
-    paths = write_results(_out(out, quick), "task", md, res)
-    _log(f"wrote {paths[0]} and {paths[1]}")
+    where = f"{machine.get('cpu', '')}, {machine.get('usable_cores', '?')} usable cores"
+    _publish("task", res, machine, task_markdown(res, where), out, quick)
 
 
 def register(app: typer.Typer) -> None:

@@ -13,12 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepmp_edge.core.robot import IKError, forward_kinematics, inverse_kinematics
+from deepmp_edge.core.robot import IKError, inverse_kinematics
 from deepmp_edge.core.validate import as_array
 
 __all__ = ["Contact", "align_z", "skin_normal", "skin_contact", "contact_state", "wedge_line", "surface_knots",
-           "smooth_normals", "cap_tilt", "level_y", "wedge_rotations",
-           "contact_points"]
+           "smooth_normals", "cap_tilt", "level_y", "wedge_rotations"]
 
 
 @dataclass(frozen=True)
@@ -228,8 +227,3 @@ def surface_knots(q_start: np.ndarray, contact: Contact, rotations: np.ndarray, 
         if jump > max_jump:
             raise IKError(f"wedge knot {k}: the joint chain jumps by {jump:.2f} rad (another IK branch)", 0.0, out[k])
     return out
-
-
-def contact_points(q: np.ndarray) -> np.ndarray:
-    """Contact-point positions (T, 3) of joint states (T, 7)."""
-    return forward_kinematics(as_array("q", q, shape=(None, 7)))[0]
