@@ -46,8 +46,9 @@ RESULT = ROOT / "benchmarks" / "results" / "mutation.md"
 
 #: The safety stage and the gate: every file of safety/ with rules in it (scene.py, report.py,
 #: config.py, plan_io.py and robot_geometry.py hold data and I/O, mutated only when named).
-DEFAULT_FILES = ("start.py", "projection.py", "collision.py", "spheres.py", "retime.py", "verify.py",
-                 "pipeline.py", "gate.py", "task.py")
+DEFAULT_FILES = ("start.py", "projection.py", "collision.py", "check_grid.py", "sphere_tier.py", "mesh_tier.py",
+                 "spheres.py", "retime.py", "verify.py", "coal_model.py", "ray_depth.py", "pipeline.py", "gate.py",
+                 "task.py")
 
 #: The fast subset: the safety and gate tests (no dataset, zoo or training tests).
 DEFAULT_TESTS = ("tests/test_safety_rules.py", "tests/test_safety_pipeline.py", "tests/test_safety_parts.py",

@@ -16,13 +16,9 @@ Why the surface suffices. The lowest point of a solid is on its surface (table p
 whose surface lies above a height field lies above it (each vertical line enters and leaves the
 solid through its surface); and the mesh checks of tier two (fcl) are triangle tests themselves.
 
-Tier one asks, for all check poses at once (no loop in Python), lower bounds on
-- the height of each sphere's lowest point above the table plane,
-- its distance to the phantom: ``c_z - r - H`` with H an upper bound of every phantom triangle's
-  height over the square footprint of half side ``r + reach`` around the centre (a 2-D
-  range-maximum table over a 3 mm grid, built once per scene), valid up to ``reach``,
-- the gap between spheres of the SRDF's self-collision pairs (``|c_a - c_b| - r_a - r_b``).
-A (pose, geometry) whose bound clears the rule's limit by ``SPHERE_MARGIN`` needs no mesh check.
+Tier one (:mod:`deepmp_edge.safety.sphere_tier`) bounds, from these spheres, each geometry's
+height above the table, its distance to the phantom and the self-collision gaps; a (pose,
+geometry) whose bound clears the rule's limit by ``SPHERE_MARGIN`` needs no mesh check.
 
 Spheres are built from the meshes at first use and cached (deterministic: same meshes, same
 spheres).
@@ -39,7 +35,6 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.safety.robot_geometry import RobotGeometry, robot_geometry
-from deepmp_edge.safety.scene import RASTER_RES, Scene
 
 __all__ = [
     "SPHERE_MARGIN",
@@ -48,11 +43,6 @@ __all__ = [
     "mesh_spheres",
     "box_spheres",
     "subdivide",
-    "posed_centres",
-    "HeightBound",
-    "height_bound",
-    "phantom_gap",
-    "self_gap",
 ]
 
 #: Longest edge of the sub-triangles the spheres are fitted to, metres.
@@ -334,143 +324,3 @@ def _finish(centres: np.ndarray, radii: np.ndarray, geometry: np.ndarray, joints
               model.bound_centres, model.bound_radii):
         a.setflags(write=False)
     return model
-
-
-def posed_centres(centres: np.ndarray, joints: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """World positions of joint-frame points, shape (K, S, 3), for centres (S, 3), their parent
-    joints (S,) and joint poses (K, J, 4, 4). One (3K x 3) x (3 x S_j) product per joint."""
-    k = poses.shape[0]
-    out = np.empty((k, len(centres), 3))
-    for j in np.unique(joints):
-        sel = np.flatnonzero(joints == j)
-        m = poses[:, j, :3]  # [K, 3, 4]
-        w = (m[:, :, :3].reshape(-1, 3) @ centres[sel].T).reshape(k, 3, len(sel))  # [K, 3, S_j]
-        out[:, sel] = w.transpose(0, 2, 1) + m[:, None, :, 3]
-    return out
-
-
-@dataclass(frozen=True, eq=False)
-class HeightBound:
-    """Upper bound of the phantom's height over any axis-aligned rectangle of grid cells.
-
-    ``cell_max[i, j]`` bounds every phantom triangle point over cell (i, j) (triangles' boxes
-    grown by one raster cell, so the scene's interpolated height field is bounded too; -inf
-    where no triangle is near); ``table[a][b]`` is the maximum over blocks of 2^a x 2^b cells
-    (a 2-D sparse table: any rectangle is covered by four blocks).
-    """
-
-    origin: np.ndarray
-    res: float
-    shape: tuple
-    table: tuple
-    flat: np.ndarray = None
-    offsets: np.ndarray = None
-    widths: np.ndarray = None
-
-    def __post_init__(self) -> None:
-        sizes = np.array([[t.size for t in lv] for lv in self.table])
-        offsets = np.concatenate([[0], np.cumsum(sizes.ravel())[:-1]]).reshape(sizes.shape)
-        widths = np.array([[t.shape[1] for t in lv] for lv in self.table])
-        flat = np.concatenate([t.ravel() for lv in self.table for t in lv])
-        for a in (flat, offsets, widths):
-            a.setflags(write=False)
-        object.__setattr__(self, "flat", flat)
-        object.__setattr__(self, "offsets", offsets)
-        object.__setattr__(self, "widths", widths)
-
-    def max_over(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """Bound over the xy boxes [lo, hi] (P, 2) each; -inf for boxes off the grid."""
-        nx, ny = self.shape
-        i0 = np.floor((lo - self.origin) / self.res).astype(np.int64)
-        i1 = np.floor((hi - self.origin) / self.res).astype(np.int64)
-        off = (i1[:, 0] < 0) | (i1[:, 1] < 0) | (i0[:, 0] >= nx) | (i0[:, 1] >= ny)
-        a0, b0 = np.clip(i0[:, 0], 0, nx - 1), np.clip(i0[:, 1], 0, ny - 1)
-        a1, b1 = np.clip(i1[:, 0], 0, nx - 1), np.clip(i1[:, 1], 0, ny - 1)
-        la = _LOG2[a1 - a0 + 1] if nx < len(_LOG2) else np.floor(np.log2(a1 - a0 + 1)).astype(np.int64)
-        lb = _LOG2[b1 - b0 + 1] if ny < len(_LOG2) else np.floor(np.log2(b1 - b0 + 1)).astype(np.int64)
-        base, width = self.offsets[la, lb], self.widths[la, lb]
-        xb, yb = a1 - (1 << la) + 1, b1 - (1 << lb) + 1
-        f = self.flat
-        out = np.maximum(np.maximum(f[base + a0 * width + b0], f[base + a0 * width + yb]),
-                         np.maximum(f[base + xb * width + b0], f[base + xb * width + yb]))
-        out[off] = -np.inf
-        return out
-
-
-_LOG2 = np.concatenate([[0], np.floor(np.log2(np.arange(1, 4097))).astype(np.int64)])
-
-
-@lru_cache(maxsize=4)
-def height_bound(scene: Scene, res: float = RASTER_RES) -> HeightBound:
-    """The :class:`HeightBound` of a scene's phantom (cached per scene object)."""
-    v, f = scene.phantom_vertices, scene.phantom_faces
-    if len(f) == 0:
-        return HeightBound(np.zeros(2), res, (1, 1), ((np.full((1, 1), -np.inf),),))
-    tri = v[f]
-    grow = RASTER_RES + 1e-9
-    lo_t, hi_t = tri[:, :, :2].min(axis=1) - grow, tri[:, :, :2].max(axis=1) + grow  # [F, 2]
-    ztop = tri[:, :, 2].max(axis=1)
-    origin = lo_t.min(axis=0)
-    n = np.floor((hi_t.max(axis=0) - origin) / res).astype(np.int64) + 1
-    c0 = np.floor((lo_t - origin) / res).astype(np.int64)
-    c1 = np.minimum(np.floor((hi_t - origin) / res).astype(np.int64), n - 1)
-    cnt = c1 - c0 + 1
-    per = cnt[:, 0] * cnt[:, 1]
-    tid = np.repeat(np.arange(len(f)), per)
-    k = np.arange(len(tid)) - np.repeat(np.cumsum(per) - per, per)
-    gx = c0[tid, 0] + k // cnt[tid, 1]
-    gy = c0[tid, 1] + k % cnt[tid, 1]
-    cell = np.full(int(n[0] * n[1]), -np.inf)
-    np.maximum.at(cell, gx * n[1] + gy, ztop[tid])
-    base = cell.reshape(n[0], n[1])
-    levels = []
-    row = base
-    for p in range(int(np.floor(np.log2(n[0]))) + 1):
-        if p:
-            row = np.maximum(row[:-(1 << (p - 1))], row[(1 << (p - 1)):])
-        cols = [row]
-        col = row
-        for q in range(1, int(np.floor(np.log2(n[1]))) + 1):
-            col = np.maximum(col[:, :-(1 << (q - 1))], col[:, (1 << (q - 1)):])
-            cols.append(col)
-        levels.append(tuple(cols))
-    for lv in levels:
-        for t in lv:
-            t.setflags(write=False)
-    return HeightBound(origin=origin, res=float(res), shape=(int(n[0]), int(n[1])), table=tuple(levels))
-
-
-def phantom_gap(bound: HeightBound, centres: np.ndarray, radii: np.ndarray, reach: float) -> np.ndarray:
-    """Lower bound of each sphere's distance to the phantom, valid up to ``reach``, shape (...,).
-
-    For centres (..., 3) and radii broadcastable to (...,): ``min(reach, c_z - r - H)`` with H the
-    bound of the phantom's height over the square of half side ``r + reach`` around the centre.
-    Proof: a phantom point inside the square lies at least ``c_z - H`` below the centre, one
-    outside it lies more than ``r + reach`` away horizontally.
-    """
-    c = np.asarray(centres, dtype=float)
-    shp = c.shape[:-1]
-    r = np.broadcast_to(radii, shp).reshape(-1)
-    c = c.reshape(-1, 3)
-    half = (r + reach)[:, None]
-    h = bound.max_over(c[:, :2] - half, c[:, :2] + half)
-    return np.minimum(reach, c[:, 2] - r - h).reshape(shp)
-
-
-def self_gap(centres: np.ndarray, model: SphereModel, pairs: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Smallest sphere-sphere gap of geometry pairs ``pairs[cols]`` at poses ``rows``, shape (M,).
-
-    centres : array, shape (K, S, 3), posed sphere centres; rows, cols : arrays (M,)
-    A positive gap proves the two geometries do not touch at that pose.
-    """
-    out = np.full(len(rows), np.inf)
-    for p in np.unique(cols):
-        sel = np.flatnonzero(cols == p)
-        a, b = int(pairs[p, 0]), int(pairs[p, 1])
-        sa = slice(model.starts[a], model.starts[a] + model.counts[a])
-        sb = slice(model.starts[b], model.starts[b] + model.counts[b])
-        ca, cb = centres[rows[sel], sa], centres[rows[sel], sb]  # [m, na, 3], [m, nb, 3]
-        d = np.sqrt(((ca[:, :, None] - cb[:, None]) ** 2).sum(axis=3))
-        d -= model.radii[sa][None, :, None] + model.radii[sb][None, None, :]
-        out[sel] = d.reshape(len(sel), -1).min(axis=1)
-    return out

@@ -13,10 +13,10 @@ axis. Margins are the clearances minus stage 3's ``check_step`` (what stage 3 gu
 its own checks). Why this grid: the re-check must hold between its samples too; with samples
 ``verify_step`` apart every clearance holds there up to ``clearance - check_step - verify_step / 2``,
 and the bound needs no kinematics of its own (nothing from stages 3-5), so the grid is as
-independent as the check. A broadphase of this module's own (one ball per geometry object, the
-table as a half-space, the phantom as its box) drops, per sample, the pairs whose ball bound
-exceeds the pair's security margin by 1 mm; coal decides every other pair, as
-``computeCollisions`` would (a test compares them).
+independent as the check. A broadphase of stage 6's own (:mod:`deepmp_edge.safety.coal_model`:
+one ball per geometry object, the table as a half-space, the phantom as its box) drops, per
+sample, the pairs whose ball bound exceeds the pair's security margin by 1 mm; coal decides
+every other pair, as ``computeCollisions`` would (a test compares them).
 
 Contact rules: the tactile finger lifted back along its approach axis by the indentation limit
 must not intersect the phantom (no point deeper than the limit); for RTP the tactile finger must
@@ -35,12 +35,14 @@ from deepmp_edge.core.joints import CONTROL_RATE_HZ, N_JOINTS
 from deepmp_edge.core.robot import load_panda
 from deepmp_edge.core.validate import as_array
 
+from deepmp_edge.safety.coal_model import _broadphase, _geometry
 from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.ray_depth import normal_depth, vertical_depth
 from deepmp_edge.safety.report import SafetyReport, VerificationRefusal
 from deepmp_edge.safety.robot_geometry import robot_geometry
 from deepmp_edge.safety.scene import Scene
 
-__all__ = ["verify_plan", "vertical_depth"]
+__all__ = ["verify_plan", "vertical_depth", "normal_depth"]
 
 #: Relative slack on the finite-difference limit checks (floating point only).
 FD_SLACK = 1e-9
@@ -51,63 +53,6 @@ FD_SLACK = 1e-9
 TASKS = ("rtp", "wpp", "transfer")
 
 
-def _top_hits(p: np.ndarray, vertices: np.ndarray, faces: np.ndarray, table: float) -> tuple[np.ndarray, np.ndarray]:
-    """Highest surface above each point by vertical ray casting: (top z (P,), face index or -1)."""
-    top = np.full(len(p), table)
-    face = np.full(len(p), -1)
-    if len(faces):
-        tri = vertices[faces]  # [F, 3, 3]
-        lo, hi = tri[:, :, :2].min(axis=1), tri[:, :, :2].max(axis=1)
-        inside = np.all((p[:, None, :2] >= lo[None] - 1e-12) & (p[:, None, :2] <= hi[None] + 1e-12), axis=2)
-        pi, fi = np.nonzero(inside)  # candidate (point, face) pairs
-        a, b, c = tri[fi, 0], tri[fi, 1], tri[fi, 2]
-        x, y = p[pi, 0], p[pi, 1]
-        det = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
-        ok = np.abs(det) > 1e-15
-        det = np.where(ok, det, 1.0)
-        l1 = ((b[:, 1] - c[:, 1]) * (x - c[:, 0]) + (c[:, 0] - b[:, 0]) * (y - c[:, 1])) / det
-        l2 = ((c[:, 1] - a[:, 1]) * (x - c[:, 0]) + (a[:, 0] - c[:, 0]) * (y - c[:, 1])) / det
-        l3 = 1 - l1 - l2
-        hit = ok & (l1 >= -1e-9) & (l2 >= -1e-9) & (l3 >= -1e-9)
-        z = l1 * a[:, 2] + l2 * b[:, 2] + l3 * c[:, 2]
-        pi, fi, z = pi[hit], fi[hit], z[hit]
-        if len(pi) == 0:
-            return top, face
-        order = np.lexsort((z, pi))  # by point, then height: the last of each point is its top
-        last = np.r_[pi[order][1:] != pi[order][:-1], True]
-        sel = order[last]
-        better = z[sel] > top[pi[sel]]
-        top[pi[sel][better]] = z[sel][better]
-        face[pi[sel][better]] = fi[sel][better]
-    return top, face
-
-
-def vertical_depth(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, table: float) -> np.ndarray:
-    """Depth below the top surface by vertical ray casting on triangles, shape (P,).
-
-    Points outside every triangle's footprint get their depth below the table plane.
-    """
-    p = np.asarray(points, dtype=float).reshape(-1, 3)
-    return _top_hits(p, vertices, faces, table)[0] - p[:, 2]
-
-
-def normal_depth(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, table: float) -> np.ndarray:
-    """Depth below the top surface along the normal of the triangle hit by a vertical ray, (P,).
-
-    The perpendicular distance to that triangle's plane: the vertical depth times |n_z|.
-    Points outside every triangle are measured against the (horizontal) table plane.
-    """
-    p = np.asarray(points, dtype=float).reshape(-1, 3)
-    top, face = _top_hits(p, vertices, faces, table)
-    cos = np.ones(len(p))
-    hit = face >= 0
-    if hit.any():
-        tri = vertices[faces[face[hit]]]
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        cos[hit] = np.abs(n[:, 2]) / np.maximum(np.linalg.norm(n, axis=1), 1e-15)
-    return (top - p[:, 2]) * cos
-
-
 @lru_cache(maxsize=1)
 def _reach_bounds() -> np.ndarray:
     """R_j (7,): configuration-independent bound on a moved point's distance from joint j."""
@@ -116,68 +61,6 @@ def _reach_bounds() -> np.ndarray:
     offs = [np.linalg.norm(panda.model.jointPlacements[j].translation) for j in range(1, 8)]
     tool = max(np.linalg.norm(v, axis=1).max() for g, v in enumerate(geo.vertices) if geo.joints[g] == 7)
     return np.array([sum(offs[j + 1 :]) + tool for j in range(7)])
-
-
-@lru_cache(maxsize=4)
-def _geometry(scene: Scene, config: SafetyConfig):
-    """GeometryModel with table, phantom, tactile patch (and a lifted copy of the tactile finger)."""
-    import coal
-    import pinocchio as pin
-
-    panda = load_panda()
-    geo = robot_geometry()
-    gm = panda.collision.copy()
-    gm.removeAllCollisionPairs()  # the copy carries the SRDF's pairs: ours below must index from 0
-    robot_ids = list(range(len(gm.geometryObjects)))
-    patch_pose = pin.SE3(geo.box_poses[-1][:3, :3], geo.box_poses[-1][:3, 3])
-    patch = gm.addGeometryObject(pin.GeometryObject("tactile_patch", 7, patch_pose, coal.Box(*(2 * geo.boxes[-1]))))
-    robot_ids.append(patch)
-    table = gm.addGeometryObject(
-        pin.GeometryObject("table", 0, pin.SE3(np.eye(3), np.array([0.0, 0.0, scene.table_height - 0.5])),
-                           coal.Box(6.0, 6.0, 1.0)))
-    pairs: list[tuple[int, int, float, str]] = []
-    slack = config.check_step
-    for g in robot_ids:
-        group = geo.groups[g]
-        if group != "base":
-            c = config.clearance_table if group == "arm" else config.clearance_table_tool
-            pairs.append((g, table, max(c - slack, 0.0), "table"))
-    phantom = None
-    lifted = []
-    if scene.has_phantom:
-        bvh = coal.BVHModelOBBRSS()
-        bvh.beginModel(len(scene.phantom_faces), len(scene.phantom_vertices))
-        bvh.addVertices(np.ascontiguousarray(scene.phantom_vertices, dtype=float))
-        bvh.addTriangles(np.ascontiguousarray(scene.phantom_faces, dtype=np.int64))
-        bvh.endModel()
-        phantom = gm.addGeometryObject(pin.GeometryObject("phantom", 0, pin.SE3.Identity(), bvh))
-        for g in robot_ids:
-            group = geo.groups[g]
-            if group in ("base", "arm"):
-                pairs.append((g, phantom, max(config.clearance_phantom - slack, 0.0), "phantom"))
-            elif group == "tool":
-                pairs.append((g, phantom, max(config.clearance_phantom_tool - slack, 0.0), "phantom"))
-        # the tactile finger lifted by the indentation limit: touching the phantom = too deep
-        for g in robot_ids:
-            if geo.groups[g] == "tactile":
-                o = gm.geometryObjects[g]
-                m = o.placement.copy()
-                lifted.append(gm.addGeometryObject(pin.GeometryObject(o.name + "_lifted", 7, m, o.geometry.clone())))
-    for cp in panda.collision.collisionPairs:
-        pairs.append((int(cp.first), int(cp.second), 0.0, "self"))
-    left0 = [g for g in robot_ids if gm.geometryObjects[g].name == "panda_leftfinger_0"][0]
-    for cp in panda.collision.collisionPairs:
-        if int(cp.second) == left0:
-            pairs.append((int(cp.first), patch, 0.0, "self"))
-    tactile_pairs = [(g, phantom) for g in robot_ids if geo.groups[g] == "tactile"] if phantom is not None else []
-    for a, b, _, _ in pairs:
-        gm.addCollisionPair(pin.CollisionPair(a, b))
-    n_main = len(pairs)
-    for a, b in tactile_pairs:
-        gm.addCollisionPair(pin.CollisionPair(a, b))
-    for g in lifted:
-        gm.addCollisionPair(pin.CollisionPair(g, phantom))
-    return gm, pairs, n_main, len(tactile_pairs), lifted, phantom
 
 
 def verify_plan(
@@ -310,69 +193,6 @@ def verify_plan(
     rep.reason = None
     return rep
 
-
-@lru_cache(maxsize=4)
-def _balls(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One ball per geometry object of ``gm`` in its parent joint's frame: centres (G, 3), radii
-    (G,), parent joints (G,), kind (G,: 0 ball, 1 table box, 2 phantom mesh)."""
-    import coal
-
-    n = len(gm.geometryObjects)
-    centres, radii = np.zeros((n, 3)), np.zeros(n)
-    joints, kind = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
-    for g, o in enumerate(gm.geometryObjects):
-        joints[g] = o.parentJoint
-        if o.name == "table":
-            kind[g] = 1
-            continue
-        if o.name == "phantom":
-            kind[g] = 2
-            continue
-        geom = o.geometry
-        if isinstance(geom, coal.Box):
-            corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * np.asarray(geom.halfSide)
-        else:
-            geom.computeLocalAABB()
-            lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
-            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        m = np.asarray(o.placement.homogeneous)
-        pts = corners @ m[:3, :3].T + m[:3, 3]  # the object's local box in its joint frame
-        centres[g] = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
-        radii[g] = np.linalg.norm(pts - centres[g], axis=1).max() * (1 + 1e-9) + 1e-9
-    return centres, radii, joints, kind
-
-
-def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: list, margins: np.ndarray) -> np.ndarray:
-    """Pairs that may be closer than their security margin, shape (S, P) bool.
-
-    One ball per robot object (around its local bounding box), the table as the half-space
-    below its top, the phantom as its axis-aligned box; a pair is dropped only where the
-    ball lower bound of its distance exceeds its margin by 1 mm.
-    """
-    centres, radii, joints, kind = _balls(gm)
-    s_n = len(oMi)
-    m = oMi[:, joints]  # [S, G, 4, 4]
-    c = np.einsum("sgab,gb->sga", m[:, :, :3, :3], centres) + m[:, :, :3, 3]  # [S, G, 3]
-    if lifted:
-        c[:, lifted] += lift[:, None]
-    first = np.array([cp.first for cp in gm.collisionPairs])
-    second = np.array([cp.second for cp in gm.collisionPairs])
-    lb = np.empty((s_n, len(first)))
-    for p, (a, b) in enumerate(zip(first, second)):
-        ka, kb = kind[a], kind[b]
-        if ka and kb:
-            lb[:, p] = -np.inf
-            continue
-        if ka:
-            a, b, ka, kb = b, a, kb, ka
-        if kb == 0:
-            lb[:, p] = np.linalg.norm(c[:, a] - c[:, b], axis=1) - radii[a] - radii[b]
-        elif kb == 1:
-            lb[:, p] = c[:, a, 2] - radii[a] - scene.table_height
-        else:
-            lo, hi = scene.phantom_bounds
-            lb[:, p] = np.linalg.norm(np.maximum(np.maximum(lo - c[:, a], c[:, a] - hi), 0.0), axis=1) - radii[a]
-    return lb <= margins[None] + 1e-3
 
 
 def _arrays(plan) -> tuple[np.ndarray, np.ndarray]:

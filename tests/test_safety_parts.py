@@ -194,7 +194,7 @@ def test_plan_file_round_trip_and_schema(tmp_path):
 
 def test_normal_depth_is_the_distance_to_the_sloped_plane():
     """On a 45-degree roof the vertical depth is sqrt(2) times the depth along the normal."""
-    from deepmp_edge.safety.verify import normal_depth, vertical_depth
+    from deepmp_edge.safety.ray_depth import normal_depth, vertical_depth
 
     v = np.array([[0.0, -1.0, 0.0], [1.0, -1.0, 1.0], [1.0, 1.0, 1.0], [0.0, 1.0, 0.0]])
     f = np.array([[0, 1, 2], [0, 2, 3]])

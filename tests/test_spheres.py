@@ -9,16 +9,10 @@ from deepmp_edge.core import promp
 from deepmp_edge.core.robot import HOME, inverse_kinematics, load_panda
 from deepmp_edge.safety import SafetyConfig, Scene
 from deepmp_edge.safety import spheres as sp
-from deepmp_edge.safety.collision import (
-    _distance,
-    _fcl_phantom,
-    _fcl_robot,
-    _collide,
-    _place,
-    check_collisions,
-    posed_vertices,
-    sphere_bounds,
-)
+from deepmp_edge.safety import sphere_tier as st
+from deepmp_edge.safety.collision import check_collisions
+from deepmp_edge.safety.mesh_tier import _collide, _distance, _fcl_phantom, _fcl_robot, _place, posed_vertices
+from deepmp_edge.safety.sphere_tier import sphere_bounds
 from deepmp_edge.safety.report import CollisionRefusal, IndentationRefusal, SafetyReport
 from deepmp_edge.safety.robot_geometry import joint_poses, robot_geometry
 from deepmp_edge.sim.dome import DOME_CENTRE, contact_pose, dome_mesh, reach
@@ -128,7 +122,7 @@ def test_batched_forward_kinematics_matches_pinocchio():
 
 
 def test_height_bound_covers_the_phantom_and_its_height_field(scene):
-    hb = sp.height_bound(scene)
+    hb = st.height_bound(scene)
     rng = np.random.default_rng(3)
     # every point of every triangle, and the scene's interpolated surface, lies under the bound
     tri = scene.phantom_vertices[scene.phantom_faces]
@@ -230,7 +224,7 @@ def test_verify_broadphase_keeps_every_pair_coal_finds(scene):
     near the table and the dome, every pair coal reports colliding (with its margin) is kept."""
     import pinocchio as pin
 
-    from deepmp_edge.safety import verify as vf
+    from deepmp_edge.safety import coal_model as vf
 
     panda = load_panda()
     gm, pairs, n_main, n_tact, lifted, _ = vf._geometry(scene, SAFETY)

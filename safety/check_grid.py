@@ -1,0 +1,90 @@
+"""Stage 3's check poses: the phases at which the ProMP curve is checked, posed in one FK pass.
+
+Every trajectory sample, plus intermediate phases so that no point of any link moves more
+than ``check_step`` between two checks (``check_step * CONTACT_STEP_FRACTION`` where the tactile
+finger is within ``approach_distance`` of the phantom). The bound for the segment between two
+samples is sum_j TV_j * R_j, with TV_j the joint's total variation over the segment (on a
+``FINE``-times finer phase grid) and R_j the largest distance from joint j's origin to any
+vertex of the links it moves (measured at both ends, plus the step as slack). Between two checks
+the clearances of stage 3 then hold up to that step.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from deepmp_edge.core import promp
+from deepmp_edge.core.promp import ProMPConfig
+
+from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.robot_geometry import RobotGeometry
+from deepmp_edge.safety.robot_geometry import joint_poses as _batched_joint_poses
+from deepmp_edge.safety.scene import Scene
+from deepmp_edge.safety.sphere_tier import posed_centres
+
+__all__ = ["FINE", "CONTACT_STEP_FRACTION", "check_grid"]
+
+#: Subdivision of each trajectory segment used to measure joint total variation.
+FINE = 4
+#: Check step near the phantom, as a fraction of ``check_step``.
+CONTACT_STEP_FRACTION = 0.2
+
+
+@lru_cache(maxsize=2)
+def _spheres(geo: RobotGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding sphere of each geometry in its joint frame: centres (G, 3), radii (G,)."""
+    c = np.array([0.5 * (v.min(axis=0) + v.max(axis=0)) for v in geo.vertices])
+    r = np.array([np.linalg.norm(v - ci, axis=1).max() for v, ci in zip(geo.vertices, c)])
+    return c, r
+
+
+
+def _select_phases(
+    weights: np.ndarray, cfg: ProMPConfig, geo: RobotGeometry, scene: Scene, config: SafetyConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sample phases (T,), their q (T, 7) and joint poses (T, 8, 4, 4), and the intermediate
+    phases (E,) the displacement bound asks for."""
+    t = cfg.n_samples
+    fine = np.linspace(0.0, 1.0, FINE * (t - 1) + 1)
+    # the fine grid's basis is built once per config (cached), only the weights change per plan
+    qf = promp.basis_on_grid(cfg, len(fine)) @ np.asarray(weights, dtype=float).reshape(cfg.n_joints, cfg.n_basis).T
+    zs = fine[::FINE]
+    poses = _batched_joint_poses(qf[::FINE])  # [T, 8, 4, 4]
+    # distance from joint j's origin to the farthest point it moves, via bounding spheres
+    centres, radii = _spheres(geo)
+    pc = posed_centres(centres, np.asarray(geo.joints), poses)  # [T, G, 3] sphere centres in the world
+    radius = np.zeros((t, 7))
+    for j in range(1, 8):
+        moved = geo.joints >= j
+        d = np.sqrt(((pc[:, moved] - poses[:, j, None, :3, 3]) ** 2).sum(axis=2)) + radii[moved]
+        radius[:, j - 1] = d.max(axis=1)
+    tv = np.abs(np.diff(qf, axis=0)).reshape(t - 1, FINE, 7).sum(axis=1)  # [T-1, 7]
+    bound = (tv * (np.maximum(radius[:-1], radius[1:]) + config.check_step)).sum(axis=1)  # [T-1]
+    step = np.full(t - 1, config.check_step)
+    if scene.has_phantom:
+        tact = np.array(geo.groups) == "tactile"
+        lowest = (pc[:, tact, 2] - radii[tact]).min(axis=1)  # [T], below the tactile finger
+        gap = lowest - scene.surface_height(pc[:, tact, :2].reshape(-1, 2)).reshape(t, -1).max(axis=1)
+        near = np.minimum(gap[:-1], gap[1:]) < config.approach_distance
+        step[near] *= CONTACT_STEP_FRACTION
+    n_sub = np.maximum(1, np.ceil(bound / step).astype(np.int64))
+    seg = np.repeat(np.arange(t - 1), n_sub - 1)
+    frac = np.concatenate([np.arange(1, n) / n for n in n_sub if n > 1]) if np.any(n_sub > 1) else np.zeros(0)
+    extra = zs[seg] + frac / (t - 1)
+    return zs, qf[::FINE], poses, extra
+
+
+def check_grid(weights: np.ndarray, cfg: ProMPConfig, geo: RobotGeometry, scene: Scene,
+               config: SafetyConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The check poses of the ProMP curve of ``weights``: phases (K,) sorted with 0 and 1, their
+    q (K, 7) and joint poses (K, 8, 4, 4). One FK pass: the sample poses are posed once, only
+    the inserted phases are added."""
+    zs, qs, ps, extra = _select_phases(weights, cfg, geo, scene, config)
+    qe = promp.weights_to_trajectory(weights, cfg, z=extra) if len(extra) else np.zeros((0, qs.shape[1]))
+    order = np.argsort(np.concatenate([zs, extra]), kind="stable")
+    phases = np.concatenate([zs, extra])[order]
+    q = np.concatenate([qs, qe])[order]
+    poses = np.concatenate([ps, _batched_joint_poses(qe)])[order]  # [K, 8, 4, 4]
+    return phases, q, poses

@@ -1,0 +1,154 @@
+"""Stage 6's collision model: the Panda's coal GeometryModel with the table, the phantom, the
+tactile patch and a lifted copy of the tactile finger, every pair with its clearance as coal's
+security margin, and a conservative broadphase of its own.
+
+The broadphase (one ball per geometry object around its local bounding box, the table as the
+half-space below its top, the phantom as its axis-aligned box) drops, per sample, only the pairs
+whose ball bound exceeds the pair's security margin by 1 mm; coal decides every other pair, as
+``computeCollisions`` would (a test compares them).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from deepmp_edge.core.robot import load_panda
+
+from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.robot_geometry import robot_geometry
+from deepmp_edge.safety.scene import Scene
+
+__all__ = ["collision_model", "broadphase"]
+
+
+@lru_cache(maxsize=4)
+def _geometry(scene: Scene, config: SafetyConfig):
+    """GeometryModel with table, phantom, tactile patch (and a lifted copy of the tactile finger)."""
+    import coal
+    import pinocchio as pin
+
+    panda = load_panda()
+    geo = robot_geometry()
+    gm = panda.collision.copy()
+    gm.removeAllCollisionPairs()  # the copy carries the SRDF's pairs: ours below must index from 0
+    robot_ids = list(range(len(gm.geometryObjects)))
+    patch_pose = pin.SE3(geo.box_poses[-1][:3, :3], geo.box_poses[-1][:3, 3])
+    patch = gm.addGeometryObject(pin.GeometryObject("tactile_patch", 7, patch_pose, coal.Box(*(2 * geo.boxes[-1]))))
+    robot_ids.append(patch)
+    table = gm.addGeometryObject(
+        pin.GeometryObject("table", 0, pin.SE3(np.eye(3), np.array([0.0, 0.0, scene.table_height - 0.5])),
+                           coal.Box(6.0, 6.0, 1.0)))
+    pairs: list[tuple[int, int, float, str]] = []
+    slack = config.check_step
+    for g in robot_ids:
+        group = geo.groups[g]
+        if group != "base":
+            c = config.clearance_table if group == "arm" else config.clearance_table_tool
+            pairs.append((g, table, max(c - slack, 0.0), "table"))
+    phantom = None
+    lifted = []
+    if scene.has_phantom:
+        bvh = coal.BVHModelOBBRSS()
+        bvh.beginModel(len(scene.phantom_faces), len(scene.phantom_vertices))
+        bvh.addVertices(np.ascontiguousarray(scene.phantom_vertices, dtype=float))
+        bvh.addTriangles(np.ascontiguousarray(scene.phantom_faces, dtype=np.int64))
+        bvh.endModel()
+        phantom = gm.addGeometryObject(pin.GeometryObject("phantom", 0, pin.SE3.Identity(), bvh))
+        for g in robot_ids:
+            group = geo.groups[g]
+            if group in ("base", "arm"):
+                pairs.append((g, phantom, max(config.clearance_phantom - slack, 0.0), "phantom"))
+            elif group == "tool":
+                pairs.append((g, phantom, max(config.clearance_phantom_tool - slack, 0.0), "phantom"))
+        # the tactile finger lifted by the indentation limit: touching the phantom = too deep
+        for g in robot_ids:
+            if geo.groups[g] == "tactile":
+                o = gm.geometryObjects[g]
+                m = o.placement.copy()
+                lifted.append(gm.addGeometryObject(pin.GeometryObject(o.name + "_lifted", 7, m, o.geometry.clone())))
+    for cp in panda.collision.collisionPairs:
+        pairs.append((int(cp.first), int(cp.second), 0.0, "self"))
+    left0 = [g for g in robot_ids if gm.geometryObjects[g].name == "panda_leftfinger_0"][0]
+    for cp in panda.collision.collisionPairs:
+        if int(cp.second) == left0:
+            pairs.append((int(cp.first), patch, 0.0, "self"))
+    tactile_pairs = [(g, phantom) for g in robot_ids if geo.groups[g] == "tactile"] if phantom is not None else []
+    for a, b, _, _ in pairs:
+        gm.addCollisionPair(pin.CollisionPair(a, b))
+    n_main = len(pairs)
+    for a, b in tactile_pairs:
+        gm.addCollisionPair(pin.CollisionPair(a, b))
+    for g in lifted:
+        gm.addCollisionPair(pin.CollisionPair(g, phantom))
+    return gm, pairs, n_main, len(tactile_pairs), lifted, phantom
+
+
+@lru_cache(maxsize=4)
+def _balls(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One ball per geometry object of ``gm`` in its parent joint's frame: centres (G, 3), radii
+    (G,), parent joints (G,), kind (G,: 0 ball, 1 table box, 2 phantom mesh)."""
+    import coal
+
+    n = len(gm.geometryObjects)
+    centres, radii = np.zeros((n, 3)), np.zeros(n)
+    joints, kind = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    for g, o in enumerate(gm.geometryObjects):
+        joints[g] = o.parentJoint
+        if o.name == "table":
+            kind[g] = 1
+            continue
+        if o.name == "phantom":
+            kind[g] = 2
+            continue
+        geom = o.geometry
+        if isinstance(geom, coal.Box):
+            corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * np.asarray(geom.halfSide)
+        else:
+            geom.computeLocalAABB()
+            lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        m = np.asarray(o.placement.homogeneous)
+        pts = corners @ m[:3, :3].T + m[:3, 3]  # the object's local box in its joint frame
+        centres[g] = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        radii[g] = np.linalg.norm(pts - centres[g], axis=1).max() * (1 + 1e-9) + 1e-9
+    return centres, radii, joints, kind
+
+
+def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: list, margins: np.ndarray) -> np.ndarray:
+    """Pairs that may be closer than their security margin, shape (S, P) bool.
+
+    One ball per robot object (around its local bounding box), the table as the half-space
+    below its top, the phantom as its axis-aligned box; a pair is dropped only where the
+    ball lower bound of its distance exceeds its margin by 1 mm.
+    """
+    centres, radii, joints, kind = _balls(gm)
+    s_n = len(oMi)
+    m = oMi[:, joints]  # [S, G, 4, 4]
+    c = np.einsum("sgab,gb->sga", m[:, :, :3, :3], centres) + m[:, :, :3, 3]  # [S, G, 3]
+    if lifted:
+        c[:, lifted] += lift[:, None]
+    first = np.array([cp.first for cp in gm.collisionPairs])
+    second = np.array([cp.second for cp in gm.collisionPairs])
+    lb = np.empty((s_n, len(first)))
+    for p, (a, b) in enumerate(zip(first, second)):
+        ka, kb = kind[a], kind[b]
+        if ka and kb:
+            lb[:, p] = -np.inf
+            continue
+        if ka:
+            a, b, ka, kb = b, a, kb, ka
+        if kb == 0:
+            lb[:, p] = np.linalg.norm(c[:, a] - c[:, b], axis=1) - radii[a] - radii[b]
+        elif kb == 1:
+            lb[:, p] = c[:, a, 2] - radii[a] - scene.table_height
+        else:
+            lo, hi = scene.phantom_bounds
+            lb[:, p] = np.linalg.norm(np.maximum(np.maximum(lo - c[:, a], c[:, a] - hi), 0.0), axis=1) - radii[a]
+    return lb <= margins[None] + 1e-3
+
+
+#: Public names of the two entry points.
+collision_model = _geometry
+broadphase = _broadphase

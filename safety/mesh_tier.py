@@ -1,0 +1,162 @@
+"""Stage 3's tier two: the robot's meshes, posed exactly, and their python-fcl objects.
+
+Where tier one (:mod:`deepmp_edge.safety.sphere_tier`) is not sure, stage 3
+(:mod:`deepmp_edge.safety.collision`) decides with the true geometry from here:
+
+- vertices posed by their joint placements (the lowest point of a polyhedron is a vertex, so
+  :func:`_lowest` is the exact height above the table),
+- fcl objects of every geometry, plain and inflated by its phantom clearance (vertices pushed
+  out along their normals, boxes grown), built once and cached,
+- the phantom mesh as an fcl BVH (cached per scene), and placement, ``collide`` and
+  ``distance`` wrappers,
+- :func:`_far_bound`: a lower bound of a geometry's distance to the phantom far from it.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from deepmp_edge.safety.robot_geometry import RobotGeometry, robot_geometry
+from deepmp_edge.safety.scene import Scene
+
+__all__ = ["posed_vertices"]
+
+
+def posed_vertices(geo: RobotGeometry, poses: np.ndarray) -> np.ndarray:
+    """World vertices of all geometries, shape (K, sum n_g, 3), geometries in order."""
+    parts = []
+    for j, v in _vertices_by_joint(geo):
+        m = poses[:, j]  # [K, 4, 4]
+        w = np.matmul(m[None, :, :3, :3], v[:, None, :, None])[..., 0]  # [n_j, K, 3]
+        parts.append(w + m[None, :, :3, 3])  # [n_j, K, 3]
+    return np.concatenate(parts, axis=0).transpose(1, 0, 2)  # [K, Nv, 3] (a view)
+
+
+def _transform(m: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (n, 3) placed by M transforms (M, 4, 4): (M, n, 3), one (3M x 3) x (3 x n) product."""
+    w = (m[:, :3, :3].reshape(-1, 3) @ np.asarray(points).T).reshape(len(m), 3, -1)
+    return w.transpose(0, 2, 1) + m[:, None, :3, 3]
+
+
+def _posed(geo: RobotGeometry, g: int, poses: np.ndarray) -> np.ndarray:
+    """World vertices of geometry g at poses (M, 8, 4, 4): (M, n_g, 3)."""
+    return _transform(poses[:, geo.joints[g]], geo.vertices[g])
+
+
+def _lowest(geo: RobotGeometry, g: int, poses: np.ndarray) -> np.ndarray:
+    """Exact lowest z of geometry g at poses (M, 8, 4, 4): (M,) (a polyhedron's lowest point is a vertex)."""
+    m = poses[:, geo.joints[g]]
+    return (m[:, 2, :3] @ np.asarray(geo.vertices[g]).T).min(axis=1) + m[:, 2, 3]
+
+
+@lru_cache(maxsize=2)
+def _vertices_by_joint(geo: RobotGeometry) -> tuple:
+    """(joint, stacked vertices) in geometry order; geometries are sorted by joint."""
+    if np.any(np.diff(geo.joints) < 0):
+        raise RuntimeError("robot geometry is not ordered by parent joint")
+    return tuple((int(j), np.concatenate([geo.vertices[g] for g in np.flatnonzero(geo.joints == j)]))
+                 for j in np.unique(geo.joints))
+
+
+
+def _far_bound(geo: RobotGeometry, g: int, poses: np.ndarray, bound: np.ndarray, box: tuple,
+               chunk: int = 32, max_chunks: int = 2) -> float:
+    """A lower bound of geometry g's smallest distance to the phantom over all poses, as tight as
+    the previous implementation's vertex-box gap where that decides it.
+
+    min over poses of max(bound, gap between g's posed-vertex box and the phantom's box), both
+    lower bounds of the distance; vertices are posed at the poses of smallest ``bound`` only, at
+    most ``chunk * max_chunks`` of them: the poses left out count with their ``bound``.
+    ``box`` is the phantom's (lo (3,), hi (3,)).
+    """
+    plo, phi_ = box
+    order = np.argsort(bound, kind="stable")
+    best = np.inf
+    for i in range(0, min(len(order), chunk * max_chunks), chunk):
+        ks = order[i:i + chunk]
+        if bound[ks[0]] >= best:
+            return best
+        v = _posed(geo, g, poses[ks])  # [m, n, 3]
+        gap = np.maximum(np.maximum(plo - v.max(axis=1), v.min(axis=1) - phi_), 0.0).max(axis=1)
+        best = min(best, float(np.maximum(gap, bound[ks]).min()))
+    rest = order[chunk * max_chunks:]
+    return min(best, float(bound[rest[0]])) if len(rest) else best
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Outward unit vertex normals scaled by 1 / min cos to the adjacent faces (capped at 3)."""
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    n = np.cross(b - a, c - a)
+    nn = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.where(nn > 1e-15, n / np.maximum(nn, 1e-15), 0.0)
+    centre = v.mean(axis=0)
+    flip = np.einsum("ij,ij->i", (a + b + c) / 3 - centre, n) < 0
+    n[flip] *= -1
+    vn = np.zeros_like(v)
+    np.add.at(vn, f.ravel(), np.repeat(n, 3, axis=0))
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-15)
+    cos = np.ones(len(v))
+    dots = np.einsum("ij,ij->i", vn[f.ravel()], np.repeat(n, 3, axis=0))
+    np.minimum.at(cos, f.ravel(), np.where(np.linalg.norm(np.repeat(n, 3, axis=0), axis=1) > 0, dots, 1.0))
+    return vn / np.clip(cos, 1.0 / 3.0, 1.0)[:, None]
+
+
+def _bvh(v: np.ndarray, f: np.ndarray):
+    import fcl
+
+    m = fcl.BVHModel()
+    m.beginModel(len(v), len(f))
+    m.addSubModel(np.ascontiguousarray(v, dtype=float), np.ascontiguousarray(f, dtype=np.int64))
+    m.endModel()
+    return m
+
+
+@lru_cache(maxsize=8)
+def _fcl_robot(inflate_arm: float, inflate_tool: float) -> tuple[list, list]:
+    """fcl objects of every geometry: (plain, inflated), each a list of (CollisionObject, local (4,4))."""
+    import fcl
+
+    geo = robot_geometry()
+    plain, inflated = [], []
+    for g in range(len(geo.names)):
+        c = {"base": inflate_arm, "arm": inflate_arm, "tool": inflate_tool}.get(geo.groups[g], 0.0)
+        if geo.boxes[g] is not None:
+            half, local = geo.boxes[g], geo.box_poses[g]
+            plain.append((fcl.CollisionObject(fcl.Box(*(2 * half))), local))
+            inflated.append((fcl.CollisionObject(fcl.Box(*(2 * (half + c)))), local))
+        else:
+            v, f = geo.vertices[g], geo.faces[g]
+            plain.append((fcl.CollisionObject(_bvh(v, f)), np.eye(4)))
+            inflated.append((fcl.CollisionObject(_bvh(v + c * _vertex_normals(v, f), f)), np.eye(4)))
+    return plain, inflated
+
+
+@lru_cache(maxsize=4)
+def _fcl_phantom(scene: Scene):
+    import fcl
+
+    return fcl.CollisionObject(_bvh(scene.phantom_vertices, scene.phantom_faces))
+
+
+def _place(obj_local, pose: np.ndarray) -> object:
+    import fcl
+
+    obj, local = obj_local
+    m = pose @ local
+    obj.setTransform(fcl.Transform(m[:3, :3], m[:3, 3]))
+    return obj
+
+
+def _collide(a, b) -> bool:
+    import fcl
+
+    return fcl.collide(a, b, fcl.CollisionRequest(), fcl.CollisionResult()) > 0
+
+
+def _distance(a, b) -> float:
+    import fcl
+
+    return float(fcl.distance(a, b, fcl.DistanceRequest(), fcl.DistanceResult()))
+
