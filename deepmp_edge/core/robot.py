@@ -271,7 +271,9 @@ def inverse_kinematics(
     Raises
     ------
     IKError
-        When the residual stays above ``tol`` (unreachable target, or a local minimum).
+        When the residual stays above ``tol`` (unreachable target, or a local minimum): after
+        ``max_iter`` iterations, or as soon as it falls by less than 20 % over 20 iterations
+        (pinned at a joint limit, stalled), which is where most of a failed call's time went.
     """
     import pinocchio as pin
 
@@ -293,18 +295,18 @@ def inverse_kinematics(
     q = np.clip(as_array("q0", HOME if q0 is None else q0, shape=(N_JOINTS,)).copy(), lo, hi)
     rest = q.copy()
     model, data = panda.model, panda.model.createData()
-    err_norm = np.inf
-    for _ in range(max_iter):
+    err_norm, err_before = np.inf, np.inf
+    for it in range(max_iter):
         pin.framesForwardKinematics(model, data, q)
         m = data.oMf[fid]
         jac = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         e_pos = target - m.translation
         rows, errs = [jac[:3]], [e_pos]
-        if z_des is not None:
-            z = m.rotation[:, 2]
-            errs.append(np.cross(z, z_des))
-            proj = np.eye(3) - np.outer(z, z)
-            rows.append(proj @ jac[3:])
+        if z_des is not None:  # the axis error in the two directions across the axis: 5 independent rows
+            c = np.cross(m.rotation[:, 2], z_des)
+            xy = m.rotation[:, :2].T  # [2, 3]
+            errs.append(xy @ c)
+            rows.append(xy @ jac[3:])
         elif r_des is not None:
             errs.append(m.rotation @ pin.log3(m.rotation.T @ r_des))
             rows.append(jac[3:])
@@ -312,10 +314,22 @@ def inverse_kinematics(
         err_norm = float(np.linalg.norm(e_pos) + (np.linalg.norm(e[3:]) if len(e) > 3 else 0.0))
         if err_norm < tol:
             return q
-        j = np.vstack(rows)
-        dq = j.T @ np.linalg.solve(j @ j.T + damping * np.eye(len(e)), e)
-        if rest_gain > 0:  # exact null-space projector, so the pull never fights the task
-            dq += (np.eye(N_JOINTS) - np.linalg.pinv(j, rcond=1e-6) @ j) @ (rest_gain * (rest - q))
+        if it % 20 == 19:  # a stalled iteration (pinned at a limit, a local minimum) will not converge
+            if err_norm > 0.8 * err_before:
+                break
+            err_before = err_norm
+        j = np.vstack(rows)  # [R, 7], full row rank away from singularities
+        jjt = j @ j.T
+        if rest_gain > 0:  # damped least squares for the task, plus a pull towards the seed projected
+            r = rest_gain * (rest - q)  # exactly onto the task's null space: r - J^T (J J^T)^-1 J r
+            try:  # (both solves in one batched call)
+                x = np.linalg.solve(np.stack([jjt + damping * np.eye(len(e)), jjt]), np.stack([e, j @ r])[..., None])
+                dq = j.T @ (x[0, :, 0] - x[1, :, 0]) + r
+            except np.linalg.LinAlgError:  # singular: the pseudo-inverse's projector
+                dq = j.T @ np.linalg.solve(jjt + damping * np.eye(len(e)), e)
+                dq += (np.eye(N_JOINTS) - np.linalg.pinv(j, rcond=1e-6) @ j) @ r
+        else:
+            dq = j.T @ np.linalg.solve(jjt + damping * np.eye(len(e)), e)
         step = np.max(np.abs(dq))
         if step > 0.2:
             dq *= 0.2 / step
