@@ -21,7 +21,7 @@ onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
 from deepmp_edge.bench import baselines as bl  # noqa: E402
-from deepmp_edge.bench.latency import count_flops  # noqa: E402
+from deepmp_edge.bench.flops import count_flops  # noqa: E402
 from deepmp_edge.bench.tables import markdown_table, write_results  # noqa: E402
 from deepmp_edge.core.paper import PAPER_TABLE1  # noqa: E402
 from deepmp_edge.cli import app  # noqa: E402

@@ -58,9 +58,8 @@ PENDING: dict[tuple[str, str], str] = {}
 
 #: Known import cycles waiting on their owner: edges left out of the cycle check (remove when fixed).
 PENDING_CYCLE_EDGES: dict[tuple[str, str], str] = {
-    (f"deepmp_edge.cli.{m}", "deepmp_edge.cli"): "issue 13 (A): commands import `fail`/EXIT_* from cli/__init__"
-    for m in ("bench", "dataset", "zoo")
-} | {
+    ("deepmp_edge.cli.zoo", "deepmp_edge.cli"): "issue 15 (L): cli/zoo imports `fail` from cli/__init__ (cli/common.py "
+                                                "holds it; the edit waits on R's change to cli/zoo.py)",
     ("deepmp_edge.safety.plan_io", "deepmp_edge.safety.plan_bag"):
         "A: read_plan imports plan_bag lazily, plan_bag imports plan_io (validate_plan_dict, PlanFormatError)",
 }

@@ -1,8 +1,11 @@
 """The ``deepmp-edge`` command line: parse, call the Python API, print.
 
-Each command group lives in its own ``cli_*.py`` module and registers itself here. Nothing in
+Each command group lives in its own module (``cli/plan.py``, ``cli/zoo.py``, ...) and registers
+itself here; what they share (:func:`~deepmp_edge.cli.common.fail`, the exit codes, argument
+parsers) is :mod:`deepmp_edge.cli.common`, so no command module imports this package. Nothing in
 this module (or what it imports at start-up) may import torch: the training commands import the
-``export`` package inside their functions.
+``export`` package inside their functions, and the simulator, benchmark and rehearsal stacks are
+imported by the commands that use them (so the cold start of ``plan`` does not load them).
 
 Exit codes: 0 success; 1 internal error; 2 bad input or usage; 3 refused (unsafe, infeasible,
 out of distribution) or verification failed. Commands raise the classes of
@@ -14,8 +17,12 @@ from __future__ import annotations
 
 import typer
 
+from deepmp_edge import __version__
+from deepmp_edge.cli import bench, dataset, gate, plan, rehearse, view, zoo
+from deepmp_edge.cli.common import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_OK, EXIT_REFUSED, fail
 from deepmp_edge.cli.errors import MappedGroup
-from deepmp_edge.core.errors import EXIT_BAD_INPUT, EXIT_ERROR, EXIT_OK, EXIT_REFUSED
+from deepmp_edge.core.camera import D435I
+from deepmp_edge.core.robot import HOME, load_panda
 
 __all__ = ["app", "main", "fail", "EXIT_OK", "EXIT_ERROR", "EXIT_BAD_INPUT", "EXIT_REFUSED"]
 
@@ -42,19 +49,9 @@ def _root(
     """Deep movement primitives for robotic breast palpation."""
 
 
-def fail(message: str, code: int = EXIT_BAD_INPUT) -> "typer.Exit":
-    """Print a one-line error to stderr and return the Exit to raise."""
-    typer.echo(f"error: {message}", err=True)
-    return typer.Exit(code)
-
-
 @app.command()
 def info() -> None:
     """Print the version, the robot model's files and limits, and the camera."""
-    from deepmp_edge import __version__
-    from deepmp_edge.core.camera import D435I
-    from deepmp_edge.core.robot import HOME, load_panda
-
     panda = load_panda()
     typer.echo(f"deepmp-edge {__version__}")
     typer.echo(f"robot URDF   {panda.visual_path}")
@@ -64,14 +61,8 @@ def info() -> None:
     typer.echo(f"camera       {D435I}")
 
 
-def _register() -> None:
-    from deepmp_edge.cli import bench, dataset, gate, plan, rehearse, view, zoo
-
-    for mod in (dataset, zoo, gate, plan, bench, rehearse, view):
-        mod.register(app)
-
-
-_register()
+for _mod in (dataset, zoo, gate, plan, bench, rehearse, view):
+    _mod.register(app)
 
 
 def main() -> None:

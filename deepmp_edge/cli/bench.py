@@ -2,6 +2,9 @@
 :mod:`deepmp_edge.bench`. Both print their Markdown tables and write ``accuracy.{md,json}`` /
 ``latency.{md,json}`` into ``--out`` (default ``benchmarks/results``; ``out/bench`` with
 ``--quick``, so a CI run never overwrites the committed full results).
+
+Each command imports its benchmark inside its function: the benchmark stacks (simulator,
+baselines: about 150 ms) stay off the cold start of every other command.
 """
 
 from __future__ import annotations
@@ -11,6 +14,10 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+
+from deepmp_edge.cli.common import EXIT_BAD_INPUT, EXIT_REFUSED, fail
+from deepmp_edge.core.errors import InputError
+from deepmp_edge.io.zoo import ZOO_DIR, TamperedModelError, UntrustedZooError, ZooError
 
 __all__ = ["register"]
 
@@ -31,14 +38,10 @@ def _log(msg: str) -> None:
 @contextmanager
 def _zoo_errors():
     """A bad dataset or zoo exits 2, an untrusted or tampered zoo 3 (one line)."""
-    from deepmp_edge.cli import fail
-    from deepmp_edge.core.validate import InputError
-    from deepmp_edge.io.zoo import TamperedModelError, UntrustedZooError, ZooError
-
     try:
         yield
     except (InputError, ZooError) as exc:
-        raise fail(str(exc), 3 if isinstance(exc, (UntrustedZooError, TamperedModelError)) else 2)
+        raise fail(str(exc), EXIT_REFUSED if isinstance(exc, (UntrustedZooError, TamperedModelError)) else EXIT_BAD_INPUT)
 
 
 def _publish(name: str, res: dict, machine: dict, md: str, out: Optional[Path], quick: bool) -> None:
@@ -72,7 +75,6 @@ def accuracy(
     """
     from deepmp_edge.bench.accuracy import AccuracyOptions, accuracy_markdown, run_accuracy
     from deepmp_edge.bench.machine import describe
-    from deepmp_edge.io.zoo import ZOO_DIR
 
     opts = AccuracyOptions(quick=quick, with_safety=not no_safety, threads=threads)
     with _zoo_errors():
@@ -100,9 +102,10 @@ def latency(
 
     Exit codes: 0 ok; 2 bad input.
     """
-    from deepmp_edge.bench.latency import LatencyOptions, latency_markdown, run_latency
+    from deepmp_edge.bench.latency import run_latency
+    from deepmp_edge.bench.latency_markdown import latency_markdown
+    from deepmp_edge.bench.latency_options import LatencyOptions
     from deepmp_edge.bench.machine import describe
-    from deepmp_edge.io.zoo import ZOO_DIR
 
     machine = describe(measure_peak=True)
     opts = LatencyOptions(quick=quick, torch=torch, checkpoint_dir=None if checkpoints is None else str(checkpoints), runs=runs)

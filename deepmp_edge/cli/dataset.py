@@ -1,4 +1,8 @@
-"""``deepmp-edge dataset``: generate, check and look at demonstration datasets."""
+"""``deepmp-edge dataset``: generate, check and look at demonstration datasets.
+
+The simulator (:mod:`deepmp_edge.sim`, about 80 ms to import) is imported inside each command,
+so it stays off the cold start of the other commands.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +10,10 @@ import json
 from enum import Enum
 from pathlib import Path
 
+import numpy as np
 import typer
 
-from deepmp_edge.cli import EXIT_BAD_INPUT, fail
+from deepmp_edge.cli.common import EXIT_BAD_INPUT, fail
 
 dataset_app = typer.Typer(
     help=(
@@ -56,8 +61,6 @@ def generate_cmd(
 
 
 def _summary(path: Path) -> dict:
-    import numpy as np
-
     from deepmp_edge.sim import load_dataset
     from deepmp_edge.sim.layout import detect_kind
     from deepmp_edge.sim.sheet import default_config

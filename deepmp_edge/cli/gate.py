@@ -13,7 +13,12 @@ from typing import Optional
 
 import typer
 
+from deepmp_edge.cli.common import parse_floats
+from deepmp_edge.core.camera import D435I, camera_extrinsics
 from deepmp_edge.core.errors import InputError
+from deepmp_edge.io.inputs import read_depth
+from deepmp_edge.safety import SafetyConfig, scene_from_depth
+from deepmp_edge.safety.gate import GateRefused, gate_plan_file
 
 
 def register(app: typer.Typer) -> None:
@@ -41,18 +46,12 @@ def verify_plan_cmd(
 
     Exit codes: 0 verified; 2 bad input or usage; 3 refused (the first failed check on stderr).
     """
-    from deepmp_edge.cli.plan import _parse_floats
-    from deepmp_edge.core.camera import D435I, camera_extrinsics
-    from deepmp_edge.io.inputs import read_depth
-    from deepmp_edge.safety import SafetyConfig, scene_from_depth
-    from deepmp_edge.safety.gate import GateRefused, gate_plan_file
-
     if depth is None and not table_only:
         raise InputError("give --depth DEPTH.npy (the scene the plan runs in) or, explicitly, --table-only")
     if depth is not None and table_only:
         raise InputError("--depth and --table-only exclude each other")
     cfg = SafetyConfig.load(config)  # the installed defaults unless --config
-    s0 = None if start is None else _parse_floats(start, 7, "--start")
+    s0 = None if start is None else parse_floats(start, 7, "--start")
     scene = None if depth is None else scene_from_depth(read_depth(depth, D435I), D435I, camera_extrinsics())
     result = gate_plan_file(plan, scene, cfg, start_state=s0)
     result.notes.insert(0, f"judged by {'the installed safety config' if config is None else config} "

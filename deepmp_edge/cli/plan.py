@@ -12,26 +12,22 @@ import json
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 
+from deepmp_edge.cli.common import parse_floats
 from deepmp_edge.core.errors import InputError
+from deepmp_edge.io.inputs import ENCODINGS, read_depth, read_image
+from deepmp_edge.io.outputs import Staged, check_outputs
+from deepmp_edge.planning.exam import plan_exam
+from deepmp_edge.planning.plan_file import concatenate, plans_document
+from deepmp_edge.planning.planner import Planner
+from deepmp_edge.planning.plot import plot_plan
+from deepmp_edge.safety.plan_bag import require_rosbags, write_plan_bag
+from deepmp_edge.safety.plan_io import plan_json
 
 #: Tasks of ``plan --task``.
 PLAN_TASKS = ("rtp", "wpp", "exam")
-
-
-def _parse_floats(text: str, n: int, name: str) -> list[float]:
-    import math
-
-    try:
-        vals = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise InputError(f"{name}: expected {n} comma-separated numbers, got {text!r}") from None
-    if len(vals) != n:
-        raise InputError(f"{name}: expected {n} comma-separated numbers, got {len(vals)}")
-    if not all(math.isfinite(v) for v in vals):
-        raise InputError(f"{name}: expected finite numbers, got {text!r}")
-    return vals
 
 
 def _summary(plan) -> str:
@@ -92,12 +88,6 @@ def plan_command(
     Exit codes: 0 safe plan written; 2 bad input or usage; 3 refused (unsafe, infeasible, out of
     distribution). A refused or failed run writes and replaces no file.
     """
-    import numpy as np
-
-    from deepmp_edge.io.inputs import ENCODINGS, read_depth, read_image
-    from deepmp_edge.io.outputs import Staged, check_outputs
-    from deepmp_edge.planning.planner import Planner
-
     # everything the caller gave is checked before any work
     if task not in PLAN_TASKS:
         raise InputError(f"--task: expected one of {', '.join(PLAN_TASKS)}, got {task!r}")
@@ -108,11 +98,9 @@ def plan_command(
     check_outputs({"--out": out, "--plot": plot}, inputs=(image, depth), suffixes={"--plot": (".png",)},
                   new_folders=("--out",) if fmt == "ros2-bag" else ())
     if fmt == "ros2-bag":
-        from deepmp_edge.safety.plan_bag import require_rosbags
-
         require_rosbags()
-    start_state = None if start is None else np.array(_parse_floats(start, 7, "--start"))
-    tgt = None if target is None else np.array(_parse_floats(target, 2, "--target"))
+    start_state = None if start is None else np.array(parse_floats(start, 7, "--start"))
+    tgt = None if target is None else np.array(parse_floats(target, 2, "--target"))
     if task != "wpp" and (target is not None or path is not None):
         raise InputError("--target and --path apply to --task wpp only")
     if task == "exam" and no_conditioning:
@@ -125,8 +113,6 @@ def plan_command(
     img = read_image(image, intr, encoding=encoding)
     dep = read_depth(depth, intr)
     if task == "exam":
-        from deepmp_edge.planning.exam import plan_exam
-
         exam = plan_exam(planner, img, dep, start_state=start_state, allow_partial=allow_partial)
         plans, skipped = exam.segments, exam.skipped
     else:
@@ -134,11 +120,8 @@ def plan_command(
                               conditioning=not no_conditioning)]
         skipped = []
 
-    from deepmp_edge.planning.plan_file import concatenate, plans_document
-    from deepmp_edge.safety.plan_io import plan_json
-
     if rehearse:  # before anything is written: a refused rehearsal leaves no file
-        from deepmp_edge.rehearsal import rehearse_plan
+        from deepmp_edge.rehearsal import rehearse_plan  # its 40 ms import stays off plan's cold start
 
         timeline, segs = concatenate(plans) if len(plans) > 1 else (plans[0].safe, None)
         rehearse_plan(timeline, depth=dep, segments=segs)
@@ -148,12 +131,8 @@ def plan_command(
         if fmt == "json":
             st.write_bytes(out, plan_json(doc))
         if plot is not None:
-            from deepmp_edge.planning.plot import plot_plan
-
             plot_plan(st.temp(plot), img, plans, depth=dep)
         if fmt == "ros2-bag":  # the bag is renamed into place whole; then the plot
-            from deepmp_edge.safety.plan_bag import write_plan_bag
-
             write_plan_bag(out, doc)
         st.commit()
     if start is None and task in ("rtp", "exam"):  # after success: a failure prints its one line only
@@ -182,7 +161,7 @@ def demo_command(
 
     Example: deepmp-edge demo --out out/demo --seed 7
     """
-    from deepmp_edge.demo import run_demo
+    from deepmp_edge.demo import run_demo  # the demo's simulator stays off plan's cold start
 
     for line in run_demo(out, seed=seed, model=model):
         typer.echo(line)

@@ -5,7 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
+
+from deepmp_edge.core.camera import D435I
+from deepmp_edge.io.inputs import read_depth
+from deepmp_edge.io.outputs import check_outputs
+from deepmp_edge.planning.view import write_view
+from deepmp_edge.safety.plan_io import read_plan
 
 __all__ = ["register"]
 
@@ -24,14 +31,6 @@ def view_command(
 
     Exit codes: 0 written; 2 bad input (unreadable plan or depth).
     """
-    import numpy as np
-
-    from deepmp_edge.core.camera import D435I
-    from deepmp_edge.io.inputs import read_depth
-    from deepmp_edge.io.outputs import check_outputs
-    from deepmp_edge.planning.view import write_view
-    from deepmp_edge.safety.plan_io import read_plan
-
     check_outputs({"--out": out}, inputs=tuple(p for p in (plan, depth) if p is not None), suffixes={"--out": (".html", ".htm")})
     d = read_plan(plan)
     dep = None if depth is None else np.asarray(read_depth(depth, D435I))

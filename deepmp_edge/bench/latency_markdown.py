@@ -1,0 +1,157 @@
+"""``bench latency``'s results as Markdown, with the targets beside the numbers."""
+
+from __future__ import annotations
+
+from deepmp_edge.bench.latency_options import CNN_MODELS, TARGETS_12
+from deepmp_edge.bench.tables import markdown_table
+
+__all__ = ["latency_markdown"]
+
+
+def _ms(d: dict | None, key: str = "p50_ms") -> float | None:
+    return None if not d else d.get(key)
+
+
+def latency_markdown(res: dict, machine: dict | None = None) -> str:
+    """The results as Markdown, with the targets beside the numbers."""
+    tg = res["targets"]
+    lines = ["# Latency benchmark" + (" (quick)" if res["quick"] else ""), ""]
+    if machine:
+        lines.append(f"Machine: {machine['cpu']}, {machine['usable_cores']} usable of {machine['logical_cores']} logical cores, "
+                     f"{machine.get('memory_gib')} GiB; Python {machine['python']}, onnxruntime {machine['packages'].get('onnxruntime')}, "
+                     f"torch {machine['packages'].get('torch')}, numpy float32 matmul peak {machine.get('matmul_gflops')} GFLOP/s "
+                     f"(all usable cores; the floor assumes that peak for {max(res['options']['threads'])} threads and its share per thread).")
+        lines.append("")
+    z = res["zoo"]
+    lines.append(f"Batch 1, p50 / p99 over {res['options']['runs'] if not res['quick'] else min(res['options']['runs'], 20)} runs after a warm-up. "
+                 f"Models measured: {', '.join(z['measured']) or 'none'}; missing from the zoo: {', '.join(z['missing']) or 'none'}.")
+    lines.append("")
+    lines.append("## Models: onnxruntime vs torch eager (same weights, same process)")
+    lines.append("")
+    headers = ["model", "threads", "ORT p50 ms", "ORT p90 ms", "ORT p99 ms", "previous options p50 ms", "torch p50 ms", "torch p99 ms",
+               "speedup (torch/ORT)", "target", "MFLOP", "floor ms", "ORT / floor"]
+    rows = []
+    for mid, r in res["models"].items():
+        mflop = r["flops"]["flops"] / 1e6 if r.get("flops") else None
+        for th, o in r["ort"].items():
+            tr = r["torch"].get(th)
+            floor = (r.get("floor_ms") or {}).get(th)
+            target = f">= {tg['ort_vs_torch_speedup_cnn']:g}x" if r.get("model") in CNN_MODELS else "-"
+            prev = (r.get("ort_previous_options") or {}).get(th)
+            rows.append([mid, int(th), o["p50_ms"], o.get("p90_ms"), o["p99_ms"], _ms(prev), _ms(tr), _ms(tr, "p99_ms"),
+                         tr.get("speedup_ort") if tr else None, target, mflop, floor, (o["p50_ms"] / floor) if floor else None])
+    lines.append(markdown_table(headers, rows))
+    lines.append("")
+    srcs = [f"{m}: {r['torch_source']}" + (f" (max |torch - ORT| {r['torch_max_abs_vs_ort']:.1e})" if r.get("torch_max_abs_vs_ort") is not None else "")
+            for m, r in res["models"].items() if r.get("torch_source")]
+    if srcs:
+        lines += ["Torch weights: " + "; ".join(srcs) + ".", ""]
+    lines.append("## int8 dynamic quantisation (1 thread)")
+    lines.append("")
+    rows = []
+    for mid, r in res["models"].items():
+        q = r.get("int8")
+        if not q:
+            continue
+        if "error" in q:
+            rows.append([mid, None, None, None, None, None, q["error"]])
+        else:
+            rows.append([mid, r["ort"].get("1", {}).get("p50_ms"), q["p50_ms"], q["p99_ms"], q["max_abs_trajectory_rad"], q["max_contact_shift_mm"],
+                         f"{q['n_inputs_compared']} golden test inputs, {q['size_bytes'] / 1e3:.0f} kB"])
+    lines.append(markdown_table(["model", "fp32 p50 ms", "int8 p50 ms", "int8 p99 ms", "max |dq| rad", "max contact shift mm", "note"], rows))
+    lines.append("")
+    rows = []
+    for mid, r in res["models"].items():
+        q = r.get("int8_static")
+        if not q:
+            continue
+        if "error" in q:
+            rows.append([mid] + [None] * 7 + [q["error"]])
+            continue
+        sh = q["contact_shift_mm"]
+        rows.append([mid, q["fp32"]["p50_ms"], q["fp32"]["p90_ms"], q["int8"]["p50_ms"], q["int8"]["p90_ms"], q["speedup"],
+                     sh["p50"], sh["max"], f"{'default-worthy' if q['default_ok'] else 'not the default'} (bar: >= "
+                     f"{TARGETS_12['int8_speedup']:g}x and <= {TARGETS_12['int8_contact_mm']:g} mm); {q['calibration_frames']} "
+                     f"calibration / {q['held_out_frames']} held-out sim frames"])
+    if rows:
+        lines += ["## int8 static QDQ (calibrated on fresh training-domain frames) vs fp32, 1 thread, alternated calls", ""]
+        lines.append(markdown_table(["model", "fp32 p50 ms", "fp32 p90 ms", "int8 p50 ms", "int8 p90 ms", "speedup",
+                                     "contact shift p50 mm", "contact shift max mm", "verdict"], rows))
+        lines.append("")
+    lines.append(f"## Pipeline (model `{res.get('plan_model')}`)")
+    lines.append("")
+    rows = []
+    s = res.get("safety")
+    if s and "error" not in s:
+        rows.append(["safety stage alone (make_safe)", s["p50_ms"], s["p99_ms"], f"<= {TARGETS_12['safety_rtp_ms']:g} ms (issue 12)",
+                     f"{s['samples_1khz']} samples at 1 kHz; p90 {s.get('p90_ms', float('nan')):.1f} ms"])
+        for k, v in s["stages"].items():
+            rows.append([f"  stage {k}", v["p50_ms"], v["p99_ms"], "-", f"p90 {v.get('p90_ms', float('nan')):.2f} ms"])
+    elif s:
+        rows.append(["safety stage alone", None, None, "-", s["error"]])
+    if res.get("scene_from_depth"):
+        sd = res["scene_from_depth"]
+        rows.append(["scene from depth", sd["p50_ms"], sd["p99_ms"], f"<= {TARGETS_12['scene_from_depth_ms']:g} ms (issue 12)",
+                     f"once per frame; p90 {sd['p90_ms']:.1f} ms"])
+    elif "scene_from_depth_ms" in res:
+        rows.append(["scene from depth", res["scene_from_depth_ms"], None, "-", "once per frame"])
+    for k, v in (res.get("warm_plan") or {}).items():
+        task, th = k.split("/")
+        target = f"< {tg['warm_plan_p50_ms']:g} ms p50" if task == "rtp" else "-"
+        rows.append([f"warm Planner.plan {task}, {th} thread(s)", v.get("p50_ms"), v.get("p99_ms"), target, v.get("error", "")])
+    c = res.get("cold_plan")
+    if c:
+        rows.append(["cold `deepmp-edge plan` wall", c["wall_s"] * 1e3, max(c["wall_s_all"]) * 1e3, f"< {tg['cold_plan_s']:g} s",
+                     f"exit codes {c['exit_codes']}"])
+        rows.append(["cold plan peak RSS (MB)", c["peak_rss_mb"], None, f"< {tg['peak_rss_mb']:g} MB", "os.wait4 ru_maxrss of the child"])
+    im = res.get("imports")
+    if im:
+        rows.append([f"import {im['modules']}", im["import_s"] * 1e3, None, "-",
+                     "; ".join(f"{k} {v * 1e3:.0f} ms" for k, v in im["importtime_cumulative_s"].items())])
+    lines.append(markdown_table(["what", "p50 ms", "p99 ms", "target", "note"], rows))
+    lines.append("")
+    si = res.get("safety_internals")
+    if si:
+        lines += ["## Safety stage internals: new beside the previous implementation (same run, calls alternated)", ""]
+        rows = []
+        for what, v in si.items():
+            extra = {"collision": lambda v: f"{v['check_poses']} check poses; tier two got {v['tier_two']}; same checks: {v['same_checks']}",
+                     "forward_kinematics": lambda v: f"{v['poses']} poses",
+                     "contact_speed": lambda v: f"{v['phases']} phases",
+                     "promp_basis": lambda v: f"{v['samples']} samples"}[what](v)
+            rows.append([what, v["new_label"], v["new"]["p50_ms"], v["new"]["p90_ms"], v["previous_label"], v["previous"]["p50_ms"],
+                         v["previous"]["p90_ms"], v["previous"]["p50_ms"] / max(v["new"]["p50_ms"], 1e-9), extra])
+        lines.append(markdown_table(["part", "new", "p50 ms", "p90 ms", "previous", "p50 ms", "p90 ms", "speedup", "note"], rows))
+        lines.append("")
+    lines += _targets_12(res)
+    if res["notes"]:
+        lines += ["## Notes", ""] + [f"- {n}" for n in res["notes"]] + [""]
+    return "\n".join(lines)
+
+
+def _targets_12(res: dict) -> list[str]:
+    """Issue 12's targets beside this run's numbers (None where not measured)."""
+    t = TARGETS_12
+    wp = res.get("warm_plan") or {}
+    rtp = min((v["p50_ms"] for k, v in wp.items() if k.startswith("rtp/") and "p50_ms" in v), default=None)
+    wpp = min((v["p50_ms"] for k, v in wp.items() if k.startswith("wpp/") and "p50_ms" in v), default=None)
+    c = res.get("cold_plan") or {}
+    cnn = [r for r in res["models"].values() if r.get("model") in CNN_MODELS]
+    # both sides single-threaded: with 2 threads on a loaded machine torch's spinning pool makes
+    # the ratio meaningless
+    speed = max((r["torch"]["1"].get("speedup_ort", 0) for r in cnn if "1" in r["torch"]), default=None)
+    floor = min(((r["ort"]["1"]["p50_ms"] / r["floor_ms"]["1"]) for r in cnn if "1" in r["ort"] and r.get("floor_ms")), default=None)
+    st = [r["int8_static"] for r in res["models"].values() if r.get("int8_static") and "error" not in r["int8_static"]]
+    rows = [
+        ["safety stage RTP p50 ms", (res.get("safety") or {}).get("p50_ms"), f"<= {t['safety_rtp_ms']:g}"],
+        ["scene from depth p50 ms", (res.get("scene_from_depth") or {}).get("p50_ms"), f"<= {t['scene_from_depth_ms']:g}"],
+        ["warm plan RTP p50 ms", rtp, f"<= {t['warm_plan_rtp_ms']:g}"],
+        ["warm plan WPP p50 ms", wpp, f"<= {t['warm_plan_wpp_ms']:g}"],
+        ["cold plan s", c.get("wall_s"), f"<= {t['cold_plan_s']:g}"],
+        ["cold plan peak RSS MB", c.get("peak_rss_mb"), f"<= {t['peak_rss_mb']:g}"],
+        ["torch eager / ORT, 1 thread (best CNN)", speed, f">= {t['ort_vs_torch']:g}"],
+        ["ORT / FLOP floor, 1 thread (best CNN)", floor, f"<= {t['ort_vs_floor']:g}"],
+        ["static int8 speedup (best)", max((q["speedup"] for q in st), default=None), f">= {t['int8_speedup']:g}"],
+        ["static int8 contact shift max mm (best)", min((q["contact_shift_mm"]["max"] for q in st), default=None), f"<= {t['int8_contact_mm']:g}"],
+    ]
+    return ["## Issue 12 targets beside this run", "", markdown_table(["what", "measured", "target"], rows), ""]

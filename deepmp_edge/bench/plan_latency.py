@@ -1,0 +1,119 @@
+"""The pipeline part of ``bench latency``: the safety stage alone (with its per-stage split), the
+warm :meth:`Planner.plan` end to end, and the cold ``deepmp-edge plan`` process, on one rendered
+home frame."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from deepmp_edge import safety
+from deepmp_edge.bench.baselines import ClassicalFailure, classical_rtp
+from deepmp_edge.bench.latency_options import LatencyOptions
+from deepmp_edge.bench.safety_internals import safety_internals
+from deepmp_edge.bench.timing import cli_command, percentiles, run_wait4, time_calls
+from deepmp_edge.core.camera import D435I, camera_extrinsics
+from deepmp_edge.core.promp import ProMPConfig
+from deepmp_edge.core.robot import HOME
+from deepmp_edge.planning.planner import Planner
+from deepmp_edge.sim.phantom import Phantom
+from deepmp_edge.sim.render import render_scene
+
+__all__ = ["demo_frame", "pipeline_latency"]
+
+Log = Callable[[str], None]
+
+
+def demo_frame(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """One rendered home RGB-D frame with a phantom at the centre of region A (yaw 0.3 rad)."""
+    return render_scene(Phantom(0.425, -0.03, 0.3), np.random.default_rng(seed))
+
+
+def pipeline_latency(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOptions, tmp: Path, log: Log, notes: list) -> dict:
+    """Safety stage alone, warm Planner.plan, cold ``deepmp-edge plan``."""
+    import cv2
+
+    rgb, depth = demo_frame()
+    out: dict = {"plan_model": model, "frame": "rendered home frame, phantom at the centre of region A (deepmp_edge.sim.render_scene, seed 0)"}
+    # safety stage alone, on the model's output for this frame
+    log("safety stage")
+    planner = Planner(model=model, zoo_dir=zoo_dir, threads=1)
+    t0 = time.perf_counter()
+    scene = safety.scene_from_depth(depth, D435I, camera_extrinsics())
+    out["scene_from_depth_ms"] = (time.perf_counter() - t0) * 1e3
+    ext = camera_extrinsics()
+    out["scene_from_depth"] = percentiles(time_calls(lambda: safety.scene_from_depth(depth, D435I, ext), opts.plan_runs, 1))
+    cfg_safety = safety.SafetyConfig.load()
+    inputs = []
+    try:
+        plan = planner.plan(rgb, depth, "rtp")
+        inputs.append(("the model's plan for the frame", plan.weights, plan.weight_cov, plan.promp))
+    except Exception as exc:  # refused or crashed: time the stage on the classical baseline instead
+        notes.append(f"safety stage alone: the {model} plan of the rendered frame failed ({type(exc).__name__}: {str(exc)[:160]}); "
+                     "timed on the classical baseline's trajectory instead")
+        pcfg = ProMPConfig.from_dict(manifest[f"{model}-rtp"]["promp"])
+        try:
+            traj, _ = classical_rtp(rgb, depth, D435I, camera_extrinsics(), pcfg)
+            inputs.append(("the classical baseline's trajectory (ridge-fitted)", traj, None, pcfg))
+        except ClassicalFailure as exc2:
+            notes.append(f"safety stage alone: classical baseline failed too ({exc2})")
+    out["safety"] = {"error": "no input the safety stage accepts"}
+    for what, x, cov, pcfg in inputs:
+        stages: dict[str, list] = {}
+
+        def once() -> None:
+            p = safety.make_safe(x, HOME, scene, "rtp", cfg_safety, promp_config=pcfg, weight_cov=cov)
+            for k, v in p.report.durations.items():
+                stages.setdefault(k, []).append(v / 1e3)
+
+        try:
+            once()
+        except Exception as exc:
+            out["safety"] = {"error": f"{what} is refused: {type(exc).__name__}: {str(exc)[:160]}"}
+            continue
+        n_plan = len(safety.make_safe(x, HOME, scene, "rtp", cfg_safety, promp_config=pcfg, weight_cov=cov).t)
+        stages.clear()
+        t = time_calls(once, opts.plan_runs * 2, 1)
+        stages = {k: percentiles(v[-len(t):]) for k, v in stages.items()}
+        out["safety"] = {**percentiles(t), "stages": stages, "samples_1khz": int(n_plan), "input": what}
+        final = safety.make_safe(x, HOME, scene, "rtp", cfg_safety, promp_config=pcfg, weight_cov=cov)
+        out["safety_internals"] = safety_internals(final.weights, pcfg, scene, cfg_safety, opts)
+        break
+    # warm plan end to end
+    out["warm_plan"] = {}
+    for th in opts.threads:
+        log(f"warm plan, {th} thread(s)")
+        p = Planner(model=model, zoo_dir=zoo_dir, threads=th)
+        for task, kw in (("rtp", {}), ("wpp", {"path": 1})):
+            if f"{model}-{task}" not in manifest:
+                continue
+            try:
+                t = time_calls(lambda: p.plan(rgb, depth, task, **kw), opts.plan_runs, 2)
+                out["warm_plan"][f"{task}/{th}"] = percentiles(t)
+            except Exception as exc:  # refused (OOD, unsafe) or crashed: recorded, not hidden
+                t0 = time.perf_counter()
+                try:
+                    p.plan(rgb, depth, task, **kw)
+                except Exception:
+                    pass
+                out["warm_plan"][f"{task}/{th}"] = {"error": f"{type(exc).__name__}: {str(exc)[:160]}",
+                                                    "refused_after_ms": (time.perf_counter() - t0) * 1e3}
+    # cold process
+    log("cold plan")
+    img_path, dep_path = tmp / "frame.png", tmp / "frame.npy"
+    cv2.imwrite(str(img_path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    np.save(dep_path, depth)
+    cmd = [*cli_command(), "plan", str(img_path), str(dep_path), "--model", model, "--task", "rtp", "--out", str(tmp / "plan.json"), "--zoo", str(zoo_dir)]
+    runs = [run_wait4(cmd) for _ in range(opts.cold_runs)]
+    out["cold_plan"] = {
+        "command": "deepmp-edge plan frame.png frame.npy --model " + model + " --task rtp",
+        "wall_s": float(np.median([r["wall_s"] for r in runs])),
+        "wall_s_all": [r["wall_s"] for r in runs],
+        "peak_rss_mb": float(max(r["peak_rss_mb"] for r in runs)),
+        "exit_codes": [r["rc"] for r in runs],
+        "stderr_tail": runs[-1]["stderr_tail"],
+    }
+    return out

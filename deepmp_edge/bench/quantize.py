@@ -1,0 +1,144 @@
+"""int8 variants of a zoo model for ``bench latency``: dynamic quantisation, and static QDQ
+calibrated on fresh frames of the training domain (:mod:`deepmp_edge.sim`), each timed beside
+fp32 in the same run with how far its outputs move.
+
+onnxruntime (and its quantisation tools, and ``onnx``) are imported inside the functions, as
+everywhere in the runtime: importing this module costs nothing.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from deepmp_edge.bench.timing import percentiles, time_calls, time_pair
+from deepmp_edge.core.metrics import end_distances_mm
+from deepmp_edge.core.preprocess import image_tensor
+from deepmp_edge.core.promp import ProMPConfig
+from deepmp_edge.io.zoo import load_golden, session_options
+from deepmp_edge.sim import generate
+from deepmp_edge.sim.layout import load_dataset
+
+__all__ = ["ort_session", "calibration_frames", "quantize_static_qdq", "static_int8", "dynamic_int8"]
+
+
+def ort_session(path: str | Path, threads: int, tuned: bool = True):
+    """A CPU session with the zoo's tuned options, or (``tuned=False``) the previous ones
+    (optimisation ALL and thread counts only: the anchor the tuned options are printed beside)."""
+    import onnxruntime as ort
+
+    if tuned:
+        opts = session_options(threads)
+    else:
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.intra_op_num_threads = int(threads)
+        opts.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+def calibration_frames(samples: int, seed: int, tmp: Path, with_depth: bool = False) -> dict:
+    """Network images (B, 3, 256, 256) of a small fresh RTP-RGBD set from :mod:`deepmp_edge.sim`
+    (its training domain): the calibration and held-out frames of the static int8 model."""
+    root = generate("rtp-rgbd", Path(tmp) / f"rtp-{seed}-{samples}", seed=seed, samples=samples, workers=1)
+    data = load_dataset(root, ProMPConfig.for_task("rtp"), load_depth=with_depth)
+    return {"image": image_tensor(data.images), "dataset": data}
+
+
+def quantize_static_qdq(src: str | Path, dst: str | Path, images: np.ndarray, exclude_last: bool = True,
+                        reduce_range: bool = True, op_types: tuple | None = ("Conv", "Gemm"),
+                        exclude_first_conv: bool = False) -> dict:
+    """Static QDQ int8 (per-channel int8 weights, uint8 activations, min-max calibration on
+    ``images`` (B, 3, 256, 256)) of an image-only model; Conv and Gemm quantised, the ProMP map
+    (MatMul with the basis) and, with ``exclude_last``, the output Gemm kept in float."""
+    import onnx
+    from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._it = iter([{"image": images[i:i + 1].astype(np.float32)} for i in range(len(images))])
+
+        def get_next(self):
+            return next(self._it, None)
+
+    pre = Path(dst).with_suffix(".pre.onnx")
+    quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+    nodes = onnx.load(str(pre)).graph.node
+    gemms = [n.name for n in nodes if n.op_type == "Gemm"]
+    convs = [n.name for n in nodes if n.op_type == "Conv"]
+    exclude = ([n.name for n in nodes if n.op_type == "MatMul"] + (gemms[-1:] if exclude_last else [])
+               + (convs[:1] if exclude_first_conv else []))
+    quantize_static(str(pre), str(dst), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                    reduce_range=reduce_range,  # 7-bit weights: no u8s8 saturation on AVX2 without VNNI
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                    calibrate_method=CalibrationMethod.MinMax,
+                    op_types_to_quantize=list(op_types) if op_types else None, nodes_to_exclude=exclude)
+    return {"calibration_frames": int(len(images)), "excluded": exclude, "size_bytes": Path(dst).stat().st_size}
+
+
+def static_int8(model_id: str, card: dict, zoo_dir: Path, threads: int, runs: int, warmup: int, tmp: Path,
+                calib: np.ndarray, held: np.ndarray) -> dict:
+    """Static QDQ int8 of one image-only model: latency beside fp32 (same options, same run) and
+    how far the contact point moves (forward kinematics of the last trajectory sample) on
+    held-out frames; ``default_ok`` says whether it meets the bar to become the default
+    (contact moves <= 2 mm on every held-out frame and >= 1.5x faster at p50)."""
+    if [i["name"] for i in card["inputs"]] != ["image"]:
+        return {"error": "not an image-only model (static calibration set has images only)"}
+    src = Path(zoo_dir) / card["file"]
+    dst = tmp / f"{model_id}.qdq.onnx"
+    try:
+        info = quantize_static_qdq(src, dst, calib)
+    except Exception as exc:  # quantisation raises many types for unsupported graphs
+        return {"error": f"quantize_static failed: {type(exc).__name__}: {str(exc)[:200]}"}
+    ref, q8 = ort_session(src, threads), ort_session(dst, threads)
+    names = [o.name for o in ref.get_outputs()]
+    a = dict(zip(names, ref.run(names, {"image": held.astype(np.float32)})))
+    b = dict(zip(names, q8.run(names, {"image": held.astype(np.float32)})))
+    shift = end_distances_mm(b["trajectory"].astype(float), a["trajectory"].astype(float))
+    feed = {"image": np.ascontiguousarray(held[:1], dtype=np.float32)}
+    t_fp, t_q = time_pair(lambda: ref.run(None, feed), lambda: q8.run(None, feed), runs, warmup)  # same machine load
+    fp, qq = percentiles(t_fp), percentiles(t_q)
+    speedup = fp["p50_ms"] / qq["p50_ms"]
+    return {
+        **info, "threads": threads, "fp32": fp, "int8": qq, "speedup": speedup,
+        "held_out_frames": int(len(held)),
+        "contact_shift_mm": {"p50": float(np.median(shift)), "p90": float(np.percentile(shift, 90)), "max": float(shift.max())},
+        "max_abs_trajectory_rad": float(np.max(np.abs(a["trajectory"].astype(float) - b["trajectory"]))),
+        "max_abs_ood_score": float(np.max(np.abs(a["ood_score"] - b["ood_score"]))),
+        "default_ok": bool(shift.max() <= 2.0 and speedup >= 1.5),
+    }
+
+
+def dynamic_int8(model_id: str, card: dict, zoo_dir: Path, feeds: dict, threads: int, runs: int, warmup: int, tmp: Path) -> dict:
+    """Dynamic int8 (``quantize_dynamic``) of one model: latency and how far its outputs move on the golden inputs."""
+    try:
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+    except ImportError as exc:
+        return {"error": f"onnxruntime.quantization unavailable ({exc})"}
+
+    dst = tmp / f"{model_id}.int8.onnx"
+    try:
+        quantize_dynamic(str(Path(zoo_dir) / card["file"]), str(dst), weight_type=QuantType.QInt8)
+        sess = ort_session(dst, threads)
+    except Exception as exc:  # quantisation raises many types for unsupported graphs
+        return {"error": f"quantize_dynamic failed: {type(exc).__name__}: {str(exc)[:200]}"}
+    ref = ort_session(Path(zoo_dir) / card["file"], threads)
+    golden, _ = load_golden(card, zoo_dir)
+    gfeed = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in golden.items()}
+    names = [o.name for o in ref.get_outputs()]
+    a = dict(zip(names, ref.run(names, gfeed)))
+    b = dict(zip(names, sess.run(names, gfeed)))
+    d_traj = float(np.max(np.abs(a["trajectory"].astype(float) - b["trajectory"])))
+    d_ed = end_distances_mm(b["trajectory"].astype(float), a["trajectory"].astype(float))
+    t = time_calls(lambda: sess.run(None, feeds), runs, warmup)
+    return {
+        "threads": threads,
+        **percentiles(t),
+        "size_bytes": dst.stat().st_size,
+        "n_inputs_compared": int(len(next(iter(gfeed.values())))),
+        "max_abs_trajectory_rad": d_traj,
+        "max_contact_shift_mm": float(np.max(d_ed)),
+        "max_abs_ood_score": float(np.max(np.abs(a["ood_score"] - b["ood_score"]))),
+    }
