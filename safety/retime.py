@@ -26,7 +26,8 @@ Stage 5 (jerk and end conditions)
     at both ends, s runs exactly from 0 to 1 and stays monotone (positive kernel), so the robot
     follows the very curve stage 3 checked. The motion lasts two windows longer. The 1 kHz
     result is then measured against the full Franka limits and the stated speed caps; on a
-    violation the scale factors are halved and the window doubled (``retime_attempts`` times).
+    violation the exceeded limit's own scale is lowered by 0.95 / ratio, at most halved (jerk:
+    the filter window doubled), and TOPP-RA runs again (``retime_attempts`` times in all).
 """
 
 from __future__ import annotations
@@ -178,6 +179,23 @@ def _run_toppra(weights, cfg, limits, caps_scaled, dp_ds, grid, vscale, ascale, 
     return sd
 
 
+def _rescaled(ratios: dict, vscale: float, ascale: float, fscale: float, window: float) -> tuple:
+    """The next attempt's scales after a 1 kHz violation: each exceeded ratio r lowers only its
+    own remedy, by 0.95 / r (at most halving it): the velocity and acceleration scales for a
+    joint limit, the contact-speed factor for a cap, a doubled filter window (jerk ~ 1 / window)
+    for jerk. Halving everything on any violation (the first design) doubled a plan's
+    duration for a 30 % overshoot of one cap (a 18 s transfer became 36 s, past max_duration)."""
+    f = {k: max(0.5, 0.95 / r) for k, r in ratios.items() if r > 1.0}
+    if "velocity" in f or "acceleration" in f:
+        g = min(f.get("velocity", 1.0), f.get("acceleration", 1.0))
+        vscale, ascale = g * vscale, g * ascale
+    if "contact_speed" in f:
+        fscale *= f["contact_speed"]
+    if "jerk" in f:
+        window *= 2.0
+    return vscale, ascale, fscale, window
+
+
 def retime(
     weights: np.ndarray,
     cfg: ProMPConfig,
@@ -264,6 +282,6 @@ def retime(
             break
         worst = max(ratios, key=ratios.get)
         reason = f"1 kHz trajectory exceeds the {worst} limit by {100 * (ratios[worst] - 1):.1f}% after retiming"
-        vscale, ascale, fscale, window = 0.5 * vscale, 0.5 * ascale, 0.5 * fscale, 2 * window
+        vscale, ascale, fscale, window = _rescaled(ratios, vscale, ascale, fscale, window)
     report.add("retime.feasible", 0.0, 1.0, False, reason)
     raise RetimingRefusal(reason, report)

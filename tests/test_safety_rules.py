@@ -489,7 +489,7 @@ def test_retime_duration(scene, reach_w, base_plan):
 
 def test_retime_contact_speed(scene, reach_w):
     """TOPP-RA given the full contact-speed cap (factor 1) and one attempt: the jerk filter then
-    overshoots the cap and the 1 kHz re-measurement refuses; a second attempt (halved scales)
+    overshoots the cap and the 1 kHz re-measurement refuses; a second attempt (the contact-speed factor lowered)
     recovers, as the default three do with the default factor."""
     one = SAFETY.with_(speed_cap_factor=1.0, retime_attempts=1)
     exc = refusal(RetimingRefusal, make_safe, reach_w, HOME, scene, "rtp", one, RTP)
