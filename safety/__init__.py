@@ -24,7 +24,7 @@ from deepmp_edge.safety.report import (
     StartStateRefusal,
     VerificationRefusal,
 )
-from deepmp_edge.safety.scene import Scene, SceneError, scene_from_depth
+from deepmp_edge.safety.scene import Scene, SceneConfig, SceneError, scene_from_depth
 from deepmp_edge.safety.verify import verify_plan
 
 __all__ = [
@@ -39,6 +39,7 @@ __all__ = [
     "SafetyConfig",
     "SafetyReport",
     "Scene",
+    "SceneConfig",
     "SceneError",
     "StartStateRefusal",
     "VerificationRefusal",

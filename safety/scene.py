@@ -8,12 +8,14 @@ its height (positive = inside the phantom), measured vertically, which over-esti
 along the normal on sloped skin (conservative for the indentation limit).
 
 :func:`scene_from_depth` builds a scene from a depth image: a RANSAC plane fit for the table and
-a triangulated, downsampled pixel grid for everything standing on it.
+a triangulated, downsampled pixel grid for everything standing on it; its numbers (including the
+table's tilt bound, which refuses a frame) are a frozen :class:`SceneConfig`, recorded in every
+plan with the planner's config.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -21,7 +23,7 @@ from deepmp_edge.core.camera import Intrinsics, depth_to_points, transform_point
 from deepmp_edge.core.validate import as_array
 from deepmp_edge.core.errors import InputError
 
-__all__ = ["Scene", "scene_from_depth", "SceneError"]
+__all__ = ["Scene", "SceneConfig", "scene_from_depth", "SceneError"]
 
 #: Height-field cell size, metres.
 RASTER_RES = 0.003
@@ -29,6 +31,34 @@ RASTER_RES = 0.003
 
 class SceneError(InputError):
     """The depth image does not show a usable table (and phantom)."""
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """How :func:`scene_from_depth` builds a scene (SI units: metres, degrees).
+
+    Attributes
+    ----------
+    stride : int
+        Pixel stride of the triangulated grid (6 gives a few thousand triangles on a phantom).
+    min_height : float
+        m. Points this far above the fitted table belong to the phantom (or anything on it).
+    max_edge : float
+        m. Triangles with a longer edge (depth discontinuities) are dropped.
+    max_tilt_deg : float
+        The fitted table normal must be within this angle of the base z axis (else refused).
+    seed : int
+        Seed of the RANSAC table fit (the same frame gives the same scene).
+    """
+
+    stride: int = 6
+    min_height: float = 0.004
+    max_edge: float = 0.03
+    max_tilt_deg: float = 10.0
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
 
 @dataclass(frozen=True, eq=False)
@@ -214,12 +244,7 @@ def scene_from_depth(
     depth: np.ndarray,
     intr: Intrinsics,
     extrinsics: np.ndarray,
-    *,
-    stride: int = 6,
-    min_height: float = 0.004,
-    max_edge: float = 0.03,
-    max_tilt_deg: float = 10.0,
-    seed: int = 0,
+    config: SceneConfig | None = None,
 ) -> Scene:
     """Table plane and phantom surface from a depth image.
 
@@ -229,19 +254,14 @@ def scene_from_depth(
     intr : Intrinsics
     extrinsics : array, shape (4, 4)
         base <- camera optical frame.
-    stride : int
-        Pixel stride of the triangulated grid (6 gives a few thousand triangles on a phantom).
-    min_height : float
-        m. Points this far above the fitted table belong to the phantom (or anything on it).
-    max_edge : float
-        m. Triangles with a longer edge (depth discontinuities) are dropped.
-    max_tilt_deg : float
-        The fitted table normal must be within this angle of the base z axis.
+    config : SceneConfig, optional
+        Grid stride, phantom and edge thresholds, the table's tilt bound, the RANSAC seed
+        (default ``SceneConfig()``).
 
     Returns
     -------
     Scene (holes in the depth filled first, see :func:`fill_holes`) with ``table_height`` the median height of the table inliers (the fitted plane must
-    be horizontal within ``max_tilt_deg``) and the phantom mesh of every grid cell whose four
+    be horizontal within ``config.max_tilt_deg``) and the phantom mesh of every grid cell whose four
     corners are valid and at least one lies above the table.
 
     Raises
@@ -249,13 +269,15 @@ def scene_from_depth(
     SceneError
         Too few valid pixels, or no horizontal table plane.
     """
+    cfg = config if config is not None else SceneConfig()
+    stride, min_height, max_edge, max_tilt_deg = cfg.stride, cfg.min_height, cfg.max_edge, cfg.max_tilt_deg
     d = fill_holes(as_array("depth", depth, shape=(intr.height, intr.width)))
     t = as_array("extrinsics", extrinsics, shape=(4, 4))
     pts_cam, uv = depth_to_points(d, intr, stride=1 if stride < 1 else int(stride))
     if len(pts_cam) < 100:
         raise SceneError(f"depth: only {len(pts_cam)} valid pixels, expected at least 100")
     pts = transform_points(t, pts_cam)
-    n, off, inl = _ransac_plane(pts, np.random.default_rng(seed))
+    n, off, inl = _ransac_plane(pts, np.random.default_rng(cfg.seed))
     tilt = np.degrees(np.arccos(np.clip(n[2], -1, 1)))
     if tilt > max_tilt_deg or inl.sum() < 0.2 * len(pts):
         raise SceneError(

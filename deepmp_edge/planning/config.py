@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from deepmp_edge.safety.scene import SceneConfig
+
 __all__ = ["PlanningConfig"]
 
 
@@ -70,6 +72,16 @@ class PlanningConfig:
         Height of a transfer above the skin at its middle.
     transfer_knots : int
         Cartesian knots solved by IK along a transfer.
+    phantom_min_height, phantom_max_height : float
+        Refuse a frame whose largest object on the table is not this high (what a breast
+        phantom looks like from the home pose; :func:`perception.check_phantom`).
+    phantom_min_diameter, phantom_max_diameter : float
+        ... nor this wide (the equivalent circle of its footprint).
+    phantom_max_profile_ratio : float
+        ... nor rounded: area above half its height over area above a tenth of it, about 0.4
+        for a dome and 1 for a box, must not exceed this.
+    scene : SceneConfig
+        How the collision scene is built from the depth (:func:`deepmp_edge.safety.scene_from_depth`).
     """
 
     indentation: float = 0.003
@@ -89,6 +101,12 @@ class PlanningConfig:
     wedge_end_retreat: float = 0.006
     hover: float = 0.015
     transfer_knots: int = 24
+    phantom_min_height: float = 0.03
+    phantom_max_height: float = 0.10
+    phantom_min_diameter: float = 0.08
+    phantom_max_diameter: float = 0.22
+    phantom_max_profile_ratio: float = 0.7
+    scene: SceneConfig = SceneConfig()
 
     def to_dict(self) -> dict:
         return asdict(self)

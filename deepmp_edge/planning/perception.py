@@ -14,6 +14,7 @@ import numpy as np
 from deepmp_edge.core.camera import depth_to_points, Intrinsics, pixel_rays, project, transform_points
 from deepmp_edge.core.preprocess import IMAGE_SIZE, TARGET_COLOUR
 from deepmp_edge.core.errors import Refusal
+from deepmp_edge.planning.config import PlanningConfig
 
 __all__ = [
     "Detection",
@@ -66,13 +67,6 @@ def height_map(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, tabl
     return base_grid(depth, intr, extrinsics)[..., 2] - table_height
 
 
-#: What a breast phantom looks like from the home pose (metres, and the dome's profile ratio).
-PHANTOM_HEIGHT = (0.03, 0.10)
-PHANTOM_DIAMETER = (0.08, 0.22)
-#: Area above half the height over area above a tenth of it: about 0.4 for a dome, 1 for a box.
-MAX_PROFILE_RATIO = 0.7
-
-
 @dataclass(frozen=True)
 class PhantomShape:
     """Measured shape of the largest object on the table."""
@@ -82,13 +76,15 @@ class PhantomShape:
     profile_ratio: float
 
 
-def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> PhantomShape:
+def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0,
+                  config: PlanningConfig = PlanningConfig()) -> PhantomShape:
     """Refuse a frame whose largest object on the table is not dome-shaped like a phantom.
 
     The autoencoder's reconstruction error flags images unlike the training images, but a bare
     table or a box is easy to reconstruct; this geometric check catches those from the depth:
-    the object must be :data:`PHANTOM_HEIGHT` high, :data:`PHANTOM_DIAMETER` across (equivalent
-    circle of its footprint) and rounded (profile ratio below :data:`MAX_PROFILE_RATIO`).
+    the object must be ``config.phantom_min_height``-``phantom_max_height`` high,
+    ``phantom_min_diameter``-``phantom_max_diameter`` across (equivalent circle of its footprint)
+    and rounded (profile ratio at most ``phantom_max_profile_ratio``).
 
     Raises
     ------
@@ -115,17 +111,17 @@ def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, t
     diameter = float(2 * np.sqrt(area / np.pi))
     ratio = float(np.mean(z > 0.5 * top) / max(np.mean(z > 0.1 * top), 1e-9))
     shape = PhantomShape(height=top, diameter=diameter, profile_ratio=ratio)
-    lo, hi = PHANTOM_HEIGHT
+    lo, hi = config.phantom_min_height, config.phantom_max_height
     if not lo <= top <= hi:
         raise DetectionError(f"no phantom in view: the object on the table is {1000 * top:.0f} mm high "
                              f"(a phantom is {1000 * lo:.0f}-{1000 * hi:.0f} mm)")
-    lo, hi = PHANTOM_DIAMETER
+    lo, hi = config.phantom_min_diameter, config.phantom_max_diameter
     if not lo <= diameter <= hi:
         raise DetectionError(f"no phantom in view: the object on the table is {1000 * diameter:.0f} mm across "
                              f"(a phantom is {1000 * lo:.0f}-{1000 * hi:.0f} mm)")
-    if ratio > MAX_PROFILE_RATIO:
+    if ratio > config.phantom_max_profile_ratio:
         raise DetectionError(f"no phantom in view: the object on the table has a flat top (profile ratio "
-                             f"{ratio:.2f} > {MAX_PROFILE_RATIO}), not a dome")
+                             f"{ratio:.2f} > {config.phantom_max_profile_ratio}), not a dome")
     return shape
 
 

@@ -68,9 +68,9 @@ def perceive(frame: Frame, config: PlanningConfig) -> Perception:
     DetectionError : no phantom-shaped object on the table, or no nipple; the image is
         texture-free or disagrees with the depth (:mod:`deepmp_edge.planning.consistency`)
     """
-    shape = check_phantom(frame.depth, frame.intrinsics, frame.extrinsics)
+    shape = check_phantom(frame.depth, frame.intrinsics, frame.extrinsics, config=config)
     check_frame_consistency(frame.image, frame.depth, frame.intrinsics, frame.extrinsics)  # image vs depth
-    scene = safety.scene_from_depth(frame.depth, frame.intrinsics, frame.extrinsics)
+    scene = safety.scene_from_depth(frame.depth, frame.intrinsics, frame.extrinsics, config.scene)
     nip = detect_nipple(frame.image, frame.depth, frame.intrinsics, frame.extrinsics)
     contact = surface.skin_contact(scene, nip.position[None, :2], config.indentation, config.normal_span)
     yaw = estimate_yaw(frame.depth, frame.intrinsics, frame.extrinsics)
@@ -232,7 +232,7 @@ class Planner:
 
     def scene(self, depth: np.ndarray, task: str = "rtp"):
         """Collision scene (table plane and phantom surface, base frame) from a depth image."""
-        return safety.scene_from_depth(depth, self.intrinsics(task), self.extrinsics(task))
+        return safety.scene_from_depth(depth, self.intrinsics(task), self.extrinsics(task), self.config.scene)
 
     def predict(self, perception: Perception, task: str, target_pixel: np.ndarray | None = None,
                 start_state: np.ndarray | None = None) -> Prediction:
