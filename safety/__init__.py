@@ -12,7 +12,8 @@ are imported only when a stage runs.
 
 from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.pipeline import SafePlan, make_safe
-from deepmp_edge.safety.plan_io import PlanFormatError, read_plan, validate_plan_dict, write_plan
+from deepmp_edge.safety.plan_io import read_plan, write_plan
+from deepmp_edge.safety.plan_schema import PlanFormatError, validate_plan_dict
 from deepmp_edge.safety.report import (
     Check,
     CollisionRefusal,

@@ -38,10 +38,14 @@ import numpy as np
 from deepmp_edge.core.errors import InputError
 from deepmp_edge.core.joints import CONTROL_RATE_HZ, N_JOINTS
 from deepmp_edge.core.robot import load_panda
+from deepmp_edge.core.validate import as_array
 from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.plan_bag import bag_bytes
 from deepmp_edge.safety.plan_io import PlanArrays, plan_arrays, plan_metadata, read_plan
 from deepmp_edge.safety.report import PlanRefused, SafetyReport
 from deepmp_edge.safety.scene import Scene
+from deepmp_edge.safety.task import plan_file_checks
+from deepmp_edge.safety.verify import verify_plan
 
 __all__ = [
     "GateRefused", "GateResult", "gate_plan_file", "looser_fields", "derivative_checks",
@@ -162,12 +166,8 @@ def _segments(meta: dict, n_points: int) -> list[tuple[str, int, int, list]]:
     return [(rep["task"], 0, n_points - 1, rep.get("start_state", []))]
 
 
-def _task_checks(config: SafetyConfig) -> Callable | None:
-    """The task rules of :mod:`deepmp_edge.safety.task` as ``f(metadata, arrays, scene)``, or None."""
-    try:
-        from deepmp_edge.safety.task import plan_file_checks
-    except ImportError:
-        return None
+def _task_checks(config: SafetyConfig) -> Callable:
+    """The task rules of :mod:`deepmp_edge.safety.task` as ``f(metadata, arrays, scene)``."""
 
     def run(meta: dict, arr: PlanArrays, scene: Scene) -> list:
         return [(c.name, c.value, c.limit, c.passed, c.detail) for c in plan_file_checks(meta, arr.q, scene, config)]
@@ -202,8 +202,6 @@ def gate_plan_file(
     ------
     InputError : the file is missing or malformed (not a plan)
     """
-    from deepmp_edge.safety.verify import verify_plan
-
     cfg = config if config is not None else SafetyConfig.load()
     if task_check is _DEFAULT:
         task_check = _task_checks(cfg)
@@ -216,8 +214,6 @@ def gate_plan_file(
     if not p.is_file() and not p.is_dir():
         raise InputError(f"plan file not found: {p}")
     if p.is_dir():  # a rosbag2 plan
-        from deepmp_edge.safety.plan_bag import bag_bytes
-
         size = bag_bytes(p)
     else:
         size = p.stat().st_size
@@ -264,8 +260,6 @@ def gate_plan_file(
     for name, value, limit, ok, detail in derivative_checks(arr, cfg.derivative_tolerance):
         check(f"gate.{name}", value, limit, ok, detail)
     if start_state is not None:
-        from deepmp_edge.core.validate import as_array
-
         s0 = as_array("start_state", start_state, shape=(N_JOINTS,))
         gap = float(np.max(np.abs(arr.q[0] - s0)))
         check("gate.measured_start", gap, cfg.start_tolerance, gap <= cfg.start_tolerance,

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.core.errors import InputError
-from deepmp_edge.safety.plan_io import PlanFormatError, validate_plan_dict
+from deepmp_edge.safety.plan_schema import PlanFormatError, validate_plan_dict
 
 __all__ = ["TRAJECTORY_TOPIC", "METADATA_TOPIC", "write_plan_bag", "read_plan_bag", "is_plan_bag", "bag_bytes",
            "require_rosbags"]

@@ -23,16 +23,16 @@ files.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from deepmp_edge.core.joints import JOINT_NAMES
-from deepmp_edge.core.validate import InputError
 from deepmp_edge.io.files import jsonable
 from deepmp_edge.io.outputs import Staged
+from deepmp_edge.safety.plan_bag import bag_bytes, read_plan_bag
+from deepmp_edge.safety.plan_schema import FORMAT, FORMAT_VERSION, FRAME_ID, PlanFormatError, validate_plan_dict
 
 __all__ = [
     "write_plan", "read_plan", "validate_plan_dict", "plan_to_dict", "plan_json", "plan_arrays", "plan_metadata",
@@ -40,13 +40,6 @@ __all__ = [
 ]
 
 RESERVED = ("safety_report",)
-FORMAT, FORMAT_VERSION = "deepmp-edge/plan", 2
-#: The frame the joint trajectory's header names (the Panda's base).
-FRAME_ID = "panda_link0"
-
-
-class PlanFormatError(InputError):
-    """A plan file or dict does not follow the plan schema."""
 
 
 def _untimed(report: dict) -> dict:
@@ -145,8 +138,6 @@ def read_plan(path: str | Path, max_bytes: int | None = None) -> dict:
     """
     p = Path(path)
     if p.is_dir():  # a rosbag2 plan (plan --format ros2-bag)
-        from deepmp_edge.safety.plan_bag import bag_bytes, read_plan_bag
-
         if max_bytes is not None and bag_bytes(p) > max_bytes:
             raise PlanFormatError(f"{p}: {bag_bytes(p) / 2**20:.1f} MiB is over the plan size bound")
         return read_plan_bag(p)
@@ -164,87 +155,3 @@ def read_plan(path: str | Path, max_bytes: int | None = None) -> dict:
     except PlanFormatError as exc:
         raise PlanFormatError(f"{p}: {exc}") from None
     return d
-
-
-def _finite_list(x, n: int, what: str) -> None:
-    if not isinstance(x, list) or len(x) != n:
-        raise PlanFormatError(f"{what}: expected a list of {n} numbers")
-    for v in x:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise PlanFormatError(f"{what}: expected finite numbers, got {v!r}")
-
-
-def _int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def validate_plan_dict(d: object) -> None:
-    """Raise :class:`PlanFormatError` (one line) unless ``d`` follows the plan schema (module docstring)."""
-    if not isinstance(d, dict):
-        raise PlanFormatError("plan: expected a JSON object")
-    if d.get("format") != FORMAT or d.get("format_version") != FORMAT_VERSION:
-        if "points" in d and "trajectory" not in d:
-            raise PlanFormatError("plan: the pre-ROS-2 layout (top-level points, secs/nsecs) is no longer read; "
-                                  "plan again")
-        raise PlanFormatError(f"plan: expected format {FORMAT!r} version {FORMAT_VERSION}, got "
-                              f"{d.get('format')!r} version {d.get('format_version')!r}")
-    for key in ("trajectory", "metadata"):
-        if not isinstance(d.get(key), dict):
-            raise PlanFormatError(f"plan: missing object {key!r}")
-    traj = d["trajectory"]
-    hdr = traj.get("header")
-    if (not isinstance(hdr, dict) or hdr.get("frame_id") != FRAME_ID or not isinstance(hdr.get("stamp"), dict)
-            or not all(_int(hdr["stamp"].get(k)) for k in ("sec", "nanosec"))):
-        raise PlanFormatError(f"trajectory.header: expected {{stamp: {{sec, nanosec}}, frame_id: {FRAME_ID!r}}}")
-    if traj.get("joint_names") != list(JOINT_NAMES):
-        raise PlanFormatError(f"trajectory.joint_names: expected {list(JOINT_NAMES)}, got {traj.get('joint_names')!r}")
-    pts = traj.get("points")
-    if not isinstance(pts, list) or len(pts) < 2:
-        raise PlanFormatError("trajectory.points: expected a list of at least 2 points")
-    n = len(JOINT_NAMES)
-    prev = -1
-    for i, pt in enumerate(pts):
-        if not isinstance(pt, dict):
-            raise PlanFormatError(f"points[{i}]: expected an object")
-        for key in ("positions", "velocities", "accelerations"):
-            if key not in pt:
-                raise PlanFormatError(f"points[{i}]: missing {key!r}")
-            _finite_list(pt[key], n, f"points[{i}].{key}")
-        if pt.get("effort", []) != []:
-            raise PlanFormatError(f"points[{i}].effort: expected an empty list (position/velocity control)")
-        tfs = pt.get("time_from_start")
-        if not isinstance(tfs, dict) or not all(_int(tfs.get(k)) for k in ("sec", "nanosec")):
-            raise PlanFormatError(f"points[{i}].time_from_start: expected {{sec: int, nanosec: int}}")
-        if not 0 <= tfs["nanosec"] < 1_000_000_000 or tfs["sec"] < 0:
-            raise PlanFormatError(f"points[{i}].time_from_start: out of range {tfs}")
-        ns = tfs["sec"] * 1_000_000_000 + tfs["nanosec"]
-        if ns <= prev:
-            raise PlanFormatError(f"points[{i}].time_from_start: times must increase strictly")
-        prev = ns
-    meta = d["metadata"]
-    rep = meta.get("safety_report")
-    if not isinstance(rep, dict) or not all(k in rep for k in ("task", "passed", "checks", "config")):
-        raise PlanFormatError("metadata.safety_report: expected an object with task, passed, checks and config")
-    if rep["task"] not in ("rtp", "wpp", "transfer", "exam"):
-        raise PlanFormatError(f"safety_report.task: expected 'rtp', 'wpp', 'transfer' or 'exam', got {rep['task']!r}")
-    if rep["task"] == "exam":
-        _validate_segments(meta.get("segments"), len(pts))
-
-
-def _validate_segments(segs: object, n_points: int) -> None:
-    """An examination: consecutive segments sharing their junction samples, each with its report."""
-    if not isinstance(segs, list) or not segs:
-        raise PlanFormatError("segments: an exam plan needs a non-empty list of segments")
-    expect = 0
-    for k, seg in enumerate(segs):
-        if not isinstance(seg, dict):
-            raise PlanFormatError(f"segments[{k}]: expected an object")
-        a, b = seg.get("start_index"), seg.get("end_index")
-        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (a, b)) or a != expect or b <= a:
-            raise PlanFormatError(f"segments[{k}]: expected start_index {expect} < end_index, got {a}, {b}")
-        rep = seg.get("safety_report")
-        if not isinstance(rep, dict) or rep.get("task") not in ("rtp", "wpp", "transfer") or "start_state" not in rep:
-            raise PlanFormatError(f"segments[{k}].safety_report: expected an rtp, wpp or transfer report with start_state")
-        expect = b
-    if expect != n_points - 1:
-        raise PlanFormatError(f"segments: cover points 0..{expect}, but the plan has {n_points} points")

@@ -134,12 +134,10 @@ def test_v3_x10_written_velocities_also_break_the_limit(world, tmp_path):
     ("max_duration", 1.0, "gate.duration"),
 ])
 def test_v4_size_points_and_duration_are_bounded_before_verification(world, tmp_path, monkeypatch, bound, value, check):
-    from deepmp_edge.safety import verify
+    from deepmp_edge.safety import gate as gate_module
 
-    monkeypatch.setattr(verify, "verify_plan", lambda *a, **k: pytest.fail("verified a file over the bound"))
+    monkeypatch.setattr(gate_module, "verify_plan", lambda *a, **k: pytest.fail("verified a file over the bound"))
     if bound == "max_plan_bytes":  # refused on its size alone: the file is never parsed
-        from deepmp_edge.safety import gate as gate_module
-
         monkeypatch.setattr(gate_module, "read_plan", lambda *a, **k: pytest.fail("read a file over the size bound"))
     cfg = tmp_path / "cfg.json"
     cfg.write_text(json.dumps({bound: value}))

@@ -60,8 +60,6 @@ PENDING: dict[tuple[str, str], str] = {}
 PENDING_CYCLE_EDGES: dict[tuple[str, str], str] = {
     ("deepmp_edge.cli.zoo", "deepmp_edge.cli"): "issue 15 (L): cli/zoo imports `fail` from cli/__init__ (cli/common.py "
                                                 "holds it; the edit waits on R's change to cli/zoo.py)",
-    ("deepmp_edge.safety.plan_io", "deepmp_edge.safety.plan_bag"):
-        "A: read_plan imports plan_bag lazily, plan_bag imports plan_io (validate_plan_dict, PlanFormatError)",
 }
 
 

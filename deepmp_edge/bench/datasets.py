@@ -17,12 +17,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from deepmp_edge.core.robot import load_panda
+from deepmp_edge.sim import PAPER_SIZES, generate
+
 TARGET_S = {"rtp-rgbd": 120.0, "wpp": 180.0, "rtp-rgb": None}
 
 
 def main() -> None:
-    from deepmp_edge.sim import generate
-
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--kinds", nargs="+", default=["rtp-rgbd", "wpp"])
     ap.add_argument("--seed", type=int, default=0)
@@ -32,9 +33,6 @@ def main() -> None:
     args = ap.parse_args()
     root = args.keep or Path(tempfile.mkdtemp(prefix="deepmp-bench-"))
     if args.estimate:
-        from deepmp_edge.sim import PAPER_SIZES
-        from deepmp_edge.core.robot import load_panda
-
         load_panda()  # the one-off URDF load is not per-sample work
         try:
             for kind in args.kinds:

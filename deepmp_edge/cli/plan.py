@@ -22,7 +22,7 @@ from deepmp_edge.io.outputs import Staged, check_outputs
 from deepmp_edge.planning.exam import plan_exam
 from deepmp_edge.planning.plan_file import concatenate, plans_document
 from deepmp_edge.planning.planner import Planner
-from deepmp_edge.planning.plot import plot_plan
+from deepmp_edge.planning import plot as plan_plot  # looked up at call time (tests replace plot_plan)
 from deepmp_edge.safety.plan_bag import require_rosbags, write_plan_bag
 from deepmp_edge.safety.plan_io import plan_json
 
@@ -131,7 +131,7 @@ def plan_command(
         if fmt == "json":
             st.write_bytes(out, plan_json(doc))
         if plot is not None:
-            plot_plan(st.temp(plot), img, plans, depth=dep)
+            plan_plot.plot_plan(st.temp(plot), img, plans, depth=dep)
         if fmt == "ros2-bag":  # the bag is renamed into place whole; then the plot
             write_plan_bag(out, doc)
         st.commit()

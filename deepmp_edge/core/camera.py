@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from deepmp_edge.core.robot import CAMERA_FRAME, HOME, frame_pose
 from deepmp_edge.core.validate import as_array
 
 __all__ = [
@@ -138,6 +139,4 @@ def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def camera_extrinsics(q: np.ndarray | None = None) -> np.ndarray:
     """base <- camera optical frame at configuration ``q`` (default: home), shape (4, 4)."""
-    from deepmp_edge.core.robot import CAMERA_FRAME, HOME, frame_pose
-
     return frame_pose(HOME if q is None else q, CAMERA_FRAME)

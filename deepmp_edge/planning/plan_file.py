@@ -15,6 +15,9 @@ from typing import Sequence
 
 import numpy as np
 
+from deepmp_edge import safety
+from deepmp_edge.io.outputs import Staged
+
 __all__ = ["write_plans", "plans_document", "concatenate"]
 
 
@@ -35,8 +38,6 @@ def concatenate(plans: Sequence[object]) -> tuple[_Timeline, list[dict]]:
     timeline : object with t (K,), q, qd, qdd (K, 7) and a combined ``report``
     segments : list of dict (extra keys, ``start_index``, ``end_index``, ``safety_report``)
     """
-    from deepmp_edge import safety
-
     ts, qs, vs, accs, segs = [], [], [], [], []
     offset, start = 0.0, 0
     first = plans[0].safe.report
@@ -72,8 +73,6 @@ def plans_document(plans: Sequence[object], skipped: Sequence[dict] = (), timing
 
     Deterministic for identical inputs (stage durations only under ``timings``, apart).
     """
-    from deepmp_edge import safety
-
     if not plans:
         raise ValueError("plans: expected at least one segment")
     if len(plans) == 1 and not skipped and exam is None:
@@ -91,9 +90,6 @@ def plans_document(plans: Sequence[object], skipped: Sequence[dict] = (), timing
 def write_plans(path: str | Path, plans: Sequence[object], skipped: Sequence[dict] = (), timings: bool = False,
                 exam: dict | None = None) -> None:
     """Write one segment, or an examination's segments (and the wedge paths it left out), atomically."""
-    from deepmp_edge import safety
-    from deepmp_edge.io.outputs import Staged
-
     data = safety.plan_io.plan_json(plans_document(plans, skipped, timings, exam))
     with Staged() as st:
         st.write_bytes(path, data)

@@ -22,6 +22,8 @@ import numpy as np
 
 from deepmp_edge.core.camera import D435I, Intrinsics, camera_extrinsics, project, transform_points
 from deepmp_edge.core.robot import forward_kinematics, load_panda
+from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.scene import scene_from_depth
 
 __all__ = ["PlanSeries", "plan_series", "plot_plan", "project_path", "SEGMENT_COLOURS"]
 
@@ -63,9 +65,7 @@ class PlanSeries:
     segment: np.ndarray
 
 
-def _safety_config():  # noqa: ANN202
-    from deepmp_edge.safety.config import SafetyConfig
-
+def _safety_config() -> SafetyConfig:
     return SafetyConfig.load()
 
 
@@ -203,8 +203,6 @@ def plot_plan(
     ext = camera_extrinsics() if extrinsics is None else np.asarray(extrinsics, dtype=float)
     cfg = _safety_config()
     if scene is None and depth is not None:
-        from deepmp_edge.safety import scene_from_depth
-
         scene = scene_from_depth(np.asarray(depth, dtype=np.float32), intr, ext)
     ser = plan_series(plans, scene, cfg)
     h, w = image.shape[:2]

@@ -27,6 +27,8 @@ import numpy as np
 
 from deepmp_edge.core.camera import D435I, Intrinsics, camera_extrinsics
 from deepmp_edge.core.robot import forward_kinematics, load_panda
+from deepmp_edge.safety.plan_io import plan_arrays, plan_metadata
+from deepmp_edge.safety.scene import scene_from_depth
 
 __all__ = ["robot_meshes", "link_poses", "view_data", "write_view", "MAX_FRAMES"]
 
@@ -122,8 +124,6 @@ def view_data(
     plan : a validated plan-file dict (:func:`deepmp_edge.safety.plan_io.read_plan`)
     depth : (H, W) metres, optional: the frame the plan was made from (phantom and table)
     """
-    from deepmp_edge.safety.plan_io import plan_arrays, plan_metadata
-
     arr = plan_arrays(plan)
     t, q = np.asarray(arr.t, dtype=float), np.asarray(arr.q, dtype=float)
     meta = plan_metadata(plan)
@@ -136,8 +136,6 @@ def view_data(
     frame_contact, _ = forward_kinematics(q[idx])
     scene = None
     if depth is not None:
-        from deepmp_edge.safety import scene_from_depth
-
         ext = camera_extrinsics() if extrinsics is None else np.asarray(extrinsics, dtype=float)
         scene = scene_from_depth(np.asarray(depth, dtype=np.float32), intr, ext)
     r4 = lambda a: np.round(np.asarray(a, dtype=float), 4).tolist()  # noqa: E731 (0.1 mm)
