@@ -57,10 +57,7 @@ ALLOWED: dict[str, set[str]] = {
 PENDING: dict[tuple[str, str], str] = {}
 
 #: Known import cycles waiting on their owner: edges left out of the cycle check (remove when fixed).
-PENDING_CYCLE_EDGES: dict[tuple[str, str], str] = {
-    ("deepmp_edge.cli.zoo", "deepmp_edge.cli"): "issue 15 (L): cli/zoo imports `fail` from cli/__init__ (cli/common.py "
-                                                "holds it; the edit waits on R's change to cli/zoo.py)",
-}
+PENDING_CYCLE_EDGES: dict[tuple[str, str], str] = {}
 
 
 @lru_cache(maxsize=None)

@@ -10,26 +10,24 @@ manage the Ed25519 signature of the manifest (:mod:`deepmp_edge.io.signing`).
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
+from deepmp_edge.cli.common import EXIT_REFUSED, fail
+from deepmp_edge.core.promp import ProMPConfig
+from deepmp_edge.core.splits import make_split
+from deepmp_edge.io import signing
 from deepmp_edge.io.zoo import TASK_DATASET as _DATASET
 from deepmp_edge.io.zoo import TASK_MODELS as _MODELS
-from deepmp_edge.io import signing
-from deepmp_edge.io.zoo import ZOO_DIR, UntrustedZooError, ZooError, load_manifest, verify_model
+from deepmp_edge.io.zoo import (ZOO_DIR, TamperedModelError, UntrustedZooError, ZooError, load_manifest, load_model,
+                                sha256_file, verify_model)
 
 __all__ = ["register"]
-
-from deepmp_edge.core.errors import EXIT_REFUSED  # noqa: E402 (the one definition of the exit codes)
-
-
-def fail(message: str, code: int = 2) -> typer.Exit:
-    """deepmp_edge.cli.fail, imported at call time (this module is imported by cli itself)."""
-    from deepmp_edge.cli import fail as _fail
-
-    return _fail(message, code)
 
 
 def _list_models(zoo_dir: Path) -> None:
@@ -50,8 +48,7 @@ DEFAULT_EXPORT_DIR = Path("zoo-new")
 
 def _new_metrics(prepared, opts, onnx_path: Path) -> dict:  # noqa: ANN001 (export.zoo_build.TaskData)
     """Test metrics of ``onnx_path`` on the split ``build`` used (the same held-out samples)."""
-    from deepmp_edge.core.splits import make_split
-    from deepmp_edge.export.zoo_install import evaluate_onnx
+    from deepmp_edge.export.zoo_install import evaluate_onnx  # the training extra (onnx)
 
     test = make_split(opts.split, prepared.groups, prepared.paths, opts.seed).test
     src = {"image": prepared.images, "target": prepared.targets, "points": prepared.points, "start": prepared.starts}
@@ -61,11 +58,7 @@ def _new_metrics(prepared, opts, onnx_path: Path) -> dict:  # noqa: ANN001 (expo
 
 def _install_gated(name: str, task: str, prepared, opts, target: Path, build_into, gate) -> dict:  # noqa: ANN001
     """Build into a staging zoo beside ``target``, gate against ``target``'s model, install."""
-    import shutil
-    import tempfile
-
-    from deepmp_edge.export.zoo_install import install, quality_gate
-    from deepmp_edge.io.zoo import load_model
+    from deepmp_edge.export.zoo_install import install, quality_gate  # the training extra (onnx)
 
     mid = f"{name}-{task}"
     old_card = load_manifest(target, check_signature=False)["models"].get(mid)
@@ -141,8 +134,7 @@ def export(
         from deepmp_edge.export.zoo_build import CHECKPOINT_DIR, BuildOptions, build, prepare
     except ImportError as exc:
         raise fail(f"export needs the training extra (pip install -e '.[train]'): {exc}")
-    from deepmp_edge.sim import generate, load_dataset
-    from deepmp_edge.core.promp import ProMPConfig
+    from deepmp_edge.sim import generate, load_dataset  # the simulator stays off the other commands' start
 
     if data is None:
         data = Path("data") / _DATASET[task]
@@ -209,8 +201,6 @@ def export(
 
 def _trust(zoo_keys: Optional[List[str]]) -> None:
     """Add ``--zoo-key`` values to the trusted keys of this process (``$DEEPMP_EDGE_ZOO_KEY``)."""
-    import os
-
     if zoo_keys:
         for k in zoo_keys:
             signing.load_public_key(k)  # a bad key is bad input, before anything is read
@@ -318,8 +308,6 @@ def sign_cmd(
 
     Example: deepmp-edge zoo sign --key lab.pem --zoo zoo-lab
     """
-    from deepmp_edge.io.zoo import TamperedModelError, sha256_file
-
     try:
         priv = signing.load_private_key(key)
         cards = load_manifest(zoo_dir, check_signature=False)["models"]
