@@ -23,6 +23,11 @@ and nothing below ``cli`` imports ``cli``. Inside a layer, modules may import ea
 no cycle (a package's ``__init__`` re-exporting its submodules counts like any other module).
 Imports are absolute (``from deepmp_edge.core.robot import HOME``): no relative imports, and never
 the old top-level names ``safety``, ``export`` or ``zoo`` (a user may have PyPI's ``safety``).
+
+Two more rules of the layout: our own modules are imported at the top of a module, not inside a
+function (a cycle is fixed, not hidden; the exceptions are :data:`LAZY_STACKS`, each with its
+reason), and no module is over :data:`MAX_LINES` lines. Modules still breaking a rule are listed
+with their owner (:data:`PENDING_LAZY`, :data:`PENDING_SPLIT`), and each entry must still be needed.
 """
 
 from __future__ import annotations
@@ -234,3 +239,107 @@ def test_core_does_no_io():
     bad = [w for m, where in found.items() if m not in CORE_IO for w in where]
     assert not bad, "core does no I/O (files belong in deepmp_edge.io):\n" + "\n".join(bad)
     assert set(CORE_IO) <= set(found), f"no longer doing I/O, remove from CORE_IO: {set(CORE_IO) - set(found)}"
+
+
+# -- imports inside functions ----------------------------------------------------------------------
+#: Where a function may import our own modules, by (importer layer): {target layers: why}. A lazy
+#: import of a heavy *optional* third-party dependency (torch, onnx, mujoco, matplotlib, cv2,
+#: pinocchio) is not listed: this rule is about imports of deepmp_edge's own modules.
+LAZY_STACKS: dict[str, tuple[set[str], str]] = {
+    "cli": ({"sim", "bench", "export", "rehearsal", "demo"},
+            "a command imports its own stack: torch/onnx (export), and the simulator (~80 ms), benchmarks "
+            "(~150 ms), rehearsal (~40 ms, -X importtime) stay off the cold start of `plan` and the rest"),
+    "bench": ({"export"}, "bench latency's torch side (export/bench_torch.py), only when torch is asked for"),
+}
+
+#: Modules whose in-function imports of our modules wait on their owner (issue 15): {module: owner}.
+#: Each must still have one (a cleaned-up module fails the test until it is removed here).
+PENDING_LAZY: dict[str, str] = {
+    "deepmp_edge.bench.accuracy": "R (issue 11): sim, planning and safety imported in functions",
+    "deepmp_edge.bench.tables": "R: zoo_cards imports io.zoo in the function",
+    "deepmp_edge.bench.task": "LEAD (issue 10): sim, planning, robot imported in functions",
+    "deepmp_edge.demo": "LEAD: planning, sim and io imported in run_demo",
+    "deepmp_edge.export.zoo_build": "R: core.promp, preprocess, io.zoo imported in functions",
+    "deepmp_edge.export.zoo_install": "R: export.model_card imported in a function",
+    "deepmp_edge.sim.render": "R: core.camera imported in functions",
+    "deepmp_edge.rehearsal": "F (issue 17): safety, camera, io.inputs, rehearsal.model/run in functions",
+    "deepmp_edge.rehearsal.bench": "F: rehearsal.plan and rehearsal in functions",
+    "deepmp_edge.rehearsal.model": "F: core.errors and safety.scene in functions",
+    "deepmp_edge.rehearsal.plan": "F: safety.plan_io and safety in functions",
+    "deepmp_edge.cli.rehearse": "F: io.files imported in the command",
+}
+
+
+def imports_in_functions(tree: ast.AST, mods) -> list[tuple[str, int]]:
+    """:func:`targets` of the import statements inside a function (or lambda) body, nested or not."""
+    out: list[tuple[str, int]] = []
+
+    def visit(node: ast.AST, inside: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            if inside and isinstance(child, (ast.Import, ast.ImportFrom)):
+                out.extend(targets(ast.Module(body=[child], type_ignores=[]), mods))
+            visit(child, inside or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
+
+    visit(tree, False)
+    return out
+
+
+def test_the_in_function_finder_sees_nested_imports_and_not_module_level_guards():
+    src = (
+        "from typing import TYPE_CHECKING\n"
+        "if TYPE_CHECKING:\n"
+        "    from deepmp_edge.core.promp import ProMPConfig\n"
+        "try:\n"
+        "    from deepmp_edge.core import robot\n"
+        "except ImportError:\n"
+        "    robot = None\n"
+        "class A:\n"
+        "    def m(self):\n"
+        "        def inner():\n"
+        "            import deepmp_edge.safety.scene as sc\n"
+        "        import torch\n"
+        "def f():\n"
+        "    from deepmp_edge.core.camera import D435I\n"
+    )
+    assert imports_in_functions(ast.parse(src), modules()) == [("deepmp_edge.safety.scene", 11),
+                                                               ("deepmp_edge.core.camera", 14)]
+
+
+def test_our_modules_are_imported_at_module_top():
+    """In-function imports of deepmp_edge modules only where :data:`LAZY_STACKS` says why, or pending."""
+    mods = modules()
+    found: dict[str, list[str]] = {}
+    for name, path in mods.items():
+        allowed, _ = LAZY_STACKS.get(layer(name), (set(), ""))
+        for target, line in imports_in_functions(ast.parse(path.read_text()), mods):
+            if layer(target) not in allowed:
+                found.setdefault(name, []).append(f"{path.relative_to(ROOT)}:{line}: imports {target} in a function")
+    bad = [w for m, where in sorted(found.items()) if m not in PENDING_LAZY for w in where]
+    assert not bad, ("import our modules at the top (a cycle is fixed, not hidden; a heavy stack goes in "
+                     "LAZY_STACKS with its reason):\n" + "\n".join(bad))
+    stale = sorted(set(PENDING_LAZY) - set(found))
+    assert not stale, f"no in-function imports left, remove from PENDING_LAZY in tests/test_layers.py: {stale}"
+
+
+# -- module size -------------------------------------------------------------------------------------
+MAX_LINES = 450
+#: Modules over MAX_LINES waiting on their owner's split: {module: owner}. Each must still be over
+#: (a split module fails the test until it is removed here).
+PENDING_SPLIT: dict[str, str] = {
+    "deepmp_edge.bench.accuracy": "R (issue 11)",
+    "deepmp_edge.export.zoo_build": "R",
+    "deepmp_edge.sim.demonstrations": "R",
+    "deepmp_edge.sim.render": "R",
+    "deepmp_edge.sim.generate": "R",
+    "deepmp_edge.safety.collision": "S (issue 12, splitting its files for issue 15)",
+    "deepmp_edge.rehearsal.run": "F (issue 17)",
+}
+
+
+def test_no_module_is_over_the_size_limit():
+    sizes = {name: len(path.read_text().splitlines()) for name, path in modules().items()}
+    over = {name: n for name, n in sizes.items() if n > MAX_LINES}
+    bad = [f"{modules()[m].relative_to(ROOT)}: {n} lines" for m, n in sorted(over.items()) if m not in PENDING_SPLIT]
+    assert not bad, f"modules over {MAX_LINES} lines (split them by concept):\n" + "\n".join(bad)
+    stale = sorted(set(PENDING_SPLIT) - set(over))
+    assert not stale, f"split below {MAX_LINES} lines, remove from PENDING_SPLIT in tests/test_layers.py: {stale}"
