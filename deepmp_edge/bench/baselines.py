@@ -233,7 +233,7 @@ def disk_position(image256: np.ndarray, depth: np.ndarray, intr: Intrinsics, ext
     except DetectionError as exc:
         raise ClassicalFailure(f"target disk: {exc}") from None
     scale = np.array([intr.width / IMAGE_SIZE, intr.height / IMAGE_SIZE])
-    uv = (uv256 + 0.5) * scale - 0.5  # inverse of detect.edge_point's pixel scaling
+    uv = (uv256 + 0.5) * scale - 0.5  # inverse of Intrinsics.scaled (the 256x256 network image)
     u, v = int(round(uv[0])), int(round(uv[1]))
     win = np.asarray(depth)[max(v - 2, 0) : v + 3, max(u - 2, 0) : u + 3]
     valid = win[win > 0]

@@ -1,4 +1,4 @@
-"""Classical perception of the phantom: nipple from depth and colour, WPP target disk, edge points.
+"""Classical perception of the phantom: nipple from depth and colour, WPP target disk, yaw, shape.
 
 No learning: the geometry comes from the depth image through the shared camera model, the
 nipple is refined as the darkest blob near the top of the dome. Used by the planner (wedge-path
@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepmp_edge.core.camera import depth_to_points, Intrinsics, pixel_rays, project, transform_points
-from deepmp_edge.core.preprocess import IMAGE_SIZE, TARGET_COLOUR
+from deepmp_edge.core.camera import depth_to_points, Intrinsics, pixel_rays, transform_points
+from deepmp_edge.core.preprocess import TARGET_COLOUR
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.planning.config import PlanningConfig
 
@@ -22,7 +22,6 @@ __all__ = [
     "height_map",
     "detect_nipple",
     "detect_target_disk",
-    "edge_point",
     "estimate_yaw",
     "PhantomShape",
     "check_phantom",
@@ -211,47 +210,3 @@ def detect_target_disk(image256: np.ndarray, tol: int = 40) -> np.ndarray:
     best = np.argmin(dist[v, u])
     keep = (np.abs(u - u[best]) < 12) & (np.abs(v - v[best]) < 12)
     return np.array([u[keep].mean(), v[keep].mean()])
-
-
-def edge_point(
-    nipple: np.ndarray,
-    angle: float,
-    depth: np.ndarray,
-    intr: Intrinsics,
-    extrinsics: np.ndarray,
-    end_height: float = 0.0,
-    inset: float = 0.01,
-    table_height: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Where a wedge path from the nipple along ``angle`` (base frame, rad) ends.
-
-    Walks outwards over the depth's height map: the end is the outermost point whose skin is at
-    least ``end_height`` above the table and at least ``inset`` inside the footprint's edge
-    (the rule of :func:`deepmp_edge.sim.demonstrations.wpp_end_radius`, measured instead of known).
-
-    Returns
-    -------
-    position : array (3,), base frame, on the measured skin
-    pixel256 : array (2,), its pixel in the 256x256 network image
-    """
-    h = height_map(depth, intr, extrinsics, table_height)
-    direction = np.array([np.cos(angle), np.sin(angle), 0.0])
-    steps = np.arange(0.0, 0.15, 0.001)
-    pts = nipple[None, :] * np.array([1, 1, 0]) + steps[:, None] * direction
-    pts[:, 2] = table_height
-    uv = project(transform_points(np.linalg.inv(extrinsics), pts), intr)
-    ui = np.clip(np.round(uv[:, 0]).astype(int), 0, intr.width - 1)
-    vi = np.clip(np.round(uv[:, 1]).astype(int), 0, intr.height - 1)
-    heights = np.nan_to_num(h[vi, ui], nan=np.inf)  # a hole does not end the phantom
-    outside = heights <= OBJECT_HEIGHT
-    edge = steps[int(np.argmax(outside))] if outside.any() else steps[-1]
-    measured = np.isfinite(heights)
-    high = np.flatnonzero(measured & (heights >= max(end_height, OBJECT_HEIGHT)) & (steps <= edge - inset))
-    if len(high) == 0:
-        raise DetectionError(f"no skin {1000 * end_height:.0f} mm high along the wedge direction {angle:.2f} rad")
-    k = int(high[-1])
-    pos = pts[k].copy()
-    pos[2] = table_height + float(heights[k])
-    pix = project(transform_points(np.linalg.inv(extrinsics), pos[None]), intr)[0]
-    scale = np.array([IMAGE_SIZE / intr.width, IMAGE_SIZE / intr.height])
-    return pos, (pix + 0.5) * scale - 0.5

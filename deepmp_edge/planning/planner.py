@@ -26,7 +26,7 @@ import numpy as np
 
 from deepmp_edge import safety
 from deepmp_edge.core import preprocess, promp
-from deepmp_edge.core.camera import Intrinsics, backproject, transform_points
+from deepmp_edge.core.camera import Intrinsics, backproject, project, transform_points
 from deepmp_edge.core.robot import HOME, forward_kinematics
 from deepmp_edge.core.tasks import MODEL_TASKS, WPP_ANGLES, WPP_END_HEIGHT
 from deepmp_edge.core.validate import InputError, as_array
@@ -36,7 +36,7 @@ from deepmp_edge.planning import surface
 from deepmp_edge.planning.conditioning import ConditioningStep, prior_covariance
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.consistency import check_frame_consistency
-from deepmp_edge.planning.perception import DetectionError, check_phantom, detect_nipple, edge_point, estimate_yaw
+from deepmp_edge.planning.perception import DetectionError, check_phantom, detect_nipple, estimate_yaw
 from deepmp_edge.planning.values import (
     ConditioningRefusal,
     Frame,
@@ -80,16 +80,24 @@ def perceive(frame: Frame, config: PlanningConfig) -> Perception:
 def wedge_goal(perception: Perception, path: int, end_height: float = WPP_END_HEIGHT) -> tuple[np.ndarray, np.ndarray]:
     """Target of wedge path ``path`` (1-7): its end on the skin (3,) and its 256x256 pixel (2,).
 
-    Path k runs from the detected nipple at ``yaw + WPP_ANGLES[k - 1]`` to where the skin is
-    ``end_height`` above the table (default ``WPP_END_HEIGHT``: the dataset's rule, measured on
-    the depth).
+    Path k runs from the detected nipple at ``yaw + WPP_ANGLES[k - 1]`` to where the measured
+    skin is ``end_height`` above the table (default ``WPP_END_HEIGHT``: the dataset's rule),
+    :func:`surface.wedge_end` on the scene's base-frame height field; the pixel is that point
+    seen through the camera scaled to the network image (as the datasets record it).
+
+    Raises
+    ------
+    DetectionError : no skin ``end_height`` high in that direction
     """
     if not 1 <= int(path) <= len(WPP_ANGLES):
         raise InputError(f"path: expected 1..{len(WPP_ANGLES)}, got {path}")
     f = perception.frame
     angle = perception.yaw + float(WPP_ANGLES[int(path) - 1])
-    pos, pix = edge_point(perception.nipple.position, angle, f.depth, f.intrinsics, f.extrinsics,
-                          end_height=end_height)
+    pos = surface.wedge_end(perception.scene, perception.nipple.position[:2], angle, end_height)
+    if pos is None:
+        raise DetectionError(f"no skin {1000 * end_height:.0f} mm high along the wedge direction {angle:.2f} rad")
+    small = f.intrinsics.scaled(preprocess.IMAGE_SIZE, preprocess.IMAGE_SIZE)
+    pix = project(transform_points(np.linalg.inv(f.extrinsics), pos[None]), small)[0]
     return pos, pix
 
 

@@ -15,9 +15,10 @@ import numpy as np
 
 from deepmp_edge.core.robot import IKError, inverse_kinematics
 from deepmp_edge.core.validate import as_array
+from deepmp_edge.planning.perception import OBJECT_HEIGHT
 
 __all__ = ["Contact", "align_z", "skin_normal", "skin_contact", "contact_state", "wedge_line", "surface_knots",
-           "smooth_normals", "cap_tilt", "level_y", "wedge_rotations"]
+           "smooth_normals", "cap_tilt", "level_y", "wedge_rotations", "wedge_end"]
 
 
 @dataclass(frozen=True)
@@ -227,3 +228,33 @@ def surface_knots(q_start: np.ndarray, contact: Contact, rotations: np.ndarray, 
         if jump > max_jump:
             raise IKError(f"wedge knot {k}: the joint chain jumps by {jump:.2f} rad (another IK branch)", 0.0, out[k])
     return out
+
+
+def wedge_end(scene, start_xy: np.ndarray, angle: float, end_height: float, inset: float = 0.01,
+              object_height: float = OBJECT_HEIGHT, reach: float = 0.15, step: float = 0.001,
+              min_outside: float = 0.005) -> np.ndarray | None:
+    """Where a wedge from ``start_xy`` (2,) along plan-view ``angle`` (rad) ends on the measured
+    skin, (3,) base frame; None when no skin there is ``end_height`` high.
+
+    Walks outwards over the scene's height field (base-frame x, y: what the depth saw at that
+    point, not the pixel that sees the table point below it, which on a 26 mm high slope seen
+    from 0.55 m is up to ~10 mm further along the camera's ray). The end is the outermost point
+    whose skin is at least ``end_height`` above the table and at least ``inset`` inside the
+    footprint's edge: the start of the first run of ``min_outside`` whose skin is at most
+    ``object_height`` high (a depth hole on the slope, which the scene fills with the table,
+    is shorter than that and does not end the phantom). The rule of
+    :func:`deepmp_edge.sim.demonstrations.wpp_end_radius`, measured instead of known.
+    """
+    start_xy = as_array("start_xy", start_xy, shape=(2,))
+    steps = np.arange(0.0, reach, step)
+    xy = start_xy[None] + steps[:, None] * np.array([np.cos(angle), np.sin(angle)])
+    h = np.asarray(scene.surface_height(xy), dtype=float) - scene.table_height
+    outside = h <= object_height
+    run = max(1, int(round(min_outside / step)))
+    runs = np.convolve(outside.astype(int), np.ones(run, dtype=int), mode="valid") == run  # [S - run + 1]
+    edge = steps[int(np.argmax(runs))] if runs.any() else steps[-1]
+    high = np.flatnonzero((h >= max(end_height, object_height)) & (steps <= edge - inset))
+    if len(high) == 0:
+        return None
+    k = int(high[-1])
+    return np.array([xy[k, 0], xy[k, 1], scene.table_height + h[k]])

@@ -91,7 +91,9 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     idx = np.unique(np.round(np.linspace(0, n_t - 1, config.wedge_knots)).astype(int))
     z = promp.phase(n_t)[idx]
     model_xy = forward_kinematics(pred.trajectory[idx])[0][:, :2]
-    xy, clipped = surface.wedge_line(p_start[:2], end.point[0, :2], model_xy, config.max_lateral)
+    # the path runs to the skin point above the goal (pressing it along the normal moves it a
+    # little inwards once, at the last knot; not twice)
+    xy, clipped = surface.wedge_line(p_start[:2], end.skin[0, :2], model_xy, config.max_lateral)
     measured = surface.skin_contact(scene, xy, config.indentation, config.normal_span)
     axis0 = -forward_kinematics(start)[1][:, 2]  # the finger's axis where the robot is
     normal = surface.cap_tilt(surface.smooth_normals(measured.normal, first=axis0), config.max_finger_tilt)
