@@ -37,7 +37,7 @@ _EXPORTS = {
     "Plan": "deepmp_edge.planning.planner",
     "SafetyConfig": "deepmp_edge.safety.config",
     "PlanningConfig": "deepmp_edge.planning.config",
-    "ProMPConfig": "deepmp_edge.core.promp",
+    "ProMPConfig": "deepmp_edge.core.promp_config",
     "DeepMPError": "deepmp_edge.core.errors",
     "InputError": "deepmp_edge.core.errors",
     "Refusal": "deepmp_edge.core.errors",
@@ -47,7 +47,7 @@ __all__ = ["__version__", *_EXPORTS]
 
 if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
     from deepmp_edge.core.errors import DeepMPError, InputError, Refusal
-    from deepmp_edge.core.promp import ProMPConfig
+    from deepmp_edge.core.promp_config import ProMPConfig
     from deepmp_edge.planning.config import PlanningConfig
     from deepmp_edge.planning.planner import Plan, Planner
     from deepmp_edge.safety.config import SafetyConfig

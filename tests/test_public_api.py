@@ -9,7 +9,7 @@ import deepmp_edge
 
 
 def test_every_public_name_resolves_to_its_defining_module():
-    from deepmp_edge.core import errors, promp
+    from deepmp_edge.core import errors, promp, promp_config
     from deepmp_edge.planning import config as planning_config
     from deepmp_edge.planning import planner
     from deepmp_edge.safety import config
@@ -17,7 +17,7 @@ def test_every_public_name_resolves_to_its_defining_module():
     expected = {
         "Planner": planner.Planner, "Plan": planner.Plan, "SafetyConfig": config.SafetyConfig,
         "PlanningConfig": planning_config.PlanningConfig,
-        "ProMPConfig": promp.ProMPConfig, "DeepMPError": errors.DeepMPError,
+        "ProMPConfig": promp_config.ProMPConfig, "DeepMPError": errors.DeepMPError,
         "InputError": errors.InputError, "Refusal": errors.Refusal,
     }
     assert set(deepmp_edge.__all__) == set(expected) | {"__version__"}
@@ -26,6 +26,7 @@ def test_every_public_name_resolves_to_its_defining_module():
     from deepmp_edge import Planner, Refusal  # the README's form
 
     assert Planner is planner.Planner and Refusal is errors.Refusal
+    assert promp.ProMPConfig is promp_config.ProMPConfig  # the maths module's own name for its weight space
     assert sorted(dir(deepmp_edge)) == sorted(deepmp_edge.__all__)
 
 
