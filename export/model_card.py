@@ -138,13 +138,13 @@ def render_model_card(manifest: dict) -> str:
             f"{c.get('size_bytes', 0) / 1e3:.0f} | {c['parity_max_abs']:.1e} | {c.get('parity_per_output', {}).get('trajectory', float('nan')):.1e} |"
         )
     aes = {}
-    for c in models.values():
-        aes.setdefault(c["task"], (c["training"].get("autoencoder", {}), c["ood"]))
+    for c in models.values():  # one autoencoder per (task, training seed): each seed trains its own
+        aes.setdefault((c["task"], c["training"].get("seed")), (c["training"].get("autoencoder", {}), c["ood"]))
     lines += [""]
-    for task, (ae, ood) in sorted(aes.items()):
+    for (task, seed), (ae, ood) in sorted(aes.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
         if ae:
             lines.append(
-                f"- Autoencoder ae-{task}: {ae.get('parameters', '-')} parameters, {ae.get('epochs_run')} epochs "
+                f"- Autoencoder ae-{task} (seed {seed}): {ae.get('parameters', '-')} parameters, {ae.get('epochs_run')} epochs "
                 f"(best {ae.get('best_epoch')}, {ae.get('stopped')}), {ae.get('wall_s', 0):.0f} s, validation MSE "
                 f"{ae.get('val_mse', float('nan')):.5f}, test MSE {ae.get('test_mse', float('nan')):.5f}; OOD threshold "
                 f"{ood['threshold']:.5f} (the {ood['percentile']}th percentile of the training reconstruction error)."
@@ -157,16 +157,37 @@ def render_model_card(manifest: dict) -> str:
             f"Protocol: Adam (lr {t['lr']}), batch {t['batch']}, trajectory RMSE loss through the ProMP basis matrix "
             "(d-DMP: through the DMP rollout map), early stopping on the validation split "
             f"(patience {t.get('patience', '-')} epochs, the best validation state kept), at most 150 epochs for RTP and 200 "
-            "for WPP (the paper's), and a wall-time cap per network (the table's) because the zoo "
-            "is trained on two shared CPU cores. Parity is checked on the whole test split: every output within 1e-5 "
+            "for WPP (the paper's), "
+            + ("and a wall-time cap per network (the table's) because the zoo is trained on two shared CPU cores. "
+               if any(c["training"].get("time_cap_s") for c in models.values()) else "and no wall-time cap (early stopping only). ")
+            + "Parity is checked on the whole test split: every output within 1e-5 "
             "max abs, relative to its magnitude where that exceeds 1 (d-DMP forcing weights reach several hundred, "
             "where one float32 ulp is above 1e-5); trajectories, ProMP weights and OOD scores stay under 1e-5 absolute. "
-            "The autoencoder of each dataset is trained first (batch 16, MSE, "
-            "patience 10, the same time cap) on the training split and frozen; every head of that dataset trains on "
+            "The autoencoder of each dataset and seed is trained first (batch 16, MSE, "
+            "patience 10, at most its `--ae-epochs`, the same time cap if any) on the training split and frozen; every head of that dataset trains on "
             "its bottleneck. Splits: `random` is the paper's 85/15 train/test split with 25% of the training part for "
             "validation, stratified by region / configuration and seeded (`deepmp_edge.core.splits`); the WPP1-WPP10 "
             "experiments are selectable with `deepmp-edge export --split WPP9`.",
         ]
+    sweeps = {mid: c["training"]["seed_sweep"] for mid, c in models.items() if c["training"].get("seed_sweep")}
+    if sweeps:
+        lines += [
+            "", "### Training seeds", "",
+            "Each model was trained with several seeds (the seed draws the split and the initialisation); the committed "
+            "one is the seed with the lowest validation RMSE (never chosen by test). Test AveED of each seed on its own "
+            "held-out split, mean ± sd over the seeds:", "",
+            "| model | seeds | committed seed | best val RMSE per seed (rad) | test AveED per seed (mm) | test AveED mean ± sd | epochs run per seed (stopped) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for mid, runs in sweeps.items():
+            eds = [r["test_ave_ed_mm"] for r in runs]
+            mean = sum(eds) / len(eds)
+            sd = (sum((e - mean) ** 2 for e in eds) / (len(eds) - 1)) ** 0.5 if len(eds) > 1 else float("nan")
+            lines.append(
+                f"| {mid} | {len(runs)} | {models[mid]['training']['seed']} | " + ", ".join(f"{r['best_val_rmse']:.4f}" for r in runs)
+                + " | " + ", ".join(f"{e:.1f}" for e in eds) + f" | {mean:.1f} ± {sd:.1f} | "
+                + ", ".join(f"{r['epochs_run']} ({r['stopped']})" for r in runs) + " |"
+            )
     lines += ["", "### ProMP weight space", ""]
     fits = {c["task"]: c["promp_fit"] for c in models.values() if "promp_fit" in c}
     for task, f in sorted(fits.items()):

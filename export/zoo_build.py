@@ -287,10 +287,16 @@ def train_autoencoder(
             "train_mean": float(train_scores.mean()),
         },
         "parameters": int(sum(p.numel() for p in ae.parameters())),
+        "curve": _curve(res),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save({"key": json.dumps(key, sort_keys=True), "state_dict": ae.state_dict(), "info": json.dumps(info)}, path)
     return ae, info
+
+
+def _curve(res: TrainResult) -> dict:
+    """The training curve for the card: per-epoch training and validation loss (4 significant digits)."""
+    return {"train": [float(f"{a:.4g}") for a, _ in res.history], "val": [float(f"{b:.4g}") for _, b in res.history]}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -453,6 +459,14 @@ class BuildOptions:
     patience: int = 30
     head_seconds: float | None = 240.0
     ae_seconds: float | None = 300.0
+    threads: int = 2  # torch intra-op threads (1 leaves a core to others on a shared machine)
+    split_seed: int | None = None  # seed of the split and the autoencoder (None: ``seed``); a seed sweep of the
+    # heads keeps one split (the same test samples) and one frozen autoencoder and varies ``seed``
+
+    @property
+    def data_seed(self) -> int:
+        """Seed of the split and of the autoencoder's training."""
+        return self.seed if self.split_seed is None else int(self.split_seed)
 
 
 def build(
@@ -476,10 +490,12 @@ def build(
         raise ValueError(f"model: {model!r} is not trained for task {task} (have {', '.join(MODELS[task])})")
     zoo_dir, checkpoint_dir = Path(zoo_dir), Path(checkpoint_dir)
     model_id = f"{model}-{task}"
-    split = make_split(opts.split, data.groups, data.paths, opts.seed)
+    split = make_split(opts.split, data.groups, data.paths, opts.data_seed)
     epochs = opts.epochs or (150 if task == "rtp" else 200)
-    ae_cfg = TrainConfig(epochs=opts.ae_epochs, batch=16, lr=opts.lr, patience=10, max_seconds=opts.ae_seconds, seed=opts.seed, eval_batch=32)
-    head_cfg = TrainConfig(epochs=epochs, batch=opts.batch, lr=opts.lr, patience=opts.patience, max_seconds=opts.head_seconds, seed=opts.seed)
+    ae_cfg = TrainConfig(epochs=opts.ae_epochs, batch=16, lr=opts.lr, patience=10, max_seconds=opts.ae_seconds, seed=opts.data_seed, eval_batch=32,
+                         threads=opts.threads)
+    head_cfg = TrainConfig(epochs=epochs, batch=opts.batch, lr=opts.lr, patience=opts.patience, max_seconds=opts.head_seconds, seed=opts.seed,
+                           threads=opts.threads)
 
     t0 = time.perf_counter()
     log(f"autoencoder ae-{task}")
@@ -552,6 +568,7 @@ def build(
             "dataset_seed": data.meta.get("dataset_seed"),
             "dataset_fingerprint": data.meta["fingerprint"],
             "seed": opts.seed,
+            "split_seed": opts.data_seed,
             "sizes": split.sizes(),
             "split": split.name,
             "epochs_max": epochs,
@@ -566,6 +583,7 @@ def build(
             "optimizer": "Adam",
             "loss": "trajectory RMSE through the " + ("DMP rollout map" if model == "ddmp" else "ProMP basis matrix"),
             "wall_s": round(res.wall_s, 1),
+            "curve": _curve(res),
             "autoencoder": {k: v for k, v in ae_info.items() if k != "ood"},
         },
         "residual_cov": residual_cov.tolist(),

@@ -258,3 +258,39 @@ def test_cli_export_trains_exports_and_verifies_on_a_generated_dataset(tiny_wpp_
     assert (ck / "cnn_residual-wpp.pt").is_file() and (ck / "ae-wpp.pt").is_file()
     assert verify_model("cnn_residual-wpp", zoo).ok
     assert runner.invoke(app, ["export", "--model", "fc", "--task", "wpp", "--data", str(tiny_wpp_dir), "--zoo", str(zoo)]).exit_code == 2
+
+
+def test_a_seed_sweep_keeps_the_split_and_the_autoencoder(built_zoo, tmp_path):
+    """--split-seed: another training seed of the head on the same split and frozen autoencoder."""
+    from deepmp_edge.export.zoo_build import BuildOptions, build, prepare
+
+    data = prepare(_fake_dataset("rtp"), "rtp")
+    base = load_manifest(built_zoo / "zoo")["models"]["cnn_residual-rtp"]
+    ck = tmp_path / "ck"
+    shutil.copytree(built_zoo / "ck", ck)
+    card = build("cnn_residual", data, BuildOptions(epochs=2, ae_epochs=1, seed=3, split_seed=0), zoo_dir=tmp_path / "zoo", checkpoint_dir=ck)
+    t, t0 = card["training"], base["training"]
+    assert (t["seed"], t["split_seed"], t0["split_seed"]) == (3, 0, 0)
+    assert t["sizes"] == t0["sizes"] and card["golden"]["n"] == base["golden"]["n"]
+    assert t["autoencoder"] == t0["autoencoder"]  # reused from the checkpoint, not retrained
+    assert len(t["curve"]["val"]) == t["epochs_run"] and len(t["autoencoder"]["curve"]["train"]) == t["autoencoder"]["epochs_run"]
+    import torch
+
+    other = build("cnn_residual", data, BuildOptions(epochs=2, ae_epochs=1, seed=3), zoo_dir=tmp_path / "zoo3", checkpoint_dir=ck)
+    assert other["training"]["split_seed"] == 3  # without --split-seed the seed draws the split and the autoencoder
+    assert json.loads(torch.load(ck / "ae-rtp.pt", weights_only=True)["key"])["train"]["seed"] == 3  # retrained
+
+
+def test_the_model_card_renders_the_seed_sweep(zoo):
+    from deepmp_edge.export.model_card import render_model_card
+
+    manifest = load_manifest(zoo)
+    card = manifest["models"]["cnn_residual-rtp"]
+    assert "### Training seeds" not in render_model_card(manifest)
+    card["training"]["seed_sweep"] = [
+        {"seed": s, "best_val_rmse": v, "test_ave_ed_mm": e, "epochs_run": 40 + s, "stopped": "early stopping"}
+        for s, v, e in ((0, 0.02, 10.0), (1, 0.03, 12.0), (2, 0.025, 14.0))
+    ]
+    text = render_model_card(manifest)
+    assert "### Training seeds" in text
+    assert "| cnn_residual-rtp | 3 | 0 | 0.0200, 0.0300, 0.0250 | 10.0, 12.0, 14.0 | 12.0 ± 2.0 |" in text

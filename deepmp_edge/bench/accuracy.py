@@ -773,8 +773,8 @@ def run_accuracy(zoo_dir: Path, data_root: Path, opts: AccuracyOptions = Accurac
             plan[("random", 0)] = list(chosen[task])
         for mid in chosen[task] if not fresh else ():
             tr = manifest[mid].get("training", {})
-            plan.setdefault((str(tr.get("split", "random")), int(tr.get("seed", 0))), []).append(mid)
-        split_seed = _card_seed(cards, "seed", 0)
+            plan.setdefault((str(tr.get("split", "random")), int(tr.get("split_seed", tr.get("seed", 0)))), []).append(mid)
+        split_seed = _card_seed(cards, "split_seed", _card_seed(cards, "seed", 0))
         default = ("random", split_seed) if task == "rtp" else ("WPP9", split_seed)
         if not plan:
             plan[default] = []

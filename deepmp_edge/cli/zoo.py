@@ -50,7 +50,7 @@ def _new_metrics(prepared, opts, onnx_path: Path) -> dict:  # noqa: ANN001 (expo
     """Test metrics of ``onnx_path`` on the split ``build`` used (the same held-out samples)."""
     from deepmp_edge.export.zoo_install import evaluate_onnx  # the training extra (onnx)
 
-    test = make_split(opts.split, prepared.groups, prepared.paths, opts.seed).test
+    test = make_split(opts.split, prepared.groups, prepared.paths, opts.data_seed).test
     src = {"image": prepared.images, "target": prepared.targets, "points": prepared.points, "start": prepared.starts}
     inputs = {k: v[test] for k, v in src.items() if v is not None}
     return evaluate_onnx(onnx_path, inputs, prepared.truth[test], prepared.groups[test])
@@ -84,11 +84,12 @@ def _install_gated(name: str, task: str, prepared, opts, target: Path, build_int
 
 
 def export(
-    model: Optional[str] = typer.Option(None, "--model", "-m", help="Network: cnn, cnn_residual, fc, pointnet, ddmp, or all (fc and pointnet: rtp only). Required unless --list."),
+    model: Optional[str] = typer.Option(None, "--model", "-m", help="Network: cnn, cnn_residual, fc, pointnet, ddmp, a comma-separated list of them (trained in that order), or all (fc and pointnet: rtp only). Required unless --list."),
     task: str = typer.Option("rtp", "--task", "-t", help="Task: rtp (RTP-RGBD, home -> nipple) or wpp (wedge paths)."),
     data: Optional[Path] = typer.Option(None, "--data", help="Dataset folder (default: data/rtp-rgbd or data/wpp, generated there (paper size) when absent)."),
     epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Maximum training epochs of the head (default: 150 rtp / 200 wpp)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the split and the training."),
+    split_seed: Optional[int] = typer.Option(None, "--split-seed", help="Seed of the split and the autoencoder only (default: --seed); a seed sweep keeps it and varies --seed (the heads' initialisation and batches)."),
     split: str = typer.Option("random", "--split", help="Train/test split: random (85/15, stratified) or WPP1 ... WPP10 (wpp only)."),
     minutes: Optional[float] = typer.Option(4.0, "--minutes", min=0, help="Wall-time cap per network, minutes (0: none)."),
     ae_epochs: int = typer.Option(60, "--ae-epochs", min=1, help="Maximum autoencoder epochs."),
@@ -97,6 +98,8 @@ def export(
     ood_max: float = typer.Option(0.05, "--gate-ood-max", min=0, help="Quality gate: the largest OOD threshold accepted (mean squared reconstruction error of an image in [0, 1]; the committed models' are about 0.01)."),
     key: Optional[Path] = typer.Option(None, "--key", envvar=signing.SIGNING_KEY_ENV, help=f"Ed25519 private key (PEM) to sign the written zoo with (env {signing.SIGNING_KEY_ENV}; default: leave it unsigned, which plan and verify refuse)."),
     checkpoints: Optional[Path] = typer.Option(None, "--checkpoints", help="Checkpoint folder for the torch side of verify (default: checkpoints/)."),
+    target_encoding: str = typer.Option("pixel", "--target-encoding", help="WPP target input: pixel (the paper's (u, v) / 256), fourier or nipple-polar (relative to the nipple's pixel); recorded in the card, the planner feeds what the card records."),
+    threads: int = typer.Option(2, "--threads", min=1, help="torch intra-op threads of the training (default 2)."),
     list_: bool = typer.Option(False, "--list", help="List the model names and exit."),
 ) -> None:
     """Train a model (its task's autoencoder first), export it to ONNX, verify it, write a zoo.
@@ -114,7 +117,7 @@ def export(
         raise fail(f"--task: expected rtp or wpp, got {task!r}")
     if model is None:
         raise fail("--model: required (see --list)")
-    names = list(_MODELS[task]) if model == "all" else [model]
+    names = list(_MODELS[task]) if model == "all" else [m.strip() for m in model.split(",")]
     for name in names:
         if name not in _MODELS[task]:
             raise fail(f"--model: {name!r} is not trained for task {task} (have {', '.join(_MODELS[task])}, or all)")
@@ -148,9 +151,13 @@ def export(
         ds = load_dataset(data, cfg)
     except ValueError as exc:
         raise fail(f"--data: {exc}")
-    prepared = prepare(ds, task, cfg)
+    try:
+        prepared = prepare(ds, task, cfg, target_encoding=target_encoding if task == "wpp" else "pixel")
+    except ValueError as exc:
+        raise fail(f"--target-encoding: {exc}")
     cap = None if not minutes else 60.0 * minutes
-    opts = BuildOptions(seed=seed, split=split, epochs=epochs, ae_epochs=ae_epochs, head_seconds=cap, ae_seconds=cap)
+    opts = BuildOptions(seed=seed, split=split, epochs=epochs, ae_epochs=ae_epochs, head_seconds=cap, ae_seconds=cap, threads=threads,
+                        split_seed=split_seed)
 
     state: dict = {}
 
