@@ -103,6 +103,19 @@ class SafetyConfig:
         Task check: a wedge covers at least this share of the nipple-to-target distance.
     task_min_wedge_separation : float
         rad. Task check of an exam: any two wedges' directions differ by at least this.
+    rehearsal_force_limit : float
+        N. Rehearsal (``deepmp-edge rehearse``): largest force of the skin on the tactile patch
+        in any case of the robustness sweep (justified in ``deepmp_edge/rehearsal/config.py``).
+    contact_mode_distance : float
+        m. The controller the robot must run: its contact mode wherever the planned contact point
+        is over the phantom and less than this above the depth's skin (elsewhere joint impedance).
+    contact_normal_stiffness, contact_normal_damping : float
+        N/m, N s/m. Contact mode: the only stiffness and damping along the tactile finger's axis
+        (the joint impedance is taken out of that direction); bounds the force under a skin error.
+    contact_force_saturation : float
+        N. Contact mode: the controller's force along the finger axis is clipped to this.
+    contact_feedforward : float
+        Contact mode: share of the planned motion's inverse dynamics (without gravity) fed forward.
     """
 
     position_margin: float = 0.02
@@ -140,6 +153,12 @@ class SafetyConfig:
     task_lateral_tolerance: float = 0.010
     task_min_length_fraction: float = 0.8
     task_min_wedge_separation: float = 0.5
+    rehearsal_force_limit: float = 15.0
+    contact_mode_distance: float = 0.03
+    contact_normal_stiffness: float = 600.0
+    contact_normal_damping: float = 50.0
+    contact_force_saturation: float = 10.0
+    contact_feedforward: float = 1.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -153,7 +172,7 @@ class SafetyConfig:
         if self.indentation_limit < 0:
             raise ValueError(f"SafetyConfig.indentation_limit: expected >= 0, got {self.indentation_limit}")
         for name in ("velocity_scale", "acceleration_scale", "speed_cap_factor", "rtp_contact_window",
-                     "task_contact_fraction", "task_min_length_fraction"):
+                     "task_contact_fraction", "task_min_length_fraction", "contact_feedforward"):
             if getattr(self, name) > 1:
                 raise ValueError(f"SafetyConfig.{name}: expected <= 1, got {getattr(self, name)}")
         if self.approach_speed > self.free_speed:

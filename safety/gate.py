@@ -58,16 +58,18 @@ LOOSER_IF_LARGER = (
     "rtp_contact_window", "velocity_scale", "acceleration_scale", "free_speed", "approach_speed",
     "speed_cap_factor", "max_duration", "start_tolerance", "verify_step",
     "task_goal_tolerance", "task_end_tolerance", "task_lateral_tolerance",
+    "rehearsal_force_limit", "contact_normal_stiffness", "contact_force_saturation",
 )
 #: Recorded values below the judging config's are looser (margins, clearances, slow zone).
 LOOSER_IF_SMALLER = (
     "position_margin", "clearance_table", "clearance_table_tool", "clearance_phantom", "clearance_phantom_tool",
     "approach_distance", "task_indentation_min", "task_contact_fraction", "task_min_length_fraction",
-    "task_min_wedge_separation",
+    "task_min_wedge_separation", "contact_mode_distance",
 )
 #: Fields that do not loosen a plan (solver settings, and the gate's own bounds, applied here).
 NEUTRAL = ("projection_grid", "prior_std", "retime_grid", "filter_window", "retime_attempts",
-           "max_plan_points", "max_plan_bytes", "derivative_tolerance")
+           "max_plan_points", "max_plan_bytes", "derivative_tolerance", "contact_normal_damping",
+           "contact_feedforward")
 
 TABLE_ONLY_NOTE = ("table only (--table-only): no depth given, so phantom clearance, indentation and the "
                    "contact rules were NOT checked")

@@ -40,12 +40,12 @@ DT = 0.001
 class _Plan:
     """A hand-made 1 kHz plan (not through the safety stage) that write_plan accepts."""
 
-    def __init__(self, q: np.ndarray, task: str = "rtp"):
+    def __init__(self, q: np.ndarray, task: str = "rtp", config: SafetyConfig | None = None):
         self.t = DT * np.arange(len(q))
         self.q = q
         self.qd = np.gradient(q, DT, axis=0)
         self.qdd = np.gradient(self.qd, DT, axis=0)
-        self.report = SafetyReport(task=task, config=SafetyConfig().to_dict(), start_state=q[0].tolist())
+        self.report = SafetyReport(task=task, config=(config or SafetyConfig()).to_dict(), start_state=q[0].tolist())
 
 
 def _motion(knots: list[np.ndarray], seconds: list[float]) -> np.ndarray:
@@ -84,25 +84,42 @@ def above():
     return contact_pose(-0.03)  # contact point 30 mm above the dome's apex, pointing down its normal
 
 
-def _write(tmp_path, name, q, task="rtp"):
+def _write(tmp_path, name, q, task="rtp", config=None):
     path = tmp_path / f"{name}.json"
-    write_plan(path, _Plan(q, task), {"model": "test"})
+    write_plan(path, _Plan(q, task, config), {"model": "test"})
     return path
 
 
-def test_a_gentle_press_passes_and_a_20_mm_press_is_refused_on_force(dome, above, tmp_path):
+def test_a_20_mm_press_is_refused_on_force_unless_the_recorded_controller_yields(dome, above, tmp_path):
+    """A gentle press passes. A 20 mm press is refused on force when reached at free-motion speed
+    (the arm's momentum, whatever the controller) and when the plan records a stiff contact
+    controller; with the default controller (600 N/m along the finger axis, clipped at 10 N) the
+    slow 20 mm press is held by the two springs in series (9.5 N), the finger yielding > 10 mm."""
+    cfg = RehearsalConfig()
     gentle = _write(tmp_path, "gentle", _motion([above, contact_pose(0.002), contact_pose(0.002)], [1.5, 0.5]))
     rep = rehearse_plan(gentle, scene=dome)
     assert rep.passed
     seg = rep.segments[0]
-    assert 0.5 < seg["peak_patch_force"] < 15.0 and seg["other_contacts"] == []
-    deep = _write(tmp_path, "deep", _motion([above, contact_pose(0.020), contact_pose(0.020)], [1.5, 0.5]))
+    assert 0.5 < seg["peak_patch_force"] < cfg.force_limit and seg["other_contacts"] == []
+    assert seg["contact_mode_time"] > 0.5 and seg["saturated_time"] == 0.0
+    fast = _write(tmp_path, "fast", _motion([above, contact_pose(0.020), contact_pose(0.020)], [0.2, 0.5]))
     with pytest.raises(PatchForceRefusal) as exc:
-        rehearse_plan(deep, scene=dome)
+        rehearse_plan(fast, scene=dome)
     assert exc.value.rule == "patch_force" and "patch_force" in str(exc.value)
-    deep_seg = exc.value.report.segments[0]
-    assert deep_seg["peak_patch_force"] > RehearsalConfig().force_limit > seg["peak_patch_force"]
-    assert deep_seg["peak_indentation"] > 3 * seg["peak_indentation"]
+    assert exc.value.report.segments[0]["peak_patch_force"] > cfg.force_limit
+    slow = _motion([above, contact_pose(0.020), contact_pose(0.020)], [1.5, 0.5])
+    stiff = SafetyConfig().with_(contact_normal_stiffness=20000.0, contact_force_saturation=200.0)
+    with pytest.raises(PatchForceRefusal) as exc:
+        rehearse_plan(_write(tmp_path, "stiff", slow, config=stiff), scene=dome)
+    stiff_seg = exc.value.report.segments[0]
+    assert exc.value.report.config["contact_stiffness"] == 20000.0  # the plan's recorded controller
+    held = rehearse_plan(_write(tmp_path, "held", slow), scene=dome)
+    held_seg = held.segments[0]
+    series = 0.020 / (1 / patch_stiffness(silicone_modulus(cfg.stiffness)) + 1 / cfg.contact_stiffness)  # 9.5 N
+    assert held.passed and held_seg["peak_yield"] > 0.010
+    assert 0.8 * series < held_seg["final_patch_force"] < 1.2 * series
+    assert held_seg["peak_patch_force"] <= min(cfg.force_limit, 1.2 * cfg.contact_force_saturation) < stiff_seg["peak_patch_force"]
+    assert stiff_seg["peak_indentation"] > 3 * seg["peak_indentation"]
 
 
 @pytest.fixture(scope="module")
@@ -119,10 +136,12 @@ def plateau():
 
 
 def test_static_press_force_matches_the_series_spring_estimate(plateau):
-    """Hold the contact point ``d`` below a flat skin (frictionless): the skin's spring K in series
-    with the controller's Cartesian compliance c_zz = J_z Kp^-1 J_z^T at the reached pose gives
-    F = K d / (1 + K c_zz). Tolerance 3 %: the stiff contact behind the spring and the
-    linearisation of the compliance are neglected."""
+    """Hold the contact point ``d`` below a flat skin (frictionless, finger axis vertical): the
+    skin's spring K in series with the controller's compliance along the finger axis gives
+    F = K d / (1 + K c). Contact mode (the controller the robot runs near the skin): c = 1 / k_n,
+    the normal spring alone. Free mode (the joint impedance; no scene given): c = J_z Kp^-1 J_z^T
+    at the reached pose. Tolerance 3 %: the contact's own compliance behind the spring, the
+    linearisation and (contact mode) the tendons' 20 ms updates are neglected."""
     import pinocchio as pin
 
     cfg = replace(RehearsalConfig(), friction=0.0)
@@ -135,18 +154,24 @@ def test_static_press_force_matches_the_series_spring_estimate(plateau):
         q = _motion([q_above, q_press, q_press], [1.0, 1.5])
         k = patch_stiffness(silicone_modulus(modulus))
         sim = build_model(plateau, k, 0.0, cfg)
-        tr = simulate(sim, DT * np.arange(len(q)), q, np.gradient(q, DT, axis=0), cfg)
-        last = slice(len(tr.t) - 200, None)  # the final 0.2 s of the hold: at rest
-        f_sim = float(tr.patch_force[last].mean())
-        assert np.ptp(tr.patch_force[last]) < 0.01 * f_sim  # static
-        q_end = tr.q[-1]
-        pin.framesForwardKinematics(panda.model, data, q_end)
-        jac = pin.computeFrameJacobian(panda.model, data, q_end, panda.contact_frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-        c = jac[:3] @ np.diag(1.0 / np.asarray(cfg.kp)) @ jac[:3].T
-        f_est = k * press / (1.0 + k * c[2, 2])
-        assert f_sim == pytest.approx(f_est, rel=0.03), modulus
-        # the spring carries exactly what the contact does: K x at rest
-        assert f_sim == pytest.approx(k * tr.indentation[last].mean(), rel=1e-3)
+        for scene in (plateau, None):
+            tr = simulate(sim, DT * np.arange(len(q)), q, np.gradient(q, DT, axis=0), cfg, scene=scene)
+            last = slice(len(tr.t) - 200, None)  # the final 0.2 s of the hold: at rest
+            assert tr.contact_mode[last].all() == (scene is not None)
+            f_sim = float(tr.patch_force[last].mean())
+            assert np.ptp(tr.patch_force[last]) < 0.01 * f_sim  # static
+            if scene is not None:
+                c_axis = 1.0 / cfg.contact_stiffness
+            else:
+                q_end = tr.q[-1]
+                pin.framesForwardKinematics(panda.model, data, q_end)
+                jac = pin.computeFrameJacobian(panda.model, data, q_end, panda.contact_frame,
+                                               pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+                c_axis = (jac[:3] @ np.diag(1.0 / np.asarray(cfg.kp)) @ jac[:3].T)[2, 2]
+            f_est = k * press / (1.0 + k * c_axis)
+            assert f_sim == pytest.approx(f_est, rel=0.03), (modulus, scene is not None)
+            # the spring carries exactly what the contact does: K x at rest
+            assert f_sim == pytest.approx(k * tr.indentation[last].mean(), rel=1e-2)
 
 
 def test_stiffer_skin_and_higher_skin_press_harder_across_the_sweep(dome, above, tmp_path):
@@ -190,11 +215,11 @@ def test_a_swing_too_fast_for_the_controller_is_refused_on_tracking_and_torque_i
     turn = HOME + np.array([0.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # swing the base joint, high above everything
     slow = _write(tmp_path, "slow", _motion([HOME, turn], [3.0]))
     rep = rehearse_plan(slow, scene=dome)
-    assert rep.segments[0]["tracking_joint_free"] < RehearsalConfig().tracking_joint
+    assert rep.segments[0]["tracking_joint"] < RehearsalConfig().tracking_joint
     fast = _write(tmp_path, "fast", _motion([HOME, turn], [0.35]))
     with pytest.raises(TrackingRefusal) as exc:
         rehearse_plan(fast, scene=dome)
-    assert exc.value.report.segments[0]["tracking_joint_free"] > 3 * rep.segments[0]["tracking_joint_free"]
+    assert exc.value.report.segments[0]["tracking_joint"] > 3 * rep.segments[0]["tracking_joint"]
     # the torque rule on its own: the slow reach needs more than 20 % of some joint's limit (gravity)
     strict = replace(RehearsalConfig(), torque_fraction=0.2)
     with pytest.raises(TorqueRefusal, match="rule 'torque' violated"):
@@ -257,7 +282,7 @@ def test_cli_rehearse_exit_codes(dome_depth, above, tmp_path):
     depth = tmp_path / "depth.npy"
     np.save(depth, dome_depth)
     gentle = _write(tmp_path, "gentle", _motion([above, contact_pose(0.002), contact_pose(0.002)], [1.5, 0.3]))
-    deep = _write(tmp_path, "deep", _motion([above, contact_pose(0.020), contact_pose(0.020)], [1.5, 0.3]))
+    deep = _write(tmp_path, "deep", _motion([above, contact_pose(0.020), contact_pose(0.020)], [0.2, 0.3]))
     runner = CliRunner()
     ok = runner.invoke(app, ["rehearse", str(gentle), "--depth", str(depth), "--out", str(tmp_path / "r.json")])
     assert ok.exit_code == 0, ok.output
@@ -269,25 +294,35 @@ def test_cli_rehearse_exit_codes(dome_depth, above, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_plan_made_by_the_planner_passes(tmp_path):
+def test_the_planners_exam_passes_and_its_first_wedge_passes_the_sweep(tmp_path):
+    """An examination planned by the planner (WPP configuration I, fresh render) written to a file,
+    rehearsed whole; its reach and first wedge path also across the robustness sweep."""
+    from deepmp_edge.planning.exam import plan_exam
     from deepmp_edge.planning.plan_file import write_plans
     from deepmp_edge.planning.planner import Planner
-    from deepmp_edge.sim.demonstrations import RTP_REGIONS
+    from deepmp_edge.rehearsal import PlanTimeline
+    from deepmp_edge.sim.demonstrations import WPP_CONFIGURATIONS
     from deepmp_edge.sim.phantom import Phantom
     from deepmp_edge.sim.render import render_scene
 
-    rng = np.random.default_rng(7)
-    reg = RTP_REGIONS["A"]
-    phantom = Phantom(reg.centre[0], reg.centre[1], 0.3)
-    rgb, depth = render_scene(phantom, rng)
-    planner = Planner()
-    plan = planner.plan(rgb, depth, task="rtp")
-    path = tmp_path / "plan.json"
-    write_plans(path, [plan])
-    rep = rehearse_plan(path, depth, sweep=False)
+    x, y, yaw = list(WPP_CONFIGURATIONS.values())[0]
+    rgb, depth = render_scene(Phantom(x, y, yaw), np.random.default_rng(7))
+    exam = plan_exam(Planner(), rgb, depth, allow_partial=True)
+    assert len(exam.wedges) >= 3
+    path = tmp_path / "exam.json"
+    write_plans(path, exam.segments, exam.skipped, exam=exam.summary())
+    rep = rehearse_plan(path, depth)
     assert rep.passed, rep.failed()
-    seg = rep.segments[0]
-    assert seg["other_contacts"] == [] and seg["peak_patch_force"] < RehearsalConfig().force_limit
+    assert [s["task"] for s in rep.segments][:2] == ["rtp", "wpp"]
+    wedges = [s for s in rep.segments if s["task"] == "wpp"]
+    assert all(s["other_contacts"] == [] and 0.5 < s["peak_patch_force"] < RehearsalConfig().force_limit for s in wedges)
+    assert all(s["contact_share"] > 0.5 for s in wedges)  # the wedges do palpate
+    tl = load_plan(path)
+    end = tl.segments[1].end
+    head = PlanTimeline(tl.t[: end + 1], tl.q[: end + 1], tl.qd[: end + 1], tl.segments[:2], "exam", config=tl.config)
+    swept = rehearse_plan(head, depth, sweep=True, raise_on_fail=False)
+    assert swept.sweep["all_passed"], swept.sweep["cases"]
+    assert swept.sweep["worst_patch_force"] <= RehearsalConfig().force_limit
 
 
 def test_the_cli_and_the_planner_do_not_import_mujoco():

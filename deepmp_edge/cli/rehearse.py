@@ -28,7 +28,7 @@ def _lines(report) -> list[str]:
         others = ", ".join(f"{o['body']}/{o['with']}" for o in s["other_contacts"]) or "-"
         lines.append(
             f"  {s['index']:>3} {s['task']:<9} {s['peak_patch_force']:>6.2f}  {s['mean_patch_force']:>6.2f}  "
-            f"{1000 * s['peak_indentation']:>9.1f}  {s['tracking_joint_free']:>9.4f}  {1000 * s['tracking_patch_free']:>12.2f}"
+            f"{1000 * s['peak_indentation']:>9.1f}  {s['tracking_joint']:>9.4f}  {1000 * s['tracking_patch']:>12.2f}"
             f"  {100 * s['peak_torque_fraction']:>8.0f}  {others}"
         )
     for c in report.checks:

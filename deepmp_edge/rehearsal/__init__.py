@@ -98,7 +98,8 @@ def as_timeline(plan, segments: list | None = None) -> PlanTimeline:
         task = "exam"
     else:
         segs = (Segment(0, task, 0, len(t) - 1),)
-    return PlanTimeline(t - t[0], q, qd, segs, task)
+    config = getattr(report, "config", None)
+    return PlanTimeline(t - t[0], q, qd, segs, task, config=config if isinstance(config, dict) else None)
 
 
 def scene_for_depth(depth):
@@ -131,7 +132,7 @@ def _run_cases(timeline: PlanTimeline, scene, cases: list[tuple[float, float]], 
     for i in range(0, len(cases), chunk):
         part = cases[i : i + chunk]
         sims = [build_model(scene, patch_stiffness(modulus * f), off, cfg) for f, off in part]
-        traces = simulate_many(sims, timeline.t, timeline.q, timeline.qd, cfg, threads=threads)
+        traces = simulate_many(sims, timeline.t, timeline.q, timeline.qd, cfg, threads=threads, scene=scene)
         for (f, off), sim, tr in zip(part, sims, traces):
             info = {"table_height": float(scene.table_height), "has_phantom": bool(scene.has_phantom),
                     "modulus_pa": modulus * f, "stiffness_factor": f, "patch_stiffness_n_per_m": sim.stiffness,
@@ -165,6 +166,8 @@ def rehearse_plan(
     segments : list of dict, optional, segment ranges for an object plan (see :func:`as_timeline`)
     stiffness : silicone name (:data:`SILICONES`) or Young's modulus in kPa (default: the config's)
     skin_offset : float, m, the skin this much higher (> 0) than the depth image says
+    config : RehearsalConfig, optional; default :meth:`RehearsalConfig.from_safety` of the safety
+        config the plan records (the controller the plan says the robot runs, its force limit)
     sweep : also rehearse every combination of :data:`SWEEP_STIFFNESS` x :data:`SWEEP_OFFSETS`
         (around the given stiffness and offset; the nominal case is reused); every case must pass
     threads : sweep cases simulated in parallel
@@ -182,8 +185,8 @@ def rehearse_plan(
     from deepmp_edge.rehearsal.model import require_mujoco
 
     require_mujoco()
-    cfg = config or RehearsalConfig()
     timeline = as_timeline(plan, segments)
+    cfg = config or RehearsalConfig.from_safety(timeline.config)
     if scene is None:
         if depth is None:
             raise InputError("rehearsal: give the depth image the plan was made from, or a scene")

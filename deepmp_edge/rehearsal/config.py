@@ -45,13 +45,14 @@ Acceptance (:class:`RehearsalConfig`)
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
 from deepmp_edge.core.errors import InputError
+from deepmp_edge.safety.config import SafetyConfig
 
-__all__ = ["RehearsalConfig", "SILICONES", "TORQUE_LIMITS", "PATCH_RADIUS", "POISSON", "silicone_modulus",
+__all__ = ["RehearsalConfig", "FROM_SAFETY", "SILICONES", "TORQUE_LIMITS", "PATCH_RADIUS", "POISSON", "silicone_modulus",
            "patch_stiffness"]
 
 PSI = 6894.76
@@ -96,20 +97,38 @@ def patch_stiffness(modulus: float, radius: float = PATCH_RADIUS, poisson: float
     return 2.0 * radius * float(modulus) / (1.0 - poisson**2)
 
 
+_SAFETY = SafetyConfig()
+#: RehearsalConfig field <- SafetyConfig field: what the plan file records of the controller the
+#: robot has to run and of the force limit (``safety_report.config``), read back by the rehearsal.
+FROM_SAFETY = {
+    "force_limit": "rehearsal_force_limit",
+    "contact_distance": "contact_mode_distance",
+    "contact_stiffness": "contact_normal_stiffness",
+    "contact_damping": "contact_normal_damping",
+    "contact_force_saturation": "contact_force_saturation",
+    "contact_feedforward": "contact_feedforward",
+}
+
+
 @dataclass(frozen=True)
 class RehearsalConfig:
     """Phantom, controller and acceptance numbers of a rehearsal (recorded in every report).
 
+    The force limit and the contact controller's numbers come from the safety config
+    (:data:`FROM_SAFETY`; a plan file records them, :meth:`from_safety` reads them back); the
+    rest describes the simulated robot, phantom and the other rules.
+
     Attributes
     ----------
     force_limit : float
-        N. Largest net contact force on the tactile patch (see the module docstring).
+        N. Largest force of the skin on the tactile patch (see the module docstring).
     contact_threshold : float
         N. A link counts as touching when its net contact force exceeds this.
     tracking_joint : float
-        rad. Largest joint tracking error outside contact.
+        rad. Largest joint tracking error (in contact mode: without the designed yield).
     tracking_patch : float
-        m. Largest contact-point position error outside contact.
+        m. Largest contact-point position error (in contact mode: its part across the finger
+        axis, and how much deeper than planned the finger goes).
     torque_fraction : float
         Largest joint torque as a fraction of Franka's limits.
     stiffness : str
@@ -129,9 +148,21 @@ class RehearsalConfig:
         s. Simulation step (the plan's 1 kHz rate).
     max_compression : float
         m. The skin under the patch bottoms out (becomes rigid) beyond this indentation.
+    contact_distance : float
+        m. Contact mode where the planned contact point is this close above the depth's skin.
+    contact_stiffness, contact_damping : float
+        N/m, N s/m. Contact mode: stiffness and damping along the finger axis.
+    contact_force_saturation : float
+        N. Contact mode: the controller's force along the finger axis is clipped to this.
+    contact_feedforward : float
+        Contact mode: share of the planned motion's inverse dynamics fed forward (1: the robot's
+        dynamics model is exact; less: a model error the controller must absorb).
+    soften_update : float
+        s. Simulation: the rank-one tendons follow the plan's configuration in steps this long
+        (the robot recomputes them every 1 ms cycle).
     """
 
-    force_limit: float = 15.0
+    force_limit: float = _SAFETY.rehearsal_force_limit
     contact_threshold: float = 0.05
     tracking_joint: float = 0.03
     tracking_patch: float = 0.010
@@ -145,6 +176,37 @@ class RehearsalConfig:
     settle: float = 0.3
     timestep: float = 0.001
     max_compression: float = 0.03
+    contact_distance: float = _SAFETY.contact_mode_distance
+    contact_stiffness: float = _SAFETY.contact_normal_stiffness
+    contact_damping: float = _SAFETY.contact_normal_damping
+    contact_force_saturation: float = _SAFETY.contact_force_saturation
+    contact_feedforward: float = _SAFETY.contact_feedforward
+    soften_update: float = 0.02
+
+    @classmethod
+    def from_safety(cls, config: "SafetyConfig | dict | None", **changes) -> "RehearsalConfig":
+        """The defaults with the :data:`FROM_SAFETY` fields of a safety config (or a plan file's
+        recorded config dict; fields it lacks keep their defaults), then ``changes``. The force
+        limit is the smaller of the recorded one and the installed ``safety/defaults.json``'s."""
+        if config is None:
+            d = {}
+        elif isinstance(config, SafetyConfig):
+            d = config.to_dict()
+        elif isinstance(config, dict):
+            d = config
+        else:
+            raise InputError(f"safety config: expected a SafetyConfig or a dict, got {type(config).__name__}")
+        picked = {}
+        for ours, theirs in FROM_SAFETY.items():
+            if theirs in d:
+                v = d[theirs]
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                    raise InputError(f"safety config: {theirs} must be a non-negative number, got {v!r}")
+                picked[ours] = float(v)
+        # a recorded force limit never loosens the installed one (the controller's numbers are
+        # what the plan says the robot runs: they are rehearsed as recorded)
+        picked["force_limit"] = min(picked.get("force_limit", np.inf), float(SafetyConfig.load().rehearsal_force_limit))
+        return replace(cls(), **picked, **changes)
 
     def to_dict(self) -> dict:
         d = asdict(self)

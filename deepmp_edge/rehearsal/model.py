@@ -28,6 +28,7 @@ changes the scene, not the solver. Beyond ``max_compression`` the skin bottoms o
 
 from __future__ import annotations
 
+import copy
 import re
 from dataclasses import dataclass
 from functools import lru_cache
@@ -37,7 +38,7 @@ import numpy as np
 from deepmp_edge.core.robot import TACTILE_OFFSET, panda_files
 from deepmp_edge.rehearsal.config import TORQUE_LIMITS, RehearsalConfig
 
-__all__ = ["SimModel", "build_model", "require_mujoco", "ROBOT_BODIES", "PATCH_MASS"]
+__all__ = ["SimModel", "build_model", "require_mujoco", "ROBOT_BODIES", "PATCH_MASS", "SOFT_TENDONS", "normal_gains"]
 
 #: Robot bodies carrying collision geometry that may move (panda_link0 is welded to the table).
 ROBOT_BODIES = ("panda_link1", "panda_link2", "panda_link3", "panda_link4", "panda_link5", "panda_link6",
@@ -50,6 +51,12 @@ PATCH_SPHERE = 0.010
 #: Stiff contact of the patch and the links with the table and the phantom's surface.
 HARD_SOLREF = (0.002, 1.0)
 HARD_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
+#: The patch's own contact with the skin and the table: a time constant of five steps. At two
+#: (MuJoCo's lower bound) the 50 g patch chatters at 500 Hz on the height field's prisms.
+PATCH_SOLREF = (0.005, 1.0)
+#: The contact controller's two rank-one tendons: they take the joint impedance's stiffness and
+#: damping out of the finger-axis direction (see :func:`deepmp_edge.rehearsal.run.soft_directions`).
+SOFT_TENDONS = ("soften_k", "soften_d")
 
 
 def require_mujoco():
@@ -69,18 +76,25 @@ class SimModel:
 
     Attributes
     ----------
-    model : mujoco.MjModel
+    model : mujoco.MjModel, free-motion mode (joint impedance; Cartesian actuators off)
+    contact_model : mujoco.MjModel, contact mode (the joint impedance without its stiffness and
+        damping along the finger axis, and a force-limited spring along that axis), same state
+        layout
     arm_qpos, arm_dof : array of int (7,), qpos / dof addresses of the arm joints
     patch_qpos : int, qpos address of the patch spring (indentation, m)
+    soft_wrap : array of int (2, 7), ``wrap_prm`` addresses of the :data:`SOFT_TENDONS`' joint
+        coefficients (joint order)
     stiffness : float, N/m, the patch spring;  damping : float, N s/m
     sensors : dict name -> slice into sensordata
     contact_bodies : tuple of str, the bodies with an 'other contact' sensor
     """
 
     model: object
+    contact_model: object
     arm_qpos: np.ndarray
     arm_dof: np.ndarray
     patch_qpos: int
+    soft_wrap: np.ndarray
     stiffness: float
     damping: float
     sensors: dict
@@ -118,6 +132,11 @@ def phantom_raster(scene, skin_offset: float = 0.0, res: float | None = None):
     h = np.where(h > 1e-4, h + skin_offset, 0.0)
     h = np.clip(h, 0.0, None)
     return np.array([(xs[0] + xs[-1]) / 2, (ys[0] + ys[-1]) / 2]), np.array([(xs[-1] - xs[0]) / 2, (ys[-1] - ys[0]) / 2]), h
+
+
+def normal_gains(cfg: RehearsalConfig) -> tuple[float, float]:
+    """Stiffness (N/m) and damping (N s/m) of the contact controller along the finger axis."""
+    return float(cfg.contact_stiffness), float(cfg.contact_damping)
 
 
 def build_model(scene, stiffness: float, skin_offset: float = 0.0, config: RehearsalConfig | None = None) -> SimModel:
@@ -163,9 +182,35 @@ def build_model(scene, stiffness: float, skin_offset: float = 0.0, config: Rehea
                     limited=mujoco.mjtLimited.mjLIMITED_TRUE)
     centre = TACTILE_OFFSET - np.array([0.0, 0.0, PATCH_SPHERE])  # its tip is the contact point
     patch.add_geom(name="patch", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[PATCH_SPHERE, 0, 0], pos=centre.tolist(),
-                   mass=PATCH_MASS, contype=2, conaffinity=0)
+                   mass=PATCH_MASS, contype=2, conaffinity=0, priority=2, solref=list(PATCH_SOLREF),
+                   solimp=list(HARD_SOLIMP), friction=[cfg.friction, 0.005, 0.0001])
 
     world = spec.worldbody
+    # the contact controller: a spring along the finger axis pulling the tactile frame to a
+    # mocap frame at the planned one (site transmission with a refsite: length = displacement
+    # of the site along the refsite's z), its force limited; and two rank-one tendons (fixed
+    # tendons whose coefficients the rehearsal sets as the plan moves) that take the joint
+    # impedance's stiffness and damping out of the direction in joint space that moves the
+    # contact point along the finger axis and nothing else
+    ref = world.add_body(name="tactile_ref", mocap=True)
+    ref.add_site(name="tactile_ref", size=[0.002])
+    a = spec.add_actuator()
+    a.name, a.target, a.refsite, a.trntype = "normal", "tactile_contact", "tactile_ref", mujoco.mjtTrn.mjTRN_SITE
+    a.gear = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
+    a.gaintype, a.biastype = mujoco.mjtGain.mjGAIN_FIXED, mujoco.mjtBias.mjBIAS_AFFINE
+    a.gainprm[0], a.biasprm[:3] = 0.0, [0.0, 0.0, 0.0]
+    a.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+    a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    a.forcerange = [-cfg.contact_force_saturation, cfg.contact_force_saturation]
+    for name in SOFT_TENDONS:
+        ten = spec.add_tendon(name=name)
+        for j in joints:
+            ten.wrap_joint(j.name, 1.0)
+        a = spec.add_actuator()
+        a.name, a.target, a.trntype = name, name, mujoco.mjtTrn.mjTRN_TENDON
+        a.gaintype, a.biastype = mujoco.mjtGain.mjGAIN_FIXED, mujoco.mjtBias.mjBIAS_AFFINE
+        a.gainprm[0], a.biasprm[:3] = 0.0, [0.0, 0.0, 0.0]
+        a.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
     world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 0.1],
                    pos=[0.0, 0.0, scene.table_height], contype=0, conaffinity=2, priority=1,
                    solref=list(HARD_SOLREF), solimp=list(HARD_SOLIMP), friction=[0.5, 0.005, 0.0001])
@@ -197,6 +242,10 @@ def build_model(scene, stiffness: float, skin_offset: float = 0.0, config: Rehea
     for j in joints + [spec.joint("skin")]:
         s = spec.add_sensor(name=f"q_{j.name}", type=mujoco.mjtSensor.mjSENS_JOINTPOS)
         s.objtype, s.objname = mujoco.mjtObj.mjOBJ_JOINT, j.name
+    s = spec.add_sensor(name="contact_axis", type=mujoco.mjtSensor.mjSENS_FRAMEZAXIS)
+    s.objtype, s.objname = mujoco.mjtObj.mjOBJ_SITE, "tactile_contact"
+    s = spec.add_sensor(name="normal_force", type=mujoco.mjtSensor.mjSENS_ACTUATORFRC)
+    s.objtype, s.objname = mujoco.mjtObj.mjOBJ_ACTUATOR, "normal"
     s = spec.add_sensor(name="qd_skin", type=mujoco.mjtSensor.mjSENS_JOINTVEL)
     s.objtype, s.objname = mujoco.mjtObj.mjOBJ_JOINT, "skin"
     for j in joints:
@@ -208,6 +257,21 @@ def build_model(scene, stiffness: float, skin_offset: float = 0.0, config: Rehea
         hid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_HFIELD, "phantom")
         adr = model.hfield_adr[hid]
         model.hfield_data[adr : adr + heights.size] = (heights / model.hfield_size[hid, 2]).ravel()
+    # contact mode: the normal spring on; the tendons subtract c c^T (q_d - q) and e e^T (qd_d - qd)
+    # (force = -ctrl + length, -ctrl + velocity; ctrl = the planned tendon length / velocity)
+    contact = copy.deepcopy(model)
+    kn, dn = normal_gains(cfg)
+    act = {model.actuator(i).name: i for i in range(model.nu)}
+    contact.actuator_gainprm[act["normal"], 0] = kn
+    contact.actuator_biasprm[act["normal"], :3] = [0.0, -kn, -dn]
+    contact.actuator_gainprm[act["soften_k"], 0] = -1.0
+    contact.actuator_biasprm[act["soften_k"], :3] = [0.0, 1.0, 0.0]
+    contact.actuator_gainprm[act["soften_d"], 0] = -1.0
+    contact.actuator_biasprm[act["soften_d"], :3] = [0.0, 0.0, 1.0]
+    wrap = []
+    for name in SOFT_TENDONS:
+        tid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TENDON, name)
+        wrap.append(np.arange(model.tendon_adr[tid], model.tendon_adr[tid] + model.tendon_num[tid]))
     sensors, adr = {}, 0
     for i in range(model.nsensor):
         sensors[model.sensor(i).name] = slice(adr, adr + int(model.sensor_dim[i]))
@@ -215,9 +279,11 @@ def build_model(scene, stiffness: float, skin_offset: float = 0.0, config: Rehea
     arm = [model.joint(f"panda_joint{i}") for i in range(1, 8)]
     return SimModel(
         model=model,
+        contact_model=contact,
         arm_qpos=np.array([int(j.qposadr[0]) for j in arm]),
         arm_dof=np.array([int(j.dofadr[0]) for j in arm]),
         patch_qpos=int(model.joint("skin").qposadr[0]),
+        soft_wrap=np.array(wrap),
         stiffness=float(stiffness),
         damping=float(stiffness * cfg.damping_time),
         sensors=sensors,

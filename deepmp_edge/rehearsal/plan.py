@@ -39,6 +39,8 @@ class PlanTimeline:
     segments : tuple of Segment covering 0..K-1 (consecutive segments share their junction)
     task : 'rtp', 'wpp', 'transfer' or 'exam'
     model : the model of a single-segment plan (None for an exam or a geometric segment)
+    config : dict or None, the safety config the plan records (``safety_report.config``): it
+        names the contact controller the robot has to run and the rehearsal's force limit
     """
 
     t: np.ndarray
@@ -47,6 +49,7 @@ class PlanTimeline:
     segments: tuple
     task: str
     model: str | None = None
+    config: dict | None = None
 
     @property
     def models(self) -> list[str]:
@@ -117,7 +120,8 @@ def plan_timeline(plan: dict) -> PlanTimeline:
         task = "exam"
     else:
         segments = (Segment(0, task, 0, len(t) - 1, meta.get("model")),)
-    return PlanTimeline(t - t[0], q, qd, segments, task, meta.get("model"))
+    config = report.get("config") if isinstance(report.get("config"), dict) else None
+    return PlanTimeline(t - t[0], q, qd, segments, task, meta.get("model"), config)
 
 
 def load_plan(path: str | Path) -> PlanTimeline:

@@ -11,13 +11,14 @@ turns the trace into per-segment numbers and the acceptance checks of
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.rehearsal.config import TORQUE_LIMITS, RehearsalConfig
-from deepmp_edge.rehearsal.model import ROBOT_BODIES, SimModel
+from deepmp_edge.rehearsal.model import ROBOT_BODIES, SimModel, normal_gains
 
 __all__ = ["Trace", "simulate", "simulate_many", "evaluate", "RehearsalReport", "RehearsalRefusal",
            "PatchForceRefusal", "ContactRefusal", "TrackingRefusal", "TorqueRefusal", "RULES"]
@@ -68,10 +69,18 @@ class Trace:
     ----------
     t : (N,) s;  q, q_des : (N, 7) rad;  tau : (N, 7) Nm (controller + gravity compensation)
     contact, contact_des : (N, 3) m, actual and planned contact point (base frame)
-    patch_force : (N,) N, force of the skin on the tactile finger: the silicone spring and damper
-        under the patch, plus the net contact force on the left finger's own geometry if it
-        reaches the skin
+    axis, axis_des : (N, 3), actual and planned finger axis (the tactile frame's z)
+    contact_mode : (N,) bool, the contact controller runs (else the joint impedance)
+    soft_direction : (N, 7), unit joint-space direction the contact controller leaves to the
+        normal spring (zeros in free mode)
+    normal_command : (N,) N, the contact controller's force along the finger axis (0 outside
+        contact mode; saturated at ``contact_force_saturation``)
+    patch_force : (N,) N, force of the skin on the tactile finger: the magnitude of the net
+        contact force (normal and friction) on the patch, plus that on the left finger's own
+        geometry if it reaches the skin
     indentation : (N,) m, compression of the skin under the patch
+    spring_force : (N,) N, the silicone spring's force K * indentation (the axial part of the
+        patch force at rest)
     table_force : (N, B) N, net force of the table on each body of ``bodies``
     phantom_force : (N, B) N, net force of the phantom on each body (left finger: in patch_force)
     bodies : tuple of B robot body names (plus 'tactile_patch' last, for the table only)
@@ -83,8 +92,14 @@ class Trace:
     tau: np.ndarray
     contact: np.ndarray
     contact_des: np.ndarray
+    axis_des: np.ndarray
+    axis: np.ndarray
+    contact_mode: np.ndarray
+    soft_direction: np.ndarray
+    normal_command: np.ndarray
     patch_force: np.ndarray
     indentation: np.ndarray
+    spring_force: np.ndarray
     table_force: np.ndarray
     phantom_force: np.ndarray
     bodies: tuple
@@ -105,7 +120,7 @@ def _controls(sim: SimModel, t: np.ndarray, q: np.ndarray, qd: np.ndarray, cfg: 
     qd_all = np.vstack([np.zeros((n_hold, 7)), qd_des, np.zeros((n_hold, 7))])
     ratio = np.asarray(cfg.kd) / np.asarray(cfg.kp)
     # affine actuator: kp * ctrl - kp q - kd qd = kp (q_d - q) + kd (qd_d - qd) with ctrl = q_d + kd/kp qd_d
-    return q_all + ratio * qd_all, q_all, n_hold
+    return q_all + ratio * qd_all, q_all, qd_all, n_hold
 
 
 def _initial_state(sim: SimModel, q0: np.ndarray):
@@ -121,57 +136,211 @@ def _initial_state(sim: SimModel, q0: np.ndarray):
     return state
 
 
+#: Planned tactile frames are computed every this many 1 ms steps and interpolated between.
+FK_STRIDE = 5
+
+
+def tactile_frames(sim: SimModel, q: np.ndarray, stride: int = FK_STRIDE):
+    """Planned tactile frame at each configuration by MuJoCo's kinematics.
+
+    Computed every ``stride`` rows and interpolated linearly between (positions; rotation
+    matrices re-orthonormalised): at the plan's speeds (<= 0.25 m/s, smooth) the interpolation
+    error is below a micrometre.
+
+    Returns
+    -------
+    pos : (T, 3) m;  rot : (T, 3, 3), columns the frame's axes (z: the finger axis)
+    """
+    import mujoco
+
+    m = sim.model
+    d = mujoco.MjData(m)
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tactile_contact")
+    n = len(q)
+    idx = np.unique(np.r_[np.arange(0, n, max(1, stride)), n - 1])
+    pos, rot = np.empty((len(idx), 3)), np.empty((len(idx), 9))
+    for k, i in enumerate(idx):
+        d.qpos[sim.arm_qpos] = q[i]
+        mujoco.mj_kinematics(m, d)
+        pos[k], rot[k] = d.site_xpos[site], d.site_xmat[site]
+    if len(idx) == n:
+        return pos, rot.reshape(n, 3, 3)
+    rows = np.arange(n)
+    p = np.column_stack([np.interp(rows, idx, pos[:, j]) for j in range(3)])
+    r = np.column_stack([np.interp(rows, idx, rot[:, j]) for j in range(9)]).reshape(n, 3, 3)
+    u, _, vt = np.linalg.svd(r)
+    return p, u @ vt
+
+
+def _quat(rot: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z), (T, 4), of rotation matrices (T, 3, 3)."""
+    import mujoco
+
+    out = np.empty((len(rot), 4))
+    for i, r in enumerate(rot):
+        mujoco.mju_mat2Quat(out[i], r.ravel())
+    return out
+
+
+def contact_mode(scene, pos: np.ndarray, distance: float) -> np.ndarray:
+    """Where the robot runs its contact controller: the planned contact point over the phantom
+    (the depth's surface at least 1 mm above the table) and less than ``distance`` above it
+    (vertical gap), shape (T,) bool. Without a scene or a phantom: nowhere."""
+    if scene is None or not scene.has_phantom:
+        return np.zeros(len(pos), dtype=bool)
+    h = np.asarray(scene.surface_height(pos[:, :2]))
+    return (h > scene.table_height + 1e-3) & (pos[:, 2] - h < distance)
+
+
+def soft_directions(sim: SimModel, q: np.ndarray, cfg: RehearsalConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The soft direction w (unit) and the two rank-one tendons' coefficients c, e at each
+    configuration, (T, 7) each.
+
+    With J the tactile frame's 6 x 7 Jacobian, u = (finger axis, 0) and the joint impedance's
+    K = diag(kp), D = diag(kd): w = K^-1 J^T (J K^-1 J^T)^-1 u is the joint motion that moves
+    the contact point one metre along the finger axis with no other motion of the tactile frame
+    and the least spring energy. c = K w / sqrt(w^T K w) and e = D w / sqrt(w^T D w) make
+    K - c c^T and D - e e^T: the same joint impedance in every other direction, none along w.
+    """
+    import mujoco
+
+    m = sim.model
+    d = mujoco.MjData(m)
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tactile_contact")
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    kq, dq = np.asarray(cfg.kp, dtype=float), np.asarray(cfg.kd, dtype=float)
+    ws, ck, cd = np.empty((len(q), 7)), np.empty((len(q), 7)), np.empty((len(q), 7))
+    for i, qi in enumerate(q):
+        d.qpos[sim.arm_qpos] = qi
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_jacSite(m, d, jp, jr, site)
+        jac = np.vstack([jp, jr])[:, sim.arm_dof]
+        u = np.r_[d.site_xmat[site].reshape(3, 3)[:, 2], 0.0, 0.0, 0.0]
+        w = (jac.T @ np.linalg.solve((jac / kq) @ jac.T, u)) / kq
+        ck[i] = kq * w / np.sqrt(w @ (kq * w))
+        cd[i] = dq * w / np.sqrt(w @ (dq * w))
+        ws[i] = w / np.linalg.norm(w)
+    return ws, ck, cd
+
+
+def feedforward(sim: SimModel, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, stride: int = FK_STRIDE) -> np.ndarray:
+    """Inverse-dynamics torques M(q) qdd + c(q, qd) of the planned motion without gravity
+    (the robot compensates gravity itself), (T, 7); computed every ``stride`` rows and
+    interpolated between."""
+    import mujoco
+
+    m = copy.deepcopy(sim.model)
+    m.opt.gravity[:] = 0.0
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)  # no contacts or limits
+    d = mujoco.MjData(m)
+    n = len(q)
+    idx = np.unique(np.r_[np.arange(0, n, max(1, stride)), n - 1])
+    out = np.empty((len(idx), 7))
+    for k, i in enumerate(idx):
+        d.qpos[:], d.qvel[:], d.qacc[:] = 0.0, 0.0, 0.0
+        d.qpos[sim.arm_qpos], d.qvel[sim.arm_dof], d.qacc[sim.arm_dof] = q[i], qd[i], qdd[i]
+        mujoco.mj_inverse(m, d)
+        out[k] = d.qfrc_inverse[sim.arm_dof]
+    rows = np.arange(n)
+    return np.column_stack([np.interp(rows, idx, out[:, j]) for j in range(7)])
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int, bool]]:
+    """Maximal runs [a, b) of equal values of a bool array: (a, b, value)."""
+    cut = np.flatnonzero(np.diff(mask.astype(np.int8))) + 1
+    edges = np.r_[0, cut, len(mask)]
+    return [(int(a), int(b), bool(mask[a])) for a, b in zip(edges[:-1], edges[1:])]
+
+
 def simulate_many(sims: list[SimModel], t: np.ndarray, q: np.ndarray, qd: np.ndarray,
-                  config: RehearsalConfig | None = None, threads: int = 1) -> list[Trace]:
-    """Rehearse one plan in several scenes (same size signature, e.g. a sweep) in parallel."""
+                  config: RehearsalConfig | None = None, threads: int = 1, scene=None) -> list[Trace]:
+    """Rehearse one plan in several scenes (same size signature, e.g. a sweep) in parallel.
+
+    ``scene`` is the scene the plan was made from (the depth's): where the planned contact
+    point is within ``contact_distance`` of its phantom (:func:`contact_mode`) the robot runs
+    the contact controller (``SimModel.contact_model``), elsewhere the joint impedance. The
+    robot decides this from its plan and its own depth image, so the schedule is the same in
+    every sweep case whatever the true skin.
+    """
     import mujoco
     from mujoco import rollout
 
     cfg = config or RehearsalConfig()
-    ctrl, q_all, n_hold = _controls(sims[0], t, q, qd, cfg)
-    models = [s.model for s in sims]
-    datas = [mujoco.MjData(models[0]) for _ in range(max(1, min(threads, len(sims))))]
-    init = np.stack([_initial_state(s, q[0]) for s in sims])
-    _, sens = rollout.rollout(models, datas, init, np.broadcast_to(ctrl, (len(sims),) + ctrl.shape))
-    return [_trace(s, sens[k, n_hold:], q_all[n_hold:], cfg) for k, s in enumerate(sims)]
+    ctrl_q, q_all, qd_all, n_hold = _controls(sims[0], t, q, qd, cfg)
+    n = len(q_all)
+    pos, rot = tactile_frames(sims[0], q_all)
+    mode = contact_mode(scene, pos, cfg.contact_distance)
+    nu = sims[0].model.nu
+    ctrl = np.zeros((n, nu + 7))  # controls, then the mocap frame's position and quaternion
+    ctrl[:, :7] = ctrl_q
+    ctrl[:, nu : nu + 3] = pos
+    ctrl[:, nu + 3 :] = _quat(rot)
+    if mode.any() and cfg.contact_feedforward > 0:  # kp ctrl: + tau_ff in contact mode
+        rows = np.flatnonzero(mode)
+        qdd = np.gradient(qd_all, cfg.timestep, axis=0)
+        tau = feedforward(sims[0], q_all[rows], qd_all[rows], qdd[rows])
+        ctrl[rows, :7] += cfg.contact_feedforward * tau / np.asarray(cfg.kp)
+    kn, dn = normal_gains(cfg)
+    # affine actuator: kn ctrl - kn len - dn vel = kn (0 - len) + dn (v_des - vel), ctrl = dn/kn v_des
+    v_axis = np.einsum("ti,ti->t", np.gradient(pos, cfg.timestep, axis=0), rot[:, :, 2])
+    ctrl[:, 7] = np.where(mode, dn / kn * v_axis, 0.0) if kn > 0 else 0.0
+    spec = (mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
+    datas = [mujoco.MjData(sims[0].model) for _ in range(max(1, min(threads, len(sims))))]
+    state = np.stack([_initial_state(s, q[0]) for s in sims])
+    # runs of one mode; contact runs cut into pieces of ``soften_update`` s, each with the
+    # tendons of the planned configuration at its middle
+    step = max(1, int(round(cfg.soften_update / cfg.timestep)))
+    pieces = []
+    for a, b, contact in _runs(mode):
+        cuts = list(range(a, b, step)) + [b] if contact else [a, b]
+        pieces += [(c0, c1, contact) for c0, c1 in zip(cuts[:-1], cuts[1:])]
+    mids = [(c0 + c1) // 2 for c0, c1, contact in pieces if contact]
+    soft = iter(zip(*soft_directions(sims[0], q_all[mids], cfg))) if mids else iter(())
+    soft_dir = np.zeros((n, 7))
+    parts = []
+    for a, b, contact in pieces:
+        if contact:
+            w, ck, cd = next(soft)
+            soft_dir[a:b] = w
+            for s in sims:
+                s.contact_model.wrap_prm[s.soft_wrap[0]] = ck
+                s.contact_model.wrap_prm[s.soft_wrap[1]] = cd
+            ctrl[a:b, 8] = q_all[a:b] @ ck
+            ctrl[a:b, 9] = qd_all[a:b] @ cd
+        models = [s.contact_model if contact else s.model for s in sims]
+        st, sens = rollout.rollout(models, datas, state, np.broadcast_to(ctrl[a:b], (len(sims), b - a, ctrl.shape[1])),
+                                   control_spec=int(spec))
+        parts.append(sens)
+        state = st[:, -1]
+    sens = np.concatenate(parts, axis=1)
+    return [_trace(s, sens[k, n_hold:], q_all[n_hold:], pos[n_hold:], rot[n_hold:], mode[n_hold:], soft_dir[n_hold:], cfg)
+            for k, s in enumerate(sims)]
 
 
-def simulate(sim: SimModel, t: np.ndarray, q: np.ndarray, qd: np.ndarray, config: RehearsalConfig | None = None) -> Trace:
-    """Rehearse one plan: t (K,), q and qd (K, 7) -> :class:`Trace`."""
-    return simulate_many([sim], t, q, qd, config)[0]
+def simulate(sim: SimModel, t: np.ndarray, q: np.ndarray, qd: np.ndarray, config: RehearsalConfig | None = None,
+             scene=None) -> Trace:
+    """Rehearse one plan: t (K,), q and qd (K, 7) -> :class:`Trace` (``scene``: see :func:`simulate_many`)."""
+    return simulate_many([sim], t, q, qd, config, scene=scene)[0]
 
 
 def _norm(sd: np.ndarray, sl: slice) -> np.ndarray:
     return np.linalg.norm(sd[:, sl][:, 1:4], axis=1)  # [found, fx, fy, fz]
 
 
-def _contact_points(sim: SimModel, q: np.ndarray) -> np.ndarray:
-    """Contact point (the ``tactile_contact`` site) at each configuration, (T, 3), by MuJoCo's kinematics."""
-    import mujoco
-
-    m = sim.model
-    d = mujoco.MjData(m)
-    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tactile_contact")
-    out = np.empty((len(q), 3))
-    for i, qi in enumerate(q):
-        d.qpos[sim.arm_qpos] = qi
-        mujoco.mj_kinematics(m, d)
-        out[i] = d.site_xpos[site]
-    return out
-
-
-def _trace(sim: SimModel, sd: np.ndarray, q_des: np.ndarray, cfg: RehearsalConfig) -> Trace:
+def _trace(sim: SimModel, sd: np.ndarray, q_des: np.ndarray, pos_des: np.ndarray, rot_des: np.ndarray,
+           mode: np.ndarray, soft_dir: np.ndarray, cfg: RehearsalConfig) -> Trace:
     s = sim.sensors
     n = len(sd)
     q = np.column_stack([sd[:, s[f"q_panda_joint{i}"]][:, 0] for i in range(1, 8)])
     tau = np.column_stack([sd[:, s[f"tau_panda_joint{i}"]][:, 0] for i in range(1, 8)])
     zero = np.zeros(n)
-    # what the skin exerts on the patch: its spring and damper (the contact behind them is stiff)
+    # what the skin exerts on the patch: the net contact force (normal and friction) of the
+    # patch with the phantom and the table; the silicone spring behind it carries its axial part
     ind = sd[:, s["q_skin"]][:, 0]
-    touching = sd[:, s["patch_table"]][:, 0] > 0
+    patch = _norm(sd, s["patch_table"])
     if "patch_phantom" in s:
-        touching |= sd[:, s["patch_phantom"]][:, 0] > 0
-    patch = np.where(touching, np.clip(sim.stiffness * ind + sim.damping * sd[:, s["qd_skin"]][:, 0], 0.0, None), 0.0)
+        patch = patch + _norm(sd, s["patch_phantom"])
     finger = _norm(sd, s["phantom_panda_leftfinger"]) if "phantom_panda_leftfinger" in s else zero
     bodies = ROBOT_BODIES + ("tactile_patch",)
     table = np.column_stack([_norm(sd, s[f"table_{b}"]) for b in ROBOT_BODIES] + [_norm(sd, s["patch_table"])])
@@ -179,15 +348,20 @@ def _trace(sim: SimModel, sd: np.ndarray, q_des: np.ndarray, cfg: RehearsalConfi
         [(_norm(sd, s[f"phantom_{b}"]) if f"phantom_{b}" in s and b != "panda_leftfinger" else zero)
          for b in ROBOT_BODIES] + [zero]
     )
-    contact_des = _contact_points(sim, q_des)
     return Trace(
         t=cfg.timestep * np.arange(n),
         q=q,
         q_des=q_des,
         tau=tau,
         contact=sd[:, s["contact_pos"]],
-        contact_des=contact_des,
+        contact_des=pos_des,
+        axis_des=rot_des[:, :, 2],
+        axis=sd[:, s["contact_axis"]],
+        contact_mode=mode,
+        soft_direction=soft_dir,
+        normal_command=sd[:, s["normal_force"]][:, 0],
         patch_force=patch + finger,
+        spring_force=sim.stiffness * ind,
         indentation=ind,
         table_force=table,
         phantom_force=phantom,
@@ -248,9 +422,20 @@ def evaluate(trace: Trace, timeline, config: RehearsalConfig | None = None, scen
         seg_of[trace.t >= t_plan[seg.start] - 1e-9] = k
     thr = cfg.contact_threshold
     in_contact = trace.patch_force > thr
-    err_q = np.abs(trace.q - trace.q_des)
-    err_p = np.linalg.norm(trace.contact - trace.contact_des, axis=1)
-    free = ~in_contact
+    # tracking: in contact mode the controller gives way along the finger axis by design (the
+    # joint motion w, the soft direction): that part of the error is the yield, not a tracking
+    # error, as long as the finger is not deeper than planned; every other direction is held
+    # by the joint impedance and judged as in free motion
+    e_q = trace.q - trace.q_des
+    w = trace.soft_direction
+    err_q = np.abs(e_q - w * np.einsum("ti,ti->t", e_q, w)[:, None])
+    e_p = trace.contact - trace.contact_des
+    axial = np.einsum("ti,ti->t", e_p, trace.axis_des)  # > 0: deeper than planned
+    tangential = np.linalg.norm(e_p - axial[:, None] * trace.axis_des, axis=1)
+    cm = trace.contact_mode
+    err_p = np.where(cm, np.maximum(tangential, np.clip(axial, 0.0, None)), np.linalg.norm(e_p, axis=1))
+    yield_ = np.where(cm, np.clip(-axial, 0.0, None), 0.0)
+    raw_q, raw_p = np.abs(e_q), np.linalg.norm(e_p, axis=1)
     tau_frac = np.abs(trace.tau) / TORQUE_LIMITS
     segments, checks = [], []
     worst_force = (0.0, None, 0.0)
@@ -263,7 +448,6 @@ def evaluate(trace: Trace, timeline, config: RehearsalConfig | None = None, scen
             continue
         f = trace.patch_force[idx]
         c = in_contact[idx]
-        fr = free[idx]
         seg_others = []
         for which, arr in (("table", trace.table_force), ("phantom", trace.phantom_force)):
             for j, body in enumerate(trace.bodies):
@@ -272,8 +456,8 @@ def evaluate(trace: Trace, timeline, config: RehearsalConfig | None = None, scen
                 if len(hit):
                     seg_others.append({"body": body, "with": which, "peak_force": float(a.max()),
                                        "first_t": float(trace.t[idx[hit[0]]]), "duration": float(len(hit) * dt)})
-        eq = err_q[idx][fr].max() if fr.any() else 0.0
-        ep = err_p[idx][fr].max() if fr.any() else 0.0
+        eq = err_q[idx].max()
+        ep = err_p[idx].max()
         tf = tau_frac[idx]
         jt = int(np.argmax(tf.max(axis=0)))
         rec = {
@@ -289,10 +473,15 @@ def evaluate(trace: Trace, timeline, config: RehearsalConfig | None = None, scen
             "peak_indentation": float(trace.indentation[idx].max()),
             "final_patch_force": float(f[-1]),
             "other_contacts": seg_others,
-            "tracking_joint_free": float(eq),
-            "tracking_patch_free": float(ep),
-            "tracking_joint_all": float(err_q[idx].max()),
-            "tracking_patch_all": float(err_p[idx].max()),
+            "contact_share": float(c.mean()),
+            "contact_mode_time": float(cm[idx].sum() * dt),
+            "peak_normal_command": float(trace.normal_command[idx].max()),
+            "saturated_time": float((trace.normal_command[idx] >= 0.999 * cfg.contact_force_saturation).sum() * dt),
+            "tracking_joint": float(eq),
+            "tracking_patch": float(ep),
+            "peak_yield": float(yield_[idx].max()),
+            "tracking_joint_raw": float(raw_q[idx].max()),
+            "tracking_patch_raw": float(raw_p[idx].max()),
             "peak_torque": np.abs(trace.tau[idx]).max(axis=0).tolist(),
             "peak_torque_fraction": float(tf.max()),
             "peak_torque_joint": jt + 1,
@@ -325,8 +514,9 @@ def evaluate(trace: Trace, timeline, config: RehearsalConfig | None = None, scen
     ok = eq <= cfg.tracking_joint and ep <= cfg.tracking_patch
     checks.append({"rule": "tracking", "value": max(eq / cfg.tracking_joint, ep / cfg.tracking_patch), "limit": 1.0,
                    "passed": bool(ok),
-                   "detail": f"tracking error outside contact {eq:.4f} rad (limit {cfg.tracking_joint:g}), contact point "
-                             f"{1000 * ep:.2f} mm (limit {1000 * cfg.tracking_patch:g} mm), worst in {where(tseg)}"})
+                   "detail": f"tracking error {eq:.4f} rad (limit {cfg.tracking_joint:g}), contact point "
+                             f"{1000 * ep:.2f} mm (limit {1000 * cfg.tracking_patch:g} mm; in contact mode without the "
+                             f"designed yield along the finger axis), worst in {where(tseg)}"})
     tf, tseg, tj, tv = worst_tau
     checks.append({"rule": "torque", "value": tf, "limit": cfg.torque_fraction, "passed": tf <= cfg.torque_fraction,
                    "detail": f"peak torque {tv:.2f} Nm on joint {tj} = {100 * tf:.0f} % of its limit "
