@@ -5,9 +5,11 @@
 ``tiny_rgb_dir``  8 RTP-RGB samples (phantom on a base plate, target its corner)
 ``lab_zoo_key``   (autouse) a test lab's Ed25519 key: trusted through ``DEEPMP_EDGE_ZOO_KEY``, and
                   ``DEEPMP_EDGE_ZOO_SIGNING_KEY`` makes ``export`` sign the zoos tests build with it
+``scene``         the synthetic dome on the table (:func:`helpers.dome_scene`), per module
 
-Each is a read-only directory in pytest's session temp folder (seed 0): copy it before
-modifying anything.
+The dataset directories are read-only, in pytest's session temp folder (seed 0): copy one before
+modifying anything. Shared plain helpers (the repository root, scene builders) are the module
+``tests/helpers.py``, importable from every folder under ``tests/``.
 """
 
 from __future__ import annotations
@@ -53,3 +55,11 @@ def lab_zoo_key(tmp_path_factory: pytest.TempPathFactory):
     mp.setenv(SIGNING_KEY_ENV, str(key))
     yield key
     mp.undo()
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """The synthetic dome on the table at z = 0 (:func:`helpers.dome_scene`); a module may define its own."""
+    from helpers import dome_scene
+
+    return dome_scene()

@@ -18,6 +18,7 @@ from typer.testing import CliRunner
 
 import deepmp_edge
 from deepmp_edge.cli import app
+from helpers import README
 from deepmp_edge.core.errors import DeepMPError, InputError, Refusal
 
 runner = CliRunner()
@@ -141,7 +142,7 @@ def test_plan_and_verify_plan_help_and_readme_synopsis_match_their_options(name)
     for p in cmd.params:
         if getattr(p, "help", None) is not None or p.param_type_name == "option":
             assert p.help and len(p.help) > 10, f"{name} {p.opts[0]}: no help"
-    block = (Path(__file__).resolve().parent.parent / "README.md").read_text().split("## The command line", 1)[1]
+    block = README.read_text().split("## The command line", 1)[1]
     block = block.split("```", 2)[1]
     mine = [c for c in block.split("deepmp-edge ")[1:] if c.startswith(name + " ")]
     assert mine, f"README synopsis lacks {name}"

@@ -4,7 +4,6 @@ each command's help, and the README synopsis naming only options the commands ha
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import click
 import pytest
@@ -12,6 +11,7 @@ import typer.main
 from typer.testing import CliRunner
 
 from deepmp_edge.cli import app
+from helpers import README
 
 COMMANDS = [
     ("export",), ("verify",), ("view",),
@@ -19,7 +19,6 @@ COMMANDS = [
     ("dataset", "generate"), ("dataset", "check"), ("dataset", "show"),
     ("bench", "accuracy"), ("bench", "latency"),
 ]
-README = Path(__file__).resolve().parent.parent / "README.md"
 
 
 def _command(path: tuple[str, ...]) -> click.Command:

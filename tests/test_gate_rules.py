@@ -34,18 +34,12 @@ import pytest
 
 from deepmp_edge.core import promp
 from deepmp_edge.core.robot import HOME, load_panda
-from deepmp_edge.safety import SafetyConfig, Scene, make_safe, write_plan
+from deepmp_edge.safety import SafetyConfig, make_safe, write_plan
 from deepmp_edge.safety.gate import LOOSER_IF_LARGER, LOOSER_IF_SMALLER, gate_plan_file
-from deepmp_edge.sim.dome import contact_pose, dome_mesh, reach
+from deepmp_edge.sim.dome import contact_pose, reach
 
 SAFETY = SafetyConfig()
 LIM = load_panda().limits
-
-
-@pytest.fixture(scope="module")
-def scene() -> Scene:
-    v, f = dome_mesh()
-    return Scene(0.0, v, f)
 
 
 @pytest.fixture(scope="module")

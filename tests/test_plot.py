@@ -17,8 +17,7 @@ from deepmp_edge.core.camera import D435I, camera_extrinsics
 from deepmp_edge.core.robot import HOME, forward_kinematics, load_panda
 from deepmp_edge.planning.plot import plan_series, plot_plan, project_path
 from deepmp_edge.safety.config import SafetyConfig
-from deepmp_edge.safety.scene import Scene
-from deepmp_edge.sim.dome import contact_pose, dome_mesh
+from deepmp_edge.sim.dome import contact_pose
 
 PRESS = 0.002
 
@@ -33,12 +32,6 @@ def _segment(q0: np.ndarray, q1: np.ndarray, duration: float = 2.0, task: str = 
     safe = SimpleNamespace(t=t, q=q0 + s[:, None] * dq, qd=sd[:, None] * dq, qdd=sdd[:, None] * dq,
                            report=SimpleNamespace(passed=True))
     return SimpleNamespace(task=task, model_id="test-model", safe=safe, duration=float(t[-1]), goal=goal)
-
-
-@pytest.fixture(scope="module")
-def scene() -> Scene:
-    v, f = dome_mesh()
-    return Scene(table_height=0.0, phantom_vertices=v, phantom_faces=f)
 
 
 @pytest.fixture(scope="module")

@@ -31,12 +31,6 @@ LIM = load_panda().limits
 
 
 @pytest.fixture(scope="module")
-def scene() -> Scene:
-    v, f = dome_mesh()
-    return Scene(0.0, v, f)
-
-
-@pytest.fixture(scope="module")
 def reach_weights() -> np.ndarray:
     return promp.trajectory_to_weights(reach(contact_pose(0.002)), CFG)
 

@@ -175,12 +175,6 @@ def verify_ok(plan: tuple, scene: Scene, task: str, start: np.ndarray, config: S
 
 
 @pytest.fixture(scope="module")
-def scene() -> Scene:
-    v, f = dome_mesh()
-    return Scene(0.0, v, f)
-
-
-@pytest.fixture(scope="module")
 def reach_w() -> np.ndarray:
     return promp.trajectory_to_weights(reach(contact_pose(0.002)), RTP)
 
