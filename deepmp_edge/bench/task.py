@@ -28,18 +28,75 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TaskOptions", "run_task", "task_markdown", "bootstrap_ci"]
+from deepmp_edge.core.camera import D435I, camera_extrinsics
+from deepmp_edge.core.errors import Refusal
+from deepmp_edge.core.robot import forward_kinematics
+from deepmp_edge.planning.exam import plan_exam
+from deepmp_edge.planning.planner import Planner
+# the generator's own scene draws (per task, with its in-view check), so the benchmark's scenes
+# are the training domain's by construction
+from deepmp_edge.sim.demonstrations import RTP_REGIONS, WPP_CONFIGURATIONS
+from deepmp_edge.sim.domain import DOMAINS, dataset_calibration
+from deepmp_edge.sim.generate import _rtp_scene, _wpp_scene
+from deepmp_edge.sim.phantom import Phantom, surface_height
+from deepmp_edge.sim.render import render, render_scene
+from deepmp_edge.sim.truth import CONTACT_RANGE, true_contact_target, true_depth, wedge_truth
+
+__all__ = ["TaskOptions", "DOMAIN_NAMES", "draw_task_scene", "run_task", "task_markdown", "bootstrap_ci"]
 
 
 @dataclass(frozen=True)
 class TaskOptions:
-    """Benchmark size: ``rtp`` reach scenes and ``exams`` full examinations, from ``seed``."""
+    """Benchmark size: ``rtp`` reach scenes and ``exams`` full examinations, from ``seed``.
+
+    ``domain``: 'train' draws every scene from generator 2's training domain (phantom shape and
+    looks, camera jitter, lens, D435i depth artefacts, gripper, shadows, distractors: what a
+    model was trained on, never these scenes), 'shift' from the held-out domain (parameters
+    outside the training ranges, a systematic calibration error), 'nominal' the default
+    phantom under the nominal camera (the first benchmark's scenes).
+    """
 
     seed: int = 2026
     rtp: int = 40
     exams: int = 10
     model: str = "cnn_residual"
     threads: int = 1
+    domain: str = "train"
+
+
+DOMAIN_NAMES = ("train", "shift", "nominal")
+
+
+def _nominal_scene(rng: np.random.Generator, exam: bool):
+    """The default phantom under the nominal camera: for an exam one of the WPP configurations
+    I-IV moved up to 15 mm and turned up to 0.15 rad, for a reach anywhere in regions A-D."""
+    if exam:
+        x, y, yaw = list(WPP_CONFIGURATIONS.values())[int(rng.integers(0, 4))]
+        ph = Phantom(x + rng.uniform(-0.015, 0.015), y + rng.uniform(-0.015, 0.015), yaw + rng.uniform(-0.15, 0.15))
+    else:
+        reg = RTP_REGIONS["ABCD"[int(rng.integers(0, 4))]]
+        r, a = reg.radius * np.sqrt(rng.random()), rng.uniform(0.0, 2 * np.pi)
+        ph = Phantom(reg.centre[0] + r * np.cos(a), reg.centre[1] + r * np.sin(a), rng.uniform(-np.pi, np.pi))
+    rgb, depth = render_scene(ph, rng)
+    return ph, rgb, depth
+
+
+def draw_task_scene(rng: np.random.Generator, domain: str, exam: bool, calibration=None):
+    """One fresh scene: (true phantom, rgb (H, W, 3) uint8, depth (H, W) float32 metres).
+
+    Reach scenes put the phantom anywhere in the RTP regions A-D at any yaw (the RTP models'
+    domain), exam scenes at one of the WPP configurations I-IV with the dataset's pose jitter
+    (the WPP models were trained on those four poses only). The planner is given the nominal
+    (calibrated) camera; the frame is rendered from the drawn true pose.
+    """
+    if domain == "nominal":
+        return _nominal_scene(rng, exam)
+    dom = DOMAINS[domain]
+    ext = camera_extrinsics()
+    sd = (_wpp_scene(rng, "I II III IV".split()[int(rng.integers(0, 4))], dom, ext, calibration) if exam
+          else _rtp_scene(rng, "ABCD"[int(rng.integers(0, 4))], dom, ext, calibration))
+    out = render(sd.phantom, rng, D435I, sd.true_extrinsics, list(sd.distractors), sd.style)
+    return sd.phantom, out.rgb, out.depth
 
 
 def bootstrap_ci(values: np.ndarray, stat, n: int = 2000, seed: int = 0) -> tuple[float, float, float]:
@@ -52,45 +109,17 @@ def bootstrap_ci(values: np.ndarray, stat, n: int = 2000, seed: int = 0) -> tupl
     return float(stat(v)), float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))
 
 
-def _exam_scene(rng: np.random.Generator):
-    """A scene of the WPP models' domain: one of the dataset's configurations I-IV, moved up to
-    15 mm and turned up to 0.15 rad, freshly rendered (noise, lighting)."""
-    from deepmp_edge.sim.demonstrations import WPP_CONFIGURATIONS
-    from deepmp_edge.sim.phantom import Phantom
-    from deepmp_edge.sim.render import render_scene
-
-    x, y, yaw = list(WPP_CONFIGURATIONS.values())[int(rng.integers(0, 4))]
-    ph = Phantom(x + rng.uniform(-0.015, 0.015), y + rng.uniform(-0.015, 0.015), yaw + rng.uniform(-0.15, 0.15))
-    rgb, depth = render_scene(ph, rng)
-    return ph, rgb, depth
-
-
-def _scene(rng: np.random.Generator):
-    from deepmp_edge.sim.demonstrations import RTP_REGIONS
-    from deepmp_edge.sim.phantom import Phantom
-    from deepmp_edge.sim.render import render_scene
-
-    reg = RTP_REGIONS["ABCD"[int(rng.integers(0, 4))]]
-    r, a = reg.radius * np.sqrt(rng.random()), rng.uniform(0.0, 2 * np.pi)
-    ph = Phantom(reg.centre[0] + r * np.cos(a), reg.centre[1] + r * np.sin(a), rng.uniform(-np.pi, np.pi))
-    rgb, depth = render_scene(ph, rng)
-    return ph, rgb, depth
-
-
 def run_task(opts: TaskOptions, log=print) -> dict:
     """Run the benchmark; returns a JSON-able dict (see the module docstring)."""
-    from deepmp_edge.core.errors import Refusal
-    from deepmp_edge.planning.exam import plan_exam
-    from deepmp_edge.planning.planner import Planner
-    from deepmp_edge.sim.phantom import surface_height
-    from deepmp_edge.sim.truth import CONTACT_RANGE, true_contact_target, true_depth, wedge_truth
-
+    if opts.domain not in DOMAIN_NAMES:
+        raise ValueError(f"domain: expected one of {', '.join(DOMAIN_NAMES)}, got {opts.domain!r}")
     planner = Planner(model=opts.model, threads=opts.threads)
     ind = planner.config.indentation
     rng = np.random.default_rng(opts.seed)
+    calib = None if opts.domain == "nominal" else dataset_calibration(opts.seed, DOMAINS[opts.domain])
     rtp = {"conditioned": [], "raw": [], "refused": [], "raw_refused": [], "in_contact": []}
     for i in range(opts.rtp):
-        ph, rgb, depth = _scene(rng)
+        ph, rgb, depth = draw_task_scene(rng, opts.domain, False, calib)
         goal = true_contact_target(ph, ph.nipple[:2], ind)
         for mode in ("conditioned", "raw"):
             try:
@@ -104,7 +133,7 @@ def run_task(opts: TaskOptions, log=print) -> dict:
         log(f"rtp {i + 1}/{opts.rtp}: conditioned {len(rtp['conditioned'])} ok, raw {len(rtp['raw'])} ok")
     wedges, exams = [], []
     for i in range(opts.exams):
-        ph, rgb, depth = _exam_scene(rng)
+        ph, rgb, depth = draw_task_scene(rng, opts.domain, True, calib)
         t0 = time.perf_counter()
         try:
             exam = plan_exam(planner, rgb, depth, allow_partial=True)
@@ -120,8 +149,6 @@ def run_task(opts: TaskOptions, log=print) -> dict:
             wedges.append(m)
         wedges += [{"accepted": False, "reason": s["reason"][:200]} for s in exam.skipped]
         # true coverage: the true skin within 10 mm of the wedges' contact points
-        from deepmp_edge.core.robot import forward_kinematics
-
         pts = np.concatenate([forward_kinematics(w.safe.q[::20])[0][:, :2] for w in exam.wedges]) if exam.wedges else np.zeros((0, 2))
         gx, gy = np.meshgrid(np.arange(ph.x - 0.12, ph.x + 0.12, 0.003), np.arange(ph.y - 0.12, ph.y + 0.12, 0.003))
         xy = np.column_stack([gx.ravel(), gy.ravel()])
@@ -181,7 +208,8 @@ def task_markdown(res: dict, machine: str = "") -> str:
     lines = [
         "# Task success on unseen scenes (`deepmp-edge bench task`)",
         "",
-        f"Model `{o['model']}`, seed {o['seed']} (scenes never used in development), {o['rtp']} reach scenes and "
+        f"Model `{o['model']}`, seed {o['seed']} (scenes never used in development), domain `{o.get('domain', 'nominal')}`, "
+        f"{o['rtp']} reach scenes and "
         f"{o['exams']} exams; measured against the simulator's true phantom, not the planner's depth. Values are "
         "`estimate [95% bootstrap CI]`." + (f" Machine: {machine}." if machine else ""),
         "",

@@ -122,6 +122,7 @@ def task(
     rtp: int = typer.Option(40, "--rtp", min=1, help="Reach scenes (default 40)."),
     exams: int = typer.Option(10, "--exams", min=0, help="Full examinations (default 10)."),
     model: str = typer.Option("cnn_residual", "--model", help="Zoo model (default cnn_residual)."),
+    domain: str = typer.Option("train", "--domain", help="Scenes: train (generator 2's training domain: phantom shapes and looks, camera jitter, depth artefacts, clutter), shift (the held-out domain) or nominal (the default phantom, nominal camera)."),
 ) -> None:
     """Task success on unseen scenes: does a safe plan reach the nipple and palpate each wedge?
 
@@ -132,9 +133,11 @@ def task(
     Example: deepmp-edge bench task --rtp 40 --exams 10 --seed 2026
     """
     from deepmp_edge.bench.machine import describe
-    from deepmp_edge.bench.task import TaskOptions, run_task, task_markdown
+    from deepmp_edge.bench.task import DOMAIN_NAMES, TaskOptions, run_task, task_markdown
 
-    opts = TaskOptions(seed=seed, rtp=6 if quick else rtp, exams=1 if quick else exams, model=model)
+    if domain not in DOMAIN_NAMES:
+        raise fail(f"--domain: expected one of {', '.join(DOMAIN_NAMES)}, got {domain!r}", EXIT_BAD_INPUT)
+    opts = TaskOptions(seed=seed, rtp=6 if quick else rtp, exams=1 if quick else exams, model=model, domain=domain)
     with _zoo_errors():
         res = run_task(opts, log=_log)
     machine = describe(measure_peak=False)

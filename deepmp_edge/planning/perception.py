@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepmp_edge.core.camera import depth_to_points, Intrinsics, pixel_rays, transform_points
+from deepmp_edge.core.camera import depth_to_points, Intrinsics, pixel_rays, project, transform_points
 from deepmp_edge.core.preprocess import TARGET_COLOUR
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.planning.config import PlanningConfig
@@ -125,9 +125,19 @@ def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, t
 
 
 def detect_nipple(
-    rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0
+    rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0,
+    band: float = 0.001, radius: float = 0.002,
 ) -> Detection:
-    """Find the nipple: the darkest small blob among the highest pixels of the largest raised object.
+    """Find the nipple: the apex of the largest raised object (the nipple's bump on the dome's top).
+
+    The phantom lies on its back, so its nipple is its highest point; the depth gives that to
+    about a millimetre, where the areola's colour does not: shading and the light's direction
+    pull the darkest pixels 4-6 mm (p50) towards the shadowed side, and one phantom in ten (the
+    training domain's one-colour silicone) has no areola. Position: the median base-frame x, y of
+    the object's points within ``band`` of its (median-filtered) top, its height the median of
+    the raw points within ``radius`` of that (the scene's triangulated raster cuts the bump's top
+    by 1-2 mm). ``rgb`` is validated by the caller and kept for the signature's sake (and a
+    colour cue, should a phantom's nipple ever sit off its apex).
 
     Parameters
     ----------
@@ -137,37 +147,33 @@ def detect_nipple(
     Raises
     ------
     DetectionError
-        When nothing higher than :data:`OBJECT_HEIGHT` stands on the table.
+        When nothing higher than :data:`OBJECT_HEIGHT` stands on the table, or it is lower than 20 mm.
     """
     import cv2
 
-    h = height_map(depth, intr, extrinsics, table_height)
+    grid = base_grid(depth, intr, extrinsics)  # [H, W, 3]
+    h = grid[..., 2] - table_height
     h_filled = cv2.medianBlur(np.nan_to_num(h, nan=0.0).astype(np.float32), 5)
     mask = (h_filled > OBJECT_HEIGHT).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask)
     if n <= 1:
         raise DetectionError("no object stands on the table")
-    biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    obj = labels == biggest
+    obj = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     top = float(np.max(h_filled[obj]))
     if top < 0.02:
         raise DetectionError(f"the largest object is only {1000 * top:.0f} mm high: not a phantom")
-    # candidates: the upper part of the dome; nipple = darkest pixels there (grey level, blurred)
-    near_top = obj & (h_filled > top - 0.012)
-    grey = cv2.GaussianBlur(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32), (7, 7), 0)
-    vals = np.where(near_top, grey, np.inf)
-    thresh = np.percentile(grey[near_top], 5)
-    dark = near_top & (vals <= thresh)
-    v, u = np.nonzero(dark)
-    if len(u) == 0:
-        v, u = np.nonzero(near_top)
-    pix = np.array([np.median(u), np.median(v)])
-    # 3-D position: median of valid back-projected points in a small window
-    pts, uv = depth_to_points(depth, intr)
-    win = np.all(np.abs(uv - pix) <= 4, axis=1)
-    if not np.any(win):
+    # the apex: raw points of the object within ``band`` of the filtered top (a lone flying pixel
+    # above it does not survive the median filter that sets the top)
+    near = obj & np.isfinite(h) & (h >= top - band) & (h <= top + band)
+    if not np.any(near):
+        near = obj & (h_filled >= top - band)
+    xy = np.median(grid[near][:, :2], axis=0)
+    pts = grid[obj & np.isfinite(h)]
+    close = np.linalg.norm(pts[:, :2] - xy, axis=1) <= radius
+    if not np.any(close):
         raise DetectionError("no valid depth at the detected nipple")
-    pos = np.median(transform_points(extrinsics, pts[win]), axis=0)
+    pos = np.array([xy[0], xy[1], float(np.median(pts[close, 2]))])
+    pix = project(transform_points(np.linalg.inv(extrinsics), pos[None]), intr)[0]
     return Detection(pixel=pix, position=pos)
 
 
