@@ -13,7 +13,10 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
+    from deepmp_edge.cli.bench import bench_app
+
     app.command("rehearse")(rehearse_cmd)
+    bench_app.command("rehearsal")(bench_rehearsal_cmd)
 
 
 def _lines(report) -> list[str]:
@@ -81,3 +84,33 @@ def rehearse_cmd(
         for line in _lines(report):
             typer.echo(line)
     report.raise_if_failed()
+
+
+def bench_rehearsal_cmd(
+    seed: int = typer.Option(41017, "--seed", help="Seed of the fresh exam scenes (default 41017; never a development seed)."),
+    exams: int = typer.Option(20, "--exams", min=1, help="Exam scenes (default 20)."),
+    shift: float = typer.Option(0.0, "--shift", help="Also sweep with every skin offset shifted by this many mm (a deeper planned indentation)."),
+    threads: int = typer.Option(2, "--threads", min=1, help="Sweep cases simulated in parallel (default 2)."),
+    workdir: Path = typer.Option(Path("out/rehearsal-bench"), "--workdir", help="Where the plan files and depth images are kept."),
+    out: Path = typer.Option(Path("benchmarks/results"), "--out", help="Results folder for rehearsal.md and rehearsal.json."),
+) -> None:
+    """The robustness sweep on held-out exams: worst patch force per exam and case, pass share (Wilson 95 % CI), rehearsal time.
+
+    Example: deepmp-edge bench rehearsal --exams 20 --seed 41017 --shift 5
+
+    Needs the 'sim' extra (mujoco). Exit codes: 0 ok; 2 bad input or mujoco not installed.
+    """  # noqa: E501
+    from deepmp_edge.bench.machine import describe
+    from deepmp_edge.bench.tables import write_results
+    from deepmp_edge.rehearsal.heldout import HeldoutOptions, heldout_markdown, run_heldout
+    from deepmp_edge.rehearsal.model import require_mujoco
+
+    require_mujoco()
+    opts = HeldoutOptions(seed=seed, exams=exams, threads=threads, shift=shift / 1000.0, workdir=str(workdir))
+    res = run_heldout(opts, log=lambda m: typer.echo(m, err=True))
+    machine = describe(measure_peak=False)
+    res["machine"] = machine
+    md = heldout_markdown(res, f"{machine.get('cpu', '')}, {machine.get('usable_cores', '?')} usable cores")
+    typer.echo(md)
+    paths = write_results(out, "rehearsal", md, res)
+    typer.echo(f"wrote {paths[0]} and {paths[1]}", err=True)

@@ -209,6 +209,9 @@ def rehearse_plan(
             r.trace = None
         rows = [{"stiffness_factor": f, "skin_offset_m": o, "passed": r.passed,
                  "peak_patch_force": max(s["peak_patch_force"] for s in r.segments),
+                 "min_wedge_contact_share": min((s["contact_share"] for s in r.segments if s["task"] == "wpp"),
+                                                default=float("nan")),
+                 "saturated_time": sum(s["saturated_time"] for s in r.segments),
                  "failed": [c["rule"] for c in r.failed()], "detail": "; ".join(c["detail"] for c in r.failed())}
                 for (f, o), r in zip(cases, reps)]
         worst = max(rows, key=lambda r: r["peak_patch_force"])

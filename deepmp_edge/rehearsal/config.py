@@ -23,21 +23,38 @@ the curvature of the skin (which softens the contact at first touch); the sweep 
 
 Acceptance (:class:`RehearsalConfig`)
 -------------------------------------
-* Patch force: ISO/TS 15066 (Annex A) allows 140 N quasi-static on the chest; that is a ceiling for
-  a pain threshold of adults, not a palpation target. Clinical and robotic palpation forces
-  reported in the literature are a few newtons. The limit, 15 N, is about a tenth of the ISO
-  ceiling and a few times the palpation forces, so a plan that presses like a palpating hand
-  passes while one that presses several times harder than intended is refused.
+* Patch force (the magnitude of the net contact force of the skin on the tactile finger, normal
+  and friction): at most ``rehearsal_force_limit`` = 15 N in every sweep case. ISO/TS 15066:2016
+  (Annex A, Table A.2) allows 140 N quasi-static (280 N transient) on the chest: a ceiling for the
+  pain onset of adults, not a palpation target. In a sensor-enabled study of clinical breast
+  examination, 553 physicians who palpated with less than about 10 N found the superficial masses
+  of the models and missed the deep ones (Laufer, Cohen, Kwan et al., "Sensor technology in
+  assessments of clinical skill", N Engl J Med 372:784-786, 2015): 10 N is firm clinical
+  palpation. The robot palpates a silicone phantom's surface with a tactile patch, so the
+  controller clips its push along the finger axis at 10 N (``contact_force_saturation``) and the
+  rule allows 15 N, 1.5 times firm clinical palpation and about a tenth of the ISO ceiling: the
+  margin above the clip covers friction (up to 1.12 times the normal force at mu = 0.5) and
+  transients; a plan that hits the skin at speed, or a controller stiffer than recorded, exceeds it.
+* Contact controller (``contact_normal_stiffness`` 600 N/m, ``contact_normal_damping`` 50 N s/m,
+  see :mod:`deepmp_edge.rehearsal.model`): 600 N/m lies between franka_ros' Cartesian impedance
+  example (200 N/m, at most 400; ``compliance_param.cfg``) and libfranka's default Cartesian
+  stiffness (3000 N/m). In series with the silicone (Ecoflex 00-30: 2.25 N/mm, x0.5..x2) it gives
+  470 N/m (375-530 N/m): the planner's 3 mm indentation presses about 1.4 N statically, and a
+  skin 3 mm higher than the depth adds at most 1.8 N; the clip bounds anything larger. The damping
+  is 0.7 of critical for 2 kg, the arm's apparent mass along the finger axis at the exam postures.
 * No contact on any link other than the tactile finger (patch and left finger), and no contact of
   the tactile finger with the table.
-* Tracking: the Franka-like joint impedance (gains of franka_ros' ``joint_impedance_example``,
-  no inertia feed-forward, so it lags in free motion) follows the 1 kHz plan within
-  ``tracking_joint`` = 0.03 rad on every joint and ``tracking_patch`` = 10 mm at the contact
-  point, measured outside contact (in contact the skin holds the patch back by design: that
-  deflection is what produces the force). The planner's reach, retimed to the safety stage's
-  0.25 m/s free-motion cap, lags by at most 0.008 rad / 6 mm (measured on simulated scenes), so
-  the bound leaves room for a plan that is fast but feasible and refuses one the controller
-  cannot follow.
+* Tracking: the joint impedance follows the 1 kHz plan within ``tracking_joint`` = 0.03 rad on
+  every joint and ``tracking_patch`` = 10 mm at the contact point. The planner's reach, retimed
+  to the safety stage's 0.25 m/s free-motion cap, lags by at most 0.008 rad / 6 mm (measured on
+  simulated scenes), so the bound leaves room for a plan that is fast but feasible and refuses one
+  the controller cannot follow. In contact mode the controller is meant to give way along the
+  finger axis (that is what bounds the force), so there the contact point's error is measured
+  without its yield (the finger short of the planned depth along its axis): going deeper than
+  planned, or off the planned path across the axis, still counts; the yield itself is reported
+  (``peak_yield``). Joint errors are judged in contact mode too, without their component along
+  the soft direction w (the yield): the deflection of the other directions by the contact force
+  (K^-1 J^T F) counts, because it moves the links off the geometry the safety stage verified.
 * Torque: no joint torque (controller plus gravity compensation) above ``torque_fraction`` of
   Franka's limits [87, 87, 87, 87, 12, 12, 12] Nm (docs/facts.md section 5); the simulated
   controller saturates at the limits themselves.

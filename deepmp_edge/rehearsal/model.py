@@ -1,4 +1,4 @@
-"""The MuJoCo scene of a rehearsal: table, the phantom from the depth image, the Panda.
+"""The MuJoCo scene of a rehearsal: table, the phantom from the depth image, the Panda and its controller.
 
 * Table: a plane at the scene's table height.
 * Phantom: a MuJoCo height field sampled from :meth:`deepmp_edge.safety.Scene.surface_height`
@@ -8,8 +8,7 @@
   does), every link gravity-compensated through its actuator (so compensation counts against
   the torque limits), a position-and-velocity joint impedance actuator per joint, no
   self-collision.
-* Tactile patch: the safety stage's patch box (:data:`deepmp_edge.safety.robot_geometry.PATCH_CENTRE`,
-  ``PATCH_HALF``) on the left finger, its outer face through the contact point
+* Tactile patch: a sphere of 10 mm radius on the left finger, its tip at the contact point
   (:data:`deepmp_edge.core.robot.TACTILE_OFFSET`), carried by a slide joint along the finger axis
   whose spring is the silicone under the patch.
 
@@ -20,10 +19,42 @@ sphere 1 mm deep makes 18-30 contacts whose summed depth is twice the displaced 
 from 4 mm on the count saturates at 50, so a soft height field gives a force that depends on
 the grid and the contact count, not on the silicone. The skin's compliance is therefore a
 linear spring K (:func:`deepmp_edge.rehearsal.config.patch_stiffness`, N/m) with damping
-K * ``damping_time`` in series with a stiff contact (solref timeconst 2 ms, solimp 0.95-0.99):
-the net contact force is K times the indentation whatever the number of contacts, the phantom
-keeps the exact raster geometry for every other link, and a skin offset or a stiffness factor
-changes the scene, not the solver. Beyond ``max_compression`` the skin bottoms out.
+K * ``damping_time`` in series with a stiff contact (solref timeconst 5 ms for the 50 g patch,
+2 ms for every other link; solimp 0.95-0.99): the net contact force is K times the indentation
+whatever the number of contacts, the phantom keeps the exact raster geometry for every other
+link, and a skin offset or a stiffness factor changes the scene, not the solver. Beyond
+``max_compression`` the skin bottoms out.
+
+The controller the robot runs (what a plan file's safety config records)
+------------------------------------------------------------------------
+*Free mode* (everywhere but near the skin): joint impedance with the gains of franka_ros'
+``joint_impedance_example_controller``, tau = Kp (q_d - q) + Kd (qd_d - qd), Franka's own gravity
+compensation, torques clipped at the joint limits.
+
+*Contact mode* (where the planned contact point is over the phantom and less than
+``contact_mode_distance`` above the depth's skin, i.e. the safety stage's slow approach zone): a
+hybrid position/force controller (Raibert and Craig, "Hybrid position/force control of
+manipulators", ASME J. Dyn. Syst. Meas. Control 103:126-133, 1981) written as an impedance
+(Hogan, "Impedance control", ASME JDSMC 107:1-24, 1985). Every direction but one is held by the
+same joint impedance; the one direction w in joint space that moves the contact point along the
+finger axis and nothing else (w = K^-1 J^T (J K^-1 J^T)^-1 u, u the finger axis, J the tactile
+frame's Jacobian) has its stiffness and damping removed (K - c c^T, D - e e^T with c = K w /
+sqrt(w^T K w), e likewise: two rank-one terms) and is driven instead by a spring along the finger
+axis, stiffness ``contact_normal_stiffness``, damping ``contact_normal_damping``, its force clipped
+at ``contact_force_saturation``, plus the planned motion's inverse dynamics M(q_d) qdd_d + c(q_d,
+qd_d) fed forward (libfranka's ``Model::mass`` and ``Model::coriolis``). On the Panda this is a
+1 kHz torque controller (libfranka's torque interface, as franka_ros' cartesian_impedance_example
+runs), computing J, w, c, e every cycle; the finger axis is the skin normal within the planner's
+tilt (measured: at most 15 degrees on planned exams). In the rehearsal the axis spring is a site
+actuator pulling the tactile frame to a mocap frame at the planned one, the rank-one terms are
+two fixed tendons whose coefficients are updated every ``soften_update`` (20 ms) along the plan,
+and the feed-forward is added to the joint actuators; everything runs inside ``mujoco.rollout``.
+
+Why: the skin (stiffness K_s) and the controller's axis (k_n) are two springs in series, so a skin
+``o`` higher than the depth says changes the force by K_s k_n / (K_s + k_n) * o <= k_n * o, and the
+clip bounds it whatever o: the force no longer depends on the joint impedance's posture-dependent
+stiffness along the finger axis (1-6 kN/m on planned exams, which made a 3 mm skin error
+38 N in the x2 stiffness case).
 """
 
 from __future__ import annotations

@@ -168,18 +168,21 @@ def tactile_frames(sim: SimModel, q: np.ndarray, stride: int = FK_STRIDE):
     rows = np.arange(n)
     p = np.column_stack([np.interp(rows, idx, pos[:, j]) for j in range(3)])
     r = np.column_stack([np.interp(rows, idx, rot[:, j]) for j in range(9)]).reshape(n, 3, 3)
-    u, _, vt = np.linalg.svd(r)
-    return p, u @ vt
+    z = r[:, :, 2] / np.linalg.norm(r[:, :, 2], axis=1, keepdims=True)  # Gram-Schmidt from the finger axis
+    x = r[:, :, 0] - np.einsum("ti,ti->t", r[:, :, 0], z)[:, None] * z
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    return p, np.stack([x, np.cross(z, x), z], axis=2)
 
 
 def _quat(rot: np.ndarray) -> np.ndarray:
     """Unit quaternions (w, x, y, z), (T, 4), of rotation matrices (T, 3, 3)."""
-    import mujoco
-
-    out = np.empty((len(rot), 4))
-    for i, r in enumerate(rot):
-        mujoco.mju_mat2Quat(out[i], r.ravel())
-    return out
+    r = rot
+    w = np.sqrt(np.clip(1 + r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2], 0, None)) / 2
+    x = np.copysign(np.sqrt(np.clip(1 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2], 0, None)) / 2, r[:, 2, 1] - r[:, 1, 2])
+    y = np.copysign(np.sqrt(np.clip(1 - r[:, 0, 0] + r[:, 1, 1] - r[:, 2, 2], 0, None)) / 2, r[:, 0, 2] - r[:, 2, 0])
+    z = np.copysign(np.sqrt(np.clip(1 - r[:, 0, 0] - r[:, 1, 1] + r[:, 2, 2], 0, None)) / 2, r[:, 1, 0] - r[:, 0, 1])
+    qt = np.column_stack([w, x, y, z])
+    return qt / np.linalg.norm(qt, axis=1, keepdims=True)
 
 
 def contact_mode(scene, pos: np.ndarray, distance: float) -> np.ndarray:
@@ -208,20 +211,20 @@ def soft_directions(sim: SimModel, q: np.ndarray, cfg: RehearsalConfig) -> tuple
     d = mujoco.MjData(m)
     site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tactile_contact")
     jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-    kq, dq = np.asarray(cfg.kp, dtype=float), np.asarray(cfg.kd, dtype=float)
-    ws, ck, cd = np.empty((len(q), 7)), np.empty((len(q), 7)), np.empty((len(q), 7))
+    jac, u = np.zeros((len(q), 6, 7)), np.zeros((len(q), 6))
     for i, qi in enumerate(q):
         d.qpos[sim.arm_qpos] = qi
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_jacSite(m, d, jp, jr, site)
-        jac = np.vstack([jp, jr])[:, sim.arm_dof]
-        u = np.r_[d.site_xmat[site].reshape(3, 3)[:, 2], 0.0, 0.0, 0.0]
-        w = (jac.T @ np.linalg.solve((jac / kq) @ jac.T, u)) / kq
-        ck[i] = kq * w / np.sqrt(w @ (kq * w))
-        cd[i] = dq * w / np.sqrt(w @ (dq * w))
-        ws[i] = w / np.linalg.norm(w)
-    return ws, ck, cd
+        jac[i, :3], jac[i, 3:] = jp[:, sim.arm_dof], jr[:, sim.arm_dof]
+        u[i, :3] = d.site_xmat[site].reshape(3, 3)[:, 2]
+    kq, dq = np.asarray(cfg.kp, dtype=float), np.asarray(cfg.kd, dtype=float)
+    a = np.einsum("tij,j,tkj->tik", jac, 1.0 / kq, jac)  # J K^-1 J^T
+    w = np.einsum("tji,tj->ti", jac, np.linalg.solve(a, u[..., None])[..., 0]) / kq
+    ck = kq * w / np.sqrt(np.einsum("ti,ti->t", w, kq * w))[:, None]
+    cd = dq * w / np.sqrt(np.einsum("ti,ti->t", w, dq * w))[:, None]
+    return w / np.linalg.norm(w, axis=1, keepdims=True), ck, cd
 
 
 def feedforward(sim: SimModel, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, stride: int = FK_STRIDE) -> np.ndarray:
@@ -424,8 +427,8 @@ def evaluate(trace: Trace, timeline, config: RehearsalConfig | None = None, scen
     in_contact = trace.patch_force > thr
     # tracking: in contact mode the controller gives way along the finger axis by design (the
     # joint motion w, the soft direction): that part of the error is the yield, not a tracking
-    # error, as long as the finger is not deeper than planned; every other direction is held
-    # by the joint impedance and judged as in free motion
+    # error, as long as the finger is not deeper than planned; across the axis the contact point
+    # is judged as in free motion
     e_q = trace.q - trace.q_des
     w = trace.soft_direction
     err_q = np.abs(e_q - w * np.einsum("ti,ti->t", e_q, w)[:, None])
@@ -514,9 +517,10 @@ def evaluate(trace: Trace, timeline, config: RehearsalConfig | None = None, scen
     ok = eq <= cfg.tracking_joint and ep <= cfg.tracking_patch
     checks.append({"rule": "tracking", "value": max(eq / cfg.tracking_joint, ep / cfg.tracking_patch), "limit": 1.0,
                    "passed": bool(ok),
-                   "detail": f"tracking error {eq:.4f} rad (limit {cfg.tracking_joint:g}), contact point "
-                             f"{1000 * ep:.2f} mm (limit {1000 * cfg.tracking_patch:g} mm; in contact mode without the "
-                             f"designed yield along the finger axis), worst in {where(tseg)}"})
+                   "detail": f"tracking error {eq:.4f} rad (limit {cfg.tracking_joint:g}; in contact mode without "
+                             f"the designed yield), contact point {1000 * ep:.2f} mm (limit "
+                             f"{1000 * cfg.tracking_patch:g} mm; in contact mode without the designed yield along the "
+                             f"finger axis), worst in {where(tseg)}"})
     tf, tseg, tj, tv = worst_tau
     checks.append({"rule": "torque", "value": tf, "limit": cfg.torque_fraction, "passed": tf <= cfg.torque_fraction,
                    "detail": f"peak torque {tv:.2f} Nm on joint {tj} = {100 * tf:.0f} % of its limit "
