@@ -23,7 +23,7 @@ from deepmp_edge.core.camera import Intrinsics, depth_to_points, transform_point
 from deepmp_edge.core.validate import as_array
 from deepmp_edge.core.errors import InputError
 
-__all__ = ["Scene", "SceneConfig", "scene_from_depth", "SceneError"]
+__all__ = ["Scene", "SceneConfig", "scene_from_depth", "SceneError", "CameraCorrection", "level_camera"]
 
 #: Height-field cell size, metres.
 RASTER_RES = 0.003
@@ -49,6 +49,9 @@ class SceneConfig:
         The fitted table normal must be within this angle of the base z axis (else refused).
     seed : int
         Seed of the RANSAC table fit (the same frame gives the same scene).
+    level : bool
+        Correct the camera pose against the table first (:func:`level_camera`), as the planner
+        does, so a checker rebuilding the scene from the same depth gets the planner's scene.
     """
 
     stride: int = 6
@@ -56,6 +59,7 @@ class SceneConfig:
     max_edge: float = 0.03
     max_tilt_deg: float = 10.0
     seed: int = 0
+    level: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -240,6 +244,82 @@ def fill_holes(depth: np.ndarray, max_radius_px: int = 24) -> np.ndarray:
     return d
 
 
+@dataclass(frozen=True)
+class CameraCorrection:
+    """The camera pose corrected against the table it sees.
+
+    The robot stands on the table, so the table is the base frame's plane z = ``table_height``;
+    the wrist camera's pose at the home posture carries its calibration error and the arm's
+    repeatability (training domain: 0.2 deg per axis and 1 mm sd, 2-5 mm at the phantom). The
+    table seen through the calibrated pose is then tilted and offset: the rotation about the
+    camera's centre that levels it, and the vertical shift that puts it at ``table_height``,
+    remove the tilt part of the error (the part that moves points sideways most: 0.5 deg is 4.8
+    mm at 0.55 m). A turn about the vertical and a sideways shift of the camera cannot be seen in
+    a plane and stay.
+
+    Attributes
+    ----------
+    extrinsics : array (4, 4), the corrected camera pose in the base frame
+    tilt : float, rad, the rotation applied
+    offset : float, m, the vertical shift applied
+    inliers : int, table points the plane was fitted to
+    """
+
+    extrinsics: np.ndarray
+    tilt: float
+    offset: float
+    inliers: int
+
+    def to_dict(self) -> dict:
+        return {"tilt_deg": float(np.degrees(self.tilt)), "offset_mm": 1000 * float(self.offset),
+                "inliers": int(self.inliers)}
+
+
+def _rotation_onto_z(n: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3, 3) taking unit vector ``n`` onto +z (Rodrigues)."""
+    axis = np.cross(n, [0.0, 0.0, 1.0])
+    s, c = float(np.linalg.norm(axis)), float(np.clip(n[2], -1.0, 1.0))
+    if s < 1e-12:
+        return np.eye(3)
+    k = axis / s
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * kx + (1 - c) * kx @ kx
+
+
+def level_camera(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0,
+                     band: float = 0.02, tol: float = 0.003, iters: int = 4, stride: int = 4) -> CameraCorrection:
+    """Level the table seen through ``extrinsics`` (see :class:`CameraCorrection`).
+
+    The plane is fitted (total least squares) to the points within ``band`` of the table in the
+    calibrated pose, then refitted ``iters`` times to those within ``tol`` of the previous fit
+    (the phantom's flanks, boxes and flying pixels drop out).
+
+    Raises
+    ------
+    SceneError : fewer than 500 table points (no table in view)
+    """
+    cam, _ = depth_to_points(as_array("depth", depth, shape=(intr.height, intr.width)), intr, stride=stride)
+    p = transform_points(as_array("extrinsics", extrinsics, shape=(4, 4)), cam)
+    sel = np.abs(p[:, 2] - table_height) < band
+    n, c = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, table_height])
+    for _ in range(iters):
+        if sel.sum() < 500:
+            raise SceneError(f"depth: no table in view ({int(sel.sum())} points near the table plane)")
+        q = p[sel]
+        c = q.mean(axis=0)
+        n = np.linalg.svd(q - c, full_matrices=False)[2][2]
+        n = n if n[2] > 0 else -n
+        sel = np.abs((p - c) @ n) < tol
+    rot = _rotation_onto_z(n)
+    o = np.asarray(extrinsics, dtype=float)[:3, 3]
+    table_after = float(n @ (c - o) + o[2])  # the levelled table's height (rotation about o)
+    out = np.eye(4)
+    out[:3, :3] = rot @ np.asarray(extrinsics, dtype=float)[:3, :3]
+    out[:3, 3] = o - np.array([0.0, 0.0, table_after - table_height])
+    tilt = float(np.arccos(np.clip(n[2], -1.0, 1.0)))
+    return CameraCorrection(extrinsics=out, tilt=tilt, offset=table_height - table_after, inliers=int(sel.sum()))
+
+
 def scene_from_depth(
     depth: np.ndarray,
     intr: Intrinsics,
@@ -273,6 +353,8 @@ def scene_from_depth(
     stride, min_height, max_edge, max_tilt_deg = cfg.stride, cfg.min_height, cfg.max_edge, cfg.max_tilt_deg
     d = fill_holes(as_array("depth", depth, shape=(intr.height, intr.width)))
     t = as_array("extrinsics", extrinsics, shape=(4, 4))
+    if cfg.level:
+        t = level_camera(depth, intr, t).extrinsics
     pts_cam, uv = depth_to_points(d, intr, stride=1 if stride < 1 else int(stride))
     if len(pts_cam) < 100:
         raise SceneError(f"depth: only {len(pts_cam)} valid pixels, expected at least 100")

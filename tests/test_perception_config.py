@@ -66,4 +66,4 @@ def test_the_thresholds_are_recorded_with_the_planning_config():
     assert {"phantom_min_height", "phantom_max_height", "phantom_min_diameter", "phantom_max_diameter",
             "phantom_max_profile_ratio"} <= set(d)
     assert d["scene"] == SceneConfig().to_dict() == {"stride": 6, "min_height": 0.004, "max_edge": 0.03,
-                                                    "max_tilt_deg": 10.0, "seed": 0}
+                                                    "max_tilt_deg": 10.0, "seed": 0, "level": True}

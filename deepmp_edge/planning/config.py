@@ -80,6 +80,11 @@ class PlanningConfig:
     phantom_max_profile_ratio : float
         ... nor rounded: area above half its height over area above a tenth of it, about 0.4
         for a dome and 1 for a box, must not exceed this.
+    max_camera_tilt, max_camera_offset : float
+        rad, m. The camera pose is corrected against the table it sees
+        (:func:`deepmp_edge.safety.scene.level_camera`); a frame needing more is refused (the camera
+        needs recalibrating: the arm's repeatability and the mount's flex are tenths of a degree
+        and a millimetre).
     scene : SceneConfig
         How the collision scene is built from the depth (:func:`deepmp_edge.safety.scene_from_depth`).
     """
@@ -106,6 +111,8 @@ class PlanningConfig:
     phantom_min_diameter: float = 0.08
     phantom_max_diameter: float = 0.22
     phantom_max_profile_ratio: float = 0.7
+    max_camera_tilt: float = 0.05
+    max_camera_offset: float = 0.02
     scene: SceneConfig = SceneConfig()
 
     def to_dict(self) -> dict:

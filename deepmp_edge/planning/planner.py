@@ -20,6 +20,7 @@ Values flow through functions (no torch anywhere)::
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +49,7 @@ from deepmp_edge.planning.values import (
     SurfaceRefusal,
 )
 from deepmp_edge.planning.via_points import condition_rtp, condition_wpp, wedge_start_state
+from deepmp_edge.safety.scene import level_camera
 from deepmp_edge.safety.task import require, task_checks
 
 __all__ = [
@@ -63,18 +65,33 @@ TASKS = MODEL_TASKS
 def perceive(frame: Frame, config: PlanningConfig) -> Perception:
     """The frame's geometry (see :class:`Perception`).
 
+    First the camera pose is corrected against the table (:func:`deepmp_edge.safety.scene.level_camera`);
+    the corrected frame is the one every later step (and the plan) uses.
+
     Raises
     ------
-    DetectionError : no phantom-shaped object on the table, or no nipple; the image is
-        texture-free or disagrees with the depth (:mod:`deepmp_edge.planning.consistency`)
+    DetectionError : no table, or the camera is further off its calibration than
+        ``config.max_camera_tilt`` / ``max_camera_offset``; no phantom-shaped object on the
+        table, or no nipple; the image is texture-free or disagrees with the depth
+        (:mod:`deepmp_edge.planning.consistency`)
     """
+    cam = level_camera(frame.depth, frame.intrinsics, frame.extrinsics)
+    if cam.tilt > config.max_camera_tilt or abs(cam.offset) > config.max_camera_offset:
+        raise DetectionError(
+            f"camera: the table is {np.degrees(cam.tilt):.1f} deg and {1000 * cam.offset:+.0f} mm off the calibrated "
+            f"camera pose (at most {np.degrees(config.max_camera_tilt):.1f} deg and {1000 * config.max_camera_offset:.0f} mm"
+            f" are corrected): recalibrate the camera")
+    frame = replace(frame, extrinsics=cam.extrinsics)
     shape = check_phantom(frame.depth, frame.intrinsics, frame.extrinsics, config=config)
     check_frame_consistency(frame.image, frame.depth, frame.intrinsics, frame.extrinsics)  # image vs depth
-    scene = safety.scene_from_depth(frame.depth, frame.intrinsics, frame.extrinsics, config.scene)
+    scene = safety.scene_from_depth(frame.depth, frame.intrinsics, frame.extrinsics, replace(config.scene, level=False))
     nip = detect_nipple(frame.image, frame.depth, frame.intrinsics, frame.extrinsics)
-    contact = surface.skin_contact(scene, nip.position[None, :2], config.indentation, config.normal_span)
+    # the skin at the nipple is the detection's own height (the scene's raster cuts the bump's top)
+    normal = surface.skin_normal(scene, nip.position[None, :2], config.normal_span)
+    contact = surface.Contact(point=nip.position[None] - config.indentation * normal, normal=normal,
+                              skin=nip.position[None].copy())
     yaw = estimate_yaw(frame.depth, frame.intrinsics, frame.extrinsics)
-    return Perception(frame=frame, scene=scene, shape=shape, nipple=nip, nipple_contact=contact, yaw=yaw)
+    return Perception(frame=frame, scene=scene, shape=shape, nipple=nip, nipple_contact=contact, yaw=yaw, camera=cam)
 
 
 def wedge_goal(perception: Perception, path: int, end_height: float = WPP_END_HEIGHT) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +175,8 @@ def plan_prediction(
         weight_cov=plan_cov, promp=plan_cfg, raw_trajectory=pred.trajectory, ood_score=pred.ood_score,
         ood_threshold=pred.card.ood_threshold, target_pixel=pred.target_pixel,
         contact_end=forward_kinematics(safe.q[-1])[0], goal=goal, conditioning=steps,
-        planning=config.to_dict() | {"conditioning": bool(conditioning)},
+        planning=config.to_dict() | {"conditioning": bool(conditioning),
+                                     "camera_correction": None if perception.camera is None else perception.camera.to_dict()},
     )
 
 

@@ -16,6 +16,7 @@ from deepmp_edge.core.errors import Refusal
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.planning import surface
 from deepmp_edge.planning.perception import Detection, PhantomShape
+from deepmp_edge.safety.scene import CameraCorrection
 from deepmp_edge.safety.task import TaskGoal
 
 __all__ = ["OutOfDistribution", "ConditioningRefusal", "SurfaceRefusal", "Frame", "Perception", "ModelCard",
@@ -74,6 +75,8 @@ class Perception:
     nipple : Detection, the detected nipple (pixel, position on the depth)
     nipple_contact : surface.Contact (1 point), the nipple pressed into the measured skin
     yaw : float, rad, the phantom's major axis (half-turn ambiguity resolved towards +x)
+    camera : CameraCorrection or None, how the camera pose was corrected against the table
+        (``frame.extrinsics`` is the corrected pose)
     """
 
     frame: Frame
@@ -82,6 +85,7 @@ class Perception:
     nipple: Detection
     nipple_contact: surface.Contact
     yaw: float
+    camera: CameraCorrection | None = None
 
 
 @dataclass(frozen=True)
