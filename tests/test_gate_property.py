@@ -31,6 +31,14 @@ from deepmp_edge.sim.dome import DOME_CENTRE, DOME_HEIGHT, DOME_RADIUS, contact_
 
 DT = 1e-3
 CFG = SafetyConfig()
+
+
+def floats(lo: float, hi: float):
+    """``st.floats(lo, hi)`` without subnormals: an onnxruntime session created earlier in the same
+    process (a Planner in another test) sets flush-to-zero on this thread, and hypothesis then
+    refuses to draw them, so the suite's order would decide whether this test can run."""
+    return st.floats(lo, hi, allow_subnormal=False)
+
 EXAMPLES = int(os.environ.get("DEEPMP_FUZZ_EXAMPLES", "30"))
 
 
@@ -84,8 +92,8 @@ def independent_violations(t, q, qd, qdd, cfg=CFG) -> list[str]:
 @pytest.mark.slow
 @settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                    HealthCheck.too_slow])
-@given(vscale=st.floats(0.0, 3.0), ascale=st.floats(0.0, 3.0), joint=st.integers(0, 6),
-       bump=st.floats(-2.0, 2.0), start=st.integers(1, 3000), width=st.integers(1, 400))
+@given(vscale=floats(0.0, 3.0), ascale=floats(0.0, 3.0), joint=st.integers(0, 6),
+       bump=floats(-2.0, 2.0), start=st.integers(1, 3000), width=st.integers(1, 400))
 def test_written_derivative_rules_never_accept_inconsistent_or_excessive_values(base, vscale, ascale, joint, bump,
                                                                                 start, width):
     _, plan = base
@@ -127,23 +135,23 @@ def mutants(draw, plan):
     kind = draw(st.sampled_from(["none", "bump", "speed", "deeper", "written"]))
     n = len(q)
     if kind == "bump":
-        j, amp = draw(st.integers(0, 6)), draw(st.floats(-0.08, 0.08))
-        c, w = draw(st.integers(0, n - 1)), draw(st.floats(5.0, 600.0))
+        j, amp = draw(st.integers(0, 6)), draw(floats(-0.08, 0.08))
+        c, w = draw(st.integers(0, n - 1)), draw(floats(5.0, 600.0))
         q[:, j] += amp * np.exp(-(((np.arange(n) - c) / w) ** 2))
     elif kind == "speed":
-        s = draw(st.floats(1.0, 4.0))
+        s = draw(floats(1.0, 4.0))
         k = np.arange(int((n - 1) / s) + 1) * s
         q, qd, qdd = (np.stack([np.interp(k, np.arange(n), x[:, i]) for i in range(7)], axis=1) for x in (q, qd, qdd))
     elif kind == "deeper":
-        q = _deeper(q, draw(st.floats(0.0, 0.03)), draw(st.integers(50, 1500)))
+        q = _deeper(q, draw(floats(0.0, 0.03)), draw(st.integers(50, 1500)))
     if kind != "written" and kind != "none" and draw(st.booleans()):  # derivatives made consistent again
         qd = np.gradient(q, DT, axis=0)
         qdd = np.gradient(qd, DT, axis=0)
         qd[[0, -1]] = 0.0
         qdd[[0, -1]] = 0.0
     if kind == "written":
-        qd = qd * draw(st.floats(0.0, 12.0))
-        qdd = qdd * draw(st.floats(0.0, 12.0))
+        qd = qd * draw(floats(0.0, 12.0))
+        qdd = qdd * draw(floats(0.0, 12.0))
     t = np.arange(len(q)) * DT
     return kind, t, q, qd, qdd
 
