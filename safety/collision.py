@@ -43,23 +43,22 @@ from deepmp_edge.core.promp import ProMPConfig
 
 from deepmp_edge.safety.check_grid import check_grid
 from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.contact_rules import contact_rules
 from deepmp_edge.safety.mesh_tier import (
     _collide,
     _distance,
-    _far_bound,
     _fcl_phantom,
     _fcl_robot,
     _lowest,
     _place,
     _posed,
-    _transform,
     posed_vertices,
 )
 from deepmp_edge.safety.report import Check, CollisionRefusal, IndentationRefusal, SafetyReport
 from deepmp_edge.safety.robot_geometry import RobotGeometry, robot_geometry
 from deepmp_edge.safety.robot_geometry import joint_poses as _batched_joint_poses
 from deepmp_edge.safety.scene import Scene
-from deepmp_edge.safety.sphere_tier import SphereBounds, box_bounds, sphere_bounds
+from deepmp_edge.safety.sphere_tier import FullBounds, SphereBounds, TierOne, box_bounds, sphere_bounds
 from deepmp_edge.safety.spheres import SPHERE_MARGIN, sphere_model
 
 __all__ = ["CollisionResult", "CollisionStage", "StageOutcome", "SphereBounds", "box_bounds", "check_collisions",
@@ -67,9 +66,9 @@ __all__ = ["CollisionResult", "CollisionStage", "StageOutcome", "SphereBounds", 
 
 #: Links whose spheres come nearer than this get an fcl distance for the report.
 REPORT_DISTANCE_RANGE = 0.05
-#: Poses per link at which the report's phantom distance is measured with fcl (the nearest by
-#: tier one's bound), besides those tier two checks anyway.
-REPORT_DISTANCE_POSES = 1
+#: Extra inflations (m, largest first) tried before the clearance's own copy at a candidate pose:
+#: the first that does not collide proves the clearance along the next that much of travel.
+LADDER = (0.008, 0.004)
 
 
 @dataclass(frozen=True)
@@ -198,31 +197,27 @@ def _run_collision(weights, promp_config, scene, task, config, tiers) -> StageOu
         raise ValueError(f"tiers: expected 'spheres' or 'boxes', got {tiers!r}")
     geo = robot_geometry()
     model = sphere_model(geo)
-    phases, q, poses = check_grid(weights, promp_config, geo, scene, config)
+    phases, q, poses, travel = check_grid(weights, promp_config, geo, scene, config)
     groups = np.array(geo.groups)
-    ng, k_n = len(geo.names), len(phases)
+    k_n = len(phases)
     table_limit = np.where(groups == "arm", config.clearance_table, config.clearance_table_tool)
     clear_limit = np.where(groups == "tool", config.clearance_phantom_tool, config.clearance_phantom)
     clear_limit = np.where(groups == "tactile", 0.0, clear_limit)
     reach = max(REPORT_DISTANCE_RANGE, float(clear_limit.max()) + SPHERE_MARGIN)
-    if tiers == "spheres":
-        bounds = sphere_bounds(poses, scene, geo, model, table_limit + SPHERE_MARGIN,
-                               np.full(ng, reach), reach)
-    else:
-        bounds = box_bounds(poses, scene, geo)
+    tier = TierOne(poses, scene, geo, model) if tiers == "spheres" else FullBounds(box_bounds(poses, scene, geo))
     stats = {"table": 0, "phantom": 0, "self": 0, "poses": k_n}
     found = _Findings(phases)
     links = sorted(set(geo.links), key=geo.links.index)
 
-    _table_rule(found, geo, poses, scene, bounds.table, table_limit, links, stats)
+    _table_rule(found, geo, poses, scene, tier, table_limit, links, stats)
     contact_gap = np.full(k_n, np.inf)
     if scene.has_phantom:
-        _phantom_rule(found, geo, poses, scene, bounds.phantom, clear_limit, reach, links, config, stats)
-        contact_gap = _contact_rules(found, geo, poses, q, scene, bounds.phantom, task, config)
+        _phantom_rule(found, geo, poses, travel, scene, tier, clear_limit, reach, links, config, stats)
+        contact_gap = contact_rules(found, geo, poses, q, scene, tier, task, config)
     else:
         found.add("contact.phantom_present", 0.0, 1.0, True,
                   "no phantom in the scene: phantom and contact rules not checked")
-    _self_rule(found, geo, poses, bounds.self_pairs, config, stats)
+    _self_rule(found, geo, poses, tier.self_pairs(SPHERE_MARGIN), config, stats)
     found.add("collision.check_poses", k_n, 0, True,
               f"poses checked (no point moves more than {config.check_step * 1000:g} mm between two); "
               f"tier one ({tiers}) left {stats['table']} table, {stats['phantom']} phantom and "
@@ -242,26 +237,57 @@ def _run_collision(weights, promp_config, scene, task, config, tiers) -> StageOu
     return StageOutcome(result, checks, None)
 
 
-def _table_rule(found: _Findings, geo: RobotGeometry, poses: np.ndarray, scene: Scene, tb: np.ndarray,
+def _table_rule(found: _Findings, geo: RobotGeometry, poses: np.ndarray, scene: Scene, tier: TierOne,
                 table_limit: np.ndarray, links: list, stats: dict) -> None:
-    """Table clearance: exact from vertices wherever a sphere bound (tb, (K, G)) comes within the
-    clearance, and at the poses that decide the exact minimum (poses whose bound is below the
-    lowest exact height)."""
+    """Table clearance: exact from vertices wherever tier one's bound comes within the clearance
+    plus the margin, and at the poses that decide the exact minimum (branch and bound: a pose is
+    computed exactly while its bound is below the lowest exact height found; a ball bound is
+    refined to the spheres first)."""
     groups = np.array(geo.groups)
-    k_n, ng = tb.shape
-    table_clear = tb.copy()  # [K, G]: exact where computed, a lower bound elsewhere
-    exact = np.zeros((k_n, ng), dtype=bool)
+    k_n, ng = len(poses), len(geo.names)
+    table_clear = np.empty((k_n, ng))  # exact where computed, a lower bound elsewhere
     for g in range(ng):
         if groups[g] == "base":
+            table_clear[:, g] = np.inf
             continue
-        todo = tb[:, g] < table_limit[g] + SPHERE_MARGIN
-        todo[int(np.argmin(tb[:, g]))] = True
-        while todo.any():
-            ks = np.flatnonzero(todo)
-            table_clear[ks, g] = _lowest(geo, g, poses[ks]) - scene.table_height
-            exact[ks, g] = True
-            todo = ~exact[:, g] & (tb[:, g] < table_clear[exact[:, g], g].min())
-        stats["table"] += int(exact[:, g].sum())
+        tb = tier.table_ball(g)
+        sph = np.zeros(k_n, dtype=bool)
+        exact = np.zeros(k_n, dtype=bool)
+
+        def refine(ks: np.ndarray) -> None:
+            ks = ks[~sph[ks]]
+            if len(ks):
+                tb[ks] = tier.table_spheres(g, ks)
+                sph[ks] = True
+
+        def make_exact(ks: np.ndarray) -> None:
+            tb[ks] = _lowest(geo, g, poses[ks]) - scene.table_height
+            exact[ks] = True
+
+        thr = table_limit[g] + SPHERE_MARGIN
+        chunk = 16
+        refine(np.flatnonzero(tb < thr))
+        make_exact(np.flatnonzero(tb < thr))
+        while True:
+            best = tb[exact].min() if exact.any() else np.inf
+            ks = np.flatnonzero(~exact & (tb < best))
+            if not len(ks):
+                break
+            un = ks[~sph[ks]]
+            if exact.any():  # every pose whose bound is below the lowest exact height
+                if len(un):
+                    refine(un)
+                else:
+                    make_exact(ks)
+                continue
+            k = ks[int(np.argmin(tb[ks]))]  # none exact yet: the pose of the smallest bound
+            if sph[k]:
+                make_exact(np.array([k]))
+            else:  # refine the smallest ball bounds, twice as many each round
+                chunk = 2 * chunk
+                refine(un[np.argsort(tb[un], kind="stable")[:chunk]])
+        table_clear[:, g] = tb
+        stats["table"] += int(exact.sum())
     for link in links:
         gs = [g for g in range(ng) if geo.links[g] == link]
         if groups[gs[0]] == "base":
@@ -275,44 +301,111 @@ def _table_rule(found: _Findings, geo: RobotGeometry, poses: np.ndarray, scene: 
                                    f"(clearance {limit * 1000:.0f} mm) {found.where(k)}"))
 
 
-def _phantom_rule(found: _Findings, geo: RobotGeometry, poses: np.ndarray, scene: Scene, pbnd: np.ndarray,
-                  clear_limit: np.ndarray, reach: float, links: list, config: SafetyConfig, stats: dict) -> None:
-    """Phantom clearance of every non-tactile geometry: fcl where tier one's bound (pbnd, (K, G))
-    comes within the clearance plus the margin; the report's distance as the module says."""
+def _nearest(tier: TierOne, g: int, reach: float) -> tuple[int, float, np.ndarray]:
+    """The pose where geometry g's sphere bound to the phantom (up to ``reach``) is smallest
+    (first of equals), that bound, and the bound at every pose (K,) (ball level where the
+    spheres were not needed). Branch and bound: poses are refined to the spheres in order of
+    their ball bound while that is not above the smallest sphere bound found (and below
+    ``reach``: beyond it every bound is the far kind)."""
+    b = tier.phantom_ball(g, reach)
+    ref = np.zeros(len(b), dtype=bool)
+    chunk = 16
+    while True:
+        best = b[ref].min() if ref.any() else np.inf
+        ks = np.flatnonzero(~ref & (b <= best) & (b < reach))
+        if not len(ks):
+            break
+        if not ref.any():
+            chunk *= 2
+            ks = ks[np.argsort(b[ks], kind="stable")[:chunk]]
+        b[ks] = tier.phantom_spheres(g, ks, reach)
+        ref[ks] = True
+    k = int(np.argmin(b))
+    return k, float(b[k]), b
+
+
+def _far_value(tier: TierOne, geo: RobotGeometry, g: int, poses: np.ndarray, bound: np.ndarray, box: tuple,
+               reach: float) -> float:
+    """A lower bound of geometry g's smallest distance to the phantom over all poses, for a
+    geometry beyond ``reach`` (where every height-field bound is capped below the box gaps): min
+    over poses of the gap between g's posed-vertex box and the phantom's box ``box`` = (lo (3,),
+    hi (3,)), by branch and bound from the lower bounds ``bound`` (K,): poses in their order, in
+    growing chunks, while their bound is below the best value found (the sphere-set box gap
+    first, the vertices only where it is still below)."""
+    plo, phi_ = box
+    order = np.argsort(bound, kind="stable")
+    best, i, chunk = np.inf, 0, 32
+    while i < len(order) and bound[order[i]] < best:
+        ks = order[i:i + chunk]
+        i, chunk = i + chunk, 2 * chunk
+        ks = ks[bound[ks] < best]
+        s = np.maximum(tier.phantom_box(g, ks), bound[ks])
+        ks, s = ks[s < best], s[s < best]
+        if len(ks):
+            v = _posed(geo, g, poses[ks])  # [m, n, 3]
+            gap = np.maximum(np.maximum(plo - v.max(axis=1), v.min(axis=1) - phi_), 0.0).max(axis=1)
+            best = min(best, float(np.maximum(gap, s).min()))
+    return best
+
+
+def _phantom_rule(found: _Findings, geo: RobotGeometry, poses: np.ndarray, travel: np.ndarray, scene: Scene,
+                  tier: TierOne, clear_limit: np.ndarray, reach: float, links: list, config: SafetyConfig,
+                  stats: dict) -> None:
+    """Phantom clearance of every non-tactile geometry: fcl where tier one's bound, taken up to
+    the geometry's own clearance plus the margin (the footprint of the height-field bound is
+    that much around each sphere), comes within it; the report's distance as the module says
+    (the nearest pose by the bound up to ``reach``).
+
+    Along the candidates (in phase order) a clearance proven at one pose carries forward: a copy
+    inflated by the clearance plus ``d`` (``LADDER``) that does not collide proves the distance
+    at least clearance + d there, hence above the clearance at every later pose the curve
+    reaches with ``travel`` below d (no point moves farther); an fcl distance does the same with
+    its excess over the clearance. Those poses need no fcl call."""
     groups = np.array(geo.groups)
     ng = len(geo.names)
     plain, inflated = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
+    ladder = [(d, _fcl_robot(config.clearance_phantom + d, config.clearance_phantom_tool + d)[1]) for d in LADDER]
     phantom = _fcl_phantom(scene)
     pbox = scene.phantom_bounds
     per_geo_min = np.full(ng, np.inf)
     per_geo_first = np.full(ng, -1)
     for g in np.flatnonzero(groups != "tactile"):
         j = geo.joints[g]
-        cand = np.flatnonzero(pbnd[:, g] < clear_limit[g] + SPHERE_MARGIN)
+        thr = float(clear_limit[g]) + SPHERE_MARGIN
+        cand = np.flatnonzero(tier.phantom(g, thr) < thr)
         stats["phantom"] += len(cand)
         measured = set()
         if len(cand):
             # a vertex below the surface: the link is inside the phantom
             inside = scene.depth(_posed(geo, g, poses[cand]).reshape(-1, 3))
             inside = inside.reshape(len(cand), -1).max(axis=1) > 0
+            proven = -np.inf  # travel up to which the clearance is proven
             for k, ins in zip(cand, inside):
                 if ins:
                     per_geo_min[g], per_geo_first[g] = 0.0, k
                     break
-                if _collide(_place(inflated[g], poses[k, j]), phantom):
-                    d = _distance(_place(plain[g], poses[k, j]), phantom)
-                    measured.add(int(k))
-                    per_geo_min[g] = min(per_geo_min[g], d)
-                    if d < clear_limit[g]:
-                        per_geo_first[g] = k
+                if travel[k] < proven:
+                    continue
+                for extra, copies in ladder:
+                    if not _collide(_place(copies[g], poses[k, j]), phantom):
+                        proven = travel[k] + extra
                         break
+                else:
+                    if _collide(_place(inflated[g], poses[k, j]), phantom):
+                        d = _distance(_place(plain[g], poses[k, j]), phantom)
+                        measured.add(int(k))
+                        per_geo_min[g] = min(per_geo_min[g], d)
+                        if d < clear_limit[g]:
+                            per_geo_first[g] = k
+                            break
+                        proven = travel[k] + (d - clear_limit[g])
         if per_geo_first[g] < 0:
-            kb = int(np.argmin(pbnd[:, g]))
-            if pbnd[kb, g] < REPORT_DISTANCE_RANGE:  # near: fcl distance at the nearest pose
+            kb, nearest, bound = _nearest(tier, g, reach)
+            if nearest < REPORT_DISTANCE_RANGE:  # near: fcl distance at the nearest pose
                 if kb not in measured:
                     per_geo_min[g] = min(per_geo_min[g], _distance(_place(plain[g], poses[kb, j]), phantom))
             else:  # far: a lower bound, the smallest over poses of max(tier one, vertex-box gap)
-                per_geo_min[g] = min(per_geo_min[g], _far_bound(geo, g, poses, pbnd[:, g], pbox))
+                per_geo_min[g] = min(per_geo_min[g], _far_value(tier, geo, g, poses, bound, pbox, reach))
     for link in links:
         gs = [g for g in range(ng) if geo.links[g] == link and groups[g] != "tactile"]
         if not gs:
@@ -327,62 +420,6 @@ def _phantom_rule(found: _Findings, geo: RobotGeometry, poses: np.ndarray, scene
         if k is not None:
             found.refusals.append((CollisionRefusal, f"{link} comes within {value * 1000:.1f} mm of the phantom "
                                    f"(clearance {limit * 1000:.0f} mm) {found.where(k)}"))
-
-
-def _contact_rules(found: _Findings, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, scene: Scene,
-                   pbnd: np.ndarray, task: str, config: SafetyConfig) -> np.ndarray:
-    """The tactile finger's indentation and contact rules; returns the contact gap (K,)."""
-    groups = np.array(geo.groups)
-    k_n = len(poses)
-    plain, _ = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
-    phantom = _fcl_phantom(scene)
-    tg = np.flatnonzero(groups == "tactile")
-    local = np.concatenate([geo.vertices[g] for g in tg] + [geo.contact_point[None]])
-    if np.any(np.asarray(geo.joints)[tg] != 7):
-        raise RuntimeError("the tactile finger is expected on joint 7")
-    pts = _transform(poses[:, 7], local)  # [K, n_t + 1, 3], the contact point last
-    depth = scene.normal_depth(pts.reshape(-1, 3)).reshape(k_n, -1)  # along the skin's normal
-    deepest = depth.max(axis=1)
-    contact_gap = -deepest
-    where = found.where
-    k = _first(deepest > config.indentation_limit)
-    found.add("contact.indentation", deepest.max(), config.indentation_limit, k is None,
-              f"deepest tactile-finger point below the phantom surface (along its normal), m; {where(k)}")
-    if k is not None:
-        found.refusals.append((IndentationRefusal, f"tactile finger {deepest.max() * 1000:.1f} mm below the phantom "
-                               f"surface (limit {config.indentation_limit * 1000:.1f} mm) {where(k)}"))
-    cdepth = depth[:, -1]
-    if task in ("rtp", "transfer"):
-        # phase of the contact window: normalised joint-space arc length (time-law free, and
-        # what stage 6 recomputes from the 1 kHz samples); a transfer may also touch at its start
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
-        early = arc < (1.0 - config.rtp_contact_window) * arc[-1]
-        if task == "transfer":
-            early &= arc > config.rtp_contact_window * arc[-1]
-        touch = early & (deepest > 0)
-        for kk in np.flatnonzero(early & ~touch & (pbnd[:, tg].min(axis=1) <= SPHERE_MARGIN)):
-            if any(_collide(_place(plain[g], poses[kk, 7]), phantom) for g in tg):
-                touch[kk] = True
-                break
-        k = _first(touch)
-        early_depth = float(deepest[early].max()) if early.any() else -np.inf
-        found.add("contact.rtp_early_touch", early_depth, 0.0, k is None,
-                  f"deepest tactile point before {1 - config.rtp_contact_window:g} of the path (must not touch), m; "
-                  f"{where(k)}")
-        if k is not None:
-            found.refusals.append((IndentationRefusal, f"tactile finger touches the phantom outside the contact "
-                                   f"window ({config.rtp_contact_window:g} of the path) {where(k)}"))
-        found.add("contact.rtp_end_depth", cdepth[-1], config.indentation_limit, True,
-                  "contact-point depth at the end (info; > 0 = pressing), m")
-    else:
-        lift = -cdepth
-        k = _first(lift > config.wpp_max_lift)
-        found.add("contact.wpp_lift", lift.max(), config.wpp_max_lift, k is None,
-                  f"highest contact point above the surface along the path, m; {where(k)}")
-        if k is not None:
-            found.refusals.append((IndentationRefusal, f"contact point lifts {lift.max() * 1000:.1f} mm off the surface "
-                                   f"(limit {config.wpp_max_lift * 1000:.0f} mm) {where(k)}"))
-    return contact_gap
 
 
 def _self_rule(found: _Findings, geo: RobotGeometry, poses: np.ndarray, sb: np.ndarray, config: SafetyConfig,

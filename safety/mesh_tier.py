@@ -9,7 +9,6 @@ Where tier one (:mod:`deepmp_edge.safety.sphere_tier`) is not sure, stage 3
   out along their normals, boxes grown), built once and cached,
 - the phantom mesh as an fcl BVH (cached per scene), and placement, ``collide`` and
   ``distance`` wrappers,
-- :func:`_far_bound`: a lower bound of a geometry's distance to the phantom far from it.
 """
 
 from __future__ import annotations
@@ -59,30 +58,6 @@ def _vertices_by_joint(geo: RobotGeometry) -> tuple:
     return tuple((int(j), np.concatenate([geo.vertices[g] for g in np.flatnonzero(geo.joints == j)]))
                  for j in np.unique(geo.joints))
 
-
-
-def _far_bound(geo: RobotGeometry, g: int, poses: np.ndarray, bound: np.ndarray, box: tuple,
-               chunk: int = 32, max_chunks: int = 2) -> float:
-    """A lower bound of geometry g's smallest distance to the phantom over all poses, as tight as
-    the previous implementation's vertex-box gap where that decides it.
-
-    min over poses of max(bound, gap between g's posed-vertex box and the phantom's box), both
-    lower bounds of the distance; vertices are posed at the poses of smallest ``bound`` only, at
-    most ``chunk * max_chunks`` of them: the poses left out count with their ``bound``.
-    ``box`` is the phantom's (lo (3,), hi (3,)).
-    """
-    plo, phi_ = box
-    order = np.argsort(bound, kind="stable")
-    best = np.inf
-    for i in range(0, min(len(order), chunk * max_chunks), chunk):
-        ks = order[i:i + chunk]
-        if bound[ks[0]] >= best:
-            return best
-        v = _posed(geo, g, poses[ks])  # [m, n, 3]
-        gap = np.maximum(np.maximum(plo - v.max(axis=1), v.min(axis=1) - phi_), 0.0).max(axis=1)
-        best = min(best, float(np.maximum(gap, bound[ks]).min()))
-    rest = order[chunk * max_chunks:]
-    return min(best, float(bound[rest[0]])) if len(rest) else best
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:

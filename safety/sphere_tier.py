@@ -28,8 +28,8 @@ from deepmp_edge.safety.robot_geometry import RobotGeometry
 from deepmp_edge.safety.scene import RASTER_RES, Scene
 from deepmp_edge.safety.spheres import SPHERE_MARGIN, SphereModel
 
-__all__ = ["posed_centres", "HeightBound", "height_bound", "phantom_gap", "self_gap", "SphereBounds",
-           "sphere_bounds", "box_bounds"]
+__all__ = ["posed_centres", "HeightBound", "height_bound", "phantom_gap", "SphereBounds", "TierOne",
+           "FullBounds", "sphere_bounds", "box_bounds"]
 
 
 def posed_centres(centres: np.ndarray, joints: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -153,25 +153,6 @@ def phantom_gap(bound: HeightBound, centres: np.ndarray, radii: np.ndarray, reac
     return np.minimum(reach, c[:, 2] - r - h).reshape(shp)
 
 
-def self_gap(centres: np.ndarray, model: SphereModel, pairs: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Smallest sphere-sphere gap of geometry pairs ``pairs[cols]`` at poses ``rows``, shape (M,).
-
-    centres : array, shape (K, S, 3), posed sphere centres; rows, cols : arrays (M,)
-    A positive gap proves the two geometries do not touch at that pose.
-    """
-    out = np.full(len(rows), np.inf)
-    for p in np.unique(cols):
-        sel = np.flatnonzero(cols == p)
-        a, b = int(pairs[p, 0]), int(pairs[p, 1])
-        sa = slice(model.starts[a], model.starts[a] + model.counts[a])
-        sb = slice(model.starts[b], model.starts[b] + model.counts[b])
-        ca, cb = centres[rows[sel], sa], centres[rows[sel], sb]  # [m, na, 3], [m, nb, 3]
-        d = np.sqrt(((ca[:, :, None] - cb[:, None]) ** 2).sum(axis=3))
-        d -= model.radii[sa][None, :, None] + model.radii[sb][None, None, :]
-        out[sel] = d.reshape(len(sel), -1).min(axis=1)
-    return out
-
-
 @dataclass(frozen=True)
 class SphereBounds:
     """Tier one's lower bounds at K check poses (metres).
@@ -194,9 +175,151 @@ class SphereBounds:
     reach: float
 
 
+class TierOne:
+    """Tier one at K check poses, computed on demand, per geometry: one bounding ball first (all
+    poses, cheap), the geometry's spheres only at the poses where the ball is not enough.
+
+    Every value returned is a lower bound of the mesh measure it stands for (height of the
+    lowest point above the table, distance to the phantom up to the ``reach`` asked, gap of a
+    self-collision pair), so a rule the bound clears needs no mesh check.
+
+    Parameters
+    ----------
+    poses : array, shape (K, 8, 4, 4)
+    scene : Scene
+    geo : RobotGeometry
+    model : SphereModel
+    """
+
+    def __init__(self, poses: np.ndarray, scene: Scene, geo: RobotGeometry, model: SphereModel) -> None:
+        self.poses, self.scene, self.geo, self.model = poses, scene, geo, model
+        self.joints = np.asarray(geo.joints)
+        self.ball_centres = posed_centres(model.bound_centres, self.joints, poses)  # [K, G, 3]
+        self.ball_radii = model.bound_radii
+        self.hb = height_bound(scene) if scene.has_phantom else None
+        self.refined = 0  # (pose, geometry) pairs refined to spheres, for the report
+
+    def spheres(self, g: int, ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Geometry g's spheres at poses ``ks`` (m,): centres (m, n_g, 3), radii (n_g,)."""
+        s = slice(self.model.starts[g], self.model.starts[g] + self.model.counts[g])
+        m = self.poses[ks, self.joints[g], :3]  # [m, 3, 4]
+        c = (m[:, :, :3].reshape(-1, 3) @ self.model.centres[s].T).reshape(len(ks), 3, -1)
+        self.refined += len(ks)
+        return c.transpose(0, 2, 1) + m[:, None, :, 3], self.model.radii[s]
+
+    def table_ball(self, g: int) -> np.ndarray:
+        """Height of geometry g's bounding ball above the table, shape (K,)."""
+        return self.ball_centres[:, g, 2] - self.ball_radii[g] - self.scene.table_height
+
+    def table_spheres(self, g: int, ks: np.ndarray) -> np.ndarray:
+        """Height of geometry g's lowest sphere point above the table at poses ``ks``, shape (m,)."""
+        c, r = self.spheres(g, ks)
+        return (c[:, :, 2] - r).min(axis=1) - self.scene.table_height
+
+    def phantom_ball(self, g: int, reach: float) -> np.ndarray:
+        """Distance of geometry g's bounding ball to the phantom, valid up to ``reach``, (K,)
+        (+inf without a phantom): the larger of the height-field bound and the gap between the
+        ball's and the phantom's boxes."""
+        if self.hb is None:
+            return np.full(len(self.poses), np.inf)
+        c, r = self.ball_centres[:, g], self.ball_radii[g]
+        plo, phi_ = self.scene.phantom_bounds
+        out = np.maximum(np.maximum(plo - (c + r), (c - r) - phi_), 0.0).max(axis=1)
+        ks = np.flatnonzero(out < reach)  # elsewhere the box gap is the larger (the other <= reach)
+        if len(ks):
+            out[ks] = np.maximum(phantom_gap(self.hb, c[ks], r, reach), out[ks])
+        return out
+
+    def phantom_spheres(self, g: int, ks: np.ndarray, reach: float) -> np.ndarray:
+        """The same from geometry g's spheres at poses ``ks``, shape (m,)."""
+        if self.hb is None:
+            return np.full(len(ks), np.inf)
+        c, r = self.spheres(g, ks)
+        plo, phi_ = self.scene.phantom_bounds
+        lo, hi = (c - r[:, None]).min(axis=1), (c + r[:, None]).max(axis=1)  # [m, 3] sphere-set boxes
+        out = np.maximum(np.maximum(plo - hi, lo - phi_), 0.0).max(axis=1)
+        near = np.flatnonzero(out < reach)  # elsewhere the box gap is the larger
+        if len(near):
+            out[near] = np.maximum(phantom_gap(self.hb, c[near], r[None], reach).min(axis=1), out[near])
+        return out
+
+    def phantom_box(self, g: int, ks: np.ndarray) -> np.ndarray:
+        """Gap between geometry g's sphere-set box and the phantom's box at poses ``ks``, (m,)
+        (the far-field part of :meth:`phantom_spheres`, without the height field)."""
+        c, r = self.spheres(g, ks)
+        plo, phi_ = self.scene.phantom_bounds
+        lo, hi = (c - r[:, None]).min(axis=1), (c + r[:, None]).max(axis=1)
+        return np.maximum(np.maximum(plo - hi, lo - phi_), 0.0).max(axis=1)
+
+    def phantom(self, g: int, reach: float) -> np.ndarray:
+        """Geometry g's distance bound to the phantom up to ``reach`` at every pose, (K,): the
+        ball's, refined to the spheres where the ball comes within ``reach``."""
+        out = self.phantom_ball(g, reach)
+        ks = np.flatnonzero(out < reach)
+        if len(ks):
+            out[ks] = self.phantom_spheres(g, ks, reach)
+        return out
+
+    def self_pairs(self, margin: float) -> np.ndarray:
+        """Gap of every SRDF self-collision pair, shape (K, P): the balls' gap, the spheres'
+        where the balls come within ``margin``."""
+        pairs = self.geo.self_pairs
+        pa, pb = pairs[:, 0], pairs[:, 1]
+        bc, br = self.ball_centres, self.ball_radii
+        gap = np.sqrt(((bc[:, pa] - bc[:, pb]) ** 2).sum(axis=2)) - br[pa] - br[pb]  # [K, P]
+        for p in np.flatnonzero((gap < margin).any(axis=0)):
+            a, b = int(pa[p]), int(pb[p])
+            ks = np.flatnonzero(gap[:, p] < margin)
+            ca, ra = self.spheres(a, ks)
+            cb, rb = self.spheres(b, ks)
+            # cheap bounds first, each a lower bound of the sphere-sphere gap: each sphere set
+            # against the other's bounding ball, and the gap between the sphere sets' boxes
+            ga = (np.sqrt(((ca - bc[ks, b, None]) ** 2).sum(axis=2)) - ra).min(axis=1) - br[b]
+            gb = (np.sqrt(((cb - bc[ks, a, None]) ** 2).sum(axis=2)) - rb).min(axis=1) - br[a]
+            lo_a, hi_a = (ca - ra[:, None]).min(axis=1), (ca + ra[:, None]).max(axis=1)
+            lo_b, hi_b = (cb - rb[:, None]).min(axis=1), (cb + rb[:, None]).max(axis=1)
+            gbox = np.maximum(lo_a - hi_b, lo_b - hi_a).max(axis=1)
+            gap[ks, p] = np.maximum(np.maximum(ga, gb), gbox)
+            near = np.flatnonzero(gap[ks, p] < margin)
+            if len(near):
+                ca, cb = ca[near], cb[near]
+                d = np.sqrt(((ca[:, :, None] - cb[:, None]) ** 2).sum(axis=3)) - ra[None, :, None] - rb[None, None, :]
+                gap[ks[near], p] = d.reshape(len(near), -1).min(axis=1)
+        return gap
+
+
+class FullBounds:
+    """Bounds given as arrays (:class:`SphereBounds`) behind :class:`TierOne`'s interface: how
+    stage 3 runs the previous box filter (the benchmark's reference)."""
+
+    def __init__(self, bounds: SphereBounds) -> None:
+        self.bounds, self.refined = bounds, 0
+
+    def table_ball(self, g: int) -> np.ndarray:
+        return self.bounds.table[:, g].copy()
+
+    def table_spheres(self, g: int, ks: np.ndarray) -> np.ndarray:
+        return self.bounds.table[ks, g]
+
+    def phantom_ball(self, g: int, reach: float) -> np.ndarray:
+        return self.bounds.phantom[:, g].copy()
+
+    def phantom_spheres(self, g: int, ks: np.ndarray, reach: float) -> np.ndarray:
+        return self.bounds.phantom[ks, g]
+
+    def phantom_box(self, g: int, ks: np.ndarray) -> np.ndarray:
+        return self.bounds.phantom[ks, g]
+
+    def phantom(self, g: int, reach: float) -> np.ndarray:
+        return self.bounds.phantom[:, g].copy()
+
+    def self_pairs(self, margin: float) -> np.ndarray:
+        return self.bounds.self_pairs
+
+
 def sphere_bounds(poses: np.ndarray, scene: Scene, geo: RobotGeometry, model: SphereModel,
                   near_table: np.ndarray, near_phantom: np.ndarray, reach: float) -> SphereBounds:
-    """Tier one for all check poses at once.
+    """Tier one for all check poses at once, as arrays (:class:`TierOne` evaluated everywhere).
 
     Parameters
     ----------
@@ -207,52 +330,21 @@ def sphere_bounds(poses: np.ndarray, scene: Scene, geo: RobotGeometry, model: Sp
     reach : float
         Phantom distances are bounded up to this (>= every phantom threshold).
     """
+    tier = TierOne(poses, scene, geo, model)
     k_n, ng = len(poses), len(geo.names)
-    c3 = _posed_by_joint(model, poses)  # [K, 3, S], every sphere at once
-    centres = c3.transpose(0, 2, 1)  # [K, S, 3] (a view)
-    r = model.radii
-    bc = posed_centres(model.bound_centres, np.asarray(geo.joints), poses)  # [K, G, 3]
-    br = model.bound_radii
-    lo = np.minimum.reduceat(c3 - r, model.starts, axis=2).transpose(0, 2, 1)  # [K, G, 3] sphere-set boxes
-    hi = np.maximum.reduceat(c3 + r, model.starts, axis=2).transpose(0, 2, 1)
-    table = lo[:, :, 2] - scene.table_height  # [K, G] lowest sphere point above the table
+    table = np.empty((k_n, ng))
     phantom = np.full((k_n, ng), np.inf)
-    if scene.has_phantom:
-        hb = height_bound(scene)
-        plo, phi_ = scene.phantom_bounds
-        # two lower bounds of the distance, the larger holds: the spheres' box vs the phantom's
-        # box (good far away) and the height-field bound (tight near the skin, up to reach)
-        box = np.maximum(np.maximum(plo - hi, lo - phi_), 0.0).max(axis=2)  # [K, G]
-        phantom = np.maximum(phantom_gap(hb, bc, br[None], reach), box)  # one ball per geometry first
-        rows, cols = np.nonzero(phantom < near_phantom[None])
-        if len(rows):
-            # refine: every sphere of the flagged geometries at the flagged poses
-            counts = model.counts[cols]
-            idx = np.repeat(model.starts[cols], counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
-            gap = phantom_gap(hb, centres[np.repeat(rows, counts), idx], r[idx], reach)  # [M]
-            seg = np.concatenate([[0], np.cumsum(counts)[:-1]])
-            phantom[rows, cols] = np.maximum(np.minimum.reduceat(gap, seg), box[rows, cols])
-    pairs = geo.self_pairs
-    pa, pb = pairs[:, 0], pairs[:, 1]
-    selfg = np.sqrt(((bc[:, pa] - bc[:, pb]) ** 2).sum(axis=2)) - br[pa] - br[pb]  # [K, P]
-    apart = np.any((lo[:, pa] > hi[:, pb]) | (lo[:, pb] > hi[:, pa]), axis=2)  # sphere-set boxes apart
-    selfg = np.where(apart & (selfg < SPHERE_MARGIN), SPHERE_MARGIN, selfg)
-    rows, cols = np.nonzero(selfg < SPHERE_MARGIN)
-    if len(rows):
-        selfg[rows, cols] = self_gap(centres, model, pairs, rows, cols)
-    return SphereBounds(table=table, phantom=phantom, self_pairs=selfg, reach=float(reach))
-
-
-def _posed_by_joint(model: SphereModel, poses: np.ndarray) -> np.ndarray:
-    """World sphere centres (K, 3, S): one (3K x 3) x (3 x S_j) product per joint (spheres are
-    grouped by geometry and geometries by joint, so each joint's spheres are one slice)."""
-    k = len(poses)
-    out = np.empty((k, 3, len(model.radii)))
-    edges = np.flatnonzero(np.diff(model.joints)) + 1
-    for a, b in zip(np.r_[0, edges], np.r_[edges, len(model.joints)]):
-        m = poses[:, model.joints[a], :3]  # [K, 3, 4]
-        out[:, :, a:b] = (m[:, :, :3].reshape(-1, 3) @ model.centres[a:b].T).reshape(k, 3, b - a) + m[:, :, 3:]
-    return out
+    for g in range(ng):
+        table[:, g] = tier.table_ball(g)
+        ks = np.flatnonzero(table[:, g] < near_table[g])
+        if len(ks):
+            table[ks, g] = tier.table_spheres(g, ks)
+        if scene.has_phantom:
+            phantom[:, g] = tier.phantom_ball(g, reach)
+            ks = np.flatnonzero(phantom[:, g] < near_phantom[g])
+            if len(ks):
+                phantom[ks, g] = tier.phantom_spheres(g, ks, reach)
+    return SphereBounds(table=table, phantom=phantom, self_pairs=tier.self_pairs(SPHERE_MARGIN), reach=float(reach))
 
 
 def box_bounds(poses: np.ndarray, scene: Scene, geo: RobotGeometry) -> SphereBounds:

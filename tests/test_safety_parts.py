@@ -216,3 +216,33 @@ def test_depth_holes_are_filled_with_the_nearer_surface():
     assert np.all(out > 0)
     np.testing.assert_allclose(out[14:16, 14:16], 0.5)
     np.testing.assert_allclose(out[30:34, 30:34], 0.6)
+
+
+def test_tactile_depths_are_the_exact_deepest_normal_depths():
+    """Stage 3 evaluates the normal depth only where a point can be the deepest of its pose: the
+    deepest and the contact point's depth equal the brute-force ones on points around the dome
+    (above, pressing in, on its slopes and off it), and the slope bound holds at every point."""
+    from deepmp_edge.safety.contact_rules import _slope_factor, tactile_depths
+    from deepmp_edge.safety.scene import RASTER_RES
+    from deepmp_edge.sim.dome import DOME_CENTRE, dome_mesh
+
+    v, f = dome_mesh()
+    scene = Scene(0.0, v, f)
+    rng = np.random.default_rng(11)
+    k, n = 400, 41
+    centre = np.c_[DOME_CENTRE + rng.uniform(-0.12, 0.12, (k, 2)), np.zeros(k)]
+    centre[:, 2] = scene.surface_height(centre[:, :2]) + rng.uniform(-0.012, 0.05, k)
+    pts = centre[:, None] + rng.normal(0, 0.012, (k, n, 3))
+    brute = scene.normal_depth(pts.reshape(-1, 3)).reshape(k, n)
+    deepest, contact = tactile_depths(scene, pts)
+    np.testing.assert_array_equal(deepest, brute.max(axis=1))
+    np.testing.assert_array_equal(contact, brute[:, -1])
+    assert (brute.max(axis=1) > 0).mean() > 0.2 and (brute.max(axis=1) < 0).mean() > 0.2  # both kinds
+    flat = pts.reshape(-1, 3)
+    vert = scene.depth(flat)
+    origin, factor, pad = _slope_factor(scene)
+    idx = np.clip(np.floor((flat[:, :2] - origin) / RASTER_RES).astype(int) + pad, 0, np.array(factor.shape) - 1)
+    s = factor[idx[:, 0], idx[:, 1]]
+    ok = np.abs(vert) > 1e-9
+    assert np.all(np.abs(brute.ravel()[ok]) >= s[ok] * np.abs(vert[ok]) - 1e-12)
+    assert np.median(s) > 0.3  # and it is a useful bound (the dome is steep at its rim)

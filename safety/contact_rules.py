@@ -1,0 +1,150 @@
+"""Stage 3's contact rules for the tactile finger (left finger and patch), which may touch.
+
+No point of the finger may be deeper than ``indentation_limit`` below the surface (measured
+along the skin's normal: :meth:`Scene.normal_depth`); for RTP it may not touch at all before the
+final ``rtp_contact_window`` of the path, a transfer neither after its first one; for WPP the
+contact point must stay within [-``wpp_max_lift``, ``indentation_limit``] of the surface along the
+whole path.
+
+The deepest point per pose is exact, but the normal depth (five height-field lookups a point) is
+evaluated only for the points that can be the deepest: the vertical depth ``v`` (one lookup)
+and a bound ``s`` of the slope factor from the raster bound every point's normal depth to
+[v s, v] (v >= 0) or [v, v s] (v < 0); a point whose upper bound is below the largest lower
+bound of its pose cannot be the deepest there (:func:`tactile_depths`).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.mesh_tier import _collide, _fcl_phantom, _fcl_robot, _place, _transform
+from deepmp_edge.safety.report import IndentationRefusal
+from deepmp_edge.safety.robot_geometry import RobotGeometry
+from deepmp_edge.safety.scene import RASTER_RES, Scene
+from deepmp_edge.safety.spheres import SPHERE_MARGIN
+from deepmp_edge.safety.sphere_tier import TierOne
+
+__all__ = ["tactile_depths", "contact_rules"]
+
+#: Half-width of :meth:`Scene.normal_depth`'s central differences, in raster cells.
+_STEP_CELLS = 2
+
+
+@lru_cache(maxsize=4)
+def _slope_factor(scene: Scene) -> tuple[np.ndarray, np.ndarray, int]:
+    """Per raster cell, a lower bound of :meth:`Scene.normal_depth`'s slope factor
+    1 / sqrt(1 + |grad|^2) for any point whose floor index is that cell: (origin (2,), factor
+    (nx + 2 pad, ny + 2 pad), pad). ``surface_height`` in a cell lies between the cell's four
+    nodes (the table off the raster); the difference points ``2 * RASTER_RES`` away land in the
+    cells 1 to 3 away (floating point), so each gradient component is bounded by the spread of
+    those cells' ranges."""
+    origin, heights = scene._raster
+    pad = 2 * _STEP_CELLS + 3
+    nx, ny = heights.shape
+    th = scene.table_height
+    cmax = np.full((nx + 2 * pad, ny + 2 * pad), th)
+    cmin = cmax.copy()
+    if nx > 1 and ny > 1:
+        quad = np.stack([heights[:-1, :-1], heights[1:, :-1], heights[:-1, 1:], heights[1:, 1:]])
+        cmax[pad:pad + nx - 1, pad:pad + ny - 1] = quad.max(axis=0)
+        cmin[pad:pad + nx - 1, pad:pad + ny - 1] = quad.min(axis=0)
+
+    def window(a: np.ndarray, axis: int, op) -> np.ndarray:  # over index offsets -1, 0, +1
+        return op(op(np.roll(a, 1, axis), a), np.roll(a, -1, axis))
+
+    step = _STEP_CELLS * RASTER_RES * 2
+    grads = []
+    for axis in (0, 1):
+        wmax, wmin = window(cmax, axis, np.maximum), window(cmin, axis, np.minimum)
+        plus_max, plus_min = np.roll(wmax, -_STEP_CELLS, axis), np.roll(wmin, -_STEP_CELLS, axis)
+        minus_max, minus_min = np.roll(wmax, _STEP_CELLS, axis), np.roll(wmin, _STEP_CELLS, axis)
+        grads.append(np.maximum(plus_max - minus_min, minus_max - plus_min) / step)
+    factor = 1.0 / np.sqrt(1.0 + grads[0] ** 2 + grads[1] ** 2)
+    factor[:3, :] = factor[-3:, :] = 0.0  # np.roll wraps at the border: no bound there
+    factor[:, :3] = factor[:, -3:] = 0.0
+    factor.setflags(write=False)
+    return origin, factor, pad
+
+
+def tactile_depths(scene: Scene, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Deepest normal depth per pose and the last point's, for points (K, n, 3): (K,), (K,),
+    both exactly :meth:`Scene.normal_depth`'s values (see the module docstring)."""
+    k_n, n = pts.shape[:2]
+    flat = pts.reshape(-1, 3)
+    v = scene.depth(flat).reshape(k_n, n)  # vertical
+    origin, factor, pad = _slope_factor(scene)
+    idx = np.floor((flat[:, :2] - origin) / RASTER_RES).astype(np.int64) + pad
+    idx = np.clip(idx, 0, np.array(factor.shape) - 1)  # off the padded raster: the border (no bound)
+    s = factor[idx[:, 0], idx[:, 1]].reshape(k_n, n)
+    lb = np.where(v >= 0, v * s, v)
+    ub = np.where(v >= 0, v, v * s)
+    need = ub >= lb.max(axis=1, keepdims=True)
+    need[:, -1] = True
+    depth = np.full((k_n, n), -np.inf)
+    depth[need] = scene.normal_depth(flat[need.ravel()])
+    return depth.max(axis=1), depth[:, -1]
+
+
+def _first(mask: np.ndarray) -> int | None:
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if len(idx) else None
+
+
+def contact_rules(found, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, scene: Scene, tier: TierOne,
+                  task: str, config: SafetyConfig) -> np.ndarray:
+    """The tactile finger's indentation and contact rules at check poses (K, 8, 4, 4) with joint
+    positions q (K, 7); checks and refusals go to ``found`` (stage 3's findings); returns the
+    contact gap (K,): minus the deepest finger point's normal depth."""
+    groups = np.array(geo.groups)
+    plain, _ = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
+    phantom = _fcl_phantom(scene)
+    tg = np.flatnonzero(groups == "tactile")
+    local = np.concatenate([geo.vertices[g] for g in tg] + [geo.contact_point[None]])
+    if np.any(np.asarray(geo.joints)[tg] != 7):
+        raise RuntimeError("the tactile finger is expected on joint 7")
+    pts = _transform(poses[:, 7], local)  # [K, n_t + 1, 3], the contact point last
+    deepest, cdepth = tactile_depths(scene, pts)  # along the skin's normal
+    contact_gap = -deepest
+    where = found.where
+    k = _first(deepest > config.indentation_limit)
+    found.add("contact.indentation", deepest.max(), config.indentation_limit, k is None,
+              f"deepest tactile-finger point below the phantom surface (along its normal), m; {where(k)}")
+    if k is not None:
+        found.refusals.append((IndentationRefusal, f"tactile finger {deepest.max() * 1000:.1f} mm below the phantom "
+                               f"surface (limit {config.indentation_limit * 1000:.1f} mm) {where(k)}"))
+    if task in ("rtp", "transfer"):
+        # phase of the contact window: normalised joint-space arc length (time-law free, and
+        # what stage 6 recomputes from the 1 kHz samples); a transfer may also touch at its start
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+        early = arc < (1.0 - config.rtp_contact_window) * arc[-1]
+        if task == "transfer":
+            early &= arc > config.rtp_contact_window * arc[-1]
+        touch = early & (deepest > 0)
+        # the finger's spheres within the margin of the phantom (bounds up to twice the margin)
+        near = np.min([tier.phantom(int(g), 2 * SPHERE_MARGIN) for g in tg], axis=0) <= SPHERE_MARGIN
+        for kk in np.flatnonzero(early & ~touch & near):
+            if any(_collide(_place(plain[g], poses[kk, 7]), phantom) for g in tg):
+                touch[kk] = True
+                break
+        k = _first(touch)
+        early_depth = float(deepest[early].max()) if early.any() else -np.inf
+        found.add("contact.rtp_early_touch", early_depth, 0.0, k is None,
+                  f"deepest tactile point before {1 - config.rtp_contact_window:g} of the path (must not touch), m; "
+                  f"{where(k)}")
+        if k is not None:
+            found.refusals.append((IndentationRefusal, f"tactile finger touches the phantom outside the contact "
+                                   f"window ({config.rtp_contact_window:g} of the path) {where(k)}"))
+        found.add("contact.rtp_end_depth", cdepth[-1], config.indentation_limit, True,
+                  "contact-point depth at the end (info; > 0 = pressing), m")
+    else:
+        lift = -cdepth
+        k = _first(lift > config.wpp_max_lift)
+        found.add("contact.wpp_lift", lift.max(), config.wpp_max_lift, k is None,
+                  f"highest contact point above the surface along the path, m; {where(k)}")
+        if k is not None:
+            found.refusals.append((IndentationRefusal, f"contact point lifts {lift.max() * 1000:.1f} mm off the surface "
+                                   f"(limit {config.wpp_max_lift * 1000:.0f} mm) {where(k)}"))
+    return contact_gap
