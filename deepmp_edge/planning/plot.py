@@ -212,11 +212,14 @@ def plot_plan(
     ax_img = fig.add_subplot(grid[:, 0])
     ax_img.imshow(image)
     handles = []
+    palpated = []  # image points of the wedges: the view zooms onto them
     for k, plan in enumerate(plans):
         colour = SEGMENT_COLOURS[k % len(SEGMENT_COLOURS)]
         sel = ser.segment == k
         pts = ser.contact[sel][:: max(1, int(sel.sum()) // 400)]
         uv = project_path(pts, intr, ext)
+        if plan.task == "wpp":
+            palpated.append(uv[np.isfinite(uv[:, 0])])
         ax_img.plot(uv[:, 0], uv[:, 1], "-", color="white", lw=4, alpha=0.7)
         ax_img.plot(uv[:, 0], uv[:, 1], "-", color=colour, lw=2)
         ok = np.flatnonzero(np.isfinite(uv[:, 0]))
@@ -245,12 +248,24 @@ def plot_plan(
         Line2D([], [], marker="o", color="grey", mec="white", ls="", ms=7, label="path start"),
         Line2D([], [], marker="s", color="grey", mec="white", ls="", ms=7, label="path end (contact)"),
     ]
-    ax_img.set_xlim(-0.5, w - 0.5)
-    ax_img.set_ylim(h - 0.5, -0.5)
+    seen = np.concatenate(palpated) if palpated else np.zeros((0, 2))
+    if len(seen):  # zoom onto the palpated skin (the reach comes in from the image's edge)
+        lo, hi = seen.min(axis=0), seen.max(axis=0)
+        half = max(90.0, 0.8 * float(np.max(hi - lo)))
+        c = 0.5 * (lo + hi)
+        x0, x1 = max(-0.5, c[0] - half * w / h), min(w - 0.5, c[0] + half * w / h)
+        y0, y1 = max(-0.5, c[1] - half), min(h - 0.5, c[1] + half)
+        title = "contact paths projected into the home image (zoomed onto the wedges)"
+    else:
+        (x0, x1), (y0, y1) = (-0.5, w - 0.5), (-0.5, h - 0.5)
+        title = "contact path projected into the home image (clipped to the image)"
+    ax_img.set_xlim(x0, x1)
+    ax_img.set_ylim(y1, y0)
     ax_img.set_xticks([])
     ax_img.set_yticks([])
-    ax_img.legend(handles=handles, loc="lower left", fontsize=8.5, framealpha=0.85)
-    ax_img.set_title("contact path projected into the home image (clipped to the image)", fontsize=10)
+    ax_img.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.0, -0.01), ncol=2, fontsize=8,
+                  framealpha=0.85)
+    ax_img.set_title(title, fontsize=10)
 
     axes = [fig.add_subplot(grid[i, 1]) for i in range(6)]
     for ax in axes[1:]:
