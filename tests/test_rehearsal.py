@@ -291,6 +291,45 @@ def test_cli_rehearse_exit_codes(dome_depth, above, tmp_path):
     assert bad.exit_code == EXIT_REFUSED and "rule 'patch_force' violated" in bad.stderr
     wrong = runner.invoke(app, ["rehearse", str(gentle), "--depth", str(depth), "--stiffness", "jelly"])
     assert wrong.exit_code == EXIT_BAD_INPUT and "stiffness" in wrong.stderr
+    fig = tmp_path / "forces.png"
+    plotted = runner.invoke(app, ["rehearse", str(gentle), "--depth", str(depth), "--sweep", "--plot", str(fig)])
+    assert plotted.exit_code == 0, plotted.output
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 20_000
+    assert "contact mode:" in plotted.stdout and "sweep: 9 cases" in plotted.stdout
+
+
+def test_the_rehearsal_runs_the_controller_the_plan_records_but_never_a_looser_force_limit():
+    recorded = SafetyConfig().with_(contact_normal_stiffness=900.0, contact_force_saturation=7.0,
+                                    rehearsal_force_limit=60.0).to_dict()
+    cfg = RehearsalConfig.from_safety(recorded)
+    assert (cfg.contact_stiffness, cfg.contact_force_saturation) == (900.0, 7.0)
+    assert cfg.force_limit == SafetyConfig().rehearsal_force_limit == 15.0
+    assert RehearsalConfig.from_safety(SafetyConfig().with_(rehearsal_force_limit=8.0)).force_limit == 8.0
+    assert RehearsalConfig.from_safety(None) == RehearsalConfig()
+    from deepmp_edge.core.errors import InputError
+
+    with pytest.raises(InputError, match="contact_normal_stiffness"):
+        RehearsalConfig.from_safety({"contact_normal_stiffness": "stiff"})
+
+
+def test_contact_mode_is_over_the_phantom_and_near_its_skin_only(dome):
+    from deepmp_edge.rehearsal.control import contact_mode
+
+    apex = np.array([*DOME_CENTRE, DOME_HEIGHT])
+    pts = np.array([apex + [0, 0, 0.029], apex + [0, 0, 0.031], apex - [0, 0, 0.003],
+                    [0.2, 0.3, 0.005]])  # near, too high, in the skin, over the bare table
+    assert contact_mode(dome, pts, 0.03).tolist() == [True, False, True, False]
+    assert not contact_mode(None, pts, 0.03).any()
+
+
+def test_wilson_interval_matches_known_values():
+    from deepmp_edge.rehearsal.heldout import wilson
+
+    p, lo, hi = wilson(10, 10)
+    assert p == 1.0 and lo == pytest.approx(0.7225, abs=1e-3) and hi == 1.0
+    p, lo, hi = wilson(5, 10)
+    assert (lo, hi) == (pytest.approx(0.2366, abs=1e-3), pytest.approx(0.7634, abs=1e-3))
+    assert np.isnan(wilson(0, 0)[0])
 
 
 @pytest.mark.slow

@@ -74,9 +74,12 @@ def plan_command(
                                          "network's trajectory through the safety stage only, no measured "
                                          "via-points and no task checks (rtp, wpp)."),
     rehearse: bool = typer.Option(False, "--rehearse", help="A seventh stage: execute the plan in MuJoCo against a "
-                                  "soft phantom made from the depth (Franka-like impedance control) and refuse it "
-                                  "(exit 3, nothing written) when a rehearsal rule fails: patch force, other-link "
-                                  "contact, tracking, torque. Needs the 'sim' extra (pip install 'deepmp-edge[sim]')."),
+                                  "soft phantom made from the depth (Franka-like impedance control, compliant and "
+                                  "force-limited along the finger axis near the skin) across the robustness sweep "
+                                  "(stiffness x0.5-x2, skin offset -3..+3 mm) and refuse it (exit 3, nothing written) "
+                                  "when a rehearsal rule fails in any case: patch force, other-link contact, tracking, "
+                                  "torque. With --plot also PLOT-forces.png. Needs the 'sim' extra (pip install "
+                                  "'deepmp-edge[sim]')."),
     timings: bool = typer.Option(False, "--timings", help="Record the stage durations (ms) in the file's optional "
                                                           "'timings' field (the file is otherwise deterministic)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -120,11 +123,12 @@ def plan_command(
                               conditioning=not no_conditioning)]
         skipped = []
 
+    rehearsal = None
     if rehearse:  # before anything is written: a refused rehearsal leaves no file
         from deepmp_edge.rehearsal import rehearse_plan  # its 40 ms import stays off plan's cold start
 
         timeline, segs = concatenate(plans) if len(plans) > 1 else (plans[0].safe, None)
-        rehearse_plan(timeline, depth=dep, segments=segs)
+        rehearsal = rehearse_plan(timeline, depth=dep, segments=segs, sweep=True)  # every sweep case must pass
 
     doc = plans_document(plans, skipped, timings=timings, exam=exam.summary() if task == "exam" else None)
     with Staged() as st:  # nothing is renamed into place unless every output was made
@@ -132,6 +136,10 @@ def plan_command(
             st.write_bytes(out, plan_json(doc))
         if plot is not None:
             plan_plot.plot_plan(st.temp(plot), img, plans, depth=dep)
+            if rehearsal is not None:  # the rehearsal's force panels beside the plan's: PLOT-forces.png
+                from deepmp_edge.rehearsal.plot import plot_rehearsal
+
+                plot_rehearsal(st.temp(plot.with_name(plot.stem + "-forces.png")), rehearsal)
         if fmt == "ros2-bag":  # the bag is renamed into place whole; then the plot
             write_plan_bag(out, doc)
         st.commit()

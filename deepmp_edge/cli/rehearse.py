@@ -25,14 +25,16 @@ def _lines(report) -> list[str]:
         f"rehearsal: {'PASSED' if report.passed else 'REFUSED'}  (silicone {sc.get('stiffness')}, "
         f"patch spring {sc.get('patch_stiffness_n_per_m', 0) / 1000:.2f} N/mm, skin offset "
         f"{1000 * sc.get('skin_offset_m', 0):+.1f} mm, {sc.get('wall_s', 0):.2f} s)",
-        "  seg task      peak N  mean N  indent mm  q err rad  patch err mm  torque %  other contacts",
+        f"  contact mode: {sc.get('contact_mode_s', 0):.1f} s, {report.config['contact_stiffness']:g} N/m along the finger axis, "
+        f"clipped at {report.config['contact_force_saturation']:g} N",
+        "  seg task      peak N  mean N  contact  indent mm  yield mm  q err rad  patch err mm  torque %  other contacts",
     ]
     for s in report.segments:
         others = ", ".join(f"{o['body']}/{o['with']}" for o in s["other_contacts"]) or "-"
         lines.append(
             f"  {s['index']:>3} {s['task']:<9} {s['peak_patch_force']:>6.2f}  {s['mean_patch_force']:>6.2f}  "
-            f"{1000 * s['peak_indentation']:>9.1f}  {s['tracking_joint']:>9.4f}  {1000 * s['tracking_patch']:>12.2f}"
-            f"  {100 * s['peak_torque_fraction']:>8.0f}  {others}"
+            f"{100 * s['contact_share']:>6.0f}%  {1000 * s['peak_indentation']:>9.1f}  {1000 * s['peak_yield']:>8.1f}  "
+            f"{s['tracking_joint']:>9.4f}  {1000 * s['tracking_patch']:>12.2f}  {100 * s['peak_torque_fraction']:>8.0f}  {others}"
         )
     for c in report.checks:
         lines.append(f"  {'ok  ' if c['passed'] else 'FAIL'} {c['rule']:<14} {c['detail']}")
@@ -59,6 +61,7 @@ def rehearse_cmd(
     skin_offset: float = typer.Option(0.0, "--skin-offset", help="The skin this many mm higher (negative: lower) than the depth says."),
     sweep: bool = typer.Option(False, "--sweep", help="Also rehearse stiffness x0.5/x1/x2 and skin offset -3/0/+3 mm; every case must pass."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the full report (JSON: per-segment numbers, force profiles, config)."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write the force figure (PNG): force over time, along each wedge path, per sweep case."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ) -> None:
     """Rehearse a plan in a physics simulator (MuJoCo) before the robot executes it.
@@ -78,6 +81,11 @@ def rehearse_cmd(
 
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(jsonable(report.to_dict()), allow_nan=False, indent=1))
+    if plot is not None:
+        from deepmp_edge.rehearsal.plot import plot_rehearsal
+
+        plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_rehearsal(plot, report, title=plan.name)
     if as_json:
         typer.echo(json.dumps(report.to_dict()))
     else:

@@ -125,7 +125,8 @@ def scene_for_depth(depth):
 def _run_cases(timeline: PlanTimeline, scene, cases: list[tuple[float, float]], modulus: float,
                cfg: RehearsalConfig, threads: int) -> list[RehearsalReport]:
     from deepmp_edge.rehearsal.model import build_model
-    from deepmp_edge.rehearsal.run import evaluate, simulate_many
+    from deepmp_edge.rehearsal.control import simulate_many
+    from deepmp_edge.rehearsal.run import evaluate
 
     reports = []
     chunk = max(1, threads)
@@ -135,6 +136,7 @@ def _run_cases(timeline: PlanTimeline, scene, cases: list[tuple[float, float]], 
         traces = simulate_many(sims, timeline.t, timeline.q, timeline.qd, cfg, threads=threads, scene=scene)
         for (f, off), sim, tr in zip(part, sims, traces):
             info = {"table_height": float(scene.table_height), "has_phantom": bool(scene.has_phantom),
+                    "contact_mode_s": float(tr.contact_mode.sum() * cfg.timestep),
                     "modulus_pa": modulus * f, "stiffness_factor": f, "patch_stiffness_n_per_m": sim.stiffness,
                     "skin_offset_m": off}
             reports.append(evaluate(tr, timeline, cfg, info))

@@ -19,6 +19,7 @@ Rates come with Wilson 95 % intervals, medians with percentile-bootstrap 95 % in
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -76,9 +77,18 @@ def _exam_scene(rng: np.random.Generator):
 
 
 def plan_exams(opts: HeldoutOptions, log=print) -> list[dict]:
-    """Plan the held-out exams; write ``exam_NN.json`` and ``depth_NN.npy`` into the workdir."""
+    """Plan the held-out exams; write ``exam_NN.json`` and ``depth_NN.npy`` into the workdir.
+
+    The records go to ``planned.json`` there; a later run with the same seed and count reuses
+    them (planning takes most of the time; the rehearsal is what changes)."""
     work = Path(opts.workdir)
     work.mkdir(parents=True, exist_ok=True)
+    index = work / "planned.json"
+    if index.is_file():
+        old = json.loads(index.read_text())
+        if old.get("seed") == opts.seed and old.get("exams") == opts.exams:
+            log(f"reusing the {opts.exams} planned exams of seed {opts.seed} in {work}")
+            return old["records"]
     planner = Planner()
     rng = np.random.default_rng(opts.seed)
     out = []
@@ -98,6 +108,7 @@ def plan_exams(opts: HeldoutOptions, log=print) -> list[dict]:
         rec.update(emitted=True, wedges=len(exam.wedges), plan_seconds=time.perf_counter() - t0)
         log(f"exam {i + 1}/{opts.exams}: {len(exam.wedges)} wedges planned in {rec['plan_seconds']:.1f} s")
         out.append(rec)
+    index.write_text(json.dumps({"seed": opts.seed, "exams": opts.exams, "records": out}))
     return out
 
 
