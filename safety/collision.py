@@ -324,30 +324,6 @@ def _nearest(tier: TierOne, g: int, reach: float) -> tuple[int, float, np.ndarra
     return k, float(b[k]), b
 
 
-def _far_value(tier: TierOne, geo: RobotGeometry, g: int, poses: np.ndarray, bound: np.ndarray, box: tuple,
-               reach: float) -> float:
-    """A lower bound of geometry g's smallest distance to the phantom over all poses, for a
-    geometry beyond ``reach`` (where every height-field bound is capped below the box gaps): min
-    over poses of the gap between g's posed-vertex box and the phantom's box ``box`` = (lo (3,),
-    hi (3,)), by branch and bound from the lower bounds ``bound`` (K,): poses in their order, in
-    growing chunks, while their bound is below the best value found (the sphere-set box gap
-    first, the vertices only where it is still below)."""
-    plo, phi_ = box
-    order = np.argsort(bound, kind="stable")
-    best, i, chunk = np.inf, 0, 32
-    while i < len(order) and bound[order[i]] < best:
-        ks = order[i:i + chunk]
-        i, chunk = i + chunk, 2 * chunk
-        ks = ks[bound[ks] < best]
-        s = np.maximum(tier.phantom_box(g, ks), bound[ks])
-        ks, s = ks[s < best], s[s < best]
-        if len(ks):
-            v = _posed(geo, g, poses[ks])  # [m, n, 3]
-            gap = np.maximum(np.maximum(plo - v.max(axis=1), v.min(axis=1) - phi_), 0.0).max(axis=1)
-            best = min(best, float(np.maximum(gap, s).min()))
-    return best
-
-
 def _phantom_rule(found: _Findings, geo: RobotGeometry, poses: np.ndarray, travel: np.ndarray, scene: Scene,
                   tier: TierOne, clear_limit: np.ndarray, reach: float, links: list, config: SafetyConfig,
                   stats: dict) -> None:
@@ -366,7 +342,6 @@ def _phantom_rule(found: _Findings, geo: RobotGeometry, poses: np.ndarray, trave
     plain, inflated = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
     ladder = [(d, _fcl_robot(config.clearance_phantom + d, config.clearance_phantom_tool + d)[1]) for d in LADDER]
     phantom = _fcl_phantom(scene)
-    pbox = scene.phantom_bounds
     per_geo_min = np.full(ng, np.inf)
     per_geo_first = np.full(ng, -1)
     for g in np.flatnonzero(groups != "tactile"):
@@ -404,8 +379,8 @@ def _phantom_rule(found: _Findings, geo: RobotGeometry, poses: np.ndarray, trave
             if nearest < REPORT_DISTANCE_RANGE:  # near: fcl distance at the nearest pose
                 if kb not in measured:
                     per_geo_min[g] = min(per_geo_min[g], _distance(_place(plain[g], poses[kb, j]), phantom))
-            else:  # far: a lower bound, the smallest over poses of max(tier one, vertex-box gap)
-                per_geo_min[g] = min(per_geo_min[g], _far_value(tier, geo, g, poses, bound, pbox, reach))
+            else:  # far: tier one's lower bound (its posed vertex box against the phantom's box)
+                per_geo_min[g] = min(per_geo_min[g], float(bound.min()))
     for link in links:
         gs = [g for g in range(ng) if geo.links[g] == link and groups[g] != "tactile"]
         if not gs:

@@ -175,6 +175,14 @@ class SphereBounds:
     reach: float
 
 
+@lru_cache(maxsize=2)
+def _local_boxes(geo: RobotGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """Each geometry's vertex box in its joint frame: centres (G, 3), half sides (G, 3)."""
+    lo = np.array([v.min(axis=0) for v in geo.vertices])
+    hi = np.array([v.max(axis=0) for v in geo.vertices])
+    return 0.5 * (lo + hi), 0.5 * (hi - lo) * (1 + 1e-9) + 1e-12
+
+
 class TierOne:
     """Tier one at K check poses, computed on demand, per geometry: one bounding ball first (all
     poses, cheap), the geometry's spheres only at the poses where the ball is not enough.
@@ -198,6 +206,11 @@ class TierOne:
         self.ball_radii = model.bound_radii
         self.hb = height_bound(scene) if scene.has_phantom else None
         self.refined = 0  # (pose, geometry) pairs refined to spheres, for the report
+        # each geometry's vertex box in its joint frame, posed: a world box holding it
+        bc, bh = _local_boxes(geo)
+        rot = poses[:, self.joints, :3, :3]  # [K, G, 3, 3]
+        self.box_centres = np.einsum("kgab,gb->kga", rot, bc) + poses[:, self.joints][:, :, :3, 3]  # [K, G, 3]
+        self.box_halves = np.einsum("kgab,gb->kga", np.abs(rot), bh)  # [K, G, 3]
 
     def spheres(self, g: int, ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Geometry g's spheres at poses ``ks`` (m,): centres (m, n_g, 3), radii (n_g,)."""
@@ -208,8 +221,11 @@ class TierOne:
         return c.transpose(0, 2, 1) + m[:, None, :, 3], self.model.radii[s]
 
     def table_ball(self, g: int) -> np.ndarray:
-        """Height of geometry g's bounding ball above the table, shape (K,)."""
-        return self.ball_centres[:, g, 2] - self.ball_radii[g] - self.scene.table_height
+        """Height of geometry g's bounding ball (or, where higher, its posed vertex box: exact for
+        a box) above the table, shape (K,)."""
+        ball = self.ball_centres[:, g, 2] - self.ball_radii[g]
+        box = self.box_centres[:, g, 2] - self.box_halves[:, g, 2]
+        return np.maximum(ball, box) - self.scene.table_height
 
     def table_spheres(self, g: int, ks: np.ndarray) -> np.ndarray:
         """Height of geometry g's lowest sphere point above the table at poses ``ks``, shape (m,)."""
@@ -224,7 +240,9 @@ class TierOne:
             return np.full(len(self.poses), np.inf)
         c, r = self.ball_centres[:, g], self.ball_radii[g]
         plo, phi_ = self.scene.phantom_bounds
-        out = np.maximum(np.maximum(plo - (c + r), (c - r) - phi_), 0.0).max(axis=1)
+        lo = np.maximum(c - r, self.box_centres[:, g] - self.box_halves[:, g])  # [K, 3] both boxes
+        hi = np.minimum(c + r, self.box_centres[:, g] + self.box_halves[:, g])  # hold the geometry
+        out = np.maximum(np.maximum(plo - hi, lo - phi_), 0.0).max(axis=1)
         ks = np.flatnonzero(out < reach)  # elsewhere the box gap is the larger (the other <= reach)
         if len(ks):
             out[ks] = np.maximum(phantom_gap(self.hb, c[ks], r, reach), out[ks])
@@ -242,14 +260,6 @@ class TierOne:
         if len(near):
             out[near] = np.maximum(phantom_gap(self.hb, c[near], r[None], reach).min(axis=1), out[near])
         return out
-
-    def phantom_box(self, g: int, ks: np.ndarray) -> np.ndarray:
-        """Gap between geometry g's sphere-set box and the phantom's box at poses ``ks``, (m,)
-        (the far-field part of :meth:`phantom_spheres`, without the height field)."""
-        c, r = self.spheres(g, ks)
-        plo, phi_ = self.scene.phantom_bounds
-        lo, hi = (c - r[:, None]).min(axis=1), (c + r[:, None]).max(axis=1)
-        return np.maximum(np.maximum(plo - hi, lo - phi_), 0.0).max(axis=1)
 
     def phantom(self, g: int, reach: float) -> np.ndarray:
         """Geometry g's distance bound to the phantom up to ``reach`` at every pose, (K,): the
@@ -305,9 +315,6 @@ class FullBounds:
         return self.bounds.phantom[:, g].copy()
 
     def phantom_spheres(self, g: int, ks: np.ndarray, reach: float) -> np.ndarray:
-        return self.bounds.phantom[ks, g]
-
-    def phantom_box(self, g: int, ks: np.ndarray) -> np.ndarray:
         return self.bounds.phantom[ks, g]
 
     def phantom(self, g: int, reach: float) -> np.ndarray:
