@@ -47,6 +47,7 @@ RESULT = ROOT / "benchmarks" / "results" / "mutation.md"
 #: The safety stage and the gate: every file of safety/ with rules in it (scene.py, report.py,
 #: config.py, plan_io.py and robot_geometry.py hold data and I/O, mutated only when named).
 DEFAULT_FILES = ("start.py", "projection.py", "collision.py", "check_grid.py", "sphere_tier.py", "mesh_tier.py",
+                 "clearance_rules.py", "contact_rules.py",
                  "spheres.py", "retime.py", "verify.py", "coal_model.py", "ray_depth.py", "pipeline.py", "gate.py",
                  "task.py")
 

@@ -116,19 +116,51 @@ def _balls(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return centres, radii, joints, kind
 
 
+@lru_cache(maxsize=4)
+def _boxes(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each robot object's own bounding box in its parent joint's frame (an oriented box):
+    centres (G, 3), rotations (G, 3, 3), half sides (G, 3); zero-size for the table and phantom."""
+    import coal
+
+    n = len(gm.geometryObjects)
+    centres, rots, halves = np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
+    for g, o in enumerate(gm.geometryObjects):
+        if o.name in ("table", "phantom"):
+            continue
+        geom = o.geometry
+        if isinstance(geom, coal.Box):
+            lo, hi = -np.asarray(geom.halfSide), np.asarray(geom.halfSide)
+        else:
+            geom.computeLocalAABB()
+            lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
+        m = np.asarray(o.placement.homogeneous)
+        centres[g] = m[:3, :3] @ (0.5 * (lo + hi)) + m[:3, 3]
+        rots[g] = m[:3, :3]
+        halves[g] = 0.5 * (hi - lo) * (1 + 1e-9) + 1e-9
+    return centres, rots, halves
+
+
 def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: list, margins: np.ndarray) -> np.ndarray:
     """Pairs that may be closer than their security margin, shape (S, P) bool.
 
-    One ball per robot object (around its local bounding box), the table as the half-space
-    below its top, the phantom as its axis-aligned box; a pair is dropped only where the
-    ball lower bound of its distance exceeds its margin by 1 mm.
+    One ball per robot object (around its local bounding box) and the box itself (oriented),
+    the table as the half-space below its top, the phantom as its axis-aligned box; a pair is
+    dropped only where a lower bound of its distance exceeds its margin by 1 mm: the larger of
+    the balls' and the boxes' (the gap between the two boxes' projections on each box's three
+    axes, separating-axis style; the box's lowest point above the table; the gap between the
+    box's world-axis extent and the phantom's box).
     """
     centres, radii, joints, kind = _balls(gm)
+    bc, brot, bh = _boxes(gm)
     s_n = len(oMi)
     m = oMi[:, joints]  # [S, G, 4, 4]
     c = np.einsum("sgab,gb->sga", m[:, :, :3, :3], centres) + m[:, :, :3, 3]  # [S, G, 3]
+    rot = np.einsum("sgab,gbc->sgac", m[:, :, :3, :3], brot)  # [S, G, 3, 3] box axes (columns)
+    oc = np.einsum("sgab,gb->sga", m[:, :, :3, :3], bc) + m[:, :, :3, 3]  # [S, G, 3] box centres
+    extent = np.einsum("sgab,gb->sga", np.abs(rot), bh)  # [S, G, 3] world-axis half extents
     if lifted:
         c[:, lifted] += lift[:, None]
+        oc[:, lifted] += lift[:, None]
     first = np.array([cp.first for cp in gm.collisionPairs])
     second = np.array([cp.second for cp in gm.collisionPairs])
     lb = np.empty((s_n, len(first)))
@@ -141,11 +173,21 @@ def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: lis
             a, b, ka, kb = b, a, kb, ka
         if kb == 0:
             lb[:, p] = np.linalg.norm(c[:, a] - c[:, b], axis=1) - radii[a] - radii[b]
+            s = np.flatnonzero(lb[:, p] <= margins[p] + 1e-3)  # the boxes where the balls are near
+            if len(s):
+                ra_, rb_ = rot[s, a], rot[s, b]
+                axes = np.concatenate([ra_, rb_], axis=2)  # [s, 3, 6] unit axes
+                d = np.abs(np.einsum("sc,sck->sk", oc[s, a] - oc[s, b], axes))
+                pa = np.abs(np.einsum("sck,scl->skl", axes, ra_)) @ bh[a]
+                pb = np.abs(np.einsum("sck,scl->skl", axes, rb_)) @ bh[b]
+                lb[s, p] = np.maximum(lb[s, p], (d - pa - pb).max(axis=1))
         elif kb == 1:
-            lb[:, p] = c[:, a, 2] - radii[a] - scene.table_height
+            lb[:, p] = np.maximum(c[:, a, 2] - radii[a], oc[:, a, 2] - extent[:, a, 2]) - scene.table_height
         else:
             lo, hi = scene.phantom_bounds
-            lb[:, p] = np.linalg.norm(np.maximum(np.maximum(lo - c[:, a], c[:, a] - hi), 0.0), axis=1) - radii[a]
+            ball = np.linalg.norm(np.maximum(np.maximum(lo - c[:, a], c[:, a] - hi), 0.0), axis=1) - radii[a]
+            gap = np.maximum(np.maximum(lo - (oc[:, a] + extent[:, a]), (oc[:, a] - extent[:, a]) - hi), 0.0)
+            lb[:, p] = np.maximum(ball, np.linalg.norm(gap, axis=1))
     return lb <= margins[None] + 1e-3
 
 

@@ -20,6 +20,7 @@ from functools import lru_cache
 import numpy as np
 
 from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.findings import Findings, first_index
 from deepmp_edge.safety.mesh_tier import _collide, _fcl_phantom, _fcl_robot, _place, _transform
 from deepmp_edge.safety.report import IndentationRefusal
 from deepmp_edge.safety.robot_geometry import RobotGeometry
@@ -88,12 +89,7 @@ def tactile_depths(scene: Scene, pts: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return depth.max(axis=1), depth[:, -1]
 
 
-def _first(mask: np.ndarray) -> int | None:
-    idx = np.flatnonzero(mask)
-    return int(idx[0]) if len(idx) else None
-
-
-def contact_rules(found, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, scene: Scene, tier: TierOne,
+def contact_rules(found: Findings, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, scene: Scene, tier: TierOne,
                   task: str, config: SafetyConfig) -> np.ndarray:
     """The tactile finger's indentation and contact rules at check poses (K, 8, 4, 4) with joint
     positions q (K, 7); checks and refusals go to ``found`` (stage 3's findings); returns the
@@ -109,7 +105,7 @@ def contact_rules(found, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, s
     deepest, cdepth = tactile_depths(scene, pts)  # along the skin's normal
     contact_gap = -deepest
     where = found.where
-    k = _first(deepest > config.indentation_limit)
+    k = first_index(deepest > config.indentation_limit)
     found.add("contact.indentation", deepest.max(), config.indentation_limit, k is None,
               f"deepest tactile-finger point below the phantom surface (along its normal), m; {where(k)}")
     if k is not None:
@@ -129,7 +125,7 @@ def contact_rules(found, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, s
             if any(_collide(_place(plain[g], poses[kk, 7]), phantom) for g in tg):
                 touch[kk] = True
                 break
-        k = _first(touch)
+        k = first_index(touch)
         early_depth = float(deepest[early].max()) if early.any() else -np.inf
         found.add("contact.rtp_early_touch", early_depth, 0.0, k is None,
                   f"deepest tactile point before {1 - config.rtp_contact_window:g} of the path (must not touch), m; "
@@ -141,7 +137,7 @@ def contact_rules(found, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, s
                   "contact-point depth at the end (info; > 0 = pressing), m")
     else:
         lift = -cdepth
-        k = _first(lift > config.wpp_max_lift)
+        k = first_index(lift > config.wpp_max_lift)
         found.add("contact.wpp_lift", lift.max(), config.wpp_max_lift, k is None,
                   f"highest contact point above the surface along the path, m; {where(k)}")
         if k is not None:

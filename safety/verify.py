@@ -152,20 +152,23 @@ def verify_plan(
     allow = np.array([task == "wpp" or phase[k] >= window_start or (task == "transfer" and phase[k] <= 1 - window_start)
                       for k in sel])
     near[np.ix_(allow, touch_ids)] = False  # the touch-window pairs are off where touching is allowed
-    for n in np.flatnonzero(near.any(axis=1)):
+    rows, cols = np.nonzero(near)
+    splits = np.flatnonzero(np.diff(rows)) + 1
+    eye = np.eye(3)
+    for n, pair_ids in zip(rows[np.r_[0, splits]] if len(rows) else [], np.split(cols, splits)):
         k = sel[n]
         pin.forwardKinematics(panda.model, data, q[k])
         pin.updateGeometryPlacements(panda.model, data, gm, gd)
-        if lift_ids:
+        if lift_ids and pair_ids[-1] >= n_main + n_tact:  # a lifted-finger pair is near
             # lift the tactile finger back along its approach axis (the skin's normal when it
             # presses straight): touching the phantom then means deeper than the limit
-            lift = pin.SE3(np.eye(3), -config.indentation_limit * approach[n])
+            lift = pin.SE3(eye, -config.indentation_limit * approach[n])
             for g in lift_ids:  # in the world frame: oMg <- T(lift) * oMg
                 gd.oMg[g] = lift * gd.oMg[g]
-        for i in np.flatnonzero(near[n]):
-            if not pin.computeCollision(gm, gd, int(i)):
+        for i in pair_ids.tolist():
+            if not pin.computeCollision(gm, gd, i):
                 continue
-            cp = gm.collisionPairs[int(i)]
+            cp = gm.collisionPairs[i]
             if i < n_main:
                 kind = pairs[i][3]
             elif i < n_main + n_tact:

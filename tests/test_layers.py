@@ -331,7 +331,6 @@ PENDING_SPLIT: dict[str, str] = {
     "deepmp_edge.sim.demonstrations": "R",
     "deepmp_edge.sim.render": "R",
     "deepmp_edge.sim.generate": "R",
-    "deepmp_edge.safety.collision": "S (issue 12, splitting its files for issue 15)",
 }
 
 

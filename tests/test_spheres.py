@@ -260,3 +260,50 @@ def test_the_packaged_model_is_for_these_meshes(model):
     packaged = sp._load(sp.PACKAGED, sp._geometry_key(GEO), GEO)
     assert packaged is not None
     np.testing.assert_array_equal(packaged.radii, model.radii)
+
+
+def test_tier_one_on_demand_never_clears_what_the_meshes_refuse(scene, model):
+    """Stage 3's own calls into tier one: the ball/box level and the on-demand sphere level at
+    each geometry's decision reach (its clearance plus the margin) are lower bounds of the fcl
+    distance, and the ball/box table height of the exact lowest vertex, at random poses near
+    the dome and the table."""
+    from deepmp_edge.safety.sphere_tier import TierOne
+
+    q = _random_poses(120, seed=7)
+    poses = joint_poses(q)
+    tier = TierOne(poses, scene, GEO, model)
+    verts = posed_vertices(GEO, poses)
+    counts = np.array([len(v) for v in GEO.vertices])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    exact_low = np.minimum.reduceat(verts[:, :, 2], starts, axis=1)
+    plain, _ = _fcl_robot(SAFETY.clearance_phantom, SAFETY.clearance_phantom_tool)
+    phantom = _fcl_phantom(scene)
+    cleared = 0
+    for g in range(len(GEO.names)):
+        assert np.all(tier.table_ball(g) <= exact_low[:, g] + 1e-12)
+        thr = {"tool": SAFETY.clearance_phantom_tool, "tactile": 0.0}.get(GEO.groups[g], SAFETY.clearance_phantom)
+        thr += sp.SPHERE_MARGIN
+        b = tier.phantom(g, thr)
+        for k in range(len(q)):
+            d = max(_distance(_place(plain[g], poses[k, GEO.joints[g]]), phantom), 0.0)
+            assert min(b[k], thr) <= d + 1e-9, (k, GEO.names[g], b[k], d)
+            cleared += b[k] >= thr
+    assert cleared > 100  # and it does clear poses
+
+
+def test_check_grid_travel_bounds_every_vertex_displacement(scene):
+    """The travel bound stage 3 carries proven clearances with: between consecutive check poses
+    no mesh vertex moves farther than the bound says (reach and a press-and-slide path; checked
+    on every vertex and on 8 extra phases inside each step)."""
+    from deepmp_edge.safety.check_grid import check_grid
+
+    for w, cfg in ((promp.trajectory_to_weights(reach(contact_pose(0.002)), RTP), RTP),
+                   (promp.trajectory_to_weights(reach(contact_pose(0.002, 0.03)), RTP), RTP)):
+        phases, q, poses, travel = check_grid(w, cfg, GEO, scene, SAFETY)
+        sub = np.linspace(0, 1, 9)
+        z = (phases[:-1, None] + sub[None] * np.diff(phases)[:, None]).ravel()  # [(K-1) * 9]
+        v = posed_vertices(GEO, joint_poses(promp.weights_to_trajectory(w, cfg, z=z))).reshape(len(phases) - 1, 9, -1, 3)
+        moved = np.linalg.norm(v - v[:, :1], axis=3).max(axis=(1, 2))  # [K-1] from each check pose
+        step = np.diff(travel)
+        assert np.all(moved <= step + 1e-12), float((moved - step).max())
+        assert np.median(moved / step) > 0.05  # not vacuous

@@ -5,7 +5,12 @@ time is the steadier figure) and each stage's share (durations recorded in the r
 the projection QP when it has work to do, and stage 3 with its sphere tier beside the previous
 box filter (calls alternated). Speed is printed, never asserted.
 
-    taskset -c 0 .venv/bin/python python -m deepmp_edge.bench.safety_stage [--runs 50]
+``--exam`` adds the product's case: a warm examination of the demo scene (the reach, seven
+wedges and the transfers between them) is planned once with every ``make_safe`` call recorded,
+then those calls are replayed ``--exam-runs`` times: CPU per exam of the safety stage and of
+each stage (p50 and range), and the warm exam's own CPU beside it.
+
+    taskset -c 0 .venv/bin/python -m deepmp_edge.bench.safety_stage [--runs 50] [--exam]
 """
 
 from __future__ import annotations
@@ -16,10 +21,11 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one core: no BLAS thread pool
 
-import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from deepmp_edge.sim.dome import contact_pose, dome_mesh, reach  # noqa: E402
@@ -29,6 +35,15 @@ from deepmp_edge.core.robot import HOME, load_panda  # noqa: E402
 from deepmp_edge.safety import SafetyConfig, Scene, make_safe  # noqa: E402
 from deepmp_edge.safety.collision import check_collisions  # noqa: E402
 from deepmp_edge.safety.report import SafetyReport  # noqa: E402
+import deepmp_edge.safety as safety  # noqa: E402
+import deepmp_edge.safety.pipeline as pipeline  # noqa: E402
+from deepmp_edge.core.errors import Refusal  # noqa: E402
+from deepmp_edge.io.inputs import read_depth, read_image  # noqa: E402
+from deepmp_edge.planning.exam import plan_exam  # noqa: E402
+from deepmp_edge.planning.planner import Planner  # noqa: E402
+from deepmp_edge.sim.demonstrations import RTP_REGIONS  # noqa: E402
+from deepmp_edge.sim.phantom import Phantom  # noqa: E402
+from deepmp_edge.sim.render import render_scene  # noqa: E402
 
 
 def _pct(x, q):
@@ -38,6 +53,9 @@ def _pct(x, q):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--exam", action="store_true", help="also replay a warm exam's make_safe calls")
+    ap.add_argument("--exam-runs", type=int, default=5)
+    ap.add_argument("--exam-seed", type=int, default=7, help="demo scene seed (deepmp-edge demo's default)")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
@@ -76,6 +94,102 @@ def main() -> None:
                 out.append((time.process_time() - c0) * 1e3)
         print(f"  stage 3 CPU: sphere tier p50 {_pct(new, 50):7.2f} ms (p90 {_pct(new, 90):.2f})   previous box filter "
               f"p50 {_pct(old, 50):7.2f} ms (p90 {_pct(old, 90):.2f})   {_pct(old, 50) / _pct(new, 50):.1f}x")
+
+
+    if args.exam:
+        exam_replay(args.exam_seed, args.exam_runs)
+
+
+def _exam_calls(seed: int) -> tuple[list, list]:
+    """The make_safe calls (args, kwargs, outcome) of one warm exam of the demo scene, and the
+    warm exam's CPU seconds over three plans."""
+
+    rng = np.random.default_rng(seed)  # the demo's scene (deepmp_edge.demo.run_demo)
+    planner = Planner(model="cnn_residual")
+    intr = planner.intrinsics("rtp")
+    reg = RTP_REGIONS["A"]
+    r, a = 0.6 * reg.radius * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+    phantom = Phantom(reg.centre[0] + r * np.cos(a), reg.centre[1] + r * np.sin(a), rng.uniform(-np.pi, np.pi))
+    rgb, depth = render_scene(phantom, rng)
+    with tempfile.TemporaryDirectory() as tmp:  # through the files the camera would deliver
+        ip, dp = Path(tmp) / "exam-image.png", Path(tmp) / "exam-depth.npy"
+        cv2.imwrite(str(ip), rgb[:, :, ::-1])
+        np.save(dp, depth)
+        img, dep = read_image(ip, intr), read_depth(dp, intr)
+    plan_exam(planner, img, dep, allow_partial=True)  # cold: caches, solver, imports
+    calls, real = [], safety.make_safe
+
+    def record(*a, **k):
+        try:
+            out = real(*a, **k)
+        except Refusal as exc:
+            calls.append((a, k, type(exc).__name__))
+            raise
+        calls.append((a, k, "accepted"))
+        return out
+
+    safety.make_safe = record
+    try:
+        plan_exam(planner, img, dep, allow_partial=True)
+    finally:
+        safety.make_safe = real
+    cpu = []
+    for _ in range(3):
+        c0 = time.process_time()
+        plan_exam(planner, img, dep, allow_partial=True)
+        cpu.append(time.process_time() - c0)
+    return calls, cpu
+
+
+def exam_replay(seed: int, runs: int) -> None:
+    """Replay a warm exam's make_safe calls ``runs`` times: CPU per exam, per stage."""
+
+    calls, exam_cpu = _exam_calls(seed)
+    spent: dict = {}
+
+    def timed(name: str, fn):
+        def run(*a, **k):
+            c0 = time.process_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[name] = spent.get(name, 0.0) + time.process_time() - c0
+        return run
+
+    real = {n: getattr(pipeline, n) for n in ("check_collisions", "retime", "verify_plan")}
+    for n, fn in real.items():
+        setattr(pipeline, n, timed(n, fn))
+    totals, per_stage = [], {n: [] for n in real}
+    try:
+        for _ in range(runs):
+            spent.clear()
+            c0 = time.process_time()
+            for a, k, outcome in calls:
+                try:
+                    pipeline.make_safe(*a, **k)
+                    got = "accepted"
+                except Refusal as exc:
+                    got = type(exc).__name__
+                if got != outcome:
+                    raise RuntimeError(f"replayed make_safe: {got}, recorded {outcome}")
+            totals.append(time.process_time() - c0)
+            for n in real:
+                per_stage[n].append(spent.get(n, 0.0))
+    finally:
+        for n, fn in real.items():
+            setattr(pipeline, n, fn)
+
+    def fmt(x) -> str:
+        return f"p50 {_pct(x, 50):6.3f} s [{min(x):.3f}, {max(x):.3f}]"
+
+    tasks = [a[3] for a, _, _ in calls]
+    print(f"exam (demo scene, seed {seed}): {len(calls)} make_safe calls ({tasks.count('rtp')} rtp, "
+          f"{tasks.count('wpp')} wpp, {tasks.count('transfer')} transfer; "
+          f"{sum(o != 'accepted' for _, _, o in calls)} refused), {runs} replays, CPU per exam, 1 core")
+    print(f"  make_safe      {fmt(totals)}   (issue 10: whole exam < 2 s warm; issue 12: <= 1 s)")
+    for n, label in (("check_collisions", "collision"), ("retime", "retime"), ("verify_plan", "verify")):
+        print(f"  {label:<14} {fmt(per_stage[n])}   share {100 * _pct(per_stage[n], 50) / _pct(totals, 50):5.1f}%")
+    print(f"  warm exam      {fmt(exam_cpu)}   (plan_exam: perception, model, IK, conditioning, safety)")
 
 
 if __name__ == "__main__":

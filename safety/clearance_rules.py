@@ -1,0 +1,209 @@
+"""Stage 3's clearance rules: the table, the phantom (every geometry but the tactile finger) and
+the SRDF's self-collision pairs, each decided by tier one (:mod:`deepmp_edge.safety.sphere_tier`)
+where its bound clears the rule and by the meshes (:mod:`deepmp_edge.safety.mesh_tier`) elsewhere;
+see :mod:`deepmp_edge.safety.collision` for the rules and the report's values.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.findings import Findings, first_index
+from deepmp_edge.safety.mesh_tier import _collide, _distance, _fcl_phantom, _fcl_robot, _lowest, _place, _posed
+from deepmp_edge.safety.report import CollisionRefusal
+from deepmp_edge.safety.robot_geometry import RobotGeometry
+from deepmp_edge.safety.scene import Scene
+from deepmp_edge.safety.spheres import SPHERE_MARGIN
+from deepmp_edge.safety.sphere_tier import TierOne
+
+__all__ = ["table_rule", "phantom_rule", "self_rule", "REPORT_DISTANCE_RANGE", "LADDER"]
+
+#: Links whose spheres come nearer than this get an fcl distance for the report.
+REPORT_DISTANCE_RANGE = 0.05
+#: Extra inflations (m, largest first) tried before the clearance's own copy at a candidate pose:
+#: the first that does not collide proves the clearance along the next that much of travel.
+LADDER = (0.008, 0.004)
+
+
+def table_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: Scene, tier: TierOne,
+                table_limit: np.ndarray, links: list, stats: dict) -> None:
+    """Table clearance: exact from vertices wherever tier one's bound comes within the clearance
+    plus the margin, and at the poses that decide the exact minimum (branch and bound: a pose is
+    computed exactly while its bound is below the lowest exact height found; a ball bound is
+    refined to the spheres first)."""
+    groups = np.array(geo.groups)
+    k_n, ng = len(poses), len(geo.names)
+    table_clear = np.empty((k_n, ng))  # exact where computed, a lower bound elsewhere
+    for g in range(ng):
+        if groups[g] == "base":
+            table_clear[:, g] = np.inf
+            continue
+        tb = tier.table_ball(g)
+        sph = np.zeros(k_n, dtype=bool)
+        exact = np.zeros(k_n, dtype=bool)
+
+        def refine(ks: np.ndarray) -> None:
+            ks = ks[~sph[ks]]
+            if len(ks):
+                tb[ks] = tier.table_spheres(g, ks)
+                sph[ks] = True
+
+        def make_exact(ks: np.ndarray) -> None:
+            tb[ks] = _lowest(geo, g, poses[ks]) - scene.table_height
+            exact[ks] = True
+
+        thr = table_limit[g] + SPHERE_MARGIN
+        chunk = 16
+        refine(np.flatnonzero(tb < thr))
+        make_exact(np.flatnonzero(tb < thr))
+        while True:
+            best = tb[exact].min() if exact.any() else np.inf
+            ks = np.flatnonzero(~exact & (tb < best))
+            if not len(ks):
+                break
+            un = ks[~sph[ks]]
+            if exact.any():  # every pose whose bound is below the lowest exact height
+                if len(un):
+                    refine(un)
+                else:
+                    make_exact(ks)
+                continue
+            k = ks[int(np.argmin(tb[ks]))]  # none exact yet: the pose of the smallest bound
+            if sph[k]:
+                make_exact(np.array([k]))
+            else:  # refine the smallest ball bounds, twice as many each round
+                chunk = 2 * chunk
+                refine(un[np.argsort(tb[un], kind="stable")[:chunk]])
+        table_clear[:, g] = tb
+        stats["table"] += int(exact.sum())
+    for link in links:
+        gs = [g for g in range(ng) if geo.links[g] == link]
+        if groups[gs[0]] == "base":
+            continue
+        limit = float(table_limit[gs[0]])
+        c = table_clear[:, gs].min(axis=1)
+        k = first_index(c < limit)
+        found.add(f"collision.table.{link}", c.min(), limit, k is None, f"min height above table, m; {found.where(k)}")
+        if k is not None:
+            found.refusals.append((CollisionRefusal, f"{link} comes {c.min() * 1000:.1f} mm above the table "
+                                   f"(clearance {limit * 1000:.0f} mm) {found.where(k)}"))
+
+
+def _nearest(tier: TierOne, g: int, reach: float) -> tuple[int, float, np.ndarray]:
+    """The pose where geometry g's sphere bound to the phantom (up to ``reach``) is smallest
+    (first of equals), that bound, and the bound at every pose (K,) (ball level where the
+    spheres were not needed). Branch and bound: poses are refined to the spheres in order of
+    their ball bound while that is not above the smallest sphere bound found (and below
+    ``reach``: beyond it every bound is the far kind)."""
+    b = tier.phantom_ball(g, reach)
+    ref = np.zeros(len(b), dtype=bool)
+    chunk = 16
+    while True:
+        best = b[ref].min() if ref.any() else np.inf
+        ks = np.flatnonzero(~ref & (b <= best) & (b < reach))
+        if not len(ks):
+            break
+        if not ref.any():
+            chunk *= 2
+            ks = ks[np.argsort(b[ks], kind="stable")[:chunk]]
+        b[ks] = tier.phantom_spheres(g, ks, reach)
+        ref[ks] = True
+    k = int(np.argmin(b))
+    return k, float(b[k]), b
+
+
+def phantom_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, travel: np.ndarray, scene: Scene,
+                  tier: TierOne, clear_limit: np.ndarray, reach: float, links: list, config: SafetyConfig,
+                  stats: dict) -> None:
+    """Phantom clearance of every non-tactile geometry: fcl where tier one's bound, taken up to
+    the geometry's own clearance plus the margin (the footprint of the height-field bound is
+    that much around each sphere), comes within it; the report's distance as the module says
+    (the nearest pose by the bound up to ``reach``).
+
+    Along the candidates (in phase order) a clearance proven at one pose carries forward: a copy
+    inflated by the clearance plus ``d`` (``LADDER``) that does not collide proves the distance
+    at least clearance + d there, hence above the clearance at every later pose the curve
+    reaches with ``travel`` below d (no point moves farther); an fcl distance does the same with
+    its excess over the clearance. Those poses need no fcl call."""
+    groups = np.array(geo.groups)
+    ng = len(geo.names)
+    plain, inflated = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
+    ladder = [(d, _fcl_robot(config.clearance_phantom + d, config.clearance_phantom_tool + d)[1]) for d in LADDER]
+    phantom = _fcl_phantom(scene)
+    per_geo_min = np.full(ng, np.inf)
+    per_geo_first = np.full(ng, -1)
+    for g in np.flatnonzero(groups != "tactile"):
+        j = geo.joints[g]
+        thr = float(clear_limit[g]) + SPHERE_MARGIN
+        cand = np.flatnonzero(tier.phantom(g, thr) < thr)
+        stats["phantom"] += len(cand)
+        measured = set()
+        if len(cand):
+            # a vertex below the surface: the link is inside the phantom
+            inside = scene.depth(_posed(geo, g, poses[cand]).reshape(-1, 3))
+            inside = inside.reshape(len(cand), -1).max(axis=1) > 0
+            proven = -np.inf  # travel up to which the clearance is proven
+            for k, ins in zip(cand, inside):
+                if ins:
+                    per_geo_min[g], per_geo_first[g] = 0.0, k
+                    break
+                if travel[k] < proven:
+                    continue
+                for extra, copies in ladder:
+                    if not _collide(_place(copies[g], poses[k, j]), phantom):
+                        proven = travel[k] + extra
+                        break
+                else:
+                    if _collide(_place(inflated[g], poses[k, j]), phantom):
+                        d = _distance(_place(plain[g], poses[k, j]), phantom)
+                        measured.add(int(k))
+                        per_geo_min[g] = min(per_geo_min[g], d)
+                        if d < clear_limit[g]:
+                            per_geo_first[g] = k
+                            break
+                        proven = travel[k] + (d - clear_limit[g])
+        if per_geo_first[g] < 0:
+            kb, nearest, bound = _nearest(tier, g, reach)
+            if nearest < REPORT_DISTANCE_RANGE:  # near: fcl distance at the nearest pose
+                if kb not in measured:
+                    per_geo_min[g] = min(per_geo_min[g], _distance(_place(plain[g], poses[kb, j]), phantom))
+            else:  # far: tier one's lower bound (its posed vertex box against the phantom's box)
+                per_geo_min[g] = min(per_geo_min[g], float(bound.min()))
+    for link in links:
+        gs = [g for g in range(ng) if geo.links[g] == link and groups[g] != "tactile"]
+        if not gs:
+            continue
+        limit = float(clear_limit[gs[0]])
+        value = float(per_geo_min[gs].min())
+        firsts = [int(per_geo_first[g]) for g in gs if per_geo_first[g] >= 0]
+        k = min(firsts) if firsts else None
+        found.add(f"collision.phantom.{link}", value, limit, k is None,
+                  f"min distance to phantom, m (fcl distance near, sphere lower bound far, up to "
+                  f"{reach:g} m); {found.where(k)}")
+        if k is not None:
+            found.refusals.append((CollisionRefusal, f"{link} comes within {value * 1000:.1f} mm of the phantom "
+                                   f"(clearance {limit * 1000:.0f} mm) {found.where(k)}"))
+
+
+def self_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, sb: np.ndarray, config: SafetyConfig,
+               stats: dict) -> None:
+    """Self-collision: fcl ``collide`` on the SRDF pairs whose sphere gap (sb, (K, P)) is within the margin."""
+    plain, _ = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
+    pa, pb = geo.self_pairs[:, 0], geo.self_pairs[:, 1]
+    hits, first_self = 0, None
+    flagged = np.nonzero(sb < SPHERE_MARGIN)
+    stats["self"] = int(len(flagged[0]))
+    for kk, p in zip(*flagged):
+        a, b = int(pa[p]), int(pb[p])
+        if _collide(_place(plain[a], poses[kk, geo.joints[a]]), _place(plain[b], poses[kk, geo.joints[b]])):
+            hits += 1
+            if first_self is None:
+                first_self = (int(kk), geo.names[a], geo.names[b])
+                break
+    found.add("collision.self", hits, 0, hits == 0,
+              f"self-collisions on {len(pa)} SRDF pairs" + ("" if first_self is None else
+              f"; {first_self[1]} x {first_self[2]} {found.where(first_self[0])}"))
+    if first_self is not None:
+        found.refusals.append((CollisionRefusal, f"self-collision {first_self[1]} x {first_self[2]} "
+                               f"{found.where(first_self[0])}"))
