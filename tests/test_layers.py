@@ -257,7 +257,6 @@ LAZY_STACKS: dict[str, tuple[set[str], str]] = {
 PENDING_LAZY: dict[str, str] = {
     "deepmp_edge.bench.accuracy": "R (issue 11): sim, planning and safety imported in functions",
     "deepmp_edge.bench.tables": "R: zoo_cards imports io.zoo in the function",
-    "deepmp_edge.bench.task": "LEAD (issue 10): sim, planning, robot imported in functions",
     "deepmp_edge.demo": "LEAD: planning, sim and io imported in run_demo",
     "deepmp_edge.export.zoo_build": "R: core.promp, preprocess, io.zoo imported in functions",
     "deepmp_edge.export.zoo_install": "R: export.model_card imported in a function",
