@@ -66,8 +66,11 @@ class PlanningConfig:
         A wedge path starts where the robot is; refuse when that contact point is further than
         this from the measured nipple contact.
     wedge_end_retreat : float
-        An exam retries a refused wedge ending where the skin is this much higher (closer to
-        the nipple) before it leaves the wedge out.
+        An exam retries a refused wedge ending where the skin is up to this much higher (closer
+        to the nipple) before it leaves the wedge out ...
+    wedge_end_retreat_steps : int
+        ... in this many equal steps (each costs a planning attempt; a smaller step keeps the
+        wedge nearer its full length: 3 mm higher on the 50 degree outer slope is ~3.5 mm shorter).
     hover : float
         Height of a transfer above the skin at its middle.
     transfer_knots : int
@@ -104,6 +107,7 @@ class PlanningConfig:
     max_goal_joint_change: float = 1.2
     wpp_max_start_offset: float = 0.006
     wedge_end_retreat: float = 0.006
+    wedge_end_retreat_steps: int = 2
     hover: float = 0.015
     transfer_knots: int = 24
     phantom_min_height: float = 0.03

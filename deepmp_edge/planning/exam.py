@@ -159,11 +159,14 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     """Wedge ``path`` and the transfer before it: from the nipple posture the reach ended in,
     or, when the wedge cannot be followed from there, from a posture solved backwards from its
     end (:func:`wedge_start_state`); when neither is safe, the same two with the wedge ending
-    where the skin is ``PlanningConfig.wedge_end_retreat`` higher (a few millimetres shorter,
-    where the steep outer slope brings the hand too close to the table). The wedge's task goal
-    is the end it was planned to, and the plan records it."""
+    where the skin is higher, in ``PlanningConfig.wedge_end_retreat_steps`` steps up to
+    ``wedge_end_retreat`` (a few millimetres shorter, where the steep outer slope brings the hand
+    too close to the table). The wedge's task goal is the end it was planned to, and the plan
+    records it."""
     first: Refusal | None = None
-    for end_height in (WPP_END_HEIGHT, WPP_END_HEIGHT + planner.config.wedge_end_retreat):
+    cfg = planner.config
+    steps = max(1, int(cfg.wedge_end_retreat_steps))
+    for end_height in WPP_END_HEIGHT + cfg.wedge_end_retreat * np.arange(steps + 1) / steps:
         goal_skin, pixel = wedge_goal(perception, path, end_height)
         try:
             return _wedge_from(planner, perception, pixel, goal_skin, nipple_q, q_now)
