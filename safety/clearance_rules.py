@@ -113,19 +113,36 @@ def _nearest(tier: TierOne, g: int, reach: float) -> tuple[int, float, np.ndarra
     return k, float(b[k]), b
 
 
-def phantom_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, travel: np.ndarray, scene: Scene,
-                  tier: TierOne, clear_limit: np.ndarray, reach: float, links: list, config: SafetyConfig,
-                  stats: dict) -> None:
+def _next_check(verts: np.ndarray, inside: np.ndarray, i: int, margin: float, window: int = 64) -> int:
+    """The first candidate after ``i`` that the clearance proven at ``i`` with ``margin`` to
+    spare does not cover: one inside the phantom, or one where some vertex has moved ``margin``
+    or more from where it was at ``i`` (verts (m, n, 3) at the candidates; a geometry lies in
+    its vertices' convex hull, and a rigid motion's displacement is largest at a vertex, so the
+    distance to the phantom drops by at most that much)."""
+    m = len(verts)
+    j = i + 1
+    while j < m:
+        w = slice(j, min(m, j + window))
+        disp = np.sqrt(((verts[w] - verts[i]) ** 2).sum(axis=2)).max(axis=1)
+        stop = np.flatnonzero((disp >= margin) | inside[w])
+        if len(stop):
+            return j + int(stop[0])
+        j += window
+    return m
+
+
+def phantom_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: Scene, tier: TierOne,
+                 clear_limit: np.ndarray, reach: float, links: list, config: SafetyConfig, stats: dict) -> None:
     """Phantom clearance of every non-tactile geometry: fcl where tier one's bound, taken up to
     the geometry's own clearance plus the margin (the footprint of the height-field bound is
     that much around each sphere), comes within it; the report's distance as the module says
     (the nearest pose by the bound up to ``reach``).
 
-    Along the candidates (in phase order) a clearance proven at one pose carries forward: a copy
-    inflated by the clearance plus ``d`` (``LADDER``) that does not collide proves the distance
-    at least clearance + d there, hence above the clearance at every later pose the curve
-    reaches with ``travel`` below d (no point moves farther); an fcl distance does the same with
-    its excess over the clearance. Those poses need no fcl call."""
+    Along the candidates (in phase order) a clearance proven at one pose with room to spare
+    carries forward (:func:`_next_check`): a copy inflated by the clearance plus ``d``
+    (``LADDER``) that does not collide proves the distance at least clearance + d, an fcl
+    distance its own excess; the next candidates whose vertices all stay within that of where
+    they were need no fcl call."""
     groups = np.array(geo.groups)
     ng = len(geo.names)
     plain, inflated = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
@@ -135,34 +152,36 @@ def phantom_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, travel:
     per_geo_first = np.full(ng, -1)
     for g in np.flatnonzero(groups != "tactile"):
         j = geo.joints[g]
-        thr = float(clear_limit[g]) + SPHERE_MARGIN
+        clear = float(clear_limit[g])
+        thr = clear + SPHERE_MARGIN
         cand = np.flatnonzero(tier.phantom(g, thr) < thr)
         stats["phantom"] += len(cand)
         measured = set()
         if len(cand):
+            verts = _posed(geo, g, poses[cand])  # [m, n, 3]
             # a vertex below the surface: the link is inside the phantom
-            inside = scene.depth(_posed(geo, g, poses[cand]).reshape(-1, 3))
-            inside = inside.reshape(len(cand), -1).max(axis=1) > 0
-            proven = -np.inf  # travel up to which the clearance is proven
-            for k, ins in zip(cand, inside):
-                if ins:
+            inside = scene.depth(verts.reshape(-1, 3)).reshape(len(cand), -1).max(axis=1) > 0
+            i = 0
+            while i < len(cand):
+                k = int(cand[i])
+                if inside[i]:
                     per_geo_min[g], per_geo_first[g] = 0.0, k
                     break
-                if travel[k] < proven:
-                    continue
+                spare = 0.0
                 for extra, copies in ladder:
                     if not _collide(_place(copies[g], poses[k, j]), phantom):
-                        proven = travel[k] + extra
+                        spare = extra
                         break
                 else:
                     if _collide(_place(inflated[g], poses[k, j]), phantom):
                         d = _distance(_place(plain[g], poses[k, j]), phantom)
-                        measured.add(int(k))
+                        measured.add(k)
                         per_geo_min[g] = min(per_geo_min[g], d)
-                        if d < clear_limit[g]:
+                        if d < clear:
                             per_geo_first[g] = k
                             break
-                        proven = travel[k] + (d - clear_limit[g])
+                        spare = d - clear
+                i = _next_check(verts, inside, i, spare)
         if per_geo_first[g] < 0:
             kb, nearest, bound = _nearest(tier, g, reach)
             if nearest < REPORT_DISTANCE_RANGE:  # near: fcl distance at the nearest pose

@@ -171,7 +171,7 @@ def _run_collision(weights, promp_config, scene, task, config, tiers) -> StageOu
         raise ValueError(f"tiers: expected 'spheres' or 'boxes', got {tiers!r}")
     geo = robot_geometry()
     model = sphere_model(geo)
-    phases, q, poses, travel = check_grid(weights, promp_config, geo, scene, config)
+    phases, q, poses, _ = check_grid(weights, promp_config, geo, scene, config)
     groups = np.array(geo.groups)
     k_n = len(phases)
     table_limit = np.where(groups == "arm", config.clearance_table, config.clearance_table_tool)
@@ -186,7 +186,7 @@ def _run_collision(weights, promp_config, scene, task, config, tiers) -> StageOu
     table_rule(found, geo, poses, scene, tier, table_limit, links, stats)
     contact_gap = np.full(k_n, np.inf)
     if scene.has_phantom:
-        phantom_rule(found, geo, poses, travel, scene, tier, clear_limit, reach, links, config, stats)
+        phantom_rule(found, geo, poses, scene, tier, clear_limit, reach, links, config, stats)
         contact_gap = contact_rules(found, geo, poses, q, scene, tier, task, config)
     else:
         found.add("contact.phantom_present", 0.0, 1.0, True,

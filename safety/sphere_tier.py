@@ -9,11 +9,15 @@ and geometry (one vectorised pass, no loop in Python over poses) this module bou
   to ``reach``,
 - the gap between spheres of the SRDF's self-collision pairs (``|c_a - c_b| - r_a - r_b``).
 
-One bounding ball per geometry is tried first, its spheres only where that ball comes near.
-A (pose, geometry) whose bound clears the rule's limit by ``SPHERE_MARGIN`` needs no mesh
+:class:`TierOne` works on demand, per geometry: one bounding ball and the geometry's vertex
+box in its joint frame (posed: its lowest point is exact for a box, its world extent holds the
+geometry) at every pose first, its spheres only at the poses where those do not clear the
+rule; the phantom bound is asked up to the reach the rule needs (its clearance plus the
+margin), since the height field's footprint, and so the bound's slack on a slope, grows with
+it. A (pose, geometry) whose bound clears the rule's limit by ``SPHERE_MARGIN`` needs no mesh
 check; tier one never refuses and never accepts on its own where a sphere comes within the
-margin. :func:`box_bounds` is the previous filter (every vertex posed, axis-aligned boxes),
-kept as the benchmark's reference.
+margin. :func:`sphere_bounds` evaluates it everywhere (the tests' view); :func:`box_bounds` is
+the previous filter (every vertex posed, axis-aligned boxes), kept as the benchmark's reference.
 """
 
 from __future__ import annotations
