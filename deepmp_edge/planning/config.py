@@ -71,6 +71,9 @@ class PlanningConfig:
     wedge_end_retreat_steps : int
         ... in this many equal steps (each costs a planning attempt; a smaller step keeps the
         wedge nearer its full length: 3 mm higher on the 50 degree outer slope is ~3.5 mm shorter).
+    wedge_start_candidates : int
+        How many postures solved backwards from a wedge's end an exam tries as its start when
+        the wedge cannot be followed from the nipple posture the reach ended in.
     hover : float
         Height of a transfer above the skin at its middle.
     transfer_knots : int
@@ -108,6 +111,7 @@ class PlanningConfig:
     wpp_max_start_offset: float = 0.006
     wedge_end_retreat: float = 0.006
     wedge_end_retreat_steps: int = 2
+    wedge_start_candidates: int = 2
     hover: float = 0.015
     transfer_knots: int = 24
     phantom_min_height: float = 0.03

@@ -30,7 +30,8 @@ from deepmp_edge.core.robot import IKError, forward_kinematics, inverse_kinemati
 from deepmp_edge.core.tasks import N_WEDGES, WPP_END_HEIGHT
 from deepmp_edge.planning.conditioning import condition_on_via_points, prior_covariance
 from deepmp_edge.planning.config import PlanningConfig
-from deepmp_edge.planning.planner import Perception, Plan, Planner, plan_prediction, wedge_goal, wedge_start_state
+from deepmp_edge.planning.planner import Perception, Plan, Planner, plan_prediction, wedge_goal
+from deepmp_edge.planning.via_points import wedge_start_states
 from deepmp_edge.safety.task import TaskRefusal, coverage, exam_checks
 
 __all__ = ["Exam", "transfer_trajectory", "plan_transfer", "plan_exam"]
@@ -157,11 +158,11 @@ def _wedge_from(planner: Planner, perception: Perception, pixel: np.ndarray, goa
 def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.ndarray,
            q_now: np.ndarray) -> list[Plan]:
     """Wedge ``path`` and the transfer before it: from the nipple posture the reach ended in,
-    or, when the wedge cannot be followed from there, from a posture solved backwards from its
-    end (:func:`wedge_start_state`); when neither is safe, the same two with the wedge ending
-    where the skin is higher, in ``PlanningConfig.wedge_end_retreat_steps`` steps up to
-    ``wedge_end_retreat`` (a few millimetres shorter, where the steep outer slope brings the hand
-    too close to the table). The wedge's task goal is the end it was planned to, and the plan
+    or, when the wedge cannot be followed from there, from postures solved backwards from its
+    end (up to ``PlanningConfig.wedge_start_candidates`` of :func:`wedge_start_states`); when
+    none is safe, the same with the wedge ending where the skin is higher, in
+    ``PlanningConfig.wedge_end_retreat_steps`` steps up to ``wedge_end_retreat`` (a few
+    millimetres shorter, where the steep outer slope brings the hand too close to the table). The wedge's task goal is the end it was planned to, and the plan
     records it."""
     first: Refusal | None = None
     cfg = planner.config
@@ -172,12 +173,13 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
             return _wedge_from(planner, perception, pixel, goal_skin, nipple_q, q_now)
         except (IKError, safety.PlanRefused) as exc:
             first = first or exc
-        try:
-            pred = planner.predict(perception, "wpp", pixel, nipple_q)
-            alt = wedge_start_state(pred, perception, goal_skin, planner.config)
-            return _wedge_from(planner, perception, pixel, goal_skin, alt, q_now)
-        except (IKError, safety.PlanRefused) as exc:
-            last = exc
+        pred = planner.predict(perception, "wpp", pixel, nipple_q)
+        last = IKError(f"wedge {path}: no posture at the nipple follows the wedge backwards from its end", 0.0, nipple_q)
+        for _, alt in zip(range(cfg.wedge_start_candidates), wedge_start_states(pred, perception, goal_skin, cfg)):
+            try:
+                return _wedge_from(planner, perception, pixel, goal_skin, alt, q_now)
+            except (IKError, safety.PlanRefused) as exc:
+                last = exc
     raise last from first
 
 

@@ -16,7 +16,7 @@ from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.values import ConditioningRefusal, Perception, Prediction
 from deepmp_edge.safety.task import TaskGoal
 
-__all__ = ["condition_rtp", "condition_wpp", "wedge_start_state"]
+__all__ = ["condition_rtp", "condition_wpp", "wedge_start_state", "wedge_start_states"]
 
 
 def _goal_state(q_model_end: np.ndarray, contact: surface.Contact, config: PlanningConfig, what: str) -> np.ndarray:
@@ -113,18 +113,29 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     return w1, steps, TaskGoal("wpp", end.point[0], start=p_start), fine, cov_f + floor
 
 
-def wedge_start_state(pred: Prediction, perception: Perception, goal_skin: np.ndarray,
-                      config: PlanningConfig, extra_seeds: int = 16) -> np.ndarray:
-    """A posture at the nipple (7,) from which wedge ``goal_skin`` can be followed.
+def _wrist_flipped(q: np.ndarray) -> np.ndarray:
+    """The other wrist solution near ``q`` (7,): joints 5 and 7 half a turn round, joint 6
+    mirrored, which keeps the hand's pose (exactly for a spherical wrist, nearly for the
+    Panda's) with joint 6 on the other side of its lower limit: a wedge whose finger must tilt
+    past the wrist's straight position is reachable only on that branch."""
+    f = np.array(q, dtype=float)
+    f[4] += -np.pi if f[4] > 0 else np.pi
+    f[5] = -f[5]
+    f[6] += -np.pi if f[6] > 0 else np.pi
+    return f
+
+
+def wedge_start_states(pred: Prediction, perception: Perception, goal_skin: np.ndarray,
+                       config: PlanningConfig, extra_seeds: int = 16):
+    """Postures at the nipple (each (7,)) from which wedge ``goal_skin`` may be followed, best first.
 
     Solved backwards: the wedge's end posture by IK from the model's own q(T) (its wrist
-    branch) or, failing that, from a fixed set of seeds around HOME, then the contact chain
-    from the end back to the nipple. An exam transfers the robot to this posture (lifting off
-    the nipple and coming down again) when the wedge cannot be followed from where it is.
-
-    Raises
-    ------
-    IKError : no seed gives a chain from the wedge's end back to the nipple
+    branch), from its wrist-flipped twin (:func:`_wrist_flipped`) and from a fixed set of seeds
+    around HOME, then the contact chain from the end back to the nipple. An exam transfers the
+    robot to such a posture (lifting off the nipple and coming down again) when the wedge cannot
+    be followed from where it is; the forward chain from it can still fail (the arm's
+    self-motion differs going the other way), hence more than one. Postures within 0.3 rad of
+    one already given are skipped.
     """
     scene = perception.scene
     p0 = perception.nipple_contact.point[0]
@@ -137,7 +148,9 @@ def wedge_start_state(pred: Prediction, perception: Perception, goal_skin: np.nd
     points[0] = p0
     back = surface.Contact(point=points[::-1], normal=normal[::-1], skin=measured.skin[::-1])
     rng = np.random.default_rng(7919)
-    seeds = [pred.trajectory[-1]] + [HOME + rng.normal(0.0, 0.6, 7) for _ in range(extra_seeds)]
+    seeds = [pred.trajectory[-1], _wrist_flipped(pred.trajectory[-1])] + [HOME + rng.normal(0.0, 0.6, 7)
+                                                                         for _ in range(extra_seeds)]
+    given: list[np.ndarray] = []
     for seed in seeds:
         z = -normal[-1]
         y = surface.level_y(d, forward_kinematics(np.clip(seed, -2.8, 2.8))[1][:, 1])
@@ -147,9 +160,23 @@ def wedge_start_state(pred: Prediction, perception: Perception, goal_skin: np.nd
         try:
             q_end = inverse_kinematics(points[-1], rotation=r_end, q0=seed, rest_gain=config.rest_gain)
             rots = surface.wedge_rotations(r_end, back.normal, -d)
-            return surface.surface_knots(q_end, back, rots, config.rest_gain)[-1]
+            q = surface.surface_knots(q_end, back, rots, config.rest_gain)[-1]
         except IKError:
             continue
-    raise IKError(f"no posture at the nipple follows the wedge to ({end[0]:.3f}, {end[1]:.3f}) m", 0.0, seeds[0])
+        if all(np.max(np.abs(q - g)) > 0.3 for g in given):
+            given.append(q)
+            yield q
 
 
+def wedge_start_state(pred: Prediction, perception: Perception, goal_skin: np.ndarray,
+                      config: PlanningConfig, extra_seeds: int = 16) -> np.ndarray:
+    """The first of :func:`wedge_start_states`.
+
+    Raises
+    ------
+    IKError : no seed gives a chain from the wedge's end back to the nipple
+    """
+    for q in wedge_start_states(pred, perception, goal_skin, config, extra_seeds):
+        return q
+    raise IKError(f"no posture at the nipple follows the wedge to ({goal_skin[0]:.3f}, {goal_skin[1]:.3f}) m",
+                  0.0, pred.trajectory[-1])
