@@ -59,6 +59,8 @@ def plot_rehearsal(path: str | Path, report, title: str = "") -> Path:
     ax.set_title("force along each wedge path", fontsize=9)
     if wedges:
         ax.legend(fontsize=6, loc="upper right")
+    else:
+        ax.text(0.5, 0.5, "no wedge path in this plan", transform=ax.transAxes, ha="center", fontsize=8)
     if report.sweep:
         ax = axes[2]
         cases = report.sweep["cases"]
