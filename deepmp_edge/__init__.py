@@ -26,8 +26,17 @@ The names are imported lazily (module ``__getattr__``), so ``import deepmp_edge`
 
 from __future__ import annotations
 
+import os
 from importlib import import_module
 from typing import TYPE_CHECKING
+
+# The planner's linear algebra is small and dense (6x7 Jacobians, a 168x168 conditioning solve):
+# a multithreaded BLAS only adds synchronisation to it. With OpenBLAS's default of one thread per
+# core a warm exam took 1.8x the CPU on the 2-core machine (a 168x140 conditioning product 18x
+# the wall time under load). One thread, unless the user sets it: this takes effect when numpy
+# is imported after deepmp_edge (the CLI always is); a host process that imports numpy first
+# (a ROS node) sets OPENBLAS_NUM_THREADS=1 in its environment itself (README).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 __version__ = "0.1.0"
 
