@@ -9,6 +9,7 @@ import no ROS, so tests call them directly (tests/test_ros2_node.py).
 
 from __future__ import annotations
 
+import deepmp_edge  # noqa: F401  (first: it sets numpy's BLAS to one thread before numpy loads)
 import numpy as np
 
 from deepmp_edge import Planner, Refusal
