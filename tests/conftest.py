@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import deepmp_edge  # noqa: F401  (before numpy: one BLAS thread, as the CLI runs)
 import pytest
 
 TINY_RTP_SAMPLES = 24
