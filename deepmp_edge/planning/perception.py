@@ -136,8 +136,13 @@ def detect_nipple(
     training domain's one-colour silicone) has no areola. Position: the median base-frame x, y of
     the object's points within ``band`` of its (median-filtered) top, its height the median of
     the raw points within ``radius`` of that (the scene's triangulated raster cuts the bump's top
-    by 1-2 mm). ``rgb`` is validated by the caller and kept for the signature's sake (and a
-    colour cue, should a phantom's nipple ever sit off its apex).
+    by 1-2 mm).
+
+    The assumption is the set-up's (a phantom on its back, nipple on top, as in the paper and
+    every simulated domain); a phantom whose nipple sits off its apex would be targeted at the
+    apex. The image cannot cross-check it usefully: on 30 training-domain frames the darkest
+    upper-dome pixels lay 2-14 mm from the apex with an areola and up to 20 mm without one
+    (shading). ``rgb`` is validated by the caller and unused here.
 
     Parameters
     ----------
