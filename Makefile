@@ -37,7 +37,7 @@ bench: $(STAMP_TRAIN)
 ## mutation: mutation testing of the safety rules and the gate with mutmut (long, not in CI), writes
 ## benchmarks/results/mutation.md. Default: the recorded sample (117 mutants of verify/start/gate, the
 ## safety and gate rule tests); all of safety/: make mutation MUTATION_SCOPE= (many hours on 2 cores)
-MUTATION_SCOPE ?= --files verify.py start.py gate.py --tests tests/test_safety_rules.py tests/test_gate_rules.py \
+MUTATION_SCOPE ?= --files verify.py start.py gate.py --tests tests/safety/test_safety_rules.py tests/safety/test_gate_rules.py \
 	--mutants $$(cat benchmarks/results/mutation-sample.txt)
 mutation: $(STAMP_TRAIN)
 	$(BIN)/python benchmarks/mutation.py --fuzz --jobs 4 $(MUTATION_SCOPE) $(MUTATION_ARGS)

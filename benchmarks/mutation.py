@@ -52,8 +52,8 @@ DEFAULT_FILES = ("start.py", "projection.py", "collision.py", "check_grid.py", "
                  "task.py")
 
 #: The fast subset: the safety and gate tests (no dataset, zoo or training tests).
-DEFAULT_TESTS = ("tests/test_safety_rules.py", "tests/test_safety_pipeline.py", "tests/test_safety_parts.py",
-                 "tests/test_safety_cli.py", "tests/test_gate_rules.py", "tests/test_gate.py")
+DEFAULT_TESTS = ("tests/safety/test_safety_rules.py", "tests/safety/test_safety_pipeline.py", "tests/test_safety_parts.py",
+                 "tests/cli/test_safety_cli.py", "tests/safety/test_gate_rules.py", "tests/safety/test_gate.py")
 
 #: Not generated: string-literal mutations (XX-wrapped, case, method swaps) change messages and
 #: details, not rules; the check names the tests assert are strings too and are scored only by
@@ -61,8 +61,8 @@ DEFAULT_TESTS = ("tests/test_safety_rules.py", "tests/test_safety_pipeline.py", 
 DISABLED_TYPES = ("string.wrap", "string.upper", "string.lower", "string.method.swap")
 
 #: The property-based tests whose case counts ``--fuzz`` records.
-FUZZ_TESTS = ("tests/test_safety_pipeline.py::test_every_accepted_plan_is_executable_and_every_refusal_names_a_reason",
-              "tests/test_safety_parts.py::test_projection_is_the_qp_optimum", "tests/test_gate_property.py")
+FUZZ_TESTS = ("tests/safety/test_safety_pipeline.py::test_every_accepted_plan_is_executable_and_every_refusal_names_a_reason",
+              "tests/test_safety_parts.py::test_projection_is_the_qp_optimum", "tests/safety/test_gate_property.py")
 
 #: Surviving mutants that no test can kill, keyed by (file, the mutated line as ``mutmut show``
 #: prints it after "+", stripped): the reason. Keyed by the line, not the mutant number, which
@@ -85,25 +85,25 @@ EQUIVALENT: dict[tuple[str, str], str] = {
 #: Survivors of the recorded run killed by tests added after it: (test, how it was checked).
 #: Checked "applied": the mutant applied by hand to a copy of the staged tree, the test red there.
 KILLED_AFTER: dict[tuple[str, str], tuple[str, str]] = {
-    ("gate.py", "break"): ("tests/test_gate_rules.py::test_recorded_config_names_every_difference", "applied"),
+    ("gate.py", "break"): ("tests/safety/test_gate_rules.py::test_recorded_config_names_every_difference", "applied"),
     ("verify.py", 'start = as_array("start_state", start_state, shape=None)'):
-        ("tests/test_safety_rules.py::test_verify_rejects_a_malformed_start_state", "applied"),
+        ("tests/safety/test_safety_rules.py::test_verify_rejects_a_malformed_start_state", "applied"),
     ("verify.py", 'rep.add(f"verify.{name}", value, limit, ok, None)'):
-        ("tests/test_safety_rules.py::test_the_unmodified_inputs_are_accepted (every check has a detail)", "applied"),
+        ("tests/safety/test_safety_rules.py::test_the_unmodified_inputs_are_accepted (every check has a detail)", "applied"),
     ("verify.py", 'check(f"{name}_ratio", r, 1.0, r <= 1.0 + FD_SLACK, )'):
-        ("tests/test_safety_rules.py::test_the_unmodified_inputs_are_accepted (every check has a detail)", "applied"),
+        ("tests/safety/test_safety_rules.py::test_the_unmodified_inputs_are_accepted (every check has a detail)", "applied"),
     ("verify.py", 'check("position", min(low, high), 1.0, min(low, high) >= 0, "smallest distance to a position limit, rad")'):
-        ("tests/test_safety_rules.py::test_verify_position (the reported limit is 0)", "applied"),
+        ("tests/safety/test_safety_rules.py::test_verify_position (the reported limit is 0)", "applied"),
     ("verify.py", "end_v = float(max(np.abs(v[1]).max(), np.abs(v[-1]).max()))"):
-        ("tests/test_safety_rules.py::test_verify_end_velocity[first]", "applied"),
+        ("tests/safety/test_safety_rules.py::test_verify_end_velocity[first]", "applied"),
     ("verify.py", "end_a = float(max(np.abs(a[1]).max(), np.abs(a[-1]).max()))"):
-        ("tests/test_safety_rules.py::test_verify_end_acceleration[first]", "applied"),
+        ("tests/safety/test_safety_rules.py::test_verify_end_acceleration[first]", "applied"),
     ("verify.py", '("early_touch",) if scene.has_phantom or task in ("rtp", "transfer") else ()):'):
-        ("tests/test_safety_rules.py::test_verify_lists_only_the_rules_it_checked", "applied"),
+        ("tests/safety/test_safety_rules.py::test_verify_lists_only_the_rules_it_checked", "applied"),
     ("verify.py", 'check(f"collision.{kind}", 0.0 if (hit is None) or True else 1.0, 0.0, hit is None, detail)'):
-        ("tests/test_safety_rules.py::test_verify_early_touch (a hit reports 1)", "applied"),
+        ("tests/safety/test_safety_rules.py::test_verify_early_touch (a hit reports 1)", "applied"),
     ("verify.py", 'detail = f"coal at {len(sel)} samples" + ("" if (hit is None) or True else f"; {hit[1]} at t = {t[hit[0]]:.3f} s")'):
-        ("tests/test_safety_rules.py::test_verify_early_touch (the detail names the pair and the time)", "applied"),
+        ("tests/safety/test_safety_rules.py::test_verify_early_touch (the detail names the pair and the time)", "applied"),
 }
 
 
@@ -111,9 +111,9 @@ KILLED_AFTER: dict[tuple[str, str], tuple[str, str]] = {
 NOTES = """\
 - **Issue 16's two mutations** (each applied by hand to a private copy, never to the shared tree):
   the verification jerk check made unable to fail (`r <= 1.0 + FD_SLACK or name == "jerk"` in
-  `verify.py`) is killed by `tests/test_safety_rules.py::test_verify_jerk_ratio`; the "vertex of a
+  `verify.py`) is killed by `tests/safety/test_safety_rules.py::test_verify_jerk_ratio`; the "vertex of a
   non-finger link below the phantom surface" test made unable to fire (`... > np.inf` in
-  `collision.py`) is killed by `tests/test_safety_rules.py::test_link_inside_the_phantom`. Both
+  `collision.py`) is killed by `tests/safety/test_safety_rules.py::test_link_inside_the_phantom`. Both
   tests run in `make test`; re-checked the same way on commit 7daa06c (the two-tier collision
   stage and the stage-6 pair fix), both still red under the mutation.
 - **Scope is a sample, not `safety/`:** mutmut runs each mutant against every test that executed
@@ -247,7 +247,7 @@ def fuzz_counts() -> list[tuple[str, str, str]]:
             rows.append((test, f"{m.group(1)} passing, {m.group(2)} failing, {m.group(3)} invalid", "generate phase"))
         m = re.search(r"gate fuzz: (\d+) cases, (.*)$", line)  # a @given inside the test: its own count
         if m:
-            rows.append(("tests/test_gate_property.py::test_the_gate_never_accepts_an_unsafe_mutant",
+            rows.append(("tests/safety/test_gate_property.py::test_the_gate_never_accepts_an_unsafe_mutant",
                          f"{m.group(1)} cases, none accepted unsafe", m.group(2).replace("|", "/")))
     summary = [ln for ln in text.splitlines() if re.search(r"\d+ (passed|failed)", ln)]
     rows.append(("(pytest summary)", summary[-1].strip("= ") if summary else "?", text.splitlines()[0].lstrip("# ")))

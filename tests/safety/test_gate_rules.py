@@ -3,7 +3,7 @@
 Each test edits ONE thing of an accepted plan file (or of the judging config) and asserts that
 the gate refuses naming exactly that rule's check, and that the unedited file, or the edit kept
 within its bound, passes. The stage-6 checks the gate runs on each segment (``verify.*``) are
-pinned one by one in ``tests/test_safety_rules.py``; here only that the gate runs them.
+pinned one by one in ``tests/safety/test_safety_rules.py``; here only that the gate runs them.
 
 =====================================  ===================================  ======================================
 rule                                   failed check                         test

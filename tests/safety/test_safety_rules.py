@@ -60,8 +60,8 @@ found it, and ``test_verify_table`` / ``_phantom`` / ``_self_collision`` pin the
 Not reached by a single-fault input (stated, not hidden): stage 4's velocity re-measurement
 (full velocity scale with every other limit out of the way still leaves 0.7 of the limit) and
 "TOPP-RA returned None"; the independent stage-6 velocity check is pinned above. The slow
-approach itself (the cap near the skin) is asserted in ``tests/test_safety_pipeline.py``. The verify-plan gate's own rules
-(file bounds, recorded config, written derivatives) are in ``tests/test_gate_rules.py``.
+approach itself (the cap near the skin) is asserted in ``tests/safety/test_safety_pipeline.py``. The verify-plan gate's own rules
+(file bounds, recorded config, written derivatives) are in ``tests/safety/test_gate_rules.py``.
 """
 
 from __future__ import annotations
