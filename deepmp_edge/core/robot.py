@@ -239,7 +239,7 @@ def inverse_kinematics(
     tol: float = 1e-4,
     max_iter: int = 300,
     damping: float = 1e-3,
-    margin: float = 0.02,
+    margin: float = 0.03,
     rest_gain: float = 0.0,
     panda: Panda | None = None,
 ) -> np.ndarray:
@@ -258,7 +258,10 @@ def inverse_kinematics(
     tol : float
         Accepted residual: position error in metres plus orientation error in radians.
     margin : float
-        Iterates are kept this far (rad) inside the position limits.
+        Iterates are kept this far (rad) inside the position limits: a little more than the
+        safety stage's start-state margin (``SafetyConfig.position_margin``, 0.02), so a posture
+        solved here always passes as the start of the next segment (a wedge ending exactly on
+        the 0.02 band was refused as the next one's start).
     rest_gain : float
         Gain of a null-space pull towards ``q0`` (0 = plain damped least squares). The arm is
         redundant for both tasks; a pull keeps the solution on the seed's branch (the elbow and

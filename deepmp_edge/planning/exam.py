@@ -31,6 +31,7 @@ from deepmp_edge.core.tasks import N_WEDGES, WPP_END_HEIGHT
 from deepmp_edge.planning.conditioning import condition_on_via_points, prior_covariance
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.planner import Perception, Plan, Planner, plan_prediction, wedge_goal
+from deepmp_edge.planning.values import ConditioningRefusal
 from deepmp_edge.planning.via_points import wedge_start_states
 from deepmp_edge.safety.task import TaskRefusal, coverage, exam_checks
 
@@ -72,7 +73,7 @@ def _ramp(u: np.ndarray, a: float, b: float) -> np.ndarray:
 
 
 def transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config: PlanningConfig,
-                        n_samples: int = 150, lift: float = 0.15) -> np.ndarray:
+                        n_samples: int = 150, lift: float = 0.15, descent_on_goal: bool = False) -> np.ndarray:
     """Joint trajectory between two contacts on the skin: lift off, travel hovering, come down.
 
     Over the first ``lift`` of the path the finger rises ``hover`` (plus up to 6 cm when the wrist
@@ -86,6 +87,10 @@ def transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config: Pla
     orientation is out of the wrist's reach, position-only IK near the straight joint path: the
     finger is off the skin there, and the safety stage checks it); the joints are linear
     between knots on a uniform phase (the safety stage's retiming sets the time law).
+    ``descent_on_goal`` solves the descent's knots from ``q_to`` instead of from the previous
+    knot: after a large re-posture the chained knots drift along the arm's self-motion and the
+    last knot (``q_to`` exactly) snaps it back while the finger touches the skin; solving the
+    descent on the goal's posture moves that snap up to the end of the travel, in free space.
 
     Returns
     -------
@@ -110,6 +115,8 @@ def transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config: Pla
         rot = r0 @ pin.exp3(m[i] * turn)
         p = np.array([xy[i, 0], xy[i, 1], z[i]])
         seed = knots[-1] + (q_to - q_from) * (m[i] - m[i - 1])
+        if descent_on_goal and m[i] >= 1.0 - 1e-12:  # see the docstring
+            seed = q_to
         try:
             knots.append(inverse_kinematics(p, rotation=rot, q0=seed, rest_gain=config.rest_gain))
         except IKError:  # the interpolated orientation is out of reach: keep the finger's axis only,
@@ -130,12 +137,18 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
     """A verified geometric segment between two contacts (no model)."""
     base = ProMPConfig.for_task("wpp")  # in the wedges' fine basis: 10 functions cannot follow lift-travel-lower
     cfg = base.with_(n_basis=config.wedge_basis, width=base.width * ((base.n_basis - 1) / (config.wedge_basis - 1)) ** 2)
-    back = transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples)
-    # the ProMP of the path, held exactly at both contacts (a plain fit would end beside the next one)
     cov = prior_covariance(None, cfg, config.prior_floor_std, config.prior_length * 10 / config.wedge_basis)
-    w = condition_on_via_points(promp.trajectory_to_weights(back, cfg), cov, np.array([0.0, 1.0]),
-                                np.stack([q_from, q_to]), 1e-5, cfg)
-    safe = safety.make_safe(w, q_from, scene, "transfer", safety_config, promp_config=cfg, weight_cov=cov)
+    for descent_on_goal in (False, True):  # the second only when the first is refused (see transfer_trajectory)
+        back = transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples, descent_on_goal=descent_on_goal)
+        # the ProMP of the path, held exactly at both contacts (a plain fit would end beside the next one)
+        w = condition_on_via_points(promp.trajectory_to_weights(back, cfg), cov, np.array([0.0, 1.0]),
+                                    np.stack([q_from, q_to]), 1e-5, cfg)
+        try:
+            safe = safety.make_safe(w, q_from, scene, "transfer", safety_config, promp_config=cfg, weight_cov=cov)
+            break
+        except safety.PlanRefused:
+            if descent_on_goal:
+                raise
     return Plan(task="transfer", model_id="transfer", sha256="", safe=safe, weights=safe.weights, weight_cov=cov,
                 promp=cfg, raw_trajectory=back, ood_score=None, ood_threshold=None,
                 contact_end=forward_kinematics(safe.q[-1])[0], planning=config.to_dict())
@@ -171,6 +184,9 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
         goal_skin, pixel = wedge_goal(perception, path, end_height)
         try:
             return _wedge_from(planner, perception, pixel, goal_skin, nipple_q, q_now)
+        except ConditioningRefusal as exc:  # the model's wedge is not this one: no other start helps
+            first, last = first or exc, exc
+            continue
         except (IKError, safety.PlanRefused) as exc:
             first = first or exc
         pred = planner.predict(perception, "wpp", pixel, nipple_q)
@@ -203,8 +219,10 @@ def plan_exam(planner: Planner, image: np.ndarray, depth: np.ndarray, start_stat
     for k in paths:
         try:
             planned = _wedge(planner, perception, int(k), nipple_q, q_now)
-        except Refusal as exc:
-            skipped.append({"path": int(k), "reason": str(exc)})
+        except Refusal as exc:  # the last attempt's reason, and the first's when it differs
+            first = exc.__cause__
+            why = str(exc) + (f" (first attempt: {first})" if first is not None and str(first) != str(exc) else "")
+            skipped.append({"path": int(k), "reason": why})
             continue
         segments += planned
         q_now = planned[-1].safe.q[-1]
