@@ -117,7 +117,13 @@ def run_latency(zoo_dir: Path, opts: LatencyOptions = LatencyOptions(), log: Log
                 res["ort"][str(th)] = percentiles(t_new)
                 res["ort_previous_options"][str(th)] = percentiles(t_old)
                 if tmod is not None:
-                    res["torch"][str(th)] = {**percentiles(bt.time_eager(tmod, feeds, th, opts.runs, opts.warmup))}
+                    try:
+                        t_torch = bt.time_eager(tmod, feeds, th, opts.runs, opts.warmup)
+                    except Exception as exc:  # a checkpoint whose inputs differ from the zoo's: report, keep going
+                        res["torch_source"] = f"unavailable: {type(exc).__name__}: {str(exc)[:200]}"
+                        tmod, res["torch"] = None, {}
+                        continue
+                    res["torch"][str(th)] = {**percentiles(t_torch)}
                     res["torch"][str(th)]["speedup_ort"] = res["torch"][str(th)]["p50_ms"] / res["ort"][str(th)]["p50_ms"]
             if tmod is not None:
                 ort_out = dict(zip(zm.output_names, zm.session.run(None, feeds)))
