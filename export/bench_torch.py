@@ -20,6 +20,7 @@ import torch
 
 from deepmp_edge.core.dmp import DMPConfig
 from deepmp_edge.core.promp import ProMPConfig
+from deepmp_edge.io.zoo import load_golden
 
 from deepmp_edge.export.losses import dmp_map, promp_map
 from deepmp_edge.export.models import Autoencoder, ZooGraph, build_head
@@ -70,7 +71,10 @@ def torch_module(model_id: str, card: dict, zoo_dir: str | Path, checkpoint_dir:
     why = "no checkpoint"
     if ck.is_file():
         try:
-            return checkpoint_graph(ck), f"checkpoint {ck}"
+            graph = checkpoint_graph(ck)
+            if _matches_golden(graph, card, zoo_dir):
+                return graph, f"checkpoint {ck}"
+            why = f"checkpoint {ck.name} is another model than this zoo's (its golden outputs differ)"
         except Exception as exc:  # a checkpoint of an older architecture: fall back, say why
             why = f"checkpoint {ck.name} does not fit the current architecture ({type(exc).__name__})"
     graph = _architecture(card)
@@ -82,6 +86,18 @@ def torch_module(model_id: str, card: dict, zoo_dir: str | Path, checkpoint_dir:
         return graph.eval(), f"ONNX initializers loaded into the torch architecture ({why})"
     return graph.eval(), (f"same architecture with initial weights: {why} and only {matched}/{total} "
                           "ONNX initializers map onto the state_dict (latency does not depend on weight values)")
+
+
+def _matches_golden(graph: ZooGraph, card: dict, zoo_dir: str | Path, tol: float = 1e-4) -> bool:
+    """Whether ``graph`` reproduces the card's golden outputs (a checkpoint of this very model;
+    a checkpoint of another build, e.g. a test zoo's, with other input widths or weights, does not)."""
+    inputs, outputs = load_golden(card, zoo_dir)
+    with torch.inference_mode():
+        outs = graph(*_args(graph, inputs))
+    for name, o in zip(graph.output_names, outs):
+        if name in outputs and not np.allclose(o.numpy(), outputs[name], atol=tol, rtol=tol):
+            return False
+    return True
 
 
 def _args(graph: ZooGraph, feeds: dict[str, np.ndarray]) -> list[torch.Tensor]:

@@ -139,12 +139,13 @@ def render_model_card(manifest: dict) -> str:
         )
     aes = {}
     for c in models.values():  # one autoencoder per (task, training seed): each seed trains its own
-        aes.setdefault((c["task"], c["training"].get("seed")), (c["training"].get("autoencoder", {}), c["ood"]))
+        t = c["training"]
+        aes.setdefault((c["task"], t.get("split_seed", t.get("seed")), str(t.get("generator_version"))), (t.get("autoencoder", {}), c["ood"]))
     lines += [""]
-    for (task, seed), (ae, ood) in sorted(aes.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
+    for (task, seed, gen), (ae, ood) in sorted(aes.items(), key=lambda kv: (kv[0][0], str(kv[0][1]), kv[0][2])):
         if ae:
             lines.append(
-                f"- Autoencoder ae-{task} (seed {seed}): {ae.get('parameters', '-')} parameters, {ae.get('epochs_run')} epochs "
+                f"- Autoencoder ae-{task} (generator {gen}, split and autoencoder seed {seed}): {ae.get('parameters', '-')} parameters, {ae.get('epochs_run')} epochs "
                 f"(best {ae.get('best_epoch')}, {ae.get('stopped')}), {ae.get('wall_s', 0):.0f} s, validation MSE "
                 f"{ae.get('val_mse', float('nan')):.5f}, test MSE {ae.get('test_mse', float('nan')):.5f}; OOD threshold "
                 f"{ood['threshold']:.5f} (the {ood['percentile']}th percentile of the training reconstruction error)."
@@ -173,19 +174,20 @@ def render_model_card(manifest: dict) -> str:
     if sweeps:
         lines += [
             "", "### Training seeds", "",
-            "Each model was trained with several seeds (the seed draws the split and the initialisation); the committed "
-            "one is the seed with the lowest validation RMSE (never chosen by test). Test AveED of each seed on its own "
-            "held-out split, mean ± sd over the seeds:", "",
+            "Each model was trained with several head seeds (initialisation and minibatch order) on one split and one "
+            "frozen autoencoder (`--split-seed`, recorded as `split_seed`); the committed one is the seed with the lowest "
+            "validation RMSE (never chosen by test). Test AveED of each seed on the same held-out split, mean ± sd "
+            "over the seeds:", "",
             "| model | seeds | committed seed | best val RMSE per seed (rad) | test AveED per seed (mm) | test AveED mean ± sd | epochs run per seed (stopped) |",
             "|---|---|---|---|---|---|---|",
         ]
         for mid, runs in sweeps.items():
             eds = [r["test_ave_ed_mm"] for r in runs]
             mean = sum(eds) / len(eds)
-            sd = (sum((e - mean) ** 2 for e in eds) / (len(eds) - 1)) ** 0.5 if len(eds) > 1 else float("nan")
+            sd = f"{(sum((e - mean) ** 2 for e in eds) / (len(eds) - 1)) ** 0.5:.1f}" if len(eds) > 1 else "- (one seed)"
             lines.append(
                 f"| {mid} | {len(runs)} | {models[mid]['training']['seed']} | " + ", ".join(f"{r['best_val_rmse']:.4f}" for r in runs)
-                + " | " + ", ".join(f"{e:.1f}" for e in eds) + f" | {mean:.1f} ± {sd:.1f} | "
+                + " | " + ", ".join(f"{e:.1f}" for e in eds) + f" | {mean:.1f} ± {sd} | "
                 + ", ".join(f"{r['epochs_run']} ({r['stopped']})" for r in runs) + " |"
             )
     lines += ["", "### ProMP weight space", ""]
