@@ -52,7 +52,7 @@ DEFAULT_FILES = ("start.py", "projection.py", "collision.py", "check_grid.py", "
                  "task.py")
 
 #: The fast subset: the safety and gate tests (no dataset, zoo or training tests).
-DEFAULT_TESTS = ("tests/safety/test_safety_rules.py", "tests/safety/test_safety_pipeline.py", "tests/test_safety_parts.py",
+DEFAULT_TESTS = ("tests/safety/test_safety_rules.py", "tests/safety/test_safety_pipeline.py", "tests/safety/test_safety_parts.py",
                  "tests/cli/test_safety_cli.py", "tests/safety/test_gate_rules.py", "tests/safety/test_gate.py")
 
 #: Not generated: string-literal mutations (XX-wrapped, case, method swaps) change messages and
@@ -62,7 +62,7 @@ DISABLED_TYPES = ("string.wrap", "string.upper", "string.lower", "string.method.
 
 #: The property-based tests whose case counts ``--fuzz`` records.
 FUZZ_TESTS = ("tests/safety/test_safety_pipeline.py::test_every_accepted_plan_is_executable_and_every_refusal_names_a_reason",
-              "tests/test_safety_parts.py::test_projection_is_the_qp_optimum", "tests/safety/test_gate_property.py")
+              "tests/safety/test_safety_parts.py::test_projection_is_the_qp_optimum", "tests/safety/test_gate_property.py")
 
 #: Surviving mutants that no test can kill, keyed by (file, the mutated line as ``mutmut show``
 #: prints it after "+", stripped): the reason. Keyed by the line, not the mutant number, which
