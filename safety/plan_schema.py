@@ -8,6 +8,9 @@ the JSON file (:mod:`~deepmp_edge.safety.plan_io`) and the rosbag2 folder
 from __future__ import annotations
 
 import math
+from itertools import chain
+
+import numpy as np
 
 from deepmp_edge.core.joints import JOINT_NAMES
 from deepmp_edge.core.validate import InputError
@@ -58,26 +61,8 @@ def validate_plan_dict(d: object) -> None:
     pts = traj.get("points")
     if not isinstance(pts, list) or len(pts) < 2:
         raise PlanFormatError("trajectory.points: expected a list of at least 2 points")
-    n = len(JOINT_NAMES)
-    prev = -1
-    for i, pt in enumerate(pts):
-        if not isinstance(pt, dict):
-            raise PlanFormatError(f"points[{i}]: expected an object")
-        for key in ("positions", "velocities", "accelerations"):
-            if key not in pt:
-                raise PlanFormatError(f"points[{i}]: missing {key!r}")
-            _finite_list(pt[key], n, f"points[{i}].{key}")
-        if pt.get("effort", []) != []:
-            raise PlanFormatError(f"points[{i}].effort: expected an empty list (position/velocity control)")
-        tfs = pt.get("time_from_start")
-        if not isinstance(tfs, dict) or not all(_int(tfs.get(k)) for k in ("sec", "nanosec")):
-            raise PlanFormatError(f"points[{i}].time_from_start: expected {{sec: int, nanosec: int}}")
-        if not 0 <= tfs["nanosec"] < 1_000_000_000 or tfs["sec"] < 0:
-            raise PlanFormatError(f"points[{i}].time_from_start: out of range {tfs}")
-        ns = tfs["sec"] * 1_000_000_000 + tfs["nanosec"]
-        if ns <= prev:
-            raise PlanFormatError(f"points[{i}].time_from_start: times must increase strictly")
-        prev = ns
+    if not _points_ok(pts, len(JOINT_NAMES)):
+        _point_error(pts, len(JOINT_NAMES))
     meta = d["metadata"]
     rep = meta.get("safety_report")
     if not isinstance(rep, dict) or not all(k in rep for k in ("task", "passed", "checks", "config")):
@@ -105,3 +90,58 @@ def _validate_segments(segs: object, n_points: int) -> None:
         expect = b
     if expect != n_points - 1:
         raise PlanFormatError(f"segments: cover points 0..{expect}, but the plan has {n_points} points")
+
+
+def _point_error(pts: list, n: int) -> None:
+    """Walk the points one by one and raise the first problem (the precise, one-line message)."""
+    prev = -1
+    for i, pt in enumerate(pts):
+        if not isinstance(pt, dict):
+            raise PlanFormatError(f"points[{i}]: expected an object")
+        for key in ("positions", "velocities", "accelerations"):
+            if key not in pt:
+                raise PlanFormatError(f"points[{i}]: missing {key!r}")
+            _finite_list(pt[key], n, f"points[{i}].{key}")
+        if pt.get("effort", []) != []:
+            raise PlanFormatError(f"points[{i}].effort: expected an empty list (position/velocity control)")
+        tfs = pt.get("time_from_start")
+        if not isinstance(tfs, dict) or not all(_int(tfs.get(k)) for k in ("sec", "nanosec")):
+            raise PlanFormatError(f"points[{i}].time_from_start: expected {{sec: int, nanosec: int}}")
+        if not 0 <= tfs["nanosec"] < 1_000_000_000 or tfs["sec"] < 0:
+            raise PlanFormatError(f"points[{i}].time_from_start: out of range {tfs}")
+        ns = tfs["sec"] * 1_000_000_000 + tfs["nanosec"]
+        if ns <= prev:
+            raise PlanFormatError(f"points[{i}].time_from_start: times must increase strictly")
+        prev = ns
+    # nothing found: the bulk check is only stricter about types (numpy scalars in a dict built in
+    # Python); the points are valid
+
+
+def _points_ok(pts: list, n: int) -> bool:
+    """Whether every point is well formed, checked in bulk (a 66 s exam has 66,000 points: the
+    point-by-point walk took 2.9 s of CPU to read one; this takes a tenth of it)."""
+    keys = ("positions", "velocities", "accelerations")
+    if not all(type(pt) is dict and all(k in pt for k in keys) for pt in pts):
+        return False
+    for key in keys:
+        rows = [pt[key] for pt in pts]
+        if not all(type(r) is list and len(r) == n for r in rows):
+            return False
+        flat = list(chain.from_iterable(rows))
+        if not set(map(type, flat)) <= {int, float} or not np.all(np.isfinite(np.array(flat, dtype=float))):
+            return False
+    if any(pt.get("effort", []) != [] for pt in pts):
+        return False
+    tfs = [pt.get("time_from_start") for pt in pts]
+    if not all(type(t) is dict for t in tfs):
+        return False
+    sec, nsec = [t.get("sec") for t in tfs], [t.get("nanosec") for t in tfs]
+    if not set(map(type, sec)) | set(map(type, nsec)) <= {int}:
+        return False
+    try:
+        sec_a, nsec_a = np.array(sec, dtype=np.int64), np.array(nsec, dtype=np.int64)
+    except OverflowError:
+        return False
+    if np.any(nsec_a < 0) or np.any(nsec_a >= 1_000_000_000) or np.any(sec_a < 0):
+        return False
+    return bool(np.all(np.diff(sec_a * 1_000_000_000 + nsec_a) > 0))
