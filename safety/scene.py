@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from deepmp_edge.core.camera import Intrinsics, depth_to_points, transform_points
+from deepmp_edge.core.geometry import rotation_between
 from deepmp_edge.core.validate import as_array
 from deepmp_edge.core.errors import InputError
 
@@ -275,17 +276,6 @@ class CameraCorrection:
                 "inliers": int(self.inliers)}
 
 
-def _rotation_onto_z(n: np.ndarray) -> np.ndarray:
-    """The smallest rotation (3, 3) taking unit vector ``n`` onto +z (Rodrigues)."""
-    axis = np.cross(n, [0.0, 0.0, 1.0])
-    s, c = float(np.linalg.norm(axis)), float(np.clip(n[2], -1.0, 1.0))
-    if s < 1e-12:
-        return np.eye(3)
-    k = axis / s
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * kx + (1 - c) * kx @ kx
-
-
 def level_camera(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0,
                      band: float = 0.02, tol: float = 0.003, iters: int = 4, stride: int = 4) -> CameraCorrection:
     """Level the table seen through ``extrinsics`` (see :class:`CameraCorrection`).
@@ -310,7 +300,7 @@ def level_camera(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, ta
         n = np.linalg.svd(q - c, full_matrices=False)[2][2]
         n = n if n[2] > 0 else -n
         sel = np.abs((p - c) @ n) < tol
-    rot = _rotation_onto_z(n)
+    rot = rotation_between(n, np.array([0.0, 0.0, 1.0]))
     o = np.asarray(extrinsics, dtype=float)[:3, 3]
     table_after = float(n @ (c - o) + o[2])  # the levelled table's height (rotation about o)
     out = np.eye(4)

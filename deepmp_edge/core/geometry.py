@@ -1,7 +1,8 @@
-"""Shared curve geometry: the minimum-jerk time law and straight joint-space motions along it.
+"""Shared geometry: the minimum-jerk time law, straight joint-space motions along it, and the
+smallest rotation between two directions.
 
-One home for what the simulator's demonstrations, the dome test scene, the classical baselines and
-the examination's return moves all use.
+One home for what the simulator's demonstrations, the dome test scene, the classical baselines,
+the examination's return moves, the finger's contact frames and the camera levelling all use.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import numpy as np
 
 from deepmp_edge.core.validate import as_array
 
-__all__ = ["min_jerk", "min_jerk_motion"]
+__all__ = ["min_jerk", "min_jerk_motion", "rotation_between"]
 
 
 def min_jerk(tau: np.ndarray) -> np.ndarray:
@@ -38,3 +39,15 @@ def min_jerk_motion(q_start: np.ndarray, q_goal: np.ndarray, n_samples: int = 15
     q1 = as_array("q_goal", q_goal, shape=q0.shape)
     s = min_jerk(np.linspace(0.0, 1.0, int(n_samples)))  # [T]
     return q0[None, :] + s[:, None] * (q1 - q0)[None, :]
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3, 3) taking unit vector ``a`` (3,) onto unit vector ``b`` (3,)
+    (Rodrigues; the identity when they are parallel)."""
+    axis = np.cross(a, b)
+    s, c = float(np.linalg.norm(axis)), float(np.clip(np.dot(a, b), -1.0, 1.0))
+    if s < 1e-12:
+        return np.eye(3)
+    k = axis / s
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * kx + (1 - c) * kx @ kx

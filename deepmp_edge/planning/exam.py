@@ -175,8 +175,8 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     end (up to ``PlanningConfig.wedge_start_candidates`` of :func:`wedge_start_states`); when
     none is safe, the same with the wedge ending where the skin is higher, in
     ``PlanningConfig.wedge_end_retreat_steps`` steps up to ``wedge_end_retreat`` (a few
-    millimetres shorter, where the steep outer slope brings the hand too close to the table). The wedge's task goal is the end it was planned to, and the plan
-    records it."""
+    millimetres shorter, where the steep outer slope brings the hand too close to the table).
+    The wedge's task goal is the end it was planned to, and the plan records it."""
     first: Refusal | None = None
     cfg = planner.config
     steps = max(1, int(cfg.wedge_end_retreat_steps))

@@ -48,14 +48,13 @@ from deepmp_edge.planning.values import (
     Prediction,
     SurfaceRefusal,
 )
-from deepmp_edge.planning.via_points import condition_rtp, condition_wpp, wedge_start_state
+from deepmp_edge.planning.via_points import condition_rtp, condition_wpp
 from deepmp_edge.safety.scene import level_camera
 from deepmp_edge.safety.task import require, task_checks
 
 __all__ = [
     "Planner", "Plan", "Frame", "Perception", "Prediction", "ModelCard", "OutOfDistribution",
     "SurfaceRefusal", "ConditioningRefusal", "TASKS", "perceive", "plan_prediction", "wedge_goal",
-    "wedge_start_state",
 ]
 
 TASKS = MODEL_TASKS

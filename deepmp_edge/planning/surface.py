@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from deepmp_edge.core.geometry import rotation_between
 from deepmp_edge.core.robot import IKError, inverse_kinematics
 from deepmp_edge.core.validate import as_array
 from deepmp_edge.planning.perception import OBJECT_HEIGHT
@@ -64,14 +65,7 @@ def skin_contact(scene, xy: np.ndarray, indentation: float, span: float) -> Cont
 
 def align_z(rot: np.ndarray, z_des: np.ndarray) -> np.ndarray:
     """``rot`` (3, 3) turned by the smallest rotation that takes its z axis onto unit ``z_des``."""
-    z = rot[:, 2]
-    axis = np.cross(z, z_des)
-    s, c = np.linalg.norm(axis), float(np.clip(z @ z_des, -1.0, 1.0))
-    if s < 1e-12:
-        return rot.copy()
-    k = axis / s
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return (np.eye(3) + s * kx + (1 - c) * kx @ kx) @ rot  # Rodrigues
+    return rotation_between(rot[:, 2], z_des) @ rot
 
 
 def contact_state(q_seed: np.ndarray, contact: Contact, k: int = 0, rest_gain: float = 0.5) -> np.ndarray:

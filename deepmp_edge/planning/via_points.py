@@ -16,7 +16,7 @@ from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.values import ConditioningRefusal, Perception, Prediction
 from deepmp_edge.safety.task import TaskGoal
 
-__all__ = ["condition_rtp", "condition_wpp", "wedge_start_state", "wedge_start_states"]
+__all__ = ["condition_rtp", "condition_wpp", "wedge_start_states"]
 
 
 def _goal_state(q_model_end: np.ndarray, contact: surface.Contact, config: PlanningConfig, what: str) -> np.ndarray:
@@ -166,17 +166,3 @@ def wedge_start_states(pred: Prediction, perception: Perception, goal_skin: np.n
         if all(np.max(np.abs(q - g)) > 0.3 for g in given):
             given.append(q)
             yield q
-
-
-def wedge_start_state(pred: Prediction, perception: Perception, goal_skin: np.ndarray,
-                      config: PlanningConfig, extra_seeds: int = 16) -> np.ndarray:
-    """The first of :func:`wedge_start_states`.
-
-    Raises
-    ------
-    IKError : no seed gives a chain from the wedge's end back to the nipple
-    """
-    for q in wedge_start_states(pred, perception, goal_skin, config, extra_seeds):
-        return q
-    raise IKError(f"no posture at the nipple follows the wedge to ({goal_skin[0]:.3f}, {goal_skin[1]:.3f}) m",
-                  0.0, pred.trajectory[-1])
