@@ -28,6 +28,12 @@ class PlanningConfig:
         noise and the nipple's bump).
     max_finger_tilt : float
         rad. A wedge's finger leans at most this far from vertical (the skin normal beyond it).
+    max_patch_depth : float
+        A wedge's contacts are eased back along the finger's axis where any point of the tactile
+        patch (20 x 24 mm, flat) would be deeper than this in the measured skin
+        (:func:`surface.patch_lift`): beside the nipple the patch's edge covers its bump. Below
+        the safety stage's ``indentation_limit`` (8 mm) by the ProMP's deviation between via-points
+        and the skin mesh's interpolation (about 1 mm each).
     wedge_basis : int
         Basis functions per joint of a conditioned wedge's ProMP (the model's 10 cannot follow
         the wrist along the measured skin; see :func:`conditioning.refine`).
@@ -98,6 +104,7 @@ class PlanningConfig:
     indentation: float = 0.003
     normal_span: float = 0.015
     max_finger_tilt: float = 0.7
+    max_patch_depth: float = 0.006
     wedge_basis: int = 20
     wedge_knots: int = 24
     rest_gain: float = 0.5

@@ -16,10 +16,12 @@ import numpy as np
 from deepmp_edge.core.geometry import rotation_between
 from deepmp_edge.core.robot import IKError, inverse_kinematics
 from deepmp_edge.core.validate import as_array
+from deepmp_edge.core.robot import TACTILE_OFFSET
 from deepmp_edge.planning.perception import OBJECT_HEIGHT
+from deepmp_edge.safety.robot_geometry import PATCH_CENTRE, PATCH_HALF
 
 __all__ = ["Contact", "align_z", "skin_normal", "skin_contact", "contact_state", "wedge_line", "surface_knots",
-           "smooth_normals", "cap_tilt", "level_y", "wedge_rotations", "wedge_end"]
+           "smooth_normals", "cap_tilt", "level_y", "wedge_rotations", "wedge_end", "patch_box", "patch_lift"]
 
 
 @dataclass(frozen=True)
@@ -252,3 +254,46 @@ def wedge_end(scene, start_xy: np.ndarray, angle: float, end_height: float, inse
         return None
     k = int(high[-1])
     return np.array([xy[k, 0], xy[k, 1], scene.table_height + h[k]])
+
+
+def patch_box() -> tuple[np.ndarray, np.ndarray]:
+    """The tactile patch's box in the contact frame: lower and upper corners (3,) each. The contact
+    point (the frame's origin) lies on its pressing face, z = 0; the box extends back along -z."""
+    centre = PATCH_CENTRE - TACTILE_OFFSET  # the contact frame is the finger's, moved to the contact point
+    return centre - PATCH_HALF, centre + PATCH_HALF
+
+
+def patch_lift(scene, points: np.ndarray, rotations: np.ndarray, max_depth: float) -> np.ndarray:
+    """How far (K,) to move each contact back along its finger's axis so that no point of the
+    measured skin lies in the tactile patch moved back by ``max_depth``, i.e. nowhere does the
+    patch press the skin deeper than that along its axis.
+
+    The contact point is pressed a few millimetres in, but the patch is 20 x 24 mm and flat:
+    beside the nipple (5-10 mm from it, the finger tilting off the dome) its edge covers the
+    nipple's bump, which stands several millimetres above the skin under the contact point, and
+    would press it deeper than the safety stage's indentation limit (stage 6 moves the finger
+    back by that limit along its axis and refuses any contact with the skin mesh left). The test
+    here is the same one on the same mesh (the scene's phantom vertices, not its 3 mm raster,
+    which flattens the bump): every vertex is taken into each contact frame, and one inside the
+    box's footprint that reaches past the face moved back by ``max_depth`` sets the contact's
+    move (exact in one step: a move along the axis keeps the footprint). ``points`` (K, 3) and
+    ``rotations`` (K, 3, 3; contact frames, z the approach axis) are base frame; metres.
+    """
+    points = as_array("points", points, shape=(None, 3))
+    rotations = as_array("rotations", rotations, shape=(len(points), 3, 3))
+    lift = np.zeros(len(points))
+    v = np.asarray(scene.phantom_vertices, dtype=float).reshape(-1, 3)
+    if not scene.has_phantom or len(v) == 0:
+        return lift
+    lo, hi = patch_box()
+    reach = float(np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi)))) + max_depth
+    near = np.all((v[:, None, :2] >= points.min(axis=0)[:2] - reach) & (v[:, None, :2] <= points.max(axis=0)[:2] + reach),
+                  axis=2)[:, 0]
+    v = v[near]
+    if len(v) == 0:
+        return lift
+    local = np.einsum("kji,kvj->kvi", rotations, v[None, :, :] - points[:, None, :])  # [K, V, 3] R^T (v - p)
+    inside = (np.all((local[..., :2] >= lo[:2]) & (local[..., :2] <= hi[:2]), axis=2)
+              & (local[..., 2] >= lo[2] - max_depth - 0.05))
+    past = np.where(inside, -max_depth - local[..., 2], -np.inf)  # > 0: the skin reaches past the moved-back face
+    return np.maximum(past.max(axis=1), 0.0)

@@ -100,6 +100,9 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     contact = surface.Contact(point=np.vstack([p_start, (measured.skin - config.indentation * normal)[1:]]),
                               normal=normal, skin=measured.skin)
     rotations = surface.wedge_rotations(forward_kinematics(start)[1], normal, end.point[0, :2] - p_start[:2])
+    lift = surface.patch_lift(scene, contact.point, rotations, config.max_patch_depth)
+    lift[0] = 0.0  # the start is the robot's state
+    contact = surface.Contact(point=contact.point - lift[:, None] * rotations[:, :, 2], normal=normal, skin=measured.skin)
     knots = surface.surface_knots(start, contact, rotations, config.rest_gain)
     mean_f, cov_f, fine = refine(pred.weights, cov, cfg, config.wedge_basis)
     floor = prior_covariance(None, fine, config.prior_floor_std, config.prior_length * 10 / config.wedge_basis)
@@ -109,7 +112,9 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     q1 = promp.weights_to_trajectory(w1, fine)
     steps = [_step("surface", q0, q1, f"{len(z)} contact via-points on the measured skin from the robot's "
                    f"state to the wedge end; the model's motion is {1000 * off_m:.0f} mm from the measured wedge; "
-                   f"sideways deviation clipped by {1000 * clipped:.1f} mm")]
+                   f"sideways deviation clipped by {1000 * clipped:.1f} mm; contacts eased back by up to "
+                   f"{1000 * lift.max():.1f} mm where the patch would press the skin deeper than "
+                   f"{1000 * config.max_patch_depth:.0f} mm (the nipple's bump under its edge)")]
     return w1, steps, TaskGoal("wpp", end.point[0], start=p_start), fine, cov_f + floor
 
 
