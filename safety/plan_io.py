@@ -32,11 +32,19 @@ from deepmp_edge.core.joints import JOINT_NAMES
 from deepmp_edge.io.files import jsonable
 from deepmp_edge.io.outputs import Staged
 from deepmp_edge.safety.plan_bag import bag_bytes, read_plan_bag
-from deepmp_edge.safety.plan_schema import FORMAT, FORMAT_VERSION, FRAME_ID, PlanFormatError, validate_plan_dict
+from deepmp_edge.safety.plan_fast import decode_points_fast, gc_paused
+from deepmp_edge.safety.plan_schema import (
+    FORMAT,
+    FORMAT_VERSION,
+    FRAME_ID,
+    PlanFormatError,
+    validate_plan_dict,
+    validate_plan_parts,
+)
 
 __all__ = [
-    "write_plan", "read_plan", "validate_plan_dict", "plan_to_dict", "plan_json", "plan_arrays", "plan_metadata",
-    "PlanArrays", "PlanFormatError",
+    "write_plan", "read_plan", "read_plan_arrays", "validate_plan_dict", "plan_to_dict", "plan_json", "plan_arrays",
+    "plan_metadata", "PlanArrays", "PlanFormatError",
 ]
 
 RESERVED = ("safety_report",)
@@ -131,6 +139,30 @@ def plan_metadata(d: dict) -> dict:
     return d["metadata"]
 
 
+def _plan_bytes(p: Path, max_bytes: int | None) -> bytes:
+    """The bytes of a plan file, after the checks that come before reading it."""
+    if not p.is_file():
+        raise PlanFormatError(f"plan file not found: {p}")
+    size = p.stat().st_size
+    if max_bytes is not None and size > max_bytes:
+        raise PlanFormatError(f"{p}: {size / 2**20:.1f} MiB is over the {max_bytes / 2**20:.1f} MiB plan size bound")
+    return p.read_bytes()
+
+
+def _decode(p: Path, data: bytes) -> dict:
+    """json.loads and :func:`validate_plan_dict`, errors naming the file (the reference reader)."""
+    try:
+        with gc_paused():
+            d = json.loads(data)
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, an integer over Python's digit limit
+        raise PlanFormatError(f"{p}: not valid JSON ({' '.join(str(exc).split())[:200]})") from None
+    try:
+        validate_plan_dict(d)
+    except PlanFormatError as exc:
+        raise PlanFormatError(f"{p}: {exc}") from None
+    return d
+
+
 def read_plan(path: str | Path, max_bytes: int | None = None) -> dict:
     """Read and validate a plan file (JSON, or a rosbag2 folder); errors are one line naming it.
 
@@ -141,17 +173,40 @@ def read_plan(path: str | Path, max_bytes: int | None = None) -> dict:
         if max_bytes is not None and bag_bytes(p) > max_bytes:
             raise PlanFormatError(f"{p}: {bag_bytes(p) / 2**20:.1f} MiB is over the plan size bound")
         return read_plan_bag(p)
-    if not p.is_file():
-        raise PlanFormatError(f"plan file not found: {p}")
-    size = p.stat().st_size
-    if max_bytes is not None and size > max_bytes:
-        raise PlanFormatError(f"{p}: {size / 2**20:.1f} MiB is over the {max_bytes / 2**20:.1f} MiB plan size bound")
+    return _decode(p, _plan_bytes(p, max_bytes))
+
+
+def read_plan_arrays(path: str | Path, max_bytes: int | None = None) -> tuple[dict, PlanArrays]:
+    """Read and validate a plan file as :func:`read_plan` does, its points as arrays.
+
+    Returns
+    -------
+    doc : dict, the validated plan document without ``trajectory.points`` (format, header,
+        joint names, metadata, timings): :func:`plan_metadata` reads it
+    arrays : :class:`PlanArrays` of the points, equal to ``plan_arrays(read_plan(path))``
+
+    The same files are accepted and refused, with the same messages, as by :func:`read_plan`:
+    the points are decoded in bulk and checked for the same rules (:mod:`.plan_fast`, about a
+    third of ``json.loads``' time on a 66 s exam), and any file the bulk decoder does not take
+    whole (not ASCII, NaN literals, a malformed point, ...) goes through :func:`read_plan`'s
+    own path, which names the problem.
+    """
+    p = Path(path)
+    if p.is_dir():
+        d = read_plan(p, max_bytes)
+        return _without_points(d), plan_arrays(d)
+    data = _plan_bytes(p, max_bytes)
+    fast = decode_points_fast(data)
+    if fast is None:
+        d = _decode(p, data)
+        return _without_points(d), plan_arrays(d)
+    doc, (t, q, qd, qdd) = fast
     try:
-        d = json.loads(p.read_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise PlanFormatError(f"{p}: not valid JSON ({exc})") from None
-    try:
-        validate_plan_dict(d)
+        validate_plan_parts(doc, len(t))
     except PlanFormatError as exc:
         raise PlanFormatError(f"{p}: {exc}") from None
-    return d
+    return doc, PlanArrays(t, q, qd, qdd)
+
+
+def _without_points(d: dict) -> dict:
+    return {**d, "trajectory": {k: v for k, v in d["trajectory"].items() if k != "points"}}

@@ -15,7 +15,7 @@ import numpy as np
 from deepmp_edge.core.joints import JOINT_NAMES
 from deepmp_edge.core.validate import InputError
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "FRAME_ID", "PlanFormatError", "validate_plan_dict"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "FRAME_ID", "PlanFormatError", "validate_plan_dict", "validate_plan_parts"]
 
 FORMAT, FORMAT_VERSION = "deepmp-edge/plan", 2
 #: The frame the joint trajectory's header names (the Panda's base).
@@ -30,8 +30,15 @@ def _finite_list(x, n: int, what: str) -> None:
     if not isinstance(x, list) or len(x) != n:
         raise PlanFormatError(f"{what}: expected a list of {n} numbers")
     for v in x:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise PlanFormatError(f"{what}: expected finite numbers, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
+            raise PlanFormatError(f"{what}: expected finite numbers, got {v!r}"[:200])
+
+
+def _finite(v: int | float) -> bool:
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an integer beyond the float range (JSON allows any number of digits)
+        return False
 
 
 def _int(v) -> bool:
@@ -40,6 +47,31 @@ def _int(v) -> bool:
 
 def validate_plan_dict(d: object) -> None:
     """Raise :class:`PlanFormatError` (one line) unless ``d`` follows the plan schema (module docstring)."""
+    _validate_head(d)
+    pts = d["trajectory"].get("points")
+    if not isinstance(pts, list) or len(pts) < 2:
+        raise PlanFormatError("trajectory.points: expected a list of at least 2 points")
+    if not _points_ok(pts, len(JOINT_NAMES)):
+        _point_error(pts, len(JOINT_NAMES))
+    _validate_metadata(d, len(pts))
+
+
+def validate_plan_parts(d: object, n_points: int) -> None:
+    """Every check of :func:`validate_plan_dict` but those of the points themselves.
+
+    For a reader that decoded and checked ``n_points`` trajectory points in bulk with the same
+    rules (:func:`deepmp_edge.safety.plan_io.read_plan_arrays`); ``d`` is the document without
+    them (``trajectory.points`` absent). Raises the error :func:`validate_plan_dict` raises
+    first on the whole document when its points are valid.
+    """
+    _validate_head(d)
+    if n_points < 2:
+        raise PlanFormatError("trajectory.points: expected a list of at least 2 points")
+    _validate_metadata(d, n_points)
+
+
+def _validate_head(d: object) -> None:
+    """Format, version, the trajectory's header and joint names (before the points)."""
     if not isinstance(d, dict):
         raise PlanFormatError("plan: expected a JSON object")
     if d.get("format") != FORMAT or d.get("format_version") != FORMAT_VERSION:
@@ -58,11 +90,10 @@ def validate_plan_dict(d: object) -> None:
         raise PlanFormatError(f"trajectory.header: expected {{stamp: {{sec, nanosec}}, frame_id: {FRAME_ID!r}}}")
     if traj.get("joint_names") != list(JOINT_NAMES):
         raise PlanFormatError(f"trajectory.joint_names: expected {list(JOINT_NAMES)}, got {traj.get('joint_names')!r}")
-    pts = traj.get("points")
-    if not isinstance(pts, list) or len(pts) < 2:
-        raise PlanFormatError("trajectory.points: expected a list of at least 2 points")
-    if not _points_ok(pts, len(JOINT_NAMES)):
-        _point_error(pts, len(JOINT_NAMES))
+
+
+def _validate_metadata(d: dict, n_points: int) -> None:
+    """The safety report, and an exam's segments against the number of points (after the points)."""
     meta = d["metadata"]
     rep = meta.get("safety_report")
     if not isinstance(rep, dict) or not all(k in rep for k in ("task", "passed", "checks", "config")):
@@ -70,7 +101,7 @@ def validate_plan_dict(d: object) -> None:
     if rep["task"] not in ("rtp", "wpp", "transfer", "exam"):
         raise PlanFormatError(f"safety_report.task: expected 'rtp', 'wpp', 'transfer' or 'exam', got {rep['task']!r}")
     if rep["task"] == "exam":
-        _validate_segments(meta.get("segments"), len(pts))
+        _validate_segments(meta.get("segments"), n_points)
 
 
 def _validate_segments(segs: object, n_points: int) -> None:
@@ -128,7 +159,12 @@ def _points_ok(pts: list, n: int) -> bool:
         if not all(type(r) is list and len(r) == n for r in rows):
             return False
         flat = list(chain.from_iterable(rows))
-        if not set(map(type, flat)) <= {int, float} or not np.all(np.isfinite(np.array(flat, dtype=float))):
+        if not set(map(type, flat)) <= {int, float}:
+            return False
+        try:
+            if not np.all(np.isfinite(np.array(flat, dtype=float))):
+                return False
+        except OverflowError:  # an integer beyond the float range: named by the walk
             return False
     if any(pt.get("effort", []) != [] for pt in pts):
         return False

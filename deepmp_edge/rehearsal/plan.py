@@ -1,8 +1,9 @@
 """The one place the rehearsal reads a plan: what :func:`deepmp_edge.safety.read_plan` returns -> arrays.
 
-Plan files are read only through :func:`deepmp_edge.safety.read_plan` (which validates them);
-:func:`plan_timeline` is the single adapter from its dict to the rehearsal's arrays, so a change
-of the file layout is absorbed here.
+Plan files are read only through :func:`deepmp_edge.safety.plan_io.read_plan_arrays` (the
+checks of :func:`deepmp_edge.safety.read_plan`, the points decoded in bulk); :func:`plan_timeline`
+is the adapter from a ``read_plan`` dict to the rehearsal's arrays, so a change of the file
+layout is absorbed here.
 """
 
 from __future__ import annotations
@@ -103,11 +104,14 @@ def plan_timeline(plan: dict) -> PlanTimeline:
     {sec, nanosec}. An exam's ``segments`` give the per-segment sample ranges.
     """
     t, q, qd = _arrays(plan)
+    return _timeline(t, q, qd, _metadata(plan))
+
+
+def _timeline(t: np.ndarray, q: np.ndarray, qd: np.ndarray, meta: dict) -> PlanTimeline:
     if q.ndim != 2 or q.shape[1] != 7 or qd.shape != q.shape or len(t) < 2 or t.shape != (len(q),):
         raise InputError(f"plan: expected at least 2 points of 7 joint positions and velocities, got {q.shape}")
     if not np.all(np.diff(t) > 0):
         raise InputError("plan: times must increase strictly")
-    meta = _metadata(plan)
     report = meta.get("safety_report") or {}
     task = str(meta.get("task") or report.get("task") or "unknown")
     segs = meta.get("segments")
@@ -125,7 +129,10 @@ def plan_timeline(plan: dict) -> PlanTimeline:
 
 
 def load_plan(path: str | Path) -> PlanTimeline:
-    """Read a plan file through ``safety.read_plan`` and adapt it."""
-    from deepmp_edge.safety import read_plan
+    """Read a plan file through ``safety.plan_io.read_plan_arrays`` (``read_plan``'s checks, the
+    points decoded in bulk) and adapt it."""
+    from deepmp_edge.safety.plan_io import plan_metadata, read_plan_arrays
 
-    return plan_timeline(read_plan(path))
+    doc, a = read_plan_arrays(path)
+    return _timeline(np.asarray(a.t, dtype=float), np.asarray(a.q, dtype=float), np.asarray(a.qd, dtype=float),
+                     plan_metadata(doc))
