@@ -126,7 +126,9 @@ def load_panda() -> Panda:
     import pinocchio as pin
 
     urdf, srdf, share = panda_files()
-    full, collision, _ = pin.buildModelsFromUrdf(str(urdf), package_dirs=[str(share)])
+    # collision meshes only: the visual DAE meshes were parsed and dropped (0.7 s of every cold start)
+    full, collision = pin.buildModelsFromUrdf(str(urdf), package_dirs=[str(share)],
+                                              geometry_types=[pin.GeometryType.COLLISION])
     fingers = [full.getJointId(n) for n in ("panda_finger_joint1", "panda_finger_joint2")]
     q_lock = pin.neutral(full)
     model, collision = pin.buildReducedModel(full, collision, fingers, q_lock)
