@@ -52,7 +52,7 @@ from deepmp_edge.safety.check_grid import check_grid
 from deepmp_edge.safety.clearance_rules import REPORT_DISTANCE_RANGE, phantom_rule, self_rule, table_rule
 from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.contact_rules import contact_rules
-from deepmp_edge.safety.findings import Findings
+from deepmp_edge.safety.findings import Draft, Findings, StageOutcome, record
 from deepmp_edge.safety.mesh_tier import posed_vertices
 from deepmp_edge.safety.report import CollisionRefusal, IndentationRefusal, SafetyReport
 from deepmp_edge.safety.robot_geometry import joint_poses as _batched_joint_poses
@@ -100,25 +100,9 @@ def joint_poses(q: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class StageOutcome:
-    """What a safety stage found: its result, its checks in order, and its refusal if any.
-
-    Attributes
-    ----------
-    result : object
-        The stage's output for the next stages (here a :class:`CollisionResult`).
-    checks : tuple of Check
-    refusal : (PlanRefused subclass, one-line reason) or None
-    """
-
-    result: object
-    checks: tuple
-    refusal: tuple | None
-
-
-@dataclass(frozen=True)
 class CollisionStage:
-    """Stage 3 as a value: ``run`` returns a :class:`StageOutcome` and writes nowhere.
+    """Stage 3 behind the stages' interface (:mod:`deepmp_edge.safety.findings`): ``run`` checks
+    the projected weights' curve and returns a :class:`StageOutcome` (a :class:`CollisionResult`).
 
     Attributes
     ----------
@@ -128,10 +112,10 @@ class CollisionStage:
     tiers: str = "spheres"
     name: ClassVar[str] = "collision"
 
-    def run(self, weights: np.ndarray, promp_config: ProMPConfig, scene: Scene, task: str,
-            config: SafetyConfig) -> StageOutcome:
-        """Check the ProMP curve of ``weights``: see the module docstring for the rules."""
-        return _run_collision(weights, promp_config, scene, task, config, self.tiers)
+    def run(self, draft: Draft) -> StageOutcome:
+        """Check the ProMP curve of the projected weights: see the module docstring for the rules."""
+        return _run_collision(draft.projection.weights, draft.promp_config, draft.scene, draft.task, draft.config,
+                              self.tiers)
 
 
 def check_collisions(
@@ -157,13 +141,7 @@ def check_collisions(
     IndentationRefusal
         A contact rule is violated (depth, early touch for RTP, lift-off for WPP).
     """
-    outcome = CollisionStage(tiers).run(weights, promp_config, scene, task, config)
-    report.checks.extend(outcome.checks)
-    if outcome.refusal is not None:
-        cls, reason = outcome.refusal
-        raise cls(reason, report)
-    return outcome.result
-
+    return record(_run_collision(weights, promp_config, scene, task, config, tiers), report)
 
 
 def _run_collision(weights, promp_config, scene, task, config, tiers) -> StageOutcome:

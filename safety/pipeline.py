@@ -7,13 +7,17 @@
 5. jerk / ends   jerk-limited 1 kHz time law, zero velocity/acceleration  (safety.retime)
 6. verification  independent re-check with pinocchio + coal              (safety.verify)
 
-Any stage may refuse with a :class:`~deepmp_edge.safety.report.PlanRefused` subclass carrying the report.
+Each stage is a small object behind one interface (:mod:`deepmp_edge.safety.findings`): it reads
+a :class:`~deepmp_edge.safety.findings.Draft` and returns its result, checks, corrections and
+refusal, writing nowhere; ``make_safe`` alone assembles the report from them, in stage order, and
+raises the first refusal: a :class:`~deepmp_edge.safety.report.PlanRefused` subclass carrying
+the report.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -23,16 +27,20 @@ from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import load_panda
 from deepmp_edge.core.validate import as_array
 
-from deepmp_edge.safety.collision import check_collisions
+from deepmp_edge.safety.collision import CollisionStage
 from deepmp_edge.safety.config import SafetyConfig
-from deepmp_edge.safety.projection import QPError, project_weights
-from deepmp_edge.safety.report import JointLimitRefusal, PlanRefused, SafetyReport, StartStateRefusal
-from deepmp_edge.safety.retime import retime
+from deepmp_edge.safety.findings import Draft, Stage, record
+from deepmp_edge.safety.projection import ProjectionStage
+from deepmp_edge.safety.report import SafetyReport
+from deepmp_edge.safety.retime import RetimeStage
 from deepmp_edge.safety.scene import Scene
-from deepmp_edge.safety.start import check_start_state, condition_on_start
-from deepmp_edge.safety.verify import TASKS, verify_plan
+from deepmp_edge.safety.start import StartStage
+from deepmp_edge.safety.verify import TASKS, VerifyStage
 
-__all__ = ["SafePlan", "make_safe"]
+__all__ = ["STAGES", "SafePlan", "make_safe"]
+
+#: The stages in order (stages 4 and 5 are one object): each ``run(draft)`` returns its outcome.
+STAGES: tuple[Stage, ...] = (StartStage(), ProjectionStage(), CollisionStage(), RetimeStage(), VerifyStage())
 
 
 @dataclass(frozen=True)
@@ -116,82 +124,19 @@ def make_safe(
         weight_cov = as_array("weight_cov", weight_cov, shape=(cfg.n_weights, cfg.n_weights))
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected a safety.Scene, got {type(scene).__name__}")
-    lim = load_panda().limits
     report = SafetyReport(task=task, config=config.to_dict(), start_state=start.tolist())
     report.corrections["input"] = kind
     report.corrections["scene"] = scene.to_dict()
-    clock = time.perf_counter()
-
-    def lap(stage: str) -> None:
-        nonlocal clock
-        now = time.perf_counter()
-        report.durations[stage] = (now - clock) * 1e3
-        clock = now
-
-    # 1. start state
-    why = check_start_state(start, lim.lower, lim.upper, config.position_margin)
-    if why is not None:
-        report.add("start.within_limits", 0.0, 1.0, False, why)
-        raise StartStateRefusal(why, report)
-    cond = condition_on_start(w_in, start, cfg, weight_cov, config.prior_std)
-    dev = float(np.max(np.abs(cond.deviation)))
-    report.corrections["start_deviation"] = cond.deviation.tolist()
-    report.corrections["start_max_change"] = cond.max_change
-    report.corrections["start_prior"] = cond.prior
-    ok = dev <= config.max_start_deviation
-    report.add("start.deviation", dev, config.max_start_deviation, ok,
-               f"max |q_pred(0) - start| before conditioning, rad ({cond.prior} prior)")
-    lap("start")
-    if not ok:
-        raise StartStateRefusal(
-            f"predicted trajectory starts {dev:.3f} rad from the robot's state (bound "
-            f"{config.max_start_deviation} rad)", report)
-
-    # 2. joint limits
-    q_c = promp.weights_to_trajectory(cond.weights, cfg)
-    worst = float(np.max(np.maximum(lim.lower + config.position_margin - q_c, q_c - lim.upper + config.position_margin)))
-    if worst > config.max_projection_correction:
-        report.add("limits.correction", worst, config.max_projection_correction, False,
-                   "rad; lower bound: the trajectory leaves the margin band by this much")
-        raise JointLimitRefusal(
-            f"trajectory leaves the joint limits by {worst:.3f} rad, more than the "
-            f"{config.max_projection_correction} rad a projection may correct", report)
-    try:
-        proj = project_weights(cond.weights, start, cfg, lim.lower, lim.upper, config.position_margin,
-                               config.projection_grid)
-    except QPError as exc:
-        report.add("limits.qp", 0.0, 1.0, False, str(exc))
-        raise JointLimitRefusal(f"joint-limit projection failed: {exc}", report) from None
-    report.corrections["projection_joints"] = [j + 1 for j in proj.projected_joints]
-    report.corrections["projection_max_change"] = proj.max_correction
-    report.corrections["projection_grid"] = proj.grid
-    ok = proj.max_correction <= config.max_projection_correction
-    report.add("limits.correction", proj.max_correction, config.max_projection_correction, ok,
-               f"max joint change by the QP over the trajectory, rad (joints {report.corrections['projection_joints']})")
-    report.add("limits.min_distance", float(proj.min_distance.min()), 0.5 * config.position_margin,
-               bool(proj.min_distance.min() >= 0.5 * config.position_margin - 1e-9),
-               f"certified distance to a position limit at every instant (grid {proj.grid}, "
-               f"excursion bound {proj.excursion_bound.max():.2e} rad), rad")
-    lap("projection")
-    if not ok:
-        raise JointLimitRefusal(
-            f"joint-limit correction {proj.max_correction:.3f} rad exceeds the "
-            f"{config.max_projection_correction} rad bound", report)
-    if proj.min_distance.min() < 0.5 * config.position_margin - 1e-9:
-        raise JointLimitRefusal("projected trajectory is not certified inside the position limits", report)
-    w = proj.weights
-
-    # 3. collision and contact
-    col = check_collisions(w, cfg, scene, task, config, report)
-    lap("collision")
-
-    # 4 + 5. retiming, jerk and end conditions
-    timed = retime(w, cfg, col.phases, col.contact_gap, config, report, lim, check_poses=col.poses)
-    lap("retime")
-
-    # 6. independent verification
-    verify_plan((timed.t, timed.q), scene, task, config, start, report)
-    lap("verify")
+    draft = Draft(w_in, start, scene, task, config, cfg, load_panda().limits, weight_cov)
+    for stage in STAGES:
+        clock = time.perf_counter()
+        outcome = stage.run(draft)
+        report.durations[stage.name] = (time.perf_counter() - clock) * 1e3
+        result = record(outcome, report)  # raises the stage's refusal
+        if result is not None:  # the next stages read it as ``draft.<stage name>``
+            draft = replace(draft, **{stage.name: result})
     report.passed = True
     report.reason = None
-    return SafePlan(t=timed.t, q=timed.q, qd=timed.qd, qdd=timed.qdd, s=timed.s, weights=w, report=report)
+    timed = draft.retime
+    return SafePlan(t=timed.t, q=timed.q, qd=timed.qd, qdd=timed.qdd, s=timed.s, weights=draft.projection.weights,
+                    report=report)

@@ -27,6 +27,8 @@ Constraining the weights themselves (sufficient by the convex-combination proper
 measured on a reach pushed 0.02 rad past joint 7's limit: correction 0.11 rad against 0.036 rad
 for the grid with the default basis (h = 0.0102), 0.58 against 0.043 rad with the reference
 basis (h = 0.07, weights spanning +-35 rad): the grid is used.
+
+:class:`ProjectionStage` is stage 2 behind the stages' interface (:mod:`deepmp_edge.safety.findings`).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import sys
 from contextlib import contextmanager, redirect_stdout
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 
@@ -44,7 +47,10 @@ from deepmp_edge.core import promp
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.errors import Refusal
 
-__all__ = ["ProjectionResult", "project_weights", "solve_joint_qp", "curvature_constant", "QPError"]
+from deepmp_edge.safety.findings import Draft, Findings, StageOutcome
+from deepmp_edge.safety.report import JointLimitRefusal
+
+__all__ = ["ProjectionResult", "ProjectionStage", "project_weights", "solve_joint_qp", "curvature_constant", "QPError"]
 
 MAX_GRID_DOUBLINGS = 3
 
@@ -235,3 +241,50 @@ def project_weights(
         excursion_bound=excursion,
         min_distance=min_dist,
     )
+
+
+@dataclass(frozen=True)
+class ProjectionStage:
+    """Stage 2: the conditioned weights projected inside the joint limits; refuses a trajectory
+    that leaves the margin band by more than ``max_projection_correction``, a failed QP, a larger
+    correction, or a result not certified half the margin inside the limits at every instant."""
+
+    name: ClassVar[str] = "projection"
+
+    def run(self, draft: Draft) -> StageOutcome:
+        config, lim, cfg = draft.config, draft.limits, draft.promp_config
+        bound, margin = config.max_projection_correction, config.position_margin
+        weights = draft.start.weights
+        found = Findings()
+        q_c = promp.weights_to_trajectory(weights, cfg)
+        worst = float(np.max(np.maximum(lim.lower + margin - q_c, q_c - lim.upper + margin)))
+        if worst > bound:
+            found.add("limits.correction", worst, bound, False,
+                      "rad; lower bound: the trajectory leaves the margin band by this much")
+            found.refuse(JointLimitRefusal, f"trajectory leaves the joint limits by {worst:.3f} rad, more than the "
+                                            f"{bound} rad a projection may correct")
+            return found.outcome(None)
+        try:
+            proj = project_weights(weights, draft.start_state, cfg, lim.lower, lim.upper, margin,
+                                   config.projection_grid)
+        except QPError as exc:
+            found.add("limits.qp", 0.0, 1.0, False, str(exc))
+            found.refuse(JointLimitRefusal, f"joint-limit projection failed: {exc}")
+            return found.outcome(None)
+        joints = [j + 1 for j in proj.projected_joints]
+        found.corrections["projection_joints"] = joints
+        found.corrections["projection_max_change"] = proj.max_correction
+        found.corrections["projection_grid"] = proj.grid
+        ok = proj.max_correction <= bound
+        certified = bool(proj.min_distance.min() >= 0.5 * margin - 1e-9)
+        found.add("limits.correction", proj.max_correction, bound, ok,
+                  f"max joint change by the QP over the trajectory, rad (joints {joints})")
+        found.add("limits.min_distance", float(proj.min_distance.min()), 0.5 * margin, certified,
+                  f"certified distance to a position limit at every instant (grid {proj.grid}, "
+                  f"excursion bound {proj.excursion_bound.max():.2e} rad), rad")
+        if not ok:
+            found.refuse(JointLimitRefusal, f"joint-limit correction {proj.max_correction:.3f} rad exceeds the "
+                                            f"{bound} rad bound")
+        elif not certified:
+            found.refuse(JointLimitRefusal, "projected trajectory is not certified inside the position limits")
+        return found.outcome(proj)

@@ -28,11 +28,14 @@ Stage 5 (jerk and end conditions)
     result is then measured against the full Franka limits and the stated speed caps; on a
     violation the exceeded limit's own scale is lowered by 0.95 / ratio, at most halved (jerk:
     the filter window doubled), and TOPP-RA runs again (``retime_attempts`` times in all).
+
+:class:`RetimeStage` is stages 4 and 5 behind the stages' interface (:mod:`deepmp_edge.safety.findings`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -42,10 +45,11 @@ from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import JointLimits, load_panda
 
 from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.findings import Draft, Findings, StageOutcome, record
 from deepmp_edge.safety.report import RetimingRefusal, SafetyReport
 from deepmp_edge.safety.robot_geometry import joint_poses, robot_geometry
 
-__all__ = ["TimedTrajectory", "retime", "contact_speed_profile", "speed_caps"]
+__all__ = ["RetimeStage", "TimedTrajectory", "retime", "contact_speed_profile", "speed_caps"]
 
 
 @dataclass(frozen=True)
@@ -216,6 +220,8 @@ def retime(
     check_poses : array, shape (C, 8, 4, 4), optional
         Stage 3's joint placements at ``gap_phases``: reused where the retiming grid is among
         them (the default grid is the ProMP's own sample grid, which stage 3 always checks).
+    report : SafetyReport
+        The checks of stages 4 and 5 are added to it.
 
     Raises
     ------
@@ -223,7 +229,25 @@ def retime(
         TOPP-RA finds no parameterisation, or the 1 kHz result breaks a limit after every
         attempt, or the plan is longer than ``max_duration``.
     """
-    limits = limits or load_panda().limits
+    outcome = _run_retime(weights, cfg, gap_phases, gap, config, limits or load_panda().limits, check_poses)
+    return record(outcome, report)
+
+
+@dataclass(frozen=True)
+class RetimeStage:
+    """Stages 4 and 5 on the projected weights' curve, slowed where stage 3 found the finger near
+    the phantom; returns a :class:`TimedTrajectory`."""
+
+    name: ClassVar[str] = "retime"
+
+    def run(self, draft: Draft) -> StageOutcome:
+        col = draft.collision
+        return _run_retime(draft.projection.weights, draft.promp_config, col.phases, col.contact_gap, draft.config,
+                           draft.limits, col.poses)
+
+
+def _run_retime(weights, cfg, gap_phases, gap, config, limits, check_poses) -> StageOutcome:
+    found = Findings()
     rate = CONTROL_RATE_HZ
     dt = 1.0 / rate
     grid = np.linspace(0.0, 1.0, config.retime_grid)
@@ -269,19 +293,20 @@ def retime(
         ratios["contact_speed"] = float(np.max(speed / cap_t))
         duration = (len(s) - 1) * dt
         if all(r <= 1.0 for r in ratios.values()) and duration <= config.max_duration:
-            report.add("retime.duration", duration, config.max_duration, True,
-                       f"s; TOPP-RA {topp_t:.3f} s + 2 x {window * 1000:.0f} ms filter, attempt {attempt}")
+            found.add("retime.duration", duration, config.max_duration, True,
+                      f"s; TOPP-RA {topp_t:.3f} s + 2 x {window * 1000:.0f} ms filter, attempt {attempt}")
             for name, r in ratios.items():
-                report.add(f"retime.{name}_ratio", r, 1.0, True,
-                           "max over 1 kHz samples of |value| / limit (contact speed: / stated cap)")
-            return TimedTrajectory(
+                found.add(f"retime.{name}_ratio", r, 1.0, True,
+                          "max over 1 kHz samples of |value| / limit (contact speed: / stated cap)")
+            return found.outcome(TimedTrajectory(
                 t=np.arange(len(s)) * dt, s=s, q=q, qd=qd, qdd=qdd, topp_duration=topp_t, attempts=attempt
-            )
+            ))
         if duration > config.max_duration:
             reason = f"plan lasts {duration:.1f} s, longer than max_duration {config.max_duration:g} s"
             break
         worst = max(ratios, key=ratios.get)
         reason = f"1 kHz trajectory exceeds the {worst} limit by {100 * (ratios[worst] - 1):.1f}% after retiming"
         vscale, ascale, fscale, window = _rescaled(ratios, vscale, ascale, fscale, window)
-    report.add("retime.feasible", 0.0, 1.0, False, reason)
-    raise RetimingRefusal(reason, report)
+    found.add("retime.feasible", 0.0, 1.0, False, reason)
+    found.refuse(RetimingRefusal, reason)
+    return found.outcome(None)

@@ -5,18 +5,23 @@ test-residual covariance when given (it says which weight directions the model g
 an isotropic prior ``prior_std**2 * I`` (then conditioning is the minimum-norm weight change).
 Conditioning on q(0) = start with a near-zero observation variance moves the mean so that the
 trajectory starts exactly at the robot's state (:func:`deepmp_edge.core.promp.condition`).
+:class:`StartStage` is stage 1 behind the stages' interface (:mod:`deepmp_edge.safety.findings`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from deepmp_edge.core import promp
 from deepmp_edge.core.promp import ProMPConfig
 
-__all__ = ["StartResult", "condition_on_start", "check_start_state"]
+from deepmp_edge.safety.findings import Draft, Findings, StageOutcome
+from deepmp_edge.safety.report import StartStateRefusal
+
+__all__ = ["StartResult", "StartStage", "condition_on_start", "check_start_state"]
 
 #: Observation variance of the start constraint, rad^2 (a hard constraint in practice).
 START_OBS_VAR = 1e-12
@@ -94,3 +99,32 @@ def condition_on_start(
         max_change=float(np.max(np.abs(after - before))),
         prior=prior,
     )
+
+
+@dataclass(frozen=True)
+class StartStage:
+    """Stage 1: the start state inside its limits, then the weights conditioned on it; refuses
+    a prediction starting more than ``max_start_deviation`` from the robot's state."""
+
+    name: ClassVar[str] = "start"
+
+    def run(self, draft: Draft) -> StageOutcome:
+        config, lim, start = draft.config, draft.limits, draft.start_state
+        found = Findings()
+        why = check_start_state(start, lim.lower, lim.upper, config.position_margin)
+        if why is not None:
+            found.add("start.within_limits", 0.0, 1.0, False, why)
+            found.refuse(StartStateRefusal, why)
+            return found.outcome(None)
+        cond = condition_on_start(draft.weights, start, draft.promp_config, draft.weight_cov, config.prior_std)
+        dev = float(np.max(np.abs(cond.deviation)))
+        found.corrections["start_deviation"] = cond.deviation.tolist()
+        found.corrections["start_max_change"] = cond.max_change
+        found.corrections["start_prior"] = cond.prior
+        ok = dev <= config.max_start_deviation
+        found.add("start.deviation", dev, config.max_start_deviation, ok,
+                  f"max |q_pred(0) - start| before conditioning, rad ({cond.prior} prior)")
+        if not ok:
+            found.refuse(StartStateRefusal, f"predicted trajectory starts {dev:.3f} rad from the robot's state "
+                                            f"(bound {config.max_start_deviation} rad)")
+        return found.outcome(cond)

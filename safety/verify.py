@@ -23,11 +23,15 @@ must not intersect the phantom (no point deeper than the limit); for RTP the tac
 not touch it before the final contact window; the contact point's depth (WPP: along the path,
 within [-lift, limit]; RTP: at the end) is its distance below the plane of the triangle that a
 vertical ray through it hits (depth along the skin's normal).
+
+:class:`VerifyStage` is stage 6 behind the stages' interface (:mod:`deepmp_edge.safety.findings`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
+from typing import ClassVar
 
 import numpy as np
 
@@ -37,12 +41,13 @@ from deepmp_edge.core.validate import as_array
 
 from deepmp_edge.safety.coal_model import _broadphase, _geometry
 from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.findings import Draft, Findings, StageOutcome, record
 from deepmp_edge.safety.ray_depth import normal_depth, vertical_depth
 from deepmp_edge.safety.report import SafetyReport, VerificationRefusal
 from deepmp_edge.safety.robot_geometry import robot_geometry
 from deepmp_edge.safety.scene import Scene
 
-__all__ = ["verify_plan", "vertical_depth", "normal_depth"]
+__all__ = ["VerifyStage", "verify_plan", "vertical_depth", "normal_depth"]
 
 #: Relative slack on the finite-difference limit checks (floating point only).
 FD_SLACK = 1e-9
@@ -87,20 +92,40 @@ def verify_plan(
     -------
     report : SafetyReport with ``passed`` True.
     """
+    outcome = _run_verify(plan, scene, task, config, start_state)
+    start = as_array("start_state", start_state, shape=(N_JOINTS,))
+    rep = report if report is not None else SafetyReport(task, config.to_dict(), start.tolist())
+    record(outcome, rep)
+    rep.passed = True
+    rep.reason = None
+    return rep
+
+
+@dataclass(frozen=True)
+class VerifyStage:
+    """Stage 6 on the retimed 1 kHz trajectory, from the robot's state (no result)."""
+
+    name: ClassVar[str] = "verify"
+
+    def run(self, draft: Draft) -> StageOutcome:
+        return _run_verify((draft.retime.t, draft.retime.q), draft.scene, draft.task, draft.config, draft.start_state)
+
+
+def _run_verify(plan, scene: Scene, task: str, config: SafetyConfig, start_state) -> StageOutcome:
     import pinocchio as pin
 
     if task not in TASKS:
         raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
     t, q = _arrays(plan)
     start = as_array("start_state", start_state, shape=(N_JOINTS,))
-    rep = report if report is not None else SafetyReport(task, config.to_dict(), start.tolist())
+    found = Findings()
     panda = load_panda()
     lim = panda.limits
     dt = 1.0 / CONTROL_RATE_HZ
     fails: list[str] = []
 
     def check(name, value, limit, ok, detail=""):
-        rep.add(f"verify.{name}", value, limit, ok, detail)
+        found.add(f"verify.{name}", value, limit, ok, detail)
         if not ok:
             fails.append(f"{name} {value:.4g} vs limit {limit:.4g}" + (f" ({detail})" if detail else ""))
 
@@ -191,10 +216,8 @@ def verify_plan(
             check("contact.lift", float(-d.min()), config.wpp_max_lift, bool(-d.min() <= config.wpp_max_lift),
                   "contact point height above the surface along the path, m")
     if fails:
-        raise VerificationRefusal(fails[0], rep)
-    rep.passed = True
-    rep.reason = None
-    return rep
+        found.refuse(VerificationRefusal, fails[0])
+    return found.outcome(None)
 
 
 

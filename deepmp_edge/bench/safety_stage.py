@@ -147,19 +147,23 @@ def exam_replay(seed: int, runs: int) -> None:
     calls, exam_cpu = _exam_calls(seed)
     spent: dict = {}
 
-    def timed(name: str, fn):
-        def run(*a, **k):
+    class Timed:
+        """A stage whose ``run`` adds its CPU time to ``spent``."""
+
+        def __init__(self, stage):
+            self.stage, self.name = stage, stage.name
+
+        def run(self, draft):
             c0 = time.process_time()
             try:
-                return fn(*a, **k)
+                return self.stage.run(draft)
             finally:
-                spent[name] = spent.get(name, 0.0) + time.process_time() - c0
-        return run
+                spent[self.name] = spent.get(self.name, 0.0) + time.process_time() - c0
 
-    real = {n: getattr(pipeline, n) for n in ("check_collisions", "retime", "verify_plan")}
-    for n, fn in real.items():
-        setattr(pipeline, n, timed(n, fn))
-    totals, per_stage = [], {n: [] for n in real}
+    real = pipeline.STAGES
+    pipeline.STAGES = tuple(Timed(s) for s in real)
+    timed_names = ("collision", "retime", "verify")
+    totals, per_stage = [], {n: [] for n in timed_names}
     try:
         for _ in range(runs):
             spent.clear()
@@ -173,11 +177,10 @@ def exam_replay(seed: int, runs: int) -> None:
                 if got != outcome:
                     raise RuntimeError(f"replayed make_safe: {got}, recorded {outcome}")
             totals.append(time.process_time() - c0)
-            for n in real:
+            for n in timed_names:
                 per_stage[n].append(spent.get(n, 0.0))
     finally:
-        for n, fn in real.items():
-            setattr(pipeline, n, fn)
+        pipeline.STAGES = real
 
     def fmt(x) -> str:
         return f"p50 {_pct(x, 50):6.3f} s [{min(x):.3f}, {max(x):.3f}]"
@@ -187,8 +190,8 @@ def exam_replay(seed: int, runs: int) -> None:
           f"{tasks.count('wpp')} wpp, {tasks.count('transfer')} transfer; "
           f"{sum(o != 'accepted' for _, _, o in calls)} refused), {runs} replays, CPU per exam, 1 core")
     print(f"  make_safe      {fmt(totals)}   (issue 10: whole exam < 2 s warm; issue 12: <= 1 s)")
-    for n, label in (("check_collisions", "collision"), ("retime", "retime"), ("verify_plan", "verify")):
-        print(f"  {label:<14} {fmt(per_stage[n])}   share {100 * _pct(per_stage[n], 50) / _pct(totals, 50):5.1f}%")
+    for n in timed_names:
+        print(f"  {n:<14} {fmt(per_stage[n])}   share {100 * _pct(per_stage[n], 50) / _pct(totals, 50):5.1f}%")
     print(f"  warm exam      {fmt(exam_cpu)}   (plan_exam: perception, model, IK, conditioning, safety)")
 
 

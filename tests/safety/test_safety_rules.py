@@ -89,6 +89,7 @@ from deepmp_edge.safety import (
     verify_plan,
 )
 from deepmp_edge.sim.dome import contact_pose, dome_mesh, reach
+from deepmp_edge.safety.projection import project_weights as _TRUE_PROJECTION  # before any fault injection
 
 RTP = promp.ProMPConfig.for_task("rtp")
 WPP = promp.ProMPConfig.for_task("wpp")
@@ -261,14 +262,13 @@ def test_limit_excursion_beyond_the_bound(scene, reach_w):
 
 def _patched_projection(monkeypatch, **changes):
     """Stage 2's projection returning its true result with some fields changed (fault injection)."""
-    from deepmp_edge.safety import pipeline
-    from deepmp_edge.safety.projection import project_weights
+    from deepmp_edge.safety import projection
 
     def patched(*args, **kwargs):
-        res = project_weights(*args, **kwargs)
+        res = _TRUE_PROJECTION(*args, **kwargs)
         return dataclasses.replace(res, **{k: f(res) for k, f in changes.items()})
 
-    monkeypatch.setattr(pipeline, "project_weights", patched)
+    monkeypatch.setattr(projection, "project_weights", patched)  # the name stage 2 calls
 
 
 def test_projection_correction_beyond_the_bound(scene, reach_w, monkeypatch):
