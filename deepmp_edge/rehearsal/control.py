@@ -102,6 +102,14 @@ def _initial_state(sim: SimModel, q0: np.ndarray):
 FK_STRIDE = 5
 
 
+def _span(idx: np.ndarray):
+    """A slice for consecutive addresses (the arm's, in the rehearsal's model), else the array."""
+    idx = np.asarray(idx)
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
+
+
 def tactile_frames(sim: SimModel, q: np.ndarray, stride: int = FK_STRIDE):
     """Planned tactile frame at each configuration by MuJoCo's kinematics.
 
@@ -121,10 +129,11 @@ def tactile_frames(sim: SimModel, q: np.ndarray, stride: int = FK_STRIDE):
     n = len(q)
     idx = np.unique(np.r_[np.arange(0, n, max(1, stride)), n - 1])
     pos, rot = np.empty((len(idx), 3)), np.empty((len(idx), 9))
+    qpos, arm, xpos, xmat = d.qpos, _span(sim.arm_qpos), d.site_xpos[site], d.site_xmat[site]
     for k, i in enumerate(idx):
-        d.qpos[sim.arm_qpos] = q[i]
+        qpos[arm] = q[i]
         mujoco.mj_kinematics(m, d)
-        pos[k], rot[k] = d.site_xpos[site], d.site_xmat[site]
+        pos[k], rot[k] = xpos, xmat
     if len(idx) == n:
         return pos, rot.reshape(n, 3, 3)
     rows = np.arange(n)
@@ -202,11 +211,13 @@ def feedforward(sim: SimModel, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, s
     n = len(q)
     idx = np.unique(np.r_[np.arange(0, n, max(1, stride)), n - 1])
     out = np.empty((len(idx), 7))
+    d.qpos[:], d.qvel[:], d.qacc[:] = 0.0, 0.0, 0.0  # the patch spring at rest; mj_inverse writes none of them
+    qpos, qvel, qacc, frc = d.qpos, d.qvel, d.qacc, d.qfrc_inverse
+    arm, dof = _span(sim.arm_qpos), _span(sim.arm_dof)
     for k, i in enumerate(idx):
-        d.qpos[:], d.qvel[:], d.qacc[:] = 0.0, 0.0, 0.0
-        d.qpos[sim.arm_qpos], d.qvel[sim.arm_dof], d.qacc[sim.arm_dof] = q[i], qd[i], qdd[i]
+        qpos[arm], qvel[dof], qacc[dof] = q[i], qd[i], qdd[i]
         mujoco.mj_inverse(m, d)
-        out[k] = d.qfrc_inverse[sim.arm_dof]
+        out[k] = frc[dof]
     rows = np.arange(n)
     return np.column_stack([np.interp(rows, idx, out[:, j]) for j in range(7)])
 
@@ -263,22 +274,27 @@ def simulate_many(sims: list[SimModel], t: np.ndarray, q: np.ndarray, qd: np.nda
     mids = [(c0 + c1) // 2 for c0, c1, contact in pieces if contact]
     soft = iter(zip(*soft_directions(sims[0], q_all[mids], cfg))) if mids else iter(())
     soft_dir = np.zeros((n, 7))
-    parts = []
-    for a, b, contact in pieces:
-        if contact:
-            w, ck, cd = next(soft)
-            soft_dir[a:b] = w
-            for s in sims:
-                s.contact_model.wrap_prm[s.soft_wrap[0]] = ck
-                s.contact_model.wrap_prm[s.soft_wrap[1]] = cd
-            ctrl[a:b, 8] = q_all[a:b] @ ck
-            ctrl[a:b, 9] = qd_all[a:b] @ cd
-        models = [s.contact_model if contact else s.model for s in sims]
-        st, sens = rollout.rollout(models, datas, state, np.broadcast_to(ctrl[a:b], (len(sims), b - a, ctrl.shape[1])),
-                                   control_spec=int(spec))
-        parts.append(sens)
-        state = st[:, -1]
-    sens = np.concatenate(parts, axis=1)
+    nb, nstate, nsens = len(sims), len(state[0]), sims[0].model.nsensordata
+    free_models, contact_models = [s.model for s in sims], [s.contact_model for s in sims]
+    sens = np.empty((nb, n, nsens))
+    # one thread pool for the whole run (thousands of pieces), the arguments checked here once:
+    # shapes (nb, steps, ...) C-contiguous float64, one model per case
+    with rollout.Rollout(nthread=len(datas) if len(datas) > 1 else 0) as pool:
+        for a, b, contact in pieces:
+            if contact:
+                w, ck, cd = next(soft)
+                soft_dir[a:b] = w
+                for s in sims:
+                    s.contact_model.wrap_prm[s.soft_wrap[0]] = ck
+                    s.contact_model.wrap_prm[s.soft_wrap[1]] = cd
+                ctrl[a:b, 8] = q_all[a:b] @ ck
+                ctrl[a:b, 9] = qd_all[a:b] @ cd
+            st, part = np.empty((nb, b - a, nstate)), np.empty((nb, b - a, nsens))
+            pool.rollout(contact_models if contact else free_models, datas, np.ascontiguousarray(state),
+                         np.ascontiguousarray(np.broadcast_to(ctrl[a:b], (nb, b - a, ctrl.shape[1]))),
+                         control_spec=int(spec), skip_checks=True, nstep=b - a, state=st, sensordata=part)
+            sens[:, a:b] = part
+            state = st[:, -1]
     return [_trace(s, sens[k, n_hold:], q_all[n_hold:], pos[n_hold:], rot[n_hold:], mode[n_hold:], soft_dir[n_hold:], cfg)
             for k, s in enumerate(sims)]
 
