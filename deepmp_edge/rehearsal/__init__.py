@@ -123,9 +123,11 @@ def scene_for_depth(depth):
 
 
 def _run_cases(timeline: PlanTimeline, scene, cases: list[tuple[float, float]], modulus: float,
-               cfg: RehearsalConfig, threads: int) -> list[RehearsalReport]:
+               cfg: RehearsalConfig, threads: int, plan=None) -> tuple[list[RehearsalReport], object]:
+    """Reports of the (stiffness factor, skin offset) cases, and the plan's schedule (``plan``
+    if given: the robot's controls are the same in every case)."""
     from deepmp_edge.rehearsal.model import build_model
-    from deepmp_edge.rehearsal.control import simulate_many
+    from deepmp_edge.rehearsal.control import schedule, simulate_many
     from deepmp_edge.rehearsal.run import evaluate
 
     reports = []
@@ -133,14 +135,16 @@ def _run_cases(timeline: PlanTimeline, scene, cases: list[tuple[float, float]], 
     for i in range(0, len(cases), chunk):
         part = cases[i : i + chunk]
         sims = [build_model(scene, patch_stiffness(modulus * f), off, cfg) for f, off in part]
-        traces = simulate_many(sims, timeline.t, timeline.q, timeline.qd, cfg, threads=threads, scene=scene)
+        if plan is None:
+            plan = schedule(sims[0], timeline.t, timeline.q, timeline.qd, cfg, scene)
+        traces = simulate_many(sims, timeline.t, timeline.q, timeline.qd, cfg, threads=threads, scene=scene, plan=plan)
         for (f, off), sim, tr in zip(part, sims, traces):
             info = {"table_height": float(scene.table_height), "has_phantom": bool(scene.has_phantom),
                     "contact_mode_s": float(tr.contact_mode.sum() * cfg.timestep),
                     "modulus_pa": modulus * f, "stiffness_factor": f, "patch_stiffness_n_per_m": sim.stiffness,
                     "skin_offset_m": off}
             reports.append(evaluate(tr, timeline, cfg, info))
-    return reports
+    return reports, plan
 
 
 def rehearse_plan(
@@ -198,14 +202,14 @@ def rehearse_plan(
     if not np.isfinite(off) or abs(off) > 0.02:
         raise InputError(f"skin_offset: expected at most 20 mm either way, got {1000 * off:g} mm")
     t0 = time.perf_counter()
-    report = _run_cases(timeline, scene, [(1.0, off)], modulus, cfg, threads)[0]
+    (report,), plan = _run_cases(timeline, scene, [(1.0, off)], modulus, cfg, threads)
     report.scene["stiffness"] = stiffness if stiffness is not None else cfg.stiffness
     report.scene["wall_s"] = time.perf_counter() - t0
     if sweep:
         t1 = time.perf_counter()
         cases = [(f, off + o) for f in SWEEP_STIFFNESS for o in SWEEP_OFFSETS]
         todo = [c for c in cases if c != (1.0, off)]  # the nominal case is already rehearsed
-        done = dict(zip(todo, _run_cases(timeline, scene, todo, modulus, cfg, threads)))
+        done = dict(zip(todo, _run_cases(timeline, scene, todo, modulus, cfg, threads, plan)[0]))
         reps = [done.get(c, report) for c in cases]
         for r in done.values():
             r.trace = None

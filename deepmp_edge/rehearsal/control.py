@@ -20,7 +20,7 @@ import numpy as np
 from deepmp_edge.rehearsal.config import RehearsalConfig
 from deepmp_edge.rehearsal.model import ROBOT_BODIES, SimModel, normal_gains
 
-__all__ = ["Trace", "simulate", "simulate_many", "tactile_frames", "contact_mode", "soft_directions", "feedforward",
+__all__ = ["Trace", "Schedule", "schedule", "simulate", "simulate_many", "tactile_frames", "contact_mode", "soft_directions", "feedforward",
            "FK_STRIDE"]
 
 @dataclass(frozen=True)
@@ -229,25 +229,50 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int, bool]]:
     return [(int(a), int(b), bool(mask[a])) for a, b in zip(edges[:-1], edges[1:])]
 
 
-def simulate_many(sims: list[SimModel], t: np.ndarray, q: np.ndarray, qd: np.ndarray,
-                  config: RehearsalConfig | None = None, threads: int = 1, scene=None) -> list[Trace]:
-    """Rehearse one plan in several scenes (same size signature, e.g. a sweep) in parallel.
+@dataclass(frozen=True)
+class Schedule:
+    """What the robot runs for one plan, whatever the scene it meets (shared by sweep cases).
+
+    Attributes
+    ----------
+    ctrl : (N, nu + 7) rollout controls (actuators, then the mocap frame's position and
+        quaternion), pre-hold, plan and post-hold at 1 kHz
+    q_des : (N, 7) rad;  pos, rot : (N, 3), (N, 3, 3) the planned tactile frames
+    mode : (N,) bool, contact mode;  soft_dir : (N, 7) the soft direction (0 in free mode)
+    pieces : tuple of (a, b, contact, k): rows [a, b) in one mode; ``k`` indexes ``soft_k`` /
+        ``soft_d`` (the rank-one tendons' coefficients of the piece), -1 in free mode
+    soft_k, soft_d : (P, 7);  n_hold : rows of the pre-hold (not measured)
+    """
+
+    ctrl: np.ndarray
+    q_des: np.ndarray
+    pos: np.ndarray
+    rot: np.ndarray
+    mode: np.ndarray
+    soft_dir: np.ndarray
+    pieces: tuple
+    soft_k: np.ndarray
+    soft_d: np.ndarray
+    n_hold: int
+
+
+def schedule(sim: SimModel, t: np.ndarray, q: np.ndarray, qd: np.ndarray, config: RehearsalConfig | None = None,
+             scene=None) -> Schedule:
+    """The controls of a plan (t (K,), q and qd (K, 7)) in the rehearsal's model ``sim``.
 
     ``scene`` is the scene the plan was made from (the depth's): where the planned contact
     point is within ``contact_distance`` of its phantom (:func:`contact_mode`) the robot runs
     the contact controller (``SimModel.contact_model``), elsewhere the joint impedance. The
     robot decides this from its plan and its own depth image, so the schedule is the same in
-    every sweep case whatever the true skin.
+    every sweep case whatever the true skin (and depends on ``sim`` only through the robot's
+    kinematics and dynamics, the same in every case).
     """
-    import mujoco
-    from mujoco import rollout
-
     cfg = config or RehearsalConfig()
-    ctrl_q, q_all, qd_all, n_hold = _controls(sims[0], t, q, qd, cfg)
+    ctrl_q, q_all, qd_all, n_hold = _controls(sim, t, q, qd, cfg)
     n = len(q_all)
-    pos, rot = tactile_frames(sims[0], q_all)
+    pos, rot = tactile_frames(sim, q_all)
     mode = contact_mode(scene, pos, cfg.contact_distance)
-    nu = sims[0].model.nu
+    nu = sim.model.nu
     ctrl = np.zeros((n, nu + 7))  # controls, then the mocap frame's position and quaternion
     ctrl[:, :7] = ctrl_q
     ctrl[:, nu : nu + 3] = pos
@@ -255,47 +280,74 @@ def simulate_many(sims: list[SimModel], t: np.ndarray, q: np.ndarray, qd: np.nda
     if mode.any() and cfg.contact_feedforward > 0:  # kp ctrl: + tau_ff in contact mode
         rows = np.flatnonzero(mode)
         qdd = np.gradient(qd_all, cfg.timestep, axis=0)
-        tau = feedforward(sims[0], q_all[rows], qd_all[rows], qdd[rows])
+        tau = feedforward(sim, q_all[rows], qd_all[rows], qdd[rows])
         ctrl[rows, :7] += cfg.contact_feedforward * tau / np.asarray(cfg.kp)
     kn, dn = normal_gains(cfg)
     # affine actuator: kn ctrl - kn len - dn vel = kn (0 - len) + dn (v_des - vel), ctrl = dn/kn v_des
     v_axis = np.einsum("ti,ti->t", np.gradient(pos, cfg.timestep, axis=0), rot[:, :, 2])
     ctrl[:, 7] = np.where(mode, dn / kn * v_axis, 0.0) if kn > 0 else 0.0
-    spec = (mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
-    datas = [mujoco.MjData(sims[0].model) for _ in range(max(1, min(threads, len(sims))))]
-    state = np.stack([_initial_state(s, q[0]) for s in sims])
     # runs of one mode; contact runs cut into pieces of ``soften_update`` s, each with the
     # tendons of the planned configuration at its middle
     step = max(1, int(round(cfg.soften_update / cfg.timestep)))
-    pieces = []
+    cut = []
     for a, b, contact in _runs(mode):
         cuts = list(range(a, b, step)) + [b] if contact else [a, b]
-        pieces += [(c0, c1, contact) for c0, c1 in zip(cuts[:-1], cuts[1:])]
-    mids = [(c0 + c1) // 2 for c0, c1, contact in pieces if contact]
-    soft = iter(zip(*soft_directions(sims[0], q_all[mids], cfg))) if mids else iter(())
+        cut += [(c0, c1, contact) for c0, c1 in zip(cuts[:-1], cuts[1:])]
+    mids = [(c0 + c1) // 2 for c0, c1, contact in cut if contact]
+    if mids:
+        w, ck, cd = soft_directions(sim, q_all[mids], cfg)
+    else:
+        w = ck = cd = np.zeros((0, 7))
     soft_dir = np.zeros((n, 7))
+    pieces, k = [], 0
+    for a, b, contact in cut:
+        if contact:
+            soft_dir[a:b] = w[k]
+            ctrl[a:b, 8] = q_all[a:b] @ ck[k]
+            ctrl[a:b, 9] = qd_all[a:b] @ cd[k]
+            pieces.append((a, b, True, k))
+            k += 1
+        else:
+            pieces.append((a, b, False, -1))
+    return Schedule(ctrl, q_all, pos, rot, mode, soft_dir, tuple(pieces), ck, cd, n_hold)
+
+
+def simulate_many(sims: list[SimModel], t: np.ndarray, q: np.ndarray, qd: np.ndarray,
+                  config: RehearsalConfig | None = None, threads: int = 1, scene=None,
+                  plan: Schedule | None = None) -> list[Trace]:
+    """Rehearse one plan in several scenes (same size signature, e.g. a sweep) in parallel.
+
+    ``scene``: see :func:`schedule`; ``plan``, the plan's :class:`Schedule` if already made
+    (a sweep makes it once for all its cases; else it is made here from ``sims[0]``).
+    """
+    import mujoco
+    from mujoco import rollout
+
+    cfg = config or RehearsalConfig()
+    sc = plan if plan is not None else schedule(sims[0], t, q, qd, cfg, scene)
+    ctrl, n = sc.ctrl, len(sc.ctrl)
+    spec = (mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
+    datas = [mujoco.MjData(sims[0].model) for _ in range(max(1, min(threads, len(sims))))]
+    state = np.stack([_initial_state(s, q[0]) for s in sims])
     nb, nstate, nsens = len(sims), len(state[0]), sims[0].model.nsensordata
     free_models, contact_models = [s.model for s in sims], [s.contact_model for s in sims]
     sens = np.empty((nb, n, nsens))
     # one thread pool for the whole run (thousands of pieces), the arguments checked here once:
     # shapes (nb, steps, ...) C-contiguous float64, one model per case
     with rollout.Rollout(nthread=len(datas) if len(datas) > 1 else 0) as pool:
-        for a, b, contact in pieces:
+        for a, b, contact, k in sc.pieces:
             if contact:
-                w, ck, cd = next(soft)
-                soft_dir[a:b] = w
                 for s in sims:
-                    s.contact_model.wrap_prm[s.soft_wrap[0]] = ck
-                    s.contact_model.wrap_prm[s.soft_wrap[1]] = cd
-                ctrl[a:b, 8] = q_all[a:b] @ ck
-                ctrl[a:b, 9] = qd_all[a:b] @ cd
+                    s.contact_model.wrap_prm[s.soft_wrap[0]] = sc.soft_k[k]
+                    s.contact_model.wrap_prm[s.soft_wrap[1]] = sc.soft_d[k]
             st, part = np.empty((nb, b - a, nstate)), np.empty((nb, b - a, nsens))
             pool.rollout(contact_models if contact else free_models, datas, np.ascontiguousarray(state),
                          np.ascontiguousarray(np.broadcast_to(ctrl[a:b], (nb, b - a, ctrl.shape[1]))),
                          control_spec=int(spec), skip_checks=True, nstep=b - a, state=st, sensordata=part)
             sens[:, a:b] = part
             state = st[:, -1]
-    return [_trace(s, sens[k, n_hold:], q_all[n_hold:], pos[n_hold:], rot[n_hold:], mode[n_hold:], soft_dir[n_hold:], cfg)
+    h = sc.n_hold
+    return [_trace(s, sens[k, h:], sc.q_des[h:], sc.pos[h:], sc.rot[h:], sc.mode[h:], sc.soft_dir[h:], cfg)
             for k, s in enumerate(sims)]
 
 
