@@ -46,10 +46,31 @@ def _lines(report) -> list[str]:
             f"x{wc['stiffness_factor']:g}, skin offset {1000 * wc['skin_offset_m']:+.0f} mm; "
             f"{'every case passes' if sw['all_passed'] else 'NOT every case passes'} ({sw['wall_s']:.2f} s)"
         )
+        lines.append("    stiffness  skin     peak N  wedge contact (least)  verdict")
         for c in sw["cases"]:
-            lines.append(f"    x{c['stiffness_factor']:<4g} {1000 * c['skin_offset_m']:+4.0f} mm  {c['peak_patch_force']:6.2f} N  "
+            share = c.get("min_wedge_contact_share", float("nan"))
+            lines.append(f"    x{c['stiffness_factor']:<8g} {1000 * c['skin_offset_m']:+4.0f} mm  {c['peak_patch_force']:6.2f}  "
+                         f"{'-' if share != share else f'{100 * share:.0f} %':>21}  "
                          f"{'ok' if c['passed'] else 'FAIL ' + ','.join(c['failed'])}")
+        lines += _contact_note(sw["cases"])
     return lines
+
+
+#: Below this share of a wedge's time in contact a sweep case is named under the table: the
+#: rules pass (no force, no collision), but that wedge would palpate only part of its path.
+CONTACT_NOTE = 0.9
+
+
+def _contact_note(cases: list[dict]) -> list[str]:
+    """A note when a sweep case's least-touching wedge is under :data:`CONTACT_NOTE` of its time."""
+    low = [c for c in cases if c.get("min_wedge_contact_share", 1.0) < CONTACT_NOTE]
+    if not low:
+        return []
+    worst = min(low, key=lambda c: c["min_wedge_contact_share"])
+    return [f"  note: in {len(low)} of {len(cases)} sweep cases a wedge touches the skin less than "
+            f"{100 * CONTACT_NOTE:.0f} % of its time (least {100 * worst['min_wedge_contact_share']:.0f} % at stiffness "
+            f"x{worst['stiffness_factor']:g}, skin {1000 * worst['skin_offset_m']:+.0f} mm; per case above). The rules "
+            f"pass: they bound force and contact, not coverage; there the wedges palpate only part of their path"]
 
 
 def rehearse_cmd(

@@ -296,6 +296,20 @@ def test_cli_rehearse_exit_codes(dome_depth, above, tmp_path):
     assert plotted.exit_code == 0, plotted.output
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 20_000
     assert "contact mode:" in plotted.stdout and "sweep: 9 cases" in plotted.stdout
+    assert "wedge contact (least)" in plotted.stdout  # the press has no wedge: '-' in that column, no note
+    assert "note:" not in plotted.stdout
+
+
+def test_the_sweep_names_cases_where_a_wedge_barely_touches():
+    from deepmp_edge.cli.rehearse import CONTACT_NOTE, _contact_note
+
+    def case(f, off, share):
+        return {"stiffness_factor": f, "skin_offset_m": off, "min_wedge_contact_share": share}
+
+    good = [case(1.0, 0.0, CONTACT_NOTE), case(2.0, 0.003, 1.0), case(0.5, 0.0, float("nan"))]
+    assert _contact_note(good) == []
+    (note,) = _contact_note(good + [case(2.0, -0.003, 0.29), case(0.5, -0.003, 0.45)])
+    assert "in 2 of 5 sweep cases" in note and "least 29 % at stiffness x2, skin -3 mm" in note
 
 
 def test_the_rehearsal_runs_the_controller_the_plan_records_but_never_a_looser_force_limit():
