@@ -196,7 +196,44 @@ def _rasterise(v: np.ndarray, f: np.ndarray, table: float) -> tuple[np.ndarray, 
     z = l0 * a[:, 2] + l1 * b[:, 2] + l2 * c[:, 2]
     flat = gx * n[1] + gy
     np.maximum.at(heights, flat[inside], z[inside])
-    return lo, heights.reshape(n[0], n[1])
+    covered = np.zeros(len(heights), dtype=bool)
+    covered[flat[inside]] = True
+    return lo, _bridge_holes(heights.reshape(n[0], n[1]), covered.reshape(n[0], n[1]))
+
+
+#: Gaps in a depth mesh up to this many raster cells across are skin the camera did not resolve.
+BRIDGE_CELLS = 1
+
+
+def _bridge_holes(heights: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """The height field (nx, ny) with small uncovered gaps inside the mesh's footprint filled by
+    the mean of the covered cells around them.
+
+    A depth mesh loses triangles on a steep flank seen at a grazing angle (the edge-length rule
+    that drops depth discontinuities) and where the D435i's holes are wider than
+    :func:`fill_holes` bridges: a 6 mm patch of "table" in the middle of the slope, into which
+    a wedge's contact would dive and at which its end was read (25 mm short on a training-domain
+    frame). A gap that a closing with a (2 ``BRIDGE_CELLS`` + 1)-cell square closes is skin:
+    bridging it raises the surface there, which only makes the clearance checks stricter. The
+    outer boundary of the footprint is kept (a closing does not grow a convex outline).
+    """
+    import cv2
+
+    if heights.size == 0 or covered.all() or not covered.any():
+        return heights
+    k = np.ones((2 * BRIDGE_CELLS + 1, 2 * BRIDGE_CELLS + 1), np.uint8)
+    closed = cv2.morphologyEx(covered.astype(np.uint8), cv2.MORPH_CLOSE, k, borderType=cv2.BORDER_CONSTANT,
+                              borderValue=0).astype(bool)
+    gap = closed & ~covered
+    if not gap.any():
+        return heights
+    w = covered.astype(np.float64)
+    num = cv2.boxFilter(np.where(covered, heights, 0.0), -1, k.shape, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    den = cv2.boxFilter(w, -1, k.shape, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    out = heights.copy()
+    fill = gap & (den > 0)
+    out[fill] = np.maximum(out[fill], num[fill] / den[fill])
+    return out
 
 
 def _ransac_plane(p: np.ndarray, rng: np.random.Generator, iters: int = 200, tol: float = 0.004):

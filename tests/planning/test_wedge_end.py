@@ -40,13 +40,29 @@ def test_wedge_end_is_where_the_skin_is_the_end_height(angle):
 
 
 def test_a_small_depth_hole_on_the_slope_does_not_end_the_phantom():
+    """A 5 mm gap in the mesh on the slope: the scene bridges it (safety.scene._bridge_holes), so
+    the end is where the whole dome's is."""
     full = surface.wedge_end(_dome(), DOME_CENTRE, 0.0, WPP_END_HEIGHT)
     hole = _dome(lambda c: (np.abs(c[:, 1] - DOME_CENTRE[1]) < 0.006)
                  & (np.abs(c[:, 0] - DOME_CENTRE[0] - 0.025) < 0.0025))
-    ray = DOME_CENTRE + np.column_stack([np.linspace(0.015, 0.035, 21), np.zeros(21)])
-    seen = hole.surface_height(ray) <= OBJECT_HEIGHT
-    assert 1 <= seen.sum() < 5  # the hole reads as table over a few millimetres of the ray
-    np.testing.assert_allclose(surface.wedge_end(hole, DOME_CENTRE, 0.0, WPP_END_HEIGHT), full, atol=1e-12)
+    np.testing.assert_allclose(surface.wedge_end(hole, DOME_CENTRE, 0.0, WPP_END_HEIGHT), full, atol=0.0015)
+
+
+def test_a_short_table_run_on_the_slope_does_not_end_the_phantom():
+    """wedge_end's own rule: a run of table shorter than ``min_outside`` along the ray (a hole the
+    scene did not bridge) is skipped; the end is read beyond it."""
+    full = surface.wedge_end(_dome(), DOME_CENTRE, 0.0, WPP_END_HEIGHT)
+
+    class Holed:  # the dome's scene with a 3 mm run of table across the ray at 25 mm
+        table_height = 0.0
+        _scene = _dome()
+
+        def surface_height(self, xy):
+            h = self._scene.surface_height(xy)
+            d = np.asarray(xy)[:, 0] - DOME_CENTRE[0]
+            return np.where((d > 0.0235) & (d < 0.0265), 0.0, h)
+
+    np.testing.assert_allclose(surface.wedge_end(Holed(), DOME_CENTRE, 0.0, WPP_END_HEIGHT), full, atol=1e-12)
 
 
 def test_a_wide_gap_ends_the_phantom_and_the_inset_keeps_the_end_inside_it():
