@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from deepmp_edge.bench import stats
-from deepmp_edge.bench.accuracy import EvalSet, paired_claims, run_cell_mean, run_stay, run_target_lookup
+from deepmp_edge.bench.claims import paired_claims
+from deepmp_edge.bench.eval_set import EvalSet
+from deepmp_edge.bench.methods import run_cell_mean, run_stay, run_target_lookup
 from deepmp_edge.core.promp import ProMPConfig, weights_to_trajectory
 from deepmp_edge.core.splits import Split
 

@@ -9,15 +9,10 @@ import pytest
 
 from deepmp_edge.core.camera import D435I, camera_extrinsics, project, transform_points
 from deepmp_edge.sim import generate, load_dataset, sample_specs
-from deepmp_edge.sim.demonstrations import (
-    JOINT_MARGIN,
-    RTP_REGIONS,
-    WPP_ANGLES,
-    WPP_CONFIGURATIONS,
-    wpp_end_radius,
-)
+from deepmp_edge.sim.demonstrations import RTP_REGIONS, WPP_ANGLES, WPP_CONFIGURATIONS, wpp_end_radius
 from deepmp_edge.sim.generate import PAPER_SIZES, allocate
 from deepmp_edge.sim.phantom import Phantom, edge_distance
+from deepmp_edge.sim.teacher import JOINT_MARGIN
 from deepmp_edge.core.preprocess import IMAGE_SIZE, TARGET_COLOUR
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import HOME, forward_kinematics, load_panda

@@ -37,7 +37,7 @@ from deepmp_edge.planning.planner import Planner
 # are the training domain's by construction
 from deepmp_edge.sim.demonstrations import RTP_REGIONS, WPP_CONFIGURATIONS
 from deepmp_edge.sim.domain import DOMAINS, dataset_calibration
-from deepmp_edge.sim.generate import _rtp_scene, _wpp_scene
+from deepmp_edge.sim.placement import rtp_scene, wpp_scene
 from deepmp_edge.sim.phantom import Phantom, surface_height
 from deepmp_edge.sim.render import render, render_scene
 from deepmp_edge.sim.truth import CONTACT_RANGE, true_contact_target, true_depth, wedge_truth
@@ -93,8 +93,8 @@ def draw_task_scene(rng: np.random.Generator, domain: str, exam: bool, calibrati
         return _nominal_scene(rng, exam)
     dom = DOMAINS[domain]
     ext = camera_extrinsics()
-    sd = (_wpp_scene(rng, "I II III IV".split()[int(rng.integers(0, 4))], dom, ext, calibration) if exam
-          else _rtp_scene(rng, "ABCD"[int(rng.integers(0, 4))], dom, ext, calibration))
+    sd = (wpp_scene(rng, "I II III IV".split()[int(rng.integers(0, 4))], dom, ext, calibration) if exam
+          else rtp_scene(rng, "ABCD"[int(rng.integers(0, 4))], dom, ext, calibration))
     out = render(sd.phantom, rng, D435I, sd.true_extrinsics, list(sd.distractors), sd.style)
     return sd.phantom, out.rgb, out.depth
 

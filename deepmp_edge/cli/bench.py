@@ -73,7 +73,8 @@ def accuracy(
 
     Exit codes: 0 ok; 2 bad input (unreadable dataset or zoo).
     """
-    from deepmp_edge.bench.accuracy import AccuracyOptions, accuracy_markdown, run_accuracy
+    from deepmp_edge.bench.accuracy import AccuracyOptions, run_accuracy
+    from deepmp_edge.bench.accuracy_report import accuracy_markdown
     from deepmp_edge.bench.machine import describe
 
     opts = AccuracyOptions(quick=quick, with_safety=not no_safety, threads=threads)

@@ -122,6 +122,8 @@ def bench_rehearsal_cmd(
     threads: int = typer.Option(2, "--threads", min=1, help="Sweep cases simulated in parallel (default 2)."),
     workdir: Path = typer.Option(Path("out/rehearsal-bench"), "--workdir", help="Where the plan files and depth images are kept."),
     out: Path = typer.Option(Path("benchmarks/results"), "--out", help="Results folder for rehearsal.md and rehearsal.json."),
+    cli_timing: bool = typer.Option(True, "--cli-timing/--no-cli-timing",
+                                    help="Also time 'deepmp-edge rehearse' cold, in a fresh process, on every exam."),
 ) -> None:
     """The robustness sweep on held-out exams: worst patch force per exam and case, pass share (Wilson 95 % CI), rehearsal time.
 
@@ -135,7 +137,8 @@ def bench_rehearsal_cmd(
     from deepmp_edge.rehearsal.model import require_mujoco
 
     require_mujoco()
-    opts = HeldoutOptions(seed=seed, exams=exams, threads=threads, shift=shift / 1000.0, workdir=str(workdir))
+    opts = HeldoutOptions(seed=seed, exams=exams, threads=threads, shift=shift / 1000.0, workdir=str(workdir),
+                          cli_timing=cli_timing)
     res = run_heldout(opts, log=lambda m: typer.echo(m, err=True))
     machine = describe(measure_peak=False)
     res["machine"] = machine

@@ -20,6 +20,9 @@ Rates come with Wilson 95 % intervals, medians with percentile-bootstrap 95 % in
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -47,6 +50,7 @@ class HeldoutOptions:
     threads: int = 2
     shift: float = 0.0
     workdir: str = "out/rehearsal-bench"
+    cli_timing: bool = True  # also time `deepmp-edge rehearse PLAN --depth DEPTH` cold, as a user runs it
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float, float]:
@@ -118,6 +122,20 @@ def _sweep(plan: str, depth, scene, offset: float, threads: int) -> dict:
     return {"report": rep, "wall_s": time.perf_counter() - w, "cpu_s": time.process_time() - c}
 
 
+def cold_cli(plan: str, depth: str) -> dict:
+    """Wall and CPU time (user + system, the child's own) of ``deepmp-edge rehearse PLAN --depth
+    DEPTH`` in a fresh process: interpreter start, imports, plan file, scene, simulation, report."""
+    script = Path(sys.executable).with_name("deepmp-edge")
+    cmd = [str(script)] if script.is_file() else [sys.executable, "-c", "from deepmp_edge.cli import main; main()"]
+    before = os.times()
+    w = time.perf_counter()
+    res = subprocess.run(cmd + ["rehearse", plan, "--depth", depth], capture_output=True, text=True)
+    wall = time.perf_counter() - w
+    after = os.times()
+    cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
+    return {"wall_s": wall, "cpu_s": cpu, "exit_code": res.returncode}
+
+
 def rehearse_exams(records: list[dict], opts: HeldoutOptions, log=print) -> list[dict]:
     """Rehearse every emitted exam across the sweep (and the shifted sweep)."""
     for rec in records:
@@ -130,6 +148,10 @@ def rehearse_exams(records: list[dict], opts: HeldoutOptions, log=print) -> list
         w, c = time.perf_counter(), time.process_time()
         nominal = rehearse_plan(rec["plan"], depth, scene=scene, raise_on_fail=False)
         rec["nominal_wall_s"], rec["nominal_cpu_s"] = time.perf_counter() - w, time.process_time() - c
+        if opts.cli_timing:
+            rec["cli"] = cold_cli(rec["plan"], rec["depth"])
+            log(f"exam {rec['index']}: cold CLI rehearse {rec['cli']['wall_s']:.2f} s wall / {rec['cli']['cpu_s']:.2f} s "
+                f"CPU, exit {rec['cli']['exit_code']}")
         rec["nominal"] = {"passed": nominal.passed,
                           "segments": [{k: s[k] for k in ("index", "task", "peak_patch_force", "mean_patch_force",
                                                           "contact_share", "tracking_joint", "tracking_patch",
@@ -169,6 +191,8 @@ def summarise(records: list[dict], opts: HeldoutOptions) -> dict:
                         "median_force": float(np.median([c["peak_patch_force"] for c in rows])),
                         "passed": int(sum(c["passed"] for c in rows)), "n": len(rows),
                         "min_wedge_contact_share": float(min(c.get("min_wedge_contact_share", np.nan) for c in rows)),
+                        "median_wedge_contact_share": float(np.nanmedian([c.get("min_wedge_contact_share", np.nan)
+                                                                          for c in rows])),
                         "failed_rules": sorted({x for c in rows for x in c["failed"]}),
                     }
         res[name] = {
@@ -184,7 +208,25 @@ def summarise(records: list[dict], opts: HeldoutOptions) -> dict:
         res["nominal_wall_s"] = [float(np.median([r["nominal_wall_s"] for r in emitted])), float(max(r["nominal_wall_s"] for r in emitted))]
         res["nominal_cpu_s"] = [float(np.median([r["nominal_cpu_s"] for r in emitted])), float(max(r["nominal_cpu_s"] for r in emitted))]
         res["plan_duration_s"] = [float(np.median([r["plan_duration_s"] for r in emitted])), float(max(r["plan_duration_s"] for r in emitted))]
+        res["times"] = {"nominal_cpu_s": spread([r["nominal_cpu_s"] for r in emitted]),
+                        "nominal_wall_s": spread([r["nominal_wall_s"] for r in emitted])}
+        cli = [r["cli"] for r in emitted if "cli" in r]
+        if cli:
+            res["times"].update(cli_cpu_s=spread([c["cpu_s"] for c in cli]), cli_wall_s=spread([c["wall_s"] for c in cli]),
+                                cli_exit_codes=sorted({c["exit_code"] for c in cli}))
     return res
+
+
+def spread(v) -> dict:
+    """min, 10th percentile, median, 90th percentile, max and n of a list of times."""
+    v = np.asarray(v, dtype=float)
+    return {"min": float(v.min()), "p10": float(np.percentile(v, 10)), "median": float(np.median(v)),
+            "p90": float(np.percentile(v, 90)), "max": float(v.max()), "n": len(v)}
+
+
+def _spread_text(d: dict) -> str:
+    return (f"median {d['median']:.2f} s (min {d['min']:.2f}, p10 {d['p10']:.2f}, p90 {d['p90']:.2f}, max {d['max']:.2f}; "
+            f"n = {d['n']})")
 
 
 def run_heldout(opts: HeldoutOptions, log=print) -> dict:
@@ -221,16 +263,26 @@ def heldout_markdown(res: dict, machine: str = "") -> str:
                   f"within {cfg['force_limit']:g} N: {_ci(r['within_limit'])}",
                   f"- sweep time per exam (9 cases, {o['threads']} threads): wall {r['wall_s_median']:.1f} s, CPU {r['cpu_s_median']:.1f} s (medians)",
                   "",
-                  "| case | worst peak force N | median peak N | exams passing | min wedge contact share | failed rules |",
-                  "|---|---|---|---|---|---|"]
+                  "| case | worst peak force N | median peak N | exams passing | least wedge contact share: min | median | failed rules |",
+                  "|---|---|---|---|---|---|---|"]
         for k, c in r["cases"].items():
             lines.append(f"| {k} | {c['worst_force']:.2f} | {c['median_force']:.2f} | {c['passed']}/{c['n']} | "
-                         f"{c['min_wedge_contact_share']:.2f} | {', '.join(c['failed_rules']) or '-'} |")
-        lines.append("")
+                         f"{c['min_wedge_contact_share']:.2f} | {c.get('median_wedge_contact_share', float('nan')):.2f} | "
+                         f"{', '.join(c['failed_rules']) or '-'} |")
+        lines += ["", "Least wedge contact share: per exam, the share of its least-touching wedge's time with the patch "
+                  "on the skin (force above the contact threshold); min and median over the exams. The rules bound force "
+                  "and contact, not coverage: a case passes however little a wedge touches, and under about 0.9 that "
+                  "wedge palpates only part of its path.", ""]
     if "nominal_wall_s" in res:
-        lines += [f"Nominal rehearsal of one exam (plan {res['plan_duration_s'][0]:.0f} s median, {res['plan_duration_s'][1]:.0f} s max): "
-                  f"wall {res['nominal_wall_s'][0]:.2f} s median ({res['nominal_wall_s'][1]:.2f} s max), CPU "
-                  f"{res['nominal_cpu_s'][0]:.2f} s median ({res['nominal_cpu_s'][1]:.2f} s max).", ""]
+        tm = res["times"]
+        lines += [f"## Time of one rehearsal (nominal case; plans {res['plan_duration_s'][0]:.0f} s median, "
+                  f"{res['plan_duration_s'][1]:.0f} s max)", ""]
+        if "cli_cpu_s" in tm:
+            lines += [f"- `deepmp-edge rehearse PLAN --depth DEPTH`, a fresh process as a user runs it (start-up, "
+                      f"imports, plan file, scene, simulation, report): CPU {_spread_text(tm['cli_cpu_s'])}; wall "
+                      f"{_spread_text(tm['cli_wall_s'])}; exit codes {tm['cli_exit_codes']}"]
+        lines += [f"- in process (`rehearse_plan` from the plan file, imports warm): CPU {_spread_text(tm['nominal_cpu_s'])}; "
+                  f"wall {_spread_text(tm['nominal_wall_s'])}", ""]
     if res["planner_refusals"]:
         lines += ["Exams refused by the planner (not rehearsed):", ""] + [f"- {r}" for r in res["planner_refusals"]] + [""]
     lines += ["Per exam: " + ", ".join(

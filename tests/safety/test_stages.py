@@ -10,7 +10,6 @@ from dataclasses import FrozenInstanceError, replace
 
 import numpy as np
 import pytest
-from deepmp_edge.sim.dome import contact_pose, reach
 
 from deepmp_edge.core import promp
 from deepmp_edge.core.robot import HOME, load_panda
@@ -18,6 +17,7 @@ from deepmp_edge.safety import SafetyConfig, StartStateRefusal, make_safe
 from deepmp_edge.safety.findings import Draft, StageOutcome, record
 from deepmp_edge.safety.pipeline import STAGES
 from deepmp_edge.safety.report import SafetyReport
+from helpers import reach_weights
 
 CFG = promp.ProMPConfig.for_task("rtp")
 SAFETY = SafetyConfig.load()
@@ -26,7 +26,7 @@ LIM = load_panda().limits
 
 @pytest.fixture(scope="module")
 def weights() -> np.ndarray:
-    return promp.trajectory_to_weights(reach(contact_pose(0.002)), CFG)
+    return reach_weights()
 
 
 def _draft(weights, scene, start=HOME) -> Draft:
