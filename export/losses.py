@@ -12,14 +12,23 @@ The basis matrix (ProMP models) and the rollout map (d-DMP) are built by
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
+
+import numpy as np
 import torch
+from torch import nn
 
 from deepmp_edge.core.dmp import DMPConfig, rollout_map
 from deepmp_edge.core.promp import ProMPConfig, basis_matrix
 
+from deepmp_edge.export.fk import ContactFK
 from deepmp_edge.export.models import DMPMap, ProMPMap
 
-__all__ = ["trajectory_rmse", "promp_map", "dmp_map", "mse"]
+__all__ = ["trajectory_rmse", "promp_map", "dmp_map", "mse", "LOSSES", "TaskSpaceLoss"]
+
+#: Head losses by name (recorded in the card): ``joint`` the paper's trajectory RMSE in joint
+#: space, ``task`` :class:`TaskSpaceLoss`.
+LOSSES = ("joint", "task")
 
 
 def promp_map(config: ProMPConfig) -> ProMPMap:
@@ -45,3 +54,53 @@ def trajectory_rmse(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
 def mse(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     """Mean squared error over every element (the autoencoder's loss)."""
     return torch.mean((pred - truth) ** 2)
+
+
+@dataclass(frozen=True)
+class TaskSpaceScales:
+    """Scales that make the terms of :class:`TaskSpaceLoss` dimensionless (one unit each)."""
+
+    position_m: float = 0.01  # 1 cm of contact position
+    axis: float = 0.1  # 0.1 of the finger axis' unit vector (about 6 deg)
+    joint_rad: float = 0.1  # 0.1 rad of joint error (a regulariser of the posture the planner seeds IK with)
+    steps: int = 16  # time samples of the path terms (the last sample is always one)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class TaskSpaceLoss(nn.Module):
+    """Trajectory loss in the space the task is judged in: where the finger is and points.
+
+    .. math::
+
+        L = \\frac{e_p + e_p(T)}{s_p} + \\frac{e_z}{s_z} + \\frac{e_q}{s_q}
+
+    with :math:`e_p` the RMS contact-position error over ``steps`` evenly spaced samples,
+    :math:`e_p(T)` the RMS final contact-position error (the paper's AveED), :math:`e_z` the RMS
+    error of the finger axis (the contact frame's z column) and :math:`e_q` the joint RMSE.
+    Joint space alone is the wrong space for a redundant arm: demonstrations of the same wedge
+    differ by up to 0.27 rad on joint 5 (elbow and wrist drift) that moves the finger little, so
+    a joint-space fit averages postures whose forward kinematics lands tens of mm off.
+
+    Parameters
+    ----------
+    n_samples : int
+        T of the trajectories the loss receives (B, T, 7).
+    """
+
+    def __init__(self, n_samples: int, scales: TaskSpaceScales = TaskSpaceScales()) -> None:
+        super().__init__()
+        self.fk = ContactFK()
+        self.scales = scales
+        idx = np.unique(np.round(np.linspace(0, n_samples - 1, scales.steps)).astype(int))
+        self.register_buffer("idx", torch.as_tensor(idx, dtype=torch.long))
+
+    def forward(self, pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+        s = self.scales
+        p_hat, z_hat = self.fk(pred[:, self.idx])
+        p, z = self.fk(truth[:, self.idx])
+        e_path = torch.sqrt(torch.mean(((p_hat - p) ** 2).sum(-1)) + 1e-12)
+        e_end = torch.sqrt(torch.mean(((p_hat[:, -1] - p[:, -1]) ** 2).sum(-1)) + 1e-12)
+        e_axis = torch.sqrt(torch.mean(((z_hat - z) ** 2).sum(-1)) + 1e-12)
+        return (e_path + e_end) / s.position_m + e_axis / s.axis + trajectory_rmse(pred, truth) / s.joint_rad

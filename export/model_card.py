@@ -190,6 +190,13 @@ def render_model_card(manifest: dict) -> str:
                 + " | " + ", ".join(f"{e:.1f}" for e in eds) + f" | {mean:.1f} ± {sd} | "
                 + ", ".join(f"{r['epochs_run']} ({r['stopped']})" for r in runs) + " |"
             )
+    task_loss = sorted(mid for mid, c in models.items() if c["training"].get("loss_name") == "task")
+    if task_loss:
+        lines += ["", "Task-space loss (" + ", ".join(f"`{m}`" for m in task_loss) + "): "
+                  + models[task_loss[0]]["training"]["loss"] + ". Their AveMSE (joint space) is not what they "
+                  "minimise: the arm is redundant and the demonstrations' elbow and wrist postures differ for the same "
+                  "finger path." + (" Start input: the robot's state at the nipple is an input and the motion is "
+                  "predicted relative to it." if any(models[m]["training"].get("start_input") for m in task_loss) else "")]
     lines += ["", "### ProMP weight space", ""]
     fits = {c["task"]: c["promp_fit"] for c in models.values() if "promp_fit" in c}
     for task, f in sorted(fits.items()):

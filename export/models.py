@@ -133,7 +133,7 @@ class _Head(nn.Module):
 
 
 class CNNHead(_Head):
-    """CNN deep-MP (optionally residual on a constant mean, optionally with the WPP target).
+    """CNN deep-MP (optionally residual on a constant mean, optionally with the WPP target and start).
 
     Parameters
     ----------
@@ -147,32 +147,49 @@ class CNNHead(_Head):
         Residual form: output = mean + network residual (a constant of the graph).
     init_bias : array, shape (n_out,), optional
         Plain form: initial value of the output layer's (learnable) bias.
+    start_mean : array, shape (7,), optional
+        Start-relative form (WPP): the robot's start state (B, 7) is an input, concatenated to the
+        features (minus this training-split mean), and the output is ``start`` repeated over each
+        joint's N weights plus ``mean`` / the learnable bias plus the residual. The basis rows sum
+        to one, so that is q(t) = start + Phi (mean + residual): the network predicts the motion
+        from where the robot is, which the image cannot show (the posture at the nipple).
     """
 
     def __init__(
         self, n_out: int, with_target: bool = False, mean: np.ndarray | None = None, init_bias: np.ndarray | None = None,
-        target_dim: int = 2,
+        target_dim: int = 2, start_mean: np.ndarray | None = None,
     ) -> None:
         super().__init__()
         self.uses_target = with_target
+        self.uses_start = start_mean is not None
         self.trunk = ConvTrunk()
-        self.dense = nn.Sequential(nn.Linear(64 + (target_dim if with_target else 0), 64), nn.ReLU())
+        extra = (target_dim if with_target else 0) + (7 if self.uses_start else 0)
+        self.dense = nn.Sequential(nn.Linear(64 + extra, 64), nn.ReLU())
         self.out = nn.Linear(64, n_out)
         self.residual = mean is not None
         m = np.zeros(n_out) if mean is None else np.asarray(mean, dtype=np.float64)
         self.register_buffer("mean", torch.as_tensor(m, dtype=torch.float32))
+        if self.uses_start:  # only then a buffer: older checkpoints load unchanged
+            self.register_buffer("start_mean", torch.as_tensor(np.asarray(start_mean), dtype=torch.float32))
+        self.n_basis = n_out // 7
         if self.residual:  # start at the mean: small residual layer
             nn.init.zeros_(self.out.bias)
             self.out.weight.data.mul_(0.1)
         elif init_bias is not None:  # plain head: a learnable bias that starts at the mean
             self.out.bias.data.copy_(torch.as_tensor(np.asarray(init_bias), dtype=torch.float32))
 
-    def forward(self, z: torch.Tensor, target: torch.Tensor | None = None) -> torch.Tensor:
-        f = self.trunk(z)
+    def forward(self, z: torch.Tensor, target: torch.Tensor | None = None, start: torch.Tensor | None = None) -> torch.Tensor:
+        parts = [self.trunk(z)]
         if self.uses_target:
-            f = torch.cat([f, target], dim=1)
-        y = self.out(self.dense(f))
-        return self.mean + y if self.residual else y
+            parts.append(target)
+        if self.uses_start:
+            parts.append(start - self.start_mean)
+        y = self.out(self.dense(torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]))
+        if self.residual:
+            y = self.mean + y
+        if self.uses_start:  # joint-major weights: start_j repeated over joint j's N weights
+            y = y + start.unsqueeze(2).repeat(1, 1, self.n_basis).reshape(start.shape[0], -1)
+        return y
 
 
 class FCHead(_Head):
@@ -322,7 +339,7 @@ class ZooGraph(nn.Module):
 
     @property
     def output_names(self) -> list[str]:
-        return ["dmp_params" if self.head.uses_start else "weights", "trajectory", "ood_score"]
+        return ["dmp_params" if isinstance(self.head, DDMPHead) else "weights", "trajectory", "ood_score"]
 
     def predict(
         self,
@@ -334,11 +351,13 @@ class ZooGraph(nn.Module):
         """Head output and trajectory from the bottleneck ``z`` (training path, AE bypassed)."""
         if self.head.uses_points:
             out = self.head(points)
-        elif isinstance(self.head, (CNNHead, DDMPHead)):
+        elif isinstance(self.head, CNNHead):
+            out = self.head(z, target, start)
+        elif isinstance(self.head, DDMPHead):
             out = self.head(z, target)
         else:
             out = self.head(z)
-        traj = self.traj_map(start, out) if self.head.uses_start else self.traj_map(out)
+        traj = self.traj_map(start, out) if isinstance(self.traj_map, DMPMap) else self.traj_map(out)
         return out, traj
 
     def forward(self, image: torch.Tensor, *extra: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -355,20 +374,22 @@ def build_head(
     mean: np.ndarray | None = None,
     std: np.ndarray | None = None,
     target_dim: int = 2,
+    start_mean: np.ndarray | None = None,
 ) -> _Head:
     """The head ``name`` for ``task`` ('rtp' or 'wpp').
 
     ``mean`` is the training-split mean output (ProMP weights, or DMP parameters for d-DMP):
     the constant of the residual forms, the initial bias of the plain ones; ``std`` scales the
-    d-DMP outputs.
+    d-DMP outputs; ``start_mean`` (WPP CNN heads only) makes the head start-relative
+    (:class:`CNNHead`), ``mean`` then being the mean of the weights minus the repeated start.
     """
     wpp = task == "wpp"
     if name == "cnn":
-        return CNNHead(n_out, with_target=wpp, init_bias=mean, target_dim=target_dim)
+        return CNNHead(n_out, with_target=wpp, init_bias=mean, target_dim=target_dim, start_mean=start_mean if wpp else None)
     if name == "cnn_residual":
         if mean is None:
             raise ValueError("cnn_residual: needs the training-split mean weights")
-        return CNNHead(n_out, with_target=wpp, mean=mean, target_dim=target_dim)
+        return CNNHead(n_out, with_target=wpp, mean=mean, target_dim=target_dim, start_mean=start_mean if wpp else None)
     if name == "fc":
         if wpp:
             raise ValueError("fc: only trained for the rtp task")

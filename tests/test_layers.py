@@ -257,7 +257,6 @@ LAZY_STACKS: dict[str, tuple[set[str], str]] = {
 PENDING_LAZY: dict[str, str] = {
     "deepmp_edge.bench.tables": "R: zoo_cards imports io.zoo in the function",
     "deepmp_edge.demo": "LEAD: planning, sim and io imported in run_demo",
-    "deepmp_edge.export.zoo_build": "R: core.promp, preprocess, io.zoo imported in functions",
     "deepmp_edge.export.zoo_install": "R: export.model_card imported in a function",
     "deepmp_edge.rehearsal": "F (issue 17): safety, camera, io.inputs, rehearsal.model/run in functions",
     "deepmp_edge.rehearsal.bench": "F: rehearsal.plan and rehearsal in functions",
@@ -323,7 +322,6 @@ MAX_LINES = 450
 #: Modules over MAX_LINES waiting on their owner's split: {module: owner}. Each must still be over
 #: (a split module fails the test until it is removed here).
 PENDING_SPLIT: dict[str, str] = {
-    "deepmp_edge.export.zoo_build": "R",
 }
 
 

@@ -98,7 +98,10 @@ def export(
     ood_max: float = typer.Option(0.05, "--gate-ood-max", min=0, help="Quality gate: the largest OOD threshold accepted (mean squared reconstruction error of an image in [0, 1]; the committed models' are about 0.01)."),
     key: Optional[Path] = typer.Option(None, "--key", envvar=signing.SIGNING_KEY_ENV, help=f"Ed25519 private key (PEM) to sign the written zoo with (env {signing.SIGNING_KEY_ENV}; default: leave it unsigned, which plan and verify refuse)."),
     checkpoints: Optional[Path] = typer.Option(None, "--checkpoints", help="Checkpoint folder for the torch side of verify (default: checkpoints/)."),
-    target_encoding: str = typer.Option("pixel", "--target-encoding", help="WPP target input: pixel (the paper's (u, v) / 256), fourier or nipple-polar (relative to the nipple's pixel); recorded in the card, the planner feeds what the card records."),
+    target_encoding: str = typer.Option("pixel", "--target-encoding", help="WPP target input: pixel (the paper's (u, v) / 256), fourier, nipple-polar (relative to the nipple's pixel) or polar+fourier (both); recorded in the card, the planner feeds what the card records."),
+    loss: str = typer.Option("joint", "--loss", help="Head loss: joint (the paper's trajectory RMSE in joint space) or task (contact position, finger axis and a weak joint term through the Panda's forward kinematics); recorded in the card."),
+    start_input: bool = typer.Option(False, "--start-input", help="WPP cnn / cnn_residual: the robot's start state (at the nipple) as an input, the motion predicted relative to it (the planner feeds it)."),
+    ae_minutes: Optional[float] = typer.Option(None, "--ae-minutes", min=0, help="Wall-time cap of the autoencoder, minutes (default: --minutes; 0: none)."),
     threads: int = typer.Option(2, "--threads", min=1, help="torch intra-op threads of the training (default 2)."),
     list_: bool = typer.Option(False, "--list", help="List the model names and exit."),
 ) -> None:
@@ -156,8 +159,9 @@ def export(
     except ValueError as exc:
         raise fail(f"--target-encoding: {exc}")
     cap = None if not minutes else 60.0 * minutes
-    opts = BuildOptions(seed=seed, split=split, epochs=epochs, ae_epochs=ae_epochs, head_seconds=cap, ae_seconds=cap, threads=threads,
-                        split_seed=split_seed)
+    ae_cap = cap if ae_minutes is None else (None if not ae_minutes else 60.0 * ae_minutes)
+    opts = BuildOptions(seed=seed, split=split, epochs=epochs, ae_epochs=ae_epochs, head_seconds=cap, ae_seconds=ae_cap, threads=threads,
+                        split_seed=split_seed, loss=loss, start_input=start_input)
 
     state: dict = {}
 

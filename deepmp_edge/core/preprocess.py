@@ -10,7 +10,11 @@ pixel itself as an extra network input, encoded as the model card records
                   width 18 (a ReLU head cannot fit a sharp function of a raw [0, 1] input)
 ``nipple-polar``  the target relative to the nipple's pixel: offset / :data:`POLAR_SCALE`, its
                   length, and cos/sin of k times its angle for k = 1, 2, 3, width 9 (the wedge
-                  path's direction and reach, independent of where the phantom lies) Point clouds: the depth image
+                  path's direction and reach, independent of where the phantom lies)
+``polar+fourier`` both of the above side by side, width 27: the wedge relative to the nipple AND
+                  where it ends in the image (the end's position, which the offset alone loses)
+
+Point clouds: the depth image
 back-projected with the shared camera model into the base frame, cropped to the workspace above
 the table and subsampled deterministically to a fixed number of points.
 
@@ -41,6 +45,7 @@ __all__ = [
     "DEFAULT_TARGET_ENCODING",
     "FOURIER_FREQUENCIES",
     "POLAR_SCALE",
+    "NIPPLE_ENCODINGS",
     "point_cloud",
 ]
 
@@ -115,7 +120,9 @@ def image_tensor(images: np.ndarray) -> np.ndarray:
 
 
 #: Target encodings (see the module docstring) and their input widths.
-TARGET_ENCODINGS = {"pixel": 2, "fourier": 18, "nipple-polar": 9}
+TARGET_ENCODINGS = {"pixel": 2, "fourier": 18, "nipple-polar": 9, "polar+fourier": 27}
+#: The encodings that need the nipple's pixel.
+NIPPLE_ENCODINGS = ("nipple-polar", "polar+fourier")
 #: The encoding of a model card that records none (every model trained before the record existed).
 DEFAULT_TARGET_ENCODING = "pixel"
 #: Frequencies (cycles per image width) of the ``fourier`` encoding.
@@ -150,7 +157,7 @@ def target_tensor(target_uv: np.ndarray, encoding: str = DEFAULT_TARGET_ENCODING
     ----------
     target_uv : array, shape (2,) or (B, 2), pixels in the 256x256 image
     encoding : one of :data:`TARGET_ENCODINGS` (the model card's; default ``'pixel'``)
-    nipple_uv : array, shape (2,) or (B, 2), the nipple's pixel (``nipple-polar`` only)
+    nipple_uv : array, shape (2,) or (B, 2), the nipple's pixel (:data:`NIPPLE_ENCODINGS` only)
 
     Returns
     -------
@@ -159,14 +166,10 @@ def target_tensor(target_uv: np.ndarray, encoding: str = DEFAULT_TARGET_ENCODING
     width = target_width(encoding)
     uv = as_array("target_uv", target_uv, ndim=(1, 2)).reshape(-1, 2)
     x = uv / IMAGE_SIZE
-    if encoding == "pixel":
-        out = x
-    elif encoding == "fourier":
-        ang = 2 * np.pi * x[:, None, :] * np.asarray(FOURIER_FREQUENCIES, float)[None, :, None]  # (B, F, 2)
-        out = np.concatenate([x, np.sin(ang).reshape(len(x), -1), np.cos(ang).reshape(len(x), -1)], axis=1)
-    else:
+    parts = []
+    if encoding in NIPPLE_ENCODINGS:
         if nipple_uv is None:
-            raise ValueError("nipple_uv: the nipple-polar target encoding needs the nipple's pixel")
+            raise ValueError(f"nipple_uv: the {encoding} target encoding needs the nipple's pixel")
         nip = as_array("nipple_uv", nipple_uv, ndim=(1, 2)).reshape(-1, 2)
         if len(nip) not in (1, len(uv)):
             raise ValueError(f"nipple_uv: expected 1 or {len(uv)} pixels, got {len(nip)}")
@@ -174,7 +177,13 @@ def target_tensor(target_uv: np.ndarray, encoding: str = DEFAULT_TARGET_ENCODING
         r = np.linalg.norm(d, axis=1, keepdims=True)
         th = np.arctan2(d[:, 1], d[:, 0])[:, None]
         k = np.array([1.0, 2.0, 3.0])[None]
-        out = np.concatenate([d, r, np.cos(k * th), np.sin(k * th)], axis=1)
+        parts.append(np.concatenate([d, r, np.cos(k * th), np.sin(k * th)], axis=1))
+    if encoding in ("fourier", "polar+fourier"):
+        ang = 2 * np.pi * x[:, None, :] * np.asarray(FOURIER_FREQUENCIES, float)[None, :, None]  # (B, F, 2)
+        parts.append(np.concatenate([x, np.sin(ang).reshape(len(x), -1), np.cos(ang).reshape(len(x), -1)], axis=1))
+    if encoding == "pixel":
+        parts.append(x)
+    out = np.concatenate(parts, axis=1)
     assert out.shape[1] == width
     return out.astype(np.float32)
 

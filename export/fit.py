@@ -1,0 +1,207 @@
+"""Training of a zoo entry's networks: the task's autoencoder (then frozen), and a head on it.
+
+:func:`train_autoencoder` trains (or reuses the keyed checkpoint of) the autoencoder on the
+training split and sets the OOD threshold; :func:`train_head` trains one head on the frozen
+bottleneck (or the point cloud) through a trajectory loss of :mod:`deepmp_edge.export.losses`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from deepmp_edge.core.splits import Split
+
+from deepmp_edge.export.losses import LOSSES, TaskSpaceLoss, dmp_map, mse, promp_map, trajectory_rmse
+from deepmp_edge.export.models import Autoencoder, ZooGraph, build_head
+from deepmp_edge.export.prepare import TaskData
+from deepmp_edge.export.train import EpochReport, TrainConfig, TrainResult, seed_everything, train
+
+__all__ = ["OOD_PERCENTILE", "train_autoencoder", "train_head", "graph_inputs", "curve", "tensor"]
+
+OOD_PERCENTILE = 99.5
+
+
+def tensor(a: np.ndarray | None) -> torch.Tensor | None:
+    """float32 contiguous torch tensor of ``a`` (None stays None)."""
+    return None if a is None else torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+
+
+_t = tensor
+
+# ----------------------------------------------------------------------------------------------
+# autoencoder
+
+
+def _ae_loss(ae: Autoencoder, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    return mse(ae(batch["image"])[1], batch["image"])
+
+
+def _ae_scores(ae: Autoencoder, images: np.ndarray, chunk: int = 64) -> np.ndarray:
+    ae.eval()
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(images), chunk):
+            x = _t(images[s : s + chunk])
+            out.append(Autoencoder.score(x, ae(x)[1]).numpy())
+    return np.concatenate(out)
+
+
+def train_autoencoder(
+    data: TaskData,
+    split: Split,
+    cfg: TrainConfig,
+    checkpoint_dir: Path,
+    on_epoch: Callable[[EpochReport], None] | None = None,
+    reuse: bool = True,
+) -> tuple[Autoencoder, dict]:
+    """Train (or reuse the checkpoint of) the task's autoencoder on the training split.
+
+    Returns
+    -------
+    ae : Autoencoder (eval mode, to be frozen)
+    info : dict for the card (epochs, wall time, validation/test MSE, OOD threshold)
+    """
+    key = {"fingerprint": data.meta["fingerprint"], "split": split.to_dict(), "train": cfg.to_dict()}
+    path = Path(checkpoint_dir) / f"ae-{data.task}.pt"
+    ae = Autoencoder()
+    if reuse and path.is_file():
+        ck = torch.load(path, weights_only=True)
+        if ck.get("key") == json.dumps(key, sort_keys=True):
+            ae.load_state_dict(ck["state_dict"])
+            ae.eval()
+            return ae, json.loads(ck["info"])
+    seed_everything(cfg.seed, cfg.threads)
+    ae = Autoencoder()
+    res = train(ae, _ae_loss, {"image": _t(data.images[split.train])}, {"image": _t(data.images[split.val])}, cfg, on_epoch)
+    train_scores = _ae_scores(ae, data.images[split.train])
+    test_scores = _ae_scores(ae, data.images[split.test])
+    info = {
+        "epochs_run": res.epochs_run,
+        "best_epoch": res.best_epoch,
+        "val_mse": res.best_val,
+        "test_mse": float(test_scores.mean()),
+        "wall_s": round(res.wall_s, 1),
+        "stopped": res.stopped,
+        "lr": cfg.lr,
+        "batch": cfg.batch,
+        "ood": {
+            "threshold": float(np.percentile(train_scores, OOD_PERCENTILE)),
+            "percentile": OOD_PERCENTILE,
+            "train_mean": float(train_scores.mean()),
+        },
+        "parameters": int(sum(p.numel() for p in ae.parameters())),
+        "curve": curve(res),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"key": json.dumps(key, sort_keys=True), "state_dict": ae.state_dict(), "info": json.dumps(info)}, path)
+    return ae, info
+
+
+def curve(res: TrainResult) -> dict:
+    """The training curve for the card: per-epoch training and validation loss (4 significant digits)."""
+    return {"train": [float(f"{a:.4g}") for a, _ in res.history], "val": [float(f"{b:.4g}") for _, b in res.history]}
+
+
+# ----------------------------------------------------------------------------------------------
+# heads
+
+
+def _target_dim(data: TaskData) -> int:
+    return 2 if data.targets is None else int(data.targets.shape[1])
+
+
+def _start_repeated(data: TaskData, idx: np.ndarray) -> np.ndarray:
+    """The start states of samples ``idx`` in the joint-major weight layout, (B, 7 N)."""
+    return np.repeat(data.starts[idx].astype(np.float64), data.promp.n_basis, axis=1)
+
+
+def _graph(model: str, data: TaskData, ae: Autoencoder, split: Split, start_input: bool = False) -> ZooGraph:
+    tr = split.train
+    if start_input and model in ("cnn", "cnn_residual") and data.task == "wpp":
+        mean = data.weights[tr].mean(axis=0) - _start_repeated(data, tr).mean(axis=0)
+        head = build_head(model, data.task, data.promp.n_weights, mean, target_dim=_target_dim(data),
+                          start_mean=data.starts[tr].mean(axis=0))
+        tmap = promp_map(data.promp)
+    elif model == "ddmp":
+        mean = data.dmp_params[tr].mean(axis=0)
+        std = data.dmp_params[tr].std(axis=0) + 1e-3
+        head = build_head(model, data.task, data.dmp.n_params, mean, std, target_dim=_target_dim(data))
+        tmap = dmp_map(data.dmp)
+    else:
+        head = build_head(model, data.task, data.promp.n_weights, data.weights[tr].mean(axis=0),
+                          target_dim=_target_dim(data))
+        tmap = promp_map(data.promp)
+    for p in ae.parameters():
+        p.requires_grad_(False)
+    return ZooGraph(ae, head, tmap)
+
+
+def _features(ae: Autoencoder, images: np.ndarray, chunk: int = 64) -> np.ndarray:
+    ae.eval()
+    with torch.no_grad():
+        return np.concatenate([ae.encode(_t(images[s : s + chunk])).numpy() for s in range(0, len(images), chunk)])
+
+
+def _head_loss_fn(loss: str, n_samples: int) -> Callable[[ZooGraph, dict[str, torch.Tensor]], torch.Tensor]:
+    """The head's training loss (:data:`export.losses.LOSSES`) as ``loss_fn(graph, batch)``."""
+    if loss not in LOSSES:
+        raise ValueError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
+    crit = TaskSpaceLoss(n_samples) if loss == "task" else trajectory_rmse
+
+    def fn(graph: ZooGraph, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        _, traj = graph.predict(batch.get("z"), batch.get("target"), batch.get("points"), batch.get("start"))
+        return crit(traj, batch["truth"])
+
+    return fn
+
+
+def _batch_dict(graph: ZooGraph, data: TaskData, z: np.ndarray, idx: np.ndarray) -> dict[str, torch.Tensor]:
+    d = {"truth": _t(data.truth[idx])}
+    if graph.head.uses_points:
+        d["points"] = _t(data.points[idx])
+    else:
+        d["z"] = _t(z[idx])
+    if graph.head.uses_target:
+        d["target"] = _t(data.targets[idx])
+    if graph.head.uses_start:
+        d["start"] = _t(data.starts[idx])
+    return d
+
+
+def graph_inputs(graph: ZooGraph, data: TaskData, idx: np.ndarray) -> dict[str, np.ndarray]:
+    """The ONNX inputs of samples ``idx``, by input name."""
+    src = {"image": data.images, "target": data.targets, "points": data.points, "start": data.starts}
+    return {n: np.ascontiguousarray(src[n][idx], dtype=np.float32) for n in graph.input_names}
+
+
+def train_head(
+    model: str,
+    data: TaskData,
+    ae: Autoencoder,
+    split: Split,
+    cfg: TrainConfig,
+    on_epoch: Callable[[EpochReport], None] | None = None,
+    loss: str = "joint",
+    start_input: bool = False,
+) -> tuple[ZooGraph, TrainResult]:
+    """Train head ``model`` on the frozen bottleneck (or point cloud) through the trajectory loss
+    ``loss`` ('joint' or 'task', :data:`export.losses.LOSSES`); ``start_input``: a start-relative
+    WPP CNN head (:class:`export.models.CNNHead`)."""
+    seed_everything(cfg.seed, cfg.threads)
+    graph = _graph(model, data, ae, split, start_input)
+    z = None if graph.head.uses_points else _features(ae, data.images)
+    res = train(
+        graph,
+        _head_loss_fn(loss, data.promp.n_samples),
+        _batch_dict(graph, data, z, split.train),
+        _batch_dict(graph, data, z, split.val),
+        cfg,
+        on_epoch,
+        parameters=graph.head.parameters(),
+    )
+    return graph, res
