@@ -318,37 +318,50 @@ def simulate_many(sims: list[SimModel], t: np.ndarray, q: np.ndarray, qd: np.nda
     """Rehearse one plan in several scenes (same size signature, e.g. a sweep) in parallel.
 
     ``scene``: see :func:`schedule`; ``plan``, the plan's :class:`Schedule` if already made
-    (a sweep makes it once for all its cases; else it is made here from ``sims[0]``).
+    (a sweep makes it once for all its cases; else it is made here from ``sims[0]``). With
+    ``threads`` > 1 the cases run in that many threads, each case's pieces one after the other
+    in its own thread (MuJoCo's rollout releases the GIL): no hand-over between the cases at
+    every piece, which on a loaded machine cost more wall time than the pieces themselves.
     """
+    cfg = config or RehearsalConfig()
+    sc = plan if plan is not None else schedule(sims[0], t, q, qd, cfg, scene)
+    workers = max(1, min(threads, len(sims)))
+    if workers == 1:
+        sens = [_rollout(s, sc, q[0]) for s in sims]
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            sens = list(pool.map(lambda s: _rollout(s, sc, q[0]), sims))
+    h = sc.n_hold
+    return [_trace(s, sd[h:], sc.q_des[h:], sc.pos[h:], sc.rot[h:], sc.mode[h:], sc.soft_dir[h:], cfg)
+            for s, sd in zip(sims, sens)]
+
+
+def _rollout(sim: SimModel, sc: Schedule, q0: np.ndarray) -> np.ndarray:
+    """Sensor data (N, nsensordata) of one case: the schedule's pieces, each one MuJoCo rollout
+    (its own data; the arguments checked here once: C-contiguous float64 of the right shapes)."""
     import mujoco
     from mujoco import rollout
 
-    cfg = config or RehearsalConfig()
-    sc = plan if plan is not None else schedule(sims[0], t, q, qd, cfg, scene)
+    spec = int(mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
     ctrl, n = sc.ctrl, len(sc.ctrl)
-    spec = (mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
-    datas = [mujoco.MjData(sims[0].model) for _ in range(max(1, min(threads, len(sims))))]
-    state = np.stack([_initial_state(s, q[0]) for s in sims])
-    nb, nstate, nsens = len(sims), len(state[0]), sims[0].model.nsensordata
-    free_models, contact_models = [s.model for s in sims], [s.contact_model for s in sims]
-    sens = np.empty((nb, n, nsens))
-    # one thread pool for the whole run (thousands of pieces), the arguments checked here once:
-    # shapes (nb, steps, ...) C-contiguous float64, one model per case
-    with rollout.Rollout(nthread=len(datas) if len(datas) > 1 else 0) as pool:
+    data = [mujoco.MjData(sim.model)]
+    state = _initial_state(sim, q0)[None]
+    nstate, nsens = state.shape[1], sim.model.nsensordata
+    free, contact_model = [sim.model], [sim.contact_model]
+    wrap_k, wrap_d = sim.soft_wrap
+    sens = np.empty((1, n, nsens))
+    with rollout.Rollout(nthread=0) as pool:
         for a, b, contact, k in sc.pieces:
             if contact:
-                for s in sims:
-                    s.contact_model.wrap_prm[s.soft_wrap[0]] = sc.soft_k[k]
-                    s.contact_model.wrap_prm[s.soft_wrap[1]] = sc.soft_d[k]
-            st, part = np.empty((nb, b - a, nstate)), np.empty((nb, b - a, nsens))
-            pool.rollout(contact_models if contact else free_models, datas, np.ascontiguousarray(state),
-                         np.ascontiguousarray(np.broadcast_to(ctrl[a:b], (nb, b - a, ctrl.shape[1]))),
-                         control_spec=int(spec), skip_checks=True, nstep=b - a, state=st, sensordata=part)
-            sens[:, a:b] = part
-            state = st[:, -1]
-    h = sc.n_hold
-    return [_trace(s, sens[k, h:], sc.q_des[h:], sc.pos[h:], sc.rot[h:], sc.mode[h:], sc.soft_dir[h:], cfg)
-            for k, s in enumerate(sims)]
+                sim.contact_model.wrap_prm[wrap_k] = sc.soft_k[k]
+                sim.contact_model.wrap_prm[wrap_d] = sc.soft_d[k]
+            st = np.empty((1, b - a, nstate))
+            pool.rollout(contact_model if contact else free, data, state, ctrl[None, a:b], control_spec=spec,
+                         skip_checks=True, nstep=b - a, state=st, sensordata=sens[:, a:b])
+            state = np.ascontiguousarray(st[:, -1])
+    return sens[0]
 
 
 def simulate(sim: SimModel, t: np.ndarray, q: np.ndarray, qd: np.ndarray, config: RehearsalConfig | None = None,
