@@ -34,13 +34,13 @@ bench: $(STAMP_TRAIN)
 	$(BIN)/deepmp-edge bench latency --quick
 	$(BIN)/deepmp-edge bench accuracy --quick
 
-## mutation: mutation testing of the safety rules and the gate with mutmut (long, not in CI), writes
-## benchmarks/results/mutation.md. Default: the recorded sample (117 mutants of verify/start/gate, the
-## safety and gate rule tests); all of safety/: make mutation MUTATION_SCOPE= (many hours on 2 cores)
-MUTATION_SCOPE ?= --files verify.py start.py gate.py --tests tests/safety/test_safety_rules.py tests/safety/test_gate_rules.py \
-	--mutants $$(cat benchmarks/results/mutation-sample.txt)
+## mutation: mutation testing of safety/ with mutmut (long, not in CI: about an hour on 2 shared cores): a seeded
+## random sample of 300 mutants stratified over every rule file of safety/ (score estimated per file and overall
+## with 95 % Wilson CIs), 2 workers, timeouts re-run, plus the property tests' case counts; writes
+## benchmarks/results/mutation.md. The design's defaults are in benchmarks/mutation.py; e.g.
+## make mutation MUTATION_ARGS='--sample 600 --census gate.looser_fields'
 mutation: $(STAMP_TRAIN)
-	$(BIN)/python benchmarks/mutation.py --fuzz --jobs 4 $(MUTATION_SCOPE) $(MUTATION_ARGS)
+	$(BIN)/python benchmarks/mutation.py --fuzz $(MUTATION_ARGS)
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

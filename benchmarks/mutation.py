@@ -9,19 +9,42 @@ its path (``safety/verify.py`` would be ``safety.verify``, which no test imports
    ``deepmp_edge/safety/`` (``export/`` and ``zoo/`` likewise), the repository never touched;
 2. writes the ``[tool.mutmut]`` section into the stage's ``pyproject.toml``: the whole package is
    copied (``source_paths``), only the chosen ``deepmp_edge/safety/*.py`` files are mutated
-   (``only_mutate``), and only the safety and gate tests run (each mutant runs just the tests
-   that executed its function in mutmut's stats run, fastest first, stopping at the first fail);
-3. runs ``mutmut run --max-children JOBS`` under ``nice``, reads ``mutmut results --all true``
-   and ``mutmut show`` for each survivor, and writes ``benchmarks/results/mutation.md``: scope,
-   date, commit, counts, score (killed / (all - equivalent)), every surviving mutant with its diff
-   and, where it is listed in :data:`EQUIVALENT`, the reason it cannot be killed;
-4. with ``--fuzz``, also runs the property-based tests with hypothesis statistics and records how
+   (``only_mutate``), and the tests are every safety test file (``tests/safety/test_*.py`` and
+   ``tests/cli/test_safety_cli.py``) less the :data:`DESELECT`-ed long property tests (``--fuzz``
+   runs those). Each mutant runs only the tests that executed its function in mutmut's stats run,
+   fastest first, stopping at the first failure;
+3. generates every mutant of the files (:func:`generate`), then chooses what to run (the DESIGN):
+
+   * a **stratified random sample** (``--sample``, default :data:`SAMPLE` = 300, seed ``--seed``
+     :data:`SEED`): every file of :data:`DEFAULT_FILES` is a stratum, given :data:`MIN_PER_FILE`
+     mutants plus a share of the rest of the sample proportional to its mutant count; the score
+     of each file is estimated with a 95 % Wilson interval, that of the whole of ``safety/`` by
+     the stratified estimate (each file weighted by its mutant count) with a Wilson interval at
+     the design's effective sample size; the sample's mutants in :data:`RULE_FUNCTIONS` (the
+     functions that carry issue 16's rules) are scored apart;
+   * optionally the **census** of named functions (``--census 'gate.looser_fields'``): every
+     mutant of them, scored exactly. None by default: it does not fit the hour (below);
+
+   the sample size is set by a pilot (``--pilot``: seconds per killed and per surviving mutant,
+   recorded in ``benchmarks/results/mutation-pilot.txt``): 15 s per mutant on average at load
+   8-9 (killed 7.7 s, survived 40 s), so 300 mutants with 2 workers take ~40 min plus ~10 min of
+   staging, mutmut's stats and clean runs and the timeout re-runs: about an hour;
+4. runs ``mutmut run --max-children JOBS`` under ``nice`` on the chosen names, then re-runs every
+   mutant that ran out of time (or was killed by a signal, which mutmut reports as "segfault")
+   with a :data:`RETRY_MULTIPLIER` times larger budget: a timeout is never counted as a kill;
+5. reads every result and ``mutmut show`` for each survivor, and writes
+   ``benchmarks/results/mutation.md``: scope, design, date, commit, counts, the estimates with
+   their intervals, the census, every surviving mutant with its diff and its fate: listed in
+   :data:`EQUIVALENT` (why no test can kill it) or in :data:`KILLED_AFTER` (the test added after
+   the run that kills it, checked by applying the mutant by hand to a private copy);
+6. with ``--fuzz``, also runs the property-based tests with hypothesis statistics and records how
    many cases each ran and that none failed.
 
 Usage::
 
-    .venv/bin/python benchmarks/mutation.py                        # safety/ and the gate, ~1 h on 2 cores
-    .venv/bin/python benchmarks/mutation.py --files verify.py start.py --jobs 2 --fuzz
+    .venv/bin/python benchmarks/mutation.py --fuzz             # the design (make mutation), ~1 h on 2 cores
+    .venv/bin/python benchmarks/mutation.py --pilot --files gate.py task.py --sample 60
+    .venv/bin/python benchmarks/mutation.py --report-only      # rewrite the report from the last run
 
 Not part of CI (long); ``make test`` runs the tests that kill the mutants.
 """
@@ -30,107 +53,128 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import fnmatch
+import json
+import math
 import os
+import random
 import re
 import shutil
 import subprocess
 import sys
 import tarfile
 import time
+from collections import Counter, defaultdict
 from io import BytesIO
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-STAGE = ROOT / "out" / "mutation" / "stage"
+OUT = ROOT / "out" / "mutation"
+STAGE = OUT / "stage"
 RESULT = ROOT / "benchmarks" / "results" / "mutation.md"
+PILOT = ROOT / "benchmarks" / "results" / "mutation-pilot.txt"
+SAMPLE_LIST = ROOT / "benchmarks" / "results" / "mutation-sample.txt"
+PKG = "deepmp_edge.safety."
 
 #: The safety stage and the gate: every file of safety/ with rules in it (scene.py, report.py,
-#: config.py, plan_io.py and robot_geometry.py hold data and I/O, mutated only when named).
+#: findings.py, config.py, plan_io.py, plan_schema.py, plan_bag.py and robot_geometry.py hold data
+#: and I/O, mutated only when named).
 DEFAULT_FILES = ("start.py", "projection.py", "collision.py", "check_grid.py", "sphere_tier.py", "mesh_tier.py",
                  "clearance_rules.py", "contact_rules.py",
                  "spheres.py", "retime.py", "verify.py", "coal_model.py", "ray_depth.py", "pipeline.py", "gate.py",
                  "task.py")
 
-#: The fast subset: the safety and gate tests (no dataset, zoo or training tests).
-DEFAULT_TESTS = ("tests/safety/test_safety_rules.py", "tests/safety/test_safety_pipeline.py", "tests/safety/test_safety_parts.py",
-                 "tests/cli/test_safety_cli.py", "tests/safety/test_gate_rules.py", "tests/safety/test_gate.py")
+#: The tests: every safety test file (globs, expanded in the stage).
+DEFAULT_TESTS = ("tests/safety/test_*.py", "tests/cli/test_safety_cli.py")
+
+#: Left out of the mutant runs: the long property-based tests (15-20 s each), which every
+#: SURVIVING mutant of a function they execute would pay for again; ``--fuzz`` runs them on the
+#: working tree and records their case counts. A mutant they alone would kill counts as survived
+#: here (the score is a lower bound) and gets a single-fault test of its own.
+DESELECT = ("tests/safety/test_gate_property.py::test_the_gate_never_accepts_an_unsafe_mutant",
+            "tests/safety/test_safety_parts.py::test_projection_is_the_qp_optimum")
+
+#: The design's defaults, sized by the pilot (benchmarks/results/mutation-pilot.txt).
+SAMPLE = 300
+MIN_PER_FILE = 10
+SEED = 16
+
+#: The functions that carry the rules listed in issue 16 (``file.function`` globs): the sample's
+#: mutants in them are scored apart ("the rules", target 100 %).
+RULE_FUNCTIONS = ("start.check_start_state", "start.condition_on_start", "start.StartStage.run",
+                  "projection.project_weights", "projection.solve_joint_qp", "projection.ProjectionStage.run",
+                  "collision._run_collision", "clearance_rules.table_rule", "clearance_rules.phantom_rule",
+                  "clearance_rules.self_rule", "contact_rules.contact_rules", "contact_rules.tactile_depths",
+                  "retime._run_retime", "retime.speed_caps", "retime.contact_speed_profile", "verify._run_verify",
+                  "gate.looser_fields", "gate.derivative_checks", "gate.gate_plan_file", "task.task_checks",
+                  "task.exam_checks", "task.plan_file_checks", "task.require")
+
+#: Functions run in full (the census, ``--census``), scored exactly. None by default: the rule
+#: functions alone hold ~1,900 mutants, ~4 h on 2 workers at the pilot's 15 s per mutant.
+CENSUS = ()
 
 #: Not generated: string-literal mutations (XX-wrapped, case, method swaps) change messages and
-#: details, not rules; the check names the tests assert are strings too and are scored only by
-#: the name-asserting tests when a run enables them (``--disable`` with no types).
+#: details, not rules.
 DISABLED_TYPES = ("string.wrap", "string.upper", "string.lower", "string.method.swap")
+
+#: mutmut's CPU budget per mutant is (tests' stats-run time + 1 s) x this x 2; timeouts are re-run
+#: with RETRY_MULTIPLIER x that.
+TIMEOUT_MULTIPLIER = 5.0
+RETRY_MULTIPLIER = 6.0
 
 #: The property-based tests whose case counts ``--fuzz`` records.
 FUZZ_TESTS = ("tests/safety/test_safety_pipeline.py::test_every_accepted_plan_is_executable_and_every_refusal_names_a_reason",
               "tests/safety/test_safety_parts.py::test_projection_is_the_qp_optimum", "tests/safety/test_gate_property.py")
 
-#: Surviving mutants that no test can kill, keyed by (file, the mutated line as ``mutmut show``
-#: prints it after "+", stripped): the reason. Keyed by the line, not the mutant number, which
-#: changes whenever the file does.
+#: Surviving mutants that no test can kill, keyed by (file or ``file.function``, the mutated line
+#: as ``mutmut show`` prints it after "+", stripped): the reason. Keyed by the line, not the mutant
+#: number, which changes whenever the file does.
 EQUIVALENT: dict[tuple[str, str], str] = {
     ("gate.py", "elif name in LOOSER_IF_LARGER and v >= ref * (1 + 1e-12):"):
         "differs only for a recorded value equal to ref * (1 + 1e-12) to the last bit: the edge of the relative "
         "tolerance that absorbs JSON round-off, not a safety bound; either side of it is the same rule",
     ("gate.py", "elif name in LOOSER_IF_SMALLER and v <= ref * (1 - 1e-12):"):
         "the same tolerance edge for the fields where smaller is looser",
-    ("verify.py", 'tip = _contact_points(q, sel if task == "wpp" else np.array([0, len(q) - 2]) if task == "transfer"'):
-        "a transfer's end depth taken one 1 ms sample early: the same check requires the plan at rest there "
-        "(|qdot| <= 1 mrad/s over the last step), so the two contact points are < 1 um apart; only a plan that "
-        "also breaks verify.end_velocity could tell them apart",
-    ("verify.py", 'check(f"{name}_ratio", r, 1.0, r <= 1.0 - FD_SLACK, f"max |finite-difference {name}| / Franka limit")'):
-        "moves the bound by 2e-9 of the limit (FD_SLACK is floating-point slack): only a finite-difference ratio "
-        "within 1e-9 of 1 tells them apart",
+    ("gate.py", "part = SafetyReport(task, None, list(start))"):
+        "the per-segment report only collects stage 6's checks (verify_plan appends them), which the gate copies "
+        "into its own report; nothing reads the segment report's config",
 }
 
-#: Survivors of the recorded run killed by tests added after it: (test, how it was checked).
-#: Checked "applied": the mutant applied by hand to a copy of the staged tree, the test red there.
+#: Survivors killed by tests added after the run: (test, how it was checked). "applied": the
+#: mutant applied by hand (``mutmut apply``) to a private copy of the staged tree, the test red
+#: there and green on the unmutated copy.
 KILLED_AFTER: dict[tuple[str, str], tuple[str, str]] = {
-    ("gate.py", "break"): ("tests/safety/test_gate_rules.py::test_recorded_config_names_every_difference", "applied"),
-    ("verify.py", 'start = as_array("start_state", start_state, shape=None)'):
-        ("tests/safety/test_safety_rules.py::test_verify_rejects_a_malformed_start_state", "applied"),
-    ("verify.py", 'rep.add(f"verify.{name}", value, limit, ok, None)'):
-        ("tests/safety/test_safety_rules.py::test_the_unmodified_inputs_are_accepted (every check has a detail)", "applied"),
-    ("verify.py", 'check(f"{name}_ratio", r, 1.0, r <= 1.0 + FD_SLACK, )'):
-        ("tests/safety/test_safety_rules.py::test_the_unmodified_inputs_are_accepted (every check has a detail)", "applied"),
-    ("verify.py", 'check("position", min(low, high), 1.0, min(low, high) >= 0, "smallest distance to a position limit, rad")'):
-        ("tests/safety/test_safety_rules.py::test_verify_position (the reported limit is 0)", "applied"),
-    ("verify.py", "end_v = float(max(np.abs(v[1]).max(), np.abs(v[-1]).max()))"):
-        ("tests/safety/test_safety_rules.py::test_verify_end_velocity[first]", "applied"),
-    ("verify.py", "end_a = float(max(np.abs(a[1]).max(), np.abs(a[-1]).max()))"):
-        ("tests/safety/test_safety_rules.py::test_verify_end_acceleration[first]", "applied"),
-    ("verify.py", '("early_touch",) if scene.has_phantom or task in ("rtp", "transfer") else ()):'):
-        ("tests/safety/test_safety_rules.py::test_verify_lists_only_the_rules_it_checked", "applied"),
-    ("verify.py", 'check(f"collision.{kind}", 0.0 if (hit is None) or True else 1.0, 0.0, hit is None, detail)'):
-        ("tests/safety/test_safety_rules.py::test_verify_early_touch (a hit reports 1)", "applied"),
-    ("verify.py", 'detail = f"coal at {len(sel)} samples" + ("" if (hit is None) or True else f"; {hit[1]} at t = {t[hit[0]]:.3f} s")'):
-        ("tests/safety/test_safety_rules.py::test_verify_early_touch (the detail names the pair and the time)", "applied"),
+    # the pilot's survivors (benchmarks/results/mutation-pilot.txt), killed before the recorded run
+    ('task.TaskGoal.from_dict', 'if not isinstance(d, dict) or "task" not in d and "goal" not in d:'):
+        ('tests/safety/test_mutation_kills.py::test_task_goal_from_dict_needs_both_task_and_goal', "applied"),
+    ('task.task_checks', 'checks.append(Check("task.wpp.end_distance", None, config.task_end_tolerance, d1 <= config.task_end_tolerance,'):
+        ('tests/safety/test_mutation_kills.py::test_wedge_checks_report_the_value_and_limit_they_judge', "applied"),
+    ('task.task_checks', '))'):
+        ('tests/safety/test_mutation_kills.py::test_wedge_checks_report_the_value_and_limit_they_judge (every check has a detail)', "applied"),
+    ('task.task_checks', 'frac = float((seg * (touching[1:] & touching[:-1])).sum() / length) if length >= 0 else 0.0'):
+        ('tests/safety/test_mutation_kills.py::test_a_wedge_that_does_not_move_has_no_contact_fraction', "applied"),
+    ('task.task_checks', 'f"share of the path length {lo / 1e3:g}-{hi * 1e3:g} mm deep along the normal; minimum"))'):
+        ('tests/safety/test_mutation_kills.py::test_contact_fraction_detail_names_the_depth_band_in_mm', "applied"),
+    ('task.task_checks', 'f"share of the path length {lo * 1001.0:g}-{hi * 1e3:g} mm deep along the normal; minimum"))'):
+        ('tests/safety/test_mutation_kills.py::test_contact_fraction_detail_names_the_depth_band_in_mm', "applied"),
+    ('task.task_checks', 'checks.append(Check("task.wpp.length_fraction", None, config.task_min_length_fraction,'):
+        ('tests/safety/test_mutation_kills.py::test_wedge_checks_report_the_value_and_limit_they_judge', "applied"),
+    ('task.task_checks', 'checks.append(Check("task.wpp.lateral", lateral, None,'):
+        ('tests/safety/test_mutation_kills.py::test_wedge_checks_report_the_value_and_limit_they_judge', "applied"),
+    ('task.require', 'report.add(c.value, c.limit, c.passed, c.detail)'):
+        ('tests/safety/test_mutation_kills.py::test_require_records_every_check_and_names_the_first_failure', "applied"),
+    ('task.plan_file_checks', 'None)'):
+        ('tests/safety/test_mutation_kills.py::test_a_partial_exam_is_accepted_only_when_the_file_allows_it', "applied"),
+    ('gate._segments', 'return [(rep["task"], 1, n_points - 1, rep.get("start_state", []))]'):
+        ('tests/safety/test_mutation_kills.py::test_the_gate_checks_the_first_point_against_the_start_state', "applied"),
+    ('gate.gate_plan_file', 'report = SafetyReport("unknown", None, [])'):
+        ('tests/safety/test_mutation_kills.py::test_the_gate_report_records_the_judging_config', "applied"),
+    ('gate.gate_plan_file', 'verdicts = [rec.get("passed")] + ([sg["safety_report"].get(None) for sg in meta["segments"]]'):
+        ('tests/safety/test_mutation_kills.py::test_an_exam_file_passes_only_if_every_segment_was_accepted', "applied"),
 }
-
 
 #: Written into the report under "Notes" (what the score does and does not cover).
 NOTES = """\
-- **Issue 16's two mutations** (each applied by hand to a private copy, never to the shared tree):
-  the verification jerk check made unable to fail (`r <= 1.0 + FD_SLACK or name == "jerk"` in
-  `verify.py`) is killed by `tests/safety/test_safety_rules.py::test_verify_jerk_ratio`; the "vertex of a
-  non-finger link below the phantom surface" test made unable to fire (`... > np.inf` in
-  `collision.py`) is killed by `tests/safety/test_safety_rules.py::test_link_inside_the_phantom`. Both
-  tests run in `make test`; re-checked the same way on commit 7daa06c (the two-tier collision
-  stage and the stage-6 pair fix), both still red under the mutation.
-- **Scope is a sample, not `safety/`:** mutmut runs each mutant against every test that executed
-  its function, and on the shared 2-core machine (load 10-13 while this ran) a surviving
-  `verify_plan` mutant took minutes; the whole of `verify.py`, `start.py` and `gate.py` (1244
-  mutants) or all of `safety/` did not fit the session. The 90 % target is therefore met on the
-  sample only; `collision.py`, `spheres.py`, `projection.py`, `retime.py`, `pipeline.py` and
-  `task.py` were not mutated (their rules are pinned by the single-fault tests, not scored here).
-- **String mutations were not generated** (messages and details); two survivors in details were
-  killed anyway by tests that now require every check to carry a detail.
-- **Timeouts** are not counted as kills: mutmut's budget is CPU time scaled from its stats run,
-  and a surviving mutant can run out of it; they were re-run with a 30x budget.
-- **Found on the way** (not a mutant): stage 6's coal collision pairs sat 44 indices off in
-  `verify._geometry` (`panda.collision.copy()` already held the SRDF pairs), so its table and
-  phantom security margins were applied to the wrong pairs and hits named after the wrong kind.
-  The single-fault tests caught it (as strict xfails); fixed in 992e942, after the recorded run,
-  and the tests `test_verify_table`, `test_verify_phantom`, `test_verify_self_collision` now pin it.
 """
 
 
@@ -142,77 +186,183 @@ def commit_of_head() -> str:
     return sh(["git", "rev-parse", "--short", "HEAD"], ROOT).stdout.strip()
 
 
-def stage(files: list[str], tests: list[str], disable: list[str]) -> None:
-    """The committed tree at HEAD in the installed layout, with the mutmut section."""
-    if STAGE.exists():
-        shutil.rmtree(STAGE)
-    STAGE.mkdir(parents=True)
+def mutmut_bin() -> str:
+    return str(Path(sys.executable).with_name("mutmut"))
+
+
+def _toml_list(xs) -> str:
+    return "[" + ", ".join(f'"{x}"' for x in xs) + "]"
+
+
+def stage(stage_dir: Path, files: list[str], tests: list[str], disable: list[str]) -> list[str]:
+    """The committed tree at HEAD in the installed layout, with the mutmut section; the test files."""
+    if stage_dir.exists():
+        shutil.rmtree(stage_dir)
+    stage_dir.mkdir(parents=True)
     tar = subprocess.run(["git", "archive", "--format=tar", "HEAD"], cwd=ROOT, check=True, capture_output=True).stdout
     with tarfile.open(fileobj=BytesIO(tar)) as t:
-        t.extractall(STAGE, filter="data")
+        t.extractall(stage_dir, filter="data")
     for name in ("safety", "export", "zoo"):
-        if (STAGE / name).is_dir():
-            shutil.move(str(STAGE / name), str(STAGE / "deepmp_edge" / name))
-    missing = [f for f in files if not (STAGE / "deepmp_edge" / "safety" / f).is_file()]
+        if (stage_dir / name).is_dir():
+            shutil.move(str(stage_dir / name), str(stage_dir / "deepmp_edge" / name))
+    missing = [f for f in files if not (stage_dir / "deepmp_edge" / "safety" / f).is_file()]
     if missing:
         raise SystemExit(f"not in safety/ at HEAD: {missing}")
-    tests = [t for t in tests if (STAGE / t.split("::")[0]).is_file()]
-
-    def toml_list(xs):
-        return "[" + ", ".join(f'"{x}"' for x in xs) + "]"
-
+    test_files = sorted({str(p.relative_to(stage_dir)) for t in tests for p in stage_dir.glob(t) if p.is_file()})
+    if not test_files:
+        raise SystemExit(f"no test files match {tests}")
+    deselect = [x for d in DESELECT if (stage_dir / d.split("::")[0]).is_file() for x in ("--deselect", d)]
     section = "\n".join([
         "", "[tool.mutmut]",
         'source_paths = ["deepmp_edge/"]',
-        f"only_mutate = {toml_list('deepmp_edge/safety/' + f for f in files)}",
-        f"pytest_add_cli_args_test_selection = {toml_list(tests)}",
-        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q"]',
-        "timeout_multiplier = 5.0",
-        f"disable_mutation_types = {toml_list(disable)}",
+        f"only_mutate = {_toml_list('deepmp_edge/safety/' + f for f in files)}",
+        f"pytest_add_cli_args_test_selection = {_toml_list(test_files)}",
+        f"pytest_add_cli_args = {_toml_list(['-p', 'no:cacheprovider', '-q', *deselect])}",
+        f"timeout_multiplier = {TIMEOUT_MULTIPLIER}",
+        f"disable_mutation_types = {_toml_list(disable)}",
         "use_git_change_detection = false",
         "",
     ])
-    with open(STAGE / "pyproject.toml", "a") as fh:
+    with open(stage_dir / "pyproject.toml", "a") as fh:
         fh.write(section)
+    return test_files
 
 
-def run_mutmut(jobs: int, nice: int, patterns: list[str]) -> float:
-    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
-    mutmut = str(Path(sys.executable).with_name("mutmut"))
-    t0 = time.time()
-    log = open(STAGE.parent / "mutmut-run.log", "w")
-    subprocess.run(["nice", "-n", str(nice), mutmut, "run", "--max-children", str(jobs)], cwd=STAGE, env=env,
-                   stdout=log, stderr=subprocess.STDOUT, check=False)
-    return time.time() - t0
+def set_timeout_multiplier(stage_dir: Path, value: float) -> None:
+    p = stage_dir / "pyproject.toml"
+    p.write_text(re.sub(r"(?m)^timeout_multiplier = .*$", f"timeout_multiplier = {value}", p.read_text()))
 
 
-def collect(patterns: list[str]) -> tuple[dict, dict]:
-    """Status of every mutant in scope (name globs; all when empty) that the run checked, and the
-    diff of each one not killed."""
-    import fnmatch
-
-    mutmut = str(Path(sys.executable).with_name("mutmut"))
-    out = sh([mutmut, "results", "--all", "true"], STAGE).stdout
-    status = {}
-    for line in out.splitlines():
-        m = re.match(r"\s+(\S+): (.+)$", line)
-        if m and m.group(2).strip() != "not checked" and (
-                not patterns or any(fnmatch.fnmatch(m.group(1), p) for p in patterns)):
-            status[m.group(1)] = m.group(2).strip()
-    diffs = {}
-    for name, st in status.items():
-        if st not in DETECTED:
-            diffs[name] = sh([mutmut, "show", name], STAGE, check=False).stdout
-    return status, diffs
+#: Generates the mutants the way ``mutmut run`` starts (run in the stage), without running any.
+_GENERATE = """
+import os
+from mutmut.__main__ import (copy_also_copy_files, copy_src_dir, create_mutants, set_mutant_under_test,
+                             setup_source_paths, store_lines_covered_by_tests)
+from mutmut.configuration import config, get_mutants_dir
+set_mutant_under_test("mutant_generation")
+config()
+os.makedirs(get_mutants_dir(), exist_ok=True)
+copy_src_dir(); copy_also_copy_files(); setup_source_paths(); store_lines_covered_by_tests()
+print(create_mutants(2))
+"""
 
 
-#: mutmut outcomes that count as killed. A timeout is NOT counted: mutmut's limit is CPU time
-#: scaled from the stats run, and on a loaded machine a surviving mutant can run out of it.
-DETECTED = ("killed",)
+def generate(stage_dir: Path, nice: int) -> None:
+    subprocess.run(["nice", "-n", str(nice), sys.executable, "-c", _GENERATE], cwd=stage_dir, check=True,
+                   capture_output=True, text=True)
+
+
+def metas(stage_dir: Path) -> dict[str, dict]:
+    """Every mutant of the mutated files: {name: {"file", "exit", "seconds"}} from mutmut's .meta files."""
+    out = {}
+    for p in sorted((stage_dir / "mutants" / "deepmp_edge" / "safety").glob("*.py.meta")):
+        meta = json.loads(p.read_text())
+        for name, code in meta["exit_code_by_key"].items():
+            out[name] = {"file": p.name[:-5], "exit": code, "seconds": meta["durations_by_key"].get(name)}
+    return out
+
+
+def function_of(name: str) -> str:
+    """``deepmp_edge.safety.verify.x_verify_plan__mutmut_12`` -> ``verify.verify_plan``."""
+    mod, _, rest = name[len(PKG):].partition(".")
+    rest = rest.rsplit("__mutmut_", 1)[0]
+    rest = rest[2:] if rest.startswith("x_") else rest[2:].replace("ǁ", ".") if rest.startswith("xǁ") else rest
+    return f"{mod}.{rest}"
 
 
 def _file_of(name: str) -> str:
-    return name.split(".x_")[0].split(".xǁ")[0].rsplit(".", 1)[-1] + ".py"
+    return name[len(PKG):].split(".", 1)[0] + ".py"
+
+
+def allocate(population: dict[str, int], sample: int, minimum: int) -> dict[str, int]:
+    """Sample size per stratum: proportional to its size (largest remainder), at least ``minimum``
+    (or the whole stratum), the total ``sample`` unless the minimums exceed it."""
+    total = sum(population.values())
+    if sample >= total:
+        return dict(population)
+    take = {f: min(n, minimum) for f, n in population.items()}
+    rest = sample - sum(take.values())
+    while rest > 0:
+        room = {f: population[f] - take[f] for f in population if population[f] > take[f]}
+        if not room:
+            break
+        tot = sum(population[f] for f in room)
+        want = {f: rest * population[f] / tot for f in room}
+        add = {f: min(room[f], int(want[f])) for f in room}
+        left = rest - sum(add.values())
+        for f in sorted(room, key=lambda f: want[f] - int(want[f]), reverse=True):
+            if left <= 0:
+                break
+            if add[f] < room[f]:
+                add[f] += 1
+                left -= 1
+        if not any(add.values()):
+            break
+        for f in add:
+            take[f] += add[f]
+        rest = sample - sum(take.values())
+    return take
+
+
+def choose(all_names: dict[str, dict], files: list[str], sample: int, minimum: int, seed: int,
+           census: list[str]) -> tuple[list[str], list[str]]:
+    """(the seeded stratified sample, the census) of mutant names."""
+    by_file: dict[str, list[str]] = defaultdict(list)
+    for n, m in all_names.items():
+        if m["file"] in files:
+            by_file[m["file"]].append(n)
+    take = allocate({f: len(v) for f, v in by_file.items()}, sample, minimum)
+    rng = random.Random(seed)
+    chosen = [n for f in sorted(by_file) for n in rng.sample(sorted(by_file[f]), take[f])]
+    cen = sorted(n for n in all_names if any(fnmatch.fnmatchcase(function_of(n), c) for c in census))
+    return chosen, cen
+
+
+#: Outcomes that are re-run with a larger budget (never counted as kills): mutmut's budget is CPU
+#: time scaled from the stats run, SIGKILL after it reads as "segfault".
+RETRY = ("timeout", "segfault", "suspicious", "not checked", "check was interrupted by user")
+
+
+def run_mutmut(stage_dir: Path, names: list[str], jobs: int, nice: int, log_name: str) -> float:
+    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
+    t0 = time.time()
+    with open(stage_dir.parent / log_name, "a") as log:
+        log.write(f"\n# {dt.datetime.now(dt.timezone.utc):%H:%M:%S} UTC: {len(names)} mutants\n")
+        log.flush()
+        subprocess.run(["nice", "-n", str(nice), mutmut_bin(), "run", "--max-children", str(jobs), *names],
+                       cwd=stage_dir, env=env, stdout=log, stderr=subprocess.STDOUT, check=False)
+    return time.time() - t0
+
+
+def status_of(code) -> str:
+    from mutmut.stats import status_by_exit_code
+
+    return status_by_exit_code[code]
+
+
+def wilson(k: float, n: float, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a proportion k / n (n may be an effective, non-integer size)."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def stratified(strata: dict[str, tuple[int, int, int]]) -> tuple[float, float, float, float]:
+    """Overall score from per-stratum (population, scored, killed): the stratified estimate
+    sum_h W_h p_h (W_h: the stratum's share of the population's non-equivalent mutants, estimated
+    from its sample) and a Wilson interval at the effective sample size p (1 - p) / Var."""
+    w = {h: N * 1.0 for h, (N, n, k) in strata.items() if n > 0}
+    tot = sum(w.values())
+    p = sum(w[h] / tot * strata[h][2] / strata[h][1] for h in w)
+    var = sum((w[h] / tot) ** 2 * (k / n) * (1 - k / n) / n for h, (N, n, k) in strata.items() if n > 0)
+    n_all = sum(n for (N, n, k) in strata.values())
+    n_eff = p * (1 - p) / var if var > 0 else n_all
+    lo, hi = wilson(p * n_eff, n_eff)
+    return p, lo, hi, n_eff
 
 
 def _mutated_line(diff: str) -> str:
@@ -220,13 +370,102 @@ def _mutated_line(diff: str) -> str:
     return plus[0] if plus else ""
 
 
-FUZZ_OUT = STAGE.parent / "fuzz-output.txt"
+def diff_of(stage_dir: Path, name: str) -> str:
+    return sh([mutmut_bin(), "show", name], stage_dir, check=False).stdout
+
+
+def fate(name: str, diff: str) -> tuple[str, str]:
+    """("equivalent" | "killed after" | "open", text) of a surviving mutant."""
+    line = _mutated_line(diff)
+    for key in ((function_of(name), line), (_file_of(name), line)):
+        if key in EQUIVALENT:
+            return "equivalent", f"Equivalent: {EQUIVALENT[key]}"
+        if key in KILLED_AFTER:
+            t, how = KILLED_AFTER[key]
+            return "killed after", f"Killed after the run by `{t}` ({how})"
+    return "open", "Not classified: a test should kill it."
+
+
+def timing(results: dict[str, dict]) -> dict[str, list[float]]:
+    out: dict[str, list[float]] = defaultdict(list)
+    for m in results.values():
+        if m["seconds"] is not None:
+            out[status_of(m["exit"])].append(m["seconds"])
+    return out
+
+
+def _q(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else float("nan")
+
+
+def timing_lines(results: dict[str, dict]) -> list[str]:
+    rows = ["| outcome | mutants | mean s | median s | p90 s | max s |", "|---|---:|---:|---:|---:|---:|"]
+    for st, xs in sorted(timing(results).items()):
+        rows.append(f"| {st} | {len(xs)} | {sum(xs) / len(xs):.1f} | {_q(xs, 0.5):.1f} | {_q(xs, 0.9):.1f} | {max(xs):.1f} |")
+    return rows
+
+
+def run_design(stage_dir: Path, a, log_name: str) -> dict:
+    """Stage, generate, choose, run, re-run the timeouts; the run's record (also saved as JSON)."""
+    commit = commit_of_head()
+    t_start = time.time()
+    tests = stage(stage_dir, a.files, a.tests, a.disable)
+    generate(stage_dir, a.nice)
+    t_gen = time.time() - t_start
+    allm = metas(stage_dir)
+    chosen, cen = choose(allm, a.files, a.sample, a.min_per_file, a.seed, a.census)
+    names = sorted(set(chosen) | set(cen))
+    rec = {"commit": commit, "started": f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC", "files": a.files,
+           "tests": tests, "deselect": list(DESELECT), "disable": a.disable, "sample": chosen, "census": cen,
+           "census_globs": a.census, "seed": a.seed, "sample_size": a.sample, "min_per_file": a.min_per_file,
+           "jobs": a.jobs, "population": dict(Counter(m["file"] for m in allm.values())), "generate_s": t_gen}
+    (stage_dir.parent / f"{stage_dir.name}-run.json").write_text(json.dumps(rec, indent=1))
+    rec["run_s"] = run_mutmut(stage_dir, names, a.jobs, a.nice, log_name)
+    retry = [n for n, m in metas(stage_dir).items() if n in set(names) and status_of(m["exit"]) in RETRY]
+    rec["retried"] = retry
+    rec["retry_s"] = 0.0
+    if retry:
+        set_timeout_multiplier(stage_dir, TIMEOUT_MULTIPLIER * RETRY_MULTIPLIER)
+        rec["retry_s"] = run_mutmut(stage_dir, retry, a.jobs, a.nice, log_name)
+        set_timeout_multiplier(stage_dir, TIMEOUT_MULTIPLIER)
+    rec["wall_s"] = time.time() - t_start
+    rec["finished"] = f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC"
+    (stage_dir.parent / f"{stage_dir.name}-run.json").write_text(json.dumps(rec, indent=1))
+    return rec
+
+
+def write_pilot(stage_dir: Path, rec: dict, target: Path = PILOT) -> None:
+    res = {n: m for n, m in metas(stage_dir).items() if n in set(rec["sample"]) | set(rec["census"])}
+    counts = Counter(status_of(m["exit"]) for m in res.values())
+    t = timing(res)
+    lines = [f"# Pilot of benchmarks/mutation.py ({rec['started']} - {rec['finished']}, commit {rec['commit']})", "",
+             f"files {', '.join(rec['files'])}; {len(res)} mutants (seed {rec['seed']}), {rec['jobs']} workers, nice; "
+             f"load average at the end {os.getloadavg()[0]:.1f}",
+             f"wall: stage + generate {rec['generate_s']:.0f} s, mutmut run {rec['run_s']:.0f} s (incl. stats + clean run), "
+             f"timeouts re-run {rec['retry_s']:.0f} s ({len(rec['retried'])} mutants)",
+             "outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), "",
+             "seconds per mutant (wall, one worker):", *timing_lines(res), ""]
+    for n in sorted(x for x, m in res.items() if status_of(m["exit"]) != "killed"):
+        d = diff_of(stage_dir, n)
+        lines.append(f"survivor {n}: {_mutated_line(d)}\n    -> {fate(n, d)[1]}")
+    lines.append("")
+    mean = {k: sum(v) / len(v) for k, v in t.items()}
+    per = sum(sum(v) for v in t.values()) / max(1, sum(len(v) for v in t.values()))
+    lines.append(f"mean over all outcomes: {per:.2f} s per mutant -> {2 * 3600 / per:.0f} mutants per hour on 2 workers "
+                 f"(minus the stats and clean runs)")
+    lines += [f"mean {k}: {v:.2f} s" for k, v in sorted(mean.items())]
+    target.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+FUZZ_OUT = OUT / "fuzz-output.txt"
 
 
 def run_fuzz() -> None:
     """Run the property-based tests with hypothesis statistics (working tree), output kept."""
-    res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", "--hypothesis-show-statistics",
-                          *FUZZ_TESTS], cwd=ROOT, text=True, capture_output=True)
+    res = subprocess.run(["nice", "-n", "10", sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider",
+                          "--hypothesis-show-statistics", *FUZZ_TESTS], cwd=ROOT, text=True, capture_output=True)
     FUZZ_OUT.parent.mkdir(parents=True, exist_ok=True)
     FUZZ_OUT.write_text(f"# {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, commit {commit_of_head()} "
                         f"(working tree), exit {res.returncode}\n" + res.stdout + res.stderr)
@@ -254,69 +493,119 @@ def fuzz_counts() -> list[tuple[str, str, str]]:
     return rows
 
 
-def write(files, tests, jobs, seconds, status, diffs, commit, fuzz, scope, disabled) -> None:
-    counts: dict[str, int] = {}
-    for st in status.values():
-        counts[st] = counts.get(st, 0) + 1
-    survivors = {n: s for n, s in status.items() if s not in DETECTED}
-    key = {n: (_file_of(n), _mutated_line(diffs.get(n, ""))) for n in survivors}
-    equivalent = {n: EQUIVALENT.get(key[n]) for n in survivors}
-    later = {n: KILLED_AFTER.get(key[n]) for n in survivors}
-    n_eq = sum(1 for r in equivalent.values() if r)
-    n_later = sum(1 for r in later.values() if r)
-    killed = sum(counts.get(k, 0) for k in DETECTED)
-    denom = len(status) - n_eq
-    score = 100.0 * killed / denom if denom else float("nan")
-    score_now = 100.0 * (killed + n_later) / denom if denom else float("nan")
-    per_file: dict[str, list[int]] = {}
-    for n, st in status.items():
-        k = per_file.setdefault(_file_of(n), [0, 0, 0])
-        k[0] += 1
-        k[1] += st in DETECTED
-        k[2] += bool(equivalent.get(n))
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f} %"
+
+
+def write(stage_dir: Path, rec: dict, fuzz: list) -> None:
+    allm = metas(stage_dir)
+    sample, census = set(rec["sample"]), set(rec["census"])
+    ran = {n: allm[n] for n in sample | census if n in allm}
+    status = {n: status_of(m["exit"]) for n, m in ran.items()}
+    survivors = sorted(n for n, s in status.items() if s != "killed")
+    diffs = {n: diff_of(stage_dir, n) for n in survivors}
+    fates = {n: fate(n, diffs[n]) for n in survivors}
+    counts = Counter(status.values())
+    mver = sh([sys.executable, "-c", "import mutmut; print(mutmut.__version__)"], ROOT, check=False).stdout.strip()
+
+    def tally(names):
+        """(ran, killed, equivalent, killed after, open) of a set of mutant names."""
+        k = sum(status[n] == "killed" for n in names)
+        e = sum(fates[n][0] == "equivalent" for n in names if n in fates)
+        la = sum(fates[n][0] == "killed after" for n in names if n in fates)
+        return len(names), k, e, la, len(names) - k - e - la
+
+    pop = rec["population"]
     lines = [
         "# Mutation testing of the safety stage (issue 16)", "",
-        f"Generated by `benchmarks/mutation.py` (`make mutation`) on {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, "
-        f"commit `{commit}` (the committed tree; work in progress is not scored), mutmut "
-        f"{sh([sys.executable, '-c', 'import mutmut; print(mutmut.__version__)'], ROOT, check=False).stdout.strip()}, "
-        f"{jobs} workers, {seconds / 60:.0f} min wall (2 shared cores, nice).", "",
-        f"**Scope:** `safety/` files {', '.join(f'`{f}`' for f in files)}; mutants: {scope}; tests "
-        f"{', '.join(f'`{t}`' for t in tests)}; mutation types not generated: {', '.join(disabled) or 'none'}.", "",
-        f"**Score:** {killed} killed / ({len(status)} mutants checked - {n_eq} equivalent) = "
-        f"**{score:.1f} %**; "
-        + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())), "",
-        f"**With the tests added after the run:** {killed + n_later} / {denom} = **{score_now:.1f} %** "
-        f"({n_later} survivors killed by new tests, each checked by applying the mutant by hand; see below).", "",
-        "| file | mutants | killed | equivalent | score |", "|---|---:|---:|---:|---:|",
+        f"Generated by `benchmarks/mutation.py` (`make mutation`), run {rec['started']} - {rec['finished']}, commit "
+        f"`{rec['commit']}` (the committed tree; work in progress is not scored), mutmut {mver}, {rec['jobs']} workers "
+        f"under nice on the shared 2-core machine: {rec['wall_s'] / 60:.0f} min wall (stage + generate "
+        f"{rec['generate_s'] / 60:.1f} min, mutmut incl. its stats and clean runs {rec['run_s'] / 60:.0f} min, "
+        f"{len(rec['retried'])} timeouts re-run with a {RETRY_MULTIPLIER:g}x budget {rec['retry_s'] / 60:.0f} min).", "",
+        f"**Scope:** all {sum(pop.values())} mutants of the {len(rec['files'])} rule files of `safety/` "
+        f"({', '.join(f'`{f}`' for f in rec['files'])}); mutation types not generated: "
+        f"{', '.join(rec['disable']) or 'none'}. **Tests:** {', '.join(f'`{t}`' for t in rec['tests'])}, each "
+        f"mutant running the ones that executed its function (fastest first, stop at the first failure), less "
+        f"{', '.join(f'`{t}`' for t in rec['deselect'])} (long property tests, run by `--fuzz` below).", "",
+        f"**Design:** a stratified random sample (seed {rec['seed']}) of {len(sample)} mutants, every file a stratum "
+        f"with a share proportional to its mutant count (at least {rec['min_per_file']}), estimating the score per file "
+        f"and over `safety/`; plus the census of the rule functions ({len(census)} mutants: "
+        f"{', '.join(f'`{c}`' for c in rec['census_globs']) or 'none'}), scored exactly. Sized by the pilot in "
+        "`benchmarks/results/mutation-pilot.txt`. Score = killed / (mutants - equivalent); timeouts are not kills.", "",
+        "Outcomes of the run: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ".", "",
     ]
-    for f, (n, k, e) in sorted(per_file.items()):
-        lines.append(f"| {f} | {n} | {k} | {e} | {100.0 * k / (n - e) if n > e else float('nan'):.1f} % |")
-    lines += ["", "## Notes", "", NOTES, "## Surviving mutants", ""]
+    for label, use_after in (("at the recorded run", False), ("with the tests added after the run", True)):
+        strata = {}
+        for f in rec["files"]:
+            ns = [n for n in sample if _file_of(n) == f]
+            r, k, e, la, _ = tally(ns)
+            strata[f] = (pop.get(f, 0), r - e, k + (la if use_after else 0))
+        p, lo, hi, neff = stratified(strata)
+        lines.append(f"**Estimated score over `safety/` {label}:** **{_pct(p)}** (95 % CI {_pct(lo)} - {_pct(hi)}, "
+                     f"stratified estimate, Wilson interval at the effective sample size {neff:.0f}).")
+        lines.append("")
+    rules = [n for n in sample if any(fnmatch.fnmatchcase(function_of(n), g) for g in RULE_FUNCTIONS)]
+    r, k, e, la, op = tally(rules)
+    if r > e:
+        lo, hi = wilson(k, r - e)
+        lo2, hi2 = wilson(k + la, r - e)
+        lines += [f"**The rule functions** (the sample's {r} mutants in the functions that carry issue 16's rules, "
+                  f"{', '.join(f'`{g}`' for g in RULE_FUNCTIONS)}): {k} killed, {e} equivalent, {la} killed by tests "
+                  f"added after the run, {op} open: {_pct(k / (r - e))} [{_pct(lo)}, {_pct(hi)}] at the run, "
+                  f"**{_pct((k + la) / (r - e))}** [{_pct(lo2)}, {_pct(hi2)}] now (pooled Wilson intervals).", ""]
+    lines += ["| file | mutants | sampled | killed | equivalent | killed after | open | score at the run [95 % CI] | "
+              "score now [95 % CI] |", "|---|---:|---:|---:|---:|---:|---:|---|---|"]
+    for f in rec["files"]:
+        ns = [n for n in sample if _file_of(n) == f]
+        r, k, e, la, op = tally(ns)
+        cells = []
+        for kk in (k, k + la):
+            lo, hi = wilson(kk, r - e)
+            cells.append(f"{_pct(kk / (r - e))} [{_pct(lo)}, {_pct(hi)}]" if r > e else "-")
+        lines.append(f"| {f} | {pop.get(f, 0)} | {r} | {k} | {e} | {la} | {op} | {cells[0]} | {cells[1]} |")
+    if census:
+        lines += ["", "## Census of the rule functions (every mutant)", "",
+                  "| function | mutants | killed | equivalent | killed after | open | score at the run | score now |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        tot = [0, 0, 0, 0, 0]
+        for fn in sorted({function_of(n) for n in census}):
+            r, k, e, la, op = tally([n for n in census if function_of(n) == fn])
+            tot = [a + b for a, b in zip(tot, (r, k, e, la, op))]
+            lines.append(f"| `{fn}` | {r} | {k} | {e} | {la} | {op} | {_pct(k / (r - e)) if r > e else '-'} | "
+                         f"{_pct((k + la) / (r - e)) if r > e else '-'} |")
+        r, k, e, la, op = tot
+        lines.append(f"| **all** | {r} | {k} | {e} | {la} | {op} | **{_pct(k / (r - e))}** | **{_pct((k + la) / (r - e))}** |")
+    lines += ["", "## Time per mutant (wall seconds, one worker)", "", *timing_lines(ran), "", "## Notes", "", NOTES,
+              "## Surviving mutants", ""]
     if not survivors:
         lines.append("None.")
-    for n, st in sorted(survivors.items()):
-        why, after = equivalent.get(n), later.get(n)
-        verdict = (f"Equivalent: {why}" if why else f"Killed after the run by `{after[0]}` ({after[1]})" if after
-                   else "Not classified: a test should kill it.")
-        lines += [f"### `{n}` ({st})", "", verdict,
-                  "", "```diff", diffs.get(n, "").strip(), "```", ""]
+    for n in survivors:
+        where = " + ".join(x for x, s in (("sample", sample), ("census", census)) if n in s)
+        lines += [f"### `{n}` ({status[n]}; {where})", "", fates[n][1], "", "```diff", diffs[n].strip(), "```", ""]
     if fuzz:
         lines += ["## Property-based fuzz (hypothesis)", "", "| test | cases | note |", "|---|---|---|"]
         lines += [f"| `{a}` | {b} | {c} |" for a, b, c in fuzz]
         lines.append("")
     RESULT.write_text("\n".join(lines) + "\n")
+    SAMPLE_LIST.write_text(f"# the mutants of the run of {rec['started']} (commit {rec['commit']}, seed {rec['seed']}): "
+                           "name, outcome\n" + "".join(f"{n} {status[n]}\n" for n in sorted(ran)))
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--files", nargs="+", default=list(DEFAULT_FILES), help="files of safety/ to mutate")
-    ap.add_argument("--tests", nargs="+", default=list(DEFAULT_TESTS), help="the test subset")
-    ap.add_argument("--mutants", nargs="+", default=[],
-                    help="mutmut names or globs to run, e.g. 'deepmp_edge.safety.verify.x_verify_plan__mutmut_*' "
-                         "(default all); a sample: --mutants $(cat benchmarks/results/mutation-sample.txt)")
+    ap.add_argument("--files", nargs="+", default=list(DEFAULT_FILES), help="files of safety/ to mutate (strata)")
+    ap.add_argument("--tests", nargs="+", default=list(DEFAULT_TESTS), help="test files (globs)")
+    ap.add_argument("--sample", type=int, default=SAMPLE, help="size of the stratified random sample")
+    ap.add_argument("--min-per-file", type=int, default=MIN_PER_FILE)
+    ap.add_argument("--seed", type=int, default=SEED)
+    ap.add_argument("--census", nargs="*", default=list(CENSUS), help="function globs run in full, e.g. 'gate.looser_fields'")
     ap.add_argument("--disable", nargs="*", default=list(DISABLED_TYPES), help="mutmut mutation types not generated")
-    ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--nice", type=int, default=15)
+    ap.add_argument("--jobs", type=int, default=2, help="mutmut workers (at most 2 on the shared machine)")
+    ap.add_argument("--nice", type=int, default=10, help="niceness of mutmut (the shared machine's rule: 10)")
+    ap.add_argument("--pilot", action="store_true",
+                    help="time the outcomes in out/mutation/pilot and write benchmarks/results/mutation-pilot.txt")
+    ap.add_argument("--stage", default=None, help="stage folder under out/mutation (default: stage, or pilot)")
     ap.add_argument("--fuzz", action="store_true", help="also run the property tests and record their case counts")
     ap.add_argument("--fuzz-only", action="store_true", help="only run the property tests (output kept for the report)")
     ap.add_argument("--report-only", action="store_true", help="rewrite the report from the last run's stage")
@@ -325,27 +614,18 @@ def main(argv: list[str] | None = None) -> None:
         run_fuzz()
         print(FUZZ_OUT.read_text()[-2000:])
         return
-    info = STAGE.parent / "run-info.txt"  # commit and wall time of the staged run
-    if not a.report_only:
-        commit = commit_of_head()
-        stage(a.files, a.tests, a.disable)
-        seconds = run_mutmut(a.jobs, a.nice, a.mutants)
-        (STAGE.parent / "run-scope.txt").write_text(" ".join(a.mutants) or "all mutants of the files")
-        (STAGE.parent / "run-scope-desc.txt").unlink(missing_ok=True)
-        info.write_text(f"{commit} {seconds:.0f}\n")
-    commit, secs = info.read_text().split()
-    seconds = float(secs)
-    scope_file = STAGE.parent / "run-scope.txt"
-    patterns = scope_file.read_text().split() if scope_file.exists() and scope_file.read_text().startswith("deepmp") else []
-    status, diffs = collect(patterns)
+    stage_dir = OUT / (a.stage or ("pilot" if a.pilot else STAGE.name))
+    if a.report_only:
+        rec = json.loads((stage_dir.parent / f"{stage_dir.name}-run.json").read_text())
+    else:
+        rec = run_design(stage_dir, a, f"{stage_dir.name}-mutmut.log")
+    if a.pilot:
+        write_pilot(stage_dir, rec, PILOT if stage_dir.name == "pilot" else OUT / f"{stage_dir.name}-timing.txt")
+        return
     if a.fuzz:
         run_fuzz()
-    fuzz = fuzz_counts()
-    desc = STAGE.parent / "run-scope-desc.txt"  # a human description of a long name list
-    scope = desc.read_text().strip() if desc.exists() else " ".join(patterns) or "all mutants of the files"
-    write(a.files, a.tests, a.jobs, seconds, status, diffs, commit, fuzz, scope if desc.exists() else f"`{scope}`",
-          a.disable)
-    print(RESULT.read_text().split("## Surviving")[0])
+    write(stage_dir, rec, fuzz_counts())
+    print(RESULT.read_text().split("## Notes")[0])
 
 
 if __name__ == "__main__":
