@@ -8,6 +8,7 @@ a usage error (bad option value, unknown)     2  ``error: <message> (see '<cmd> 
 :class:`~deepmp_edge.core.errors.Refusal`     3  ``refused: <message>``
 another :class:`DeepMPError`                  1  ``error: <message>``
 anything else (a bug)                         1  ``error: internal error: <Type>: <message>``
+stdout closed by its reader (``| head``)      1  nothing (click's own handling of EPIPE)
 =========================================  ====  =========================================
 
 The exit code is always ``exc.exit_code`` of the :mod:`deepmp_edge.core.errors` class, so a new
@@ -66,6 +67,8 @@ class MappedGroup(TyperGroup):
             return super().invoke(ctx)
         except (typer.Exit, typer.Abort):
             raise
+        except BrokenPipeError:  # the reader of stdout stopped early (``| head``): click's main
+            raise  # silences stdout and exits 1, with no "internal error" line
         except _click.exceptions.NoArgsIsHelpError:
             raise
         except _click.exceptions.UsageError as exc:

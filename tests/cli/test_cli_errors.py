@@ -151,3 +151,35 @@ def test_plan_and_verify_plan_help_and_readme_synopsis_match_their_options(name)
     assert own - {"--help"} <= opts, f"README synopsis of {name} misses {sorted(own - {'--help'} - opts)}"
     res = runner.invoke(app, [name, "--help"], terminal_width=200)
     assert res.exit_code == 0 and f"Example: deepmp-edge {name}" in res.output
+
+
+class _ClosedPipe:
+    """A stdout whose reader has gone (``deepmp-edge ... | head -1`` after head exits)."""
+
+    encoding = "utf-8"
+
+    def write(self, s):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    def flush(self):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    def isatty(self):
+        return False
+
+    def fileno(self):
+        import os
+
+        return os.open(os.devnull, os.O_WRONLY)
+
+
+@pytest.mark.parametrize("args", [["info"], ["verify"]])
+def test_a_closed_stdout_is_not_an_internal_error(args, monkeypatch, capsys):
+    """Writing to a closed pipe is the reader's choice, not a bug: no "internal error" line."""
+    import sys
+
+    monkeypatch.setattr(sys, "stdout", _ClosedPipe())
+    with pytest.raises(SystemExit):
+        app(args, prog_name="deepmp-edge")
+    err = capsys.readouterr().err
+    assert "internal error" not in err and "Traceback" not in err, err
