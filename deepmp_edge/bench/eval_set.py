@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 
 from deepmp_edge.core.camera import D435I, camera_extrinsics
-from deepmp_edge.core.preprocess import image_tensor, point_cloud, resize_image, target_tensor
+from deepmp_edge.core.preprocess import NIPPLE_ENCODINGS, image_tensor, point_cloud, resize_image, target_tensor
 from deepmp_edge.core.promp import ProMPConfig, fit_weights, weights_to_trajectory
 from deepmp_edge.core.robot import HOME
 from deepmp_edge.core.splits import Split
@@ -104,10 +104,10 @@ class EvalSet:
                 if self.targets is None:
                     raise ZooError("target: this evaluation set has no target pixels")
                 nip = None
-                if target_encoding == "nipple-polar":
+                if target_encoding in NIPPLE_ENCODINGS:
                     ms = self.meta[s]
                     if any(m is None or "nipple_pixel_256" not in m for m in ms):
-                        raise ZooError("target: the nipple-polar encoding needs the samples' nipple pixels (meta)")
+                        raise ZooError(f"target: the {target_encoding} encoding needs the samples' nipple pixels (meta)")
                     nip = np.array([m["nipple_pixel_256"] for m in ms], float)
                 out[n] = target_tensor(self.targets[s], target_encoding, nip)
             elif n == "points":
