@@ -110,7 +110,7 @@ RULE_FUNCTIONS = ("start.check_start_state", "start.condition_on_start", "start.
                   "task.exam_checks", "task.plan_file_checks", "task.require")
 
 #: Functions run in full (the census, ``--census``), scored exactly. None by default: the rule
-#: functions alone hold ~1,900 mutants, ~4 h on 2 workers at the pilot's 15 s per mutant.
+#: functions alone hold 3,036 mutants at bea8e89, ~6 h on 2 workers at the pilot's 15 s per mutant.
 CENSUS = ()
 
 #: Not generated: string-literal mutations (XX-wrapped, case, method swaps) change messages and
@@ -138,6 +138,24 @@ EQUIVALENT: dict[tuple[str, str], str] = {
     ("gate.py", "part = SafetyReport(task, None, list(start))"):
         "the per-segment report only collects stage 6's checks (verify_plan appends them), which the gate copies "
         "into its own report; nothing reads the segment report's config",
+    ("sphere_tier.box_bounds", "overlap = np.all((lo[:, pa] <= hi[:, pb]) & (lo[:, pb] < hi[:, pa]), axis=2)"):
+        "differs only when one posed box's minimum equals another's maximum to the last bit (boxes exactly touching); "
+        "posed vertices are products of forward kinematics, and no test pose can be built to hit that tie on purpose",
+    ("spheres.subdivide", "out.append(pts.reshape(-2, 3, 3))"):
+        "numpy (2.4) takes any negative dimension in reshape as the inferred one: the same array",
+    ("spheres._geometry_key", "h.update(np.ascontiguousarray(geo.boxes[g], dtype=None).tobytes())"):
+        "the boxes are float64 arrays already (robot_geometry), so dtype=None hashes the same bytes",
+    ("mesh_tier._vertex_normals", "np.minimum.at(cos, f.ravel(), np.where(np.linalg.norm(np.repeat(n, 3, axis=0), "
+                                  "axis=1) > 0, dots, 2.0))"):
+        "cos starts at 1 and is clipped to at most 1: a degenerate face's entry (1.0 or 2.0) can never lower it",
+    ("mesh_tier._bvh", "m.addSubModel(np.ascontiguousarray(v, ), np.ascontiguousarray(f, dtype=np.int64))"):
+        "both callers pass float64 vertices (the robot meshes, and Scene, which converts the phantom's to float)",
+    ("retime._run_toppra", "out = promp.weights_to_trajectory(None, cfg, z=s, order=order)"):
+        "the off-grid branch of the TOPP-RA path is unreachable: TOPP-RA is given the grid (gridpoints=grid) and "
+        "evaluates the path only there (orders 0-2), which the on-grid branch serves",
+    ("retime._run_retime", "on_grid = None"):
+        "_run_toppra computes the same grid derivatives itself when given None (its default): the same numbers, "
+        "only computed once per attempt",
 }
 
 #: Survivors killed by tests added after the run: (test, how it was checked). "applied": the
@@ -171,6 +189,33 @@ KILLED_AFTER: dict[tuple[str, str], tuple[str, str]] = {
         ('tests/safety/test_mutation_kills.py::test_the_gate_report_records_the_judging_config', "applied"),
     ('gate.gate_plan_file', 'verdicts = [rec.get("passed")] + ([sg["safety_report"].get(None) for sg in meta["segments"]]'):
         ('tests/safety/test_mutation_kills.py::test_an_exam_file_passes_only_if_every_segment_was_accepted', "applied"),
+    # survivors of the recorded run
+    ('task.exam_checks', '"wedge paths in the plan; minimum" + (" (partial exam allowed)" if (allow_partial) or True else ""))]'):
+        ('tests/safety/test_mutation_kills.py::test_a_partial_exam_is_accepted_only_when_the_file_allows_it', 'applied'),
+    ('task.exam_checks', 'if n > 2:'):
+        ('tests/safety/test_mutation_kills.py::test_two_wedges_in_one_direction_fail_the_separation_rule', 'applied'),
+    ('spheres._ball', 'c = None'):
+        ('tests/safety/test_mutation_kills.py::test_a_flat_mesh_gets_one_small_ball_that_holds_it', 'applied; no test reached _ball in the run'),
+    ('spheres._ball', 'c = c + (far + c) / (i + 2)'):
+        ('tests/safety/test_mutation_kills.py::test_a_flat_mesh_gets_one_small_ball_that_holds_it', 'applied; no test reached _ball in the run'),
+    ('spheres._ball', 'r = float(np.sqrt(((points - c) ** 3).sum(axis=1).max()))'):
+        ('tests/safety/test_mutation_kills.py::test_a_flat_mesh_gets_one_small_ball_that_holds_it', 'applied; no test reached _ball in the run'),
+    ('task.plan_file_checks', 'checks.append(Check(prefix + c.name, c.value, c.limit, c.passed, None))'):
+        ('tests/safety/test_mutation_kills.py::test_an_exam_segment_keeps_its_task_checks_under_its_prefix', 'applied'),
+    ('retime._smooth', 'first = int(np.flatnonzero(y > 0)[1]) - 1'):
+        ('tests/safety/test_mutation_kills.py::test_the_time_law_smoothing_bounds_the_jerk_at_both_ends', 'applied'),
+    ('retime._smooth', 'last = int(np.flatnonzero(y < 1)[-1]) - 1'):
+        ('tests/safety/test_mutation_kills.py::test_the_time_law_smoothing_bounds_the_jerk_at_both_ends[4]', 'applied'),
+    ('spheres._finish', 'bc.append(None)'):
+        ('tests/safety/test_spheres.py (existing)', "a fork artifact: mutmut's worker inherits the sphere model its parent cached (lru_cache) in the stats run, so the mutant never ran; applied by hand, the existing tests fail in a fresh process"),
+    ('spheres._finish', 'br.append(None)'):
+        ('tests/safety/test_spheres.py (existing)', "a fork artifact: mutmut's worker inherits the sphere model its parent cached (lru_cache) in the stats run, so the mutant never ran; applied by hand, the existing tests fail in a fresh process"),
+    ('spheres.cache_dir', 'return Path(env) if (env) or True else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "deepmp-edge"'):
+        ('tests/safety/test_spheres.py (existing)', "a fork artifact: mutmut's worker inherits the sphere model its parent cached (lru_cache) in the stats run, so the mutant never ran; applied by hand, the existing tests fail in a fresh process"),
+    ('retime._run_retime', 't=np.arange(len(s)) * dt, s=None, q=q, qd=qd, qdd=qdd, topp_duration=topp_t, attempts=attempt'):
+        ('tests/safety/test_mutation_kills.py::test_a_safe_plan_carries_the_phase_of_each_sample', 'applied'),
+    ('retime._run_retime', 'f"s; TOPP-RA {topp_t:.3f} s + 2 x {window * 1001:.0f} ms filter, attempt {attempt}")'):
+        ('tests/safety/test_mutation_kills.py::test_the_retime_check_states_the_filter_it_applied', 'applied'),
 }
 
 #: Written into the report under "Notes" (what the score does and does not cover).

@@ -15,6 +15,12 @@ a wedge that does not move is refused       test_a_wedge_that_does_not_move_has_
 contact-fraction detail names the band      test_contact_fraction_detail_names_the_depth_band_in_mm
 require records every check by name         test_require_records_every_check_and_names_the_first_failure
 partial exam allowed by the file            test_a_partial_exam_is_accepted_only_when_the_file_allows_it
+an exam segment's checks keep their detail  test_an_exam_segment_keeps_its_task_checks_under_its_prefix
+two wedges in one direction are refused    test_two_wedges_in_one_direction_fail_the_separation_rule
+a flat mesh gets one small enclosing ball   test_a_flat_mesh_gets_one_small_ball_that_holds_it
+time-law smoothing bounds the jerk          test_the_time_law_smoothing_bounds_the_jerk_at_both_ends
+a safe plan carries each sample's phase     test_a_safe_plan_carries_the_phase_of_each_sample
+the retime check states its filter          test_the_retime_check_states_the_filter_it_applied
 gate: stage 6 judges a file from point 0    test_the_gate_checks_the_first_point_against_the_start_state
 gate: its report records the judging config test_the_gate_report_records_the_judging_config
 gate: an exam's segment verdicts            test_an_exam_file_passes_only_if_every_segment_was_accepted
@@ -34,7 +40,9 @@ from deepmp_edge.core.robot import HOME, inverse_kinematics
 from deepmp_edge.planning.plan_file import plans_document
 from deepmp_edge.safety import SafetyConfig, SafetyReport
 from deepmp_edge.safety.gate import gate_plan_file
-from deepmp_edge.safety.task import TaskGoal, TaskRefusal, plan_file_checks, require, task_checks
+from deepmp_edge.safety.retime import _smooth
+from deepmp_edge.safety.spheres import mesh_spheres, subdivide
+from deepmp_edge.safety.task import TaskGoal, TaskRefusal, exam_checks, plan_file_checks, require, task_checks
 from deepmp_edge.sim.dome import DOME_CENTRE
 
 CFG = SafetyConfig()
@@ -126,8 +134,103 @@ def test_a_partial_exam_is_accepted_only_when_the_file_allows_it(scene):
     q = np.repeat(HOME[None], 10, axis=0)
     strict = {c.name: c for c in plan_file_checks(_exam_meta(False), q, scene, CFG)}
     assert not strict["exam.wedges"].passed and strict["exam.wedges"].value == 0.0
+    assert "partial" not in strict["exam.wedges"].detail
     partial = {c.name: c for c in plan_file_checks(_exam_meta(True), q, scene, CFG)}
     assert partial["exam.wedges"].passed and "partial exam allowed" in partial["exam.wedges"].detail
+
+
+def test_an_exam_segment_keeps_its_task_checks_under_its_prefix(scene):
+    """An exam's wedge segment is checked like a single wedge file, each check named seg00.* with
+    the same value, limit, verdict and detail; a moved goal fails there by name."""
+    q, goal = _wedge(None)
+    seg = {"task": "wpp", "task_goal": goal.to_dict(), "start_index": 0, "end_index": len(q) - 1}
+    meta = {"task": "exam", "segments": [seg], "exam": {"expected_wedges": 1, "allow_partial": False}}
+    single = plan_file_checks({"task": "wpp", "task_goal": goal.to_dict()}, q, scene, CFG)
+    exam = plan_file_checks(meta, q, scene, CFG)
+    assert [(c.name, c.value, c.limit, c.passed, c.detail) for c in exam[:len(single)]] == \
+        [("seg00." + c.name, c.value, c.limit, c.passed, c.detail) for c in single]
+    assert all(c.passed and c.detail for c in exam)
+    moved = dict(seg, task_goal=TaskGoal("wpp", goal.goal + [0.0, 0.02, 0.0], start=goal.start).to_dict())
+    failed = {c.name for c in plan_file_checks(dict(meta, segments=[moved]), q, scene, CFG) if not c.passed}
+    assert "seg00.task.wpp.end_distance" in failed
+
+
+def test_two_wedges_in_one_direction_fail_the_separation_rule():
+    c0 = _contact(DOME_CENTRE)
+    east = TaskGoal("wpp", c0 + [0.04, 0.0, 0.0], start=c0)
+    north = TaskGoal("wpp", c0 + [0.0, 0.04, 0.0], start=c0)
+    twin = TaskGoal("wpp", c0 + [0.04, 0.002, 0.0], start=c0)  # 0.05 rad from east
+    ok = {c.name: c for c in exam_checks([east, north], 2, CFG)}
+    assert ok["exam.separation"].passed and ok["exam.separation"].value == pytest.approx(np.pi / 2)
+    bad = {c.name: c for c in exam_checks([east, twin], 2, CFG)}
+    assert not bad["exam.separation"].passed and bad["exam.separation"].value == pytest.approx(0.05, abs=1e-3)
+    assert bad["exam.wedges"].passed
+
+
+# -------------------------------------------------------------------------------------- spheres.py
+
+
+def test_a_flat_mesh_gets_one_small_ball_that_holds_it():
+    """A mesh with no interior (one flat triangle, 20 mm sides) is held by one ball from the
+    Badoiu-Clarkson iterations: every surface point inside, within 1 % of the smallest ball."""
+    a = 0.02
+    v = np.array([[0.0, 0.0, 0.0], [a, 0.0, 0.0], [a / 2, a * np.sqrt(3) / 2, 0.0]]) + [0.3, -0.1, 0.2]
+    f = np.array([[0, 1, 2]])
+    centres, radii = mesh_spheres(v, f)
+    assert centres.shape == (1, 3) and radii.shape == (1,)
+    corners, _ = subdivide(v, f, 0.002)
+    assert np.linalg.norm(corners.reshape(-1, 3) - centres[0], axis=1).max() <= radii[0]
+    assert a / np.sqrt(3) <= radii[0] <= 1.01 * a / np.sqrt(3)
+    np.testing.assert_allclose(centres[0], v.mean(axis=0), atol=0.01 * a)
+
+
+# --------------------------------------------------------------------------------------- retime.py
+
+
+@pytest.mark.parametrize("window", [4, 10])
+def test_the_time_law_smoothing_bounds_the_jerk_at_both_ends(window):
+    """Two moving averages of ``window`` samples turn a ramp of slope a (phase per sample) into a
+    law from rest to rest whose 1 kHz jerk is at most a / window^2, at the start as at the end."""
+    a = 0.01
+    s0 = np.linspace(0.0, 1.0, 101)  # slope 0.01 per sample
+    y = _smooth(s0, window)
+    assert y[0] == 0.0 and y[-1] == 1.0 and np.all(np.diff(y) >= 0)
+    z = np.r_[np.zeros(3), y, np.ones(3)]  # at rest before and after
+    jerk = np.abs(np.diff(z, 3))
+    half = len(jerk) // 2
+    assert jerk[:half].max() <= a / window**2 * (1 + 1e-9)  # the start
+    assert jerk[half:].max() <= a / window**2 * (1 + 1e-9)  # the end
+
+
+def _reach(scene, config=CFG):
+    """make_safe of a short RTP reach from HOME towards the dome's rim (as test_gate_rules' file)."""
+    from deepmp_edge.core import promp
+    from deepmp_edge.safety import make_safe
+    from deepmp_edge.sim.dome import contact_pose, reach
+
+    cfg = promp.ProMPConfig.for_task("rtp")
+    goal = HOME + 0.4 * (contact_pose(0.002) - HOME)
+    return make_safe(promp.trajectory_to_weights(reach(goal), cfg), HOME, scene, "rtp", config, cfg)
+
+
+@pytest.fixture(scope="module")
+def safe_plan(scene):
+    return _reach(scene)
+
+
+def test_a_safe_plan_carries_the_phase_of_each_sample(safe_plan):
+    s = safe_plan.s
+    assert isinstance(s, np.ndarray) and s.shape == safe_plan.t.shape
+    assert s[0] == 0.0 and s[-1] == 1.0 and np.all(np.diff(s) >= 0)
+
+
+def test_the_retime_check_states_the_filter_it_applied(scene, safe_plan):
+    """The retime.duration detail names the two moving averages in ms; a 0.6 s window (instead of
+    the default 15 ms) is stated as such and makes the plan that much longer."""
+    assert "2 x 15 ms filter" in safe_plan.report.check("retime.duration").detail
+    slow = _reach(scene, CFG.with_(filter_window=0.6))
+    assert "2 x 600 ms filter" in slow.report.check("retime.duration").detail
+    assert slow.duration >= safe_plan.duration + 1.0
 
 
 # ---------------------------------------------------------------------------------------- gate.py
@@ -161,16 +264,9 @@ class _Segment:
 
 
 @pytest.fixture(scope="module")
-def exam_file(scene, tmp_path_factory):
+def exam_file(safe_plan, tmp_path_factory):
     """An exam plan file of one accepted RTP segment (the minimal exam: 0 wedges expected)."""
-    from deepmp_edge.core import promp
-    from deepmp_edge.safety import make_safe
-    from deepmp_edge.sim.dome import contact_pose, reach
-
-    cfg = promp.ProMPConfig.for_task("rtp")
-    goal = HOME + 0.4 * (contact_pose(0.002) - HOME)
-    plan = make_safe(promp.trajectory_to_weights(reach(goal), cfg), HOME, scene, "rtp", CFG, cfg)
-    d = plans_document([_Segment(plan)], exam={"expected_wedges": 0, "allow_partial": False})
+    d = plans_document([_Segment(safe_plan)], exam={"expected_wedges": 0, "allow_partial": False})
     path = tmp_path_factory.mktemp("exam") / "exam.json"
     path.write_text(json.dumps(d))
     return path, d
