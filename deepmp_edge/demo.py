@@ -13,16 +13,26 @@ run.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+
+from deepmp_edge.io.inputs import read_depth, read_image
+from deepmp_edge.planning.exam import plan_exam
+from deepmp_edge.planning.plan_file import write_plans
+from deepmp_edge.planning.planner import Planner
+from deepmp_edge.planning.plot import plot_plan
+from deepmp_edge.sim.demonstrations import RTP_REGIONS
+from deepmp_edge.sim.phantom import Phantom
+from deepmp_edge.sim.render import render_scene
+from deepmp_edge.sim.truth import true_contact_target, wedge_truth
 
 __all__ = ["run_demo"]
 
 
 def _save_inputs(out: Path, name: str, rgb: np.ndarray, depth: np.ndarray) -> tuple[Path, Path]:
-    import cv2
-
     img_path, depth_path = out / f"{name}-image.png", out / f"{name}-depth.npy"
     if not cv2.imwrite(str(img_path), rgb[:, :, ::-1]):
         raise OSError(f"could not write {img_path}")
@@ -38,18 +48,6 @@ def run_demo(out: str | Path, seed: int = 7, model: str = "cnn_residual") -> lis
     Refusal : if the planner refuses the simulated scene (reported, not hidden: the demo then
         fails with the reason)
     """
-    import time
-
-    from deepmp_edge.io.inputs import read_depth, read_image
-    from deepmp_edge.planning.exam import plan_exam
-    from deepmp_edge.planning.plan_file import write_plans
-    from deepmp_edge.planning.planner import Planner
-    from deepmp_edge.planning.plot import plot_plan
-    from deepmp_edge.sim.demonstrations import RTP_REGIONS
-    from deepmp_edge.sim.phantom import Phantom
-    from deepmp_edge.sim.render import render_scene
-    from deepmp_edge.sim.truth import true_contact_target, wedge_truth
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)

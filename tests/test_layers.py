@@ -256,7 +256,6 @@ LAZY_STACKS: dict[str, tuple[set[str], str]] = {
 #: Each must still have one (a cleaned-up module fails the test until it is removed here).
 PENDING_LAZY: dict[str, str] = {
     "deepmp_edge.bench.tables": "R: zoo_cards imports io.zoo in the function",
-    "deepmp_edge.demo": "LEAD: planning, sim and io imported in run_demo",
     "deepmp_edge.export.zoo_install": "R: export.model_card imported in a function",
     "deepmp_edge.rehearsal": "F (issue 17): safety, camera, io.inputs, rehearsal.model/run in functions",
     "deepmp_edge.rehearsal.bench": "F: rehearsal.plan and rehearsal in functions",
