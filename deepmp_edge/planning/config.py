@@ -11,7 +11,48 @@ from dataclasses import asdict, dataclass
 
 from deepmp_edge.safety.scene import SceneConfig
 
-__all__ = ["PlanningConfig"]
+__all__ = ["PlanningConfig", "ConsistencyConfig"]
+
+
+@dataclass(frozen=True)
+class ConsistencyConfig:
+    """Thresholds of the image/depth consistency checks (:mod:`deepmp_edge.planning.consistency`,
+    whose docstring gives the measurements behind each). Shapes: pixels of the 640 x 480 frame.
+
+    Attributes
+    ----------
+    min_grey_std, laplacian_level, min_texture_fraction : float
+        An image is texture-free (refused) when its grey-level spread is below ``min_grey_std`` or
+        fewer than ``min_texture_fraction`` of its pixels have |Laplacian| > ``laplacian_level``.
+    blob_sigmas : tuple of float
+        Difference-of-Gaussians scales of the areola blob, pixels (areola about 40 px across).
+    min_blob_contrast : float
+        A blob darker than this (grey levels of the DoG response) is a confidently visible nipple.
+    max_nipple_offset : float
+        m. Largest image-nipple to depth-apex distance, at the apex's range; more is refused.
+    apex_band : float
+        m. Pixels within this of the dome's highest point form its apex.
+    min_body_contrast : float
+        Smallest colour contrast (pooled-std units, Lab) between the dome and the table ring
+        (checked when no blob is confidently visible); less is refused.
+    min_red_blue : float
+        Mean red / blue over the dome below this: refused as swapped channels.
+    border, search_margin : int
+        Pixels along the border ignored by the blob search; the search stays within
+        ``search_margin`` pixels of the depth's dome.
+    """
+
+    min_grey_std: float = 2.0
+    laplacian_level: float = 4.0
+    min_texture_fraction: float = 0.05
+    blob_sigmas: tuple = (5.0, 15.0)
+    min_blob_contrast: float = 20.0
+    max_nipple_offset: float = 0.012
+    apex_band: float = 0.004
+    min_body_contrast: float = 0.15
+    min_red_blue: float = 1.0
+    border: int = 30
+    search_margin: int = 30
 
 
 @dataclass(frozen=True)
@@ -106,6 +147,8 @@ class PlanningConfig:
         and a millimetre).
     scene : SceneConfig
         How the collision scene is built from the depth (:func:`deepmp_edge.safety.scene_from_depth`).
+    consistency : ConsistencyConfig
+        When a frame's image and depth are refused as disagreeing (:mod:`consistency`).
     """
 
     indentation: float = 0.003
@@ -138,6 +181,7 @@ class PlanningConfig:
     max_camera_tilt: float = 0.05
     max_camera_offset: float = 0.02
     scene: SceneConfig = SceneConfig()
+    consistency: ConsistencyConfig = ConsistencyConfig()
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -8,24 +8,27 @@ worded "out of distribution"):
 
 1. :func:`texture_stats` -- a uniform or texture-free image (a plain grey frame, a lens cap, a
    dead sensor) carries no scene: refused when its grey-level spread is below
-   :data:`MIN_GREY_STD` or fewer than :data:`MIN_TEXTURE_FRACTION` of its pixels have any
-   local contrast (|Laplacian| > :data:`LAPLACIAN_LEVEL`). Rendered and real frames have sensor
+   ``min_grey_std`` or fewer than ``min_texture_fraction`` of its pixels have any
+   local contrast (|Laplacian| > ``laplacian_level``). Rendered and real frames have sensor
    noise and table grain everywhere (measured on rendered frames: std >= 7, fraction >= 0.77).
 2. :func:`consistency` -- the nipple seen in the IMAGE (the darkest blob at the areola's scale,
-   a difference of Gaussians, searched within :data:`SEARCH_MARGIN` pixels of the depth's dome
+   a difference of Gaussians, searched within ``search_margin`` pixels of the depth's dome
    but located from the image alone) must project onto the top of the dome
-   seen in the DEPTH (centroid of the pixels within :data:`APEX_BAND` of its highest point),
-   within :data:`MAX_NIPPLE_OFFSET` metres at the apex's range. Measured on 12 rendered frames:
+   seen in the DEPTH (centroid of the pixels within ``apex_band`` of its highest point),
+   within ``max_nipple_offset`` metres at the apex's range. Measured on 12 rendered frames:
    at most 6 px (about 5 mm) for matching pairs, at least 24 px (about 20 mm) for 24 pairs of
    one scene's image with another's depth; on 24 generated dataset frames (distractors, gripper,
 areola-free phantoms) no false refusal. A phantom without a confidently visible areola (blob weaker than
-   :data:`MIN_BLOB_CONTRAST`) is checked by its body instead: the image over the dome must differ
-   in colour from the table ring around it (:data:`MIN_BODY_CONTRAST`).
+   ``min_blob_contrast``) is checked by its body instead: the image over the dome must differ
+   in colour from the table ring around it (``min_body_contrast``).
 
 3. the phantom's colour: skin-toned silicone is redder than it is blue; the mean red/blue ratio
    over the depth's dome is 1.22-1.41 on 36 rendered and generated frames (all skin tones of the
    training and shift domains) and 0.71-0.82 once the channels are swapped, so below
-   :data:`MIN_RED_BLUE` the frame is refused as a ``bgr8`` image passed as ``rgb8``.
+   ``min_red_blue`` the frame is refused as a ``bgr8`` image passed as ``rgb8``.
+
+Every threshold is a field of :class:`~deepmp_edge.planning.config.ConsistencyConfig`
+(``PlanningConfig.consistency``, recorded in every plan).
 
 Shapes: ``rgb`` (H, W, 3) uint8 RGB; ``depth`` (H, W) float metres, 0 invalid.
 """
@@ -38,33 +41,12 @@ import numpy as np
 
 from deepmp_edge.core.camera import Intrinsics
 from deepmp_edge.core.errors import Refusal
+from deepmp_edge.planning.config import ConsistencyConfig
 from deepmp_edge.planning.perception import OBJECT_HEIGHT, height_map
 
-__all__ = [
-    "InconsistentFrame", "TextureStats", "Consistency", "texture_stats", "consistency", "check_frame_consistency",
-    "MIN_GREY_STD", "MIN_TEXTURE_FRACTION", "MIN_RED_BLUE", "MAX_NIPPLE_OFFSET", "MIN_BLOB_CONTRAST", "MIN_BODY_CONTRAST",
-]
+__all__ = ["InconsistentFrame", "TextureStats", "Consistency", "texture_stats", "consistency", "check_frame_consistency"]
 
-MIN_GREY_STD = 2.0
-LAPLACIAN_LEVEL = 4.0
-MIN_TEXTURE_FRACTION = 0.05
-#: Difference-of-Gaussians scales of the areola blob, pixels (areola about 40 px across).
-BLOB_SIGMAS = (5.0, 15.0)
-#: A blob darker than this (grey levels of the DoG response) is a confidently visible nipple/areola
-#: (rendered nipples 15-34; the shaded flank of an areola-free dome up to 16).
-MIN_BLOB_CONTRAST = 20.0
-#: Largest image-nipple to depth-apex distance, metres at the apex's range.
-MAX_NIPPLE_OFFSET = 0.012
-#: Pixels within this of the dome's highest point form its apex, metres.
-APEX_BAND = 0.004
-#: Smallest colour contrast (pooled-std units, Lab) between the dome and the table ring.
-MIN_BODY_CONTRAST = 0.15
-#: Mean red / blue over the dome below this: the channels are swapped (a bgr8 frame as rgb8).
-MIN_RED_BLUE = 1.0
-#: Pixels along the border ignored by the blob search (vignetting, partial objects).
-BORDER = 30
-#: The blob is searched within this many pixels of the depth's dome (about 25 mm at 0.55 m).
-SEARCH_MARGIN = 30
+_DEFAULT = ConsistencyConfig()
 
 
 class InconsistentFrame(Refusal):
@@ -82,9 +64,8 @@ class TextureStats:
     grey_std: float
     texture_fraction: float
 
-    @property
-    def texture_free(self) -> bool:
-        return self.grey_std < MIN_GREY_STD or self.texture_fraction < MIN_TEXTURE_FRACTION
+    def texture_free(self, config: ConsistencyConfig = _DEFAULT) -> bool:
+        return self.grey_std < config.min_grey_std or self.texture_fraction < config.min_texture_fraction
 
 
 @dataclass(frozen=True)
@@ -100,11 +81,10 @@ class Consistency:
     body_contrast: float
     red_blue: float = 1.3
 
-    @property
-    def consistent(self) -> bool:
+    def consistent(self, config: ConsistencyConfig = _DEFAULT) -> bool:
         if self.nipple_pixel is not None:
-            return self.offset is not None and self.offset <= MAX_NIPPLE_OFFSET
-        return self.body_contrast >= MIN_BODY_CONTRAST
+            return self.offset is not None and self.offset <= config.max_nipple_offset
+        return self.body_contrast >= config.min_body_contrast
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
@@ -113,16 +93,16 @@ def _grey(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
 
 
-def texture_stats(rgb: np.ndarray) -> TextureStats:
+def texture_stats(rgb: np.ndarray, config: ConsistencyConfig = _DEFAULT) -> TextureStats:
     """Grey-level spread and the share of pixels with local contrast of an image (H, W, 3)."""
     import cv2
 
     g = _grey(rgb)
     lap = np.abs(cv2.Laplacian(g, cv2.CV_32F))
-    return TextureStats(float(g.std()), float(np.mean(lap > LAPLACIAN_LEVEL)))
+    return TextureStats(float(g.std()), float(np.mean(lap > config.laplacian_level)))
 
 
-def _dome(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float):
+def _dome(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float, apex_band: float):
     """(mask (H, W) of the largest raised object, apex pixel (2,), apex range m, above-apex mask) or None.
 
     The above-apex mask marks what is well above the dome or unmeasured (the gripper fingers in
@@ -137,7 +117,7 @@ def _dome(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_hei
         return None
     mask = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     top = float(np.percentile(hf[mask], 99.5))
-    v, u = np.nonzero(mask & (hf > top - APEX_BAND))
+    v, u = np.nonzero(mask & (hf > top - apex_band))
     apex = np.array([u.mean(), v.mean()])
     rng = float(np.median(depth[v, u][depth[v, u] > 0])) if np.any(depth[v, u] > 0) else float(np.median(depth[depth > 0]))
     holes = cv2.morphologyEx((~np.isfinite(h)).astype(np.uint8), cv2.MORPH_OPEN, np.ones((9, 9), np.uint8))
@@ -164,28 +144,28 @@ def _body_contrast(rgb: np.ndarray, mask: np.ndarray) -> float:
 
 
 def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
-                table_height: float = 0.0) -> Consistency | None:
+                table_height: float = 0.0, config: ConsistencyConfig = _DEFAULT) -> Consistency | None:
     """Measure whether the image's nipple lies on the depth's dome (module docstring); None if no dome."""
     import cv2
 
-    dome = _dome(depth, intr, extrinsics, table_height)
+    dome = _dome(depth, intr, extrinsics, table_height, config.apex_band)
     if dome is None:
         return None
     mask, apex, rng, above = dome
     g = _grey(rgb)
-    dog = cv2.GaussianBlur(g, (0, 0), BLOB_SIGMAS[0]) - cv2.GaussianBlur(g, (0, 0), BLOB_SIGMAS[1])
+    dog = cv2.GaussianBlur(g, (0, 0), config.blob_sigmas[0]) - cv2.GaussianBlur(g, (0, 0), config.blob_sigmas[1])
     # search the image near where the depth has its dome (the gripper fingers and distractors
     # elsewhere in the frame are dark too), never at the border
     window = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(
-        cv2.MORPH_ELLIPSE, (2 * SEARCH_MARGIN + 1, 2 * SEARCH_MARGIN + 1))).astype(bool)
-    b = min(BORDER, g.shape[0] // 4, g.shape[1] // 4)
+        cv2.MORPH_ELLIPSE, (2 * config.search_margin + 1, 2 * config.search_margin + 1))).astype(bool)
+    b = min(config.border, g.shape[0] // 4, g.shape[1] // 4)
     window[:b], window[-b:], window[:, :b], window[:, -b:] = False, False, False, False
     window &= ~above
     masked = np.where(window, dog, np.inf)
     k = int(np.argmin(masked))
     v, u = np.unravel_index(k, masked.shape)
     strength = float(-masked.flat[k]) if np.isfinite(masked.flat[k]) else 0.0
-    nipple = np.array([u, v], dtype=float) if strength >= MIN_BLOB_CONTRAST else None
+    nipple = np.array([u, v], dtype=float) if strength >= config.min_blob_contrast else None
     offset = None
     if nipple is not None:
         offset = float(np.linalg.norm(nipple - apex) * rng / np.sqrt(intr.fx * intr.fy))
@@ -194,29 +174,29 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
 
 
 def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
-                            table_height: float = 0.0) -> Consistency | None:
+                            table_height: float = 0.0, config: ConsistencyConfig = _DEFAULT) -> Consistency | None:
     """Raise :class:`InconsistentFrame` for a texture-free image, an image/depth mismatch or swapped channels.
 
     Returns the measurement (None when the depth shows no dome: the phantom check refuses that).
     """
-    tex = texture_stats(rgb)
-    if tex.texture_free:
+    tex = texture_stats(rgb, config)
+    if tex.texture_free(config):
         raise InconsistentFrame(
-            f"the image is uniform or texture-free (grey std {tex.grey_std:.1f} < {MIN_GREY_STD} or "
-            f"{100 * tex.texture_fraction:.1f}% textured pixels < {100 * MIN_TEXTURE_FRACTION:.0f}%)")
-    c = consistency(rgb, depth, intr, extrinsics, table_height)
+            f"the image is uniform or texture-free (grey std {tex.grey_std:.1f} < {config.min_grey_std} or "
+            f"{100 * tex.texture_fraction:.1f}% textured pixels < {100 * config.min_texture_fraction:.0f}%)")
+    c = consistency(rgb, depth, intr, extrinsics, table_height, config)
     if c is None:
         return c
-    if c.consistent:
-        if c.red_blue < MIN_RED_BLUE:  # the right scene, the wrong channel order
+    if c.consistent(config):
+        if c.red_blue < config.min_red_blue:  # the right scene, the wrong channel order
             raise InconsistentFrame(
-                f"the phantom looks blue (red/blue {c.red_blue:.2f} < {MIN_RED_BLUE}): a bgr8 frame passed as "
+                f"the phantom looks blue (red/blue {c.red_blue:.2f} < {config.min_red_blue}): a bgr8 frame passed as "
                 "rgb8 (--encoding bgr8, or encoding='bgr8' in the API), or not the depth's scene")
         return c
     if c.nipple_pixel is not None:
         raise InconsistentFrame(
             f"image and depth disagree: the nipple seen in the image is {1000 * c.offset:.0f} mm from the top of "
-            f"the dome in the depth (at most {1000 * MAX_NIPPLE_OFFSET:.0f} mm)")
+            f"the dome in the depth (at most {1000 * config.max_nipple_offset:.0f} mm)")
     raise InconsistentFrame(
         f"image and depth disagree: the image shows no phantom where the depth has its dome (colour contrast "
-        f"{c.body_contrast:.2f} < {MIN_BODY_CONTRAST})")
+        f"{c.body_contrast:.2f} < {config.min_body_contrast})")

@@ -82,7 +82,8 @@ def perceive(frame: Frame, config: PlanningConfig) -> Perception:
             f" are corrected): recalibrate the camera")
     frame = replace(frame, extrinsics=cam.extrinsics)
     shape = check_phantom(frame.depth, frame.intrinsics, frame.extrinsics, config=config)
-    check_frame_consistency(frame.image, frame.depth, frame.intrinsics, frame.extrinsics)  # image vs depth
+    check_frame_consistency(frame.image, frame.depth, frame.intrinsics, frame.extrinsics,
+                            config=config.consistency)  # image vs depth
     scene = safety.scene_from_depth(frame.depth, frame.intrinsics, frame.extrinsics, replace(config.scene, level=False))
     nip = detect_nipple(frame.image, frame.depth, frame.intrinsics, frame.extrinsics)
     # the skin at the nipple is the detection's own height (the scene's raster cuts the bump's top)

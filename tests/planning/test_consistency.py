@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from deepmp_edge.core.camera import D435I, camera_extrinsics
+from deepmp_edge.planning.config import ConsistencyConfig
 from deepmp_edge.planning.consistency import (
-    MAX_NIPPLE_OFFSET,
     InconsistentFrame,
     check_frame_consistency,
     consistency,
@@ -31,7 +31,7 @@ def frames():
 def test_matching_frames_pass_and_the_nipple_lies_on_the_apex(frames):
     for _, rgb, depth in frames:
         c = check_frame_consistency(rgb, depth, D435I, camera_extrinsics())
-        assert c is not None and c.nipple_pixel is not None and c.offset <= 0.6 * MAX_NIPPLE_OFFSET, c
+        assert c is not None and c.nipple_pixel is not None and c.offset <= 0.6 * ConsistencyConfig().max_nipple_offset, c
 
 
 def test_the_image_of_one_scene_with_the_depth_of_another_is_refused(frames):
@@ -61,10 +61,10 @@ def test_the_image_of_one_scene_with_the_depth_of_another_is_refused(frames):
 def test_uniform_and_texture_free_images_are_refused(frames, make):
     _, rgb, depth = frames[0]
     img = make(rgb)
-    assert texture_stats(img).texture_free
+    assert texture_stats(img).texture_free()
     with pytest.raises(InconsistentFrame, match="texture-free"):
         check_frame_consistency(img, depth, D435I, camera_extrinsics())
-    assert not texture_stats(rgb).texture_free
+    assert not texture_stats(rgb).texture_free()
 
 
 def test_no_dome_in_the_depth_leaves_the_verdict_to_the_phantom_check(frames):
@@ -82,3 +82,21 @@ def test_a_bgr8_frame_passed_as_rgb8_is_refused_and_accepted_once_declared(frame
         with pytest.raises(InconsistentFrame, match="bgr8"):
             check_frame_consistency(bgr, depth, D435I, ext)
         assert check_frame_consistency(check_image(bgr, D435I, encoding="bgr8"), depth, D435I, ext).red_blue > 1.15
+
+
+def test_the_thresholds_are_the_configs(frames):
+    """Every refusing threshold is read from ConsistencyConfig (PlanningConfig.consistency, recorded in
+    every plan): the same matching frame is refused once its offset bound is tighter than its offset."""
+    from dataclasses import replace
+
+    from deepmp_edge.planning.config import PlanningConfig
+
+    _, rgb, depth = frames[0]
+    c = check_frame_consistency(rgb, depth, D435I, camera_extrinsics())
+    assert c is not None and c.nipple_pixel is not None
+    tight = replace(ConsistencyConfig(), max_nipple_offset=0.5 * c.offset)
+    with pytest.raises(InconsistentFrame, match="top of the dome"):
+        check_frame_consistency(rgb, depth, D435I, camera_extrinsics(), config=tight)
+    with pytest.raises(InconsistentFrame, match="texture-free"):
+        check_frame_consistency(rgb, depth, D435I, camera_extrinsics(), config=replace(ConsistencyConfig(), min_grey_std=1e3))
+    assert PlanningConfig().to_dict()["consistency"]["max_nipple_offset"] == ConsistencyConfig().max_nipple_offset
