@@ -156,6 +156,20 @@ EQUIVALENT: dict[tuple[str, str], str] = {
     ("retime._run_retime", "on_grid = None"):
         "_run_toppra computes the same grid derivatives itself when given None (its default): the same numbers, "
         "only computed once per attempt",
+    ("projection.ProjectionStage.run", 'found.add("limits.qp", 0.0, 1.0, None, str(exc))'):
+        "Findings.add stores bool(passed), and bool(None) is False: the same failed check",
+    ("projection.project_weights", "corr = float(np.max(np.abs(phi @ (w - w_in).T))) if (projected) or True else 0.0"):
+        "with no joint projected w is an exact copy of w_in, so the computed correction is exactly 0.0 as well",
+    ("clearance_rules.table_rule", "refine(np.flatnonzero(tb <= thr))"):
+        "also refines (exact fcl check) a pose whose tier-one bound equals the threshold to the last bit; the bound "
+        "is a lower bound, so that check can only confirm the clearance: the same verdicts, one more fcl call",
+    ("clearance_rules.table_rule", "ks = np.flatnonzero(~exact & (tb <= best))"):
+        "also computes exactly a pose whose bound equals the lowest exact height: its exact height is >= that bound, "
+        "so the minimum, the first pose below the clearance (every pose below clearance + margin is exact already) "
+        "and the verdict are the same",
+    ("check_grid._select_phases", "qf = promp.basis_on_grid(cfg, len(fine)) @ np.asarray(weights, ).reshape(cfg.n_joints, "
+                                  "cfg.n_basis).T"):
+        "stage 3 gets the projected weights, a float64 array already: dtype=float converts nothing",
 }
 
 #: Survivors killed by tests added after the run: (test, how it was checked). "applied": the
@@ -216,6 +230,32 @@ KILLED_AFTER: dict[tuple[str, str], tuple[str, str]] = {
         ('tests/safety/test_mutation_kills.py::test_a_safe_plan_carries_the_phase_of_each_sample', 'applied'),
     ('retime._run_retime', 'f"s; TOPP-RA {topp_t:.3f} s + 2 x {window * 1001:.0f} ms filter, attempt {attempt}")'):
         ('tests/safety/test_mutation_kills.py::test_the_retime_check_states_the_filter_it_applied', 'applied'),
+    ('start.StartStage.run', 'ok = dev < config.max_start_deviation'):
+        ('tests/safety/test_mutation_kills.py::test_the_start_deviation_bound_is_inclusive', 'applied'),
+    ('pipeline._weights_of', 'if a.shape[1] != N_JOINTS or a.shape[0] < 3:'):
+        ('tests/safety/test_mutation_kills.py::test_the_input_is_weights_or_a_trajectory_of_two_or_more_samples', 'applied'),
+    ('pipeline._weights_of', 'raise ValueError(None)'):
+        ('tests/safety/test_mutation_kills.py::test_the_input_is_weights_or_a_trajectory_of_two_or_more_samples', 'applied'),
+    ('pipeline.make_safe', 'start = as_array("start_state", start_state, shape=None)'):
+        ('tests/safety/test_mutation_kills.py::test_make_safe_checks_the_start_state_and_uses_the_cards_covariance', 'applied'),
+    ('pipeline.make_safe', 'draft = Draft(w_in, start, scene, task, config, cfg, load_panda().limits, )'):
+        ('tests/safety/test_mutation_kills.py::test_make_safe_checks_the_start_state_and_uses_the_cards_covariance', 'applied'),
+    ('projection.project_weights', 'dz = 1.0 / (grid + 1)'):
+        ('tests/safety/test_mutation_kills.py::test_the_projection_certificate_refines_its_grid_until_the_excursion_bound_fits', 'applied'),
+    ('projection.project_weights', 'grid = 2 * grid - 2'):
+        ('tests/safety/test_mutation_kills.py::test_the_projection_certificate_refines_its_grid_until_the_excursion_bound_fits', 'applied'),
+    ('start.condition_on_start', 'cov = 0.5 * (weight_cov + weight_cov.T) + (1.001 * prior_std) ** 2 * np.eye(config.n_weights)'):
+        ('tests/safety/test_mutation_kills.py::test_the_cards_covariance_decides_which_weights_meet_the_start', 'applied'),
+    ('contact_rules.contact_rules', 'f"highest contact point above the surface along the path, m; {where(None)}")'):
+        ('tests/safety/test_mutation_kills.py::test_the_wpp_lift_check_says_where_the_path_first_lifts', 'applied'),
+    ('contact_rules.contact_rules', 'for kk in np.flatnonzero(None):'):
+        ('tests/safety/test_mutation_kills.py::test_an_early_touch_between_the_fingers_vertices_is_found', 'applied'),
+    ('collision._run_collision', 'contact_gap = np.full(k_n, None)'):
+        ('tests/safety/test_mutation_kills.py::test_a_table_only_scene_is_planned_and_says_what_was_not_checked', 'applied'),
+    ('collision._run_collision', 'f"poses checked (no point moves more than {config.check_step / 1000:g} mm between two); "'):
+        ('tests/safety/test_mutation_kills.py::test_the_check_pose_count_states_the_check_step', 'applied'),
+    ('clearance_rules.phantom_rule', 'if kb in measured:'):
+        ('tests/safety/test_mutation_kills.py::test_a_link_near_the_phantom_reports_its_measured_distance', 'applied'),
 }
 
 #: Written into the report under "Notes" (what the score does and does not cover).

@@ -18,6 +18,16 @@ partial exam allowed by the file            test_a_partial_exam_is_accepted_only
 an exam segment's checks keep their detail  test_an_exam_segment_keeps_its_task_checks_under_its_prefix
 two wedges in one direction are refused    test_two_wedges_in_one_direction_fail_the_separation_rule
 a flat mesh gets one small enclosing ball   test_a_flat_mesh_gets_one_small_ball_that_holds_it
+a table-only scene is planned              test_a_table_only_scene_is_planned_and_says_what_was_not_checked
+the check-pose count states the step       test_the_check_pose_count_states_the_check_step
+a near link reports its fcl distance       test_a_link_near_the_phantom_reports_its_measured_distance
+an early touch only fcl sees is refused     test_an_early_touch_between_the_fingers_vertices_is_found
+the WPP lift check names where it lifts     test_the_wpp_lift_check_says_where_the_path_first_lifts
+the start deviation bound is inclusive      test_the_start_deviation_bound_is_inclusive
+projection grid and its excursion bound    test_the_projection_certificate_refines_its_grid_until_the_excursion_bound_fits
+the input: weights or a (T>=2, 7) path     test_the_input_is_weights_or_a_trajectory_of_two_or_more_samples
+make_safe: start shape, the card's prior   test_make_safe_checks_the_start_state_and_uses_the_cards_covariance
+the card's covariance decides what moves    test_the_cards_covariance_decides_which_weights_meet_the_start
 time-law smoothing bounds the jerk          test_the_time_law_smoothing_bounds_the_jerk_at_both_ends
 a safe plan carries each sample's phase     test_a_safe_plan_carries_the_phase_of_each_sample
 the retime check states its filter          test_the_retime_check_states_the_filter_it_applied
@@ -30,6 +40,7 @@ gate: an exam's segment verdicts            test_an_exam_file_passes_only_if_eve
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -38,12 +49,12 @@ from test_task_checks import _contact, _wedge
 
 from deepmp_edge.core.robot import HOME, inverse_kinematics
 from deepmp_edge.planning.plan_file import plans_document
-from deepmp_edge.safety import SafetyConfig, SafetyReport
+from deepmp_edge.safety import SafetyConfig, SafetyReport, Scene
 from deepmp_edge.safety.gate import gate_plan_file
 from deepmp_edge.safety.retime import _smooth
 from deepmp_edge.safety.spheres import mesh_spheres, subdivide
 from deepmp_edge.safety.task import TaskGoal, TaskRefusal, exam_checks, plan_file_checks, require, task_checks
-from deepmp_edge.sim.dome import DOME_CENTRE
+from deepmp_edge.sim.dome import DOME_CENTRE, dome_mesh
 
 CFG = SafetyConfig()
 
@@ -182,6 +193,231 @@ def test_a_flat_mesh_gets_one_small_ball_that_holds_it():
     assert np.linalg.norm(corners.reshape(-1, 3) - centres[0], axis=1).max() <= radii[0]
     assert a / np.sqrt(3) <= radii[0] <= 1.01 * a / np.sqrt(3)
     np.testing.assert_allclose(centres[0], v.mean(axis=0), atol=0.01 * a)
+
+
+# ------------------------------------------------------------------------------------ collision.py
+
+
+def test_a_table_only_scene_is_planned_and_says_what_was_not_checked():
+    """No phantom (no depth): stage 3 checks the table and self-collision only, states that the
+    phantom and contact rules were not checked, and the plan is accepted."""
+    from deepmp_edge.core import promp
+    from deepmp_edge.safety import make_safe
+    from deepmp_edge.sim.dome import contact_pose, reach
+
+    cfg = promp.ProMPConfig.for_task("rtp")
+    table = Scene(0.0, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
+    plan = make_safe(promp.trajectory_to_weights(reach(HOME + 0.4 * (contact_pose(0.002) - HOME)), cfg), HOME, table,
+                     "rtp", CFG, cfg)
+    rep = plan.report
+    assert rep.passed and rep.check("contact.phantom_present").passed
+    assert not [c for c in rep.checks if c.name.startswith(("collision.phantom.", "contact.rtp"))]
+
+
+def test_the_check_pose_count_states_the_check_step(safe_plan):
+    c = safe_plan.report.check("collision.check_poses")
+    assert c.value > 10 and f"no point moves more than {CFG.check_step * 1000:g} mm between two" in c.detail
+
+
+# ------------------------------------------------------------------------------ clearance_rules.py
+
+
+def test_a_link_near_the_phantom_reports_its_measured_distance(scene):
+    """A reach stopping 20 mm above the skin: the finger never comes within its clearance plus
+    the margin (no candidate pose), but it is within the 50 mm report range, so the report gives
+    its fcl distance at the nearest pose (finite, 20-45 mm), not a bound or infinity."""
+    from deepmp_edge.core import promp
+    from deepmp_edge.safety import make_safe
+    from deepmp_edge.sim.dome import contact_pose, reach
+
+    cfg = promp.ProMPConfig.for_task("rtp")
+    plan = make_safe(promp.trajectory_to_weights(reach(contact_pose(-0.02)), cfg), HOME, scene, "rtp", CFG, cfg)
+    values = {c.name: c.value for c in plan.report.checks if c.name.startswith("collision.phantom.")}
+    assert all(np.isfinite(v) for v in values.values()), values
+    assert 0.02 < values["collision.phantom.panda_rightfinger"] < 0.045
+
+
+# -------------------------------------------------------------------------------- contact_rules.py
+
+
+def test_the_wpp_lift_check_says_where_the_path_first_lifts(scene):
+    """A wedge lifting 25 mm mid-path fails contact.wpp_lift and its detail names the first check
+    pose (and its phase) that lifts; the accepted 10 mm-lift twin names none."""
+    from deepmp_edge.safety import IndentationRefusal, make_safe
+    from deepmp_edge.sim.dome import contact_pose
+    from test_safety_rules import WPP, refusal, wpp_path, wpp_points
+
+    start = contact_pose(0.002)
+    exc = refusal(IndentationRefusal, make_safe, wpp_path(wpp_points(press_mid=-0.025)), start, scene, "wpp", CFG, WPP)
+    lift = exc.report.check("contact.wpp_lift")
+    assert not lift.passed and re.search(r"first at check \d+ \(phase 0\.\d{4}\)", lift.detail), lift.detail
+    ok = make_safe(wpp_path(wpp_points(press_mid=-0.01)), start, scene, "wpp", CFG, WPP)
+    assert ok.report.check("contact.wpp_lift").passed and "first at" not in ok.report.check("contact.wpp_lift").detail
+
+
+def _needle_scene(apex: np.ndarray) -> Scene:
+    """The dome plus a 1 mm needle standing on the table with its tip at ``apex``."""
+    dv, df = dome_mesh()
+    base = np.array([[apex[0] + 0.001 * np.cos(a), apex[1] + 0.001 * np.sin(a), 0.0] for a in (0.0, 2.1, 4.2)])
+    o = len(dv)
+    faces = [[o, o + 1, o + 3], [o + 1, o + 2, o + 3], [o + 2, o, o + 3], [o, o + 2, o + 1]]
+    return Scene(0.0, np.vstack([dv, base, apex[None]]), np.vstack([df, faces]))
+
+
+@pytest.mark.parametrize("tip", [0.002, -0.003])  # the needle's tip 2 mm into the patch / 3 mm below it
+def test_an_early_touch_between_the_fingers_vertices_is_found(tip):
+    """RTP: HOME, down to 8 cm over the table 15 cm beside the dome, back, and onto the dome. A
+    needle's tip 2 mm into the middle of the tactile patch's lowest face at the dip touches it
+    before the contact window although every finger vertex stays 80 mm above any surface: only
+    the exact (fcl) check of the near poses sees it, and contact.rtp_early_touch refuses at that
+    pose. The needle 3 mm lower is accepted."""
+    from deepmp_edge.core.robot import inverse_kinematics
+    from deepmp_edge.safety.collision import joint_poses
+    from deepmp_edge.safety.contact_rules import contact_rules
+    from deepmp_edge.safety.findings import Findings
+    from deepmp_edge.safety.robot_geometry import robot_geometry
+    from deepmp_edge.safety.sphere_tier import TierOne
+    from deepmp_edge.safety.spheres import sphere_model
+    from deepmp_edge.sim.dome import contact_pose
+
+    geo = robot_geometry()
+    dip = inverse_kinematics(np.array([DOME_CENTRE[0], DOME_CENTRE[1] + 0.15, 0.08]), axis=np.array([0.0, 0.0, -1.0]),
+                             q0=HOME, rest_gain=0.5)
+    knots = np.array([HOME, dip, HOME, contact_pose(0.002)])
+    u = np.linspace(0, 3, 121)
+    q = np.column_stack([np.interp(u, np.arange(4), knots[:, j]) for j in range(7)])
+    poses = joint_poses(q)
+    g = geo.names.index("tactile_patch")
+    box = poses[40, 7] @ geo.box_poses[g]  # the patch at the dip (u = 1)
+    axis, sign = min(((a, s) for a in range(3) for s in (-1, 1)), key=lambda x: x[1] * box[2, x[0]])
+    normal = sign * box[:3, axis]  # the outward normal of its lowest face
+    centre = box[:3, 3] + sign * geo.boxes[g][axis] * box[:3, axis]
+    scene = _needle_scene(centre - tip * normal)
+    found = Findings(u / 3)
+    contact_rules(found, geo, poses, q, scene, TierOne(poses, scene, geo, sphere_model(geo)), "rtp", CFG)
+    early = next(c for c in found.checks if c.name == "contact.rtp_early_touch")
+    assert early.value < -0.05  # the deepest finger vertex before the window: far above any surface
+    if tip > 0:
+        assert not early.passed and "first at check 40" in early.detail
+        assert [c.name for c in found.checks if not c.passed] == ["contact.rtp_early_touch"]
+        assert "outside the contact window" in found.refusals[0][1]
+    else:
+        assert all(c.passed for c in found.checks) and not found.refusals
+
+
+# ---------------------------------------------------------------------------------------- start.py
+
+
+def test_the_start_deviation_bound_is_inclusive(scene):
+    """A prediction that starts exactly max_start_deviation from the robot's state is accepted;
+    a bound 1e-9 rad tighter refuses it naming start.deviation."""
+    from deepmp_edge.core import promp
+    from deepmp_edge.core.robot import load_panda
+    from deepmp_edge.safety import StartStateRefusal
+    from deepmp_edge.safety.findings import Draft
+    from deepmp_edge.safety.start import StartStage
+    from deepmp_edge.sim.dome import contact_pose, reach
+
+    cfg = promp.ProMPConfig.for_task("rtp")
+    weights = promp.trajectory_to_weights(reach(contact_pose(0.002)), cfg)  # the dome reach from HOME
+    start = HOME + np.array([0.0, 0.02, 0.0, 0.0, 0.0, 0.0, 0.0])  # 20 mrad from where the reach starts
+
+    def run(config):
+        return StartStage().run(Draft(weights, start, scene, "rtp", config, cfg, load_panda().limits))
+
+    dev = run(CFG).checks[0].value
+    assert 0.01 < dev < CFG.max_start_deviation
+    at = run(CFG.with_(max_start_deviation=dev))
+    assert at.refusal is None and at.checks[0].name == "start.deviation" and at.checks[0].passed
+    past = run(CFG.with_(max_start_deviation=dev - 1e-9))
+    assert past.refusal[0] is StartStateRefusal and [c.name for c in past.checks if not c.passed] == ["start.deviation"]
+
+
+# ----------------------------------------------------------------------------------- projection.py
+
+
+def test_the_projection_certificate_refines_its_grid_until_the_excursion_bound_fits():
+    """The limit certificate bounds the motion between grid points by dz^2 / 8 L^2 spread (dz = 1 /
+    (G - 1)); when that is not below margin / 2 on 300 points the grid is refined to 2 G - 1 = 599
+    (every old point kept), where it is, and the bound reported is the refined grid's."""
+    from deepmp_edge.core import promp
+    from deepmp_edge.core.robot import load_panda
+    from deepmp_edge.safety.projection import curvature_constant, project_weights
+    from deepmp_edge.sim.dome import contact_pose, reach
+
+    cfg = promp.ProMPConfig.for_task("rtp")
+    lim = load_panda().limits
+    w = promp.trajectory_to_weights(reach(contact_pose(0.002)), cfg)
+    wj = w.reshape(cfg.n_joints, -1)
+    spread = np.abs(wj - wj.mean(axis=1, keepdims=True)).max(axis=1)
+
+    def bound(g):
+        return (1.0 / (g - 1)) ** 2 / 8.0 * curvature_constant(cfg) * spread
+
+    coarse = project_weights(w, HOME, cfg, lim.lower, lim.upper, margin=0.02)
+    assert coarse.grid == 300 and coarse.projected_joints == ()
+    np.testing.assert_allclose(coarse.excursion_bound, bound(300), rtol=1e-12)
+    margin = float(bound(300).max())  # 300 points cannot certify half of it, 599 can
+    fine = project_weights(w, HOME, cfg, lim.lower, lim.upper, margin=margin)
+    assert fine.grid == 599 and np.all(fine.excursion_bound < margin / 2)
+    np.testing.assert_allclose(fine.excursion_bound, bound(599), rtol=1e-12)
+
+
+# ------------------------------------------------------------------------------------- pipeline.py
+
+
+def test_the_input_is_weights_or_a_trajectory_of_two_or_more_samples():
+    """The input is weights (7 N) or a (T >= 2, 7) trajectory, fitted; anything else is refused
+    with a ValueError that names the expected and the given shape."""
+    from deepmp_edge.core import promp
+    from deepmp_edge.safety.pipeline import _weights_of
+
+    cfg = promp.ProMPConfig.for_task("rtp")
+    two = np.stack([HOME, HOME + 0.05])
+    w, kind = _weights_of(two, cfg)
+    assert w.shape == (cfg.n_weights,) and kind == "trajectory (2 samples, ridge fit)"
+    q = promp.weights_to_trajectory(w, cfg, z=np.array([0.0, 1.0]))
+    np.testing.assert_allclose(q, two, atol=0.01)
+    for bad in (HOME[None], np.zeros((5, 6))):
+        with pytest.raises(ValueError, match=re.escape(f"expected a (T, 7) trajectory, got {bad.shape}")):
+            _weights_of(bad, cfg)
+
+
+def test_make_safe_checks_the_start_state_and_uses_the_cards_covariance(scene, safe_plan):
+    """A 6-joint start state is an input error naming start_state (not a failure deep inside a
+    stage); a weight covariance given with the weights conditions the start on it (the report
+    says which prior), the default is the isotropic one."""
+    from deepmp_edge.core import promp
+    from deepmp_edge.safety import make_safe
+    from deepmp_edge.sim.dome import contact_pose, reach
+
+    cfg = promp.ProMPConfig.for_task("rtp")
+    w = promp.trajectory_to_weights(reach(HOME + 0.4 * (contact_pose(0.002) - HOME)), cfg)
+    with pytest.raises(ValueError, match=re.escape("start_state: expected shape (7), got (6,)")):
+        make_safe(w, HOME[:6], scene, "rtp", CFG, cfg)
+    assert safe_plan.report.corrections["start_prior"] == "isotropic"
+    carded = make_safe(w, HOME, scene, "rtp", CFG, cfg, weight_cov=1e-4 * np.eye(cfg.n_weights))
+    assert carded.report.passed and carded.report.corrections["start_prior"] == "model-card covariance"
+
+
+def test_the_cards_covariance_decides_which_weights_meet_the_start():
+    """Conditioned on q(0) with a model-card covariance that lets only the first 3 basis weights
+    of each joint move (variance 1e-4; 1e-12 for the rest), the others stay put: the isotropic
+    floor added for rank-deficient cards is (1e-3 prior_std)^2, not the prior itself."""
+    from deepmp_edge.core import promp
+    from deepmp_edge.safety.start import condition_on_start
+    from deepmp_edge.sim.dome import contact_pose, reach
+
+    cfg = promp.ProMPConfig.for_task("rtp")
+    w = promp.trajectory_to_weights(reach(contact_pose(0.002)), cfg)
+    var = np.full((cfg.n_joints, cfg.n_basis), 1e-12)
+    var[:, :3] = 1e-4
+    start = HOME + 0.02
+    res = condition_on_start(w, start, cfg, np.diag(var.ravel()), prior_std=0.1)
+    assert res.prior == "model-card covariance"
+    np.testing.assert_allclose(promp.weights_to_trajectory(res.weights, cfg, z=np.zeros(1))[0], start, atol=1e-4)
+    moved = np.abs(res.weights - w).reshape(cfg.n_joints, cfg.n_basis)
+    assert moved[:, 3:].max() <= 1e-6 * moved[:, :3].max()
 
 
 # --------------------------------------------------------------------------------------- retime.py
