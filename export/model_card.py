@@ -178,7 +178,7 @@ def render_model_card(manifest: dict) -> str:
             "frozen autoencoder (`--split-seed`, recorded as `split_seed`); the committed one is the seed with the lowest "
             "validation RMSE (never chosen by test). Test AveED of each seed on the same held-out split, mean ± sd "
             "over the seeds:", "",
-            "| model | seeds | committed seed | best val RMSE per seed (rad) | test AveED per seed (mm) | test AveED mean ± sd | epochs run per seed (stopped) |",
+            "| model | seeds | committed seed | best val loss per seed (joint RMSE in rad; task-space loss in its units) | test AveED per seed (mm) | test AveED mean ± sd | epochs run per seed (stopped) |",
             "|---|---|---|---|---|---|---|",
         ]
         for mid, runs in sweeps.items():
