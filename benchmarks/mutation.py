@@ -170,6 +170,8 @@ EQUIVALENT: dict[tuple[str, str], str] = {
     ("check_grid._select_phases", "qf = promp.basis_on_grid(cfg, len(fine)) @ np.asarray(weights, ).reshape(cfg.n_joints, "
                                   "cfg.n_basis).T"):
         "stage 3 gets the projected weights, a float64 array already: dtype=float converts nothing",
+    ("gate.gate_plan_file", 'scene = Scene(0.0, np.zeros((0, 4)), np.zeros((0, 3), dtype=np.int64), source="table only")'):
+        "Scene reshapes its vertices to (-1, 3), and an empty (0, 4) array becomes the same empty (0, 3) one",
 }
 
 #: Survivors killed by tests added after the run: (test, how it was checked). "applied": the
@@ -256,10 +258,56 @@ KILLED_AFTER: dict[tuple[str, str], tuple[str, str]] = {
         ('tests/safety/test_mutation_kills.py::test_the_check_pose_count_states_the_check_step', 'applied'),
     ('clearance_rules.phantom_rule', 'if kb in measured:'):
         ('tests/safety/test_mutation_kills.py::test_a_link_near_the_phantom_reports_its_measured_distance', 'applied'),
+    ('check_grid._select_phases', 'near = np.minimum(gap[:+1], gap[1:]) < config.approach_distance'):
+        ('tests/safety/test_mutation_kills.py::test_the_check_poses_do_not_depend_on_the_direction_of_travel', 'applied'),
+    ('gate.gate_plan_file', 'check("gate.recorded_verdict", float(sum(v is not True for v in verdicts)), 1.0, all(v is True for v in verdicts),'):
+        ('tests/safety/test_mutation_kills.py::test_an_exam_file_passes_only_if_every_segment_was_accepted', 'applied'),
+    ('gate.gate_plan_file', 'check(f"gate.{name}", value, limit, ok, )'):
+        ('tests/safety/test_mutation_kills.py::test_the_gate_report_records_the_judging_config (every check has a detail)', 'applied'),
+    ('sphere_tier.TierOne.phantom_spheres', 'return np.full(None, np.inf)'):
+        ('tests/safety/test_mutation_kills.py::test_tier_one_puts_a_missing_phantom_infinitely_far', 'applied'),
+    ('sphere_tier.HeightBound.max_over', 'lb = _LOG2[b1 - b0 + 1] if ny < len(_LOG2) else np.floor(None).astype(np.int64)'):
+        ('tests/safety/test_mutation_kills.py::test_the_height_bound_of_a_grid_wider_than_its_lookup_table', 'applied'),
+    ('sphere_tier.TierOne.phantom_ball', 'return np.full(np.inf)'):
+        ('tests/safety/test_mutation_kills.py::test_tier_one_puts_a_missing_phantom_infinitely_far', 'applied'),
+    ('sphere_tier.TierOne.spheres', 's = slice(self.model.starts[g] + self.model.counts[g])'):
+        ('tests/safety/test_mutation_kills.py::test_tier_one_poses_each_geometrys_own_spheres', 'applied'),
 }
 
 #: Written into the report under "Notes" (what the score does and does not cover).
 NOTES = """\
+- **Issue 16's two mutations**, each applied alone by hand to a private copy of the staged tree at
+  the run's commit (never to the shared tree): the verification jerk check made unable to fail
+  (`r <= 1.0 + FD_SLACK or name == "jerk"` in `verify._run_verify`) is killed by
+  `tests/safety/test_safety_rules.py::test_verify_jerk_ratio`; the "vertex of a non-finger link
+  below the phantom surface" test made unable to fire (`... .max(axis=1) > np.inf`, now in
+  `clearance_rules.phantom_rule`) is killed by `tests/safety/test_safety_rules.py::test_link_inside_the_phantom`.
+  Both tests run in `make test`.
+- **Design, sized by the pilot** (`benchmarks/results/mutation-pilot.txt`, gate.py + task.py, 60
+  mutants at load 9: killed 7.7 s, survived 40 s, 15 s per mutant overall): 300 mutants with 2
+  workers is ~40 min of mutants plus staging, mutmut's stats and clean runs and the timeout re-runs.
+  The pilot's 14 survivors were handled before the run (13 killed by
+  `tests/safety/test_mutation_kills.py`, committed before the run, 1 equivalent). The census of
+  the rule functions was not run: they hold 3,036 of the 6,270 mutants (~6 h); instead the
+  sample's mutants in them are scored apart.
+- **Estimates:** each file is a stratum (10 mutants + a share of the rest proportional to its
+  size, seeded); per file a 95 % Wilson interval on killed / (sampled - equivalent); over
+  `safety/` the stratified estimate (files weighted by their mutant counts) with a Wilson interval
+  at the effective sample size p (1 - p) / Var; no finite-population correction (conservative).
+  "Now" counts the survivors killed by tests written after the run, each checked by applying the
+  mutant by hand to a private copy of the stage (red there, green unmutated).
+- **Tests:** every safety test file, less the two 15-20 s property tests (`DESELECT`), which
+  every surviving mutant of a function they touch would pay for again; they run under `--fuzz`
+  (below). A mutant only they would kill counts as survived (the score is a lower bound).
+- **A fork artifact:** mutmut forks each mutant's test run from the process that ran its stats
+  run, so a result cached there (`functools.lru_cache`: the sphere model, the fcl robot, ...) is
+  inherited and a mutant inside the cached computation never runs. Such survivors were applied by
+  hand and run in a fresh process (listed as killed by the existing tests, with that reason).
+- **Timeouts are not kills:** mutmut's budget is (the tests' stats-run time + 1 s) x 5 x 2 CPU
+  seconds; every timeout and every SIGKILL ("segfault" -9) was re-run with a 6x budget. A mutant
+  whose test process died of SIGSEGV (-11, e.g. None handed to fcl) is counted killed.
+- **String mutations are not generated** (messages, details); arithmetic inside f-strings is,
+  and those survivors were killed by tests that read the detail a user sees.
 """
 
 
@@ -419,10 +467,16 @@ def run_mutmut(stage_dir: Path, names: list[str], jobs: int, nice: int, log_name
     return time.time() - t0
 
 
+#: A mutant whose tests died with SIGSEGV (exit -11, e.g. None handed to fcl) is killed: the test
+#: run fails. mutmut files it as "segfault" together with SIGKILL (-9), which is what its
+#: timeout sends and is not a kill.
+SIGSEGV = -11
+
+
 def status_of(code) -> str:
     from mutmut.stats import status_by_exit_code
 
-    return status_by_exit_code[code]
+    return "killed" if code == SIGSEGV else status_by_exit_code[code]
 
 
 def wilson(k: float, n: float, z: float = 1.96) -> tuple[float, float]:
@@ -456,7 +510,12 @@ def _mutated_line(diff: str) -> str:
 
 
 def diff_of(stage_dir: Path, name: str) -> str:
-    return sh([mutmut_bin(), "show", name], stage_dir, check=False).stdout
+    for _ in range(3):  # `mutmut show` fails while a running mutmut rewrites the file's .meta
+        out = sh([mutmut_bin(), "show", name], stage_dir, check=False).stdout
+        if out.strip():
+            return out
+        time.sleep(1)
+    return out
 
 
 def fate(name: str, diff: str) -> tuple[str, str]:
@@ -584,9 +643,14 @@ def _pct(x: float) -> str:
 
 def write(stage_dir: Path, rec: dict, fuzz: list) -> None:
     allm = metas(stage_dir)
-    sample, census = set(rec["sample"]), set(rec["census"])
-    ran = {n: allm[n] for n in sample | census if n in allm}
-    status = {n: status_of(m["exit"]) for n, m in ran.items()}
+    chosen = set(rec["sample"]) | set(rec["census"])
+    everything = {n: status_of(allm[n]["exit"]) for n in chosen if n in allm}
+    not_run = {n for n, st in everything.items() if st == "not checked"}
+    undecided = {n for n, st in everything.items() if st in ("timeout", "segfault", "suspicious")}
+    sample = set(rec["sample"]) - not_run - undecided  # the scored mutants
+    census = set(rec["census"]) - not_run - undecided
+    ran = {n: allm[n] for n in sample | census}
+    status = {n: everything[n] for n in ran}
     survivors = sorted(n for n, s in status.items() if s != "killed")
     diffs = {n: diff_of(stage_dir, n) for n in survivors}
     fates = {n: fate(n, diffs[n]) for n in survivors}
@@ -613,12 +677,15 @@ def write(stage_dir: Path, rec: dict, fuzz: list) -> None:
         f"{', '.join(rec['disable']) or 'none'}. **Tests:** {', '.join(f'`{t}`' for t in rec['tests'])}, each "
         f"mutant running the ones that executed its function (fastest first, stop at the first failure), less "
         f"{', '.join(f'`{t}`' for t in rec['deselect'])} (long property tests, run by `--fuzz` below).", "",
-        f"**Design:** a stratified random sample (seed {rec['seed']}) of {len(sample)} mutants, every file a stratum "
-        f"with a share proportional to its mutant count (at least {rec['min_per_file']}), estimating the score per file "
+        f"**Design:** a stratified random sample (seed {rec['seed']}) of {len(rec['sample'])} mutants, every file a "
+        f"stratum ({rec['min_per_file']} mutants + a share of the rest proportional to its mutant count), estimating the score per file "
         f"and over `safety/`; plus the census of the rule functions ({len(census)} mutants: "
         f"{', '.join(f'`{c}`' for c in rec['census_globs']) or 'none'}), scored exactly. Sized by the pilot in "
         "`benchmarks/results/mutation-pilot.txt`. Score = killed / (mutants - equivalent); timeouts are not kills.", "",
-        "Outcomes of the run: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ".", "",
+        "Outcomes of the run: " + ", ".join(f"{k} {v}" for k, v in sorted(Counter(everything.values()).items()))
+        + f". Scored: {len(sample)} of the {len(rec['sample'])} sampled mutants; not scored: {len(not_run)} not run "
+        f"(the run was stopped: {rec.get('stopped', 'it was not')}) and {len(undecided)} undecided (out of time again "
+        "after the re-run), each listed per file below.", "",
     ]
     for label, use_after in (("at the recorded run", False), ("with the tests added after the run", True)):
         strata = {}
@@ -639,16 +706,19 @@ def write(stage_dir: Path, rec: dict, fuzz: list) -> None:
                   f"{', '.join(f'`{g}`' for g in RULE_FUNCTIONS)}): {k} killed, {e} equivalent, {la} killed by tests "
                   f"added after the run, {op} open: {_pct(k / (r - e))} [{_pct(lo)}, {_pct(hi)}] at the run, "
                   f"**{_pct((k + la) / (r - e))}** [{_pct(lo2)}, {_pct(hi2)}] now (pooled Wilson intervals).", ""]
-    lines += ["| file | mutants | sampled | killed | equivalent | killed after | open | score at the run [95 % CI] | "
-              "score now [95 % CI] |", "|---|---:|---:|---:|---:|---:|---:|---|---|"]
+    lines += ["| file | mutants | sampled | not run | undecided | scored | killed | equivalent | killed after | open | "
+              "score at the run [95 % CI] | score now [95 % CI] |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
     for f in rec["files"]:
         ns = [n for n in sample if _file_of(n) == f]
+        n_s = sum(_file_of(n) == f for n in rec["sample"])
+        n_nr, n_ud = sum(_file_of(n) == f for n in not_run), sum(_file_of(n) == f for n in undecided)
         r, k, e, la, op = tally(ns)
         cells = []
         for kk in (k, k + la):
             lo, hi = wilson(kk, r - e)
             cells.append(f"{_pct(kk / (r - e))} [{_pct(lo)}, {_pct(hi)}]" if r > e else "-")
-        lines.append(f"| {f} | {pop.get(f, 0)} | {r} | {k} | {e} | {la} | {op} | {cells[0]} | {cells[1]} |")
+        lines.append(f"| {f} | {pop.get(f, 0)} | {n_s} | {n_nr} | {n_ud} | {r} | {k} | {e} | {la} | {op} | {cells[0]} | "
+                     f"{cells[1]} |")
     if census:
         lines += ["", "## Census of the rule functions (every mutant)", "",
                   "| function | mutants | killed | equivalent | killed after | open | score at the run | score now |",
@@ -668,13 +738,17 @@ def write(stage_dir: Path, rec: dict, fuzz: list) -> None:
     for n in survivors:
         where = " + ".join(x for x, s in (("sample", sample), ("census", census)) if n in s)
         lines += [f"### `{n}` ({status[n]}; {where})", "", fates[n][1], "", "```diff", diffs[n].strip(), "```", ""]
+    for title, group in (("Undecided (out of time after the re-run; not scored)", undecided),
+                         ("Not run (the run was stopped; not scored)", not_run)):
+        if group:
+            lines += [f"## {title}", "", ", ".join(f"`{n[len(PKG):]}`" for n in sorted(group)), ""]
     if fuzz:
         lines += ["## Property-based fuzz (hypothesis)", "", "| test | cases | note |", "|---|---|---|"]
         lines += [f"| `{a}` | {b} | {c} |" for a, b, c in fuzz]
         lines.append("")
     RESULT.write_text("\n".join(lines) + "\n")
     SAMPLE_LIST.write_text(f"# the mutants of the run of {rec['started']} (commit {rec['commit']}, seed {rec['seed']}): "
-                           "name, outcome\n" + "".join(f"{n} {status[n]}\n" for n in sorted(ran)))
+                           "name, outcome\n" + "".join(f"{n} {everything[n]}\n" for n in sorted(everything)))
 
 
 def main(argv: list[str] | None = None) -> None:

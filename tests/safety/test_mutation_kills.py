@@ -18,8 +18,12 @@ partial exam allowed by the file            test_a_partial_exam_is_accepted_only
 an exam segment's checks keep their detail  test_an_exam_segment_keeps_its_task_checks_under_its_prefix
 two wedges in one direction are refused    test_two_wedges_in_one_direction_fail_the_separation_rule
 a flat mesh gets one small enclosing ball   test_a_flat_mesh_gets_one_small_ball_that_holds_it
+height bound on a > 4096-cell grid         test_the_height_bound_of_a_grid_wider_than_its_lookup_table
+tier one poses each geometry's spheres     test_tier_one_poses_each_geometrys_own_spheres
+tier one without a phantom: +inf           test_tier_one_puts_a_missing_phantom_infinitely_far
 a table-only scene is planned              test_a_table_only_scene_is_planned_and_says_what_was_not_checked
 the check-pose count states the step       test_the_check_pose_count_states_the_check_step
+check poses mirror with the direction      test_the_check_poses_do_not_depend_on_the_direction_of_travel
 a near link reports its fcl distance       test_a_link_near_the_phantom_reports_its_measured_distance
 an early touch only fcl sees is refused     test_an_early_touch_between_the_fingers_vertices_is_found
 the WPP lift check names where it lifts     test_the_wpp_lift_check_says_where_the_path_first_lifts
@@ -195,6 +199,67 @@ def test_a_flat_mesh_gets_one_small_ball_that_holds_it():
     np.testing.assert_allclose(centres[0], v.mean(axis=0), atol=0.01 * a)
 
 
+def test_the_height_bound_of_a_grid_wider_than_its_lookup_table():
+    """The phantom height bound over a rectangle of raster cells (a 2-D sparse table) on a grid of
+    more than 4096 cells along an axis (a 30 m ramp at a 7 mm raster, 1 cell wide), where the
+    block sizes are computed instead of looked up: the same maximum as a brute-force scan."""
+    from deepmp_edge.safety.sphere_tier import height_bound
+
+    y = np.linspace(0.0, 30.0, 301)
+    v = np.concatenate([np.column_stack([np.zeros_like(y), y, 0.01 * y]),
+                        np.column_stack([np.full_like(y, 1e-3), y, 0.01 * y])])
+    n = len(y)
+    f = np.concatenate([[[i, i + 1, n + i] for i in range(n - 1)], [[i + 1, n + i + 1, n + i] for i in range(n - 1)]])
+    hb = height_bound(Scene(-1.0, v, f), res=0.007)
+    assert hb.shape[1] > 4096
+    base = hb.table[0][0]
+    rng = np.random.default_rng(0)
+    ya = rng.uniform(0.0, 29.0, 20)
+    lo = np.column_stack([np.zeros(20), ya])
+    hi = np.column_stack([np.full(20, 1e-3), ya + rng.uniform(0.0, 1.0, 20)])
+    out = hb.max_over(lo, hi)
+    i0 = np.floor((lo - hb.origin) / hb.res).astype(int)
+    i1 = np.floor((hi - hb.origin) / hb.res).astype(int)
+    brute = [base[a0:a1 + 1, b0:b1 + 1].max() for (a0, b0), (a1, b1) in zip(i0, i1)]
+    np.testing.assert_array_equal(out, brute)
+    assert np.all(out >= 0.01 * hi[:, 1] - 1e-12)  # bounds the ramp's height over each box
+
+
+def test_tier_one_poses_each_geometrys_own_spheres():
+    """TierOne.spheres(g, ks): geometry g's n_g spheres (no other geometry's), posed by its joint."""
+    from deepmp_edge.safety.collision import joint_poses
+    from deepmp_edge.safety.robot_geometry import robot_geometry
+    from deepmp_edge.safety.sphere_tier import TierOne
+    from deepmp_edge.safety.spheres import sphere_model
+
+    geo, model = robot_geometry(), sphere_model()
+    poses = joint_poses(np.stack([HOME, HOME + 0.1]))
+    tier = TierOne(poses, Scene(0.0, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)), geo, model)
+    for g in (0, 5, len(geo.names) - 1):
+        s = slice(model.starts[g], model.starts[g] + model.counts[g])
+        c, r = tier.spheres(g, np.array([1]))
+        assert c.shape == (1, model.counts[g], 3) and np.array_equal(r, model.radii[s])
+        pose = poses[1, geo.joints[g]]
+        np.testing.assert_allclose(c[0], model.centres[s] @ pose[:3, :3].T + pose[:3, 3], atol=1e-12)
+
+
+def test_tier_one_puts_a_missing_phantom_infinitely_far():
+    """Without a phantom (table-only scene) tier one's phantom bounds are +inf for every
+    geometry, at every pose and from the spheres at any subset of poses."""
+    from deepmp_edge.safety.collision import joint_poses
+    from deepmp_edge.safety.robot_geometry import robot_geometry
+    from deepmp_edge.safety.sphere_tier import TierOne
+    from deepmp_edge.safety.spheres import sphere_model
+
+    geo = robot_geometry()
+    poses = joint_poses(np.stack([HOME, HOME + 0.1]))
+    tier = TierOne(poses, Scene(0.0, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)), geo, sphere_model(geo))
+    for g in range(len(geo.names)):
+        assert np.all(tier.phantom(g, 0.05) == np.inf)
+        out = tier.phantom_spheres(g, np.array([1]), 0.05)
+        assert out.shape == (1,) and out[0] == np.inf
+
+
 # ------------------------------------------------------------------------------------ collision.py
 
 
@@ -217,6 +282,27 @@ def test_a_table_only_scene_is_planned_and_says_what_was_not_checked():
 def test_the_check_pose_count_states_the_check_step(safe_plan):
     c = safe_plan.report.check("collision.check_poses")
     assert c.value > 10 and f"no point moves more than {CFG.check_step * 1000:g} mm between two" in c.detail
+
+
+def test_the_check_poses_do_not_depend_on_the_direction_of_travel(scene):
+    """Stage 3's check poses along the dome reach and along the same curve run backwards (weights
+    in reverse basis order: q'(z) = q(1 - z)) are mirror images: a segment is checked more
+    densely when either of its ends is near the skin, whichever way the finger moves."""
+    from deepmp_edge.core import promp
+    from deepmp_edge.safety.check_grid import check_grid
+    from deepmp_edge.safety.robot_geometry import robot_geometry
+    from deepmp_edge.sim.dome import contact_pose, reach
+
+    cfg = promp.ProMPConfig.for_task("rtp")
+    w = promp.trajectory_to_weights(reach(contact_pose(0.002)), cfg)
+    back = w.reshape(cfg.n_joints, cfg.n_basis)[:, ::-1].ravel()
+    z = np.linspace(0.0, 1.0, 11)
+    np.testing.assert_allclose(promp.weights_to_trajectory(back, cfg, z=z), promp.weights_to_trajectory(w, cfg, z=1 - z),
+                               atol=1e-12)
+    fwd = check_grid(w, cfg, robot_geometry(), scene, CFG)[0]
+    rev = check_grid(back, cfg, robot_geometry(), scene, CFG)[0]
+    assert len(fwd) == len(rev) > cfg.n_samples
+    np.testing.assert_allclose(np.sort(1.0 - rev), fwd, atol=1e-12)
 
 
 # ------------------------------------------------------------------------------ clearance_rules.py
@@ -487,6 +573,7 @@ def test_the_gate_report_records_the_judging_config(plan_doc, scene):
     strict = CFG.with_(indentation_limit=0.007)
     res = gate_plan_file(plan_doc[0], scene, strict)
     assert res.report.config == strict.to_dict() and res.report.to_dict()["config"]["indentation_limit"] == 0.007
+    assert all(c.detail for c in res.report.checks), [c.name for c in res.report.checks if not c.detail]
 
 
 class _Segment:
@@ -517,4 +604,5 @@ def test_an_exam_file_passes_only_if_every_segment_was_accepted(exam_file, scene
         d["metadata"]["segments"][0]["safety_report"]["passed"] = False
 
     res = gate_plan_file(edited(exam_file, tmp_path, refuse_segment), scene, CFG)
-    assert failed(res) == {"gate.recorded_verdict"} and res.report.check("gate.recorded_verdict").value == 1.0
+    verdict = res.report.check("gate.recorded_verdict")
+    assert failed(res) == {"gate.recorded_verdict"} and (verdict.value, verdict.limit) == (1.0, 0.0)
