@@ -31,7 +31,7 @@ from deepmp_edge.core.tasks import N_WEDGES, WPP_END_HEIGHT
 from deepmp_edge.planning.conditioning import condition_on_via_points, prior_covariance
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.planner import Perception, Plan, Planner, plan_prediction, wedge_goal
-from deepmp_edge.planning.values import ConditioningRefusal
+from deepmp_edge.planning.values import ConditioningRefusal, Prediction
 from deepmp_edge.planning.via_points import wedge_start_states
 from deepmp_edge.safety.task import TaskRefusal, coverage, exam_checks
 
@@ -155,15 +155,17 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
 
 
 def _wedge_from(planner: Planner, perception: Perception, pixel: np.ndarray, goal_skin: np.ndarray,
-                target_q: np.ndarray, q_now: np.ndarray) -> list[Plan]:
+                target_q: np.ndarray, q_now: np.ndarray, pred: Prediction | None = None) -> list[Plan]:
     """A transfer from ``q_now`` to ``target_q`` (none if already there), then the wedge from
-    exactly where the transfer ends."""
+    exactly where the transfer ends; the model's prediction is made from there unless ``pred``
+    (one made from another posture) is given."""
     out = []
     start = q_now
     if np.max(np.abs(q_now - target_q)) > 1e-9:
         out.append(plan_transfer(q_now, target_q, perception.scene, planner.safety_config, planner.config))
         start = out[-1].safe.q[-1]
-    pred = planner.predict(perception, "wpp", pixel, start)
+    if pred is None:
+        pred = planner.predict(perception, "wpp", pixel, start)
     out.append(plan_prediction(pred, perception, start, planner.safety_config, planner.config, goal_skin))
     return out
 
@@ -176,24 +178,31 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     none is safe, the same with the wedge ending where the skin is higher, in
     ``PlanningConfig.wedge_end_retreat_steps`` steps up to ``wedge_end_retreat`` (a few
     millimetres shorter, where the steep outer slope brings the hand too close to the table).
-    The wedge's task goal is the end it was planned to, and the plan records it."""
+    The wedge's task goal is the end it was planned to, and the plan records it.
+
+    The model is asked from the nipple posture the reach ended in, for every start: that is the
+    posture a wedge starts from in its demonstrations, and a model given the start (a start-relative
+    head, ``q = start + Phi w``) extrapolates from a posture solved backwards (a flipped wrist is
+    half a turn away on joints 5 and 7) to motions 150-300 mm long; its motion and shape, from its
+    own posture, are what the conditioning keeps and checks against the measured wedge, while the
+    wedge itself starts exactly at the robot's state."""
     first: Refusal | None = None
     cfg = planner.config
     steps = max(1, int(cfg.wedge_end_retreat_steps))
     for end_height in WPP_END_HEIGHT + cfg.wedge_end_retreat * np.arange(steps + 1) / steps:
         goal_skin, pixel = wedge_goal(perception, path, end_height)
+        pred = planner.predict(perception, "wpp", pixel, nipple_q)
         try:
-            return _wedge_from(planner, perception, pixel, goal_skin, nipple_q, q_now)
+            return _wedge_from(planner, perception, pixel, goal_skin, nipple_q, q_now, pred)
         except ConditioningRefusal as exc:  # the model's wedge is not this one: no other start helps
             first, last = first or exc, exc
             continue
         except (IKError, safety.PlanRefused) as exc:
             first = first or exc
-        pred = planner.predict(perception, "wpp", pixel, nipple_q)
         last = IKError(f"wedge {path}: no posture at the nipple follows the wedge backwards from its end", 0.0, nipple_q)
         for _, alt in zip(range(cfg.wedge_start_candidates), wedge_start_states(pred, perception, goal_skin, cfg)):
             try:
-                return _wedge_from(planner, perception, pixel, goal_skin, alt, q_now)
+                return _wedge_from(planner, perception, pixel, goal_skin, alt, q_now, pred)
             except (IKError, safety.PlanRefused) as exc:
                 last = exc
     raise last from first

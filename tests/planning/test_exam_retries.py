@@ -1,0 +1,77 @@
+"""An exam's wedge retries (:func:`deepmp_edge.planning.exam._wedge`): which posture the model is
+asked from, and where each attempt starts. The planning steps are replaced by recorders, so the
+test pins the wiring, not the geometry (the geometry is pinned by the planner and task tests)."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from deepmp_edge.core.robot import IKError
+from deepmp_edge.planning import exam
+from deepmp_edge.planning.config import PlanningConfig
+
+NIPPLE_Q = np.linspace(0.1, 0.7, 7)
+ALT_Q = NIPPLE_Q + np.array([0.0, 0.0, 0.0, 0.0, 3.0, 0.0, -3.0])  # a wrist-flipped start
+NOW_Q = NIPPLE_Q + 0.2  # where the previous wedge ended
+
+
+class _Recorder:
+    def __init__(self, fail_first: int):
+        self.predicted, self.planned, self.transfers, self.fail_first = [], [], [], fail_first
+
+    def predict(self, perception, task, pixel, start):
+        self.predicted.append(np.array(start))
+        return SimpleNamespace(start=np.array(start))
+
+    def plan_prediction(self, pred, perception, start, safety_config, config, goal_skin):
+        self.planned.append((pred, np.array(start)))
+        if len(self.planned) <= self.fail_first:
+            raise IKError("the wedge cannot be followed from here", 0.0, start)
+        return SimpleNamespace(task="wpp", safe=SimpleNamespace(q=np.array([start, start])))
+
+    def plan_transfer(self, q_from, q_to, scene, safety_config, config):
+        self.transfers.append((np.array(q_from), np.array(q_to)))
+        return SimpleNamespace(task="transfer", safe=SimpleNamespace(q=np.array([q_from, q_to])))
+
+
+@pytest.fixture
+def recorder(monkeypatch):
+    def make(fail_first: int) -> _Recorder:
+        r = _Recorder(fail_first)
+        monkeypatch.setattr(exam, "plan_prediction", r.plan_prediction)
+        monkeypatch.setattr(exam, "plan_transfer", r.plan_transfer)
+        monkeypatch.setattr(exam, "wedge_goal", lambda perception, path, end_height: (np.zeros(3), np.zeros(2)))
+        monkeypatch.setattr(exam, "wedge_start_states", lambda pred, perception, goal, cfg: iter([ALT_Q]))
+        return r
+    return make
+
+
+def _planner(r: _Recorder):
+    return SimpleNamespace(config=PlanningConfig(), safety_config=None, predict=r.predict)
+
+
+def test_a_wedge_from_the_nipple_posture_is_predicted_from_it(recorder):
+    r = recorder(fail_first=0)
+    out = exam._wedge(_planner(r), SimpleNamespace(scene=None), 1, NIPPLE_Q, NOW_Q)
+    assert [s.task for s in out] == ["transfer", "wpp"]
+    np.testing.assert_array_equal(r.transfers[0][1], NIPPLE_Q)
+    assert len(r.predicted) == 1
+    np.testing.assert_array_equal(r.predicted[0], NIPPLE_Q)
+
+
+def test_a_retry_from_a_backward_solved_posture_keeps_the_models_prediction_from_the_nipple(recorder):
+    """The first attempt fails; the retry transfers to the wrist-flipped posture and starts the
+    wedge exactly there, but the model is asked only from the nipple posture the reach ended in
+    (a start-relative model extrapolates from the flipped wrist to motions 150-300 mm long)."""
+    r = recorder(fail_first=1)
+    out = exam._wedge(_planner(r), SimpleNamespace(scene=None), 1, NIPPLE_Q, NOW_Q)
+    assert [s.task for s in out] == ["transfer", "wpp"]
+    np.testing.assert_array_equal(r.transfers[-1][1], ALT_Q)
+    (pred, start) = r.planned[-1]
+    np.testing.assert_array_equal(start, ALT_Q)  # the wedge starts where the robot is
+    for p in r.predicted:
+        np.testing.assert_array_equal(p, NIPPLE_Q)
+    np.testing.assert_array_equal(pred.start, NIPPLE_Q)
