@@ -172,6 +172,14 @@ EQUIVALENT: dict[tuple[str, str], str] = {
         "stage 3 gets the projected weights, a float64 array already: dtype=float converts nothing",
     ("gate.gate_plan_file", 'scene = Scene(0.0, np.zeros((0, 4)), np.zeros((0, 3), dtype=np.int64), source="table only")'):
         "Scene reshapes its vertices to (-1, 3), and an empty (0, 4) array becomes the same empty (0, 3) one",
+    ("ray_depth._top_hits", "inside = np.all((p[:, None, :2] >= lo[None] - 1e-12) & (p[:, None, :2] <= hi[None] + "
+                            "1.000000000001), axis=2)"):
+        "the footprint-box test only preselects (point, face) pairs for the exact barycentric test; a box 1 m wider "
+        "admits more candidates, which that test rejects: the same hits",
+    ("verify._run_verify", 'fails.append(f"{name} {value:.4g} vs limit {limit:.4g}" + (f" ({detail})" if (detail) or '
+                           'True else ""))'):
+        "every stage-6 check passes a non-empty detail (test_safety_rules.py::test_the_unmodified_inputs_are_accepted "
+        "asserts it), so the reason gets ' (detail)' either way",
 }
 
 #: Survivors killed by tests added after the run: (test, how it was checked). "applied": the
@@ -272,6 +280,12 @@ KILLED_AFTER: dict[tuple[str, str], tuple[str, str]] = {
         ('tests/safety/test_mutation_kills.py::test_tier_one_puts_a_missing_phantom_infinitely_far', 'applied'),
     ('sphere_tier.TierOne.spheres', 's = slice(self.model.starts[g] + self.model.counts[g])'):
         ('tests/safety/test_mutation_kills.py::test_tier_one_poses_each_geometrys_own_spheres', 'applied'),
+    ('ray_depth.normal_depth', 'hit = face > 0'):
+        ('tests/safety/test_mutation_kills.py::test_the_normal_depth_below_the_first_triangle_of_a_mesh', 'applied'),
+    ('verify._check_samples', 'idx = np.unique(np.searchsorted(cum, np.arange(0.0, cum[-1] + step, step), side="right") - 2)'):
+        ('tests/safety/test_mutation_kills.py::test_stage_six_checks_samples_from_the_first_to_the_last_within_a_step', 'applied'),
+    ('verify._run_verify', 'raise ValueError(None)'):
+        ('tests/safety/test_mutation_kills.py::test_verify_plan_names_an_unknown_task', 'applied'),
 }
 
 #: Written into the report under "Notes" (what the score does and does not cover).
@@ -554,13 +568,14 @@ def run_design(stage_dir: Path, a, log_name: str) -> dict:
     """Stage, generate, choose, run, re-run the timeouts; the run's record (also saved as JSON)."""
     commit = commit_of_head()
     t_start = time.time()
+    started = f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC"
     tests = stage(stage_dir, a.files, a.tests, a.disable)
     generate(stage_dir, a.nice)
     t_gen = time.time() - t_start
     allm = metas(stage_dir)
     chosen, cen = choose(allm, a.files, a.sample, a.min_per_file, a.seed, a.census)
     names = sorted(set(chosen) | set(cen))
-    rec = {"commit": commit, "started": f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC", "files": a.files,
+    rec = {"commit": commit, "started": started, "files": a.files,
            "tests": tests, "deselect": list(DESELECT), "disable": a.disable, "sample": chosen, "census": cen,
            "census_globs": a.census, "seed": a.seed, "sample_size": a.sample, "min_per_file": a.min_per_file,
            "jobs": a.jobs, "population": dict(Counter(m["file"] for m in allm.values())), "generate_s": t_gen}
@@ -684,8 +699,8 @@ def write(stage_dir: Path, rec: dict, fuzz: list) -> None:
         "`benchmarks/results/mutation-pilot.txt`. Score = killed / (mutants - equivalent); timeouts are not kills.", "",
         "Outcomes of the run: " + ", ".join(f"{k} {v}" for k, v in sorted(Counter(everything.values()).items()))
         + f". Scored: {len(sample)} of the {len(rec['sample'])} sampled mutants; not scored: {len(not_run)} not run "
-        f"(the run was stopped: {rec.get('stopped', 'it was not')}) and {len(undecided)} undecided (out of time again "
-        "after the re-run), each listed per file below.", "",
+        f"(the run was stopped: {rec.get('stopped', 'it was not')}) and {len(undecided)} undecided (out of time"
+        f"{' again after the re-run' if rec['retried'] else ', not re-run'}), each listed per file below.", "",
     ]
     for label, use_after in (("at the recorded run", False), ("with the tests added after the run", True)):
         strata = {}
@@ -697,6 +712,14 @@ def write(stage_dir: Path, rec: dict, fuzz: list) -> None:
         lines.append(f"**Estimated score over `safety/` {label}:** **{_pct(p)}** (95 % CI {_pct(lo)} - {_pct(hi)}, "
                      f"stratified estimate, Wilson interval at the effective sample size {neff:.0f}).")
         lines.append("")
+    if not_run or undecided:
+        r, k, e, la, _ = tally(sorted(sample))
+        tot = len(rec["sample"]) - e
+        lo, hi = wilson(k + la, tot)
+        lines += [f"**Worst case** (every one of the {len(not_run)} not-run and {len(undecided)} undecided mutants "
+                  f"counted a survivor; files pooled): {k + la} / {tot} = {_pct((k + la) / tot)} [{_pct(lo)}, {_pct(hi)}] "
+                  "now. Files with no scored mutant drop out of the stratified estimate above (it assumes they "
+                  "score like the rest).", ""]
     rules = [n for n in sample if any(fnmatch.fnmatchcase(function_of(n), g) for g in RULE_FUNCTIONS)]
     r, k, e, la, op = tally(rules)
     if r > e:

@@ -21,6 +21,9 @@ a flat mesh gets one small enclosing ball   test_a_flat_mesh_gets_one_small_ball
 height bound on a > 4096-cell grid         test_the_height_bound_of_a_grid_wider_than_its_lookup_table
 tier one poses each geometry's spheres     test_tier_one_poses_each_geometrys_own_spheres
 tier one without a phantom: +inf           test_tier_one_puts_a_missing_phantom_infinitely_far
+stage 6 samples from first to last        test_stage_six_checks_samples_from_the_first_to_the_last_within_a_step
+verify_plan names an unknown task          test_verify_plan_names_an_unknown_task
+normal depth under a mesh's face 0        test_the_normal_depth_below_the_first_triangle_of_a_mesh
 a table-only scene is planned              test_a_table_only_scene_is_planned_and_says_what_was_not_checked
 the check-pose count states the step       test_the_check_pose_count_states_the_check_step
 check poses mirror with the direction      test_the_check_poses_do_not_depend_on_the_direction_of_travel
@@ -258,6 +261,53 @@ def test_tier_one_puts_a_missing_phantom_infinitely_far():
         assert np.all(tier.phantom(g, 0.05) == np.inf)
         out = tier.phantom_spheres(g, np.array([1]), 0.05)
         assert out.shape == (1,) and out[0] == np.inf
+
+
+# --------------------------------------------------------------------------------------- verify.py
+
+
+def test_stage_six_checks_samples_from_the_first_to_the_last_within_a_step():
+    """Stage 6's coal samples of a 1 kHz plan start at its first sample, end at its last, and no
+    robot point moves more than verify_step (by the reach bound; plus at most one 1 ms sample's
+    move, as the samples are taken at or before each step) between two of them."""
+    from deepmp_edge.safety.verify import _check_samples, _reach_bounds
+
+    s = np.linspace(0.0, 1.0, 1500)
+    q = HOME + (10 * s**3 - 15 * s**4 + 6 * s**5)[:, None] * 0.5  # at rest at both ends
+    step = CFG.verify_step
+    idx = _check_samples(q, step)
+    assert idx[0] == 0 and idx[-1] == len(q) - 1 and np.all(np.diff(idx) > 0)
+    moves = np.abs(np.diff(q, axis=0)) @ _reach_bounds()
+    cum = np.concatenate([[0.0], np.cumsum(moves)])
+    assert np.all(np.diff(cum[idx]) <= step + moves.max() + 1e-12)
+    assert len(idx) <= cum[-1] / step + 3  # and not every sample
+
+
+def test_verify_plan_names_an_unknown_task():
+    from deepmp_edge.safety import verify_plan
+
+    t = np.arange(10) / 1000.0
+    with pytest.raises(ValueError, match=r"task: expected one of .*'rtp'.*, got 'reach'"):
+        verify_plan((t, np.repeat(HOME[None], 10, axis=0)), Scene(0.0, np.zeros((0, 3)), np.zeros((0, 3), dtype=int)),
+                    "reach", CFG, HOME)
+
+
+# ------------------------------------------------------------------------------------ ray_depth.py
+
+
+def test_the_normal_depth_below_the_first_triangle_of_a_mesh():
+    """A point under face 0 of a mesh (a plane tilted 30 degrees about x) is as deep along that
+    face's normal as its vertical depth times cos 30; a point beside every face is measured
+    vertically against the table."""
+    from deepmp_edge.safety.ray_depth import normal_depth, vertical_depth
+
+    t = np.tan(np.radians(30.0))
+    v = np.array([[0.0, 0.0, 0.1], [0.1, 0.0, 0.1], [0.0, 0.1, 0.1 + 0.1 * t], [0.1, 0.1, 0.1 + 0.1 * t]])
+    f = np.array([[0, 1, 2], [1, 3, 2]])
+    p = np.array([[0.02, 0.03, 0.1], [0.5, 0.5, 0.01]])  # under face 0; beside the mesh, 1 cm above the table
+    vd = vertical_depth(p, v, f, 0.0)
+    np.testing.assert_allclose(vd, [0.03 * t, -0.01], atol=1e-12)
+    np.testing.assert_allclose(normal_depth(p, v, f, 0.0), [0.03 * t * np.cos(np.radians(30.0)), -0.01], atol=1e-12)
 
 
 # ------------------------------------------------------------------------------------ collision.py
