@@ -24,6 +24,7 @@ import numpy as np
 
 from deepmp_edge.core.metrics import group_metrics
 from deepmp_edge.core.errors import Refusal
+from deepmp_edge.export.model_card import write_model_card
 from deepmp_edge.io.files import write_json
 from deepmp_edge.io.zoo import load_manifest, sha256_file
 
@@ -301,10 +302,5 @@ def install(staging: str | Path, zoo_dir: str | Path, model_id: str) -> dict:
         os.replace(tmp, dst)
     manifest["models"][model_id] = card
     write_manifest(zoo_dir, manifest)
-    try:
-        from deepmp_edge.export.model_card import write_model_card
-
-        write_model_card(zoo_dir)
-    except ImportError:  # the card renderer is part of the training extra's package
-        pass
+    write_model_card(zoo_dir)
     return card

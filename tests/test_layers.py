@@ -254,15 +254,7 @@ LAZY_STACKS: dict[str, tuple[set[str], str]] = {
 
 #: Modules whose in-function imports of our modules wait on their owner (issue 15): {module: owner}.
 #: Each must still have one (a cleaned-up module fails the test until it is removed here).
-PENDING_LAZY: dict[str, str] = {
-    "deepmp_edge.bench.tables": "R: zoo_cards imports io.zoo in the function",
-    "deepmp_edge.export.zoo_install": "R: export.model_card imported in a function",
-    "deepmp_edge.rehearsal": "F (issue 17): safety, camera, io.inputs, rehearsal.model/run in functions",
-    "deepmp_edge.rehearsal.bench": "F: rehearsal.plan and rehearsal in functions",
-    "deepmp_edge.rehearsal.model": "F: core.errors and safety.scene in functions",
-    "deepmp_edge.rehearsal.plan": "F: safety.plan_io and safety in functions",
-    "deepmp_edge.cli.rehearse": "F: io.files imported in the command",
-}
+PENDING_LAZY: dict[str, str] = {}
 
 
 def imports_in_functions(tree: ast.AST, mods) -> list[tuple[str, int]]:

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from deepmp_edge.io.files import jsonable, write_json, write_text
+from deepmp_edge.io.zoo import ZooError, load_manifest
 
 __all__ = [
     "fmt",
@@ -72,8 +73,6 @@ def zoo_cards(zoo_dir: Path, notes: list[str]) -> dict:
 
     Benchmarks still run on a missing or broken zoo: the baselines need no model.
     """
-    from deepmp_edge.io.zoo import ZooError, load_manifest
-
     try:
         return load_manifest(zoo_dir)["models"]
     except ZooError as exc:

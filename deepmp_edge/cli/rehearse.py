@@ -11,10 +11,11 @@ from typing import Optional
 
 import typer
 
+from deepmp_edge.cli.bench import bench_app
+from deepmp_edge.io.files import jsonable
+
 
 def register(app: typer.Typer) -> None:
-    from deepmp_edge.cli.bench import bench_app
-
     app.command("rehearse")(rehearse_cmd)
     bench_app.command("rehearsal")(bench_rehearsal_cmd)
 
@@ -98,8 +99,6 @@ def rehearse_cmd(
     report = rehearse_plan(plan, depth, stiffness=stiffness, skin_offset=skin_offset / 1000.0, sweep=sweep,
                            raise_on_fail=False)
     if out is not None:
-        from deepmp_edge.io.files import jsonable
-
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(jsonable(report.to_dict()), allow_nan=False, indent=1))
     if plot is not None:

@@ -32,8 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
+from deepmp_edge import safety
+from deepmp_edge.core.camera import D435I, camera_extrinsics
 from deepmp_edge.core.errors import InputError
+from deepmp_edge.io.inputs import check_depth, read_depth
 from deepmp_edge.rehearsal.config import SILICONES, RehearsalConfig, patch_stiffness, silicone_modulus
+from deepmp_edge.rehearsal.control import schedule, simulate_many
+from deepmp_edge.rehearsal.model import build_model, require_mujoco
 from deepmp_edge.rehearsal.plan import PlanTimeline, Segment, load_plan, plan_timeline
 from deepmp_edge.rehearsal.run import (
     RULES,
@@ -43,6 +48,7 @@ from deepmp_edge.rehearsal.run import (
     RehearsalReport,
     TorqueRefusal,
     TrackingRefusal,
+    evaluate,
 )
 
 __all__ = [
@@ -108,16 +114,9 @@ def scene_for_depth(depth):
     Read as ``plan`` and ``verify-plan`` read it: the D435i intrinsics and the wrist camera at
     the home pose (:func:`deepmp_edge.core.camera.camera_extrinsics`).
     """
-    from deepmp_edge import safety
-    from deepmp_edge.core.camera import D435I, camera_extrinsics
-
     if isinstance(depth, (str, Path)):
-        from deepmp_edge.io.inputs import read_depth
-
         depth = read_depth(depth, D435I)
     else:
-        from deepmp_edge.io.inputs import check_depth
-
         depth = check_depth(depth, D435I)
     return safety.scene_from_depth(depth, D435I, camera_extrinsics())
 
@@ -126,10 +125,6 @@ def _run_cases(timeline: PlanTimeline, scene, cases: list[tuple[float, float]], 
                cfg: RehearsalConfig, threads: int, plan=None) -> tuple[list[RehearsalReport], object]:
     """Reports of the (stiffness factor, skin offset) cases, and the plan's schedule (``plan``
     if given: the robot's controls are the same in every case)."""
-    from deepmp_edge.rehearsal.model import build_model
-    from deepmp_edge.rehearsal.control import schedule, simulate_many
-    from deepmp_edge.rehearsal.run import evaluate
-
     reports = []
     chunk = max(1, threads)
     for i in range(0, len(cases), chunk):
@@ -188,8 +183,6 @@ def rehearse_plan(
     InputError : bad plan, depth or stiffness; mujoco not installed
     RehearsalRefusal (PatchForceRefusal, ContactRefusal, TrackingRefusal, TorqueRefusal)
     """
-    from deepmp_edge.rehearsal.model import require_mujoco
-
     require_mujoco()
     timeline = as_timeline(plan, segments)
     cfg = config or RehearsalConfig.from_safety(timeline.config)

@@ -15,10 +15,11 @@ import time
 
 import numpy as np
 
+from deepmp_edge.rehearsal import load_plan, rehearse_plan, scene_for_depth
+from deepmp_edge.rehearsal.plan import PlanTimeline, Segment
+
 
 def _long_exam(tl, k: int):
-    from deepmp_edge.rehearsal.plan import PlanTimeline, Segment
-
     wpp = [s for s in tl.segments if s.task == "wpp"]
     if not wpp:
         raise SystemExit("--long needs a plan with a wedge path")
@@ -50,8 +51,6 @@ def _time(fn, repeat: int) -> list[tuple[float, float]]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from deepmp_edge.rehearsal import load_plan, rehearse_plan, scene_for_depth
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("plan")
     ap.add_argument("depth")

@@ -66,8 +66,10 @@ from functools import lru_cache
 
 import numpy as np
 
+from deepmp_edge.core.errors import InputError
 from deepmp_edge.core.robot import TACTILE_OFFSET, panda_files
 from deepmp_edge.rehearsal.config import TORQUE_LIMITS, RehearsalConfig
+from deepmp_edge.safety.scene import RASTER_RES
 
 __all__ = ["SimModel", "build_model", "require_mujoco", "ROBOT_BODIES", "PATCH_MASS", "SOFT_TENDONS", "normal_gains"]
 
@@ -95,8 +97,6 @@ def require_mujoco():
     try:
         import mujoco
     except ImportError:
-        from deepmp_edge.core.errors import InputError
-
         raise InputError("rehearsal needs MuJoCo: pip install 'deepmp-edge[sim]'") from None
     return mujoco
 
@@ -151,8 +151,6 @@ def phantom_raster(scene, skin_offset: float = 0.0, res: float | None = None):
     half : array (2,), half extents in x and y, m
     heights : array (ny, nx), height above the table, m, >= 0 (row = y, column = x)
     """
-    from deepmp_edge.safety.scene import RASTER_RES
-
     res = RASTER_RES if res is None else res
     lo, hi = scene.phantom_bounds
     lo, hi = lo[:2] - 3 * res, hi[:2] + 3 * res

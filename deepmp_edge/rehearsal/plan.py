@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.core.errors import InputError
+from deepmp_edge.safety.plan_io import plan_arrays, plan_metadata, read_plan_arrays
 
 __all__ = ["PlanTimeline", "Segment", "plan_timeline", "load_plan"]
 
@@ -57,54 +58,15 @@ class PlanTimeline:
         return [s.model for s in self.segments if s.model and s.model != "transfer"]
 
 
-def _time(tfs) -> float:
-    if isinstance(tfs, dict):  # ROS 1 / the current files: {secs, nsecs}; ROS 2: {sec, nanosec}
-        s = tfs.get("secs", tfs.get("sec", 0))
-        ns = tfs.get("nsecs", tfs.get("nanosec", 0))
-        return float(s) + 1e-9 * float(ns)
-    return float(tfs)
-
-
-def _arrays(plan: dict):
-    """t, q, qd of a validated plan dict: the plan-file module's own reader where it has one."""
-    try:
-        from deepmp_edge.safety.plan_io import plan_arrays
-    except ImportError:  # an older plan_io without it
-        plan_arrays = None
-    if plan_arrays is not None:
-        a = plan_arrays(plan)
-        return np.asarray(a.t, dtype=float), np.asarray(a.q, dtype=float), np.asarray(a.qd, dtype=float)
-    traj = plan
-    for key in ("joint_trajectory", "trajectory"):
-        if isinstance(plan.get(key), dict) and "points" in plan[key]:
-            traj = plan[key]
-    pts = traj.get("points")
-    if not isinstance(pts, list) or len(pts) < 2:
-        raise InputError("plan: expected a trajectory with at least 2 points")
-    t = np.array([_time(p["time_from_start"]) for p in pts], dtype=float)
-    q = np.array([p["positions"] for p in pts], dtype=float)
-    qd = np.array([p.get("velocities") or [0.0] * q.shape[1] for p in pts], dtype=float)
-    return t, q, qd
-
-
-def _metadata(plan: dict) -> dict:
-    try:
-        from deepmp_edge.safety.plan_io import plan_metadata
-    except ImportError:
-        return plan
-    return plan_metadata(plan)
-
-
 def plan_timeline(plan: dict) -> PlanTimeline:
     """Extract (t, q, qd, segments) from a plan dict as returned by ``safety.read_plan``.
 
     The arrays come from ``safety.plan_io.plan_arrays`` (so they follow the plan-file layout,
-    ROS 1 or ROS 2 ``JointTrajectory``); without it, points at the top level or under a
-    ``trajectory`` / ``joint_trajectory`` object, ``time_from_start`` as {secs, nsecs} or
-    {sec, nanosec}. An exam's ``segments`` give the per-segment sample ranges.
+    ROS 1 or ROS 2 ``JointTrajectory``). An exam's ``segments`` give the per-segment sample ranges.
     """
-    t, q, qd = _arrays(plan)
-    return _timeline(t, q, qd, _metadata(plan))
+    a = plan_arrays(plan)
+    return _timeline(np.asarray(a.t, dtype=float), np.asarray(a.q, dtype=float), np.asarray(a.qd, dtype=float),
+                     plan_metadata(plan))
 
 
 def _timeline(t: np.ndarray, q: np.ndarray, qd: np.ndarray, meta: dict) -> PlanTimeline:
@@ -131,8 +93,6 @@ def _timeline(t: np.ndarray, q: np.ndarray, qd: np.ndarray, meta: dict) -> PlanT
 def load_plan(path: str | Path) -> PlanTimeline:
     """Read a plan file through ``safety.plan_io.read_plan_arrays`` (``read_plan``'s checks, the
     points decoded in bulk) and adapt it."""
-    from deepmp_edge.safety.plan_io import plan_metadata, read_plan_arrays
-
     doc, a = read_plan_arrays(path)
     return _timeline(np.asarray(a.t, dtype=float), np.asarray(a.q, dtype=float), np.asarray(a.qd, dtype=float),
                      plan_metadata(doc))
