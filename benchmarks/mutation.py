@@ -180,6 +180,9 @@ EQUIVALENT: dict[tuple[str, str], str] = {
                            'True else ""))'):
         "every stage-6 check passes a non-empty detail (test_safety_rules.py::test_the_unmodified_inputs_are_accepted "
         "asserts it), so the reason gets ' (detail)' either way",
+    ("coal_model._broadphase", "return lb < margins[None] + 1e-3"):
+        "the broadphase only preselects pairs for coal's exact check; a pair whose lower bound equals its margin + 1 mm "
+        "to the last bit is at least 1 mm beyond its margin, which coal would confirm: the same hits",
 }
 
 #: Survivors killed by tests added after the run: (test, how it was checked). "applied": the
@@ -286,6 +289,19 @@ KILLED_AFTER: dict[tuple[str, str], tuple[str, str]] = {
         ('tests/safety/test_mutation_kills.py::test_stage_six_checks_samples_from_the_first_to_the_last_within_a_step', 'applied'),
     ('verify._run_verify', 'raise ValueError(None)'):
         ('tests/safety/test_mutation_kills.py::test_verify_plan_names_an_unknown_task', 'applied'),
+    ('projection.solve_joint_qp', 'with _quiet_stdout(None):  # qpOASES prints a licence banner on its first solve'):
+        ('tests/safety/test_mutation_kills.py::test_the_qp_solver_banner_never_reaches_stdout', 'applied'),
+    ('task.plan_file_checks', 'break'):
+        ('tests/safety/test_mutation_kills.py::test_every_wedge_of_an_exam_is_checked_after_a_transfer', 'applied'),
+}
+
+#: Survivors not killed in this session (no test yet), keyed like EQUIVALENT: why, and what a test needs.
+OPEN: dict[tuple[str, str], str] = {
+    ("verify._run_verify", "elif i <= n_main + n_tact:"):
+        "names a hit of the first lifted-finger pair (panda_leftfinger_0_lifted x phantom, index n_main + n_tact) "
+        "early_touch instead of indentation; every stage-6 indentation test also has the tactile patch (a later "
+        "pair) too deep. A test needs a plan where only that finger box goes deeper than the limit (e.g. a needle "
+        "into it, as test_an_early_touch_between_the_fingers_vertices_is_found does for stage 3)",
 }
 
 #: Written into the report under "Notes" (what the score does and does not cover).
@@ -541,6 +557,9 @@ def fate(name: str, diff: str) -> tuple[str, str]:
         if key in KILLED_AFTER:
             t, how = KILLED_AFTER[key]
             return "killed after", f"Killed after the run by `{t}` ({how})"
+    for key in ((function_of(name), line), (_file_of(name), line)):
+        if key in OPEN:
+            return "open", f"Open (not killed in this session): {OPEN[key]}"
     return "open", "Not classified: a test should kill it."
 
 
@@ -662,6 +681,8 @@ def write(stage_dir: Path, rec: dict, fuzz: list) -> None:
     everything = {n: status_of(allm[n]["exit"]) for n in chosen if n in allm}
     not_run = {n for n, st in everything.items() if st == "not checked"}
     undecided = {n for n, st in everything.items() if st in ("timeout", "segfault", "suspicious")}
+    undecided |= not_run & set(rec.get("retried", []))  # timed out, and the re-run was stopped before them
+    not_run -= undecided
     sample = set(rec["sample"]) - not_run - undecided  # the scored mutants
     census = set(rec["census"]) - not_run - undecided
     ran = {n: allm[n] for n in sample | census}

@@ -16,6 +16,7 @@ contact-fraction detail names the band      test_contact_fraction_detail_names_t
 require records every check by name         test_require_records_every_check_and_names_the_first_failure
 partial exam allowed by the file            test_a_partial_exam_is_accepted_only_when_the_file_allows_it
 an exam segment's checks keep their detail  test_an_exam_segment_keeps_its_task_checks_under_its_prefix
+an exam's wedge after a transfer checked   test_every_wedge_of_an_exam_is_checked_after_a_transfer
 two wedges in one direction are refused    test_two_wedges_in_one_direction_fail_the_separation_rule
 a flat mesh gets one small enclosing ball   test_a_flat_mesh_gets_one_small_ball_that_holds_it
 height bound on a > 4096-cell grid         test_the_height_bound_of_a_grid_wider_than_its_lookup_table
@@ -32,6 +33,7 @@ an early touch only fcl sees is refused     test_an_early_touch_between_the_fing
 the WPP lift check names where it lifts     test_the_wpp_lift_check_says_where_the_path_first_lifts
 the start deviation bound is inclusive      test_the_start_deviation_bound_is_inclusive
 projection grid and its excursion bound    test_the_projection_certificate_refines_its_grid_until_the_excursion_bound_fits
+the QP banner never reaches stdout         test_the_qp_solver_banner_never_reaches_stdout
 the input: weights or a (T>=2, 7) path     test_the_input_is_weights_or_a_trajectory_of_two_or_more_samples
 make_safe: start shape, the card's prior   test_make_safe_checks_the_start_state_and_uses_the_cards_covariance
 the card's covariance decides what moves    test_the_cards_covariance_decides_which_weights_meet_the_start
@@ -171,6 +173,25 @@ def test_an_exam_segment_keeps_its_task_checks_under_its_prefix(scene):
     moved = dict(seg, task_goal=TaskGoal("wpp", goal.goal + [0.0, 0.02, 0.0], start=goal.start).to_dict())
     failed = {c.name for c in plan_file_checks(dict(meta, segments=[moved]), q, scene, CFG) if not c.passed}
     assert "seg00.task.wpp.end_distance" in failed
+
+
+def test_every_wedge_of_an_exam_is_checked_after_a_transfer(scene):
+    """An exam whose first segment is a transfer (no task goal) still checks the wedge after it:
+    a wedge that misses its goal fails seg01.task.wpp.end_distance by name; with its goal met every
+    check passes."""
+    q, goal = _wedge(None)
+    n = len(q)
+    both = np.concatenate([q, q])
+
+    def meta(g):
+        segs = [{"task": "transfer", "start_index": 0, "end_index": n - 1},
+                {"task": "wpp", "task_goal": g.to_dict(), "start_index": n, "end_index": 2 * n - 1}]
+        return {"task": "exam", "segments": segs, "exam": {"expected_wedges": 1, "allow_partial": False}}
+
+    assert all(c.passed for c in plan_file_checks(meta(goal), both, scene, CFG))
+    moved = TaskGoal("wpp", goal.goal + [0.0, 0.02, 0.0], start=goal.start)
+    failed = {c.name for c in plan_file_checks(meta(moved), both, scene, CFG) if not c.passed}
+    assert "seg01.task.wpp.end_distance" in failed and "exam.wedges" not in failed
 
 
 def test_two_wedges_in_one_direction_fail_the_separation_rule():
@@ -497,6 +518,24 @@ def test_the_projection_certificate_refines_its_grid_until_the_excursion_bound_f
     fine = project_weights(w, HOME, cfg, lim.lower, lim.upper, margin=margin)
     assert fine.grid == 599 and np.all(fine.excursion_bound < margin / 2)
     np.testing.assert_allclose(fine.excursion_bound, bound(599), rtol=1e-12)
+
+
+def test_the_qp_solver_banner_never_reaches_stdout(capfd):
+    """qpOASES prints a licence banner on each new solver's first solve; the projection silences
+    it for every solver size (here two sizes no other test uses), so a plan's stdout stays clean."""
+    from deepmp_edge.core import promp
+    from deepmp_edge.safety.projection import _matrices, solve_joint_qp
+
+    cfg = promp.ProMPConfig.for_task("rtp")
+    capfd.readouterr()
+    for grid in (37, 41):
+        _, hess, a = _matrices(cfg, grid)
+        lba = np.r_[np.full(grid, -1.0), 0.0]
+        uba = np.r_[np.full(grid, 1.0), 0.0]
+        w = solve_joint_qp(np.zeros(cfg.n_basis), hess, a, lba, uba)
+        assert np.all(np.isfinite(w))
+    out, _ = capfd.readouterr()
+    assert "qpOASES" not in out, out
 
 
 # ------------------------------------------------------------------------------------- pipeline.py
