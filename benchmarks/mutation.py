@@ -293,16 +293,13 @@ KILLED_AFTER: dict[tuple[str, str], tuple[str, str]] = {
         ('tests/safety/test_mutation_kills.py::test_the_qp_solver_banner_never_reaches_stdout', 'applied'),
     ('task.plan_file_checks', 'break'):
         ('tests/safety/test_mutation_kills.py::test_every_wedge_of_an_exam_is_checked_after_a_transfer', 'applied'),
+    ("verify._run_verify", "elif i <= n_main + n_tact:"):
+        ("tests/safety/test_verify_lifted_finger.py::test_the_first_lifted_finger_part_too_deep_is_an_indentation",
+         "applied"),
 }
 
 #: Survivors not killed in this session (no test yet), keyed like EQUIVALENT: why, and what a test needs.
-OPEN: dict[tuple[str, str], str] = {
-    ("verify._run_verify", "elif i <= n_main + n_tact:"):
-        "names a hit of the first lifted-finger pair (panda_leftfinger_0_lifted x phantom, index n_main + n_tact) "
-        "early_touch instead of indentation; every stage-6 indentation test also has the tactile patch (a later "
-        "pair) too deep. A test needs a plan where only that finger box goes deeper than the limit (e.g. a needle "
-        "into it, as test_an_early_touch_between_the_fingers_vertices_is_found does for stage 3)",
-}
+OPEN: dict[tuple[str, str], str] = {}
 
 #: Written into the report under "Notes" (what the score does and does not cover).
 NOTES = """\
