@@ -154,18 +154,15 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
                 contact_end=forward_kinematics(safe.q[-1])[0], planning=config.to_dict())
 
 
-def _wedge_from(planner: Planner, perception: Perception, pixel: np.ndarray, goal_skin: np.ndarray,
-                target_q: np.ndarray, q_now: np.ndarray, pred: Prediction | None = None) -> list[Plan]:
-    """A transfer from ``q_now`` to ``target_q`` (none if already there), then the wedge from
-    exactly where the transfer ends; the model's prediction is made from there unless ``pred``
-    (one made from another posture) is given."""
+def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal_skin: np.ndarray,
+                target_q: np.ndarray, q_now: np.ndarray) -> list[Plan]:
+    """A transfer from ``q_now`` to ``target_q`` (none if already there), then the wedge of
+    prediction ``pred`` from exactly where the transfer ends."""
     out = []
     start = q_now
     if np.max(np.abs(q_now - target_q)) > 1e-9:
         out.append(plan_transfer(q_now, target_q, perception.scene, planner.safety_config, planner.config))
         start = out[-1].safe.q[-1]
-    if pred is None:
-        pred = planner.predict(perception, "wpp", pixel, start)
     out.append(plan_prediction(pred, perception, start, planner.safety_config, planner.config, goal_skin))
     return out
 
@@ -193,7 +190,7 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
         goal_skin, pixel = wedge_goal(perception, path, end_height)
         pred = planner.predict(perception, "wpp", pixel, nipple_q)
         try:
-            return _wedge_from(planner, perception, pixel, goal_skin, nipple_q, q_now, pred)
+            return _wedge_from(planner, perception, pred, goal_skin, nipple_q, q_now)
         except ConditioningRefusal as exc:  # the model's wedge is not this one: no other start helps
             first, last = first or exc, exc
             continue
@@ -202,7 +199,7 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
         last = IKError(f"wedge {path}: no posture at the nipple follows the wedge backwards from its end", 0.0, nipple_q)
         for _, alt in zip(range(cfg.wedge_start_candidates), wedge_start_states(pred, perception, goal_skin, cfg)):
             try:
-                return _wedge_from(planner, perception, pixel, goal_skin, alt, q_now, pred)
+                return _wedge_from(planner, perception, pred, goal_skin, alt, q_now)
             except (IKError, safety.PlanRefused) as exc:
                 last = exc
     raise last from first

@@ -287,8 +287,7 @@ def patch_lift(scene, points: np.ndarray, rotations: np.ndarray, max_depth: floa
         return lift
     lo, hi = patch_box()
     reach = float(np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi)))) + max_depth
-    near = np.all((v[:, None, :2] >= points.min(axis=0)[:2] - reach) & (v[:, None, :2] <= points.max(axis=0)[:2] + reach),
-                  axis=2)[:, 0]
+    near = np.all((v[:, :2] >= points[:, :2].min(axis=0) - reach) & (v[:, :2] <= points[:, :2].max(axis=0) + reach), axis=1)
     v = v[near]
     if len(v) == 0:
         return lift

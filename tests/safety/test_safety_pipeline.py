@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import helpers
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -32,7 +33,7 @@ LIM = load_panda().limits
 
 @pytest.fixture(scope="module")
 def reach_weights() -> np.ndarray:
-    return promp.trajectory_to_weights(reach(contact_pose(0.002)), CFG)
+    return helpers.reach_weights(0.002)
 
 
 def assert_executable(plan, start, task, scene):
