@@ -4,11 +4,15 @@ Measured (batch 1, CPU, p50 / p99 of repeated calls after a warm-up):
 
 - each zoo model through onnxruntime with 1 and 2 intra-op threads, against torch eager of the
   same weights in the same process (``export/bench_torch.py``, only when torch is installed);
-- the zoo's tuned session options beside the previous ones (calls alternated, same run);
+- the zoo's tuned session (its options on the card's runtime graph, :mod:`deepmp_edge.io.zoo_runtime`)
+  beside the previous one (the model file, optimisation ALL and thread counts only; calls
+  alternated, same run), and each session option changed alone against it, wall and CPU time
+  (:mod:`deepmp_edge.bench.ort_options`), with the session creation time;
 - the model dynamically quantised to int8 (``onnxruntime.quantization.quantize_dynamic``), its
   latency and how much its outputs move on the golden test inputs; and statically quantised
-  (QDQ, calibrated on fresh frames of the training domain from :mod:`deepmp_edge.sim`), beside
-  fp32 in the same run, with the contact point's shift on held-out frames;
+  (QDQ, calibrated on training frames ``data/rtp-rgbd``, or fresh frames of the training domain
+  from :mod:`deepmp_edge.sim` where it is missing), beside fp32 in the same run, with the contact
+  point's shift on held-out frames (``data/heldout/rtp-rgbd``);
 - the safety stage's internals beside the implementations they replace (sphere tier vs the box
   filter, batched vs pinocchio forward kinematics and Jacobians, cached vs rebuilt basis);
 - the safety stage alone with its per-stage split, the warm :meth:`Planner.plan` end to end,
@@ -37,6 +41,7 @@ import numpy as np
 
 from deepmp_edge.bench.flops import count_flops
 from deepmp_edge.bench.latency_options import TARGETS, LatencyOptions
+from deepmp_edge.bench.ort_options import option_sweep, session_creation
 from deepmp_edge.bench.plan_latency import pipeline_latency
 from deepmp_edge.bench.quantize import calibration_frames, dynamic_int8, ort_session, static_int8
 from deepmp_edge.bench.tables import zoo_cards
@@ -46,6 +51,13 @@ from deepmp_edge.io.zoo import TASK_MODELS, load_golden, load_model
 __all__ = ["run_latency"]
 
 Log = Callable[[str], None]
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
 
 
 def _feeds(model_id: str, card: dict, zoo_dir: Path) -> dict[str, np.ndarray]:
@@ -87,14 +99,17 @@ def run_latency(zoo_dir: Path, opts: LatencyOptions = LatencyOptions(), log: Log
     if torch_note:
         notes.append(f"torch eager: {torch_note}")
     models: dict[str, dict] = {}
-    calib = held = None
+    sessions: dict = {}
+    calib = held = frames_source = None
+    load_start, cpu_start = _loadavg(), time.process_time()
     tmp = Path(tempfile.mkdtemp(prefix="deepmp-bench-"))
     try:
         for mid in chosen:
             card = manifest[mid]
             log(f"model {mid}")
             feeds = _feeds(mid, card, zoo_dir)
-            res: dict = {"model": card.get("model"), "task": card.get("task"), "inputs": {k: list(v.shape) for k, v in feeds.items()}}
+            res: dict = {"model": card.get("model"), "task": card.get("task"), "inputs": {k: list(v.shape) for k, v in feeds.items()},
+                         "loadavg": _loadavg()}
             try:
                 res["flops"] = count_flops(Path(zoo_dir) / card["file"])
             except ImportError:
@@ -112,6 +127,7 @@ def run_latency(zoo_dir: Path, opts: LatencyOptions = LatencyOptions(), log: Log
             for th in opts.threads:
                 zm = load_model(mid, zoo_dir, threads=th)
                 sess = zm.session
+                res["ort_graph"] = zm.path.name
                 prev = ort_session(Path(zoo_dir) / card["file"], th, tuned=False)
                 t_new, t_old = time_pair(lambda: sess.run(None, feeds), lambda: prev.run(None, feeds), opts.runs, opts.warmup)
                 res["ort"][str(th)] = percentiles(t_new)
@@ -136,13 +152,24 @@ def run_latency(zoo_dir: Path, opts: LatencyOptions = LatencyOptions(), log: Log
                 res["int8"] = dynamic_int8(mid, card, zoo_dir, feeds, 1, opts.runs, opts.warmup, tmp)
             if opts.int8_static and card.get("task") == "rtp" and [i["name"] for i in card["inputs"]] == ["image"]:
                 if calib is None:
-                    log(f"static int8: generating {opts.calib_frames} calibration and {opts.held_frames} held-out frames")
-                    calib = calibration_frames(opts.calib_frames, 11, tmp)["image"]
-                    held = calibration_frames(opts.held_frames, 12, tmp)["image"]
+                    log(f"static int8: {opts.calib_frames} calibration and {opts.held_frames} held-out frames")
+                    c = calibration_frames(opts.calib_frames, 11, tmp, dataset_dir=Path(opts.calib_dir) if opts.calib_dir else None)
+                    h = calibration_frames(opts.held_frames, 12, tmp, dataset_dir=Path(opts.held_dir) if opts.held_dir else None)
+                    calib, held = c["image"], h["image"]
+                    frames_source = {"calibration": c["source"], "held_out": h["source"]}
+                    del c, h
                 log(f"static int8 {mid}")
                 res["int8_static"] = static_int8(mid, card, zoo_dir, 1, opts.runs, opts.warmup, tmp, calib, held)
+                res["int8_static"]["frames"] = frames_source
             models[mid] = res
         default = "cnn_residual" if "cnn_residual-rtp" in manifest else next((m.rsplit("-", 1)[0] for m in chosen if m.endswith("-rtp")), None)
+        if opts.option_sweep and default and f"{default}-rtp" in chosen:
+            mid = f"{default}-rtp"
+            log(f"session options, one at a time ({mid})")
+            feeds = _feeds(mid, manifest[mid], zoo_dir)
+            sessions["model"] = mid
+            sessions["creation"] = session_creation(mid, zoo_dir)
+            sessions["sweeps"] = {str(th): option_sweep(mid, manifest[mid], zoo_dir, feeds, th, opts.option_runs, opts.warmup) for th in opts.threads}
         pipeline = pipeline_latency(zoo_dir, default, manifest, opts, tmp, log, notes) if default else {}
         if not default:
             notes.append("planning: no RTP model in the zoo, warm/cold plan not measured")
@@ -151,6 +178,9 @@ def run_latency(zoo_dir: Path, opts: LatencyOptions = LatencyOptions(), log: Log
     log("import time")
     imports = import_time()
     return {
+        "machine_load": {"loadavg_start": load_start, "loadavg_end": _loadavg(), "cpu_s_this_process": round(time.process_time() - cpu_start, 1),
+                         "note": "1/5/15-minute load averages of the shared 2-core machine (os.getloadavg)"},
+        "sessions": sessions,
         "benchmark": "latency",
         "quick": opts.quick,
         "options": asdict(opts),

@@ -26,9 +26,22 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
     lines.append(f"Batch 1, p50 / p99 over {res['options']['runs'] if not res['quick'] else min(res['options']['runs'], 20)} runs after a warm-up. "
                  f"Models measured: {', '.join(z['measured']) or 'none'}; missing from the zoo: {', '.join(z['missing']) or 'none'}.")
     lines.append("")
+    ml = res.get("machine_load")
+    if ml:
+        per_model = "; ".join(f"{m} {r['loadavg'][0]:g}" for m, r in res["models"].items() if r.get("loadavg"))
+        lines.append(f"Machine load (shared by 5 engineers; 1/5/15-min load averages on 2 cores): at the start {ml['loadavg_start']}, "
+                     f"at the end {ml['loadavg_end']}" + (f"; 1-min load as each model started: {per_model}" if per_model else "")
+                     + f". This process used {ml['cpu_s_this_process']} CPU s in {res.get('wall_s')} s wall. Under load, absolute wall "
+                     "times are inflated; the pairs timed with alternating calls (previous session, session options, static int8) "
+                     "stay comparable, and the session sweep also gives CPU time.")
+        lines.append("")
     lines.append("## Models: onnxruntime vs torch eager (same weights, same process)")
     lines.append("")
-    headers = ["model", "threads", "ORT p50 ms", "ORT p90 ms", "ORT p99 ms", "previous options p50 ms", "torch p50 ms", "torch p99 ms",
+    lines.append("ORT = the zoo's tuned session (`io.zoo.session_options` on the card's runtime graph where it has one, "
+                 "`io/zoo_runtime.py`); previous = the model file with optimisation ALL and thread counts only (calls alternated "
+                 "with ORT). Torch is timed after, not alternated.")
+    lines.append("")
+    headers = ["model", "threads", "ORT graph", "ORT p50 ms", "ORT p90 ms", "ORT p99 ms", "previous p50 ms", "previous / ORT", "torch p50 ms", "torch p99 ms",
                "speedup (torch/ORT)", "target", "MFLOP", "floor ms", "ORT / floor"]
     rows = []
     for mid, r in res["models"].items():
@@ -38,7 +51,8 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
             floor = (r.get("floor_ms") or {}).get(th)
             target = f">= {tg['ort_vs_torch_speedup_cnn']:g}x" if r.get("model") in CNN_MODELS else "-"
             prev = (r.get("ort_previous_options") or {}).get(th)
-            rows.append([mid, int(th), o["p50_ms"], o.get("p90_ms"), o["p99_ms"], _ms(prev), _ms(tr), _ms(tr, "p99_ms"),
+            rows.append([mid, int(th), "runtime" if str(r.get("ort_graph", "")).endswith(".runtime.onnx") else "file",
+                         o["p50_ms"], o.get("p90_ms"), o["p99_ms"], _ms(prev), (_ms(prev) / o["p50_ms"]) if prev else None, _ms(tr), _ms(tr, "p99_ms"),
                          tr.get("speedup_ort") if tr else None, target, mflop, floor, (o["p50_ms"] / floor) if floor else None])
     lines.append(markdown_table(headers, rows))
     lines.append("")
@@ -46,6 +60,7 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
             for m, r in res["models"].items() if r.get("torch_source")]
     if srcs:
         lines += ["Torch weights: " + "; ".join(srcs) + ".", ""]
+    lines += _sessions(res)
     lines.append("## int8 dynamic quantisation (1 thread)")
     lines.append("")
     rows = []
@@ -72,9 +87,13 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
         rows.append([mid, q["fp32"]["p50_ms"], q["fp32"]["p90_ms"], q["int8"]["p50_ms"], q["int8"]["p90_ms"], q["speedup"],
                      sh["p50"], sh["max"], f"{'default-worthy' if q['default_ok'] else 'not the default'} (bar: >= "
                      f"{TARGETS_12['int8_speedup']:g}x and <= {TARGETS_12['int8_contact_mm']:g} mm); {q['calibration_frames']} "
-                     f"calibration / {q['held_out_frames']} held-out sim frames"])
+                     f"calibration / {q['held_out_frames']} held-out frames"])
     if rows:
-        lines += ["## int8 static QDQ (calibrated on fresh training-domain frames) vs fp32, 1 thread, alternated calls", ""]
+        fr = next((r["int8_static"].get("frames") for r in res["models"].values() if (r.get("int8_static") or {}).get("frames")), None)
+        lines += ["## int8 static QDQ vs fp32 (the shipped graph), 1 thread, alternated calls", ""]
+        if fr:
+            lines += [f"Calibration frames: {fr['calibration']}; held-out frames: {fr['held_out']}. Contact shift = forward kinematics "
+                      "of the last trajectory sample, int8 vs fp32, per held-out frame.", ""]
         lines.append(markdown_table(["model", "fp32 p50 ms", "fp32 p90 ms", "int8 p50 ms", "int8 p90 ms", "speedup",
                                      "contact shift p50 mm", "contact shift max mm", "verdict"], rows))
         lines.append("")
@@ -127,6 +146,31 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
     if res["notes"]:
         lines += ["## Notes", ""] + [f"- {n}" for n in res["notes"]] + [""]
     return "\n".join(lines)
+
+
+def _sessions(res: dict) -> list[str]:
+    """The session-option sweep: each option changed alone against the tuned session."""
+    se = res.get("sessions") or {}
+    if not se.get("sweeps"):
+        return []
+    lines = [f"## onnxruntime session options, one at a time (`{se['model']}`, calls alternated with the tuned session)", ""]
+    cr = se.get("creation")
+    if cr:
+        lines += [f"Session creation ({cr['graph']}, median of {cr['repeats']}): {cr['tuned_onnx_ms']:.1f} ms from the .onnx with "
+                  f"optimisation ALL; {cr['preoptimised_ort_format_ms']:.1f} ms from a pre-optimised ORT-format copy (not shipped: "
+                  "the saving is a few ms of a cold plan and the NCHWc graph it stores is tied to the CPU it was optimised on).", ""]
+    rows = []
+    for th, sw in se["sweeps"].items():
+        for name, v in sw["variants"].items():
+            rows.append([name, int(th), v["change"], v["tuned"]["p50_ms"], v["tuned"]["cpu_p50_ms"], v["variant"]["p50_ms"],
+                         v["variant"]["cpu_p50_ms"], v["ratio_wall"], f"[{v['ratio_wall_ci'][0]:.3f}, {v['ratio_wall_ci'][1]:.3f}]",
+                         v["ratio_cpu"], f"[{v['ratio_cpu_ci'][0]:.3f}, {v['ratio_cpu_ci'][1]:.3f}]", v["max_abs_vs_tuned"]])
+    lines.append(markdown_table(["variant", "threads", "change from the tuned session", "tuned p50 ms", "tuned CPU p50 ms", "variant p50 ms",
+                                 "variant CPU p50 ms", "variant / tuned (wall)", "95 % CI", "variant / tuned (CPU)", "95 % CI",
+                                 "max |out - tuned|"], rows))
+    lines += ["", "Ratio > 1: the tuned setting is faster (bootstrap interval over the alternated pairs). CPU = process CPU time "
+              "(all of onnxruntime's threads).", ""]
+    return lines
 
 
 def _targets_12(res: dict) -> list[str]:

@@ -47,6 +47,11 @@ class LatencyOptions:
         Compare with torch eager (None: when torch is installed).
     checkpoint_dir : path or None
         Torch checkpoints of the zoo (default ``export.zoo_build.CHECKPOINT_DIR``).
+    calib_dir, held_dir : path or None
+        RTP-RGBD sets the static int8 model is calibrated on (training frames) and judged on
+        (held-out frames); fresh simulated frames where a folder is missing.
+    option_sweep, option_runs : bool, int
+        Each onnxruntime session option against the tuned session (:mod:`deepmp_edge.bench.ort_options`).
     """
 
     quick: bool = False
@@ -60,12 +65,16 @@ class LatencyOptions:
     int8: bool = True
     checkpoint_dir: str | None = None
     int8_static: bool = True
-    calib_frames: int = 40
-    held_frames: int = 24
+    calib_frames: int = 64
+    held_frames: int = 48
+    calib_dir: str | None = "data/rtp-rgbd"
+    held_dir: str | None = "data/heldout/rtp-rgbd"
+    option_sweep: bool = True
+    option_runs: int = 100
 
     def effective(self) -> "LatencyOptions":
         """The options a ``quick`` run uses (fewer repetitions, one cold run, no static int8)."""
         if not self.quick:
             return self
         return replace(self, runs=min(self.runs, 20), warmup=min(self.warmup, 3), plan_runs=min(self.plan_runs, 3), cold_runs=1,
-                       int8_static=False)
+                       int8_static=False, option_runs=min(self.option_runs, 10))

@@ -38,12 +38,18 @@ def ort_session(path: str | Path, threads: int, tuned: bool = True):
     return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
-def calibration_frames(samples: int, seed: int, tmp: Path, with_depth: bool = False) -> dict:
-    """Network images (B, 3, 256, 256) of a small fresh RTP-RGBD set from :mod:`deepmp_edge.sim`
-    (its training domain): the calibration and held-out frames of the static int8 model."""
+def calibration_frames(samples: int, seed: int, tmp: Path, with_depth: bool = False, dataset_dir: Path | None = None) -> dict:
+    """Network images (B, 3, 256, 256): ``samples`` frames drawn (seeded) from the RTP-RGBD set in
+    ``dataset_dir`` when it exists (the training frames ``data/rtp-rgbd``, or the held-out
+    ``data/heldout/rtp-rgbd``), else a small fresh set from :mod:`deepmp_edge.sim` (the training
+    domain): the calibration and held-out frames of the static int8 model. ``source`` says which."""
+    if dataset_dir is not None and (Path(dataset_dir) / "dataset.json").is_file():
+        data = load_dataset(Path(dataset_dir), ProMPConfig.for_task("rtp"), load_depth=with_depth)
+        idx = np.sort(np.random.default_rng(seed).choice(len(data.images), min(samples, len(data.images)), replace=False))
+        return {"image": image_tensor(data.images[idx]), "dataset": data, "source": f"{dataset_dir} ({len(idx)} of {len(data.images)}, seed {seed})"}
     root = generate("rtp-rgbd", Path(tmp) / f"rtp-{seed}-{samples}", seed=seed, samples=samples, workers=1)
     data = load_dataset(root, ProMPConfig.for_task("rtp"), load_depth=with_depth)
-    return {"image": image_tensor(data.images), "dataset": data}
+    return {"image": image_tensor(data.images), "dataset": data, "source": f"fresh sim rtp-rgbd frames (seed {seed})"}
 
 
 def quantize_static_qdq(src: str | Path, dst: str | Path, images: np.ndarray, exclude_last: bool = True,
@@ -86,13 +92,17 @@ def static_int8(model_id: str, card: dict, zoo_dir: Path, threads: int, runs: in
     (contact moves <= 2 mm on every held-out frame and >= 1.5x faster at p50)."""
     if [i["name"] for i in card["inputs"]] != ["image"]:
         return {"error": "not an image-only model (static calibration set has images only)"}
+    from deepmp_edge.bench.ort_options import shipped_graph
+
     src = Path(zoo_dir) / card["file"]
+    shipped, _ = shipped_graph(model_id, Path(zoo_dir))  # fp32 as the runtime runs it (its runtime graph)
     dst = tmp / f"{model_id}.qdq.onnx"
     try:
         info = quantize_static_qdq(src, dst, calib)
     except Exception as exc:  # quantisation raises many types for unsupported graphs
         return {"error": f"quantize_static failed: {type(exc).__name__}: {str(exc)[:200]}"}
-    ref, q8 = ort_session(src, threads), ort_session(dst, threads)
+    ref, q8 = ort_session(shipped, threads), ort_session(dst, threads)
+    info["fp32_graph"] = shipped.name
     names = [o.name for o in ref.get_outputs()]
     a = dict(zip(names, ref.run(names, {"image": held.astype(np.float32)})))
     b = dict(zip(names, q8.run(names, {"image": held.astype(np.float32)})))

@@ -4,7 +4,11 @@
 ``.onnx`` file and golden file with their sha256. :func:`load_model` checks the file's sha256
 against the card before onnxruntime ever parses it (a mismatch raises
 :class:`TamperedModelError`), refuses a model built for another preprocessing version, and
-creates one CPU session (graph optimisation ALL, settable intra-op threads) reused for every call.
+creates one CPU session (:func:`session_options`) reused for every call. The manifest may name a
+model's runtime graph (``manifest["runtime_graphs"][model_id]``, built by
+:mod:`deepmp_edge.io.zoo_runtime`: the same model with an exact rewrite onnxruntime cannot make
+itself); it is used, sha-checked the same way, only while it was built from the card's own
+``.onnx`` (``source_sha256``).
 :func:`verify_model` re-runs the golden inputs and compares with the golden outputs.
 
 Nothing here imports torch (a test checks it).
@@ -40,6 +44,7 @@ __all__ = [
     "within_tolerance",
     "load_manifest",
     "load_model",
+    "runtime_record",
     "load_golden",
     "session_options",
     "verify_model",
@@ -211,12 +216,14 @@ class ZooModel:
     card : dict
         The manifest card.
     input_names, output_names : list of str
+    graph : str
+        ``'runtime'`` when the session runs the card's runtime graph, ``'file'`` for the model's own.
     """
 
-    def __init__(self, model_id: str, card: dict, path: Path, threads: int | None = None) -> None:
+    def __init__(self, model_id: str, card: dict, path: Path, threads: int | None = None, graph: str = "file") -> None:
         import onnxruntime as ort
 
-        self.model_id, self.card, self.path = model_id, card, Path(path)
+        self.model_id, self.card, self.path, self.graph = model_id, card, Path(path), graph
         opts = session_options(threads)
         try:
             self.session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
@@ -276,23 +283,47 @@ class ZooModel:
         return dict(zip(self.output_names, self.session.run(self.output_names, feed)))
 
 
-def load_model(model_id: str, zoo_dir: str | Path = ZOO_DIR, threads: int | None = None) -> ZooModel:
+def runtime_record(model_id: str, manifest: dict) -> dict | None:
+    """The runtime graph record of ``model_id`` (``manifest["runtime_graphs"][model_id]``) when it
+    was built from the card's own model file (``source_sha256`` = the card's ``sha256``), else None.
+    The records sit beside the cards, not in them: a card is also embedded in its ``.onnx``."""
+    rec = (manifest.get("runtime_graphs") or {}).get(model_id) if isinstance(manifest.get("runtime_graphs"), dict) else None
+    card = manifest["models"].get(model_id)
+    ok = card is not None and isinstance(rec, dict) and all(isinstance(rec.get(k), str) for k in ("file", "sha256", "source_sha256"))
+    return rec if ok and rec["source_sha256"] == card["sha256"] else None
+
+
+def load_model(model_id: str, zoo_dir: str | Path = ZOO_DIR, threads: int | None = None, runtime: bool = True) -> ZooModel:
     """Check and open one zoo model.
+
+    Parameters
+    ----------
+    runtime : bool
+        Run the model's runtime graph when the manifest has a current one (:func:`runtime_record`);
+        False: always the model's own file.
 
     Raises
     ------
     TamperedModelError
-        The ``.onnx`` file's sha256 differs from the card's (checked before parsing).
+        The ``.onnx`` file's (or the runtime graph's) sha256 differs from the manifest's (checked
+        before parsing).
     ZooError
         Unknown id, missing file, another preprocessing version, or an unloadable graph.
     """
     zoo_dir = Path(zoo_dir)
-    card = _card(model_id, zoo_dir)
-    path = _checked_file(zoo_dir, card["file"], card["sha256"])
+    manifest = load_manifest(zoo_dir)
+    if model_id not in manifest["models"]:
+        raise ZooError(f"model: {model_id!r} is not in the zoo (have {', '.join(sorted(manifest['models'])) or 'none'})")
+    card = manifest["models"][model_id]
+    rec = runtime_record(model_id, manifest) if runtime else None
+    if rec is None:
+        path = _checked_file(zoo_dir, card["file"], card["sha256"])
+    else:
+        path = _checked_file(zoo_dir, rec["file"], rec["sha256"])
     version = card.get("preprocess_version")
     if version != PREPROCESS_VERSION:
         raise ZooError(f"{model_id}: built for preprocessing version {version}, this runtime has {PREPROCESS_VERSION}")
-    return ZooModel(model_id, card, path, threads)
+    return ZooModel(model_id, card, path, threads, graph="file" if rec is None else "runtime")
 
 
 def load_golden(card: dict, zoo_dir: str | Path = ZOO_DIR) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -342,13 +373,15 @@ class VerifyResult:
 
 
 def verify_model(model_id: str, zoo_dir: str | Path = ZOO_DIR, tol: float = GOLDEN_TOL) -> VerifyResult:
-    """sha256 of the model and golden files, then the golden inputs through onnxruntime.
+    """sha256 of the model and golden files, then the golden inputs through onnxruntime (through
+    the runtime graph where the card has a current one, whose sha256 is checked too).
 
     Never raises for a bad model: the result says what failed.
     """
     zoo_dir = Path(zoo_dir)
     try:
         card = _card(model_id, zoo_dir)
+        _checked_file(zoo_dir, card["file"], card["sha256"])  # the model's own file too when a runtime graph runs
         model = load_model(model_id, zoo_dir)
         inputs, expected = load_golden(card, zoo_dir)
     except TamperedModelError as exc:

@@ -1,0 +1,218 @@
+"""Runtime graphs of the zoo: exact rewrites of a model's ONNX graph that onnxruntime does not make
+itself, written beside the model and named in the manifest (``manifest["runtime_graphs"][model_id]``).
+
+The rewrite (:func:`polyphase_upsample_conv`): a nearest 2x ``Resize`` followed by a 3x3 ``Conv``
+(pad 1, stride 1) whose output channels are not a multiple of 4. onnxruntime's NCHWc layout
+(the fast x86 convolution) takes only such multiples, so the autoencoder's last decoder layer
+(16 -> 3 channels at 256x256, a quarter of the model's FLOPs) ran as a plain im2col convolution
+over the upsampled map: the slowest node by far (measured: ~60 % of a call). The rewrite computes
+the same convolution on the low-resolution map, one 2x2 kernel per output phase (a, b) in {0,1}^2
+packed into one 3x3 kernel with 4x the output channels, then interleaves the phases with
+``DepthToSpace`` (DCR):
+
+    conv3x3(up2(x))[2i+a, 2j+b] = sum over the two low-res rows/cols the phase's 3 taps fall on
+
+Row kernel of phase 0: [w0, w1 + w2] at offsets (-1, 0); phase 1: [w0 + w1, w2] at (0, +1)
+(same for columns). Zero padding of the upsampled map is zero padding of the low-res map, so the
+result is exact up to float summation order (measured max |diff| 6e-8 on the reconstruction, the
+model's outputs identical to 1e-7). Convolutions whose channels are already a multiple of 4 are left
+alone (rewriting them measured slower: the extra ``DepthToSpace`` breaks the NCHWc chain).
+
+Building needs the ``onnx`` package (the train extra) and runs where the zoo is built
+(``python -m deepmp_edge.io.zoo_runtime [--zoo DIR]``); the robot only reads the result. The
+record is ``{"file", "sha256", "size_bytes", "source_sha256", "rewrites", "max_abs_vs_source"}``;
+:func:`deepmp_edge.io.zoo.load_model` uses the runtime file only while ``source_sha256`` is the
+card's own ``sha256`` (a retrained model falls back to its own file until this is re-run), and
+sha-checks it like the model itself. The manifest must be re-signed afterwards
+(``deepmp-edge zoo sign``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["phase_kernel", "polyphase_upsample_conv", "build_runtime_graph", "build_runtime_graphs", "RUNTIME_SUFFIX"]
+
+#: File name of a model's runtime graph: ``<model_id>`` + this.
+RUNTIME_SUFFIX = ".runtime.onnx"
+
+
+def phase_kernel(w: np.ndarray) -> np.ndarray:
+    """The 3x3 kernel of a nearest-2x-upsample-then-3x3-conv on the low-resolution map.
+
+    Parameters
+    ----------
+    w : array, shape (Co, Ci, 3, 3), the convolution on the upsampled map
+
+    Returns
+    -------
+    k : array, shape (4 Co, Ci, 3, 3), float32: output channel ``(2 a + b) Co + c`` is phase
+        (a, b) of channel c (``DepthToSpace`` DCR order), each phase a 2x2 kernel (summed in float64)
+        placed at low-res offsets (-1, 0) for phase 0 and (0, +1) for phase 1.
+    """
+    w = np.asarray(w, dtype=np.float64)
+    co = w.shape[0]
+    fold = {0: lambda k, ax: np.stack([np.take(k, 0, ax), np.take(k, 1, ax) + np.take(k, 2, ax)], ax),
+            1: lambda k, ax: np.stack([np.take(k, 0, ax) + np.take(k, 1, ax), np.take(k, 2, ax)], ax)}
+    out = np.zeros((4 * co, w.shape[1], 3, 3))
+    for a in (0, 1):
+        for b in (0, 1):
+            k2 = fold[b](fold[a](w, 2), 3)  # (Co, Ci, 2, 2)
+            p = 2 * a + b
+            out[p * co:(p + 1) * co, :, a:a + 2, b:b + 2] = k2
+    return out.astype(np.float32)
+
+
+def _attrs(node) -> dict:
+    from onnx import helper
+
+    return {a.name: helper.get_attribute_value(a) for a in node.attribute}
+
+
+def polyphase_upsample_conv(model, min_channels_multiple: int = 4):
+    """Rewrite every nearest 2x ``Resize`` -> 3x3 ``Conv`` pair (module docstring) whose conv has
+    output channels not a multiple of ``min_channels_multiple``; returns (new model, names of the
+    rewritten convs). The input model is not changed."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    g = m.graph
+    inits = {i.name: i for i in g.initializer}
+    consts = {n.output[0]: n for n in g.node if n.op_type == "Constant"}
+    consumers: dict[str, list] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    graph_outputs = {o.name for o in g.output}
+
+    def value(name: str):
+        if name in inits:
+            return numpy_helper.to_array(inits[name])
+        if name in consts:
+            return numpy_helper.to_array(_attrs(consts[name])["value"])
+        return None
+
+    new_nodes, skip, done = [], set(), []
+    for n in g.node:
+        if id(n) in skip:
+            continue
+        conv = consumers.get(n.output[0], [None])[0] if n.op_type == "Resize" and len(n.output) == 1 else None
+        ok = conv is not None and conv.op_type == "Conv" and len(consumers[n.output[0]]) == 1 and n.output[0] not in graph_outputs
+        if ok:
+            ra, ca = _attrs(n), _attrs(conv)
+            scales = value(n.input[2]) if len(n.input) > 2 and n.input[2] else None
+            w = value(conv.input[1])
+            ok = (ra.get("mode", b"nearest") == b"nearest" and ra.get("coordinate_transformation_mode") == b"asymmetric"
+                  and ra.get("nearest_mode", b"round_prefer_floor") == b"floor"
+                  and (len(n.input) < 4 or not n.input[3])
+                  and scales is not None and [float(s) for s in scales] == [1.0, 1.0, 2.0, 2.0]
+                  and w is not None and w.ndim == 4 and w.shape[2:] == (3, 3)
+                  and list(ca.get("kernel_shape", [3, 3])) == [3, 3] and list(ca.get("pads", [0] * 4)) == [1, 1, 1, 1]
+                  and list(ca.get("strides", [1, 1])) == [1, 1] and list(ca.get("dilations", [1, 1])) == [1, 1]
+                  and ca.get("group", 1) == 1 and ca.get("auto_pad", b"NOTSET") in (b"NOTSET", b"")
+                  and w.shape[0] % min_channels_multiple != 0)
+        if not ok:
+            new_nodes.append(n)
+            continue
+        co = w.shape[0]
+        bias = value(conv.input[2]) if len(conv.input) > 2 and conv.input[2] else np.zeros(co, np.float32)
+        wn, bn, o = f"{conv.name}_polyphase_w", f"{conv.name}_polyphase_b", f"{conv.name}_polyphase"
+        g.initializer.extend([numpy_helper.from_array(phase_kernel(w), wn),
+                              numpy_helper.from_array(np.tile(np.asarray(bias, np.float32), 4), bn)])
+        new_nodes.append(helper.make_node("Conv", [n.input[0], wn, bn], [o], name=o, kernel_shape=[3, 3], pads=[1, 1, 1, 1]))
+        new_nodes.append(helper.make_node("DepthToSpace", [o], [conv.output[0]], name=f"{conv.name}_phases", blocksize=2, mode="DCR"))
+        skip.add(id(conv))
+        done.append(conv.name)
+    del g.node[:]
+    g.node.extend(new_nodes)
+    used = {i for nd in g.node for i in nd.input}
+    keep = [i for i in g.initializer if i.name in used]
+    del g.initializer[:]
+    g.initializer.extend(keep)
+    onnx.checker.check_model(m)
+    return m, done
+
+
+def build_runtime_graph(model_id: str, card: dict, zoo_dir: Path, tol: float = 1e-5) -> dict | None:
+    """Write ``zoo_dir/<model_id>.runtime.onnx`` and return its card record (None when no rewrite
+    applies). Its outputs on the golden inputs must match the model's own within ``tol``
+    (:func:`deepmp_edge.io.zoo.within_tolerance`), else ValueError."""
+    import onnx
+    import onnxruntime as ort
+
+    from deepmp_edge.io.zoo import load_golden, session_options, sha256_file, within_tolerance
+
+    zoo_dir = Path(zoo_dir)
+    src = zoo_dir / card["file"]
+    if sha256_file(src) != card["sha256"]:
+        raise ValueError(f"{src}: sha256 differs from the card (build runtime graphs on a consistent zoo only)")
+    new, done = polyphase_upsample_conv(onnx.load(str(src)))
+    if not done:
+        return None
+    dst = zoo_dir / f"{model_id}{RUNTIME_SUFFIX}"
+    data = new.SerializeToString()
+    inputs, _ = load_golden(card, zoo_dir)
+    feed = {k: np.ascontiguousarray(v, np.float32) for k, v in inputs.items()}
+    a = ort.InferenceSession(str(src), session_options(1), providers=["CPUExecutionProvider"])
+    b = ort.InferenceSession(data, session_options(1), providers=["CPUExecutionProvider"])
+    names = [o.name for o in a.get_outputs()]
+    worst = 0.0
+    for name, x, y in zip(names, a.run(names, feed), b.run(names, feed)):
+        d = float(np.max(np.abs(x.astype(np.float64) - y))) if x.size else 0.0
+        if not within_tolerance(d, x, tol):
+            raise ValueError(f"{model_id}: the runtime graph's {name} differs from the model's by {d:.2e}")
+        worst = max(worst, d)
+    dst.write_bytes(data)
+    return {"file": dst.name, "sha256": sha256_file(dst), "size_bytes": dst.stat().st_size, "source_sha256": card["sha256"],
+            "rewrites": [f"polyphase_upsample_conv: {n}" for n in done], "max_abs_vs_source": worst}
+
+
+def build_runtime_graphs(zoo_dir: Path, model_ids: list[str] | None = None) -> dict:
+    """Build the runtime graph of each model (default: all) and record it in the manifest's
+    ``runtime_graphs`` (beside the cards, which stay as they are: each is also embedded in its
+    ``.onnx``); the manifest is re-read right before writing and only those entries change. The
+    manifest must then be re-signed. Returns {model_id: record or None}."""
+    from deepmp_edge.io.zoo import load_manifest
+
+    zoo_dir = Path(zoo_dir)
+    cards = load_manifest(zoo_dir, check_signature=False)["models"]
+    records = {mid: build_runtime_graph(mid, cards[mid], zoo_dir) for mid in (model_ids or sorted(cards))}
+    from deepmp_edge.io.files import write_json
+
+    path = zoo_dir / "manifest.json"
+    manifest = json.loads(path.read_text())
+    graphs = manifest.setdefault("runtime_graphs", {})
+    for mid, rec in records.items():
+        card = manifest["models"].get(mid)
+        if card is None or (rec is not None and card["sha256"] != rec["source_sha256"]):
+            continue  # changed meanwhile: leave it to the next run
+        if rec is None:
+            graphs.pop(mid, None)
+        else:
+            graphs[mid] = rec
+    manifest["runtime_graphs"] = dict(sorted(graphs.items()))
+    write_json(path, manifest)
+    return records
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from deepmp_edge.io.zoo import ZOO_DIR
+
+    ap = argparse.ArgumentParser(description="Build the zoo's runtime graphs (then re-sign: deepmp-edge zoo sign).")
+    ap.add_argument("--zoo", type=Path, default=ZOO_DIR)
+    ap.add_argument("models", nargs="*")
+    args = ap.parse_args(argv)
+    for mid, rec in build_runtime_graphs(args.zoo, args.models or None).items():
+        print(f"{mid}: " + ("no rewrite applies" if rec is None else f"{rec['file']} ({', '.join(rec['rewrites'])}; max |diff| {rec['max_abs_vs_source']:.1e})"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())
