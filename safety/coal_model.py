@@ -140,6 +140,34 @@ def _boxes(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return centres, rots, halves
 
 
+@lru_cache(maxsize=4)
+def _pair_kinds(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``gm``'s collision pairs by kind, each robot object first: robot x robot (n, 3: a, b,
+    pair), robot x table (n, 2: a, pair), robot x phantom (n, 2: a, pair), and the pairs of two
+    non-robot objects (no bound, always kept)."""
+    kind = _balls(gm)[3]
+    rr, table, ph, none = [], [], [], []
+    for p, cp in enumerate(gm.collisionPairs):
+        a, b = int(cp.first), int(cp.second)
+        ka, kb = kind[a], kind[b]
+        if ka and kb:
+            none.append(p)
+            continue
+        if ka:
+            a, b, ka, kb = b, a, kb, ka
+        if kb == 0:
+            rr.append((a, b, p))
+        elif kb == 1:
+            table.append((a, p))
+        else:
+            ph.append((a, p))
+    out = (np.array(rr, dtype=np.int64).reshape(-1, 3), np.array(table, dtype=np.int64).reshape(-1, 2),
+           np.array(ph, dtype=np.int64).reshape(-1, 2), np.array(none, dtype=np.int64))
+    for x in out:
+        x.setflags(write=False)
+    return out
+
+
 def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: list, margins: np.ndarray) -> np.ndarray:
     """Pairs that may be closer than their security margin, shape (S, P) bool.
 
@@ -154,40 +182,43 @@ def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: lis
     bc, brot, bh = _boxes(gm)
     s_n = len(oMi)
     m = oMi[:, joints]  # [S, G, 4, 4]
-    c = np.einsum("sgab,gb->sga", m[:, :, :3, :3], centres) + m[:, :, :3, 3]  # [S, G, 3]
-    rot = np.einsum("sgab,gbc->sgac", m[:, :, :3, :3], brot)  # [S, G, 3, 3] box axes (columns)
-    oc = np.einsum("sgab,gb->sga", m[:, :, :3, :3], bc) + m[:, :, :3, 3]  # [S, G, 3] box centres
-    extent = np.einsum("sgab,gb->sga", np.abs(rot), bh)  # [S, G, 3] world-axis half extents
+    r, t = m[:, :, :3, :3], m[:, :, :3, 3]
+
+    def times(a: np.ndarray, v: np.ndarray) -> np.ndarray:  # a (S, G, 3, 3) @ v (G, 3), unrolled
+        return a[..., 0] * v[:, None, 0] + a[..., 1] * v[:, None, 1] + a[..., 2] * v[:, None, 2]
+
+    c = times(r, centres) + t  # [S, G, 3]
+    oc = times(r, bc) + t  # [S, G, 3] box centres
+    rot = np.stack([times(r, brot[:, :, k]) for k in range(3)], axis=3)  # [S, G, 3, 3] box axes (columns)
+    extent = times(np.abs(rot), bh)  # [S, G, 3] world-axis half extents
     if lifted:
         c[:, lifted] += lift[:, None]
         oc[:, lifted] += lift[:, None]
-    first = np.array([cp.first for cp in gm.collisionPairs])
-    second = np.array([cp.second for cp in gm.collisionPairs])
-    lb = np.empty((s_n, len(first)))
-    for p, (a, b) in enumerate(zip(first, second)):
-        ka, kb = kind[a], kind[b]
-        if ka and kb:
-            lb[:, p] = -np.inf
-            continue
-        if ka:
-            a, b, ka, kb = b, a, kb, ka
-        if kb == 0:
-            lb[:, p] = np.linalg.norm(c[:, a] - c[:, b], axis=1) - radii[a] - radii[b]
-            s = np.flatnonzero(lb[:, p] <= margins[p] + 1e-3)  # the boxes where the balls are near
-            if len(s):
-                ra_, rb_ = rot[s, a], rot[s, b]
-                axes = np.concatenate([ra_, rb_], axis=2)  # [s, 3, 6] unit axes
-                d = np.abs(np.einsum("sc,sck->sk", oc[s, a] - oc[s, b], axes))
-                pa = np.abs(np.einsum("sck,scl->skl", axes, ra_)) @ bh[a]
-                pb = np.abs(np.einsum("sck,scl->skl", axes, rb_)) @ bh[b]
-                lb[s, p] = np.maximum(lb[s, p], (d - pa - pb).max(axis=1))
-        elif kb == 1:
-            lb[:, p] = np.maximum(c[:, a, 2] - radii[a], oc[:, a, 2] - extent[:, a, 2]) - scene.table_height
-        else:
-            lo, hi = scene.phantom_bounds
-            ball = np.linalg.norm(np.maximum(np.maximum(lo - c[:, a], c[:, a] - hi), 0.0), axis=1) - radii[a]
-            gap = np.maximum(np.maximum(lo - (oc[:, a] + extent[:, a]), (oc[:, a] - extent[:, a]) - hi), 0.0)
-            lb[:, p] = np.maximum(ball, np.linalg.norm(gap, axis=1))
+    rr, table, ph, none = _pair_kinds(gm)
+    lb = np.empty((s_n, len(gm.collisionPairs)))
+    lb[:, none] = -np.inf
+    if len(rr):  # robot x robot: the balls everywhere, the oriented boxes where the balls are near
+        a, b, p = rr[:, 0], rr[:, 1], rr[:, 2]
+        lb[:, p] = np.linalg.norm(c[:, a] - c[:, b], axis=2) - radii[a] - radii[b]
+        s, i = np.nonzero(lb[:, p] <= margins[p] + 1e-3)
+        if len(s):
+            a, b = a[i], b[i]
+            ra_, rb_ = rot[s, a], rot[s, b]
+            axes = np.concatenate([ra_, rb_], axis=2)  # [n, 3, 6] unit axes
+            d = np.abs(np.einsum("sc,sck->sk", oc[s, a] - oc[s, b], axes))
+            pa = np.einsum("skl,sl->sk", np.abs(np.einsum("sck,scl->skl", axes, ra_)), bh[a])
+            pb = np.einsum("skl,sl->sk", np.abs(np.einsum("sck,scl->skl", axes, rb_)), bh[b])
+            lb[s, p[i]] = np.maximum(lb[s, p[i]], (d - pa - pb).max(axis=1))
+    if len(table):  # robot x table: the lowest point of the ball or of the box
+        a, p = table[:, 0], table[:, 1]
+        lb[:, p] = np.maximum(c[:, a, 2] - radii[a], oc[:, a, 2] - extent[:, a, 2]) - scene.table_height
+    if len(ph):  # robot x phantom: the ball's and the box's gap to the phantom's box
+        a, p = ph[:, 0], ph[:, 1]
+        lo, hi = scene.phantom_bounds
+        ca = c[:, a]
+        ball = np.linalg.norm(np.maximum(np.maximum(lo - ca, ca - hi), 0.0), axis=2) - radii[a]
+        gap = np.maximum(np.maximum(lo - (oc[:, a] + extent[:, a]), (oc[:, a] - extent[:, a]) - hi), 0.0)
+        lb[:, p] = np.maximum(ball, np.linalg.norm(gap, axis=2))
     return lb <= margins[None] + 1e-3
 
 

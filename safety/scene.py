@@ -111,10 +111,19 @@ class Scene:
 
     @property
     def phantom_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned box (lo (3,), hi (3,)) of the phantom; an empty box without one."""
-        if not self.has_phantom:
-            return np.full(3, np.inf), np.full(3, -np.inf)
-        return self.phantom_vertices.min(axis=0), self.phantom_vertices.max(axis=0)
+        """Axis-aligned box (lo (3,), hi (3,)) of the phantom; an empty box without one
+        (read-only arrays, computed on first use and kept: stages 3 and 6 ask per geometry)."""
+        bounds = self.__dict__.get("_phantom_bounds")
+        if bounds is None:
+            if self.has_phantom:
+                lo, hi = self.phantom_vertices.min(axis=0), self.phantom_vertices.max(axis=0)
+            else:
+                lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+            lo.setflags(write=False)
+            hi.setflags(write=False)
+            bounds = (lo, hi)
+            object.__setattr__(self, "_phantom_bounds", bounds)
+        return bounds
 
     def surface_height(self, xy: np.ndarray) -> np.ndarray:
         """Height of the top surface (phantom or table) above points, shape (P,) for xy (P, 2)."""
@@ -126,16 +135,19 @@ class Scene:
         i0 = np.floor(g).astype(np.int64)
         fr = g - i0
         nx, ny = heights.shape
-        out = np.full(len(xy), self.table_height)
         ok = (i0[:, 0] >= 0) & (i0[:, 1] >= 0) & (i0[:, 0] < nx - 1) & (i0[:, 1] < ny - 1)
-        i, j, fx, fy = i0[ok, 0], i0[ok, 1], fr[ok, 0], fr[ok, 1]
-        out[ok] = (
-            heights[i, j] * (1 - fx) * (1 - fy)
-            + heights[i + 1, j] * fx * (1 - fy)
-            + heights[i, j + 1] * (1 - fx) * fy
-            + heights[i + 1, j + 1] * fx * fy
+        # one flat gather per corner (indices clipped where off the raster, then replaced by the
+        # table): the same products and sums, in the same order, as indexing (i, j) directly
+        fx, fy = fr[:, 0], fr[:, 1]
+        flat = np.where(ok, i0[:, 0] * ny + i0[:, 1], 0)
+        h = heights.reshape(-1)
+        val = (
+            h[flat] * (1 - fx) * (1 - fy)
+            + h[flat + ny] * fx * (1 - fy)
+            + h[flat + 1] * (1 - fx) * fy
+            + h[flat + ny + 1] * fx * fy
         )
-        return out
+        return np.where(ok, val, self.table_height)
 
     def depth(self, points: np.ndarray) -> np.ndarray:
         """Vertical depth below the phantom surface, shape (P,) for points (P, 3); > 0 inside."""

@@ -44,7 +44,7 @@ from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.findings import Draft, Findings, StageOutcome, record
 from deepmp_edge.safety.ray_depth import normal_depth, vertical_depth
 from deepmp_edge.safety.report import SafetyReport, VerificationRefusal
-from deepmp_edge.safety.robot_geometry import robot_geometry
+from deepmp_edge.safety.robot_geometry import joint_poses, robot_geometry
 from deepmp_edge.safety.scene import Scene
 
 __all__ = ["VerifyStage", "verify_plan", "vertical_depth", "normal_depth"]
@@ -165,17 +165,11 @@ def _run_verify(plan, scene: Scene, task: str, config: SafetyConfig, start_state
     touch_ids = np.arange(n_main, n_main + n_tact)
     # which pairs coal must see at which sample: a conservative broadphase of our own (one ball
     # per geometry object); every pair it keeps is decided by coal with its security margin
-    oMi = np.empty((len(sel), 8, 4, 4))
-    approach = np.empty((len(sel), 3))
-    for n, k in enumerate(sel):
-        pin.forwardKinematics(panda.model, data, q[k])
-        for j in range(8):
-            oMi[n, j] = data.oMi[j].homogeneous
-        approach[n] = pin.updateFramePlacement(panda.model, data, panda.contact_frame).rotation[:, 2]
+    oMi, approach = _placements(q[sel])  # [S, 8, 4, 4], [S, 3]; checked against pinocchio below
     margins = np.array([gd.collisionRequests[i].security_margin for i in range(n_pairs)])
     near = _broadphase(gm, scene, oMi, -config.indentation_limit * approach, lift_ids, margins)  # [S, P]
-    allow = np.array([task == "wpp" or phase[k] >= window_start or (task == "transfer" and phase[k] <= 1 - window_start)
-                      for k in sel])
+    ph = phase[sel]
+    allow = (task == "wpp") | (ph >= window_start) | ((task == "transfer") & (ph <= 1 - window_start))
     near[np.ix_(allow, touch_ids)] = False  # the touch-window pairs are off where touching is allowed
     rows, cols = np.nonzero(near)
     splits = np.flatnonzero(np.diff(rows)) + 1
@@ -183,11 +177,14 @@ def _run_verify(plan, scene: Scene, task: str, config: SafetyConfig, start_state
     for n, pair_ids in zip(rows[np.r_[0, splits]] if len(rows) else [], np.split(cols, splits)):
         k = sel[n]
         pin.forwardKinematics(panda.model, data, q[k])
+        _same_placement(data.oMi[7].homogeneous, oMi[n, 7])
         pin.updateGeometryPlacements(panda.model, data, gm, gd)
         if lift_ids and pair_ids[-1] >= n_main + n_tact:  # a lifted-finger pair is near
             # lift the tactile finger back along its approach axis (the skin's normal when it
             # presses straight): touching the phantom then means deeper than the limit
-            lift = pin.SE3(eye, -config.indentation_limit * approach[n])
+            axis = pin.updateFramePlacement(panda.model, data, panda.contact_frame).rotation[:, 2]
+            _same_placement(axis, approach[n])
+            lift = pin.SE3(eye, -config.indentation_limit * axis)
             for g in lift_ids:  # in the world frame: oMg <- T(lift) * oMg
                 gd.oMg[g] = lift * gd.oMg[g]
         for i in pair_ids.tolist():
@@ -237,6 +234,39 @@ def _arrays(plan) -> tuple[np.ndarray, np.ndarray]:
     if len(q) < 4:
         raise ValueError(f"plan: expected at least 4 points, got {len(q)}")
     return t, q
+
+
+#: Largest difference (m, and unit-vector components) allowed between the batched placements
+#: of the broadphase and pinocchio's (floating point only; anything more is a bug).
+FK_TOLERANCE = 1e-9
+
+
+def _placements(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """base <- joint placements (S, 8, 4, 4) and the contact frame's approach axis (S, 3) for the
+    broadphase, batched (one numpy product per joint for all samples instead of a pinocchio call
+    per sample). Every sample that coal checks recomputes its placement with pinocchio and is
+    compared with these (:func:`_same_placement`), as are the first and last samples here."""
+    import pinocchio as pin
+
+    panda = load_panda()
+    oMi = joint_poses(q)
+    frame = np.asarray(panda.model.frames[panda.contact_frame].placement.homogeneous)
+    if panda.model.frames[panda.contact_frame].parentJoint != 7:
+        raise RuntimeError("the contact frame is expected on joint 7")
+    approach = oMi[:, 7, :3, :3] @ frame[:3, 2]
+    data = panda.model.createData()
+    for n in {0, len(q) - 1}:
+        pin.forwardKinematics(panda.model, data, q[n])
+        for j in range(8):
+            _same_placement(data.oMi[j].homogeneous, oMi[n, j])
+        _same_placement(pin.updateFramePlacement(panda.model, data, panda.contact_frame).rotation[:, 2], approach[n])
+    return oMi, approach
+
+
+def _same_placement(reference: np.ndarray, batched: np.ndarray) -> None:
+    """Raise if the batched placement differs from pinocchio's by more than ``FK_TOLERANCE``."""
+    if not np.abs(np.asarray(reference) - batched).max() <= FK_TOLERANCE:
+        raise RuntimeError("stage 6: the broadphase's batched placements disagree with pinocchio")
 
 
 def _check_samples(q: np.ndarray, step: float) -> np.ndarray:
