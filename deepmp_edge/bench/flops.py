@@ -1,5 +1,7 @@
 """The floor of ``bench latency``: multiply-add FLOPs of an ONNX graph (needs the ``onnx`` package,
-imported inside :func:`count_flops`: it is part of the training extra)."""
+imported inside :func:`count_flops`: it is part of the training extra), and the floor measured
+beside the model (:func:`same_load_floor`: the FLOPs at the rate of an SGEMM alternated with the
+model's calls, on a machine whose load changes from minute to minute)."""
 
 from __future__ import annotations
 
@@ -7,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["count_flops"]
+__all__ = ["count_flops", "matmul_session", "same_load_floor"]
 
 
 def _dims(t) -> tuple:
@@ -66,3 +68,48 @@ def count_flops(onnx_path: str | Path, batch: int = 1) -> dict:
         by_op[op] = by_op.get(op, 0) + 2 * macs
     params = int(sum(int(np.prod(i.dims)) for i in inf.graph.initializer))
     return {"flops": int(sum(by_op.values())), "by_op": by_op, "parameters": params, "uncounted": uncounted}
+
+
+def matmul_session(n: int, threads: int):
+    """An onnxruntime session of one float32 (n, n) @ (n, n) MatMul with ``threads`` intra-op
+    threads (MLAS SGEMM: the dense peak the floor assumes, on the same runtime and threads)."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from deepmp_edge.io.zoo import session_options
+
+    graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["c"])], "peak",
+                              [helper.make_tensor_value_info(k, TensorProto.FLOAT, [n, n]) for k in ("a", "b")],
+                              [helper.make_tensor_value_info("c", TensorProto.FLOAT, [n, n])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    return ort.InferenceSession(model.SerializeToString(), session_options(threads), providers=["CPUExecutionProvider"])
+
+
+def same_load_floor(run_model, flops: int, threads: int, runs: int, warmup: int, n: int = 768) -> dict:
+    """The floor measured beside the model: calls of ``run_model`` alternated with an (n, n) SGEMM
+    on the same runtime and threads, so both see the same machine load. Per pair, the floor is
+    ``flops`` at the SGEMM's rate in that pair; returns the SGEMM rate (GFLOP/s, p50 and best),
+    the floor (ms, p50) and the model's time over its floor (p50 of the per-pair ratios)."""
+    import time
+
+    sess = matmul_session(n, threads)
+    rng = np.random.default_rng(0)
+    feed = {k: rng.standard_normal((n, n), dtype=np.float32) for k in ("a", "b")}
+    for _ in range(warmup):
+        run_model()
+        sess.run(None, feed)
+    tm, tg = [], []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        run_model()
+        t1 = time.perf_counter()
+        sess.run(None, feed)
+        tm.append(t1 - t0)
+        tg.append(time.perf_counter() - t1)
+    tm, tg = np.asarray(tm), np.asarray(tg)
+    rate = 2.0 * n**3 / tg  # FLOP/s per pair
+    floor = flops / rate
+    return {"threads": threads, "sgemm_n": n, "sgemm_gflops_p50": float(np.median(rate) / 1e9), "sgemm_gflops_best": float(rate.max() / 1e9),
+            "floor_p50_ms": float(np.median(floor) * 1e3), "model_p50_ms": float(np.median(tm) * 1e3),
+            "model_over_floor_p50": float(np.median(tm / floor)), "runs": int(runs)}

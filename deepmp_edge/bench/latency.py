@@ -3,7 +3,8 @@
 Measured (batch 1, CPU, p50 / p99 of repeated calls after a warm-up):
 
 - each zoo model through onnxruntime with 1 and 2 intra-op threads, against torch eager of the
-  same weights in the same process (``export/bench_torch.py``, only when torch is installed);
+  same weights in the same process (``export/bench_torch.py``, only when torch is installed),
+  the two called alternately (the speedup is torch p50 over the alternated ORT calls' p50);
 - the zoo's tuned session (its options on the card's runtime graph, :mod:`deepmp_edge.io.zoo_runtime`)
   beside the previous one (the model file, optimisation ALL and thread counts only; calls
   alternated, same run), and each session option changed alone against it, wall and CPU time
@@ -19,7 +20,9 @@ Measured (batch 1, CPU, p50 / p99 of repeated calls after a warm-up):
   the cold ``deepmp-edge plan`` process (wall time and peak RSS from ``os.wait4``), and the
   import time of the runtime;
 - the floor: each model's multiply-add FLOPs counted from the ONNX graph and the time a
-  machine running at the measured numpy matmul rate would need for them.
+  machine running at the measured numpy matmul rate would need for them; and the same FLOPs at
+  the rate of an onnxruntime SGEMM timed in calls alternated with the model's (same threads,
+  same load: the ratio that stays meaningful on a shared machine).
 
 Every figure is printed beside its anchor (target, floor, torch, previous implementation) with
 p50 and its spread (p90/p99). Nothing here asserts on time: the numbers are printed and written.
@@ -39,7 +42,7 @@ from typing import Callable
 
 import numpy as np
 
-from deepmp_edge.bench.flops import count_flops
+from deepmp_edge.bench.flops import count_flops, same_load_floor
 from deepmp_edge.bench.latency_options import TARGETS, LatencyOptions
 from deepmp_edge.bench.ort_options import option_sweep, session_creation
 from deepmp_edge.bench.plan_latency import pipeline_latency
@@ -134,13 +137,21 @@ def run_latency(zoo_dir: Path, opts: LatencyOptions = LatencyOptions(), log: Log
                 res["ort_previous_options"][str(th)] = percentiles(t_old)
                 if tmod is not None:
                     try:
-                        t_torch = bt.time_eager(tmod, feeds, th, opts.runs, opts.warmup)
+                        # alternated with the tuned ORT session, call by call (same machine load)
+                        bt.time_eager(tmod, feeds, th, 0, opts.warmup)
+                        t_torch, t_alt = [], []
+                        for _ in range(opts.runs):
+                            t0 = time.perf_counter()
+                            sess.run(None, feeds)
+                            t_alt.append(time.perf_counter() - t0)
+                            t_torch.append(bt.time_eager(tmod, feeds, th, 1, 0)[0])
                     except Exception as exc:  # a checkpoint whose inputs differ from the zoo's: report, keep going
                         res["torch_source"] = f"unavailable: {type(exc).__name__}: {str(exc)[:200]}"
                         tmod, res["torch"] = None, {}
                         continue
                     res["torch"][str(th)] = {**percentiles(t_torch)}
-                    res["torch"][str(th)]["speedup_ort"] = res["torch"][str(th)]["p50_ms"] / res["ort"][str(th)]["p50_ms"]
+                    res["torch"][str(th)]["ort_alternated"] = percentiles(t_alt)
+                    res["torch"][str(th)]["speedup_ort"] = res["torch"][str(th)]["p50_ms"] / res["torch"][str(th)]["ort_alternated"]["p50_ms"]
             if tmod is not None:
                 ort_out = dict(zip(zm.output_names, zm.session.run(None, feeds)))
                 res["torch_max_abs_vs_ort"] = bt.max_abs_difference(tmod, feeds, ort_out)
@@ -148,6 +159,12 @@ def run_latency(zoo_dir: Path, opts: LatencyOptions = LatencyOptions(), log: Log
                 cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
                 # the peak was measured on all usable cores: a thread count gets its share of it
                 res["floor_ms"] = {str(th): res["flops"]["flops"] / (peak_gflops * 1e9 * min(th, cores) / cores) * 1e3 for th in opts.threads}
+            if res.get("flops"):
+                res["floor_same_load"] = {}
+                for th in opts.threads:
+                    zm = load_model(mid, zoo_dir, threads=th)
+                    res["floor_same_load"][str(th)] = same_load_floor(lambda: zm.session.run(None, feeds), res["flops"]["flops"], th,
+                                                                      max(opts.runs // 2, 5), opts.warmup)
             if opts.int8:
                 res["int8"] = dynamic_int8(mid, card, zoo_dir, feeds, 1, opts.runs, opts.warmup, tmp)
             if opts.int8_static and card.get("task") == "rtp" and [i["name"] for i in card["inputs"]] == ["image"]:

@@ -39,10 +39,11 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
     lines.append("")
     lines.append("ORT = the zoo's tuned session (`io.zoo.session_options` on the card's runtime graph where it has one, "
                  "`io/zoo_runtime.py`); previous = the model file with optimisation ALL and thread counts only (calls alternated "
-                 "with ORT). Torch is timed after, not alternated.")
+                 "with ORT). Torch eager is called alternately with the tuned ORT session; its speedup is torch p50 over those "
+                 "alternated ORT calls' p50 (with 2 threads torch's OpenMP pool may still spin into the next ORT call).")
     lines.append("")
     headers = ["model", "threads", "ORT graph", "ORT p50 ms", "ORT p90 ms", "ORT p99 ms", "previous p50 ms", "previous / ORT", "torch p50 ms", "torch p99 ms",
-               "speedup (torch/ORT)", "target", "MFLOP", "floor ms", "ORT / floor"]
+               "speedup (torch/ORT)", "target", "MFLOP", "floor ms", "ORT / floor", "same-load floor ms", "ORT / same-load floor"]
     rows = []
     for mid, r in res["models"].items():
         mflop = r["flops"]["flops"] / 1e6 if r.get("flops") else None
@@ -51,10 +52,16 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
             floor = (r.get("floor_ms") or {}).get(th)
             target = f">= {tg['ort_vs_torch_speedup_cnn']:g}x" if r.get("model") in CNN_MODELS else "-"
             prev = (r.get("ort_previous_options") or {}).get(th)
+            sl = (r.get("floor_same_load") or {}).get(th) or {}
             rows.append([mid, int(th), "runtime" if str(r.get("ort_graph", "")).endswith(".runtime.onnx") else "file",
                          o["p50_ms"], o.get("p90_ms"), o["p99_ms"], _ms(prev), (_ms(prev) / o["p50_ms"]) if prev else None, _ms(tr), _ms(tr, "p99_ms"),
-                         tr.get("speedup_ort") if tr else None, target, mflop, floor, (o["p50_ms"] / floor) if floor else None])
+                         tr.get("speedup_ort") if tr else None, target, mflop, floor, (o["p50_ms"] / floor) if floor else None,
+                         sl.get("floor_p50_ms"), sl.get("model_over_floor_p50")])
     lines.append(markdown_table(headers, rows))
+    lines.append("")
+    lines.append("Floor = the graph's multiply-add FLOPs at the machine's numpy matmul peak (measured once at the start; on a "
+                 "loaded machine it is low). Same-load floor = the FLOPs at the rate of a 768x768 onnxruntime SGEMM timed in calls "
+                 "alternated with the model's (same threads), its ratio the median of the per-pair ratios.")
     lines.append("")
     srcs = [f"{m}: {r['torch_source']}" + (f" (max |torch - ORT| {r['torch_max_abs_vs_ort']:.1e})" if r.get("torch_max_abs_vs_ort") is not None else "")
             for m, r in res["models"].items() if r.get("torch_source")]
@@ -185,6 +192,7 @@ def _targets_12(res: dict) -> list[str]:
     # the ratio meaningless
     speed = max((r["torch"]["1"].get("speedup_ort", 0) for r in cnn if "1" in r["torch"]), default=None)
     floor = min(((r["ort"]["1"]["p50_ms"] / r["floor_ms"]["1"]) for r in cnn if "1" in r["ort"] and r.get("floor_ms")), default=None)
+    floor_sl = min((r["floor_same_load"]["1"]["model_over_floor_p50"] for r in cnn if "1" in (r.get("floor_same_load") or {})), default=None)
     st = [r["int8_static"] for r in res["models"].values() if r.get("int8_static") and "error" not in r["int8_static"]]
     rows = [
         ["safety stage RTP p50 ms", (res.get("safety") or {}).get("p50_ms"), f"<= {t['safety_rtp_ms']:g}"],
@@ -195,6 +203,7 @@ def _targets_12(res: dict) -> list[str]:
         ["cold plan peak RSS MB", c.get("peak_rss_mb"), f"<= {t['peak_rss_mb']:g}"],
         ["torch eager / ORT, 1 thread (best CNN)", speed, f">= {t['ort_vs_torch']:g}"],
         ["ORT / FLOP floor, 1 thread (best CNN)", floor, f"<= {t['ort_vs_floor']:g}"],
+        ["ORT / same-load FLOP floor, 1 thread (best CNN)", floor_sl, f"<= {t['ort_vs_floor']:g}"],
         ["static int8 speedup (best)", max((q["speedup"] for q in st), default=None), f">= {t['int8_speedup']:g}"],
         ["static int8 contact shift max mm (best)", min((q["contact_shift_mm"]["max"] for q in st), default=None), f"<= {t['int8_contact_mm']:g}"],
     ]

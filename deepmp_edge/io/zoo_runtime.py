@@ -15,7 +15,8 @@ packed into one 3x3 kernel with 4x the output channels, then interleaves the pha
 Row kernel of phase 0: [w0, w1 + w2] at offsets (-1, 0); phase 1: [w0 + w1, w2] at (0, +1)
 (same for columns). Zero padding of the upsampled map is zero padding of the low-res map, so the
 result is exact up to float summation order (measured max |diff| 6e-8 on the reconstruction, the
-model's outputs identical to 1e-7). Convolutions whose channels are already a multiple of 4 are left
+model's outputs identical to 1e-7); moving the decoder's Sigmoid before the interleave (so that
+onnxruntime fuses it into the conv) measured no faster and is not done. Convolutions whose channels are already a multiple of 4 are left
 alone (rewriting them measured slower: the extra ``DepthToSpace`` breaks the NCHWc chain).
 
 Building needs the ``onnx`` package (the train extra) and runs where the zoo is built
