@@ -78,7 +78,7 @@ def tactile_depths(scene: Scene, pts: np.ndarray) -> tuple[np.ndarray, np.ndarra
     v = scene.depth(flat).reshape(k_n, n)  # vertical
     origin, factor, pad = _slope_factor(scene)
     idx = np.floor((flat[:, :2] - origin) / RASTER_RES).astype(np.int64) + pad
-    idx = np.clip(idx, 0, np.array(factor.shape) - 1)  # off the padded raster: the border (no bound)
+    idx = np.minimum(np.maximum(idx, 0), np.array(factor.shape) - 1)  # off the padded raster: the border (no bound)
     s = factor[idx[:, 0], idx[:, 1]].reshape(k_n, n)
     lb = np.where(v >= 0, v * s, v)
     ub = np.where(v >= 0, v, v * s)

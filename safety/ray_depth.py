@@ -38,7 +38,7 @@ class _Cells:
         """(point index, face index) pairs, by point then face."""
         with np.errstate(invalid="ignore"):
             g = np.floor((xy - self.origin) / self.res)
-        g = np.clip(np.nan_to_num(g, nan=-1.0, posinf=-1.0, neginf=-1.0), -1, self.shape - 1).astype(np.int64)
+        g = np.minimum(np.maximum(np.nan_to_num(g, nan=-1.0, posinf=-1.0, neginf=-1.0), -1), self.shape - 1).astype(np.int64)
         off = (g < 0).any(axis=1)  # off the grid: outside every face's box
         cell = np.where(off, 0, g[:, 0] * self.shape[1] + g[:, 1])
         n = np.where(off, 0, self.count[cell])

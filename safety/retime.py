@@ -166,13 +166,14 @@ def _run_toppra(weights, cfg, limits, caps_scaled, dp_ds, grid, vscale, ascale, 
     with np.errstate(divide="ignore", invalid="ignore"):
         sd_cart = np.where(dp_ds > 1e-9, caps_scaled / dp_ds, np.inf)  # [S]
     vgrid = np.minimum(vmax[None], dq * sd_cart[:, None]) + 1e-9  # [S, 7]
-    lookup = {float(s): v for s, v in zip(grid, vgrid)}
+    bounds = np.stack([-vgrid, vgrid], axis=2)  # [S, 7, 2]: what vlim returns, built once
+    lookup = {float(s): b for s, b in zip(grid, bounds)}
 
     def vlim(s: float) -> np.ndarray:
-        v = lookup.get(float(s))
-        if v is None:
-            v = vgrid[int(np.argmin(np.abs(grid - s)))]
-        return np.column_stack([-v, v])
+        b = lookup.get(float(s))
+        if b is None:
+            b = bounds[int(np.argmin(np.abs(grid - s)))]
+        return b.copy()
 
     cons = [
         constraint.JointVelocityConstraintVarying(vlim),

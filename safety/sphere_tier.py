@@ -84,8 +84,10 @@ class HeightBound:
         i0 = np.floor((lo - self.origin) / self.res).astype(np.int64)
         i1 = np.floor((hi - self.origin) / self.res).astype(np.int64)
         off = (i1[:, 0] < 0) | (i1[:, 1] < 0) | (i0[:, 0] >= nx) | (i0[:, 1] >= ny)
-        a0, b0 = np.clip(i0[:, 0], 0, nx - 1), np.clip(i0[:, 1], 0, ny - 1)
-        a1, b1 = np.clip(i1[:, 0], 0, nx - 1), np.clip(i1[:, 1], 0, ny - 1)
+        lo_c = np.minimum(np.maximum(i0, 0), (nx - 1, ny - 1))  # clipped to the grid (np.clip's
+        hi_c = np.minimum(np.maximum(i1, 0), (nx - 1, ny - 1))  # values, without its overhead)
+        a0, b0 = lo_c[:, 0], lo_c[:, 1]
+        a1, b1 = hi_c[:, 0], hi_c[:, 1]
         la = _LOG2[a1 - a0 + 1] if nx < len(_LOG2) else np.floor(np.log2(a1 - a0 + 1)).astype(np.int64)
         lb = _LOG2[b1 - b0 + 1] if ny < len(_LOG2) else np.floor(np.log2(b1 - b0 + 1)).astype(np.int64)
         base, width = self.offsets[la, lb], self.widths[la, lb]
@@ -187,6 +189,11 @@ def _local_boxes(geo: RobotGeometry) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (lo + hi), 0.5 * (hi - lo) * (1 + 1e-9) + 1e-12
 
 
+def _times(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """a (..., G, 3, 3) times v (G, 3), per geometry: (..., G, 3), the 3-term sums unrolled."""
+    return a[..., 0] * v[:, None, 0] + a[..., 1] * v[:, None, 1] + a[..., 2] * v[:, None, 2]
+
+
 class TierOne:
     """Tier one at K check poses, computed on demand, per geometry: one bounding ball first (all
     poses, cheap), the geometry's spheres only at the poses where the ball is not enough.
@@ -206,15 +213,16 @@ class TierOne:
     def __init__(self, poses: np.ndarray, scene: Scene, geo: RobotGeometry, model: SphereModel) -> None:
         self.poses, self.scene, self.geo, self.model = poses, scene, geo, model
         self.joints = np.asarray(geo.joints)
-        self.ball_centres = posed_centres(model.bound_centres, self.joints, poses)  # [K, G, 3]
+        at = poses[:, self.joints, :3]  # [K, G, 3, 4]: each geometry's joint placement
+        rot = at[..., :3]  # [K, G, 3, 3]
+        self.ball_centres = _times(rot, model.bound_centres) + at[..., 3]  # [K, G, 3]
         self.ball_radii = model.bound_radii
         self.hb = height_bound(scene) if scene.has_phantom else None
         self.refined = 0  # (pose, geometry) pairs refined to spheres, for the report
         # each geometry's vertex box in its joint frame, posed: a world box holding it
         bc, bh = _local_boxes(geo)
-        rot = poses[:, self.joints, :3, :3]  # [K, G, 3, 3]
-        self.box_centres = np.einsum("kgab,gb->kga", rot, bc) + poses[:, self.joints][:, :, :3, 3]  # [K, G, 3]
-        self.box_halves = np.einsum("kgab,gb->kga", np.abs(rot), bh)  # [K, G, 3]
+        self.box_centres = _times(rot, bc) + at[..., 3]  # [K, G, 3]
+        self.box_halves = _times(np.abs(rot), bh)  # [K, G, 3]
 
     def spheres(self, g: int, ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Geometry g's spheres at poses ``ks`` (m,): centres (m, n_g, 3), radii (n_g,)."""

@@ -174,18 +174,23 @@ def _run_verify(plan, scene: Scene, task: str, config: SafetyConfig, start_state
     rows, cols = np.nonzero(near)
     splits = np.flatnonzero(np.diff(rows)) + 1
     eye = np.eye(3)
+    seen, seen_placement, seen_axis, axis_at = [], [], [], []  # pinocchio's, compared after the loop
+    n_first_lifted = n_main + n_tact
     for n, pair_ids in zip(rows[np.r_[0, splits]] if len(rows) else [], np.split(cols, splits)):
         k = sel[n]
         pin.forwardKinematics(panda.model, data, q[k])
-        _same_placement(data.oMi[7].homogeneous, oMi[n, 7])
+        seen.append(n)
+        seen_placement.append(data.oMi[7].homogeneous)
         pin.updateGeometryPlacements(panda.model, data, gm, gd)
-        if lift_ids and pair_ids[-1] >= n_main + n_tact:  # a lifted-finger pair is near
+        if lift_ids and pair_ids[-1] >= n_first_lifted:  # a lifted-finger pair is near
             # lift the tactile finger back along its approach axis (the skin's normal when it
             # presses straight): touching the phantom then means deeper than the limit
             axis = pin.updateFramePlacement(panda.model, data, panda.contact_frame).rotation[:, 2]
-            _same_placement(axis, approach[n])
+            axis_at.append(n)
+            seen_axis.append(axis)
             lift = pin.SE3(eye, -config.indentation_limit * axis)
-            for g in lift_ids:  # in the world frame: oMg <- T(lift) * oMg
+            for i in pair_ids[pair_ids >= n_first_lifted].tolist():  # the lifted copies coal will see
+                g = lift_ids[i - n_first_lifted]  # in the world frame: oMg <- T(lift) * oMg
                 gd.oMg[g] = lift * gd.oMg[g]
         for i in pair_ids.tolist():
             if not pin.computeCollision(gm, gd, i):
@@ -198,14 +203,21 @@ def _run_verify(plan, scene: Scene, task: str, config: SafetyConfig, start_state
             else:
                 kind = "indentation"
             first_hit.setdefault(kind, (int(k), f"{geo_names[cp.first]} x {geo_names[cp.second]}"))
+    if seen:  # the broadphase's placements are pinocchio's wherever coal looked
+        _same_placement(np.array(seen_placement), oMi[seen, 7])
+    if seen_axis:
+        _same_placement(np.array(seen_axis), approach[axis_at])
     for kind in ("table", "phantom", "self") + (("indentation",) if scene.has_phantom else ()) + (
             ("early_touch",) if scene.has_phantom and task in ("rtp", "transfer") else ()):
         hit = first_hit.get(kind)
         detail = f"coal at {len(sel)} samples" + ("" if hit is None else f"; {hit[1]} at t = {t[hit[0]]:.3f} s")
         check(f"collision.{kind}", 0.0 if hit is None else 1.0, 0.0, hit is None, detail)
     if scene.has_phantom:
-        tip = _contact_points(q, sel if task == "wpp" else np.array([0, len(q) - 1]) if task == "transfer"
-                              else np.array([len(q) - 1]))
+        if task == "wpp":  # at every check sample: from the placements compared with pinocchio above
+            ft = np.asarray(panda.model.frames[panda.contact_frame].placement.translation)
+            tip = oMi[:, 7, :3, :3] @ ft + oMi[:, 7, :3, 3]
+        else:
+            tip = _contact_points(q, np.array([0, len(q) - 1]) if task == "transfer" else np.array([len(q) - 1]))
         d = normal_depth(tip, scene.phantom_vertices, scene.phantom_faces, scene.table_height)
         check("contact.depth", float(d.max()), config.indentation_limit, bool(d.max() <= config.indentation_limit),
               "contact-point depth below the surface along the hit triangle's normal (ray cast), m")
