@@ -54,6 +54,8 @@ from deepmp_edge.io.zoo import TASK_MODELS, load_golden, load_model
 __all__ = ["run_latency"]
 
 Log = Callable[[str], None]
+#: Alternated ORT/torch pairs timed with more than one thread (all ``runs`` with one thread).
+TORCH_MULTI_THREAD_RUNS = 40
 
 
 def _loadavg() -> list[float] | None:
@@ -140,7 +142,9 @@ def run_latency(zoo_dir: Path, opts: LatencyOptions = LatencyOptions(), log: Log
                         # alternated with the tuned ORT session, call by call (same machine load)
                         bt.time_eager(tmod, feeds, th, 0, opts.warmup)
                         t_torch, t_alt = [], []
-                        for _ in range(opts.runs):
+                        # with 2 threads on a loaded machine a torch call can take ~1 s (its OpenMP
+                        # barrier under contention): fewer pairs there keep the run inside its budget
+                        for _ in range(opts.runs if th == 1 else min(opts.runs, TORCH_MULTI_THREAD_RUNS)):
                             t0 = time.perf_counter()
                             sess.run(None, feeds)
                             t_alt.append(time.perf_counter() - t0)

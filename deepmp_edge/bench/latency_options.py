@@ -66,7 +66,7 @@ class LatencyOptions:
     checkpoint_dir: str | None = None
     int8_static: bool = True
     calib_frames: int = 64
-    held_frames: int = 48
+    held_frames: int = 100
     calib_dir: str | None = "data/rtp-rgbd"
     held_dir: str | None = "data/heldout/rtp-rgbd"
     option_sweep: bool = True
