@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from deepmp_edge.io.zoo import session_options
+
 __all__ = ["count_flops", "matmul_session", "same_load_floor"]
 
 
@@ -76,8 +78,6 @@ def matmul_session(n: int, threads: int):
     import onnx
     import onnxruntime as ort
     from onnx import TensorProto, helper
-
-    from deepmp_edge.io.zoo import session_options
 
     graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["c"])], "peak",
                               [helper.make_tensor_value_info(k, TensorProto.FLOAT, [n, n]) for k in ("a", "b")],

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deepmp_edge.bench.ort_options import shipped_graph
 from deepmp_edge.bench.timing import percentiles, time_calls, time_pair
 from deepmp_edge.core.metrics import end_distances_mm
 from deepmp_edge.core.preprocess import image_tensor
@@ -92,8 +93,6 @@ def static_int8(model_id: str, card: dict, zoo_dir: Path, threads: int, runs: in
     (contact moves <= 2 mm on every held-out frame and >= 1.5x faster at p50)."""
     if [i["name"] for i in card["inputs"]] != ["image"]:
         return {"error": "not an image-only model (static calibration set has images only)"}
-    from deepmp_edge.bench.ort_options import shipped_graph
-
     src = Path(zoo_dir) / card["file"]
     shipped, _ = shipped_graph(model_id, Path(zoo_dir))  # fp32 as the runtime runs it (its runtime graph)
     dst = tmp / f"{model_id}.qdq.onnx"

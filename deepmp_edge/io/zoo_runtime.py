@@ -35,6 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
+from deepmp_edge.io.files import write_json
+from deepmp_edge.io.zoo import ZOO_DIR, load_golden, load_manifest, session_options, sha256_file, within_tolerance
+
 __all__ = ["phase_kernel", "polyphase_upsample_conv", "build_runtime_graph", "build_runtime_graphs", "RUNTIME_SUFFIX"]
 
 #: File name of a model's runtime graph: ``<model_id>`` + this.
@@ -146,8 +149,6 @@ def build_runtime_graph(model_id: str, card: dict, zoo_dir: Path, tol: float = 1
     import onnx
     import onnxruntime as ort
 
-    from deepmp_edge.io.zoo import load_golden, session_options, sha256_file, within_tolerance
-
     zoo_dir = Path(zoo_dir)
     src = zoo_dir / card["file"]
     if sha256_file(src) != card["sha256"]:
@@ -178,13 +179,9 @@ def build_runtime_graphs(zoo_dir: Path, model_ids: list[str] | None = None) -> d
     ``runtime_graphs`` (beside the cards, which stay as they are: each is also embedded in its
     ``.onnx``); the manifest is re-read right before writing and only those entries change. The
     manifest must then be re-signed. Returns {model_id: record or None}."""
-    from deepmp_edge.io.zoo import load_manifest
-
     zoo_dir = Path(zoo_dir)
     cards = load_manifest(zoo_dir, check_signature=False)["models"]
     records = {mid: build_runtime_graph(mid, cards[mid], zoo_dir) for mid in (model_ids or sorted(cards))}
-    from deepmp_edge.io.files import write_json
-
     path = zoo_dir / "manifest.json"
     manifest = json.loads(path.read_text())
     graphs = manifest.setdefault("runtime_graphs", {})
@@ -203,8 +200,6 @@ def build_runtime_graphs(zoo_dir: Path, model_ids: list[str] | None = None) -> d
 
 def _main(argv: list[str] | None = None) -> int:
     import argparse
-
-    from deepmp_edge.io.zoo import ZOO_DIR
 
     ap = argparse.ArgumentParser(description="Build the zoo's runtime graphs (then re-sign: deepmp-edge zoo sign).")
     ap.add_argument("--zoo", type=Path, default=ZOO_DIR)
