@@ -10,7 +10,7 @@ import numpy as np
 
 from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.findings import Findings, first_index
-from deepmp_edge.safety.mesh_tier import _collide, _distance, _fcl_phantom, _fcl_robot, _lowest, _place, _posed
+from deepmp_edge.safety.mesh_tier import _collide, _distance, _fcl_phantom, _fcl_robot, _lowest, _place, _placement, _posed, _put
 from deepmp_edge.safety.report import CollisionRefusal
 from deepmp_edge.safety.robot_geometry import RobotGeometry
 from deepmp_edge.safety.scene import Scene
@@ -28,10 +28,12 @@ LADDER = (0.008, 0.004)
 
 def table_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: Scene, tier: TierOne,
                 table_limit: np.ndarray, links: list, stats: dict) -> None:
-    """Table clearance: exact from vertices wherever tier one's bound comes within the clearance
-    plus the margin, and at the poses that decide the exact minimum (branch and bound: a pose is
-    computed exactly while its bound is below the lowest exact height found; a ball bound is
-    refined to the spheres first)."""
+    """Table clearance: exact from vertices wherever tier one's bound (ball and posed vertex box)
+    comes within the clearance plus the margin, and at the poses that decide the exact minimum:
+    the pose of the smallest bound, then, in one vectorised pass, every pose whose bound is below
+    the lowest exact height found (no other pose can be lower: its height is at least its bound).
+    Computing a pose's lowest vertex is one small product, cheaper than refining its bound to the
+    spheres first."""
     groups = np.array(geo.groups)
     k_n, ng = len(poses), len(geo.names)
     table_clear = np.empty((k_n, ng))  # exact where computed, a lower bound elsewhere
@@ -40,41 +42,14 @@ def table_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: Sc
             table_clear[:, g] = np.inf
             continue
         tb = tier.table_ball(g)
-        sph = np.zeros(k_n, dtype=bool)
-        exact = np.zeros(k_n, dtype=bool)
-
-        def refine(ks: np.ndarray) -> None:
-            ks = ks[~sph[ks]]
-            if len(ks):
-                tb[ks] = tier.table_spheres(g, ks)
-                sph[ks] = True
-
-        def make_exact(ks: np.ndarray) -> None:
+        exact = tb < table_limit[g] + SPHERE_MARGIN
+        exact[int(np.argmin(tb))] = True
+        ks = np.flatnonzero(exact)
+        tb[ks] = _lowest(geo, g, poses[ks]) - scene.table_height
+        ks = np.flatnonzero(~exact & (tb < tb[ks].min()))
+        if len(ks):
             tb[ks] = _lowest(geo, g, poses[ks]) - scene.table_height
             exact[ks] = True
-
-        thr = table_limit[g] + SPHERE_MARGIN
-        chunk = 16
-        refine(np.flatnonzero(tb < thr))
-        make_exact(np.flatnonzero(tb < thr))
-        while True:
-            best = tb[exact].min() if exact.any() else np.inf
-            ks = np.flatnonzero(~exact & (tb < best))
-            if not len(ks):
-                break
-            un = ks[~sph[ks]]
-            if exact.any():  # every pose whose bound is below the lowest exact height
-                if len(un):
-                    refine(un)
-                else:
-                    make_exact(ks)
-                continue
-            k = ks[int(np.argmin(tb[ks]))]  # none exact yet: the pose of the smallest bound
-            if sph[k]:
-                make_exact(np.array([k]))
-            else:  # refine the smallest ball bounds, twice as many each round
-                chunk = 2 * chunk
-                refine(un[np.argsort(tb[un], kind="stable")[:chunk]])
         table_clear[:, g] = tb
         stats["table"] += int(exact.sum())
     for link in links:
@@ -121,13 +96,15 @@ def _next_check(verts: np.ndarray, inside: np.ndarray, i: int, margin: float, wi
     distance to the phantom drops by at most that much)."""
     m = len(verts)
     j = i + 1
+    width = 4  # windows of 4, 8, ... up to ``window`` candidates: most proofs stop within a few
     while j < m:
-        w = slice(j, min(m, j + window))
+        w = slice(j, min(m, j + width))
         disp = np.sqrt(((verts[w] - verts[i]) ** 2).sum(axis=2)).max(axis=1)
         stop = np.flatnonzero((disp >= margin) | inside[w])
         if len(stop):
             return j + int(stop[0])
-        j += window
+        j += width
+        width = min(2 * width, window)
     return m
 
 
@@ -148,6 +125,9 @@ def phantom_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: 
     plain, inflated = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
     ladder = [(d, _fcl_robot(config.clearance_phantom + d, config.clearance_phantom_tool + d)[1]) for d in LADDER]
     phantom = _fcl_phantom(scene)
+    for g in range(ng):  # one placement per candidate serves every copy: they share the local pose
+        if not all(np.array_equal(c[g][1], plain[g][1]) for c in [inflated] + [cs for _, cs in ladder]):
+            raise RuntimeError(f"{geo.names[g]}: the inflated copies' local pose differs from the plain one")
     per_geo_min = np.full(ng, np.inf)
     per_geo_first = np.full(ng, -1)
     for g in np.flatnonzero(groups != "tactile"):
@@ -168,13 +148,14 @@ def phantom_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: 
                     per_geo_min[g], per_geo_first[g] = 0.0, k
                     break
                 spare = 0.0
+                tf = _placement(plain[g], poses[k, j])  # every copy of g shares its local pose
                 for extra, copies in ladder:
-                    if not _collide(_place(copies[g], poses[k, j]), phantom):
+                    if not _collide(_put(copies[g], tf), phantom):
                         spare = extra
                         break
                 else:
-                    if _collide(_place(inflated[g], poses[k, j]), phantom):
-                        d = _distance(_place(plain[g], poses[k, j]), phantom)
+                    if _collide(_put(inflated[g], tf), phantom):
+                        d = _distance(_put(plain[g], tf), phantom)
                         measured.add(k)
                         per_geo_min[g] = min(per_geo_min[g], d)
                         if d < clear:

@@ -88,6 +88,11 @@ def _bvh(v: np.ndarray, f: np.ndarray):
     return m
 
 
+#: The local pose of a mesh geometry (its vertices are in the joint frame): read-only, shared.
+_EYE = np.eye(4)
+_EYE.setflags(write=False)
+
+
 @lru_cache(maxsize=8)
 def _fcl_robot(inflate_arm: float, inflate_tool: float) -> tuple[list, list]:
     """fcl objects of every geometry: (plain, inflated), each a list of (CollisionObject, local (4,4))."""
@@ -103,8 +108,8 @@ def _fcl_robot(inflate_arm: float, inflate_tool: float) -> tuple[list, list]:
             inflated.append((fcl.CollisionObject(fcl.Box(*(2 * (half + c)))), local))
         else:
             v, f = geo.vertices[g], geo.faces[g]
-            plain.append((fcl.CollisionObject(_bvh(v, f)), np.eye(4)))
-            inflated.append((fcl.CollisionObject(_bvh(v + c * _vertex_normals(v, f), f)), np.eye(4)))
+            plain.append((fcl.CollisionObject(_bvh(v, f)), _EYE))
+            inflated.append((fcl.CollisionObject(_bvh(v + c * _vertex_normals(v, f), f)), _EYE))
     return plain, inflated
 
 
@@ -115,19 +120,37 @@ def _fcl_phantom(scene: Scene):
     return fcl.CollisionObject(_bvh(scene.phantom_vertices, scene.phantom_faces))
 
 
-def _place(obj_local, pose: np.ndarray) -> object:
+def _placement(obj_local, pose: np.ndarray):
+    """The fcl transform of an (object, local) pair at joint pose (4, 4): built once, it places
+    every copy of the geometry (plain and inflated copies share their local pose)."""
     import fcl
 
-    obj, local = obj_local
-    m = pose @ local
-    obj.setTransform(fcl.Transform(m[:3, :3], m[:3, 3]))
+    local = obj_local[1]
+    m = pose if local is _EYE else pose @ local
+    return fcl.Transform(m[:3, :3], m[:3, 3])
+
+
+def _put(obj_local, transform) -> object:
+    """The object of an (object, local) pair placed by a transform from :func:`_placement`."""
+    obj = obj_local[0]
+    obj.setTransform(transform)
     return obj
+
+
+def _place(obj_local, pose: np.ndarray) -> object:
+    return _put(obj_local, _placement(obj_local, pose))
+
+
+#: The collision request (configuration only: fcl does not change it), shared by every call.
+_REQUEST: list = []
 
 
 def _collide(a, b) -> bool:
     import fcl
 
-    return fcl.collide(a, b, fcl.CollisionRequest(), fcl.CollisionResult()) > 0
+    if not _REQUEST:
+        _REQUEST.append(fcl.CollisionRequest())
+    return fcl.collide(a, b, _REQUEST[0], fcl.CollisionResult()) > 0
 
 
 def _distance(a, b) -> float:
