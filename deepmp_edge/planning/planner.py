@@ -31,6 +31,7 @@ from deepmp_edge.core.camera import Intrinsics, backproject, project, transform_
 from deepmp_edge.core.robot import HOME, forward_kinematics
 from deepmp_edge.core.tasks import MODEL_TASKS, WPP_ANGLES, WPP_END_HEIGHT
 from deepmp_edge.core.validate import InputError, as_array
+from deepmp_edge.io.frame_gate import check_frame
 from deepmp_edge.io.inputs import check_depth, check_image
 from deepmp_edge.io.zoo import ZOO_DIR, load_manifest, load_model
 from deepmp_edge.planning import surface
@@ -285,6 +286,7 @@ class Planner:
         if "start" in names:
             s0 = HOME.copy() if start_state is None else as_array("start_state", start_state, shape=(7,))
             feeds["start"] = s0[None].astype(np.float32)
+        check_frame(self.zoo_dir, f.image, f.depth, mid)  # frame-level OOD gate (issue 11): FrameOutOfDistribution
         out = zm.run(**feeds)
         score = float(out["ood_score"][0])
         if not np.isfinite(score) or score > card.ood_threshold:
