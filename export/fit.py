@@ -17,7 +17,7 @@ import torch
 from deepmp_edge.core.splits import Split
 
 from deepmp_edge.export.losses import LOSSES, TaskSpaceLoss, dmp_map, mse, promp_map, trajectory_rmse
-from deepmp_edge.export.models import Autoencoder, ZooGraph, build_head
+from deepmp_edge.export.models import Autoencoder, KeypointTrunk, ZooGraph, build_head
 from deepmp_edge.export.prepare import TaskData
 from deepmp_edge.export.train import EpochReport, TrainConfig, TrainResult, seed_everything, train
 
@@ -120,8 +120,10 @@ def _start_repeated(data: TaskData, idx: np.ndarray) -> np.ndarray:
     return np.repeat(data.starts[idx].astype(np.float64), data.promp.n_basis, axis=1)
 
 
-def _graph(model: str, data: TaskData, ae: Autoencoder, split: Split, start_input: bool = False) -> ZooGraph:
+def _graph(model: str, data: TaskData, ae: Autoencoder, split: Split, start_input: bool = False, keypoints: int = 0) -> ZooGraph:
     tr = split.train
+    if keypoints and model not in ("cnn", "cnn_residual"):
+        raise ValueError(f"{model}: the keypoint architecture is for the cnn and cnn_residual heads")
     if start_input and model in ("cnn", "cnn_residual") and data.task == "wpp":
         mean = data.weights[tr].mean(axis=0) - _start_repeated(data, tr).mean(axis=0)
         head = build_head(model, data.task, data.promp.n_weights, mean, target_dim=_target_dim(data),
@@ -134,7 +136,7 @@ def _graph(model: str, data: TaskData, ae: Autoencoder, split: Split, start_inpu
         tmap = dmp_map(data.dmp)
     else:
         head = build_head(model, data.task, data.promp.n_weights, data.weights[tr].mean(axis=0),
-                          target_dim=_target_dim(data))
+                          target_dim=_target_dim(data), keypoints=keypoints)
         tmap = promp_map(data.promp)
     for p in ae.parameters():
         p.requires_grad_(False)
@@ -147,15 +149,27 @@ def _features(ae: Autoencoder, images: np.ndarray, chunk: int = 64) -> np.ndarra
         return np.concatenate([ae.encode(_t(images[s : s + chunk])).numpy() for s in range(0, len(images), chunk)])
 
 
-def _head_loss_fn(loss: str, n_samples: int) -> Callable[[ZooGraph, dict[str, torch.Tensor]], torch.Tensor]:
-    """The head's training loss (:data:`export.losses.LOSSES`) as ``loss_fn(graph, batch)``."""
+#: Unit of the auxiliary keypoint loss: one bottleneck cell (8 image pixels) of the [-1, 1] grid.
+KEYPOINT_CELL = 2.0 / 31.0
+
+
+def _head_loss_fn(loss: str, n_samples: int, aux_keypoint: float = 0.0) -> Callable[[ZooGraph, dict[str, torch.Tensor]], torch.Tensor]:
+    """The head's training loss (:data:`export.losses.LOSSES`) as ``loss_fn(graph, batch)``.
+
+    ``aux_keypoint`` > 0 (keypoint heads with a ``keypoint`` label in the batch) adds that weight
+    times the RMS distance of keypoint 0 from the labelled target pixel, in bottleneck cells.
+    """
     if loss not in LOSSES:
         raise ValueError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
     crit = TaskSpaceLoss(n_samples) if loss == "task" else trajectory_rmse
 
     def fn(graph: ZooGraph, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         _, traj = graph.predict(batch.get("z"), batch.get("target"), batch.get("points"), batch.get("start"))
-        return crit(traj, batch["truth"])
+        total = crit(traj, batch["truth"])
+        kp = getattr(graph.head, "last_keypoints", None)
+        if aux_keypoint > 0 and kp is not None and "keypoint" in batch:
+            total = total + aux_keypoint * torch.sqrt(((kp[:, 0] - batch["keypoint"]) ** 2).sum(-1).mean() + 1e-12) / KEYPOINT_CELL
+        return total
 
     return fn
 
@@ -170,6 +184,8 @@ def _batch_dict(graph: ZooGraph, data: TaskData, z: np.ndarray, idx: np.ndarray)
         d["target"] = _t(data.targets[idx])
     if graph.head.uses_start:
         d["start"] = _t(data.starts[idx])
+    if getattr(graph.head, "kp", None) is not None and data.keypoints is not None:
+        d["keypoint"] = _t(KeypointTrunk.pixel_to_grid(data.keypoints[idx]))
     return d
 
 
@@ -188,16 +204,22 @@ def train_head(
     on_epoch: Callable[[EpochReport], None] | None = None,
     loss: str = "joint",
     start_input: bool = False,
+    keypoints: int = 0,
+    aux_keypoint: float = 0.0,
 ) -> tuple[ZooGraph, TrainResult]:
     """Train head ``model`` on the frozen bottleneck (or point cloud) through the trajectory loss
     ``loss`` ('joint' or 'task', :data:`export.losses.LOSSES`); ``start_input``: a start-relative
-    WPP CNN head (:class:`export.models.CNNHead`)."""
+    WPP CNN head (:class:`export.models.CNNHead`); ``keypoints`` > 0: the keypoint architecture
+    (:class:`export.models.KeypointTrunk`), ``aux_keypoint`` the weight of its auxiliary loss on
+    the training labels ``data.keypoints``."""
     seed_everything(cfg.seed, cfg.threads)
-    graph = _graph(model, data, ae, split, start_input)
+    graph = _graph(model, data, ae, split, start_input, keypoints)
+    if aux_keypoint > 0 and keypoints and data.keypoints is None:
+        raise ValueError("aux_keypoint: the dataset has no target pixels (meta target_pixel) to supervise the keypoint with")
     z = None if graph.head.uses_points else _features(ae, data.images)
     res = train(
         graph,
-        _head_loss_fn(loss, data.promp.n_samples),
+        _head_loss_fn(loss, data.promp.n_samples, aux_keypoint),
         _batch_dict(graph, data, z, split.train),
         _batch_dict(graph, data, z, split.val),
         cfg,

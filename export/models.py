@@ -20,12 +20,15 @@ import numpy as np
 import torch
 from torch import nn
 
+from deepmp_edge.export.keypoints import KeypointTrunk
+
 __all__ = [
     "HEADS",
     "DEPARTURES",
     "Autoencoder",
     "ConvTrunk",
     "CNNHead",
+    "KeypointTrunk",
     "FCHead",
     "PointNetHead",
     "DDMPHead",
@@ -50,6 +53,13 @@ DEPARTURES = {
     "pointnet": "Our own PointNet (the reference never released its code): points centred and scaled "
     "by fixed workspace constants, shared MLP 3-32-64-128 (BatchNorm, ReLU; narrow to fit the CPU "
     "training budget), max pooling, Dense 64-64, output = training-split mean weights + residual.",
+    "keypoint": "RTP CNN heads, architecture 'keypoint' (issue 11): the bottleneck plus two constant "
+    "CoordConv channels (x, y in [-1, 1], inside the graph; the image preprocessing is unchanged) -> "
+    "Conv 16 x 3 at 32x32, dilated 1, 2, 4 (BatchNorm, ReLU, no pooling) -> K heatmaps -> spatial soft-argmax (learned "
+    "temperature) = K image keypoints (x, y) and their sin/cos features, concatenated to the Conv 32/16/8/4 "
+    "trunk's 64 features before the Dense 64 layer. Keypoint 0 may be supervised during training with the "
+    "demonstration's target (nipple) pixel (an auxiliary loss on training-split labels only; the network "
+    "still reads only the image).",
     "ddmp": "The CNN trunk -> 182 DMP parameters (7 goals, 7 x 25 forcing weights), scaled by the "
     "training-split mean and std of the DMP fits of the demos, trained through the linear DMP rollout "
     "(trajectory RMSE, Ridge et al. 2020) instead of the reference's parameter loss; the rollout "
@@ -153,17 +163,22 @@ class CNNHead(_Head):
         joint's N weights plus ``mean`` / the learnable bias plus the residual. The basis rows sum
         to one, so that is q(t) = start + Phi (mean + residual): the network predicts the motion
         from where the robot is, which the image cannot show (the posture at the nipple).
+    keypoints : int
+        0: the paper's trunk only. K > 0: architecture 'keypoint', a :class:`KeypointTrunk`
+        beside it whose K soft-argmax image keypoints join the dense layer's input.
     """
 
     def __init__(
         self, n_out: int, with_target: bool = False, mean: np.ndarray | None = None, init_bias: np.ndarray | None = None,
-        target_dim: int = 2, start_mean: np.ndarray | None = None,
+        target_dim: int = 2, start_mean: np.ndarray | None = None, keypoints: int = 0,
     ) -> None:
         super().__init__()
         self.uses_target = with_target
         self.uses_start = start_mean is not None
         self.trunk = ConvTrunk()
-        extra = (target_dim if with_target else 0) + (7 if self.uses_start else 0)
+        self.kp = KeypointTrunk(keypoints) if keypoints > 0 else None  # architecture 'keypoint'
+        self.last_keypoints: torch.Tensor | None = None  # (B, K, 2) of the last forward (auxiliary loss)
+        extra = (target_dim if with_target else 0) + (7 if self.uses_start else 0) + (self.kp.n_features if self.kp else 0)
         self.dense = nn.Sequential(nn.Linear(64 + extra, 64), nn.ReLU())
         self.out = nn.Linear(64, n_out)
         self.residual = mean is not None
@@ -180,6 +195,9 @@ class CNNHead(_Head):
 
     def forward(self, z: torch.Tensor, target: torch.Tensor | None = None, start: torch.Tensor | None = None) -> torch.Tensor:
         parts = [self.trunk(z)]
+        if self.kp is not None:
+            f, self.last_keypoints = self.kp(z)
+            parts.append(f)
         if self.uses_target:
             parts.append(target)
         if self.uses_start:
@@ -375,21 +393,27 @@ def build_head(
     std: np.ndarray | None = None,
     target_dim: int = 2,
     start_mean: np.ndarray | None = None,
+    keypoints: int = 0,
 ) -> _Head:
     """The head ``name`` for ``task`` ('rtp' or 'wpp').
 
     ``mean`` is the training-split mean output (ProMP weights, or DMP parameters for d-DMP):
     the constant of the residual forms, the initial bias of the plain ones; ``std`` scales the
     d-DMP outputs; ``start_mean`` (WPP CNN heads only) makes the head start-relative
-    (:class:`CNNHead`), ``mean`` then being the mean of the weights minus the repeated start.
+    (:class:`CNNHead`), ``mean`` then being the mean of the weights minus the repeated start;
+    ``keypoints`` > 0 (CNN heads) adds the soft-argmax keypoint trunk (:class:`KeypointTrunk`).
     """
     wpp = task == "wpp"
+    if keypoints and name not in ("cnn", "cnn_residual"):
+        raise ValueError(f"{name}: the keypoint architecture is for the cnn and cnn_residual heads")
     if name == "cnn":
-        return CNNHead(n_out, with_target=wpp, init_bias=mean, target_dim=target_dim, start_mean=start_mean if wpp else None)
+        return CNNHead(n_out, with_target=wpp, init_bias=mean, target_dim=target_dim, start_mean=start_mean if wpp else None,
+                       keypoints=keypoints)
     if name == "cnn_residual":
         if mean is None:
             raise ValueError("cnn_residual: needs the training-split mean weights")
-        return CNNHead(n_out, with_target=wpp, mean=mean, target_dim=target_dim, start_mean=start_mean if wpp else None)
+        return CNNHead(n_out, with_target=wpp, mean=mean, target_dim=target_dim, start_mean=start_mean if wpp else None,
+                       keypoints=keypoints)
     if name == "fc":
         if wpp:
             raise ValueError("fc: only trained for the rtp task")

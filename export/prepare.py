@@ -40,6 +40,8 @@ class TaskData:
     promp : ProMPConfig; dmp : DMPConfig
     meta : dict (dataset kind, generator version and seed, fingerprint)
     trajectories : list of (T_i, 7) demos
+    keypoints : (B, 2) float32 pixel of the demonstration's target (RTP: the nipple) in the 256x256
+        image, or None (a training-only label of the keypoint architecture's auxiliary loss)
     """
 
     task: str
@@ -58,6 +60,7 @@ class TaskData:
     meta: dict
     trajectories: list = field(default_factory=list)
     target_encoding: str = "pixel"
+    keypoints: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.images)
@@ -106,6 +109,7 @@ def prepare(dataset: object, task: str, promp: ProMPConfig | None = None, dmp: D
     if task == "rtp" and getattr(ds, "depth", None) is not None:
         ext = camera_extrinsics()
         points = np.stack([point_cloud(d, D435I, ext) for d in ds.depth])
+    keypoints = _target_pixels_256(ds) if task == "rtp" else None
     starts = np.repeat(HOME[None], len(trajectories), axis=0) if task == "rtp" else np.stack([t[0] for t in trajectories])
     fits = [dmp_mod.fit(t, dmp) for t in trajectories]
     dmp_params = np.concatenate([dmp_mod.pack(g[None], w[None]) for _, g, w in fits])
@@ -133,7 +137,22 @@ def prepare(dataset: object, task: str, promp: ProMPConfig | None = None, dmp: D
         meta=meta,
         trajectories=trajectories,
         target_encoding=target_encoding,
+        keypoints=keypoints,
     )
+
+
+def _target_pixels_256(ds: object) -> np.ndarray | None:
+    """Each RTP sample's target (nipple) pixel (meta ``target_pixel``, full-resolution image) moved
+    into the 256x256 network image (area resize: u' = (u + 0.5) 256 / W - 0.5); None when a meta lacks it."""
+    metas = getattr(ds, "meta", None) or []
+    if len(metas) != len(ds.images) or any(not m or "target_pixel" not in m for m in metas):
+        return None
+    out = np.empty((len(metas), 2))
+    for i, (m, im) in enumerate(zip(metas, ds.images)):
+        h, w = np.asarray(im).shape[:2]
+        u, v = (float(x) for x in m["target_pixel"])
+        out[i] = ((u + 0.5) * 256.0 / w - 0.5, (v + 0.5) * 256.0 / h - 0.5)
+    return out.astype(np.float32)
 
 
 def promp_fit_rmse(trajectories: list, config: ProMPConfig) -> dict:

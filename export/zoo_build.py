@@ -79,6 +79,10 @@ def _loss_text(loss: str, model: str) -> str:
     return "trajectory RMSE " + through
 
 
+#: Head architectures of :class:`BuildOptions` (recorded in the card's ``training.architecture``).
+ARCHITECTURES = ("paper", "keypoint")
+
+
 @dataclass(frozen=True)
 class BuildOptions:
     """What :func:`build` trains with (CLI flags map onto these)."""
@@ -97,6 +101,16 @@ class BuildOptions:
     # heads keeps one split (the same test samples) and one frozen autoencoder and varies ``seed``
     loss: str = "joint"  # head loss, :data:`export.losses.LOSSES`: the paper's joint RMSE or the task-space loss
     start_input: bool = False  # WPP CNN heads: the robot's start state as an input, the motion relative to it
+    arch: str = "paper"  # CNN heads: "paper" (the reference trunk) or "keypoint" (+ CoordConv soft-argmax keypoints)
+    keypoints: int = 2  # keypoints of the "keypoint" architecture
+    aux_keypoint: float = 0.0  # weight of the auxiliary keypoint loss (keypoint 0 vs the labelled target pixel)
+
+    @property
+    def n_keypoints(self) -> int:
+        """Keypoints of the head (0 for the paper's architecture)."""
+        if self.arch not in ARCHITECTURES:
+            raise ValueError(f"arch: expected one of {', '.join(ARCHITECTURES)}, got {self.arch!r}")
+        return self.keypoints if self.arch == "keypoint" else 0
 
     @property
     def data_seed(self) -> int:
@@ -139,7 +153,8 @@ def build(
     ae, ae_info = train_autoencoder(data, split, ae_cfg, checkpoint_dir, (lambda r: on_epoch(f"ae-{task}", r)) if on_epoch else None)
     log(f"training {model_id}")
     graph, res = train_head(model, data, ae, split, head_cfg, (lambda r: on_epoch(model_id, r)) if on_epoch else None,
-                            loss=opts.loss, start_input=opts.start_input)
+                            loss=opts.loss, start_input=opts.start_input, keypoints=opts.n_keypoints,
+                            aux_keypoint=opts.aux_keypoint if opts.n_keypoints else 0.0)
     graph.eval()
 
     # export and check
@@ -222,6 +237,8 @@ def build(
             "loss": _loss_text(opts.loss, model),
             "loss_name": opts.loss,
             "start_input": bool(graph.head.uses_start and model != "ddmp"),
+            "architecture": opts.arch if opts.n_keypoints else "paper",
+            **({"keypoints": opts.n_keypoints, "aux_keypoint_weight": opts.aux_keypoint} if opts.n_keypoints else {}),
             "wall_s": round(res.wall_s, 1),
             "curve": curve(res),
             "autoencoder": {k: v for k, v in ae_info.items() if k != "ood"},
@@ -234,7 +251,7 @@ def build(
         "parity_max_abs": parity_max,
         "parity_per_output": parity_per,
         "parity_rule": f"per output: max abs <= {PARITY_TOL:g} x max(1, max |output|) on the {len(split.test)} test samples",
-        "departures": DEPARTURES[model] + " Autoencoder: " + DEPARTURES["ae"],
+        "departures": DEPARTURES[model] + (" " + DEPARTURES["keypoint"] if opts.n_keypoints else "") + " Autoencoder: " + DEPARTURES["ae"],
         "build_wall_s": round(time.perf_counter() - t0, 1),
     }
     if model == "ddmp":
@@ -273,10 +290,12 @@ def checkpoint_graph(path: str | Path) -> ZooGraph:
     else:
         mean = sd.get("head.mean")
         start_mean = sd.get("head.start_mean")
-        extra = 64 + (0 if start_mean is None else 7)
+        n_kp = int(sd["head.kp.heat.weight"].shape[0]) if "head.kp.heat.weight" in sd else 0
+        extra = 64 + (0 if start_mean is None else 7) + 6 * n_kp
         tdim = int(sd["head.dense.0.weight"].shape[1]) - extra if "head.dense.0.weight" in sd else 2
         head = build_head(model, task, promp.n_weights, None if mean is None else mean.numpy(),
-                          target_dim=max(tdim, 2), start_mean=None if start_mean is None else start_mean.numpy())
+                          target_dim=max(tdim, 2), start_mean=None if start_mean is None else start_mean.numpy(),
+                          keypoints=n_kp)
         tmap = promp_map(promp)
     graph = ZooGraph(Autoencoder(), head, tmap)
     graph.load_state_dict(sd)

@@ -38,6 +38,7 @@ __all__ = [
     "embed_cards",
     "evaluate_onnx",
     "quality_gate",
+    "judged_in_joint_space",
     "install",
     "write_manifest",
 ]
@@ -160,9 +161,13 @@ class GateConfig:
     Attributes
     ----------
     ed_rel, ed_abs_mm : float
-        The new model's test AveED may exceed the old one's by at most ``ed_rel`` x old + ``ed_abs_mm`` (mm).
+        The new model's test AveED (the task-space metric: the contact's end error) may exceed the
+        old one's by at most ``ed_rel`` x old + ``ed_abs_mm`` (mm). This is the gate's judgement.
     mse_rel, mse_abs : float
-        The same for AveMSE (rad^2).
+        The same for AveMSE (rad^2), applied only when the new model was trained in joint space
+        (card ``training.loss_name`` ``joint`` or absent): a task-space model does not minimise
+        the joint error (it leaves the redundant arm's self-motion free), so its AveMSE is reported
+        beside the AveED but does not refuse it.
     ood_max_ratio : float
         The new OOD threshold may be at most this many times the old one (looser = accepts more).
     ood_max : float
@@ -232,6 +237,12 @@ def _ood(card: dict | None) -> float | None:
         return float("nan")
 
 
+def judged_in_joint_space(card: dict) -> bool:
+    """Whether the gate also holds ``card``'s model to the joint-space AveMSE: only a model trained
+    with the joint loss (the paper's; ``training.loss_name`` 'joint' or unrecorded)."""
+    return ((card.get("training") or {}).get("loss_name") or "joint") == "joint"
+
+
 def quality_gate(
     new_card: dict,
     old_card: dict | None,
@@ -240,6 +251,10 @@ def quality_gate(
     cfg: GateConfig = GateConfig(),
 ) -> GateResult:
     """Whether a new model may replace ``old_card``'s model.
+
+    The judgement is the task-space metric, the contact's end error (test AveED, mm); the
+    joint-space AveMSE is compared only for a model trained in joint space
+    (:func:`judged_in_joint_space`); :attr:`GateResult.basis` ends in "AveED only" otherwise.
 
     Parameters
     ----------
@@ -268,7 +283,7 @@ def quality_gate(
                 f"+ {100 * cfg.ed_rel:g} % + {cfg.ed_abs_mm:g} mm)"
             )
         mse_cap = old["ave_mse"] * (1 + cfg.mse_rel) + cfg.mse_abs
-        if not new["ave_mse"] <= mse_cap:
+        if judged_in_joint_space(new_card) and not new["ave_mse"] <= mse_cap:
             failures.append(
                 f"test AveMSE {new['ave_mse']:.5f} rad^2 > {mse_cap:.5f} (replaced {old['ave_mse']:.5f} "
                 f"+ {100 * cfg.mse_rel:g} % + {cfg.mse_abs:g})"
@@ -281,7 +296,8 @@ def quality_gate(
         for key in ("model", "task", "preprocess_version"):
             if new_card.get(key) != old_card.get(key):
                 failures.append(f"{key} {new_card.get(key)!r} differs from the replaced model's {old_card.get(key)!r}")
-    return GateResult(not failures, "same test split" if same else "cards", new, old, failures)
+    basis = ("same test split" if same else "cards") + ("" if judged_in_joint_space(new_card) else ", AveED only")
+    return GateResult(not failures, basis, new, old, failures)
 
 
 def install(staging: str | Path, zoo_dir: str | Path, model_id: str) -> dict:

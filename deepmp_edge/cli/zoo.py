@@ -18,6 +18,7 @@ from typing import List, Optional
 
 import typer
 
+from deepmp_edge.cli import sweep as cli_sweep
 from deepmp_edge.cli.common import EXIT_REFUSED, fail
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.splits import make_split
@@ -94,7 +95,7 @@ def export(
     minutes: Optional[float] = typer.Option(4.0, "--minutes", min=0, help="Wall-time cap per network, minutes (0: none)."),
     ae_epochs: int = typer.Option(60, "--ae-epochs", min=1, help="Maximum autoencoder epochs."),
     zoo_dir: Path = typer.Option(DEFAULT_EXPORT_DIR, "--zoo", help="Zoo folder to write. A new folder unless --replace."),
-    replace: bool = typer.Option(False, "--replace", help="Install into the existing zoo --zoo, replacing the model there if it passes the quality gate (test AveED and AveMSE no worse than the replaced model's +10 % + 2 mm / + 1e-4 rad^2 on the same test samples, OOD threshold finite, <= 0.05 and <= 3 x the replaced one)."),
+    replace: bool = typer.Option(False, "--replace", help="Install into the existing zoo --zoo, replacing the model there if it passes the quality gate (test AveED, the contact's end error, no worse than the replaced model's +10 % + 2 mm on the same test samples; AveMSE likewise + 1e-4 rad^2 only for a model trained with the joint loss, OOD threshold finite, <= 0.05 and <= 3 x the replaced one)."),
     ood_max: float = typer.Option(0.05, "--gate-ood-max", min=0, help="Quality gate: the largest OOD threshold accepted (mean squared reconstruction error of an image in [0, 1]; the committed models' are about 0.01)."),
     key: Optional[Path] = typer.Option(None, "--key", envvar=signing.SIGNING_KEY_ENV, help=f"Ed25519 private key (PEM) to sign the written zoo with (env {signing.SIGNING_KEY_ENV}; default: leave it unsigned, which plan and verify refuse)."),
     checkpoints: Optional[Path] = typer.Option(None, "--checkpoints", help="Checkpoint folder for the torch side of verify (default: checkpoints/)."),
@@ -103,6 +104,8 @@ def export(
     start_input: bool = typer.Option(False, "--start-input", help="WPP cnn / cnn_residual: the robot's start state (at the nipple) as an input, the motion predicted relative to it (the planner feeds it)."),
     ae_minutes: Optional[float] = typer.Option(None, "--ae-minutes", min=0, help="Wall-time cap of the autoencoder, minutes (default: --minutes; 0: none)."),
     threads: int = typer.Option(2, "--threads", min=1, help="torch intra-op threads of the training (default 2)."),
+    arch: str = typer.Option("paper", "--arch", help="cnn / cnn_residual architecture: paper (the reference trunk) or keypoint (plus CoordConv soft-argmax image keypoints beside it); recorded in the card."),
+    aux_keypoint: float = typer.Option(0.0, "--aux-keypoint", min=0, help="--arch keypoint: weight of the auxiliary loss pulling keypoint 0 to the demonstration's target pixel (training labels only; RTP)."),
     list_: bool = typer.Option(False, "--list", help="List the model names and exit."),
 ) -> None:
     """Train a model (its task's autoencoder first), export it to ONNX, verify it, write a zoo.
@@ -161,7 +164,11 @@ def export(
     cap = None if not minutes else 60.0 * minutes
     ae_cap = cap if ae_minutes is None else (None if not ae_minutes else 60.0 * ae_minutes)
     opts = BuildOptions(seed=seed, split=split, epochs=epochs, ae_epochs=ae_epochs, head_seconds=cap, ae_seconds=ae_cap, threads=threads,
-                        split_seed=split_seed, loss=loss, start_input=start_input)
+                        split_seed=split_seed, loss=loss, start_input=start_input, arch=arch, aux_keypoint=aux_keypoint)
+    try:
+        opts.n_keypoints
+    except ValueError as exc:
+        raise fail(f"--arch: {exc}")
 
     state: dict = {}
 
@@ -363,7 +370,8 @@ def embed_cards_cmd(
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``export``, ``verify`` and the ``zoo`` group to the ``deepmp-edge`` app."""
+    """Add ``export``, ``sweep``, ``verify`` and the ``zoo`` group to the ``deepmp-edge`` app."""
     app.command("export")(export)
+    app.command("sweep")(cli_sweep.sweep)
     app.command("verify")(verify)
     app.add_typer(zoo_app, name="zoo")
