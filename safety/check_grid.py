@@ -68,8 +68,9 @@ def _select_phases(
         moved = geo.joints >= j
         rel = pc[:, moved] - poses[:, j, None, :3, 3]  # [T, n, 3] from joint j's origin
         axis = poses[:, j, None, :3, 2]  # joint j turns about its frame's z axis (all RZ)
-        rel = rel - (rel * axis).sum(axis=2, keepdims=True) * axis  # from joint j's axis
-        d = np.sqrt((rel ** 2).sum(axis=2)) + radii[moved]
+        along = rel[..., 0] * axis[..., 0] + rel[..., 1] * axis[..., 1] + rel[..., 2] * axis[..., 2]  # 3-term sums
+        rel = rel - along[..., None] * axis  # from joint j's axis
+        d = np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2 + rel[..., 2] ** 2) + radii[moved]
         radius[:, j - 1] = d.max(axis=1)
     tv = np.abs(np.diff(qf, axis=0)).reshape(t - 1, FINE, 7).sum(axis=1)  # [T-1, 7]
     bound = (tv * (np.maximum(radius[:-1], radius[1:]) + config.check_step)).sum(axis=1)  # [T-1]
@@ -82,7 +83,9 @@ def _select_phases(
         step[near] *= CONTACT_STEP_FRACTION
     n_sub = np.maximum(1, np.ceil(bound / step).astype(np.int64))
     seg = np.repeat(np.arange(t - 1), n_sub - 1)
-    frac = np.concatenate([np.arange(1, n) / n for n in n_sub if n > 1]) if np.any(n_sub > 1) else np.zeros(0)
+    inner = n_sub - 1  # phases inserted per segment: k / n for k = 1 .. n - 1
+    k = np.arange(int(inner.sum())) - np.repeat(np.cumsum(inner) - inner, inner) + 1
+    frac = k / np.repeat(n_sub, inner)
     extra = zs[seg] + frac / (t - 1)
     return zs, qf[::FINE], poses, extra, np.repeat(bound / n_sub, n_sub)
 

@@ -85,8 +85,20 @@ def tactile_depths(scene: Scene, pts: np.ndarray) -> tuple[np.ndarray, np.ndarra
     need = ub >= lb.max(axis=1, keepdims=True)
     need[:, -1] = True
     depth = np.full((k_n, n), -np.inf)
-    depth[need] = scene.normal_depth(flat[need.ravel()])
+    depth[need] = _normal_depth(scene, flat[need.ravel()], v[need])
     return depth.max(axis=1), depth[:, -1]
+
+
+def _normal_depth(scene: Scene, p: np.ndarray, vertical: np.ndarray) -> np.ndarray:
+    """:meth:`Scene.normal_depth` of points (P, 3) whose vertical depth (P,) is known: the same
+    four height lookups (in one call) and the same arithmetic, so the same values."""
+    step = 2 * RASTER_RES  # Scene.normal_depth's default difference step
+    xy = p[:, :2]
+    ex, ey = np.array([step, 0.0]), np.array([0.0, step])
+    h = scene.surface_height(np.concatenate([xy + ex, xy - ex, xy + ey, xy - ey])).reshape(4, -1)
+    gx = (h[0] - h[1]) / (2 * step)
+    gy = (h[2] - h[3]) / (2 * step)
+    return vertical / np.sqrt(1.0 + gx**2 + gy**2)
 
 
 def contact_rules(found: Findings, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, scene: Scene, tier: TierOne,

@@ -89,11 +89,12 @@ def basis_derivatives(z: np.ndarray, config: ProMPConfig, max_order: int = 2) ->
     e = -(d**2) / (2.0 * h)
     b0 = np.exp(e - e.max(axis=1, keepdims=True))
     # derivatives of b with respect to z
+    dh = d / h
     b = [
         b0,
-        -(d / h) * b0,
-        ((d / h) ** 2 - 1.0 / h) * b0 if order >= 2 else None,
-        (-((d / h) ** 3) + 3.0 * d / h**2) * b0 if order >= 3 else None,
+        -dh * b0,
+        (dh**2 - 1.0 / h) * b0 if order >= 2 else None,
+        (-(dh**3) + 3.0 * d / h**2) * b0 if order >= 3 else None,
     ][: order + 1]  # only the orders asked for (the same values)
     s = [bk.sum(axis=1, keepdims=True) for bk in b]  # S, S', S'', S'''
     psi = [b[0] / s[0]]
