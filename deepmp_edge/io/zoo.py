@@ -305,8 +305,8 @@ def load_model(model_id: str, zoo_dir: str | Path = ZOO_DIR, threads: int | None
     Raises
     ------
     TamperedModelError
-        The ``.onnx`` file's (or the runtime graph's) sha256 differs from the manifest's (checked
-        before parsing).
+        The ``.onnx`` file's or (when used) the runtime graph's sha256 differs from the manifest's
+        (both checked before parsing).
     ZooError
         Unknown id, missing file, another preprocessing version, or an unloadable graph.
     """
@@ -316,9 +316,8 @@ def load_model(model_id: str, zoo_dir: str | Path = ZOO_DIR, threads: int | None
         raise ZooError(f"model: {model_id!r} is not in the zoo (have {', '.join(sorted(manifest['models'])) or 'none'})")
     card = manifest["models"][model_id]
     rec = runtime_record(model_id, manifest) if runtime else None
-    if rec is None:
-        path = _checked_file(zoo_dir, card["file"], card["sha256"])
-    else:
+    path = _checked_file(zoo_dir, card["file"], card["sha256"])  # always: a tampered model file is refused either way
+    if rec is not None:
         path = _checked_file(zoo_dir, rec["file"], rec["sha256"])
     version = card.get("preprocess_version")
     if version != PREPROCESS_VERSION:
@@ -381,8 +380,7 @@ def verify_model(model_id: str, zoo_dir: str | Path = ZOO_DIR, tol: float = GOLD
     zoo_dir = Path(zoo_dir)
     try:
         card = _card(model_id, zoo_dir)
-        _checked_file(zoo_dir, card["file"], card["sha256"])  # the model's own file too when a runtime graph runs
-        model = load_model(model_id, zoo_dir)
+        model = load_model(model_id, zoo_dir)  # checks the model file and its runtime graph
         inputs, expected = load_golden(card, zoo_dir)
     except TamperedModelError as exc:
         return VerifyResult(model_id, False, False, None, message=f"tampered: {exc}")

@@ -165,6 +165,16 @@ def test_a_flipped_byte_in_the_runtime_graph_is_caught(runtime_zoo):
     assert load_model(MODEL, runtime_zoo, runtime=False).graph == "file"  # the model's own file is untouched
 
 
+def test_a_flipped_byte_in_the_model_file_is_caught_while_the_runtime_graph_runs(runtime_zoo):
+    path = runtime_zoo / load_manifest(runtime_zoo)["models"][MODEL]["file"]
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(TamperedModelError):
+        load_model(MODEL, runtime_zoo)
+    assert not verify_model(MODEL, runtime_zoo).ok
+
+
 def test_a_stale_runtime_record_falls_back_to_the_model_file(runtime_zoo, lab_zoo_key):
     from deepmp_edge.io.signing import sign_manifest
 
