@@ -24,6 +24,7 @@ Protocol
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -39,6 +40,7 @@ from deepmp_edge.bench.methods import (
     method_metrics,
     run_cell_mean,
     run_classical,
+    run_classical_calibrated,
     run_classical_exact,
     run_mean,
     run_model,
@@ -76,6 +78,10 @@ class AccuracyOptions:
         2 cores); None: all. Quick mode runs all of its samples.
     threads : int or None
         onnxruntime intra-op threads.
+    shift_samples : dict task -> int, held-out-domain samples (generated when the folder is absent;
+        an existing folder is used whole)
+    shift_root : str or None, folder holding the held-out-domain ``rtp-rgbd/`` and ``wpp/``
+        (default ``data_root/shift``)
     """
 
     quick: bool = False
@@ -89,6 +95,7 @@ class AccuracyOptions:
     floor_samples: int = 24
     ood_frames: int = 6
     shift_samples: dict = field(default_factory=lambda: {"rtp": 48, "wpp": 56})
+    shift_root: str | None = None
 
 
 def _card_seed(cards: list[dict], key: str, default: int = 0) -> int:
@@ -129,6 +136,7 @@ def _method_result(kind: str, out: MethodOutput, ev: EvalSet, safety_config, lim
 def run_accuracy(zoo_dir: Path, data_root: Path, opts: AccuracyOptions = AccuracyOptions(), log: Log = lambda s: None) -> dict:
     """Evaluate every zoo model and the three baselines; return the JSON-able results."""
     t_start = time.perf_counter()
+    load_start = os.getloadavg()
     notes: list[str] = []
     manifest = zoo_cards(zoo_dir, notes)
     chosen, missing = select_models(manifest, opts)
@@ -196,6 +204,7 @@ def run_accuracy(zoo_dir: Path, data_root: Path, opts: AccuracyOptions = Accurac
                 base_fns.append(("target_lookup", lambda: run_target_lookup(ev)))
             if task == "rtp" and any(e is not None for e in ev.true_extrinsics):
                 base_fns.append(("classical_exact", lambda: run_classical_exact(ev)))
+            base_fns.append(("classical_calib", lambda: run_classical_calibrated(ev, seed=split_seed_k)))
             for name, fn in base_fns:
                 t0 = time.perf_counter()
                 methods[f"baseline:{name}"] = _method_result("baseline", fn(), ev, safety_config, limit)
@@ -232,6 +241,9 @@ def run_accuracy(zoo_dir: Path, data_root: Path, opts: AccuracyOptions = Accurac
         "paper_source": PAPER_SOURCE,
         "paper": {"table1": PAPER_TABLE1, "table2": PAPER_TABLE2},
         "evaluations": evaluations,
+        "seed_sweeps": {m: manifest[m].get("training", {}).get("seed_sweep") for t in chosen.values() for m in t
+                        if manifest[m].get("training", {}).get("seed_sweep")},
         "notes": notes,
         "wall_s": round(time.perf_counter() - t_start, 1),
+        "load_avg": {"start": [round(v, 2) for v in load_start], "end": [round(v, 2) for v in os.getloadavg()]},
     }

@@ -4,6 +4,8 @@ Table 2 (WPP9, WPP4) beside the paper's, the other splits, the safety-stage tabl
 
 from __future__ import annotations
 
+import numpy as np
+
 from deepmp_edge.bench.ood import OOD_KINDS
 from deepmp_edge.bench.tables import markdown_table
 from deepmp_edge.core.paper import PAPER_NAMES, PAPER_TABLE1, PAPER_TABLE2, RTP_GROUPS, WPP_GROUPS
@@ -31,7 +33,8 @@ def _label(method: str) -> str:
         return "reference: the demonstration"
     if method.startswith("baseline:"):
         return {"mean": "baseline: mean ProMP", "nearest": "baseline: nearest neighbour", "classical": "baseline: classical",
-                "classical_exact": "baseline: classical, exact camera pose", "stay": "baseline: stay at the start",
+                "classical_exact": "baseline: classical, exact camera pose",
+                "classical_calib": "baseline: classical, calibration error 0.5 deg / 2 mm", "stay": "baseline: stay at the start",
                 "cell_mean": "baseline: per-cell mean", "target_lookup": "baseline: target-pixel lookup"}.get(method[9:], method)
     return method
 
@@ -100,22 +103,93 @@ def _statistics_markdown(ev: dict) -> list[str]:
         trs = [[t["claim"], t["metric"], t["mean_diff"], f"[{stats_fmt(t['lo'])}, {stats_fmt(t['hi'])}]", t["p"], t["n"], t["verdict"]]
                for t in tests if t["metric"] == "ed_mm" or not t["b"].startswith("baseline:")]
         out += [markdown_table(["Claim", "metric", "A - B", "95% CI", "p", "n", "verdict"], trs), ""]
-    ood = {k: v for k, v in (ev.get("ood") or {}).items() if isinstance(v, dict)}
-    if ood:
-        kinds = list(OOD_KINDS)
-        out += [f"OOD gate on non-phantom frames ({ev['ood'].get('frames_per_kind')} per kind) against this split's test frames:", ""]
-        orows = [[m, *(v["auroc"].get(k) for k in kinds), v["auroc"].get("all"),
-                  ", ".join(f"{k}: {v['refused'].get(k):.2f}" for k in kinds if v["refused"].get(k) is not None) or "-",
-                  v.get("in_domain_refused")] for m, v in ood.items()]
-        out += [markdown_table(["Model", *(f"AUROC {k}" for k in kinds), "AUROC all", "refused share", "in-domain refused"], orows), ""]
+    out += _ood_markdown(ev)
+    return out
+
+
+def _pct(p: dict | None) -> str:
+    if not p or p.get("share") is None:
+        return "-"
+    return f"{100 * p['share']:.1f} % [{100 * p['lo']:.1f}, {100 * p['hi']:.1f}] ({p['k']}/{p['n']})"
+
+
+def _refused_by_look(refused: dict, looks: list) -> str:
+    """Mean refused share over the kinds of each look ("train 1.00, plain 0.97")."""
+    parts = []
+    for lk in looks:
+        v = [r for c, r in refused.items() if c.startswith(f"{lk}: ") and r is not None]
+        if v:
+            parts.append(f"{lk} {np.mean(v):.2f}")
+    return ", ".join(parts) or "-"
+
+
+def _ood_markdown(ev: dict) -> list[str]:
+    """Both OOD gates on non-phantom frames, and every model on the held-out domain."""
+    out: list[str] = []
+    ood = ev.get("ood") or {}
+    models = ood.get("models") or {}
+    fg = ood.get("frame_gate") or {}
+    if models or fg:
+        looks = ood.get("looks", ["train"])
+        cols = [f"{lk}: {k}" for lk in looks for k in OOD_KINDS]
+        out += [f"OOD gates on non-phantom frames ({ood.get('frames_per_kind')} per kind and look, seed {ood.get('seed')}; "
+                "look 'train': a training-domain scene with only its phantom replaced, 'plain': the nominal camera, no "
+                "sensor effects) against this split's test frames. AUROC: P(a non-phantom frame scores above a test frame); "
+                "refused: share above the gate's threshold.", ""]
+        rows = []
+        if fg.get("auroc"):
+            rows.append(["frame gate (zoo frame_ood.npz)", *(fg["auroc"].get(c) for c in cols),
+                         *(fg["auroc"].get(f"{lk}: all") for lk in looks),
+                         _refused_by_look(fg["refused"], looks), _pct(fg.get("in_domain_refused"))])
+        for m, v in models.items():
+            rows.append([f"{m} autoencoder score", *(v["auroc"].get(c) for c in cols), *(v["auroc"].get(f"{lk}: all") for lk in looks),
+                         _refused_by_look(v["refused"], looks),
+                         "-" if v.get("in_domain_refused") is None else f"{100 * v['in_domain_refused']:.1f} %"])
+        out += [markdown_table(["Gate", *(f"AUROC {c}" for c in cols), *(f"AUROC {lk}: all" for lk in looks),
+                                "refused (mean over kinds)", "in-domain refused (test frames)"], rows), ""]
+        if fg.get("note"):
+            out += [f"Frame gate: {fg['note']}.", ""]
+        elif fg:
+            e = fg.get("entry", {})
+            out += [f"Frame gate threshold {fg['threshold']:.3f} (validation quantile {e.get('quantile')}, fitted on {e.get('n_fit')} "
+                    f"and calibrated on {e.get('n_val')} training-domain frames, none of this split's test frames); "
+                    f"{fg.get('in_domain_frames')} distinct test frames scored.", ""]
     sh = ev.get("shift") or {}
     if sh.get("models"):
-        out += [f"Held-out domain (`{sh['dataset']}`, {sh['n']} scenes, parameters outside the training ranges):", ""]
-        srows = [[m, _ci(v["ed_mm"]), _ci(v["ed_accepted_mm"]), v["refused"], v["in_domain_ed_mm"], v["ratio"],
+        g = sh.get("frame_gate") or {}
+        gl = (f" The frame gate refuses {_pct(g.get('refused'))} of its frames." if g.get("refused") else
+              f" Frame gate: {g.get('note', 'not run')}.")
+        out += [f"Held-out domain (`{sh['dataset']}`, {sh['n']} scenes, parameters outside the training ranges).{gl} "
+                "'refused' = either gate (autoencoder score or frame gate) refuses, as the planner does:", ""]
+        srows = [[m, _ci(v["ed_mm"]), _ci(v["ed_accepted_mm"]), v.get("refused_ae"), v.get("refused_frame_gate"), v["refused"],
+                  v["in_domain_ed_mm"], v["ratio"], v.get("ratio_accepted"),
                   "yes" if v["within_2x_or_refused"] else "NO"] for m, v in sh["models"].items()]
-        out += [markdown_table(["Model", "AveED all mm", "AveED passed by the gate", "refused", "in-domain AveED",
-                                "ratio", "within 2x or refused"], srows), ""]
+        out += [markdown_table(["Model", "AveED all mm", "AveED passed by the gates", "refused (AE)", "refused (frame gate)",
+                                "refused (either)", "in-domain AveED", "ratio all", "ratio passed", "within 2x or refused"], srows), ""]
+        if sh.get("baselines"):
+            out += ["The classical pipeline on the same held-out scenes (no gate; the shift domain's camera carries a systematic "
+                    "calibration error of 1.5-3 deg and 5-10 mm):", ""]
+            brows = [[_label(m), _ci(v["ed_mm"]), v["failed"], v["in_domain_ed_mm"], v["ratio"]] for m, v in sh["baselines"].items()]
+            out += [markdown_table(["Method", "AveED mm [95% CI]", "no prediction", "in-domain AveED", "ratio"], brows), ""]
     return out
+
+
+def _seeds_markdown(sweeps: dict) -> list[str]:
+    """Test AveED of every training seed, as each card records it (the committed seed is the best by validation)."""
+    rows = []
+    for m, sw in sweeps.items():
+        ed = np.array([e.get("test_ave_ed_mm", np.nan) for e in sw], float)
+        mse = np.array([e.get("test_ave_mse", np.nan) for e in sw], float)
+        if not np.isfinite(ed).any():
+            continue
+        rows.append([m, len(sw), ", ".join(f"{v:.1f}" for v in ed), f"{np.nanmean(ed):.1f} ± {np.nanstd(ed, ddof=1) if len(ed) > 1 else 0:.1f}",
+                     f"{np.nanmean(mse):.5f}", ", ".join(str(e.get("seed")) for e in sw)])
+    if not rows:
+        return []
+    return ["## Training seeds (from the model cards)", "",
+            "Test-split AveED of each training seed as measured when the zoo was built (same split as above; the committed "
+            "model is the seed with the best validation loss):", "",
+            markdown_table(["Model", "seeds", "AveED per seed mm", "mean ± sd mm", "AveMSE mean", "seed ids"], rows), ""]
 
 
 def stats_fmt(v) -> str:
@@ -129,6 +203,16 @@ def accuracy_markdown(res: dict, machine: dict | None = None) -> str:
                  "Our numbers: the ONNX models of the zoo on the held-out test split recorded in each model card, "
                  "against the ProMP reconstruction of each demonstration.")
     lines.append("")
+    o = res.get("options") or {}
+    if o and not res["quick"]:
+        la = res.get("load_avg") or {}
+        lines.append(f"Scale of this run: every test sample of each split for the raw rows; {o.get('safety_samples') or 'all'} "
+                     f"samples per split and method through the safety stage; {o.get('floor_samples')} re-demonstrated scenes "
+                     f"for the noise floor; {o.get('ood_frames')} non-phantom frames per kind and look; held-out domain from "
+                     f"`{o.get('shift_root') or 'DATA/shift'}`; WPP experiments {', '.join(o.get('wpp_experiments') or [])}. "
+                     f"Wall {res.get('wall_s')} s; 1/5/15-min load average {la.get('start')} at the start, {la.get('end')} at the end "
+                     "(a shared 2-core machine).")
+        lines.append("")
     z = res["zoo"]
     lines.append(f"Zoo `{z['dir']}`: evaluated {', '.join(z['evaluated']) or 'none'}; "
                  f"missing from the zoo: {', '.join(z['missing']) or 'none'}.")
@@ -177,6 +261,7 @@ def accuracy_markdown(res: dict, machine: dict | None = None) -> str:
             lines.append("")
     for ev in res["evaluations"]:
         lines += _statistics_markdown(ev)
+    lines += _seeds_markdown(res.get("seed_sweeps") or {})
     if res["notes"]:
         lines += ["## Notes", ""] + [f"- {n}" for n in res["notes"]] + [""]
     if machine:

@@ -67,7 +67,7 @@ def paired_claims(methods: dict, task: str) -> list[dict]:
              (f"cnn-{task}", f"ddmp-{task}", "deep-MP (CNN) vs d-DMP")]
     models = [k for k, v in methods.items() if v.get("kind") == "model"]
     for mid in models:
-        for b in ("stay", "cell_mean", "target_lookup", "mean", "nearest", "classical"):
+        for b in ("stay", "cell_mean", "target_lookup", "mean", "nearest", "classical", "classical_exact", "classical_calib"):
             pairs.append((mid, f"baseline:{b}", f"{mid} vs baseline {b}"))
     out = []
     for a, b, claim in pairs:

@@ -19,8 +19,10 @@ from deepmp_edge.core.metrics import end_distances_mm, group_metrics, squared_er
 from deepmp_edge.core.preprocess import target_encoding_of
 from deepmp_edge.core.promp import ProMPConfig, trajectory_to_weights, weights_to_trajectory
 from deepmp_edge.io.zoo import ZooError
+from deepmp_edge.sim.domain import perturb_extrinsics
 
-__all__ = ["MethodOutput", "method_metrics", "run_cell_mean", "run_classical", "run_classical_exact", "run_mean",
+__all__ = ["CALIBRATION_SD", "MethodOutput", "method_metrics", "run_cell_mean", "run_classical", "run_classical_calibrated",
+           "run_classical_exact", "run_mean",
            "run_model", "run_nearest", "run_stay", "run_target_lookup"]
 
 
@@ -121,7 +123,31 @@ def run_classical_exact(ev: EvalSet) -> MethodOutput:
     return run_classical(ev, exact=True)
 
 
-def run_classical(ev: EvalSet, exact: bool = False) -> MethodOutput:
+#: The calibration error of :func:`run_classical_calibrated`: sd per axis of the rotation (degrees)
+#: and translation (m) between the camera pose the pipeline uses and the true one (a typical
+#: hand-eye calibration; the training domain's per-frame jitter is 0.2 degrees and 1 mm).
+CALIBRATION_SD = (0.5, 0.002)
+
+
+def run_classical_calibrated(ev: EvalSet, sd: tuple[float, float] = CALIBRATION_SD, seed: int = 0) -> MethodOutput:
+    """The classical pipeline with a realistic calibration error: each sample's camera pose is the
+    true one (RTP, where the meta records it; else the nominal, the pose WPP home frames are
+    rendered from) moved by a seeded random rotation
+    and translation of ``sd`` per axis (a new draw per sample: the spread over robots/calibrations)."""
+    rng = np.random.default_rng([int(seed), 1729])
+    exts = []
+    for i in range(len(ev)):
+        known = ev.task == "rtp" and i < len(ev.true_extrinsics) and ev.true_extrinsics[i] is not None
+        base = ev.true_extrinsics[i] if known else camera_extrinsics()
+        exts.append(perturb_extrinsics(base, rng.normal(0.0, np.radians(sd[0]), 3), rng.normal(0.0, sd[1], 3)))
+    out = run_classical(ev, extrinsics=exts)
+    out.note += f"; camera pose = the true one with a calibration error of sd {sd[0]} deg and {1000 * sd[1]:.0f} mm per axis"
+    return out
+
+
+def run_classical(ev: EvalSet, exact: bool = False, extrinsics: list | None = None) -> MethodOutput:
+    """The classical pipeline with the nominal (calibrated) camera pose, the exact one
+    (``exact``: RTP samples whose meta records it) or one given per sample (``extrinsics``)."""
     nominal = camera_extrinsics()
     t_len = ev.config.n_samples
     traj = np.full((len(ev), t_len, 7), np.nan)
@@ -131,6 +157,8 @@ def run_classical(ev: EvalSet, exact: bool = False) -> MethodOutput:
         ext = nominal
         if exact and ev.task == "rtp" and i < len(ev.true_extrinsics) and ev.true_extrinsics[i] is not None:
             ext = ev.true_extrinsics[i]
+        if extrinsics is not None:
+            ext = extrinsics[i]
         try:
             if ev.rgb[i] is None or ev.depth[i] is None:
                 raise bl.ClassicalFailure("no home RGB-D frame")

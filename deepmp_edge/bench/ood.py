@@ -12,7 +12,7 @@ import numpy as np
 
 from deepmp_edge.bench import stats
 from deepmp_edge.bench.eval_set import QUICK_SEED, EvalSet, Log, build_eval_set
-from deepmp_edge.bench.methods import method_metrics, run_model
+from deepmp_edge.bench.methods import method_metrics, run_classical, run_classical_exact, run_model
 from deepmp_edge.core.preprocess import (
     IMAGE_SIZE,
     draw_target,
@@ -21,31 +21,59 @@ from deepmp_edge.core.preprocess import (
     target_encoding_of,
     target_tensor,
 )
+from deepmp_edge.core.camera import camera_extrinsics
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.splits import Split
-from deepmp_edge.io.zoo import TASK_DATASET, load_model
+from deepmp_edge.io.frame_gate import load_frame_gate
+from deepmp_edge.io.zoo import TASK_DATASET, ZooError, load_model
 from deepmp_edge.sim import generate, load_dataset
 from deepmp_edge.sim.phantom import Phantom
+from deepmp_edge.sim.domain import DOMAINS
+from deepmp_edge.sim.placement import rtp_scene
 from deepmp_edge.sim.render import Box, render_scene
 
-__all__ = ["OOD_KINDS", "frame_feeds", "non_phantom_frames", "ood_gate", "shift_domain"]
+__all__ = ["OOD_KINDS", "LOOKS", "frame_feeds", "frame_gate_of", "gate_scores", "non_phantom_frames", "ood_gate", "shift_domain"]
 
 
 OOD_KINDS = ("table only", "a box", "hand-like blob")
+#: How the non-phantom frames are rendered (:func:`non_phantom_frames`).
+LOOKS = ("train", "plain")
 
 
-def non_phantom_frames(n: int, seed: int) -> dict[str, list[np.ndarray]]:
-    """``n`` RGB frames (480x640) of each of :data:`OOD_KINDS` from the home camera: the bare
+def non_phantom_frames(n: int, seed: int, look: str = "train") -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """``n`` RGB-D frames (480x640) of each of :data:`OOD_KINDS` from the home camera: the bare
     table, a box where the phantom would be, and a hand-like blob (a flat skin-coloured palm
-    with four fingers, no nipple or areola)."""
-    out: dict[str, list[np.ndarray]] = {k: [] for k in OOD_KINDS}
+    with four fingers, no nipple or areola).
+
+    ``look``: 'train' draws a training-domain scene first (:func:`deepmp_edge.sim.placement.rtp_scene`:
+    the camera's pose jitter and lens, the sensor effects, the gripper, shadows and distractor
+    boxes) and replaces only its phantom by the object, so a gate cannot tell the frames apart by
+    the nuisances; 'plain' renders the nominal camera without any of them (the first session's
+    frames).
+
+    Returns
+    -------
+    dict kind -> list of (rgb (480, 640, 3) uint8, depth (480, 640) float32 metres)
+    """
+    if look not in ("train", "plain"):
+        raise ValueError(f"look: expected 'train' or 'plain', got {look!r}")
+    out: dict[str, list] = {k: [] for k in OOD_KINDS}
+    dom = DOMAINS["train"]
     for j in range(n):
         rng = np.random.default_rng([int(seed), 31, j])
-        x, y, yaw = rng.uniform(0.40, 0.52), rng.uniform(-0.15, 0.0), rng.uniform(-np.pi, np.pi)
-        out["table only"].append(render_scene(None, rng)[0])
+        kw: dict = {}
+        if look == "train":
+            sc = rtp_scene(rng, "ABCD"[j % 4], dom, camera_extrinsics(), None)
+            x, y, yaw = sc.phantom.x, sc.phantom.y, sc.phantom.yaw
+            kw = {"extrinsics": sc.true_extrinsics, "style": sc.style}
+            extra = list(sc.distractors)
+        else:
+            x, y, yaw = rng.uniform(0.40, 0.52), rng.uniform(-0.15, 0.0), rng.uniform(-np.pi, np.pi)
+            extra = []
+        out["table only"].append(render_scene(None, rng, clutter=extra or None, **kw))
         colour = tuple(float(c) for c in rng.uniform(0.1, 0.9, 3))
         box = Box(x, y, yaw, (rng.uniform(0.08, 0.14), rng.uniform(0.06, 0.12), rng.uniform(0.03, 0.07)), colour)
-        out["a box"].append(render_scene(None, rng, clutter=[box])[0])
+        out["a box"].append(render_scene(None, rng, clutter=[box, *extra], **kw))
         skin = (rng.uniform(0.6, 0.9), 0.0, 0.0)
         skin = (skin[0], skin[0] * rng.uniform(0.66, 0.76), skin[0] * rng.uniform(0.5, 0.62))
         palm = Phantom(x, y, yaw, semi_a=0.05, semi_b=0.045, height=0.025, nipple_height=1e-6, areola_contrast=0.0,
@@ -53,7 +81,7 @@ def non_phantom_frames(n: int, seed: int) -> dict[str, list[np.ndarray]]:
         c, sn = np.cos(yaw), np.sin(yaw)
         fingers = [Box(x + c * 0.075 - sn * off, y + sn * 0.075 + c * off, yaw, (0.07, 0.017, 0.018),
                        tuple(np.asarray(skin) * 0.97)) for off in (-0.027, -0.009, 0.009, 0.027)]
-        out["hand-like blob"].append(render_scene(palm, rng, clutter=fingers)[0])
+        out["hand-like blob"].append(render_scene(palm, rng, clutter=[*fingers, *extra], **kw))
     return out
 
 
@@ -76,15 +104,44 @@ def frame_feeds(zm, task: str, rgb: list[np.ndarray], start: np.ndarray, encodin
     return feeds
 
 
+def frame_gate_of(zoo_dir: Path):
+    """The zoo's frame-level OOD gate (:mod:`deepmp_edge.io.frame_gate`), or None with the reason."""
+    try:
+        return load_frame_gate(zoo_dir), None
+    except ZooError as exc:
+        return None, str(exc)
+
+
+def gate_scores(gate, rgb: list, depth: list) -> tuple[np.ndarray, np.ndarray]:
+    """The frame gate's score of each (rgb, depth) pair (NaN where a frame is missing), and of
+    each distinct frame: frames shared by several samples (WPP: one per configuration) are
+    scored, and counted, once."""
+    cache: dict = {}
+    out = np.full(len(rgb), np.nan)
+    for i, (r, d) in enumerate(zip(rgb, depth)):
+        if r is None or d is None:
+            continue
+        key = (id(r), id(d))
+        if key not in cache:
+            cache[key] = gate.score(r, d)
+        out[i] = cache[key]
+    return out, np.array(list(cache.values()), float)
+
+
 def ood_gate(zoo_dir: Path, manifest: dict, mids: list[str], task: str, ev: EvalSet, methods: dict,
              opts) -> dict:
-    """AUROC of each model's OOD score separating non-phantom frames from this evaluation's test
-    frames, and the share of each kind the gate (score > the card's threshold) refuses."""
+    """Both OOD gates on non-phantom frames (:func:`non_phantom_frames`, both looks) against this
+    evaluation's test frames: AUROC and the refused share of each kind.
+
+    - ``models``: each model's autoencoder score (inside its ONNX graph) against its card's threshold;
+    - ``frame_gate``: the zoo's frame-level gate (:mod:`deepmp_edge.core.frame_ood`) against its
+      threshold, with its false refusals on the test frames (``in_domain_refused``).
+    """
     n = opts.ood_frames if not opts.quick else min(opts.ood_frames, 2)
     if n <= 0:
         return {}
-    frames = non_phantom_frames(n, QUICK_SEED)
-    res: dict = {"frames_per_kind": n}
+    looks = {look: non_phantom_frames(n, QUICK_SEED, look) for look in LOOKS}
+    res: dict = {"frames_per_kind": n, "seed": QUICK_SEED, "looks": list(LOOKS), "models": {}}
     for mid in mids:
         neg = methods.get(mid, {}).get("ood_scores")
         if neg is None:
@@ -94,14 +151,33 @@ def ood_gate(zoo_dir: Path, manifest: dict, mids: list[str], task: str, ev: Eval
         enc = target_encoding_of(manifest[mid])
         entry = {"threshold": thr, "in_domain_refused": None if thr is None else float(np.mean(np.asarray(neg) > thr)),
                  "auroc": {}, "refused": {}}
+        for look, frames in looks.items():
+            allpos = []
+            for kind, fr in frames.items():
+                rgb = [f[0] for f in fr]
+                scores = np.asarray(zm.run(**frame_feeds(zm, task, rgb, ev.starts[0], enc))["ood_score"], float).ravel()
+                allpos.append(scores)
+                entry["auroc"][f"{look}: {kind}"] = stats.auroc(scores, neg)
+                entry["refused"][f"{look}: {kind}"] = None if thr is None else float(np.mean(scores > thr))
+            entry["auroc"][f"{look}: all"] = stats.auroc(np.concatenate(allpos), neg)
+        res["models"][mid] = entry
+    gate, why = frame_gate_of(zoo_dir)
+    if gate is None:
+        res["frame_gate"] = {"note": why}
+        return res
+    _, uniq = gate_scores(gate, ev.rgb, ev.depth)
+    fg = {"threshold": gate.threshold, "entry": {k: v for k, v in gate.entry.items() if k not in ("sha256",)},
+          "in_domain_frames": int(len(uniq)), "in_domain_refused": stats.proportion_ci(int(np.sum(uniq > gate.threshold)), len(uniq)),
+          "in_domain_scores": [float(v) for v in uniq], "auroc": {}, "refused": {}}
+    for look, frames in looks.items():
         allpos = []
-        for kind, rgb in frames.items():
-            scores = np.asarray(zm.run(**frame_feeds(zm, task, rgb, ev.starts[0], enc))["ood_score"], float).ravel()
+        for kind, fr in frames.items():
+            scores = np.array([gate.score(r, d) for r, d in fr])
             allpos.append(scores)
-            entry["auroc"][kind] = stats.auroc(scores, neg)
-            entry["refused"][kind] = None if thr is None else float(np.mean(scores > thr))
-        entry["auroc"]["all"] = stats.auroc(np.concatenate(allpos), neg)
-        res[mid] = entry
+            fg["auroc"][f"{look}: {kind}"] = stats.auroc(scores, uniq)
+            fg["refused"][f"{look}: {kind}"] = float(np.mean(scores > gate.threshold))
+        fg["auroc"][f"{look}: all"] = stats.auroc(np.concatenate(allpos), uniq)
+    res["frame_gate"] = fg
     return res
 
 
@@ -114,7 +190,7 @@ def shift_domain(zoo_dir: Path, data_root: Path, manifest: dict, mids: list[str]
     if n <= 0 or not mids:
         return {}
     name = TASK_DATASET[task]
-    path = Path(data_root) / "shift" / name
+    path = (Path(opts.shift_root) if getattr(opts, "shift_root", None) else Path(data_root) / "shift") / name
     if not path.is_dir():
         log(f"generating the held-out (shift) {name} set into {path} ({n} samples) ...")
         generate(name, path, seed=QUICK_SEED + 1, samples=n, domain="shift")
@@ -122,19 +198,45 @@ def shift_domain(zoo_dir: Path, data_root: Path, manifest: dict, mids: list[str]
     everything = Split("all", 0, np.zeros(0, int), np.zeros(0, int), np.arange(len(ds)))
     ev = build_eval_set(ds, task, everything, cfg)
     res: dict = {"dataset": str(path), "n": len(ev), "domain": ds.info.get("domain"), "models": {}}
+    gate, why = frame_gate_of(zoo_dir)
+    frame_ok = np.ones(len(ev), bool)
+    if gate is not None:
+        fs, uniq = gate_scores(gate, ev.rgb, ev.depth)
+        frame_ok = ~(fs > gate.threshold)
+        res["frame_gate"] = {"threshold": gate.threshold, "frames": int(len(uniq)),
+                             "refused": stats.proportion_ci(int(np.sum(uniq > gate.threshold)), len(uniq)),
+                             "samples_refused": float(1.0 - frame_ok.mean())}
+    else:
+        res["frame_gate"] = {"note": why}
     for mid in mids:
         zm = load_model(mid, zoo_dir, threads=opts.threads)
         out = run_model(zm, ev, opts.chunk)
         m = method_metrics(out, ev)
         ed = np.array([np.nan if v is None else v for v in m["per_sample"]["ed_mm"]])
         thr = out.ood_threshold
-        passed = np.ones(len(ev), bool) if thr is None else out.ood <= thr
+        ae_ok = np.ones(len(ev), bool) if thr is None else out.ood <= thr
+        passed = ae_ok & frame_ok
         ind = in_domain.get(mid, {}).get("metrics") or {}
         ind_ed = ind.get("overall", {}).get("ave_ed_mm")
         res["models"][mid] = {
             "ed_mm": stats.bootstrap_ci(ed), "ed_accepted_mm": stats.bootstrap_ci(ed[passed]),
-            "refused": float(1.0 - passed.mean()), "in_domain_ed_mm": ind_ed,
+            "refused": float(1.0 - passed.mean()), "refused_ae": float(1.0 - ae_ok.mean()),
+            "refused_frame_gate": float(1.0 - frame_ok.mean()), "in_domain_ed_mm": ind_ed,
             "ratio": None if not ind_ed else float(np.nanmean(ed) / ind_ed),
+            "ratio_accepted": None if not ind_ed or not passed.any() else float(np.nanmean(ed[passed]) / ind_ed),
             "within_2x_or_refused": bool(ind_ed and (np.nanmean(ed[passed]) <= 2 * ind_ed if passed.any() else True)),
         }
+    # the classical pipeline under the shift domain's systematic calibration error, and with the exact pose
+    runs = [("classical", lambda: run_classical(ev))]
+    if task == "rtp" and any(e is not None for e in ev.true_extrinsics):
+        runs.append(("classical_exact", lambda: run_classical_exact(ev)))
+    res["baselines"] = {}
+    for name, fn in runs:
+        out = fn()
+        m = method_metrics(out, ev)
+        ed = np.array([np.nan if v is None else v for v in (m["per_sample"]["ed_mm"] if m else [None] * len(ev))])
+        ind_ed = ((in_domain.get(f"baseline:{name}", {}).get("metrics") or {}).get("overall") or {}).get("ave_ed_mm")
+        res["baselines"][f"baseline:{name}"] = {
+            "ed_mm": stats.bootstrap_ci(ed), "failed": int((~out.ok).sum()), "in_domain_ed_mm": ind_ed,
+            "ratio": None if not ind_ed or not np.isfinite(ed).any() else float(np.nanmean(ed) / ind_ed)}
     return res

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["bootstrap_ci", "paired_test", "auroc", "N_BOOT"]
+__all__ = ["bootstrap_ci", "paired_test", "auroc", "proportion_ci", "N_BOOT"]
 
 #: Bootstrap resamples of every interval.
 N_BOOT = 2000
@@ -84,3 +84,22 @@ def auroc(positive: np.ndarray, negative: np.ndarray) -> float | None:
     greater = (p[:, None] > n[None, :]).sum()
     ties = (p[:, None] == n[None, :]).sum()
     return float((greater + 0.5 * ties) / (len(p) * len(n)))
+
+
+def proportion_ci(k: int, n: int, z: float = 1.959964) -> dict:
+    """Share ``k / n`` with its Wilson score 95 % interval (sensible at k = 0 or k = n).
+
+    Returns
+    -------
+    dict ``{"share", "lo", "hi", "k", "n"}`` (None entries when n = 0)
+    """
+    k, n = int(k), int(n)
+    if n <= 0:
+        return {"share": None, "lo": None, "hi": None, "k": k, "n": n}
+    if not 0 <= k <= n:
+        raise ValueError(f"k: expected 0 <= k <= n = {n}, got {k}")
+    p = k / n
+    den = 1.0 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return {"share": p, "lo": float(max(0.0, mid - half)), "hi": float(min(1.0, mid + half)), "k": k, "n": n}

@@ -62,6 +62,13 @@ def accuracy(
     data: Path = typer.Option(Path("data"), "--data", help="Folder holding rtp-rgbd/ and wpp/ (default: data; generated there at paper size when absent)."),
     no_safety: bool = typer.Option(False, "--no-safety", help="Skip the safety stage (default: every prediction also goes through it, and its acceptance is reported)."),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="onnxruntime intra-op threads (default: onnxruntime's choice)."),
+    safety_samples: int = typer.Option(48, "--safety-samples", min=0, help="Test samples per split and method through the safety stage (evenly spread; default 48; 0: all)."),
+    ood_frames: int = typer.Option(6, "--ood-frames", min=0, help="Non-phantom frames per kind and look for the OOD gates (default 6)."),
+    floor_samples: int = typer.Option(24, "--floor-samples", min=0, help="Test scenes re-demonstrated for the noise floor (default 24)."),
+    shift_rtp: int = typer.Option(48, "--shift-rtp", min=0, help="Held-out-domain RTP scenes (generated when data/shift/rtp-rgbd is absent; default 48)."),
+    shift_wpp: int = typer.Option(56, "--shift-wpp", min=0, help="Held-out-domain WPP samples (default 56)."),
+    shift_data: Optional[Path] = typer.Option(None, "--shift-data", help="Folder with the held-out-domain rtp-rgbd/ and wpp/ (default: DATA/shift; generated there when absent)."),
+    wpp_splits: str = typer.Option("WPP9,WPP4", "--wpp-splits", help="The paper's WPP experiments to tabulate, comma-separated (default WPP9,WPP4)."),
 ) -> None:
     """Table 1 (RTP-RGBD) and Table 2 (WPP9, WPP4) beside the paper, baselines, safety acceptance.
 
@@ -77,7 +84,11 @@ def accuracy(
     from deepmp_edge.bench.accuracy_report import accuracy_markdown
     from deepmp_edge.bench.machine import describe
 
-    opts = AccuracyOptions(quick=quick, with_safety=not no_safety, threads=threads)
+    opts = AccuracyOptions(quick=quick, with_safety=not no_safety, threads=threads,
+                           safety_samples=None if safety_samples == 0 else safety_samples, ood_frames=ood_frames,
+                           floor_samples=floor_samples, shift_samples={"rtp": shift_rtp, "wpp": shift_wpp},
+                           wpp_experiments=tuple(w.strip() for w in wpp_splits.split(",") if w.strip()),
+                           shift_root=None if shift_data is None else str(shift_data))
     with _zoo_errors():
         res = run_accuracy(zoo or ZOO_DIR, data, opts, log=_log)
     machine = describe(measure_peak=False)
