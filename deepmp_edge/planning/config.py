@@ -40,6 +40,9 @@ class ConsistencyConfig:
     border, search_margin : int
         Pixels along the border ignored by the blob search; the search stays within
         ``search_margin`` pixels of the depth's dome.
+    rim_band : int
+        Pixels either side of the dome's outline left out of the blob search: the shaded rim
+        is dark too, and the search took it for the areola (module docstring of consistency).
     """
 
     min_grey_std: float = 2.0
@@ -53,6 +56,7 @@ class ConsistencyConfig:
     min_red_blue: float = 1.0
     border: int = 30
     search_margin: int = 30
+    rim_band: int = 10
 
 
 @dataclass(frozen=True)

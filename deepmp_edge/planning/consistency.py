@@ -13,14 +13,20 @@ worded "out of distribution"):
    noise and table grain everywhere (measured on rendered frames: std >= 7, fraction >= 0.77).
 2. :func:`consistency` -- the nipple seen in the IMAGE (the darkest blob at the areola's scale,
    a difference of Gaussians, searched within ``search_margin`` pixels of the depth's dome
-   but located from the image alone) must project onto the top of the dome
+   but off its rim, and located from the image alone) must project onto the top of the dome
    seen in the DEPTH (centroid of the pixels within ``apex_band`` of its highest point),
    within ``max_nipple_offset`` metres at the apex's range. Measured on 12 rendered frames:
    at most 6 px (about 5 mm) for matching pairs, at least 24 px (about 20 mm) for 24 pairs of
    one scene's image with another's depth; on 24 generated dataset frames (distractors, gripper,
-areola-free phantoms) no false refusal. A phantom without a confidently visible areola (blob weaker than
-   ``min_blob_contrast``) is checked by its body instead: the image over the dome must differ
-   in colour from the table ring around it (``min_body_contrast``).
+   areola-free phantoms) no false refusal. On the 645 frames of ``data/rtp-rgbd`` and
+   ``data/heldout/rtp-rgbd`` (generator 2.1) the search took the dome's dark shaded rim for the
+   areola on 6 frames (blob 20-24 grey levels, 24-45 mm off the apex: 9 false refusals in all);
+   with a band of ``rim_band`` pixels either side of the outline left out, 5 remain (0.8 %: three
+   skin-toned phantoms on a skin-toned table with a faint areola, two rim blobs), and 102 of 207
+   image/depth pairs of scenes whose nipples lie more than 20 mm apart are still refused (the
+   pairs that pass fall back to the body test). A phantom without a confidently visible areola
+   (blob weaker than ``min_blob_contrast``) is checked by its body instead: the image over the
+   dome must differ in colour from the table ring around it (``min_body_contrast``).
 
 3. the phantom's colour: skin-toned silicone is redder than it is blue; the mean red/blue ratio
    over the depth's dome is 1.22-1.41 on 36 rendered and generated frames (all skin tones of the
@@ -154,10 +160,16 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     mask, apex, rng, above = dome
     g = _grey(rgb)
     dog = cv2.GaussianBlur(g, (0, 0), config.blob_sigmas[0]) - cv2.GaussianBlur(g, (0, 0), config.blob_sigmas[1])
-    # search the image near where the depth has its dome (the gripper fingers and distractors
-    # elsewhere in the frame are dark too), never at the border
-    window = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(
-        cv2.MORPH_ELLIPSE, (2 * config.search_margin + 1, 2 * config.search_margin + 1))).astype(bool)
+    # search the image where the depth has its dome (the gripper fingers and distractors
+    # elsewhere in the frame are dark too; so is the dome's shaded rim: a band along the outline
+    # is left out), never at the border
+    def disk(r):
+        return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+    m8 = mask.astype(np.uint8)
+    window = cv2.dilate(m8, disk(config.search_margin)).astype(bool)
+    if config.rim_band > 0:
+        window &= ~((cv2.dilate(m8, disk(config.rim_band)) > 0) & ~(cv2.erode(m8, disk(config.rim_band)) > 0))
     b = min(config.border, g.shape[0] // 4, g.shape[1] // 4)
     window[:b], window[-b:], window[:, :b], window[:, -b:] = False, False, False, False
     window &= ~above

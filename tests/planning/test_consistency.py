@@ -100,3 +100,24 @@ def test_the_thresholds_are_the_configs(frames):
     with pytest.raises(InconsistentFrame, match="texture-free"):
         check_frame_consistency(rgb, depth, D435I, camera_extrinsics(), config=replace(ConsistencyConfig(), min_grey_std=1e3))
     assert PlanningConfig().to_dict()["consistency"]["max_nipple_offset"] == ConsistencyConfig().max_nipple_offset
+
+
+def test_the_domes_shaded_rim_is_not_taken_for_the_areola(frames):
+    """A dark patch on the dome's outline (its shading against the table), darker than the areola,
+    must not be read as the nipple: with the rim band left out of the search the frame passes,
+    with no band (the old search) it is refused as 'image and depth disagree'."""
+    import cv2
+
+    from deepmp_edge.planning.consistency import _dome
+
+    _, rgb, depth = frames[0]
+    ext = camera_extrinsics()
+    mask = _dome(depth, D435I, ext, 0.0, ConsistencyConfig().apex_band)[0]
+    contour = max(cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0], key=len)
+    u, v = contour[len(contour) // 3, 0]
+    shaded = rgb.copy()
+    cv2.circle(shaded, (int(u), int(v)), 5, (20, 15, 15), -1)
+    c = check_frame_consistency(shaded, depth, D435I, ext)
+    assert c.nipple_pixel is not None and c.offset <= ConsistencyConfig().max_nipple_offset
+    with pytest.raises(InconsistentFrame, match="disagree"):
+        check_frame_consistency(shaded, depth, D435I, ext, config=ConsistencyConfig(rim_band=0))
