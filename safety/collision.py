@@ -19,9 +19,10 @@ Tier one (:mod:`deepmp_edge.safety.sphere_tier`, vectorised over poses, on deman
 
 Tier two: the meshes (:mod:`deepmp_edge.safety.mesh_tier`), where tier one is not sure
     Table: the lowest point of a polyhedron is a vertex, so the height of each link above the
-        table is computed exactly from its posed vertices (meshes and box corners) wherever a
-        sphere bound comes within the clearance, and at the poses needed to report the exact
-        minimum. ``panda_link0`` is exempt.
+        table is computed exactly from its posed vertices (meshes and box corners) wherever its
+        ball-and-box bound comes within the clearance plus the margin, and at the poses needed to
+        report the exact minimum (every pose whose bound is below the lowest exact height found),
+        in one vectorised pass each. ``panda_link0`` is exempt.
     Phantom: links whose spheres come within their clearance are collided (fcl ``collide``) as
         copies inflated by the clearance (vertices pushed out along their normals, boxes grown);
         each flagged pose is confirmed with an fcl ``distance`` query on the true geometry, and any

@@ -16,7 +16,11 @@ and the bound needs no kinematics of its own (nothing from stages 3-5), so the g
 independent as the check. A broadphase of stage 6's own (:mod:`deepmp_edge.safety.coal_model`:
 one ball per geometry object, the table as a half-space, the phantom as its box) drops, per
 sample, the pairs whose ball bound exceeds the pair's security margin by 1 mm; coal decides
-every other pair, as ``computeCollisions`` would (a test compares them).
+every other pair, as ``computeCollisions`` would (a test compares them). The broadphase's
+placements come from one batched forward-kinematics pass over the check samples
+(:func:`deepmp_edge.safety.robot_geometry.joint_poses`); pinocchio recomputes the placement at
+every sample coal checks, at the first and the last, and any difference above
+``FK_TOLERANCE`` is a bug (an exception, no plan), so coal's placements stay pinocchio's own.
 
 Contact rules: the tactile finger lifted back along its approach axis by the indentation limit
 must not intersect the phantom (no point deeper than the limit); for RTP the tactile finger must
