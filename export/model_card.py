@@ -197,6 +197,14 @@ def render_model_card(manifest: dict) -> str:
                   "minimise: the arm is redundant and the demonstrations' elbow and wrist postures differ for the same "
                   "finger path." + (" Start input: the robot's state at the nipple is an input and the motion is "
                   "predicted relative to it." if any(models[m]["training"].get("start_input") for m in task_loss) else "")]
+    keyp = sorted(mid for mid, c in models.items() if c["training"].get("architecture") == "keypoint")
+    if keyp:
+        lines += ["", "Keypoint architecture (" + ", ".join(
+            f"`{m}`: {models[m]['training'].get('keypoints')} keypoints, auxiliary keypoint loss weight "
+            f"{models[m]['training'].get('aux_keypoint_weight'):g}" for m in keyp)
+            + "): CoordConv + spatial soft-argmax keypoints on the bottleneck beside the paper's trunk (export.keypoints, "
+            "departures below); the auxiliary term (keypoint 0 against the demonstration's target pixel, in bottleneck "
+            "cells) is part of their validation loss, so those losses compare seeds of one model, not architectures."]
     lines += ["", "### ProMP weight space", ""]
     fits = {c["task"]: c["promp_fit"] for c in models.values() if "promp_fit" in c}
     for task, f in sorted(fits.items()):

@@ -53,7 +53,7 @@ DEPARTURES = {
     "pointnet": "Our own PointNet (the reference never released its code): points centred and scaled "
     "by fixed workspace constants, shared MLP 3-32-64-128 (BatchNorm, ReLU; narrow to fit the CPU "
     "training budget), max pooling, Dense 64-64, output = training-split mean weights + residual.",
-    "keypoint": "RTP CNN heads, architecture 'keypoint' (issue 11): the bottleneck plus two constant "
+    "keypoint": "Architecture 'keypoint' (RTP CNN heads whose card says training.architecture keypoint; issue 11): the bottleneck plus two constant "
     "CoordConv channels (x, y in [-1, 1], inside the graph; the image preprocessing is unchanged) -> "
     "Conv 16 x 3 at 32x32, dilated 1, 2, 4 (BatchNorm, ReLU, no pooling) -> K heatmaps -> spatial soft-argmax (learned "
     "temperature) = K image keypoints (x, y) and their sin/cos features, concatenated to the Conv 32/16/8/4 "
