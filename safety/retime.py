@@ -35,6 +35,7 @@ Stage 5 (jerk and end conditions)
 from __future__ import annotations
 
 from dataclasses import dataclass
+import types
 from typing import ClassVar
 
 import numpy as np
@@ -134,10 +135,46 @@ def _smooth(s0: np.ndarray, window: int) -> np.ndarray:
     return y
 
 
+class _NoPlotting(types.ModuleType):
+    """Stands in for ``matplotlib.pyplot`` while toppra is imported (module docstring of :func:`_toppra`)."""
+
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        raise RuntimeError(f"matplotlib.pyplot.{name}: toppra's plotting is not available in deepmp-edge")
+
+
+def _toppra():
+    """``(toppra.algorithm, toppra.constraint, AbstractGeometricPath)``, imported without matplotlib.
+
+    ``toppra.algorithm`` imports ``matplotlib.pyplot`` at its top for its plotting helpers, which
+    the safety stage never calls; that import was 0.75 s of CPU and 28 MB of a cold
+    ``deepmp-edge plan`` (3.40 -> 2.65 s, 294 -> 266 MB peak RSS). While toppra is first imported a
+    placeholder module (every attribute raises) stands in for ``matplotlib`` and
+    ``matplotlib.pyplot``; it is removed again straight after, so a later real import of
+    matplotlib (the rehearsal's plots) is untouched. When matplotlib (or any part of it) is
+    already loaded, nothing is replaced.
+    """
+    import sys
+
+    stubs = [] if "matplotlib" in sys.modules else ["matplotlib", "matplotlib.pyplot"]
+    for m in stubs:
+        sys.modules[m] = _NoPlotting(m)
+    if stubs:
+        sys.modules["matplotlib"].pyplot = sys.modules["matplotlib.pyplot"]
+    try:
+        import toppra.algorithm as algo
+        import toppra.constraint as constraint
+        from toppra.interpolator import AbstractGeometricPath
+    finally:
+        for m in stubs:
+            if isinstance(sys.modules.get(m), _NoPlotting):
+                del sys.modules[m]
+    return algo, constraint, AbstractGeometricPath
+
+
 def _run_toppra(weights, cfg, limits, caps_scaled, dp_ds, grid, vscale, ascale, on_grid=None):
-    import toppra.algorithm as algo
-    import toppra.constraint as constraint
-    from toppra.interpolator import AbstractGeometricPath
+    algo, constraint, AbstractGeometricPath = _toppra()
 
     on_grid = on_grid if on_grid is not None else promp.trajectory_derivatives(weights, cfg, grid, 2)
 
