@@ -40,6 +40,8 @@ from deepmp_edge.io.zoo import ZooModel, load_manifest
 from deepmp_edge.sim import load_dataset
 
 NAME = "accuracy-rtp-seeds"
+#: The image-only heads compared here (fc and pointnet are not retrained this round).
+MODELS = ("cnn_residual", "cnn", "ddmp")
 
 
 def heldout_set(held, train_ev: EvalSet, cfg: ProMPConfig) -> EvalSet:
@@ -52,16 +54,16 @@ def heldout_set(held, train_ev: EvalSet, cfg: ProMPConfig) -> EvalSet:
 
 
 def model_runs(runs: list[Path], old: Path | None) -> list[tuple[str, str, ZooModel]]:
-    """(row name, model id, session) of every RTP model of the run zoos (and of ``old``)."""
+    """(row name, model id, session) of every RTP model of :data:`MODELS` in the run zoos (and in ``old``)."""
     out = []
     for run in runs:
         for mid, card in load_manifest(run, check_signature=False)["models"].items():
-            if card["task"] == "rtp" and mid.startswith("cnn"):
+            if card["task"] == "rtp" and card["model"] in MODELS:
                 arch = card["training"].get("architecture", "paper")
                 out.append((f"{mid} {arch} seed {card['training']['seed']}", mid, ZooModel(mid, card, Path(run) / card["file"])))
     if old is not None:
         for mid, card in load_manifest(old, check_signature=False)["models"].items():
-            if card["task"] == "rtp" and mid.startswith("cnn"):
+            if card["task"] == "rtp" and card["model"] in MODELS:
                 out.append((f"{mid} (zoo before)", mid, ZooModel(mid, card, Path(old) / card["file"])))
     return out
 
@@ -73,7 +75,7 @@ def ci_text(c: dict, d: int = 1) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", nargs="+", type=Path, required=True, help="run zoos, one per training seed")
-    ap.add_argument("--old", type=Path, default=None, help="a zoo whose RTP CNN models are reported beside, as '(zoo before)'")
+    ap.add_argument("--old", type=Path, default=None, help="a zoo whose RTP models (of MODELS) are reported beside, as '(zoo before)'")
     ap.add_argument("--data", type=Path, default=Path("data"))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     ap.add_argument("--no-classical", action="store_true", help="skip the classical pipeline (slow)")
