@@ -10,7 +10,8 @@ it (a mismatch raises :class:`~deepmp_edge.io.zoo.TamperedModelError`, exit 3), 
 (:meth:`deepmp_edge.core.frame_ood.FrameOODModel.from_arrays`). The maths is
 :mod:`deepmp_edge.core.frame_ood`.
 
-:func:`check_frame` is the planner's one call: it refuses a frame whose score is above the
+:meth:`FrameGate.check` is the planner's one call (in ``Planner.perceive``, once per frame;
+:func:`check_frame` loads and checks in one go): it refuses a frame whose score is above the
 threshold with :class:`FrameOutOfDistribution` (a :class:`~deepmp_edge.core.errors.Refusal`, exit 3),
 its one-line message naming the score, the threshold and the statistic that decided.
 """
@@ -131,38 +132,14 @@ def load_frame_gate(zoo_dir: str | Path = ZOO_DIR, manifest: dict | None = None)
     return FrameGate(model, dict(entry))
 
 
-_CACHE: dict[str, FrameGate] = {}
-_LAST: list = []  # [image, depth, score] of the last checked frame (held, so `is` cannot see a reused id)
-
-
 def check_frame(zoo_dir: str | Path, rgb: np.ndarray, depth: np.ndarray, who: str = "") -> float:
-    """The planner's gate: the frame's score, or :class:`FrameOutOfDistribution`.
+    """The frame's score under the gate of ``zoo_dir``, or :class:`FrameOutOfDistribution`.
 
-    The gate of each zoo folder is loaded (and checked) once per process and the file's sha256
-    re-checked whenever the manifest entry changes; the last frame's score is reused when the
-    same image and depth arrays come again (an exam asks for a prediction per wedge from one frame).
+    Loads and checks the gate on every call (for scripts and single frames); the planner holds
+    its gate instead (:meth:`deepmp_edge.planning.planner.Planner.frame_gate`) and judges each
+    frame once, in ``Planner.perceive``.
     """
-    key = str(Path(zoo_dir).resolve())
-    man = load_manifest(zoo_dir)
-    entry = man.get(FRAME_OOD_KEY)
-    gate = _CACHE.get(key)
-    if gate is None or gate.entry != entry:
-        gate = _CACHE[key] = load_frame_gate(zoo_dir, man)
-        _LAST.clear()
-    if _LAST and _LAST[0] is rgb and _LAST[1] is depth and _LAST[3] is gate:
-        score = _LAST[2]
-        if score > gate.threshold:
-            raise FrameOutOfDistribution(score, gate.threshold, _LAST[4], who)
-        return score
-    p = gate.parts(rgb, depth)
-    score = float(np.max(p))
-    part = PARTS[int(np.nanargmax(p))] if np.isfinite(p).any() else PARTS[0]
-    if not np.isfinite(score):
-        score = float("inf")
-    _LAST[:] = [rgb, depth, score, gate, part]
-    if score > gate.threshold:
-        raise FrameOutOfDistribution(score, gate.threshold, part, who)
-    return score
+    return load_frame_gate(zoo_dir).check(rgb, depth, who)
 
 
 def write_frame_gate(zoo_dir: str | Path, model: FrameOODModel, info: dict | None = None,

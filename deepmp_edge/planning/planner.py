@@ -31,7 +31,7 @@ from deepmp_edge.core.camera import Intrinsics, backproject, project, transform_
 from deepmp_edge.core.robot import HOME, forward_kinematics
 from deepmp_edge.core.tasks import MODEL_TASKS, WPP_ANGLES, WPP_END_HEIGHT
 from deepmp_edge.core.validate import InputError, as_array
-from deepmp_edge.io.frame_gate import check_frame
+from deepmp_edge.io.frame_gate import FrameGate, load_frame_gate
 from deepmp_edge.io.inputs import check_depth, check_image
 from deepmp_edge.io.zoo import ZOO_DIR, load_manifest, load_model
 from deepmp_edge.planning import surface
@@ -219,6 +219,7 @@ class Planner:
         self._intrinsics = intrinsics
         self._manifest = load_manifest(self.zoo_dir)
         self._models: dict[str, object] = {}
+        self._frame_gate: FrameGate | None = None
 
     # -- zoo -------------------------------------------------------------------------------
     def model_id(self, task: str) -> str:
@@ -236,6 +237,13 @@ class Planner:
         if mid not in self._models:
             self._models[mid] = load_model(mid, self.zoo_dir, threads=self.threads)
         return self._models[mid]
+
+    def frame_gate(self) -> FrameGate:
+        """The zoo's frame-level OOD gate (:mod:`deepmp_edge.io.frame_gate`), checked against the
+        planner's signed manifest and loaded once."""
+        if self._frame_gate is None:
+            self._frame_gate = load_frame_gate(self.zoo_dir, self._manifest)
+        return self._frame_gate
 
     def card(self, task: str) -> ModelCard:
         return ModelCard.from_dict(self.model_id(task), self.zoo_model(task).card)
@@ -255,11 +263,17 @@ class Planner:
         return Frame(check_image(image, intr), check_depth(depth, intr), intr, self.extrinsics(task))
 
     def perceive(self, frame: Frame, task: str = "rtp") -> Perception:
-        """:func:`perceive`, with a refusal naming the model when no phantom is seen."""
+        """:func:`perceive` (a refusal naming the model when no phantom is seen), then the
+        frame-level OOD gate (issue 11: ``FrameOutOfDistribution``) on the frame perception
+        accepted: the specific geometric reasons first, the statistical one after. The gate
+        judges the frame once; every prediction made from this perception (an exam's reach and
+        seven wedges) relies on it."""
         try:
-            return perceive(frame, self.config)
+            perception = perceive(frame, self.config)
         except DetectionError as exc:
             raise OutOfDistribution(self.model_id(task), str(exc)) from None
+        self.frame_gate().check(perception.frame.image, perception.frame.depth, self.model_id(task))
+        return perception
 
     def scene(self, depth: np.ndarray, task: str = "rtp"):
         """Collision scene (table plane and phantom surface, base frame) from a depth image."""
@@ -267,7 +281,8 @@ class Planner:
 
     def predict(self, perception: Perception, task: str, target_pixel: np.ndarray | None = None,
                 start_state: np.ndarray | None = None) -> Prediction:
-        """Run the zoo model on a perceived frame; refuse it when out of distribution."""
+        """Run the zoo model on a frame perceived by :meth:`perceive` (which ran the frame gate);
+        refuse it when the model's own autoencoder score is out of distribution."""
         mid = self.model_id(task)
         zm = self.zoo_model(task)
         card = ModelCard.from_dict(mid, zm.card)
@@ -286,7 +301,6 @@ class Planner:
         if "start" in names:
             s0 = HOME.copy() if start_state is None else as_array("start_state", start_state, shape=(7,))
             feeds["start"] = s0[None].astype(np.float32)
-        check_frame(self.zoo_dir, f.image, f.depth, mid)  # frame-level OOD gate (issue 11): FrameOutOfDistribution
         out = zm.run(**feeds)
         score = float(out["ood_score"][0])
         if not np.isfinite(score) or score > card.ood_threshold:

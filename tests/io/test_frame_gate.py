@@ -59,16 +59,12 @@ def test_non_phantom_frames_are_refused_with_the_score_and_threshold(gate, look)
             assert msg.startswith("out of distribution for cnn_residual-rtp: frame OOD score")
 
 
-def test_check_frame_reuses_the_last_frame_only_while_it_is_the_same_arrays(gate):
+def test_check_frame_scores_like_the_gate_and_refuses_a_table_only_frame(gate):
     (rgb, depth), = _training_frames(1, 8130)
-    s = check_frame(ZOO_DIR, rgb, depth)
-    assert s == pytest.approx(gate.score(rgb, depth))
+    assert check_frame(ZOO_DIR, rgb, depth) == pytest.approx(gate.score(rgb, depth))
     table_rgb, table_depth = non_phantom_frames(1, 8131, "train")["table only"][0]
     with pytest.raises(FrameOutOfDistribution):
         check_frame(ZOO_DIR, table_rgb, table_depth)
-    with pytest.raises(FrameOutOfDistribution):  # the cached verdict of the same arrays
-        check_frame(ZOO_DIR, table_rgb, table_depth)
-    assert check_frame(ZOO_DIR, rgb, depth) == pytest.approx(s)
 
 
 def _zoo_copy(tmp_path):
@@ -110,7 +106,7 @@ def test_a_zoo_without_the_gate_is_refused(tmp_path, lab_zoo_key):
 
 
 def test_the_planner_refuses_a_frame_the_gate_refuses(tmp_path, lab_zoo_key, gate):
-    """The hook in Planner.predict: a zoo whose gate threshold is below every frame's score
+    """The hook in Planner.perceive: a zoo whose gate threshold is below every frame's score
     refuses an ordinary frame that perception accepts (exit 3, FrameOutOfDistribution)."""
     from dataclasses import replace
 
@@ -121,8 +117,7 @@ def test_the_planner_refuses_a_frame_the_gate_refuses(tmp_path, lab_zoo_key, gat
     sign_manifest(zoo, lab_zoo_key)
     (rgb, depth), = _training_frames(1, 8132)
     planner = Planner(zoo_dir=zoo, threads=1)
-    perception = planner.perceive(planner.frame(rgb, depth))
     with pytest.raises(FrameOutOfDistribution, match="threshold 0.001"):
-        planner.predict(perception, "rtp")
+        planner.perceive(planner.frame(rgb, depth))
     ok = Planner(threads=1)  # the committed gate lets the same frame through
     assert ok.predict(ok.perceive(ok.frame(rgb, depth)), "rtp").trajectory.shape[1] == 7
