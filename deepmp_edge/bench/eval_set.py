@@ -8,6 +8,7 @@ one frame per configuration is rendered for the phantom recorded in their meta).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -168,7 +169,12 @@ def pick(test: np.ndarray, n: int | None) -> np.ndarray:
 
 
 def wpp_home_frames(ds, index: np.ndarray, seed: int) -> tuple[list, list, str]:
-    """One rendered home RGB-D frame per WPP configuration (the phantom recorded in meta)."""
+    """One rendered home RGB-D frame per distinct phantom recorded in the samples' meta.
+
+    Generator 2 draws a phantom per sample (shape, look, a pose jitter around the
+    configuration's pose), so the frame is rendered for each sample's own phantom; samples that
+    share a phantom (generator 1: one per configuration) share the frame.
+    """
     cache: dict[str, tuple] = {}
     rgb, depth = [], []
     for i in index:
@@ -177,15 +183,15 @@ def wpp_home_frames(ds, index: np.ndarray, seed: int) -> tuple[list, list, str]:
             rgb.append(None)
             depth.append(None)
             continue
-        g = str(ds.groups[i])
+        g = json.dumps(m["phantom"], sort_keys=True)
         if g not in cache:
-            rng = np.random.default_rng([int(seed), 7, sum(map(ord, g))])
+            rng = np.random.default_rng([int(seed), 7, sum(map(ord, str(ds.groups[i]))), len(cache)])
             cache[g] = render_scene(Phantom.from_dict(m["phantom"]), rng)
         rgb.append(cache[g][0])
         depth.append(cache[g][1])
     note = (
-        f"WPP samples have no depth: one home RGB-D frame per configuration rendered with "
-        f"deepmp_edge.sim.render_scene for the phantom of the samples' meta ({len(cache)} frames)"
+        f"WPP samples have no depth: a home RGB-D frame rendered with deepmp_edge.sim.render_scene (nominal camera) "
+        f"for each sample's phantom recorded in its meta ({len(cache)} frames)"
     )
     return rgb, depth, note
 
