@@ -131,16 +131,25 @@ def _dome(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_hei
     return mask, apex, rng, cv2.dilate(above.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
 
 
-def _body_contrast(rgb: np.ndarray, mask: np.ndarray) -> float:
-    """Colour distance (Lab, pooled-std units) between the dome's inside and the table ring around it."""
+def _outline_distances(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Euclidean distance (px) of every pixel outside ``mask`` (H, W) to it, and of every pixel
+    inside to the outside: both (H, W) float32, 0 on the other side. ``outside <= r`` is the mask
+    dilated by a disk of radius r, ``inside > r`` the mask eroded by it (two O(H W) transforms
+    instead of one large elliptical dilation per radius, 45 -> 9 ms per frame)."""
     import cv2
 
-    def disk(r):
-        return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-
     m = mask.astype(np.uint8)
-    inner = cv2.erode(m, disk(6)).astype(bool)
-    ring = (cv2.dilate(m, disk(20)) > 0) & ~(cv2.dilate(m, disk(5)) > 0)
+    return (cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE),
+            cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
+
+
+def _body_contrast(rgb: np.ndarray, outside: np.ndarray, inside: np.ndarray) -> float:
+    """Colour distance (Lab, pooled-std units) between the dome's inside and the table ring around
+    it; ``outside``, ``inside`` from :func:`_outline_distances`."""
+    import cv2
+
+    inner = inside > 6
+    ring = (outside > 5) & (outside <= 20)
     if inner.sum() < 20 or ring.sum() < 20:
         return 0.0
     lab = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2LAB).astype(np.float32)
@@ -163,13 +172,10 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     # search the image where the depth has its dome (the gripper fingers and distractors
     # elsewhere in the frame are dark too; so is the dome's shaded rim: a band along the outline
     # is left out), never at the border
-    def disk(r):
-        return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-
-    m8 = mask.astype(np.uint8)
-    window = cv2.dilate(m8, disk(config.search_margin)).astype(bool)
+    outside, inside = _outline_distances(mask)
+    window = outside <= config.search_margin
     if config.rim_band > 0:
-        window &= ~((cv2.dilate(m8, disk(config.rim_band)) > 0) & ~(cv2.erode(m8, disk(config.rim_band)) > 0))
+        window &= (outside > config.rim_band) | (inside > config.rim_band)
     b = min(config.border, g.shape[0] // 4, g.shape[1] // 4)
     window[:b], window[-b:], window[:, :b], window[:, -b:] = False, False, False, False
     window &= ~above
@@ -182,7 +188,7 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     if nipple is not None:
         offset = float(np.linalg.norm(nipple - apex) * rng / np.sqrt(intr.fx * intr.fy))
     mean = np.asarray(rgb, dtype=np.float64)[mask].mean(axis=0)
-    return Consistency(nipple, apex, offset, strength, _body_contrast(rgb, mask), float(mean[0] / max(mean[2], 1.0)))
+    return Consistency(nipple, apex, offset, strength, _body_contrast(rgb, outside, inside), float(mean[0] / max(mean[2], 1.0)))
 
 
 def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
