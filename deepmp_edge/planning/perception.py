@@ -58,12 +58,19 @@ def base_grid(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, strid
     x, y = pixel_rays(u, v, intr)
     cam = np.stack([x * z, y * z, z], axis=-1)  # [h, w, 3]
     t = np.asarray(extrinsics, dtype=float)
-    return np.einsum("ij,hwj->hwi", t[:3, :3], cam) + t[:3, 3]
+    return cam @ t[:3, :3].T + t[:3, 3]
 
 
 def height_map(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> np.ndarray:
-    """Height above the table of every pixel, shape (H, W); NaN where depth is invalid."""
-    return base_grid(depth, intr, extrinsics)[..., 2] - table_height
+    """Height above the table of every pixel, shape (H, W); NaN where depth is invalid.
+
+    The third row of :func:`base_grid` alone (the height needs no x, y)."""
+    d = np.asarray(depth, dtype=np.float64)
+    v, u = np.mgrid[0 : intr.height, 0 : intr.width]
+    z = np.where(d > 0, d, np.nan)
+    x, y = pixel_rays(u, v, intr)
+    r = np.asarray(extrinsics, dtype=float)[2]
+    return (r[0] * x + r[1] * y + r[2]) * z + (r[3] - table_height)
 
 
 @dataclass(frozen=True)
