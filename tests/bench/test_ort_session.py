@@ -154,11 +154,14 @@ def test_the_committed_runtime_graph_is_used_and_verifies(runtime_zoo):
     assert res.ok, res.message
 
 
-def test_a_flipped_byte_in_the_runtime_graph_is_caught(runtime_zoo):
-    path = runtime_zoo / load_manifest(runtime_zoo)["runtime_graphs"][MODEL]["file"]
+def _flip_middle_byte(path):
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0x01
     path.write_bytes(bytes(data))
+
+
+def test_a_flipped_byte_in_the_runtime_graph_is_caught(runtime_zoo):
+    _flip_middle_byte(runtime_zoo / load_manifest(runtime_zoo)["runtime_graphs"][MODEL]["file"])
     with pytest.raises(TamperedModelError):
         load_model(MODEL, runtime_zoo)
     assert not verify_model(MODEL, runtime_zoo).ok
@@ -166,10 +169,7 @@ def test_a_flipped_byte_in_the_runtime_graph_is_caught(runtime_zoo):
 
 
 def test_a_flipped_byte_in_the_model_file_is_caught_while_the_runtime_graph_runs(runtime_zoo):
-    path = runtime_zoo / load_manifest(runtime_zoo)["models"][MODEL]["file"]
-    data = bytearray(path.read_bytes())
-    data[len(data) // 2] ^= 0x01
-    path.write_bytes(bytes(data))
+    _flip_middle_byte(runtime_zoo / load_manifest(runtime_zoo)["models"][MODEL]["file"])
     with pytest.raises(TamperedModelError):
         load_model(MODEL, runtime_zoo)
     assert not verify_model(MODEL, runtime_zoo).ok
