@@ -125,6 +125,12 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
         task, th = k.split("/")
         target = f"< {tg['warm_plan_p50_ms']:g} ms p50" if task == "rtp" else "-"
         rows.append([f"warm Planner.plan {task}, {th} thread(s)", v.get("p50_ms"), v.get("p99_ms"), target, v.get("error", "")])
+    for th, v in (res.get("warm_exam") or {}).items():
+        if "error" in v:
+            rows.append([f"warm exam (plan_exam), {th} thread(s)", None, None, f"< {tg['warm_exam_s']:g} s (issue 10)", v["error"]])
+            continue
+        rows.append([f"warm exam (plan_exam), {th} thread(s)", v["wall"]["p50_ms"], v["wall"]["p99_ms"], f"< {tg['warm_exam_s']:g} s (issue 10)",
+                     f"{v['wedges']} wedges, {v['segments']} segments; CPU p50 {v['cpu']['p50_ms']:.0f} ms over {v['wall']['n']} calls"])
     c = res.get("cold_plan")
     if c:
         rows.append(["cold `deepmp-edge plan` wall", c["wall_s"] * 1e3, max(c["wall_s_all"]) * 1e3, f"< {tg['cold_plan_s']:g} s",
@@ -187,6 +193,7 @@ def _targets_12(res: dict) -> list[str]:
     rtp = min((v["p50_ms"] for k, v in wp.items() if k.startswith("rtp/") and "p50_ms" in v), default=None)
     wpp = min((v["p50_ms"] for k, v in wp.items() if k.startswith("wpp/") and "p50_ms" in v), default=None)
     c = res.get("cold_plan") or {}
+    ex = [v["wall"]["p50_ms"] / 1e3 for v in (res.get("warm_exam") or {}).values() if "wall" in v]
     cnn = [r for r in res["models"].values() if r.get("model") in CNN_MODELS]
     # both sides single-threaded: with 2 threads on a loaded machine torch's spinning pool makes
     # the ratio meaningless
@@ -199,6 +206,7 @@ def _targets_12(res: dict) -> list[str]:
         ["scene from depth p50 ms", (res.get("scene_from_depth") or {}).get("p50_ms"), f"<= {t['scene_from_depth_ms']:g}"],
         ["warm plan RTP p50 ms", rtp, f"<= {t['warm_plan_rtp_ms']:g}"],
         ["warm plan WPP p50 ms", wpp, f"<= {t['warm_plan_wpp_ms']:g}"],
+        ["warm exam p50 s", min(ex, default=None), f"<= {t['warm_exam_s']:g}"],
         ["cold plan s", c.get("wall_s"), f"<= {t['cold_plan_s']:g}"],
         ["cold plan peak RSS MB", c.get("peak_rss_mb"), f"<= {t['peak_rss_mb']:g}"],
         ["torch eager / ORT, 1 thread (best CNN)", speed, f">= {t['ort_vs_torch']:g}"],

@@ -18,6 +18,7 @@ TARGETS = {
     "warm_plan_p50_ms": 50.0,  # warm Planner.plan including safety
     "cold_plan_s": 3.0,  # cold `deepmp-edge plan` process
     "peak_rss_mb": 400.0,  # runtime peak RSS
+    "warm_exam_s": 2.0,  # issue 10: the whole examination planned warm, 2 cores
 }
 #: Issue 12's targets (2 cores, p50), printed beside what this run measured.
 TARGETS_12 = {
@@ -25,6 +26,7 @@ TARGETS_12 = {
     "scene_from_depth_ms": 5.0,
     "warm_plan_rtp_ms": 30.0,
     "warm_plan_wpp_ms": 60.0,
+    "warm_exam_s": 1.0,
     "cold_plan_s": 1.5,
     "peak_rss_mb": 300.0,
     "ort_vs_torch": 3.0,
@@ -52,6 +54,8 @@ class LatencyOptions:
         (held-out frames); fresh simulated frames where a folder is missing.
     option_sweep, option_runs : bool, int
         Each onnxruntime session option against the tuned session (:mod:`deepmp_edge.bench.ort_options`).
+    exam_runs : int
+        Timed warm examinations (the reach and the seven wedge paths, ``plan --task exam``) per thread count.
     """
 
     quick: bool = False
@@ -59,6 +63,7 @@ class LatencyOptions:
     warmup: int = 10
     threads: tuple[int, ...] = (1, 2)
     plan_runs: int = 30
+    exam_runs: int = 5
     cold_runs: int = 3
     quick_models: int = 2
     torch: bool | None = None
@@ -76,5 +81,5 @@ class LatencyOptions:
         """The options a ``quick`` run uses (fewer repetitions, one cold run, no static int8)."""
         if not self.quick:
             return self
-        return replace(self, runs=min(self.runs, 20), warmup=min(self.warmup, 3), plan_runs=min(self.plan_runs, 3), cold_runs=1,
+        return replace(self, runs=min(self.runs, 20), warmup=min(self.warmup, 3), plan_runs=min(self.plan_runs, 3), cold_runs=1, exam_runs=min(self.exam_runs, 1),
                        int8_static=False, option_runs=min(self.option_runs, 10))

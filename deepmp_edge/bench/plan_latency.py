@@ -1,6 +1,6 @@
 """The pipeline part of ``bench latency``: the safety stage alone (with its per-stage split), the
-warm :meth:`Planner.plan` end to end, and the cold ``deepmp-edge plan`` process, on one rendered
-home frame."""
+warm :meth:`Planner.plan` end to end, the warm full examination (:func:`plan_exam`, what
+``plan --task exam`` runs), and the cold ``deepmp-edge plan`` process, on one rendered home frame."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from deepmp_edge.bench.timing import cli_command, percentiles, run_wait4, time_c
 from deepmp_edge.core.camera import D435I, camera_extrinsics
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import HOME
+from deepmp_edge.planning.exam import plan_exam
 from deepmp_edge.planning.planner import Planner
 from deepmp_edge.sim.phantom import Phantom
 from deepmp_edge.sim.render import render_scene
@@ -30,6 +31,30 @@ Log = Callable[[str], None]
 def demo_frame(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """One rendered home RGB-D frame with a phantom at the centre of region A (yaw 0.3 rad)."""
     return render_scene(Phantom(0.425, -0.03, 0.3), np.random.default_rng(seed))
+
+
+def warm_exam(rgb: np.ndarray, depth: np.ndarray, model: str, zoo_dir: Path, opts: LatencyOptions, log: Log) -> dict:
+    """The whole examination (reach + seven wedge paths + transfers) planned by a warm planner:
+    wall and process-CPU seconds per call, one warm-up call first, per thread count (the first
+    thread count only in a quick run); a refusal is recorded with its reason, not timed."""
+    out: dict = {}
+    for th in opts.threads[:1] if opts.quick else opts.threads:
+        log(f"warm exam, {th} thread(s)")
+        p = Planner(model=model, zoo_dir=zoo_dir, threads=th)
+        try:
+            exam = plan_exam(p, rgb, depth)
+        except Exception as exc:  # refused (or crashed): recorded, not hidden
+            out[str(th)] = {"error": f"{type(exc).__name__}: {str(exc)[:160]}"}
+            continue
+        wall, cpu = [], []
+        for _ in range(opts.exam_runs):
+            t0, c0 = time.perf_counter(), time.process_time()
+            plan_exam(p, rgb, depth)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        out[str(th)] = {"wall": percentiles(wall), "cpu": percentiles(cpu), "wedges": len(exam.wedges),
+                        "segments": len(exam.segments), "skipped": exam.skipped}
+    return out
 
 
 def pipeline_latency(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOptions, tmp: Path, log: Log, notes: list) -> dict:
@@ -101,6 +126,7 @@ def pipeline_latency(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOpt
                     pass
                 out["warm_plan"][f"{task}/{th}"] = {"error": f"{type(exc).__name__}: {str(exc)[:160]}",
                                                     "refused_after_ms": (time.perf_counter() - t0) * 1e3}
+    out["warm_exam"] = warm_exam(rgb, depth, model, zoo_dir, opts, log)
     # cold process
     log("cold plan")
     img_path, dep_path = tmp / "frame.png", tmp / "frame.npy"
