@@ -18,6 +18,7 @@ Two frames are added to the URDF's:
 from __future__ import annotations
 
 import importlib.metadata
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -280,6 +281,7 @@ def inverse_kinematics(
         ``max_iter`` iterations, or as soon as it falls by less than 20 % over 20 iterations
         (pinned at a joint limit, stalled), which is where most of a failed call's time went.
     """
+    import eigenpy  # pinocchio's own Eigen bindings (installed with it)
     import pinocchio as pin
 
     panda = panda or load_panda()
@@ -300,43 +302,51 @@ def inverse_kinematics(
     q = np.clip(as_array("q0", HOME if q0 is None else q0, shape=(N_JOINTS,)).copy(), lo, hi)
     rest = q.copy()
     model, data = panda.model, panda.model.createData()
+    aligned = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    n_rows = 3 if z_des is None and r_des is None else 5 if r_des is None else 6
+    damp = damping * np.eye(n_rows)
     err_norm, err_before = np.inf, np.inf
     for it in range(max_iter):
-        pin.framesForwardKinematics(model, data, q)
-        m = data.oMf[fid]
-        jac = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        pin.computeJointJacobians(model, data, q)  # one kinematics pass for the pose and the Jacobian
+        m = pin.updateFramePlacement(model, data, fid)
+        jac = pin.getFrameJacobian(model, data, fid, aligned)  # [6, 7]
+        rot = m.rotation
         e_pos = target - m.translation
-        rows, errs = [jac[:3]], [e_pos]
+        err_norm = math.sqrt(e_pos @ e_pos)
         if z_des is not None:  # the axis error in the two directions across the axis: 5 independent rows
-            c = np.cross(m.rotation[:, 2], z_des)
-            xy = m.rotation[:, :2].T  # [2, 3]
-            errs.append(xy @ c)
-            rows.append(xy @ jac[3:])
+            z = rot[:, 2]
+            c = np.array([z[1] * z_des[2] - z[2] * z_des[1], z[2] * z_des[0] - z[0] * z_des[2],
+                          z[0] * z_des[1] - z[1] * z_des[0]])  # z x z_des (np.cross's products, 10x cheaper)
+            xy = rot[:, :2].T  # [2, 3]
+            e_rot = xy @ c
+            e = np.concatenate([e_pos, e_rot])
+            j = np.vstack([jac[:3], xy @ jac[3:]])
         elif r_des is not None:
-            errs.append(m.rotation @ pin.log3(m.rotation.T @ r_des))
-            rows.append(jac[3:])
-        e = np.concatenate(errs)
-        err_norm = float(np.linalg.norm(e_pos) + (np.linalg.norm(e[3:]) if len(e) > 3 else 0.0))
+            e_rot = rot @ pin.log3(rot.T @ r_des)
+            e = np.concatenate([e_pos, e_rot])
+            j = jac
+        else:
+            e_rot, e, j = None, e_pos, jac[:3]
+        if e_rot is not None:
+            err_norm += math.sqrt(e_rot @ e_rot)
         if err_norm < tol:
             return q
         if it % 20 == 19:  # a stalled iteration (pinned at a limit, a local minimum) will not converge
             if err_norm > 0.8 * err_before:
                 break
             err_before = err_norm
-        j = np.vstack(rows)  # [R, 7], full row rank away from singularities
-        jjt = j @ j.T
+        jjt = j @ j.T  # [R, R], full row rank away from singularities
+        task = eigenpy.LLT(jjt + damp)  # Cholesky: a 5x5 solve through np.linalg costs 4x its arithmetic
+        dq = j.T @ task.solve(e)
         if rest_gain > 0:  # damped least squares for the task, plus a pull towards the seed projected
             r = rest_gain * (rest - q)  # exactly onto the task's null space: r - J^T (J J^T)^-1 J r
-            try:  # (both solves in one batched call)
-                x = np.linalg.solve(np.stack([jjt + damping * np.eye(len(e)), jjt]), np.stack([e, j @ r])[..., None])
-                dq = j.T @ (x[0, :, 0] - x[1, :, 0]) + r
-            except np.linalg.LinAlgError:  # singular: the pseudo-inverse's projector
-                dq = j.T @ np.linalg.solve(jjt + damping * np.eye(len(e)), e)
+            null = eigenpy.LLT(jjt)
+            if null.info() == eigenpy.ComputationInfo.Success:
+                dq += r - j.T @ null.solve(j @ r)
+            else:  # singular: the pseudo-inverse's projector
                 dq += (np.eye(N_JOINTS) - np.linalg.pinv(j, rcond=1e-6) @ j) @ r
-        else:
-            dq = j.T @ np.linalg.solve(jjt + damping * np.eye(len(e)), e)
-        step = np.max(np.abs(dq))
+        step = np.abs(dq).max()
         if step > 0.2:
             dq *= 0.2 / step
-        q = np.clip(q + dq, lo, hi)
+        q = np.minimum(np.maximum(q + dq, lo), hi)
     raise IKError(f"inverse kinematics did not converge: residual {err_norm:.2e} > {tol:.1e}", err_norm, q)
