@@ -2,13 +2,18 @@
 
 Stage 4 (TOPP-RA)
     The path is the ProMP curve itself, q(s) = Psi(s) w with exact derivatives from
-    :func:`deepmp_edge.core.promp.basis` (never noisy samples). Constraints on ``retime_grid`` points:
+    :func:`deepmp_edge.core.promp.basis` (never noisy samples). TOPP-RA is our numpy
+    implementation, :func:`deepmp_edge.safety.topp.parameterize` (toppra's algorithm and
+    discretisation, each stage's LP in closed form); toppra itself is kept as the reference
+    (``_run_toppra``: the benchmark and ``tests/safety/test_topp.py`` compare the two) and is
+    never imported by the runtime. Constraints on ``retime_grid`` points:
     joint velocity and acceleration limits times ``velocity_scale`` / ``acceleration_scale``,
     and a speed cap on the contact point, ``free_speed`` in free motion and ``approach_speed``
     where the tactile finger is within ``approach_distance`` of the phantom or in contact (both
     times ``speed_cap_factor``). The cap enters TOPP-RA as a path-varying joint velocity limit
     |q_j'(s)| sdot <= |q_j'(s)| v_cap / |p'(s)|, which bounds sdot by v_cap / |p'(s)| exactly.
-    A None result of TOPP-RA is a refusal.
+    A path TOPP-RA cannot traverse (:class:`~deepmp_edge.safety.topp.PathNotTraversable`) is
+    retried with halved scales, then refused.
 
     Why ``retime_grid`` points (150, the ProMP's own sample grid): TOPP-RA holds its constraints
     at the gridpoints only, and stage 5 re-measures every 1 kHz sample against the full limits
@@ -49,6 +54,7 @@ from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.findings import Draft, Findings, StageOutcome, record
 from deepmp_edge.safety.report import RetimingRefusal, SafetyReport
 from deepmp_edge.safety.robot_geometry import joint_poses, robot_geometry
+from deepmp_edge.safety.topp import PathNotTraversable, parameterize
 
 __all__ = ["RetimeStage", "TimedTrajectory", "retime", "contact_speed_profile", "speed_caps"]
 
@@ -173,7 +179,26 @@ def _toppra():
     return algo, constraint, AbstractGeometricPath
 
 
+def _velocity_bounds(limits, caps_scaled, dp_ds, dq, vscale) -> np.ndarray:
+    """Joint velocity bound per gridpoint (S, 7): the scaled limit, and the contact-speed cap as
+    |q_j'(s)| v_cap / |p'(s)| (so that sdot <= v_cap / |p'(s)| exactly), plus 1e-9 rad/s."""
+    vmax = limits.velocity * vscale
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sd_cart = np.where(dp_ds > 1e-9, caps_scaled / dp_ds, np.inf)  # [S]
+    return np.minimum(vmax[None], np.abs(dq) * sd_cart[:, None]) + 1e-9  # [S, 7]
+
+
+def _run_topp(limits, caps_scaled, dp_ds, grid, vscale, ascale, on_grid) -> np.ndarray:
+    """sdot at the gridpoints from :func:`deepmp_edge.safety.topp.parameterize` (raises
+    :class:`~deepmp_edge.safety.topp.PathNotTraversable`)."""
+    vgrid = _velocity_bounds(limits, caps_scaled, dp_ds, on_grid[1], vscale)
+    return parameterize(grid, on_grid[1], on_grid[2], vgrid, limits.acceleration * ascale).sd
+
+
 def _run_toppra(weights, cfg, limits, caps_scaled, dp_ds, grid, vscale, ascale, on_grid=None):
+    """The reference: toppra itself on the same path, grid and constraints (sdot at the
+    gridpoints, or None). Not used by the stage; the benchmark and tests/safety/test_topp.py
+    compare :func:`_run_topp` with it."""
     algo, constraint, AbstractGeometricPath = _toppra()
 
     on_grid = on_grid if on_grid is not None else promp.trajectory_derivatives(weights, cfg, grid, 2)
@@ -198,11 +223,7 @@ def _run_toppra(weights, cfg, limits, caps_scaled, dp_ds, grid, vscale, ascale, 
             return np.array([0.0, 1.0])
 
     path = ProMPPath()
-    dq = np.abs(path(grid, 1))  # [S, 7]
-    vmax = limits.velocity * vscale
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sd_cart = np.where(dp_ds > 1e-9, caps_scaled / dp_ds, np.inf)  # [S]
-    vgrid = np.minimum(vmax[None], dq * sd_cart[:, None]) + 1e-9  # [S, 7]
+    vgrid = _velocity_bounds(limits, caps_scaled, dp_ds, path(grid, 1), vscale)
     bounds = np.stack([-vgrid, vgrid], axis=2)  # [S, 7, 2]: what vlim returns, built once
     lookup = {float(s): b for s, b in zip(grid, bounds)}
 
@@ -284,7 +305,9 @@ class RetimeStage:
                            draft.limits, col.poses)
 
 
-def _run_retime(weights, cfg, gap_phases, gap, config, limits, check_poses) -> StageOutcome:
+def _run_retime(weights, cfg, gap_phases, gap, config, limits, check_poses, reference: bool = False) -> StageOutcome:
+    """Stages 4 and 5; ``reference``: toppra itself instead of :mod:`deepmp_edge.safety.topp`
+    (the benchmark's and the reference test's comparison; the runtime never imports toppra)."""
     found = Findings()
     rate = CONTROL_RATE_HZ
     dt = 1.0 / rate
@@ -301,9 +324,16 @@ def _run_retime(weights, cfg, gap_phases, gap, config, limits, check_poses) -> S
                                       config.speed_cap_factor, config.filter_window)
     reason = "not attempted"
     for attempt in range(1, config.retime_attempts + 1):
-        sd = _run_toppra(weights, cfg, limits, caps * fscale, dp_ds, grid, vscale, ascale, on_grid)
+        if reference:
+            sd = _run_toppra(weights, cfg, limits, caps * fscale, dp_ds, grid, vscale, ascale, on_grid)
+        else:
+            try:
+                sd = _run_topp(limits, caps * fscale, dp_ds, grid, vscale, ascale, on_grid)
+            except PathNotTraversable as exc:
+                sd, reason = None, f"TOPP-RA found no feasible parameterisation ({exc.reason})"
         if sd is None or not np.all(np.isfinite(sd)):
-            reason = "TOPP-RA found no feasible parameterisation (returned None)"
+            if reference:
+                reason = "TOPP-RA found no feasible parameterisation (returned None)"
             vscale, ascale, fscale = 0.5 * vscale, 0.5 * ascale, 0.5 * fscale
             continue
         sd = np.clip(sd, 0.0, None)
