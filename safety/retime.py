@@ -82,14 +82,16 @@ class TimedTrajectory:
     attempts: int
 
 
-def contact_speed_profile(weights: np.ndarray, cfg: ProMPConfig, s: np.ndarray, poses: np.ndarray | None = None) -> np.ndarray:
+def contact_speed_profile(weights: np.ndarray, cfg: ProMPConfig, s: np.ndarray, poses: np.ndarray | None = None,
+                          derivatives: tuple | None = None) -> np.ndarray:
     """|dp/ds| of the contact point along the curve, shape (S,).
 
     dp/ds = sum_j z_j x (p - o_j) dq_j/ds with z_j, o_j joint j's axis and origin: the linear
     part of the contact frame's Jacobian, for all S phases in one batched pass. ``poses``
-    (S, 8, 4, 4), the joint placements at ``s``, are reused when given (stage 3's FK pass).
+    (S, 8, 4, 4), the joint placements at ``s``, are reused when given (stage 3's FK pass), as
+    are ``derivatives`` (q, dq/ds), each (S, 7), the curve at ``s``.
     """
-    q, dq = promp.trajectory_derivatives(weights, cfg, s, 1)
+    q, dq = derivatives[:2] if derivatives is not None else promp.trajectory_derivatives(weights, cfg, s, 1)
     if poses is None:
         poses = joint_poses(q)
     p = poses[:, 7, :3, :3] @ robot_geometry().contact_point + poses[:, 7, :3, 3]  # [S, 3]
@@ -242,6 +244,13 @@ def _run_toppra(weights, cfg, limits, caps_scaled, dp_ds, grid, vscale, ascale, 
     return sd
 
 
+def _on_grid(weights: np.ndarray, cfg: ProMPConfig, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q, q', q'') on the uniform grid of ``n`` phases, each (n, 7), from the cached grid basis
+    (:func:`deepmp_edge.core.promp.basis_on_grid`: the values of ``trajectory_derivatives``)."""
+    w = np.asarray(weights, dtype=float).reshape(cfg.n_joints, cfg.n_basis)
+    return tuple(promp.basis_on_grid(cfg, n, k) @ w.T for k in range(3))
+
+
 def _rescaled(ratios: dict, vscale: float, ascale: float, fscale: float, window: float) -> tuple:
     """The next attempt's scales after a 1 kHz violation: each exceeded ratio r lowers only its
     own remedy, by 0.95 / r (at most halving it): the velocity and acceleration scales for a
@@ -317,8 +326,8 @@ def _run_retime(weights, cfg, gap_phases, gap, config, limits, check_poses, refe
         idx = np.clip(np.searchsorted(gap_phases, grid - 1e-12), 0, len(gap_phases) - 1)
         if np.all(np.abs(gap_phases[idx] - grid) <= 1e-12):
             grid_poses = check_poses[idx]
-    dp_ds = contact_speed_profile(weights, cfg, grid, grid_poses)
-    on_grid = promp.trajectory_derivatives(weights, cfg, grid, 2)
+    on_grid = _on_grid(weights, cfg, len(grid))
+    dp_ds = contact_speed_profile(weights, cfg, grid, grid_poses, on_grid)
     caps = speed_caps(grid, gap_phases, gap, config)
     vscale, ascale, fscale, window = (config.velocity_scale, config.acceleration_scale,
                                       config.speed_cap_factor, config.filter_window)

@@ -3,12 +3,14 @@
 Prints p50/p90/p99 of ``make_safe`` end to end (wall and CPU time: on a shared machine the CPU
 time is the steadier figure) and each stage's share (durations recorded in the report), plus
 the projection QP when it has work to do, and stage 3 with its sphere tier beside the previous
-box filter (calls alternated). Speed is printed, never asserted.
+box filter and stages 4-5 with our numpy TOPP-RA beside toppra (calls alternated). Speed is
+printed, never asserted.
 
 ``--exam`` adds the product's case: a warm examination of the demo scene (the reach, seven
 wedges and the transfers between them) is planned once with every ``make_safe`` call recorded,
 then those calls are replayed ``--exam-runs`` times: CPU per exam of the safety stage and of
-each stage (p50 and range), and the warm exam's own CPU beside it.
+each stage (p50 and range), stages 4-5 with toppra (alternated replays), and the warm exam's own
+CPU beside it.
 
     taskset -c 0 .venv/bin/python -m deepmp_edge.bench.safety_stage [--runs 50] [--exam]
 """
@@ -35,6 +37,7 @@ from deepmp_edge.core.robot import HOME, load_panda  # noqa: E402
 from deepmp_edge.safety import SafetyConfig, Scene, make_safe  # noqa: E402
 from deepmp_edge.safety.collision import check_collisions  # noqa: E402
 from deepmp_edge.safety.report import SafetyReport  # noqa: E402
+from deepmp_edge.safety.retime import RetimeStage, _run_retime  # noqa: E402
 import deepmp_edge.safety as safety  # noqa: E402
 import deepmp_edge.safety.pipeline as pipeline  # noqa: E402
 from deepmp_edge.core.errors import Refusal  # noqa: E402
@@ -94,10 +97,28 @@ def main() -> None:
                 out.append((time.process_time() - c0) * 1e3)
         print(f"  stage 3 CPU: sphere tier p50 {_pct(new, 50):7.2f} ms (p90 {_pct(new, 90):.2f})   previous box filter "
               f"p50 {_pct(old, 50):7.2f} ms (p90 {_pct(old, 90):.2f})   {_pct(old, 50) / _pct(new, 50):.1f}x")
+        col = check_collisions(plan.weights, cfg, scene, "rtp", safety, SafetyReport("rtp", safety.to_dict()))
+        new, old = [], []
+        for _ in range(max(5, args.runs // 2)):
+            for reference, out in ((False, new), (True, old)):
+                c0 = time.process_time()
+                _run_retime(plan.weights, cfg, col.phases, col.contact_gap, safety, lim, col.poses, reference=reference)
+                out.append((time.process_time() - c0) * 1e3)
+        print(f"  stages 4-5 CPU: numpy TOPP-RA p50 {_pct(new, 50):7.2f} ms (p90 {_pct(new, 90):.2f})   toppra "
+              f"p50 {_pct(old, 50):7.2f} ms (p90 {_pct(old, 90):.2f})   {_pct(old, 50) / _pct(new, 50):.1f}x")
 
 
     if args.exam:
         exam_replay(args.exam_seed, args.exam_runs)
+
+
+class _ToppraRetime(RetimeStage):
+    """Stages 4-5 with toppra itself (the implementation :mod:`deepmp_edge.safety.topp` replaced)."""
+
+    def run(self, draft):
+        col = draft.collision
+        return _run_retime(draft.projection.weights, draft.promp_config, col.phases, col.contact_gap, draft.config,
+                           draft.limits, col.poses, reference=True)
 
 
 def _exam_calls(seed: int) -> tuple[list, list]:
@@ -161,24 +182,31 @@ def exam_replay(seed: int, runs: int) -> None:
                 spent[self.name] = spent.get(self.name, 0.0) + time.process_time() - c0
 
     real = pipeline.STAGES
-    pipeline.STAGES = tuple(Timed(s) for s in real)
+    with_toppra = tuple(_ToppraRetime() if isinstance(s, RetimeStage) else s for s in real)
     timed_names = ("collision", "retime", "verify")
     totals, per_stage = [], {n: [] for n in timed_names}
+    ref_retime, ref_durations, durations = [], [], []
     try:
         for _ in range(runs):
-            spent.clear()
-            c0 = time.process_time()
-            for a, k, outcome in calls:
-                try:
-                    pipeline.make_safe(*a, **k)
-                    got = "accepted"
-                except Refusal as exc:
-                    got = type(exc).__name__
-                if got != outcome:
-                    raise RuntimeError(f"replayed make_safe: {got}, recorded {outcome}")
-            totals.append(time.process_time() - c0)
-            for n in timed_names:
-                per_stage[n].append(spent.get(n, 0.0))
+            for stages, out in ((real, durations), (with_toppra, ref_durations)):  # alternated
+                pipeline.STAGES = tuple(Timed(s) for s in stages)
+                spent.clear()
+                c0 = time.process_time()
+                out.clear()
+                for a, k, outcome in calls:
+                    try:
+                        out.append(pipeline.make_safe(*a, **k).duration)
+                        got = "accepted"
+                    except Refusal as exc:
+                        got = type(exc).__name__
+                    if got != outcome:
+                        raise RuntimeError(f"replayed make_safe: {got}, recorded {outcome}")
+                if stages is real:
+                    totals.append(time.process_time() - c0)
+                    for n in timed_names:
+                        per_stage[n].append(spent.get(n, 0.0))
+                else:
+                    ref_retime.append(spent.get("retime", 0.0))
     finally:
         pipeline.STAGES = real
 
@@ -192,6 +220,9 @@ def exam_replay(seed: int, runs: int) -> None:
     print(f"  make_safe      {fmt(totals)}   (issue 10: whole exam < 2 s warm; issue 12: <= 1 s)")
     for n in timed_names:
         print(f"  {n:<14} {fmt(per_stage[n])}   share {100 * _pct(per_stage[n], 50) / _pct(totals, 50):5.1f}%")
+    change = max(abs(a / b - 1.0) for a, b in zip(durations, ref_durations)) if durations else 0.0
+    print(f"  retime, toppra {fmt(ref_retime)}   (the previous stages 4-5, alternated; max plan duration change "
+          f"{100 * change:.3f}%)")
     print(f"  warm exam      {fmt(exam_cpu)}   (plan_exam: perception, model, IK, conditioning, safety)")
 
 
