@@ -6,6 +6,8 @@ see :mod:`deepmp_edge.safety.collision` for the rules and the report's values.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from deepmp_edge.safety.config import SafetyConfig
@@ -65,13 +67,13 @@ def table_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: Sc
                                    f"(clearance {limit * 1000:.0f} mm) {found.where(k)}"))
 
 
-def _nearest(tier: TierOne, g: int, reach: float) -> tuple[int, float, np.ndarray]:
+def _nearest(tier: TierOne, g: int, reach: float, b: np.ndarray) -> tuple[int, float, np.ndarray]:
     """The pose where geometry g's sphere bound to the phantom (up to ``reach``) is smallest
     (first of equals), that bound, and the bound at every pose (K,) (ball level where the
-    spheres were not needed). Branch and bound: poses are refined to the spheres in order of
-    their ball bound while that is not above the smallest sphere bound found (and below
-    ``reach``: beyond it every bound is the far kind)."""
-    b = tier.phantom_ball(g, reach)
+    spheres were not needed), from its ball bound ``b`` (K,; refined in place). Branch and
+    bound: poses are refined to the spheres in order of their ball bound while that is not
+    above the smallest sphere bound found (and below ``reach``: beyond it every bound is the
+    far kind)."""
     ref = np.zeros(len(b), dtype=bool)
     chunk = 16
     while True:
@@ -96,6 +98,8 @@ def _next_check(verts: np.ndarray, inside: np.ndarray, i: int, margin: float, wi
     distance to the phantom drops by at most that much)."""
     m = len(verts)
     j = i + 1
+    if margin <= 0.0:  # nothing to spare: every displacement is >= 0, the next candidate is due
+        return min(j, m)
     width = 4  # windows of 4, 8, ... up to ``window`` candidates: most proofs stop within a few
     while j < m:
         w = slice(j, min(m, j + width))
@@ -106,6 +110,19 @@ def _next_check(verts: np.ndarray, inside: np.ndarray, i: int, margin: float, wi
         j += width
         width = min(2 * width, window)
     return m
+
+
+@lru_cache(maxsize=4)
+def _copies(arm: float, tool: float) -> tuple[list, list, list]:
+    """The fcl copies of every geometry: plain, inflated by its clearance, and by each ``LADDER``
+    step more ((step, copies) pairs); checked once that all copies of a geometry share its local
+    pose (one placement per candidate serves them all)."""
+    plain, inflated = _fcl_robot(arm, tool)
+    ladder = [(d, _fcl_robot(arm + d, tool + d)[1]) for d in LADDER]
+    for g in range(len(plain)):
+        if not all(np.array_equal(c[g][1], plain[g][1]) for c in [inflated] + [cs for _, cs in ladder]):
+            raise RuntimeError(f"geometry {g}: the inflated copies' local pose differs from the plain one")
+    return plain, inflated, ladder
 
 
 def phantom_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: Scene, tier: TierOne,
@@ -122,19 +139,18 @@ def phantom_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: 
     they were need no fcl call."""
     groups = np.array(geo.groups)
     ng = len(geo.names)
-    plain, inflated = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
-    ladder = [(d, _fcl_robot(config.clearance_phantom + d, config.clearance_phantom_tool + d)[1]) for d in LADDER]
+    plain, inflated, ladder = _copies(config.clearance_phantom, config.clearance_phantom_tool)
     phantom = _fcl_phantom(scene)
-    for g in range(ng):  # one placement per candidate serves every copy: they share the local pose
-        if not all(np.array_equal(c[g][1], plain[g][1]) for c in [inflated] + [cs for _, cs in ladder]):
-            raise RuntimeError(f"{geo.names[g]}: the inflated copies' local pose differs from the plain one")
     per_geo_min = np.full(ng, np.inf)
     per_geo_first = np.full(ng, -1)
-    for g in np.flatnonzero(groups != "tactile"):
+    gs = np.flatnonzero(groups != "tactile")
+    thr = clear_limit[gs] + SPHERE_MARGIN  # each geometry's bound is asked up to its clearance plus the margin
+    bounds = tier.phantoms(gs, thr)  # [K, n], in one pass for the balls
+    balls = tier.phantom_balls(gs, np.full(len(gs), reach))  # [K, n]: the report distance's start
+    for col, g in enumerate(gs):
         j = geo.joints[g]
         clear = float(clear_limit[g])
-        thr = clear + SPHERE_MARGIN
-        cand = np.flatnonzero(tier.phantom(g, thr) < thr)
+        cand = np.flatnonzero(bounds[:, col] < thr[col])
         stats["phantom"] += len(cand)
         measured = set()
         if len(cand):
@@ -164,7 +180,7 @@ def phantom_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: 
                         spare = d - clear
                 i = _next_check(verts, inside, i, spare)
         if per_geo_first[g] < 0:
-            kb, nearest, bound = _nearest(tier, g, reach)
+            kb, nearest, bound = _nearest(tier, g, reach, balls[:, col])
             if nearest < REPORT_DISTANCE_RANGE:  # near: fcl distance at the nearest pose
                 if kb not in measured:
                     per_geo_min[g] = min(per_geo_min[g], _distance(_place(plain[g], poses[kb, j]), phantom))

@@ -66,6 +66,8 @@ class HeightBound:
     flat: np.ndarray = None
     offsets: np.ndarray = None
     widths: np.ndarray = None
+    _offsets_flat: np.ndarray = None
+    _widths_flat: np.ndarray = None
 
     def __post_init__(self) -> None:
         sizes = np.array([[t.size for t in lv] for lv in self.table])
@@ -77,24 +79,35 @@ class HeightBound:
         object.__setattr__(self, "flat", flat)
         object.__setattr__(self, "offsets", offsets)
         object.__setattr__(self, "widths", widths)
+        object.__setattr__(self, "_offsets_flat", offsets.ravel())
+        object.__setattr__(self, "_widths_flat", widths.ravel())
 
     def max_over(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Bound over the xy boxes [lo, hi] (P, 2) each; -inf for boxes off the grid."""
+        return self.max_in(lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1])
+
+    def max_in(self, x_lo: np.ndarray, y_lo: np.ndarray, x_hi: np.ndarray, y_hi: np.ndarray) -> np.ndarray:
+        """:meth:`max_over` of the boxes given by their coordinates, each (P,) (one column at a
+        time: numpy's small-axis reductions and 2-D gathers cost several times the arithmetic)."""
         nx, ny = self.shape
-        i0 = np.floor((lo - self.origin) / self.res).astype(np.int64)
-        i1 = np.floor((hi - self.origin) / self.res).astype(np.int64)
-        off = (i1[:, 0] < 0) | (i1[:, 1] < 0) | (i0[:, 0] >= nx) | (i0[:, 1] >= ny)
-        lo_c = np.minimum(np.maximum(i0, 0), (nx - 1, ny - 1))  # clipped to the grid (np.clip's
-        hi_c = np.minimum(np.maximum(i1, 0), (nx - 1, ny - 1))  # values, without its overhead)
-        a0, b0 = lo_c[:, 0], lo_c[:, 1]
-        a1, b1 = hi_c[:, 0], hi_c[:, 1]
-        la = _LOG2[a1 - a0 + 1] if nx < len(_LOG2) else np.floor(np.log2(a1 - a0 + 1)).astype(np.int64)
-        lb = _LOG2[b1 - b0 + 1] if ny < len(_LOG2) else np.floor(np.log2(b1 - b0 + 1)).astype(np.int64)
-        base, width = self.offsets[la, lb], self.widths[la, lb]
+        (ox, oy), res = self.origin, self.res
+        a0 = np.floor((x_lo - ox) / res).astype(np.int64)
+        b0 = np.floor((y_lo - oy) / res).astype(np.int64)
+        a1 = np.floor((x_hi - ox) / res).astype(np.int64)
+        b1 = np.floor((y_hi - oy) / res).astype(np.int64)
+        off = (a1 < 0) | (b1 < 0) | (a0 >= nx) | (b0 >= ny)
+        for v, top in ((a0, nx - 1), (b0, ny - 1), (a1, nx - 1), (b1, ny - 1)):  # clipped to the grid
+            np.minimum(np.maximum(v, 0, out=v), top, out=v)  # in place (np.clip's values)
+        if max(nx, ny) < len(_LOG2):
+            la, lb = _LOG2[a1 - a0 + 1], _LOG2[b1 - b0 + 1]
+        else:
+            la, lb = np.floor(np.log2(a1 - a0 + 1)).astype(np.int64), np.floor(np.log2(b1 - b0 + 1)).astype(np.int64)
+        level = la * self.offsets.shape[1] + lb  # block 2^la x 2^lb: table level (la, lb)
+        base, width = self._offsets_flat[level], self._widths_flat[level]
         xb, yb = a1 - (1 << la) + 1, b1 - (1 << lb) + 1
+        r0, r1 = base + a0 * width, base + xb * width  # the four blocks' rows
         f = self.flat
-        out = np.maximum(np.maximum(f[base + a0 * width + b0], f[base + a0 * width + yb]),
-                         np.maximum(f[base + xb * width + b0], f[base + xb * width + yb]))
+        out = np.maximum(np.maximum(f[r0 + b0], f[r0 + yb]), np.maximum(f[r1 + b0], f[r1 + yb]))
         out[off] = -np.inf
         return out
 
@@ -154,8 +167,9 @@ def phantom_gap(bound: HeightBound, centres: np.ndarray, radii: np.ndarray, reac
     shp = c.shape[:-1]
     r = np.broadcast_to(radii, shp).reshape(-1)
     c = c.reshape(-1, 3)
-    half = (r + reach)[:, None]
-    h = bound.max_over(c[:, :2] - half, c[:, :2] + half)
+    half = r + reach
+    x, y = c[:, 0], c[:, 1]
+    h = bound.max_in(x - half, y - half, x + half, y + half)
     return np.minimum(reach, c[:, 2] - r - h).reshape(shp)
 
 
@@ -219,6 +233,7 @@ class TierOne:
         self.ball_radii = model.bound_radii
         self.hb = height_bound(scene) if scene.has_phantom else None
         self.refined = 0  # (pose, geometry) pairs refined to spheres, for the report
+        self._box_gap = None  # [K, G], see _box_gaps
         # each geometry's vertex box in its joint frame, posed: a world box holding it
         bc, bh = _local_boxes(geo)
         self.box_centres = _times(rot, bc) + at[..., 3]  # [K, G, 3]
@@ -244,20 +259,36 @@ class TierOne:
         c, r = self.spheres(g, ks)
         return (c[:, :, 2] - r).min(axis=1) - self.scene.table_height
 
+    def _box_gaps(self) -> np.ndarray:
+        """Gap between each geometry's ball-and-box (the intersection of its bounding ball's box
+        and its posed vertex box: both hold the geometry) and the phantom's box, (K, G), computed
+        once for every geometry (the phantom rule asks each geometry twice)."""
+        if self._box_gap is None:
+            c, r = self.ball_centres, self.ball_radii[:, None]  # [K, G, 3], [G, 1]
+            plo, phi_ = self.scene.phantom_bounds
+            lo = np.maximum(c - r, self.box_centres - self.box_halves)
+            hi = np.minimum(c + r, self.box_centres + self.box_halves)
+            self._box_gap = np.maximum(np.maximum(plo - hi, lo - phi_), 0.0).max(axis=2)
+        return self._box_gap
+
     def phantom_ball(self, g: int, reach: float) -> np.ndarray:
         """Distance of geometry g's bounding ball to the phantom, valid up to ``reach``, (K,)
         (+inf without a phantom): the larger of the height-field bound and the gap between the
         ball's and the phantom's boxes."""
+        return self.phantom_balls(np.array([g]), np.array([reach]))[:, 0]
+
+    def phantom_balls(self, gs: np.ndarray, reach: np.ndarray) -> np.ndarray:
+        """:meth:`phantom_ball` of geometries ``gs`` (n,), each up to its own ``reach`` (n,), in
+        one pass: (K, n)."""
+        gs, reach = np.asarray(gs), np.asarray(reach, dtype=float)
         if self.hb is None:
-            return np.full(len(self.poses), np.inf)
-        c, r = self.ball_centres[:, g], self.ball_radii[g]
-        plo, phi_ = self.scene.phantom_bounds
-        lo = np.maximum(c - r, self.box_centres[:, g] - self.box_halves[:, g])  # [K, 3] both boxes
-        hi = np.minimum(c + r, self.box_centres[:, g] + self.box_halves[:, g])  # hold the geometry
-        out = np.maximum(np.maximum(plo - hi, lo - phi_), 0.0).max(axis=1)
-        ks = np.flatnonzero(out < reach)  # elsewhere the box gap is the larger (the other <= reach)
-        if len(ks):
-            out[ks] = np.maximum(phantom_gap(self.hb, c[ks], r, reach), out[ks])
+            return np.full((len(self.poses), len(gs)), np.inf)
+        out = self._box_gaps()[:, gs]  # [K, n] (a copy)
+        kk, ii = np.nonzero(out < reach)  # elsewhere the box gap is the larger (the other <= reach)
+        if len(kk):
+            g = gs[ii]
+            out[kk, ii] = np.maximum(phantom_gap(self.hb, self.ball_centres[kk, g], self.ball_radii[g], reach[ii]),
+                                     out[kk, ii])
         return out
 
     def phantom_spheres(self, g: int, ks: np.ndarray, reach: float) -> np.ndarray:
@@ -276,10 +307,15 @@ class TierOne:
     def phantom(self, g: int, reach: float) -> np.ndarray:
         """Geometry g's distance bound to the phantom up to ``reach`` at every pose, (K,): the
         ball's, refined to the spheres where the ball comes within ``reach``."""
-        out = self.phantom_ball(g, reach)
-        ks = np.flatnonzero(out < reach)
-        if len(ks):
-            out[ks] = self.phantom_spheres(g, ks, reach)
+        return self.phantoms(np.array([g]), np.array([reach]))[:, 0]
+
+    def phantoms(self, gs: np.ndarray, reach: np.ndarray) -> np.ndarray:
+        """:meth:`phantom` of geometries ``gs`` (n,), each up to its own ``reach`` (n,): (K, n)."""
+        out = self.phantom_balls(gs, reach)
+        for i, g in enumerate(gs):
+            ks = np.flatnonzero(out[:, i] < reach[i])
+            if len(ks):
+                out[ks, i] = self.phantom_spheres(int(g), ks, float(reach[i]))
         return out
 
     def self_pairs(self, margin: float) -> np.ndarray:
@@ -331,6 +367,12 @@ class FullBounds:
 
     def phantom(self, g: int, reach: float) -> np.ndarray:
         return self.bounds.phantom[:, g].copy()
+
+    def phantom_balls(self, gs: np.ndarray, reach: np.ndarray) -> np.ndarray:
+        return self.bounds.phantom[:, gs]
+
+    def phantoms(self, gs: np.ndarray, reach: np.ndarray) -> np.ndarray:
+        return self.bounds.phantom[:, gs]
 
     def self_pairs(self, margin: float) -> np.ndarray:
         return self.bounds.self_pairs
