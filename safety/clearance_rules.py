@@ -156,7 +156,7 @@ def phantom_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: 
         if len(cand):
             verts = _posed(geo, g, poses[cand])  # [m, n, 3]
             # a vertex below the surface: the link is inside the phantom
-            inside = scene.depth(verts.reshape(-1, 3)).reshape(len(cand), -1).max(axis=1) > 0
+            inside = scene.any_inside(verts)
             i = 0
             while i < len(cand):
                 k = int(cand[i])

@@ -131,28 +131,45 @@ class Scene:
         xy = np.asarray(xy, dtype=float).reshape(-1, 2)
         if heights.size == 0:
             return np.full(len(xy), self.table_height)
-        g = (xy - origin) / RASTER_RES
-        i0 = np.floor(g).astype(np.int64)
-        fr = g - i0
         nx, ny = heights.shape
-        ok = (i0[:, 0] >= 0) & (i0[:, 1] >= 0) & (i0[:, 0] < nx - 1) & (i0[:, 1] < ny - 1)
-        # one flat gather per corner (indices clipped where off the raster, then replaced by the
-        # table): the same products and sums, in the same order, as indexing (i, j) directly
-        fx, fy = fr[:, 0], fr[:, 1]
-        flat = np.where(ok, i0[:, 0] * ny + i0[:, 1], 0)
+        # one coordinate column at a time, one flat gather per corner (indices clipped where off
+        # the raster, then replaced by the table): the same products and sums, in the same order,
+        # as indexing (i, j) of the 2-D grid directly
+        gx, gy = (xy[:, 0] - origin[0]) / RASTER_RES, (xy[:, 1] - origin[1]) / RASTER_RES
+        ix, iy = np.floor(gx), np.floor(gy)
+        fx, fy = gx - ix, gy - iy
+        ix, iy = ix.astype(np.int64), iy.astype(np.int64)
+        ok = (ix >= 0) & (iy >= 0) & (ix < nx - 1) & (iy < ny - 1)
+        flat = np.where(ok, ix * ny + iy, 0)
         h = heights.reshape(-1)
-        val = (
-            h[flat] * (1 - fx) * (1 - fy)
-            + h[flat + ny] * fx * (1 - fy)
-            + h[flat + 1] * (1 - fx) * fy
-            + h[flat + ny + 1] * fx * fy
-        )
+        ax, ay = 1 - fx, 1 - fy
+        val = h[flat] * ax * ay + h[flat + ny] * fx * ay + h[flat + 1] * ax * fy + h[flat + ny + 1] * fx * fy
         return np.where(ok, val, self.table_height)
 
     def depth(self, points: np.ndarray) -> np.ndarray:
         """Vertical depth below the phantom surface, shape (P,) for points (P, 3); > 0 inside."""
         p = np.asarray(points, dtype=float).reshape(-1, 3)
         return self.surface_height(p[:, :2]) - p[:, 2]
+
+    def any_inside(self, points: np.ndarray) -> np.ndarray:
+        """Whether any point of each set lies below the surface (:meth:`depth` > 0), shape (M,)
+        for point sets (M, N, 3). Only points lower than the highest raster height can be below
+        the surface (a bilinear interpolation never exceeds its corners): the rest are not
+        looked up."""
+        p = np.asarray(points, dtype=float)
+        m = len(p)
+        p = p.reshape(m, -1, 3)
+        top = self.__dict__.get("_top")
+        if top is None:
+            heights = self._raster[1]
+            top = float(max(heights.max(), self.table_height)) if heights.size else self.table_height
+            object.__setattr__(self, "_top", top)
+        flat = p.reshape(-1, 3)
+        low = np.flatnonzero(flat[:, 2] < top)
+        out = np.zeros(m, dtype=bool)
+        if len(low):
+            out[low[self.depth(flat[low]) > 0] // p.shape[1]] = True
+        return out
 
     def normal_depth(self, points: np.ndarray, step: float = 2 * RASTER_RES) -> np.ndarray:
         """Depth below the surface measured along its normal, shape (P,); > 0 inside.
