@@ -14,14 +14,19 @@ import numpy as np
 
 from deepmp_edge import Planner, Refusal
 from deepmp_edge.planning.exam import plan_exam
+from deepmp_edge.planning.exam_workers import ExamWorkers
 from deepmp_edge.planning.plan_file import plans_document
 
 
 class ExamPlanner:
-    """The node's logic: one warm Planner, the latest frame, the robot's state, plan on request."""
+    """The node's logic: one warm Planner, the latest frame, the robot's state, plan on request.
 
-    def __init__(self, model: str = "cnn_residual", threads: int = 1):
+    ``workers`` processes plan the exam's wedge paths side by side (started at the first exam,
+    warm after it; 0: all in the node's process)."""
+
+    def __init__(self, model: str = "cnn_residual", threads: int = 1, workers: int = 2):
         self.planner = Planner(model=model, threads=threads)  # zoo loaded and signature-checked once
+        self.workers = ExamWorkers(self.planner, workers) if workers else None
         self.frame: tuple[np.ndarray, np.ndarray] | None = None
         self.joints: np.ndarray | None = None
 
@@ -38,7 +43,7 @@ class ExamPlanner:
         if self.frame is None or self.joints is None:
             return None, "no camera frame or joint state received yet"
         try:
-            exam = plan_exam(self.planner, *self.frame, start_state=self.joints)
+            exam = plan_exam(self.planner, *self.frame, start_state=self.joints, workers=self.workers)
         except Refusal as exc:
             return None, f"refused: {exc}"
         return plans_document(exam.segments, exam.skipped, exam=exam.summary()), "ok"

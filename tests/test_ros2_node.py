@@ -45,8 +45,8 @@ def test_node_waits_for_inputs_then_refuses_in_one_line_or_plans_from_the_measur
 
     seen = {}
 
-    def fake_exam(planner, image, dep, start_state=None):
-        seen["start"], seen["nan"] = start_state, bool(np.isnan(dep).any())
+    def fake_exam(planner, image, dep, start_state=None, workers=None):
+        seen["start"], seen["nan"], seen["workers"] = start_state, bool(np.isnan(dep).any()), workers
         raise Refusal("exam incomplete: for the test")
 
     monkeypatch.setattr(node_module, "plan_exam", fake_exam)
@@ -54,6 +54,7 @@ def test_node_waits_for_inputs_then_refuses_in_one_line_or_plans_from_the_measur
     assert doc is None and why == "refused: exam incomplete: for the test" and "\n" not in why
     np.testing.assert_allclose(seen["start"], HOME)
     assert seen["nan"] is False  # NaN depth mapped to 0 (invalid) before planning
+    assert seen["workers"] is logic.workers and logic.workers.workers == 2  # the node's warm worker processes
 
 
 def test_node_publishes_a_ros2_trajectory_that_starts_at_the_measured_state(node_module, monkeypatch):
@@ -65,7 +66,7 @@ def test_node_publishes_a_ros2_trajectory_that_starts_at_the_measured_state(node
     measured = HOME + np.array([0.02, -0.01, 0.0, 0.01, 0.0, 0.0, -0.02])
     logic.on_joint_state([f"panda_joint{i}" for i in range(1, 8)], list(measured))
 
-    def reach_only(planner, image, dep, start_state=None):  # one real segment keeps the test fast
+    def reach_only(planner, image, dep, start_state=None, workers=None):  # one real segment keeps the test fast
         return Exam(segments=[planner.plan(image, dep, task="rtp", start_state=start_state)], expected_wedges=0)
 
     monkeypatch.setattr(node_module, "plan_exam", reach_only)

@@ -125,12 +125,13 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
         task, th = k.split("/")
         target = f"< {tg['warm_plan_p50_ms']:g} ms p50" if task == "rtp" else "-"
         rows.append([f"warm Planner.plan {task}, {th} thread(s)", v.get("p50_ms"), v.get("p99_ms"), target, v.get("error", "")])
-    for th, v in (res.get("warm_exam") or {}).items():
+    for name, v in (res.get("warm_exam") or {}).items():
         if "error" in v:
-            rows.append([f"warm exam (plan_exam), {th} thread(s)", None, None, f"< {tg['warm_exam_s']:g} s (issue 10)", v["error"]])
+            rows.append([f"warm exam (plan_exam), {name}", None, None, f"< {tg['warm_exam_s']:g} s (issue 10)", v["error"]])
             continue
-        rows.append([f"warm exam (plan_exam), {th} thread(s)", v["wall"]["p50_ms"], v["wall"]["p99_ms"], f"< {tg['warm_exam_s']:g} s (issue 10)",
-                     f"{v['wedges']} wedges, {v['segments']} segments; CPU p50 {v['cpu']['p50_ms']:.0f} ms over {v['wall']['n']} calls"])
+        cpu = "this process's CPU" if v.get("workers") else "CPU"
+        rows.append([f"warm exam (plan_exam), {name}", v["wall"]["p50_ms"], v["wall"]["p99_ms"], f"< {tg['warm_exam_s']:g} s (issue 10)",
+                     f"{v['wedges']} wedges, {v['segments']} segments; {cpu} p50 {v['cpu']['p50_ms']:.0f} ms over {v['wall']['n']} calls"])
     c = res.get("cold_plan")
     if c:
         rows.append(["cold `deepmp-edge plan` wall", c["wall_s"] * 1e3, max(c["wall_s_all"]) * 1e3, f"< {tg['cold_plan_s']:g} s",

@@ -4,6 +4,7 @@ warm :meth:`Planner.plan` end to end, the warm full examination (:func:`plan_exa
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 from typing import Callable
@@ -19,6 +20,7 @@ from deepmp_edge.core.camera import D435I, camera_extrinsics
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import HOME
 from deepmp_edge.planning.exam import plan_exam
+from deepmp_edge.planning.exam_workers import ExamWorkers
 from deepmp_edge.planning.planner import Planner
 from deepmp_edge.sim.phantom import Phantom
 from deepmp_edge.sim.render import render_scene
@@ -35,25 +37,30 @@ def demo_frame(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 def warm_exam(rgb: np.ndarray, depth: np.ndarray, model: str, zoo_dir: Path, opts: LatencyOptions, log: Log) -> dict:
     """The whole examination (reach + seven wedge paths + transfers) planned by a warm planner:
-    wall and process-CPU seconds per call, one warm-up call first, per thread count (the first
-    thread count only in a quick run); a refusal is recorded with its reason, not timed."""
+    wall and process-CPU seconds per call after one warm-up call, in this process for each
+    thread count, and with the wedges on two worker processes (:class:`ExamWorkers`; CPU there
+    is this process's only). A quick run times the first thread count in this process only. A
+    refusal is recorded with its reason, not timed."""
     out: dict = {}
-    for th in opts.threads[:1] if opts.quick else opts.threads:
-        log(f"warm exam, {th} thread(s)")
+    variants = [(f"in process, {th} thread(s)", th, 0) for th in opts.threads]
+    variants = variants[:1] if opts.quick else variants + [("2 worker processes", 1, 2)]
+    for name, th, n_workers in variants:
+        log(f"warm exam, {name}")
         p = Planner(model=model, zoo_dir=zoo_dir, threads=th)
-        try:
-            exam = plan_exam(p, rgb, depth)
-        except Exception as exc:  # refused (or crashed): recorded, not hidden
-            out[str(th)] = {"error": f"{type(exc).__name__}: {str(exc)[:160]}"}
-            continue
-        wall, cpu = [], []
-        for _ in range(opts.exam_runs):
-            t0, c0 = time.perf_counter(), time.process_time()
-            plan_exam(p, rgb, depth)
-            wall.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
-        out[str(th)] = {"wall": percentiles(wall), "cpu": percentiles(cpu), "wedges": len(exam.wedges),
-                        "segments": len(exam.segments), "skipped": exam.skipped}
+        with ExamWorkers(p, n_workers) if n_workers else contextlib.nullcontext() as workers:
+            try:
+                exam = plan_exam(p, rgb, depth, workers=workers)
+            except Exception as exc:  # refused (or crashed): recorded, not hidden
+                out[name] = {"error": f"{type(exc).__name__}: {str(exc)[:160]}"}
+                continue
+            wall, cpu = [], []
+            for _ in range(opts.exam_runs):
+                t0, c0 = time.perf_counter(), time.process_time()
+                plan_exam(p, rgb, depth, workers=workers)
+                wall.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
+        out[name] = {"wall": percentiles(wall), "cpu": percentiles(cpu), "wedges": len(exam.wedges),
+                     "segments": len(exam.segments), "skipped": exam.skipped, "workers": n_workers}
     return out
 
 

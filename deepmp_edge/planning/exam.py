@@ -30,12 +30,18 @@ from deepmp_edge.core.robot import IKError, forward_kinematics, inverse_kinemati
 from deepmp_edge.core.tasks import N_WEDGES, WPP_END_HEIGHT
 from deepmp_edge.planning.conditioning import condition_on_via_points, prior_covariance
 from deepmp_edge.planning.config import PlanningConfig
+from deepmp_edge.planning.exam_workers import ExamWorkers, serial_map
 from deepmp_edge.planning.planner import Perception, Plan, Planner, plan_prediction, wedge_goal
 from deepmp_edge.planning.values import ConditioningRefusal, Prediction
 from deepmp_edge.planning.via_points import wedge_start_states
 from deepmp_edge.safety.task import TaskRefusal, coverage, exam_checks
 
-__all__ = ["Exam", "transfer_trajectory", "plan_transfer", "plan_exam"]
+__all__ = ["EXACT_STATE", "Exam", "transfer_trajectory", "plan_transfer", "plan_exam"]
+
+#: rad: how closely a transfer ends on the posture it was planned to (its ProMP is conditioned on
+#: both contacts with ``EXACT_STATE`` / 100 rad of noise), so the wedge planned from that posture
+#: starts where the robot is
+EXACT_STATE = 1e-10
 
 
 @dataclass
@@ -142,7 +148,7 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
         back = transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples, descent_on_goal=descent_on_goal)
         # the ProMP of the path, held exactly at both contacts (a plain fit would end beside the next one)
         w = condition_on_via_points(promp.trajectory_to_weights(back, cfg), cov, np.array([0.0, 1.0]),
-                                    np.stack([q_from, q_to]), 1e-5, cfg)
+                                    np.stack([q_from, q_to]), EXACT_STATE / 100, cfg)
         try:
             safe = safety.make_safe(w, q_from, scene, "transfer", safety_config, promp_config=cfg, weight_cov=cov)
             break
@@ -205,9 +211,38 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     raise last from first
 
 
+def _first_wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.ndarray) -> Plan | None:
+    """Wedge ``path`` from the nipple posture to its first end (``WPP_END_HEIGHT``): the first
+    attempt of :func:`_wedge` with the robot at the nipple; None when refused (the search of
+    :func:`_wedge` then decides, with its reasons)."""
+    try:
+        goal_skin, pixel = wedge_goal(perception, path, WPP_END_HEIGHT)
+        pred = planner.predict(perception, "wpp", pixel, nipple_q)
+        return plan_prediction(pred, perception, nipple_q, planner.safety_config, planner.config, goal_skin)
+    except Refusal:
+        return None
+
+
+def _transfer_or_none(planner: Planner, perception: Perception, q_from: np.ndarray, q_to: np.ndarray) -> Plan | None:
+    """:func:`plan_transfer` between two contacts, None when refused."""
+    try:
+        return plan_transfer(q_from, q_to, perception.scene, planner.safety_config, planner.config)
+    except Refusal:
+        return None
+
+
 def plan_exam(planner: Planner, image: np.ndarray, depth: np.ndarray, start_state: np.ndarray | None = None,
-              paths=range(1, N_WEDGES + 1), allow_partial: bool = False) -> Exam:
+              paths=range(1, N_WEDGES + 1), allow_partial: bool = False, workers: ExamWorkers | None = None) -> Exam:
     """Plan RTP and every wedge path, chained on one timeline (see the module docstring).
+
+    The pieces that do not depend on one another are planned first, on ``workers`` when given
+    (:class:`~deepmp_edge.planning.exam_workers.ExamWorkers`; the same plans as without): every
+    wedge's first attempt from the nipple posture, then the transfers back to the nipple from
+    the ends of those that succeeded. The exam is then walked in order: a wedge whose first
+    attempt holds from where the robot is (the nipple, or the end of the transfer that brings it
+    back there exactly, within ``EXACT_STATE`` rad) is taken; any other goes through the full
+    search of :func:`_wedge` from the robot's state. Only the planning order changes: every
+    piece is the one :func:`_wedge` would plan.
 
     Raises
     ------
@@ -220,23 +255,38 @@ def plan_exam(planner: Planner, image: np.ndarray, depth: np.ndarray, start_stat
     perception = planner.perceive(planner.frame(image, depth, "rtp"), "rtp")
     rtp = planner.plan(image, depth, "rtp", start_state=start_state, perception=perception)
     nipple_q = rtp.safe.q[-1]
+    paths = [int(k) for k in paths]
+    run = workers.map if workers is not None else serial_map
+    firsts = run(planner, _first_wedge, [(perception, k, nipple_q) for k in paths])
+    back_from = [i for i in range(len(paths) - 1) if firsts[i] is not None and firsts[i + 1] is not None]
+    backs = dict(zip(back_from, run(planner, _transfer_or_none,
+                                    [(perception, firsts[i].safe.q[-1], nipple_q) for i in back_from])))
     segments, skipped = [rtp], []
     q_now = nipple_q
-    for k in paths:
-        try:
-            planned = _wedge(planner, perception, int(k), nipple_q, q_now)
-        except Refusal as exc:  # the last attempt's reason, and the first's when it differs
-            first = exc.__cause__
-            why = str(exc) + (f" (first attempt: {first})" if first is not None and str(first) != str(exc) else "")
-            skipped.append({"path": int(k), "reason": why})
-            continue
+    for i, k in enumerate(paths):
+        planned = None
+        if firsts[i] is not None and np.array_equal(q_now, nipple_q):
+            planned = [firsts[i]]
+        elif firsts[i] is not None:  # back to the nipple first: planned already when the robot is where it was assumed
+            back = backs.get(i - 1) if i - 1 in backs and np.array_equal(q_now, firsts[i - 1].safe.q[-1]) else None
+            back = back or _transfer_or_none(planner, perception, q_now, nipple_q)
+            if back is not None and np.max(np.abs(back.safe.q[-1] - nipple_q)) <= EXACT_STATE:
+                planned = [back, firsts[i]]
+        if planned is None:
+            try:
+                planned = _wedge(planner, perception, k, nipple_q, q_now)
+            except Refusal as exc:  # the last attempt's reason, and the first's when it differs
+                first = exc.__cause__
+                why = str(exc) + (f" (first attempt: {first})" if first is not None and str(first) != str(exc) else "")
+                skipped.append({"path": k, "reason": why})
+                continue
         segments += planned
         q_now = planned[-1].safe.q[-1]
     wedges = [s for s in segments if s.task == "wpp"]
-    checks = exam_checks([w.goal for w in wedges], len(list(paths)), planner.safety_config, allow_partial)
+    checks = exam_checks([w.goal for w in wedges], len(paths), planner.safety_config, allow_partial)
     paths_xyz = [forward_kinematics(w.safe.q[::20])[0] for w in wedges]
     exam = Exam(segments=segments, skipped=skipped, checks=checks, coverage=coverage(paths_xyz, perception.scene),
-                expected_wedges=len(list(paths)), allow_partial=allow_partial)
+                expected_wedges=len(paths), allow_partial=allow_partial)
     failed = [c for c in checks if not c.passed]
     if failed or not wedges:
         report = safety.SafetyReport(task="exam", config=planner.safety_config.to_dict(),

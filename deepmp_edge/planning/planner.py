@@ -222,6 +222,16 @@ class Planner:
         self._frame_gate: FrameGate | None = None
 
     # -- zoo -------------------------------------------------------------------------------
+    @property
+    def manifest(self) -> dict:
+        """The signed zoo manifest this planner loaded (checked once, at construction)."""
+        return self._manifest
+
+    @property
+    def intrinsics_override(self) -> Intrinsics | None:
+        """The camera given at construction, or None (the zoo card's camera is used)."""
+        return self._intrinsics
+
     def model_id(self, task: str) -> str:
         if task not in TASKS:
             raise InputError(f"task: expected one of {', '.join(TASKS)}, got {task!r}")

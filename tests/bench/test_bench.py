@@ -275,12 +275,13 @@ def test_bench_latency_quick_writes_the_targets_and_the_floor(bench_env):
     cold = data["cold_plan"]
     assert cold["peak_rss_mb"] > 10 and cold["wall_s"] > 0
     assert data["imports"]["import_s"] > 0
-    exam = data["warm_exam"]  # a quick run times the first thread count only; the tiny zoo's exam may be refused
-    assert set(exam) == {"1"}
-    assert ("error" in exam["1"]) != ("wall" in exam["1"])
-    if "wall" in exam["1"]:
-        assert exam["1"]["wall"]["p50_ms"] > 0 and exam["1"]["wedges"] >= 1
-    assert "warm exam (plan_exam), 1 thread(s)" in md and "< 2 s (issue 10)" in md
+    exam = data["warm_exam"]  # a quick run times the first thread count in process only; the tiny zoo's exam may be refused
+    assert set(exam) == {"in process, 1 thread(s)"}
+    (v,) = exam.values()
+    assert ("error" in v) != ("wall" in v)
+    if "wall" in v:
+        assert v["wall"]["p50_ms"] > 0 and v["wedges"] >= 1
+    assert "warm exam (plan_exam), in process, 1 thread(s)" in md and "< 2 s (issue 10)" in md
     assert data["machine"]["usable_cores"] >= 1 and data["machine"]["matmul_gflops"] > 0
     for heading in ("## Models: onnxruntime vs torch eager", "## int8 dynamic quantisation", "## Pipeline"):
         assert heading in md
