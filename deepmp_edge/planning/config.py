@@ -43,6 +43,9 @@ class ConsistencyConfig:
     rim_band : int
         Pixels either side of the dome's outline left out of the blob search: the shaded rim
         is dark too, and the search took it for the areola (module docstring of consistency).
+    faint_offset : float
+        m. A blob fainter than ``min_blob_contrast`` this close to the apex (a faint areola where
+        the depth has its top) confirms the pair without the body test (issue 10).
     """
 
     min_grey_std: float = 2.0
@@ -57,6 +60,7 @@ class ConsistencyConfig:
     border: int = 30
     search_margin: int = 30
     rim_band: int = 10
+    faint_offset: float = 0.006
 
 
 @dataclass(frozen=True)

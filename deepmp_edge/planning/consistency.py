@@ -26,7 +26,13 @@ worded "out of distribution"):
    image/depth pairs of scenes whose nipples lie more than 20 mm apart are still refused (the
    pairs that pass fall back to the body test). A phantom without a confidently visible areola
    (blob weaker than ``min_blob_contrast``) is checked by its body instead: the image over the
-   dome must differ in colour from the table ring around it (``min_body_contrast``).
+   dome must differ in colour from the table ring around it (``min_body_contrast``) -- unless
+   its faint blob lies within ``faint_offset`` of the apex: a faint areola where the depth has
+   its top confirms the pair. Two of the five false refusals on the 645 frames were such
+   phantoms on a table of their own colour (body 0.113-0.115; faint blob 14.6-18.9 grey levels,
+   3.7-5.1 mm from the apex); on 240 random image/depth pairs of those frames whose nipples lie
+   more than 20 mm apart, 126 are refused with the rule and without it (with 12 mm instead of 6
+   one pair fewer).
 
 3. the phantom's colour: skin-toned silicone is redder than it is blue; the mean red/blue ratio
    over the depth's dome is 1.22-1.41 on 36 rendered and generated frames (all skin tones of the
@@ -77,8 +83,10 @@ class TextureStats:
 @dataclass(frozen=True)
 class Consistency:
     """Image vs depth: nipple pixel (u, v) in the image (None if no visible blob), dome apex pixel,
-    their offset in metres at the apex's range, the blob's contrast, the body contrast, and the
-    mean red/blue ratio over the dome."""
+    their offset in metres at the apex's range, the blob's contrast, the body contrast, the
+    mean red/blue ratio over the dome, the offset of the darkest blob whatever its contrast
+    (``candidate_offset``: where a faint areola is), and the contrast of the darkest blob within
+    ``max_nipple_offset`` of the apex (``apex_contrast``)."""
 
     nipple_pixel: np.ndarray | None
     apex_pixel: np.ndarray
@@ -86,10 +94,14 @@ class Consistency:
     blob_contrast: float
     body_contrast: float
     red_blue: float = 1.3
+    candidate_offset: float | None = None
+    apex_contrast: float = 0.0
 
     def consistent(self, config: ConsistencyConfig = _DEFAULT) -> bool:
         if self.nipple_pixel is not None:
             return self.offset is not None and self.offset <= config.max_nipple_offset
+        if self.candidate_offset is not None and self.candidate_offset <= config.faint_offset:
+            return True  # a faint areola where the depth has its top
         return self.body_contrast >= config.min_body_contrast
 
 
@@ -184,11 +196,17 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     v, u = np.unravel_index(k, masked.shape)
     strength = float(-masked.flat[k]) if np.isfinite(masked.flat[k]) else 0.0
     nipple = np.array([u, v], dtype=float) if strength >= config.min_blob_contrast else None
-    offset = None
-    if nipple is not None:
-        offset = float(np.linalg.norm(nipple - apex) * rng / np.sqrt(intr.fx * intr.fy))
+    cand = (float(np.linalg.norm(np.array([u, v], dtype=float) - apex) * rng / np.sqrt(intr.fx * intr.fy))
+            if np.isfinite(masked.flat[k]) else None)
+    offset = cand if nipple is not None else None
+    # the darkest blob near the apex (within max_nipple_offset at the apex's range), in the same window
+    px = config.max_nipple_offset * np.sqrt(intr.fx * intr.fy) / rng
+    vv, uu = np.mgrid[0 : g.shape[0], 0 : g.shape[1]]
+    near = np.where(window & ((uu - apex[0]) ** 2 + (vv - apex[1]) ** 2 <= px * px), dog, np.inf)
+    apex_contrast = float(-near.min()) if np.isfinite(near.min()) else 0.0
     mean = np.asarray(rgb, dtype=np.float64)[mask].mean(axis=0)
-    return Consistency(nipple, apex, offset, strength, _body_contrast(rgb, outside, inside), float(mean[0] / max(mean[2], 1.0)))
+    return Consistency(nipple, apex, offset, strength, _body_contrast(rgb, outside, inside), float(mean[0] / max(mean[2], 1.0)),
+                       cand, apex_contrast)
 
 
 def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
