@@ -157,20 +157,15 @@ def _run_verify(plan, scene: Scene, task: str, config: SafetyConfig, start_state
     sel = _check_samples(q, config.verify_step)
     window_start = 1.0 - config.rtp_contact_window
     phase = _arc_phase(q)
-    gm, pairs, n_main, n_tact, lifted, phantom = _geometry(scene, config)
-    gd = pin.GeometryData(gm)
-    for i, (_, _, margin, _) in enumerate(pairs):
-        gd.collisionRequests[i].security_margin = margin
+    gm, pairs, n_main, n_tact, lifted, phantom, template, margins, geo_names = _verify_model(scene, config)
+    gd = template.copy()  # a fresh GeometryData per call, its security margins already set
     data = panda.model.createData()
     first_hit: dict[str, tuple[int, str]] = {}
     lift_ids = list(lifted)
-    geo_names = [o.name for o in gm.geometryObjects]
-    n_pairs = len(gm.collisionPairs)
     touch_ids = np.arange(n_main, n_main + n_tact)
     # which pairs coal must see at which sample: a conservative broadphase of our own (one ball
     # per geometry object); every pair it keeps is decided by coal with its security margin
     oMi, approach = _placements(q[sel])  # [S, 8, 4, 4], [S, 3]; checked against pinocchio below
-    margins = np.array([gd.collisionRequests[i].security_margin for i in range(n_pairs)])
     near = _broadphase(gm, scene, oMi, -config.indentation_limit * approach, lift_ids, margins)  # [S, P]
     ph = phase[sel]
     allow = (task == "wpp") | (ph >= window_start) | ((task == "transfer") & (ph <= 1 - window_start))
@@ -232,6 +227,24 @@ def _run_verify(plan, scene: Scene, task: str, config: SafetyConfig, start_state
         found.refuse(VerificationRefusal, fails[0])
     return found.outcome(None)
 
+
+
+@lru_cache(maxsize=4)
+def _verify_model(scene: Scene, config: SafetyConfig) -> tuple:
+    """:func:`coal_model._geometry`'s model and pairs, with a GeometryData whose security
+    margins are the pairs' clearances (copied per call), those margins (P,) and the geometry
+    names: built once per (scene, config), as the model is (reading and writing 88 margins
+    through the bindings cost 0.45 ms a call)."""
+    import pinocchio as pin
+
+    gm, pairs, n_main, n_tact, lifted, phantom = _geometry(scene, config)
+    gd = pin.GeometryData(gm)
+    for i, (_, _, margin, _) in enumerate(pairs):
+        gd.collisionRequests[i].security_margin = margin
+    margins = np.array([gd.collisionRequests[i].security_margin for i in range(len(gm.collisionPairs))])
+    margins.setflags(write=False)
+    names = tuple(o.name for o in gm.geometryObjects)
+    return gm, pairs, n_main, n_tact, lifted, phantom, gd, margins, names
 
 
 def _arrays(plan) -> tuple[np.ndarray, np.ndarray]:
