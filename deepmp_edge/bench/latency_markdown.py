@@ -151,6 +151,7 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
             extra = {"collision": lambda v: f"{v['check_poses']} check poses; tier two got {v['tier_two']}; same checks: {v['same_checks']}",
                      "forward_kinematics": lambda v: f"{v['poses']} poses",
                      "contact_speed": lambda v: f"{v['phases']} phases",
+                     "retime": lambda v: f"{v['grid']} gridpoints; plan {v['duration_s']} s vs {v['previous_duration_s']} s",
                      "promp_basis": lambda v: f"{v['samples']} samples"}[what](v)
             rows.append([what, v["new_label"], v["new"]["p50_ms"], v["new"]["p90_ms"], v["previous_label"], v["previous"]["p50_ms"],
                          v["previous"]["p90_ms"], v["previous"]["p50_ms"] / max(v["new"]["p50_ms"], 1e-9), extra])

@@ -1,7 +1,7 @@
 """The safety stage's internals beside the implementations they replace, for ``bench latency``:
 the sphere tier vs the box filter, batched vs pinocchio forward kinematics and contact-speed
 Jacobians, the cached vs rebuilt ProMP basis (pinocchio imported inside the reference
-implementations, as everywhere in the runtime)."""
+implementations, as everywhere in the runtime), stages 4-5 with safety.topp vs toppra."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from deepmp_edge.core import promp
 from deepmp_edge.core.robot import load_panda
 from deepmp_edge.safety.collision import check_collisions
 from deepmp_edge.safety.report import SafetyReport
-from deepmp_edge.safety.retime import contact_speed_profile
+from deepmp_edge.safety.retime import _run_retime, contact_speed_profile
 from deepmp_edge.safety.robot_geometry import joint_poses
 
 __all__ = ["safety_internals"]
@@ -53,7 +53,8 @@ def safety_internals(weights: np.ndarray, cfg, scene, config, opts: LatencyOptio
     """Stage internals beside the implementation they replace, timed alternately in one run:
     stage 3 with the sphere tier vs the previous box filter (both ending in fcl), the batched
     forward kinematics vs a pinocchio call per pose, the batched contact-speed Jacobian vs
-    pinocchio's per phase, the cached ProMP grid basis vs rebuilding it."""
+    pinocchio's per phase, stages 4-5 with our TOPP-RA vs toppra, the cached ProMP grid basis vs
+    rebuilding it."""
     runs = max(5, opts.plan_runs)
     out: dict = {}
     reports = {}
@@ -79,6 +80,19 @@ def safety_internals(weights: np.ndarray, cfg, scene, config, opts: LatencyOptio
     a, b = time_pair(lambda: contact_speed_profile(weights, cfg, grid), lambda: _pinocchio_contact_speed(weights, cfg, grid), runs, 1)
     out["contact_speed"] = {"new": percentiles(a), "previous": percentiles(b), "phases": int(len(grid)),
                             "new_label": "batched Jacobian", "previous_label": "pinocchio Jacobian per phase"}
+    sd_new, sd_ref = {}, {}
+
+    def retime(reference: bool, out: dict):
+        def run():
+            res = _run_retime(weights, cfg, col.phases, col.contact_gap, config, load_panda().limits, col.poses,
+                              reference=reference)
+            out["duration"] = float(res.result.t[-1]) if res.result is not None else None
+        return run
+
+    a, b = time_pair(retime(False, sd_new), retime(True, sd_ref), runs, 1)
+    out["retime"] = {"new": percentiles(a), "previous": percentiles(b), "grid": int(config.retime_grid),
+                     "duration_s": sd_new["duration"], "previous_duration_s": sd_ref["duration"],
+                     "new_label": "stages 4-5, numpy TOPP-RA (safety.topp)", "previous_label": "stages 4-5, toppra"}
     z = promp.phase(cfg.n_samples)
     a, b = time_pair(lambda: promp.basis_on_grid(cfg, cfg.n_samples), lambda: promp.basis(z, cfg), runs * 10, 1)
     out["promp_basis"] = {"new": percentiles(a), "previous": percentiles(b), "samples": int(cfg.n_samples),
