@@ -32,10 +32,10 @@ def table_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: Sc
                 table_limit: np.ndarray, links: list, stats: dict) -> None:
     """Table clearance: exact from vertices wherever tier one's bound (ball and posed vertex box)
     comes within the clearance plus the margin, and at the poses that decide the exact minimum:
-    the pose of the smallest bound, then, in one vectorised pass, every pose whose bound is below
-    the lowest exact height found (no other pose can be lower: its height is at least its bound).
-    Computing a pose's lowest vertex is one small product, cheaper than refining its bound to the
-    spheres first."""
+    the pose of the smallest bound, then the others in order of their bound (in chunks of 8,
+    16, ...) while that is below the lowest exact height found (no other pose can be lower: its
+    height is at least its bound). Computing a pose's lowest vertex is one small product,
+    cheaper than refining its bound to the spheres first."""
     groups = np.array(geo.groups)
     k_n, ng = len(poses), len(geo.names)
     table_clear = np.empty((k_n, ng))  # exact where computed, a lower bound elsewhere
@@ -48,10 +48,17 @@ def table_rule(found: Findings, geo: RobotGeometry, poses: np.ndarray, scene: Sc
         exact[int(np.argmin(tb))] = True
         ks = np.flatnonzero(exact)
         tb[ks] = _lowest(geo, g, poses[ks]) - scene.table_height
-        ks = np.flatnonzero(~exact & (tb < tb[ks].min()))
-        if len(ks):
+        best = tb[ks].min()
+        rest = np.flatnonzero(~exact)
+        rest = rest[np.argsort(tb[rest], kind="stable")]  # the others by their bound, lowest first
+        i, chunk = 0, 8
+        while i < len(rest) and tb[rest[i]] < best:  # a pose whose bound is not below the lowest
+            ks = rest[i:i + chunk]  # exact height found cannot be lower: the minimum is exact
+            ks = ks[tb[ks] < best]
             tb[ks] = _lowest(geo, g, poses[ks]) - scene.table_height
             exact[ks] = True
+            best = min(best, tb[ks].min())
+            i, chunk = i + chunk, 2 * chunk
         table_clear[:, g] = tb
         stats["table"] += int(exact.sum())
     for link in links:

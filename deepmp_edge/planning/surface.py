@@ -182,15 +182,14 @@ def wedge_rotations(start_rot: np.ndarray, normals: np.ndarray, direction: np.nd
     y0 = np.asarray(start_rot, dtype=float)[:, 1]
     yt = level_y(direction, y0)
     k = len(normals)
-    out = np.empty((k, 3, 3))
-    for i in range(k):
-        w = min(1.0, (i / max(k - 1, 1)) / turn_fraction)
-        z = -normals[i]
-        y = (1 - w) * y0 + w * yt
-        y = y - (y @ z) * z
-        y /= np.linalg.norm(y)
-        out[i] = np.column_stack([np.cross(y, z), y, z])
-    return out
+    w = np.minimum(1.0, (np.arange(k) / max(k - 1, 1)) / turn_fraction)[:, None]  # [K, 1]
+    z = -normals  # [K, 3]
+    y = (1 - w) * y0 + w * yt
+    y = y - (y[:, 0] * z[:, 0] + y[:, 1] * z[:, 1] + y[:, 2] * z[:, 2])[:, None] * z
+    y /= np.sqrt(y[:, 0] * y[:, 0] + y[:, 1] * y[:, 1] + y[:, 2] * y[:, 2])[:, None]
+    x = np.column_stack([y[:, 1] * z[:, 2] - y[:, 2] * z[:, 1], y[:, 2] * z[:, 0] - y[:, 0] * z[:, 2],
+                         y[:, 0] * z[:, 1] - y[:, 1] * z[:, 0]])  # y x z
+    return np.stack([x, y, z], axis=2)  # columns x, y, z
 
 
 def surface_knots(q_start: np.ndarray, contact: Contact, rotations: np.ndarray, rest_gain: float,

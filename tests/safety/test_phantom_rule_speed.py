@@ -135,3 +135,35 @@ def test_phantom_rule_refuses_exactly_what_the_mesh_check_refuses(scene, seed):
         elif true_min < REPORT_DISTANCE_RANGE:  # near: an fcl distance of the true geometry at some pose
             assert c.value >= true_min - 1e-9, (link, c.value, true_min)
     assert refused >= 1 and refused < len(checks)  # both verdicts drawn
+
+
+def test_table_rule_reports_the_exact_lowest_height_and_first_violation():
+    """The table rule computes exact heights only where its bounds need them; its value per link
+    is still the exact minimum over every pose, and its verdict and first pose the brute force's."""
+    from deepmp_edge.safety.clearance_rules import table_rule
+    from deepmp_edge.safety.mesh_tier import _lowest
+
+    rng = np.random.default_rng(8)
+    q = np.clip(HOME + rng.normal(0.0, 0.25, (150, 7)), load_panda().limits.lower, load_panda().limits.upper)
+    q[60:80, 1] += 0.6  # a stretch reaching down towards the table
+    poses = joint_poses(q)
+    scene = Scene(0.12, np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))  # a raised table: some links pass below
+    groups = np.array(GEO.groups)
+    limit = np.where(groups == "arm", SAFETY.clearance_table, SAFETY.clearance_table_tool)
+    links = sorted(set(GEO.links), key=GEO.links.index)
+    found = Findings(np.linspace(0.0, 1.0, len(q)))
+    table_rule(found, GEO, poses, scene, TierOne(poses, scene, GEO, MODEL), limit, links, {"table": 0})
+    checks = {c.name: c for c in found.checks}
+    verdicts = set()
+    for link in links:
+        gs = [g for g in range(len(GEO.names)) if GEO.links[g] == link]
+        if groups[gs[0]] == "base":
+            continue
+        h = np.min([_lowest(GEO, g, poses) for g in gs], axis=0) - scene.table_height  # every pose exactly
+        c = checks[f"collision.table.{link}"]
+        assert c.value == h.min(), link
+        assert c.passed == bool((h >= limit[gs[0]]).all())
+        if not c.passed:
+            assert f"check {int(np.flatnonzero(h < limit[gs[0]])[0])} " in c.detail
+        verdicts.add(c.passed)
+    assert verdicts == {True, False}
