@@ -12,6 +12,8 @@ Stage 4 (TOPP-RA)
     where the tactile finger is within ``approach_distance`` of the phantom or in contact (both
     times ``speed_cap_factor``). The cap enters TOPP-RA as a path-varying joint velocity limit
     |q_j'(s)| sdot <= |q_j'(s)| v_cap / |p'(s)|, which bounds sdot by v_cap / |p'(s)| exactly.
+    Each gridpoint gets the lowest cap of itself and its neighbours (see ``_run_retime``), so a
+    grid step where the cap drops holds the lower cap at both ends.
     A path TOPP-RA cannot traverse (:class:`~deepmp_edge.safety.topp.PathNotTraversable`) is
     retried with halved scales, then refused.
 
@@ -329,15 +331,24 @@ def _run_retime(weights, cfg, gap_phases, gap, config, limits, check_poses, refe
     on_grid = _on_grid(weights, cfg, len(grid))
     dp_ds = contact_speed_profile(weights, cfg, grid, grid_poses, on_grid)
     caps = speed_caps(grid, gap_phases, gap, config)
+    # TOPP-RA holds the caps at the gridpoints only, and the 1 kHz samples are measured against
+    # them linearly interpolated: where the cap steps down (free -> approach speed) the time law
+    # (sdot^2 linear in s between gridpoints) bulges above the interpolated cap inside that step
+    # (by ~15 % on a transfer), and no rescaling removes a violation of that shape. So TOPP-RA
+    # gets each gridpoint's cap as the lowest of it and its neighbours: every step that holds a
+    # lower cap then has it at both ends.
+    topp_caps = caps.copy()
+    topp_caps[1:] = np.minimum(topp_caps[1:], caps[:-1])
+    topp_caps[:-1] = np.minimum(topp_caps[:-1], caps[1:])
     vscale, ascale, fscale, window = (config.velocity_scale, config.acceleration_scale,
                                       config.speed_cap_factor, config.filter_window)
     reason = "not attempted"
     for attempt in range(1, config.retime_attempts + 1):
         if reference:
-            sd = _run_toppra(weights, cfg, limits, caps * fscale, dp_ds, grid, vscale, ascale, on_grid)
+            sd = _run_toppra(weights, cfg, limits, topp_caps * fscale, dp_ds, grid, vscale, ascale, on_grid)
         else:
             try:
-                sd = _run_topp(limits, caps * fscale, dp_ds, grid, vscale, ascale, on_grid)
+                sd = _run_topp(limits, topp_caps * fscale, dp_ds, grid, vscale, ascale, on_grid)
             except PathNotTraversable as exc:
                 sd, reason = None, f"TOPP-RA found no feasible parameterisation ({exc.reason})"
         if sd is None or not np.all(np.isfinite(sd)):
