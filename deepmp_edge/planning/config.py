@@ -46,6 +46,11 @@ class ConsistencyConfig:
     faint_offset : float
         m. A blob fainter than ``min_blob_contrast`` this close to the apex (a faint areola where
         the depth has its top) confirms the pair without the body test (issue 10).
+    shading_contrast, min_areola_chroma : float
+        A blob off the apex weaker than ``shading_contrast`` whose chromaticity differs from its
+        surroundings by less than ``min_areola_chroma`` (100 x the rg-chromaticity distance, disc
+        of 6 px vs ring of 12-24 px) is shading or skin mottling, not an areola: it does not refuse
+        the pair, which goes to the faint and body tests (issue 10).
     """
 
     min_grey_std: float = 2.0
@@ -61,6 +66,8 @@ class ConsistencyConfig:
     search_margin: int = 30
     rim_band: int = 10
     faint_offset: float = 0.006
+    shading_contrast: float = 26.0
+    min_areola_chroma: float = 1.2
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,13 @@ worded "out of distribution"):
    phantoms on a table of their own colour (body 0.113-0.115; faint blob 14.6-18.9 grey levels,
    3.7-5.1 mm from the apex); on 240 random image/depth pairs of those frames whose nipples lie
    more than 20 mm apart, 126 are refused with the rule and without it (with 12 mm instead of 6
-   one pair fewer).
+   one pair fewer). A confident blob off the apex that is weak (below ``shading_contrast``) and
+   of the skin's own hue (rg-chromaticity contrast below ``min_areola_chroma``) is shading or
+   mottling of an areola-free phantom, not another scene's areola: the faint and body tests
+   decide instead. Such blobs (20-23 grey levels, 28-35 mm off, chromaticity 0.08-1.03) were
+   the other 2 false refusals of the 645 frames and 3 of 400 fresh frames (seed 81001); the
+   mismatched pairs' off-apex blobs are stronger or of another hue (57 of 58 kept); 125 of the
+   240 pairs are refused with both rules (126 without).
 
 3. the phantom's colour: skin-toned silicone is redder than it is blue; the mean red/blue ratio
    over the depth's dome is 1.22-1.41 on 36 rendered and generated frames (all skin tones of the
@@ -96,9 +102,16 @@ class Consistency:
     red_blue: float = 1.3
     candidate_offset: float | None = None
     apex_contrast: float = 0.0
+    blob_chroma: float = float("inf")
+
+    def shading(self, config: ConsistencyConfig = _DEFAULT) -> bool:
+        """The confident blob lies off the apex but is weak and has the skin's own hue: shading
+        or mottling of an areola-free phantom, not another scene's areola."""
+        return (self.nipple_pixel is not None and self.offset is not None and self.offset > config.max_nipple_offset
+                and self.blob_contrast < config.shading_contrast and self.blob_chroma < config.min_areola_chroma)
 
     def consistent(self, config: ConsistencyConfig = _DEFAULT) -> bool:
-        if self.nipple_pixel is not None:
+        if self.nipple_pixel is not None and not self.shading(config):
             return self.offset is not None and self.offset <= config.max_nipple_offset
         if self.candidate_offset is not None and self.candidate_offset <= config.faint_offset:
             return True  # a faint areola where the depth has its top
@@ -170,6 +183,21 @@ def _body_contrast(rgb: np.ndarray, outside: np.ndarray, inside: np.ndarray) -> 
     return float(np.linalg.norm((a.mean(axis=0) - b.mean(axis=0)) / pooled))
 
 
+def _chroma_contrast(rgb: np.ndarray, u: int, v: int) -> float:
+    """100 x the rg-chromaticity distance between a disc of 6 px around pixel (u, v) and the ring
+    12-24 px around it (shading darkens the skin without changing its hue; an areola changes it)."""
+    h, w = rgb.shape[:2]
+    y0, y1, x0, x1 = max(v - 24, 0), min(v + 25, h), max(u - 24, 0), min(u + 25, w)
+    x = np.asarray(rgb[y0:y1, x0:x1], dtype=np.float64)
+    vv, uu = np.mgrid[y0:y1, x0:x1]
+    r2 = (uu - u) ** 2 + (vv - v) ** 2
+    c = x[..., :2] / (x.sum(axis=2, keepdims=True) + 1e-6)
+    disc, ring = r2 <= 36, (r2 >= 144) & (r2 <= 576)
+    if disc.sum() < 5 or ring.sum() < 5:
+        return float("inf")
+    return float(100 * np.linalg.norm(c[disc].mean(axis=0) - c[ring].mean(axis=0)))
+
+
 def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
                 table_height: float = 0.0, config: ConsistencyConfig = _DEFAULT) -> Consistency | None:
     """Measure whether the image's nipple lies on the depth's dome (module docstring); None if no dome."""
@@ -199,6 +227,7 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     cand = (float(np.linalg.norm(np.array([u, v], dtype=float) - apex) * rng / np.sqrt(intr.fx * intr.fy))
             if np.isfinite(masked.flat[k]) else None)
     offset = cand if nipple is not None else None
+    chroma = _chroma_contrast(rgb, u, v) if nipple is not None else float("inf")
     # the darkest blob near the apex (within max_nipple_offset at the apex's range), in the same window
     px = config.max_nipple_offset * np.sqrt(intr.fx * intr.fy) / rng
     vv, uu = np.mgrid[0 : g.shape[0], 0 : g.shape[1]]
@@ -206,7 +235,7 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     apex_contrast = float(-near.min()) if np.isfinite(near.min()) else 0.0
     mean = np.asarray(rgb, dtype=np.float64)[mask].mean(axis=0)
     return Consistency(nipple, apex, offset, strength, _body_contrast(rgb, outside, inside), float(mean[0] / max(mean[2], 1.0)),
-                       cand, apex_contrast)
+                       cand, apex_contrast, chroma)
 
 
 def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
@@ -229,7 +258,7 @@ def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics
                 f"the phantom looks blue (red/blue {c.red_blue:.2f} < {config.min_red_blue}): a bgr8 frame passed as "
                 "rgb8 (--encoding bgr8, or encoding='bgr8' in the API), or not the depth's scene")
         return c
-    if c.nipple_pixel is not None:
+    if c.nipple_pixel is not None and not c.shading(config):
         raise InconsistentFrame(
             f"image and depth disagree: the nipple seen in the image is {1000 * c.offset:.0f} mm from the top of "
             f"the dome in the depth (at most {1000 * config.max_nipple_offset:.0f} mm)")
