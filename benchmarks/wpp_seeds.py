@@ -114,9 +114,11 @@ def main() -> None:
             for mid, card in man.items():
                 if card["task"] != "wpp":
                     continue
-                name = f"{mid} seed {card['training']['seed']}"
+                arch = card["training"].get("architecture", "paper")
+                label = mid if arch == "paper" else f"{mid} ({arch})"
+                name = f"{label} seed {card['training']['seed']}"
                 per[name] = {"traj": run_onnx(run / card["file"], card, ds, idx)}
-                methods.setdefault(mid, []).append(name)
+                methods.setdefault(label, []).append(name)
         if args.old is not None:
             for mid, card in load_manifest(args.old, check_signature=False)["models"].items():
                 if card["task"] == "wpp":
@@ -150,6 +152,12 @@ def main() -> None:
         if "cnn_residual-wpp" in methods and "cnn-wpp" in methods:
             for a, b in zip(sorted(methods["cnn_residual-wpp"]), sorted(methods["cnn-wpp"])):
                 claims.append({"a": a, "b": b, "metric": "ed", **paired_test(per[a]["ed"], per[b]["ed"])})
+        for label in methods:  # another architecture of a head against the paper's, seed by seed
+            base_label = label.split(" (")[0]
+            if label != base_label and base_label in methods:
+                for a, b in zip(sorted(methods[label]), sorted(methods[base_label])):
+                    for metric in ("ed", "motion"):
+                        claims.append({"a": a, "b": b, "metric": metric, **paired_test(per[a][metric], per[b][metric])})
         results["sets"][sname] = {"n": int(len(idx)), "methods": stats, "seeds": seeds, "claims": claims}
         md += [f"## {sname} ({len(idx)} samples)", "",
                "| method | AveED mm [95% CI] | ED p50 mm | AveMSE rad² [95% CI] | motion error mm [95% CI] | share > 120 mm |",

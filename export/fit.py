@@ -16,8 +16,11 @@ import torch
 
 from deepmp_edge.core.splits import Split
 
-from deepmp_edge.export.losses import LOSSES, TaskSpaceLoss, dmp_map, mse, promp_map, trajectory_rmse
-from deepmp_edge.export.models import Autoencoder, KeypointTrunk, ZooGraph, build_head
+from deepmp_edge.export.losses import LOSSES, TaskSpaceLoss, TaskSpaceScales, dmp_map, mse, promp_map, trajectory_rmse
+from deepmp_edge.core.promp import basis_matrix
+from deepmp_edge.core.robot import CONTACT_FRAME, forward_kinematics
+from deepmp_edge.export.end_ik import EndIK
+from deepmp_edge.export.models import END_SCALE, Autoencoder, KeypointTrunk, ZooGraph, build_head
 from deepmp_edge.export.prepare import TaskData
 from deepmp_edge.export.train import EpochReport, TrainConfig, TrainResult, seed_everything, train
 
@@ -120,14 +123,29 @@ def _start_repeated(data: TaskData, idx: np.ndarray) -> np.ndarray:
     return np.repeat(data.starts[idx].astype(np.float64), data.promp.n_basis, axis=1)
 
 
-def _graph(model: str, data: TaskData, ae: Autoencoder, split: Split, start_input: bool = False, keypoints: int = 0) -> ZooGraph:
+def end_point_stats(data: TaskData, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean start contact position (3,) and mean (end - start) contact motion / END_SCALE (3,) of the
+    demos ``idx`` (the end-point architecture's centring and initial end bias)."""
+    p0 = forward_kinematics(data.starts[idx].astype(np.float64), CONTACT_FRAME)[0]
+    p_end = forward_kinematics(data.truth[idx, -1].astype(np.float64), CONTACT_FRAME)[0]
+    return p0.mean(axis=0), (p_end - p0).mean(axis=0) / END_SCALE
+
+
+def _graph(model: str, data: TaskData, ae: Autoencoder, split: Split, start_input: bool = False, keypoints: int = 0,
+           endpoint: bool = False) -> ZooGraph:
     tr = split.train
     if keypoints and model not in ("cnn", "cnn_residual"):
         raise ValueError(f"{model}: the keypoint architecture is for the cnn and cnn_residual heads")
+    if endpoint and not (start_input and model in ("cnn", "cnn_residual") and data.task == "wpp"):
+        raise ValueError(f"{model}: the end-point architecture is for start-relative WPP cnn and cnn_residual heads (--start-input)")
     if start_input and model in ("cnn", "cnn_residual") and data.task == "wpp":
         mean = data.weights[tr].mean(axis=0) - _start_repeated(data, tr).mean(axis=0)
+        ends = {}
+        if endpoint:
+            p0_mean, end_mean = end_point_stats(data, tr)
+            ends = {"end_ik": EndIK(basis_matrix(data.promp)), "end_mean": end_mean, "p0_mean": p0_mean}
         head = build_head(model, data.task, data.promp.n_weights, mean, target_dim=_target_dim(data),
-                          start_mean=data.starts[tr].mean(axis=0))
+                          start_mean=data.starts[tr].mean(axis=0), keypoints=keypoints, **ends)
         tmap = promp_map(data.promp)
     elif model == "ddmp":
         mean = data.dmp_params[tr].mean(axis=0)
@@ -153,22 +171,28 @@ def _features(ae: Autoencoder, images: np.ndarray, chunk: int = 64) -> np.ndarra
 KEYPOINT_CELL = 2.0 / 31.0
 
 
-def _head_loss_fn(loss: str, n_samples: int, aux_keypoint: float = 0.0) -> Callable[[ZooGraph, dict[str, torch.Tensor]], torch.Tensor]:
+def _head_loss_fn(loss: str, n_samples: int, aux_keypoint: float = 0.0,
+                  end_weight: float = 1.0) -> Callable[[ZooGraph, dict[str, torch.Tensor]], torch.Tensor]:
     """The head's training loss (:data:`export.losses.LOSSES`) as ``loss_fn(graph, batch)``.
 
     ``aux_keypoint`` > 0 (keypoint heads with a ``keypoint`` label in the batch) adds that weight
-    times the RMS distance of keypoint 0 from the labelled target pixel, in bottleneck cells.
+    times the RMS distance of the first keypoints from their labelled pixels, in bottleneck cells:
+    a label (B, 2) supervises keypoint 0 (RTP: the nipple), a label (B, L, 2) keypoints 0 .. L-1
+    (WPP: the nipple and the target).
     """
     if loss not in LOSSES:
         raise ValueError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
-    crit = TaskSpaceLoss(n_samples) if loss == "task" else trajectory_rmse
+    crit = TaskSpaceLoss(n_samples, TaskSpaceScales(end_weight=end_weight)) if loss == "task" else trajectory_rmse
 
     def fn(graph: ZooGraph, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         _, traj = graph.predict(batch.get("z"), batch.get("target"), batch.get("points"), batch.get("start"))
         total = crit(traj, batch["truth"])
         kp = getattr(graph.head, "last_keypoints", None)
         if aux_keypoint > 0 and kp is not None and "keypoint" in batch:
-            total = total + aux_keypoint * torch.sqrt(((kp[:, 0] - batch["keypoint"]) ** 2).sum(-1).mean() + 1e-12) / KEYPOINT_CELL
+            lab = batch["keypoint"]
+            lab = lab[:, None] if lab.dim() == 2 else lab  # [B, L, 2]
+            err = ((kp[:, : lab.shape[1]] - lab) ** 2).sum(-1).mean()
+            total = total + aux_keypoint * torch.sqrt(err + 1e-12) / KEYPOINT_CELL
         return total
 
     return fn
@@ -206,20 +230,23 @@ def train_head(
     start_input: bool = False,
     keypoints: int = 0,
     aux_keypoint: float = 0.0,
+    endpoint: bool = False,
+    end_weight: float = 1.0,
 ) -> tuple[ZooGraph, TrainResult]:
     """Train head ``model`` on the frozen bottleneck (or point cloud) through the trajectory loss
     ``loss`` ('joint' or 'task', :data:`export.losses.LOSSES`); ``start_input``: a start-relative
     WPP CNN head (:class:`export.models.CNNHead`); ``keypoints`` > 0: the keypoint architecture
     (:class:`export.models.KeypointTrunk`), ``aux_keypoint`` the weight of its auxiliary loss on
-    the training labels ``data.keypoints``."""
+    the training labels ``data.keypoints``; ``endpoint``: the end-point architecture
+    (:class:`export.end_ik.EndIK`); ``end_weight``: the task loss's weight of the end term."""
     seed_everything(cfg.seed, cfg.threads)
-    graph = _graph(model, data, ae, split, start_input, keypoints)
+    graph = _graph(model, data, ae, split, start_input, keypoints, endpoint)
     if aux_keypoint > 0 and keypoints and data.keypoints is None:
         raise ValueError("aux_keypoint: the dataset has no target pixels (meta target_pixel) to supervise the keypoint with")
     z = None if graph.head.uses_points else _features(ae, data.images)
     res = train(
         graph,
-        _head_loss_fn(loss, data.promp.n_samples, aux_keypoint),
+        _head_loss_fn(loss, data.promp.n_samples, aux_keypoint, end_weight),
         _batch_dict(graph, data, z, split.train),
         _batch_dict(graph, data, z, split.val),
         cfg,

@@ -64,6 +64,7 @@ class TaskSpaceScales:
     axis: float = 0.1  # 0.1 of the finger axis' unit vector (about 6 deg)
     joint_rad: float = 0.1  # 0.1 rad of joint error (a regulariser of the posture the planner seeds IK with)
     steps: int = 16  # time samples of the path terms (the last sample is always one)
+    end_weight: float = 1.0  # weight of the final contact-position term (the paper's AveED) against the path's
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -74,10 +75,11 @@ class TaskSpaceLoss(nn.Module):
 
     .. math::
 
-        L = \\frac{e_p + e_p(T)}{s_p} + \\frac{e_z}{s_z} + \\frac{e_q}{s_q}
+        L = \\frac{e_p + w_T e_p(T)}{s_p} + \\frac{e_z}{s_z} + \\frac{e_q}{s_q}
 
     with :math:`e_p` the RMS contact-position error over ``steps`` evenly spaced samples,
-    :math:`e_p(T)` the RMS final contact-position error (the paper's AveED), :math:`e_z` the RMS
+    :math:`e_p(T)` the RMS final contact-position error (the paper's AveED; weight :math:`w_T`,
+    ``scales.end_weight``, 1 unless a card says otherwise), :math:`e_z` the RMS
     error of the finger axis (the contact frame's z column) and :math:`e_q` the joint RMSE.
     Joint space alone is the wrong space for a redundant arm: demonstrations of the same wedge
     differ by up to 0.27 rad on joint 5 (elbow and wrist drift) that moves the finger little, so
@@ -103,4 +105,4 @@ class TaskSpaceLoss(nn.Module):
         e_path = torch.sqrt(torch.mean(((p_hat - p) ** 2).sum(-1)) + 1e-12)
         e_end = torch.sqrt(torch.mean(((p_hat[:, -1] - p[:, -1]) ** 2).sum(-1)) + 1e-12)
         e_axis = torch.sqrt(torch.mean(((z_hat - z) ** 2).sum(-1)) + 1e-12)
-        return (e_path + e_end) / s.position_m + e_axis / s.axis + trajectory_rmse(pred, truth) / s.joint_rad
+        return (e_path + s.end_weight * e_end) / s.position_m + e_axis / s.axis + trajectory_rmse(pred, truth) / s.joint_rad

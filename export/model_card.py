@@ -205,6 +205,14 @@ def render_model_card(manifest: dict) -> str:
             + "): CoordConv + spatial soft-argmax keypoints on the bottleneck beside the paper's trunk (export.keypoints, "
             "departures below); the auxiliary term (keypoint 0 against the demonstration's target pixel, in bottleneck "
             "cells) is part of their validation loss, so those losses compare seeds of one model, not architectures."]
+    endp = sorted(mid for mid, c in models.items() if c["training"].get("architecture") == "endpoint")
+    if endp:
+        ik = models[endp[0]]["training"].get("end_ik", {})
+        lines += ["", "End-point architecture (" + ", ".join(f"`{m}`" for m in endp) + "): the head also predicts where the "
+                  f"wedge ends, and {ik.get('steps', 2)} damped Gauss-Newton IK steps inside the graph (export.end_ik; "
+                  "departures below) move its ProMP weights so the last posture's contact lies there; the start posture is "
+                  "the head's own. Its validation loss is the same task-space loss as the paper architecture's, so the "
+                  "two compare."]
     lines += ["", "### ProMP weight space", ""]
     fits = {c["task"]: c["promp_fit"] for c in models.values() if "promp_fit" in c}
     for task, f in sorted(fits.items()):

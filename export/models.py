@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from deepmp_edge.export.end_ik import EndIK
 from deepmp_edge.export.keypoints import KeypointTrunk
 
 __all__ = [
@@ -29,6 +30,8 @@ __all__ = [
     "ConvTrunk",
     "CNNHead",
     "KeypointTrunk",
+    "EndIK",
+    "END_SCALE",
     "FCHead",
     "PointNetHead",
     "DDMPHead",
@@ -60,6 +63,12 @@ DEPARTURES = {
     "trunk's 64 features before the Dense 64 layer. Keypoint 0 may be supervised during training with the "
     "demonstration's target (nipple) pixel (an auxiliary loss on training-split labels only; the network "
     "still reads only the image).",
+    "endpoint": "Architecture 'endpoint' (WPP start-relative CNN heads whose card says training.architecture endpoint; issue 11): "
+    "the start posture's contact position (Panda forward kinematics inside the graph) joins the dense layer's input, a second "
+    "linear output of the Dense 64 layer predicts the wedge's end point (start contact + 50 mm x output, its bias started at the "
+    "training split's mean motion), and 2 damped Gauss-Newton IK steps inside the graph (central-difference Jacobian, "
+    "lambda 1e-4 m^2) move the predicted weights along a smoothstep ramp of the basis so the last posture's contact lies on "
+    "that point (export.end_ik.EndIK); the start posture is unchanged.",
     "ddmp": "The CNN trunk -> 182 DMP parameters (7 goals, 7 x 25 forcing weights), scaled by the "
     "training-split mean and std of the DMP fits of the demos, trained through the linear DMP rollout "
     "(trajectory RMSE, Ridge et al. 2020) instead of the reference's parameter loss; the rollout "
@@ -134,6 +143,11 @@ class ConvTrunk(nn.Module):
         return self.net(z)
 
 
+#: Scale of the end-point architecture's offsets (m): the dense layer reads (p0 - mean) / END_SCALE
+#: and its end output is (end - p0) / END_SCALE.
+END_SCALE = 0.05
+
+
 class _Head(nn.Module):
     """Common interface: forward(features, target, start) -> raw output (B, n_out)."""
 
@@ -166,21 +180,40 @@ class CNNHead(_Head):
     keypoints : int
         0: the paper's trunk only. K > 0: architecture 'keypoint', a :class:`KeypointTrunk`
         beside it whose K soft-argmax image keypoints join the dense layer's input.
+    end_ik : EndIK, optional
+        Architecture 'endpoint' (start-relative heads only): the start's contact position p0
+        joins the dense input, a second output predicts the end point p0 + END_SCALE * o, and
+        ``end_ik`` moves the weights there (:class:`deepmp_edge.export.end_ik.EndIK`).
+    end_mean : array, shape (3,), optional
+        Initial bias of the end output (the training split's mean (end - p0) / END_SCALE).
+    p0_mean : array, shape (3,), optional
+        Training-split mean start contact position (centres the p0 feature).
     """
 
     def __init__(
         self, n_out: int, with_target: bool = False, mean: np.ndarray | None = None, init_bias: np.ndarray | None = None,
         target_dim: int = 2, start_mean: np.ndarray | None = None, keypoints: int = 0,
+        end_ik: EndIK | None = None, end_mean: np.ndarray | None = None, p0_mean: np.ndarray | None = None,
     ) -> None:
         super().__init__()
         self.uses_target = with_target
         self.uses_start = start_mean is not None
+        if end_ik is not None and not self.uses_start:
+            raise ValueError("end_ik: the end-point architecture needs the start input (start-relative head)")
         self.trunk = ConvTrunk()
         self.kp = KeypointTrunk(keypoints) if keypoints > 0 else None  # architecture 'keypoint'
         self.last_keypoints: torch.Tensor | None = None  # (B, K, 2) of the last forward (auxiliary loss)
         extra = (target_dim if with_target else 0) + (7 if self.uses_start else 0) + (self.kp.n_features if self.kp else 0)
+        extra += 3 if end_ik is not None else 0
         self.dense = nn.Sequential(nn.Linear(64 + extra, 64), nn.ReLU())
         self.out = nn.Linear(64, n_out)
+        self.end_ik = end_ik
+        self.last_goal: torch.Tensor | None = None  # (B, 3) end point of the last forward (endpoint architecture)
+        if end_ik is not None:
+            self.end_out = nn.Linear(64, 3)
+            self.end_out.weight.data.mul_(0.1)
+            self.end_out.bias.data.copy_(torch.as_tensor(np.zeros(3) if end_mean is None else np.asarray(end_mean), dtype=torch.float32))
+            self.register_buffer("p0_mean", torch.as_tensor(np.zeros(3) if p0_mean is None else np.asarray(p0_mean), dtype=torch.float32))
         self.residual = mean is not None
         m = np.zeros(n_out) if mean is None else np.asarray(mean, dtype=np.float64)
         self.register_buffer("mean", torch.as_tensor(m, dtype=torch.float32))
@@ -202,11 +235,18 @@ class CNNHead(_Head):
             parts.append(target)
         if self.uses_start:
             parts.append(start - self.start_mean)
-        y = self.out(self.dense(torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]))
+        if self.end_ik is not None:
+            p0, _ = self.end_ik.fk(start)  # [B, 3]
+            parts.append((p0 - self.p0_mean) / END_SCALE)
+        h = self.dense(torch.cat(parts, dim=1) if len(parts) > 1 else parts[0])
+        y = self.out(h)
         if self.residual:
             y = self.mean + y
         if self.uses_start:  # joint-major weights: start_j repeated over joint j's N weights
             y = y + start.unsqueeze(2).repeat(1, 1, self.n_basis).reshape(start.shape[0], -1)
+        if self.end_ik is not None:
+            self.last_goal = p0 + END_SCALE * self.end_out(h)
+            y = self.end_ik(y, self.last_goal)
         return y
 
 
@@ -394,6 +434,9 @@ def build_head(
     target_dim: int = 2,
     start_mean: np.ndarray | None = None,
     keypoints: int = 0,
+    end_ik: EndIK | None = None,
+    end_mean: np.ndarray | None = None,
+    p0_mean: np.ndarray | None = None,
 ) -> _Head:
     """The head ``name`` for ``task`` ('rtp' or 'wpp').
 
@@ -401,19 +444,23 @@ def build_head(
     the constant of the residual forms, the initial bias of the plain ones; ``std`` scales the
     d-DMP outputs; ``start_mean`` (WPP CNN heads only) makes the head start-relative
     (:class:`CNNHead`), ``mean`` then being the mean of the weights minus the repeated start;
-    ``keypoints`` > 0 (CNN heads) adds the soft-argmax keypoint trunk (:class:`KeypointTrunk`).
+    ``keypoints`` > 0 (CNN heads) adds the soft-argmax keypoint trunk (:class:`KeypointTrunk`);
+    ``end_ik`` (start-relative WPP CNN heads) the end-point architecture (:class:`CNNHead`).
     """
     wpp = task == "wpp"
     if keypoints and name not in ("cnn", "cnn_residual"):
         raise ValueError(f"{name}: the keypoint architecture is for the cnn and cnn_residual heads")
+    if end_ik is not None and (name not in ("cnn", "cnn_residual") or not wpp or start_mean is None):
+        raise ValueError(f"{name}: the end-point architecture is for start-relative WPP cnn and cnn_residual heads")
+    ends = {"end_ik": end_ik, "end_mean": end_mean, "p0_mean": p0_mean}
     if name == "cnn":
         return CNNHead(n_out, with_target=wpp, init_bias=mean, target_dim=target_dim, start_mean=start_mean if wpp else None,
-                       keypoints=keypoints)
+                       keypoints=keypoints, **ends)
     if name == "cnn_residual":
         if mean is None:
             raise ValueError("cnn_residual: needs the training-split mean weights")
         return CNNHead(n_out, with_target=wpp, mean=mean, target_dim=target_dim, start_mean=start_mean if wpp else None,
-                       keypoints=keypoints)
+                       keypoints=keypoints, **ends)
     if name == "fc":
         if wpp:
             raise ValueError("fc: only trained for the rtp task")

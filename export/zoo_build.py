@@ -24,12 +24,13 @@ from deepmp_edge.core.camera import D435I, camera_extrinsics
 from deepmp_edge.core.dmp import DMPConfig
 from deepmp_edge.core.metrics import group_metrics
 from deepmp_edge.core.preprocess import PREPROCESS_VERSION, target_width
-from deepmp_edge.core.promp import ProMPConfig, trajectory_to_weights
+from deepmp_edge.core.promp import ProMPConfig, basis_matrix, trajectory_to_weights
 from deepmp_edge.core.splits import make_split
 from deepmp_edge.io.signing import SIGNING_KEY_ENV, sign_manifest
 from deepmp_edge.io.zoo import TASK_DATASET, ZOO_DIR, load_golden, load_manifest, sha256_file
 
 from deepmp_edge.export.fit import curve, graph_inputs, train_autoencoder, train_head
+from deepmp_edge.export.end_ik import EndIK
 from deepmp_edge.export.losses import LOSSES, TaskSpaceScales, dmp_map, promp_map
 from deepmp_edge.export.model_card import write_model_card
 from deepmp_edge.export.models import DEPARTURES, Autoencoder, ZooGraph, build_head
@@ -80,7 +81,7 @@ def _loss_text(loss: str, model: str) -> str:
 
 
 #: Head architectures of :class:`BuildOptions` (recorded in the card's ``training.architecture``).
-ARCHITECTURES = ("paper", "keypoint")
+ARCHITECTURES = ("paper", "keypoint", "endpoint")
 
 
 @dataclass(frozen=True)
@@ -101,9 +102,11 @@ class BuildOptions:
     # heads keeps one split (the same test samples) and one frozen autoencoder and varies ``seed``
     loss: str = "joint"  # head loss, :data:`export.losses.LOSSES`: the paper's joint RMSE or the task-space loss
     start_input: bool = False  # WPP CNN heads: the robot's start state as an input, the motion relative to it
-    arch: str = "paper"  # CNN heads: "paper" (the reference trunk) or "keypoint" (+ CoordConv soft-argmax keypoints)
+    arch: str = "paper"  # CNN heads: "paper" (the reference trunk), "keypoint" (+ CoordConv soft-argmax keypoints) or
+    # "endpoint" (start-relative WPP heads: + an end-point output and the in-graph IK steps of export.end_ik)
     keypoints: int = 2  # keypoints of the "keypoint" architecture
     aux_keypoint: float = 0.0  # weight of the auxiliary keypoint loss (keypoint 0 vs the labelled target pixel)
+    end_weight: float = 1.0  # task loss: weight of the final contact-position term (export.losses.TaskSpaceScales)
 
     @property
     def n_keypoints(self) -> int:
@@ -111,6 +114,11 @@ class BuildOptions:
         if self.arch not in ARCHITECTURES:
             raise ValueError(f"arch: expected one of {', '.join(ARCHITECTURES)}, got {self.arch!r}")
         return self.keypoints if self.arch == "keypoint" else 0
+
+    @property
+    def endpoint(self) -> bool:
+        """The end-point architecture (:class:`deepmp_edge.export.end_ik.EndIK`)."""
+        return self.n_keypoints == 0 and self.arch == "endpoint"
 
     @property
     def data_seed(self) -> int:
@@ -137,6 +145,8 @@ def build(
     task = data.task
     if opts.loss not in LOSSES:
         raise ValueError(f"loss: expected one of {', '.join(LOSSES)}, got {opts.loss!r}")
+    if opts.endpoint and not (task == "wpp" and opts.start_input and model in ("cnn", "cnn_residual")):
+        raise ValueError(f"arch: endpoint is for start-relative WPP cnn and cnn_residual heads (--start-input), not {model}-{task}")
     if model not in MODELS[task]:
         raise ValueError(f"model: {model!r} is not trained for task {task} (have {', '.join(MODELS[task])})")
     zoo_dir, checkpoint_dir = Path(zoo_dir), Path(checkpoint_dir)
@@ -154,7 +164,8 @@ def build(
     log(f"training {model_id}")
     graph, res = train_head(model, data, ae, split, head_cfg, (lambda r: on_epoch(model_id, r)) if on_epoch else None,
                             loss=opts.loss, start_input=opts.start_input, keypoints=opts.n_keypoints,
-                            aux_keypoint=opts.aux_keypoint if opts.n_keypoints else 0.0)
+                            aux_keypoint=opts.aux_keypoint if opts.n_keypoints else 0.0, endpoint=opts.endpoint,
+                            end_weight=opts.end_weight)
     graph.eval()
 
     # export and check
@@ -237,8 +248,11 @@ def build(
             "loss": _loss_text(opts.loss, model),
             "loss_name": opts.loss,
             "start_input": bool(graph.head.uses_start and model != "ddmp"),
-            "architecture": opts.arch if opts.n_keypoints else "paper",
+            "architecture": opts.arch if (opts.n_keypoints or opts.endpoint) else "paper",
             **({"keypoints": opts.n_keypoints, "aux_keypoint_weight": opts.aux_keypoint} if opts.n_keypoints else {}),
+            **({"end_ik": {"steps": graph.head.end_ik.steps, "damping": graph.head.end_ik.damping, "eps": graph.head.end_ik.eps}}
+               if opts.endpoint else {}),
+            **({"end_weight": opts.end_weight} if opts.end_weight != 1.0 else {}),
             "wall_s": round(res.wall_s, 1),
             "curve": curve(res),
             "autoencoder": {k: v for k, v in ae_info.items() if k != "ood"},
@@ -251,7 +265,8 @@ def build(
         "parity_max_abs": parity_max,
         "parity_per_output": parity_per,
         "parity_rule": f"per output: max abs <= {PARITY_TOL:g} x max(1, max |output|) on the {len(split.test)} test samples",
-        "departures": DEPARTURES[model] + (" " + DEPARTURES["keypoint"] if opts.n_keypoints else "") + " Autoencoder: " + DEPARTURES["ae"],
+        "departures": DEPARTURES[model] + (" " + DEPARTURES["keypoint"] if opts.n_keypoints else "")
+        + (" " + DEPARTURES["endpoint"] if opts.endpoint else "") + " Autoencoder: " + DEPARTURES["ae"],
         "build_wall_s": round(time.perf_counter() - t0, 1),
     }
     if model == "ddmp":
@@ -291,11 +306,12 @@ def checkpoint_graph(path: str | Path) -> ZooGraph:
         mean = sd.get("head.mean")
         start_mean = sd.get("head.start_mean")
         n_kp = int(sd["head.kp.heat.weight"].shape[0]) if "head.kp.heat.weight" in sd else 0
-        extra = 64 + (0 if start_mean is None else 7) + 6 * n_kp
+        endpoint = "head.end_out.weight" in sd
+        extra = 64 + (0 if start_mean is None else 7) + 6 * n_kp + (3 if endpoint else 0)
         tdim = int(sd["head.dense.0.weight"].shape[1]) - extra if "head.dense.0.weight" in sd else 2
         head = build_head(model, task, promp.n_weights, None if mean is None else mean.numpy(),
                           target_dim=max(tdim, 2), start_mean=None if start_mean is None else start_mean.numpy(),
-                          keypoints=n_kp)
+                          keypoints=n_kp, end_ik=EndIK.from_state(basis_matrix(promp), sd) if endpoint else None)
         tmap = promp_map(promp)
     graph = ZooGraph(Autoencoder(), head, tmap)
     graph.load_state_dict(sd)
