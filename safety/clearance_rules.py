@@ -14,7 +14,7 @@ from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.findings import Findings, first_index
 from deepmp_edge.safety.mesh_tier import _collide, _distance, _fcl_phantom, _fcl_robot, _lowest, _place, _placement, _posed, _put
 from deepmp_edge.safety.report import CollisionRefusal
-from deepmp_edge.safety.robot_geometry import RobotGeometry
+from deepmp_edge.safety.robot_geometry import RobotGeometry, norm3
 from deepmp_edge.safety.scene import Scene
 from deepmp_edge.safety.spheres import SPHERE_MARGIN
 from deepmp_edge.safety.sphere_tier import TierOne
@@ -110,7 +110,7 @@ def _next_check(verts: np.ndarray, inside: np.ndarray, i: int, margin: float, wi
     width = 4  # windows of 4, 8, ... up to ``window`` candidates: most proofs stop within a few
     while j < m:
         w = slice(j, min(m, j + width))
-        disp = np.sqrt(((verts[w] - verts[i]) ** 2).sum(axis=2)).max(axis=1)
+        disp = norm3(verts[w] - verts[i]).max(axis=1)
         stop = np.flatnonzero((disp >= margin) | inside[w])
         if len(stop):
             return j + int(stop[0])

@@ -17,7 +17,7 @@ import numpy as np
 from deepmp_edge.core.robot import load_panda
 
 from deepmp_edge.safety.config import SafetyConfig
-from deepmp_edge.safety.robot_geometry import robot_geometry
+from deepmp_edge.safety.robot_geometry import norm3, robot_geometry
 from deepmp_edge.safety.scene import Scene
 
 __all__ = ["collision_model", "broadphase"]
@@ -199,7 +199,7 @@ def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: lis
     lb[:, none] = -np.inf
     if len(rr):  # robot x robot: the balls everywhere, the oriented boxes where the balls are near
         a, b, p = rr[:, 0], rr[:, 1], rr[:, 2]
-        lb[:, p] = np.linalg.norm(c[:, a] - c[:, b], axis=2) - radii[a] - radii[b]
+        lb[:, p] = norm3(c[:, a] - c[:, b]) - radii[a] - radii[b]
         s, i = np.nonzero(lb[:, p] <= margins[p] + 1e-3)
         if len(s):
             a, b = a[i], b[i]
@@ -216,9 +216,9 @@ def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: lis
         a, p = ph[:, 0], ph[:, 1]
         lo, hi = scene.phantom_bounds
         ca = c[:, a]
-        ball = np.linalg.norm(np.maximum(np.maximum(lo - ca, ca - hi), 0.0), axis=2) - radii[a]
+        ball = norm3(np.maximum(np.maximum(lo - ca, ca - hi), 0.0)) - radii[a]
         gap = np.maximum(np.maximum(lo - (oc[:, a] + extent[:, a]), (oc[:, a] - extent[:, a]) - hi), 0.0)
-        lb[:, p] = np.maximum(ball, np.linalg.norm(gap, axis=2))
+        lb[:, p] = np.maximum(ball, norm3(gap))
     return lb <= margins[None] + 1e-3
 
 

@@ -27,12 +27,19 @@ import numpy as np
 
 from deepmp_edge.core.robot import TACTILE_OFFSET, load_panda
 
-__all__ = ["RobotGeometry", "robot_geometry", "read_stl", "box_mesh", "joint_poses", "PATCH_CENTRE", "PATCH_HALF"]
+__all__ = ["RobotGeometry", "robot_geometry", "read_stl", "box_mesh", "joint_poses", "norm3", "PATCH_CENTRE", "PATCH_HALF"]
 
 #: Tactile patch box in the ``panda_leftfinger`` frame: centre and half sides, metres. Its +z face
 #: is at the contact point's z, so the contact point lies on the patch surface.
 PATCH_HALF = np.array([0.010, 0.012, 0.011])
 PATCH_CENTRE = np.array([TACTILE_OFFSET[0], 0.012, TACTILE_OFFSET[2] - PATCH_HALF[2]])
+
+
+def norm3(d: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis (of length 3), shape d.shape[:-1]: np.linalg.norm's
+    sum of squares written out (the same sum in the same order; numpy's reduction over a
+    length-3 axis costs several times the arithmetic)."""
+    return np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2)
 
 
 def read_stl(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

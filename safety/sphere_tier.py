@@ -28,7 +28,7 @@ from functools import lru_cache
 import numpy as np
 
 from deepmp_edge.safety.mesh_tier import posed_vertices
-from deepmp_edge.safety.robot_geometry import RobotGeometry
+from deepmp_edge.safety.robot_geometry import RobotGeometry, norm3
 from deepmp_edge.safety.scene import RASTER_RES, Scene
 from deepmp_edge.safety.spheres import SPHERE_MARGIN, SphereModel
 
@@ -324,7 +324,7 @@ class TierOne:
         pairs = self.geo.self_pairs
         pa, pb = pairs[:, 0], pairs[:, 1]
         bc, br = self.ball_centres, self.ball_radii
-        gap = np.sqrt(((bc[:, pa] - bc[:, pb]) ** 2).sum(axis=2)) - br[pa] - br[pb]  # [K, P]
+        gap = norm3(bc[:, pa] - bc[:, pb]) - br[pa] - br[pb]  # [K, P]
         for p in np.flatnonzero((gap < margin).any(axis=0)):
             a, b = int(pa[p]), int(pb[p])
             ks = np.flatnonzero(gap[:, p] < margin)
@@ -332,8 +332,8 @@ class TierOne:
             cb, rb = self.spheres(b, ks)
             # cheap bounds first, each a lower bound of the sphere-sphere gap: each sphere set
             # against the other's bounding ball, and the gap between the sphere sets' boxes
-            ga = (np.sqrt(((ca - bc[ks, b, None]) ** 2).sum(axis=2)) - ra).min(axis=1) - br[b]
-            gb = (np.sqrt(((cb - bc[ks, a, None]) ** 2).sum(axis=2)) - rb).min(axis=1) - br[a]
+            ga = (norm3(ca - bc[ks, b, None]) - ra).min(axis=1) - br[b]
+            gb = (norm3(cb - bc[ks, a, None]) - rb).min(axis=1) - br[a]
             lo_a, hi_a = (ca - ra[:, None]).min(axis=1), (ca + ra[:, None]).max(axis=1)
             lo_b, hi_b = (cb - rb[:, None]).min(axis=1), (cb + rb[:, None]).max(axis=1)
             gbox = np.maximum(lo_a - hi_b, lo_b - hi_a).max(axis=1)
@@ -341,7 +341,7 @@ class TierOne:
             near = np.flatnonzero(gap[ks, p] < margin)
             if len(near):
                 ca, cb = ca[near], cb[near]
-                d = np.sqrt(((ca[:, :, None] - cb[:, None]) ** 2).sum(axis=3)) - ra[None, :, None] - rb[None, None, :]
+                d = norm3(ca[:, :, None] - cb[:, None]) - ra[None, :, None] - rb[None, None, :]
                 gap[ks[near], p] = d.reshape(len(near), -1).min(axis=1)
         return gap
 

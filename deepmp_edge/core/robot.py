@@ -217,9 +217,10 @@ def forward_kinematics(
     data = panda.model.createData()
     pos = np.empty((len(qq), 3))
     rot = np.empty((len(qq), 3, 3))
-    for i, qi in enumerate(qq):
-        pin.framesForwardKinematics(panda.model, data, qi)
-        m = data.oMf[fid]
+    model = panda.model
+    for i, qi in enumerate(qq):  # the joints' placements, then this frame's only (not every frame's)
+        pin.forwardKinematics(model, data, qi)
+        m = pin.updateFramePlacement(model, data, fid)
         pos[i], rot[i] = m.translation, m.rotation
     return (pos[0], rot[0]) if single else (pos, rot)
 
