@@ -195,7 +195,9 @@ def main() -> None:
         for run in args.runs:
             for mid, card in load_manifest(run, check_signature=False)["models"].items():
                 if card["task"] == "wpp" and mid in wanted:
-                    preds[f"{mid} seed {card['training']['seed']}"] = run_onnx(run / card["file"], card, ds, idx)
+                    arch = card["training"].get("architecture", "paper")
+                    label = mid if arch == "paper" else f"{mid} ({arch})"
+                    preds[f"{label} seed {card['training']['seed']}"] = run_onnx(run / card["file"], card, ds, idx)
         base = baselines(train, split.train, ds, idx, cfg)
         preds["target-pixel lookup"] = base["target-pixel lookup"]
         preds["per-cell mean"] = base["per-cell mean"]
@@ -225,7 +227,18 @@ def main() -> None:
         md += [f"| {k} | {_stat(v)} | {np.median(v):.1f} |" for k, v in floors.items()]
         md.append("")
         results["sets"][sname] = sres
-    red = redemonstrated(held, np.arange(len(held.ids)), args.floor_scenes)
+    red = redemonstrated(held, np.arange(len(held.ids)), args.floor_scenes) if args.floor_scenes > 0 else None
+    if red is None:
+        md.append("(re-demonstrated scenes skipped: --floor-scenes 0)")
+    else:
+        _redemo_md(red, md, results)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "wpp-headroom.json").write_text(json.dumps(results, indent=1))
+    (args.out / "wpp-headroom.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+def _redemo_md(red: dict, md: list, results: dict) -> None:
     results["redemonstrated"] = {"pair_mm": bootstrap_ci(red["pair_mm"]), "own_target_mm": bootstrap_ci(red["own_target_mm"]),
                                  "n_pairs": int(len(red["pair_mm"]))}
     md += ["## Re-demonstrated scenes (simulator, held-out phantoms)", "",
@@ -234,10 +247,6 @@ def main() -> None:
            f"a predictor of the scene's mean end is off by about this / sqrt(2) = {red['pair_mm'].mean() / np.sqrt(2):.1f} mm",
            f"- each demo's end against its own target pressed 3 mm: {_stat(red['own_target_mm'])} mm "
            f"(p50 {np.median(red['own_target_mm']):.1f}): the floor once the target is given", ""]
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "wpp-headroom.json").write_text(json.dumps(results, indent=1))
-    (args.out / "wpp-headroom.md").write_text("\n".join(md) + "\n")
-    print("\n".join(md))
 
 
 if __name__ == "__main__":

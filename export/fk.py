@@ -56,12 +56,14 @@ class ContactFK(nn.Module):
         shape = q.shape[:-1]
         qf = q.reshape(-1, q.shape[-1])
         c, s = torch.cos(qf), torch.sin(qf)  # [M, 7]
-        t = self.joints[0].expand(len(qf), 4, 4)
+        t = self.joints[0][None]  # [1, 4, 4]: broadcast to [M, 4, 4] by the first joint (no batch-sized expand, so
+        # torch.export keeps the batch axis symbolic)
         for j in range(qf.shape[1]):
             tj = t @ self.joints[j] if j else t
             # right-multiply by Rz(q_j): columns x, y of the rotation mix, z and translation stay
             x, y = tj[:, :, 0], tj[:, :, 1]
             cj, sj = c[:, j : j + 1], s[:, j : j + 1]
-            t = torch.stack([cj * x + sj * y, -sj * x + cj * y, tj[:, :, 2], tj[:, :, 3]], dim=2)
+            cx = cj * x + sj * y  # [M, 4]
+            t = torch.stack([cx, -sj * x + cj * y, tj[:, :, 2].expand_as(cx), tj[:, :, 3].expand_as(cx)], dim=2)
         t = t @ self.tip
         return t[:, :3, 3].reshape(*shape, 3), t[:, :3, 2].reshape(*shape, 3)

@@ -131,10 +131,10 @@ def test_endpoint_graph_exports_with_parity_and_rebuilds_from_its_checkpoint(tmp
 
     graph = _endpoint_graph(2, steps=1)
     rng = np.random.default_rng(6)
-    inputs = {"image": rng.random((2, 3, 256, 256)).astype(np.float32), "target": rng.normal(size=(2, 27)).astype(np.float32),
-              "start": (HOME[None] + rng.normal(0.0, 0.05, (2, 7))).astype(np.float32)}
-    export_graph(graph, inputs, tmp_path / "m.onnx")
-    worst, per, scale = parity(graph, tmp_path / "m.onnx", inputs)
+    inputs = {"image": rng.random((3, 3, 256, 256)).astype(np.float32), "target": rng.normal(size=(3, 27)).astype(np.float32),
+              "start": (HOME[None] + rng.normal(0.0, 0.05, (3, 7))).astype(np.float32)}
+    export_graph(graph, {k: v[:2] for k, v in inputs.items()}, tmp_path / "m.onnx")
+    worst, per, scale = parity(graph, tmp_path / "m.onnx", inputs)  # another batch size: the batch axis stays dynamic
     assert parity_ok(per, scale), per
     ck = tmp_path / "cnn-wpp.pt"
     torch.save({"model": "cnn", "task": "wpp", "promp": CFG.to_json(), "dmp": DMPConfig().to_json(), "state_dict": graph.state_dict()}, ck)
