@@ -187,6 +187,11 @@ def _head_loss_fn(loss: str, n_samples: int, aux_keypoint: float = 0.0,
     def fn(graph: ZooGraph, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         _, traj = graph.predict(batch.get("z"), batch.get("target"), batch.get("points"), batch.get("start"))
         total = crit(traj, batch["truth"])
+        raw = getattr(graph.head, "last_raw", None)
+        if raw is not None:  # end-point architecture: the weights before the IK steps are judged too, so the
+            # steps stay small corrections (trained without it the raw end drifted 120-200 mm off and onnxruntime's
+            # float32 rounding, amplified through two large Gauss-Newton steps, broke parity)
+            total = total + crit(graph.traj_map(raw), batch["truth"])
         kp = getattr(graph.head, "last_keypoints", None)
         if aux_keypoint > 0 and kp is not None and "keypoint" in batch:
             lab = batch["keypoint"]

@@ -211,8 +211,9 @@ def render_model_card(manifest: dict) -> str:
         lines += ["", "End-point architecture (" + ", ".join(f"`{m}`" for m in endp) + "): the head also predicts where the "
                   f"wedge ends, and {ik.get('steps', 2)} damped Gauss-Newton IK steps inside the graph (export.end_ik; "
                   "departures below) move its ProMP weights so the last posture's contact lies there; the start posture is "
-                  "the head's own. Its validation loss is the same task-space loss as the paper architecture's, so the "
-                  "two compare."]
+                  "the head's own. Its training and validation loss add the same task-space loss on the weights before "
+                  "the IK steps (so the steps stay small corrections), so its validation loss compares seeds of this "
+                  "model, not architectures."]
     lines += ["", "### ProMP weight space", ""]
     fits = {c["task"]: c["promp_fit"] for c in models.values() if "promp_fit" in c}
     for task, f in sorted(fits.items()):

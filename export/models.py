@@ -68,7 +68,8 @@ DEPARTURES = {
     "linear output of the Dense 64 layer predicts the wedge's end point (start contact + 50 mm x output, its bias started at the "
     "training split's mean motion), and 2 damped Gauss-Newton IK steps inside the graph (central-difference Jacobian, "
     "lambda 1e-4 m^2) move the predicted weights along a smoothstep ramp of the basis so the last posture's contact lies on "
-    "that point (export.end_ik.EndIK); the start posture is unchanged.",
+    "that point (export.end_ik.EndIK); the start posture is unchanged. Its training loss is the task-space loss of the final "
+    "trajectory plus the same loss of the trajectory before the IK steps.",
     "ddmp": "The CNN trunk -> 182 DMP parameters (7 goals, 7 x 25 forcing weights), scaled by the "
     "training-split mean and std of the DMP fits of the demos, trained through the linear DMP rollout "
     "(trajectory RMSE, Ridge et al. 2020) instead of the reference's parameter loss; the rollout "
@@ -209,6 +210,7 @@ class CNNHead(_Head):
         self.out = nn.Linear(64, n_out)
         self.end_ik = end_ik
         self.last_goal: torch.Tensor | None = None  # (B, 3) end point of the last forward (endpoint architecture)
+        self.last_raw: torch.Tensor | None = None  # (B, 7 N) its weights before the IK steps
         if end_ik is not None:
             self.end_out = nn.Linear(64, 3)
             self.end_out.weight.data.mul_(0.1)
@@ -246,6 +248,7 @@ class CNNHead(_Head):
             y = y + start.unsqueeze(2).repeat(1, 1, self.n_basis).reshape(start.shape[0], -1)
         if self.end_ik is not None:
             self.last_goal = p0 + END_SCALE * self.end_out(h)
+            self.last_raw = y  # the weights before the IK steps (the training loss keeps them good too)
             y = self.end_ik(y, self.last_goal)
         return y
 

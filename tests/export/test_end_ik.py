@@ -152,3 +152,20 @@ def test_endpoint_needs_a_start_relative_wpp_cnn_head():
         build_head("cnn", "wpp", CFG.n_weights, np.zeros(CFG.n_weights), target_dim=27, end_ik=ik)
     with pytest.raises(ValueError, match="end-point architecture"):
         build_head("ddmp", "wpp", 182, np.zeros(182), np.ones(182), end_ik=ik)
+
+
+def test_endpoint_loss_also_judges_the_weights_before_the_ik_steps():
+    from deepmp_edge.export.fit import _head_loss_fn
+
+    graph = _endpoint_graph(3)
+    rng = np.random.default_rng(7)
+    batch = {"z": torch.rand(4, 3, 32, 32), "target": torch.as_tensor(rng.normal(size=(4, 27)), dtype=torch.float32),
+             "start": torch.as_tensor(HOME[None] + rng.normal(0.0, 0.05, (4, 7)), dtype=torch.float32)}
+    batch["truth"] = graph.traj_map(torch.as_tensor(_weights(rng, 4), dtype=torch.float32))
+    crit = TaskSpaceLoss(CFG.n_samples)
+    with torch.no_grad():
+        total = float(_head_loss_fn("task", CFG.n_samples)(graph, batch))
+        _, traj = graph.predict(batch["z"], batch["target"], None, batch["start"])
+        expected = float(crit(traj, batch["truth"]) + crit(graph.traj_map(graph.head.last_raw), batch["truth"]))
+    assert total == pytest.approx(expected, rel=1e-5)
+    assert float(crit(graph.traj_map(graph.head.last_raw), batch["truth"])) > 0.1 * total  # the raw term is not negligible
