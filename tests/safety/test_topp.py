@@ -207,3 +207,30 @@ def test_the_runtime_never_imports_toppra():
             "print(p.duration > 0, 'toppra' in sys.modules, 'scipy.interpolate' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "True False False"
+
+
+def test_the_forward_pass_lowers_x_where_rounding_made_a_stage_infeasible():
+    """Given controllable sets slightly too large (1e-6 relative, more than rounding makes them),
+    the fast forward pass leaves a lower bound on sddot broken somewhere; the checked pass then
+    lowers x_i as toppra does (0.1 % per try) and ends with every row satisfied. Far too large
+    sets (1e-5: braking at gridpoint 10 needs more than toppra's 10 tries) are a typed refusal."""
+    from deepmp_edge.safety import topp
+
+    w, cfg, near, _ = CASES[3]
+    on, _, _, vmax, amax = _problem(w, cfg, near, 0.5, 0.5, 0.8)
+    res = parameterize(GRID, on[1], on[2], vmax, amax)
+    deltas = np.diff(GRID)
+    a, b, c = topp._stage_rows(on[1], on[2], deltas, amax)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cu, du = np.where(a > 0, c / a, np.inf), np.where(a > 0, b / a, 0.0)
+    k = res.controllable * (1 + 1e-6)
+    x, u = topp._forward(k, deltas, cu, du)
+    lo = np.maximum(np.where(np.isfinite(cu), -cu - du * x[:-1, None], -np.inf).max(axis=1), -x[:-1] / (2 * deltas))
+    hi = np.minimum((cu - du * x[:-1, None]).min(axis=1), (k[1:] - x[:-1]) / (2 * deltas))
+    assert np.all(u >= lo - 1e-9 * np.maximum(1.0, np.abs(lo))) and np.all(u <= hi + 1e-12)
+    fast, _ = topp._forward_loop(k, 2 * deltas, topp._pick(np.concatenate([-du, -1 / (2 * deltas)[:, None]], axis=1),
+                                                          np.concatenate([cu, (k[1:] / (2 * deltas))[:, None]], axis=1),
+                                                          k[:-1]), None)
+    assert not np.array_equal(fast, x)  # the retries did change the law
+    with pytest.raises(PathNotTraversable):
+        topp._forward(res.controllable * (1 + 1e-5), deltas, cu, du)
