@@ -26,9 +26,15 @@ frames themselves, pure numpy (every frame first subsampled by ``config.stride``
 
    :func:`frame_ood_scores`: each statistic divided by its median over the fitting frames; the
    score is the largest of the three (about 1 for a typical training frame).
-4. :func:`calibrate`: the threshold is the ``quantile`` of the scores of validation frames (never
-   the fitting frames), so the in-domain false-refusal rate is about ``1 - quantile``; the
-   benchmark measures it again on independent frames.
+4. :func:`calibrate`: the threshold is the conformal ``quantile`` of the scores of validation
+   frames (never the fitting frames): the :func:`conformal_rank`-th smallest, so a new in-domain
+   frame is refused with probability at most ``1 - quantile`` on average over the validation
+   draw; the benchmark measures it again on independent frames.
+
+The committed gate (issue 10): descriptor 2, fitted on 947 frames, threshold 4.11 = the largest
+of 716 validation scores (conformal quantile 0.998: expected false-refusal rate 0.14 %, 95 % of
+validation draws give at most 0.51 %). On 800 fresh training-domain frames (seeds 81002, 81003)
+it refuses none (0 % [0, 0.48]); the format-1 gate (threshold 5.14) refused 2 of them.
 
 :class:`FrameOODModel` converts to and from named arrays (:meth:`FrameOODModel.to_arrays`,
 :meth:`FrameOODModel.from_arrays`) for the statistics file the zoo ships; reading and checking that
@@ -45,10 +51,12 @@ from deepmp_edge.core.validate import as_array
 
 __all__ = ["FrameOODConfig", "FrameOODModel", "PARTS", "HEIGHT_LEVELS", "N_DESCRIPTOR", "DESCRIPTOR_SD_FLOOR",
            "block_mean", "table_heights", "frame_descriptor", "frame_features", "fit_frame_ood", "frame_ood_parts",
-           "frame_ood_scores", "calibrate", "FORMAT"]
+           "frame_ood_scores", "calibrate", "conformal_rank", "largest_object", "FORMAT"]
 
-#: Version of the statistics layout (:meth:`FrameOODModel.to_arrays`).
-FORMAT = 1
+#: Version of the statistics layout (:meth:`FrameOODModel.to_arrays`): 2 adds ``descriptor``
+#: (the descriptor's version); a format-1 file is read with descriptor 1.
+FORMAT = 2
+FORMATS = (1, 2)
 #: The three statistics of :func:`frame_ood_parts`, in column order.
 PARTS = ("grid mahalanobis", "grid residual", "descriptor")
 
@@ -64,7 +72,11 @@ class FrameOODConfig:
     components : int, principal directions of the grid kept
     shrinkage : float in [0, 1), weight of the identity in the descriptor's correlation matrix
     stride : int, the frame is subsampled by this before anything else (2: 240 x 320)
-    quantile : float, validation quantile that sets the threshold (0.995: about 0.5 % false refusals)
+    quantile : float, conformal validation quantile that sets the threshold (0.998: at most 0.2 %
+        false refusals on average; needs at least 499 validation frames)
+    descriptor : int, the descriptor's version: 2 (default) summarises the largest object on the
+        table (:func:`largest_object`); 1, of format-1 statistics files, every pixel higher than
+        :data:`OBJECT_HEIGHT` (distractor boxes included)
     """
 
     rows: int = 24
@@ -73,7 +85,8 @@ class FrameOODConfig:
     components: int = 24
     shrinkage: float = 0.1
     stride: int = 2
-    quantile: float = 0.995
+    quantile: float = 0.998
+    descriptor: int = 2
 
     def __post_init__(self) -> None:
         if self.rows < 2 or self.cols < 2:
@@ -88,6 +101,8 @@ class FrameOODConfig:
             raise ValueError(f"stride: expected >= 1, got {self.stride}")
         if not 0.5 <= self.quantile < 1.0:
             raise ValueError(f"quantile: expected in [0.5, 1), got {self.quantile}")
+        if self.descriptor not in (1, 2):
+            raise ValueError(f"descriptor: expected 1 or 2, got {self.descriptor}")
 
     @property
     def n_grid(self) -> int:
@@ -139,6 +154,7 @@ class FrameOODModel:
             "scalars": np.array([c.depth_scale, c.shrinkage, c.quantile], np.float64),
             "threshold": np.array(np.nan if self.threshold is None else self.threshold, np.float64),
             "counts": np.array([self.n_fit, self.n_val], np.int64),
+            "descriptor": np.array(c.descriptor, np.int64),
         })
         return out
 
@@ -149,13 +165,17 @@ class FrameOODModel:
         missing = [k for k in need if k not in arrays]
         if missing:
             raise ValueError(f"frame OOD statistics: missing {', '.join(missing)}")
-        if int(np.asarray(arrays["format"])) != FORMAT:
-            raise ValueError(f"frame OOD statistics: format {int(np.asarray(arrays['format']))}, expected {FORMAT}")
+        fmt = int(np.asarray(arrays["format"]))
+        if fmt not in FORMATS:
+            raise ValueError(f"frame OOD statistics: format {fmt}, expected one of {FORMATS}")
+        if fmt >= 2 and "descriptor" not in arrays:
+            raise ValueError("frame OOD statistics: missing descriptor")
+        version = int(np.asarray(arrays["descriptor"])) if fmt >= 2 else 1
         rows, cols, stride = (int(v) for v in as_array("grid", arrays["grid"], shape=(3,)))
         depth_scale, shrinkage, quantile = (float(v) for v in as_array("scalars", arrays["scalars"], shape=(3,)))
         basis = as_array("basis", arrays["basis"], ndim=2)
         cfg = FrameOODConfig(rows=rows, cols=cols, depth_scale=depth_scale, components=int(basis.shape[0]),
-                             shrinkage=shrinkage, stride=stride, quantile=quantile)
+                             shrinkage=shrinkage, stride=stride, quantile=quantile, descriptor=version)
         g, n = cfg.n_grid, N_DESCRIPTOR
         vals = {
             "mean": as_array("mean", arrays["mean"], shape=(g,)),
@@ -204,6 +224,13 @@ def block_mean(values: np.ndarray, valid: np.ndarray, rows: int, cols: int) -> t
 HEIGHT_LEVELS = (0.004, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07)
 #: Pixels at least this high (metres) are the "object" whose colour the descriptor summarises.
 OBJECT_HEIGHT = 0.02
+#: The descriptor's object is the largest connected region higher than this (metres): the phantom,
+#: not the distractor boxes (up to 4 cm high in training) or the gripper elsewhere in the frame.
+COMPONENT_HEIGHT = 0.008
+#: Floor of the descriptor's area shares (version 2): 3e-4 is 23 pixels of the 240 x 320 frame, so
+#: a few flying pixels or the nipple's tip above a level do not count (version 1 floored at 1e-5:
+#: 1-2 pixels of a 64 mm dome above 70 mm made a validation frame score 9.7, issue 10).
+AREA_FLOOR = 3e-4
 N_DESCRIPTOR = len(HEIGHT_LEVELS) + 14
 
 
@@ -253,17 +280,27 @@ def table_heights(depth: np.ndarray, stride: int = 4, iterations: int = 5) -> np
     return out
 
 
-def frame_descriptor(rgb: np.ndarray, depth: np.ndarray, stride: int = 2) -> np.ndarray:
+def frame_descriptor(rgb: np.ndarray, depth: np.ndarray, stride: int = 2, version: int = 2) -> np.ndarray:
     """Where-ever-it-is summary of the object on the table (invariant to its position and yaw).
 
-    - area profile: log10 of the share of valid pixels higher than each of :data:`HEIGHT_LEVELS`
-      above the table (a dome's cross sections shrink smoothly; a box is flat-topped; a bare
-      table has none), floored at 1e-5 (``len(HEIGHT_LEVELS)`` values);
-    - the object (pixels at least :data:`OBJECT_HEIGHT` high): mean and sd of R, G, B, and the
-      5 % and 50 % quantiles of its luminance (the areola and nipple are its darkest part), 8 values;
+    ``version`` 2 (the default): the *object* is the largest connected region higher than
+    :data:`COMPONENT_HEIGHT` (:func:`largest_object`: the phantom, not a distractor box or the
+    gripper elsewhere in the frame); version 1 (format-1 statistics files): every pixel.
+
+    - area profile: log10 of the share of valid pixels of the object higher than each of
+      :data:`HEIGHT_LEVELS` above the table (a dome's cross sections shrink smoothly; a box is
+      flat-topped; a bare table has none), floored at :data:`AREA_FLOOR` (version 1: 1e-5)
+      (``len(HEIGHT_LEVELS)`` values);
+    - the object's pixels at least :data:`OBJECT_HEIGHT` high: mean and sd of R, G, B, and the
+      5 % and 50 % quantiles of their luminance (the areola and nipple are the darkest part), 8 values;
     - the table (pixels within 3 mm of it): mean R, G, B, 3 values; the share of invalid depth,
       the share of the image that is dark (luminance < 0.12: gripper tips, shadows), and the 99th
-      percentile of the height (m), 3 values.
+      percentile of the object's height (version 1: of every pixel's; m), 3 values.
+
+    Why version 2 (issue 10): the in-domain frames the version-1 gate refused were refused by
+    the descriptor, because a distractor box 2-4 cm high (training draws up to two) joined the
+    object's colour statistics (A_008 of data/rtp-rgbd: a purple box, object green sd 4 sd off,
+    score 5.21 > 5.14).
 
     Parameters
     ----------
@@ -275,10 +312,55 @@ def frame_descriptor(rgb: np.ndarray, depth: np.ndarray, stride: int = 2) -> np.
     descriptor : array, shape (:data:`N_DESCRIPTOR`,), float64
     """
     col, d = _subsample(rgb, depth, stride)
-    return _descriptor(col, table_heights(d, stride=2))
+    return (_descriptor if version == 2 else _descriptor_v1)(col, table_heights(d, stride=2))
+
+
+def largest_object(ht: np.ndarray, level: float = COMPONENT_HEIGHT) -> np.ndarray:
+    """Mask (H, W) of the largest connected region standing more than ``level`` above the table.
+
+    The height map is median-filtered (3 x 3) first, so a flying pixel neither joins two objects
+    nor stands alone; the mask keeps only pixels with a valid height. All False when nothing
+    stands on the table.
+
+    Parameters
+    ----------
+    ht : array, shape (H, W), metres above the table, NaN where invalid (:func:`table_heights`)
+    """
+    import cv2
+
+    ok = np.isfinite(ht)
+    filled = cv2.medianBlur(np.where(ok, ht, 0.0).astype(np.float32), 3)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((filled > level).astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros(ht.shape, bool)
+    return (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))) & ok
 
 
 def _descriptor(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
+    ok = np.isfinite(ht)
+    n_ok = max(int(ok.sum()), 1)
+    hv = np.where(ok, ht, -1.0)
+    big = largest_object(ht)  # the phantom (distractor boxes and the gripper are other regions)
+    hb = np.where(big, hv, -1.0)
+    profile = [np.log10(max(np.sum(hb > t) / n_ok, AREA_FLOOR)) for t in HEIGHT_LEVELS]
+    lum = col @ np.array([0.299, 0.587, 0.114])
+    obj = big & (hv >= OBJECT_HEIGHT)
+    if obj.sum() >= 20:
+        oc = col[obj]
+        ol = lum[obj]
+        colour = [*oc.mean(axis=0), *oc.std(axis=0), float(np.quantile(ol, 0.05)), float(np.quantile(ol, 0.5))]
+    else:  # no object: the colour of "nothing", far from any phantom's
+        colour = [0.0] * 8
+    tab = ok & (np.abs(hv) < 0.003)
+    table = list(col[tab].mean(axis=0)) if tab.sum() >= 20 else [0.0, 0.0, 0.0]
+    top = float(np.quantile(ht[big], 0.99)) if big.sum() >= 20 else 0.0
+    extra = [1.0 - ok.mean(), float(np.mean(lum < 0.12)), top]
+    return np.array([*profile, *colour, *table, *extra], dtype=float)
+
+
+def _descriptor_v1(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
+    """The format-1 descriptor: the "object" is every pixel higher than :data:`OBJECT_HEIGHT`
+    (distractor boxes up to 4 cm high and the gripper join the phantom's colour and area)."""
     ok = np.isfinite(ht)
     n_ok = max(int(ok.sum()), 1)
     hv = np.where(ok, ht, -1.0)
@@ -289,7 +371,7 @@ def _descriptor(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
         oc = col[obj]
         ol = lum[obj]
         colour = [*oc.mean(axis=0), *oc.std(axis=0), float(np.quantile(ol, 0.05)), float(np.quantile(ol, 0.5))]
-    else:  # no object: the colour of "nothing", far from any phantom's
+    else:
         colour = [0.0] * 8
     tab = ok & (np.abs(hv) < 0.003)
     table = list(col[tab].mean(axis=0)) if tab.sum() >= 20 else [0.0, 0.0, 0.0]
@@ -338,7 +420,8 @@ def frame_features(rgb: np.ndarray, depth: np.ndarray, config: FrameOODConfig = 
     ok = np.isfinite(ht)
     hm, counts = block_mean(np.where(ok, ht, 0.0)[..., None], ok, r, c)
     height = config.depth_scale * np.where(counts > 0, hm[..., 0], 0.0)
-    return np.concatenate([colour.ravel(), height.ravel(), _descriptor(col, ht)])
+    desc = (_descriptor if config.descriptor == 2 else _descriptor_v1)(col, ht)
+    return np.concatenate([colour.ravel(), height.ravel(), desc])
 
 
 def _check_features(features: np.ndarray, n_features: int) -> np.ndarray:
@@ -414,13 +497,29 @@ def fit_frame_ood(features: np.ndarray, config: FrameOODConfig = FrameOODConfig(
     return replace(model, refs=refs)
 
 
+def conformal_rank(n: int, quantile: float) -> int:
+    """The rank k (1-based, ascending) of the validation score used as threshold:
+    k = ceil((n + 1) quantile). For a new frame exchangeable with the n validation frames,
+    P(score > k-th smallest) <= (n + 1 - k) / (n + 1) <= 1 - quantile (split conformal).
+
+    Raises ValueError when k > n (too few frames for this quantile: n >= quantile / (1 - quantile)).
+    """
+    k = int(np.ceil((n + 1) * float(quantile) - 1e-9))
+    if k > n:
+        raise ValueError(f"val_features: {n} frames are too few for the quantile {quantile} "
+                         f"(need at least {int(np.ceil(quantile / (1 - quantile) - 1e-9))})")
+    return max(k, 1)
+
+
 def calibrate(model: FrameOODModel, val_features: np.ndarray, quantile: float | None = None) -> FrameOODModel:
-    """Set the threshold to the ``quantile`` (default the config's) of validation-frame scores.
+    """Set the threshold to the conformal ``quantile`` (default the config's) of validation-frame
+    scores: the :func:`conformal_rank`-th smallest, so a new in-domain frame is refused with
+    probability at most ``1 - quantile`` (its expectation over the validation draw).
 
     Parameters
     ----------
     val_features : array, shape (m, D), m >= 20 frames of the training domain NOT used by
-        :func:`fit_frame_ood`
+        :func:`fit_frame_ood`, and at least ``quantile / (1 - quantile)``
     """
     q = model.config.quantile if quantile is None else float(quantile)
     if not 0.5 <= q < 1.0:
@@ -428,5 +527,6 @@ def calibrate(model: FrameOODModel, val_features: np.ndarray, quantile: float | 
     s = frame_ood_scores(model, val_features)
     if len(s) < 20:
         raise ValueError(f"val_features: expected at least 20 frames, got {len(s)}")
-    return replace(model, config=replace(model.config, quantile=q), threshold=float(np.quantile(s, q, method="higher")),
+    k = conformal_rank(len(s), q)
+    return replace(model, config=replace(model.config, quantile=q), threshold=float(np.sort(s)[k - 1]),
                    n_val=int(len(s)))
