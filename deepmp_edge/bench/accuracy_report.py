@@ -157,15 +157,33 @@ def _ood_markdown(ev: dict) -> list[str]:
     sh = ev.get("shift") or {}
     if sh.get("models"):
         g = sh.get("frame_gate") or {}
-        gl = (f" The frame gate refuses {_pct(g.get('refused'))} of its frames." if g.get("refused") else
+        gl = (f" The frame gate alone refuses {_pct(g.get('refused'))} of the frames." if g.get("refused") else
               f" Frame gate: {g.get('note', 'not run')}.")
-        out += [f"Held-out domain (`{sh['dataset']}`, {sh['n']} scenes, parameters outside the training ranges).{gl} "
-                "'refused' = either gate (autoencoder score or frame gate) refuses, as the planner does:", ""]
-        srows = [[m, _ci(v["ed_mm"]), _ci(v["ed_accepted_mm"]), v.get("refused_ae"), v.get("refused_frame_gate"), v["refused"],
-                  v["in_domain_ed_mm"], v["ratio"], v.get("ratio_accepted"),
-                  "yes" if v["within_2x_or_refused"] else "NO"] for m, v in sh["models"].items()]
-        out += [markdown_table(["Model", "AveED all mm", "AveED passed by the gates", "refused (AE)", "refused (frame gate)",
-                                "refused (either)", "in-domain AveED", "ratio all", "ratio passed", "within 2x or refused"], srows), ""]
+        ch = sh.get("chain") or {}
+        sets = sh.get("sets") or []
+        out += [f"Held-out domain ({len(sets) or 1} fresh shift set(s), {sh['n']} scenes, parameters outside the training ranges; "
+                f"each set carries one systematic camera calibration error).{gl} 'refused' = the planner's full refusal chain "
+                "as the product runs it (`Planner.perceive`: camera calibration against the table, phantom shape, image/depth "
+                "consistency, nipple, frame gate; then the model's autoencoder gate). The chain refuses "
+                f"{_pct(ch.get('refused'))} of the frames: " + ", ".join(f"{k} {_pct(v)}" for k, v in (ch.get('by_stage') or {}).items())
+                + ".", ""]
+        srows = [[m, _ci(v["ed_mm"]), _ci(v["ed_accepted_mm"]), _pct(v.get("refused_ci")) if v.get("refused_ci") else v["refused"],
+                  v["in_domain_ed_mm"], None if v["in_domain_ed_mm"] is None else 2 * v["in_domain_ed_mm"], v.get("ratio_accepted"),
+                  v.get("accepted_beyond_2x"), "yes" if v["within_2x_or_refused"] else "NO",
+                  "yes" if v.get("within_2x_upper_ci") else "NO"] for m, v in sh["models"].items()]
+        out += [markdown_table(["Model", "AveED all mm", "AveED accepted [95% CI]", "refused (chain + AE) [95% CI]",
+                                "in-domain AveED", "2x in-domain", "ratio accepted", "accepted beyond 2x",
+                                "within 2x or refused (mean)", "(upper CI)"], srows), ""]
+        if sets:
+            mids = list(sh["models"])
+            rows = [[e.get("seed"), e.get("calib_rot_deg"), e.get("calib_trans_mm"), e.get("tilt_deg_median"),
+                     e.get("offset_mm_median"), _pct(e.get("chain_accepted")),
+                     *(e["models"].get(m, {}).get("ed_accepted_mm") for m in mids)] for e in sets]
+            out += ["Per shift set: its systematic calibration error (rotation, translation), the camera tilt and vertical "
+                    "offset the planner measures against the table (median), the chain's acceptance, and each model's "
+                    "AveED over the samples it accepts (mm):", ""]
+            out += [markdown_table(["seed", "calib deg", "calib mm", "tilt deg", "offset mm", "chain accepted",
+                                    *(f"{m} accepted AveED" for m in mids)], rows), ""]
         if sh.get("baselines"):
             out += ["The classical pipeline on the same held-out scenes (no gate; the shift domain's camera carries a systematic "
                     "calibration error of 1.5-3 deg and 5-10 mm):", ""]

@@ -6,11 +6,13 @@ held-out-domain set (:func:`shift_domain`). ``opts`` is the run's
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
 from deepmp_edge.bench import stats
+from deepmp_edge.bench.refusals import STAGES, chain_summary, frame_verdict
 from deepmp_edge.bench.eval_set import QUICK_SEED, EvalSet, Log, build_eval_set
 from deepmp_edge.bench.methods import method_metrics, run_classical, run_classical_exact, run_model
 from deepmp_edge.core.preprocess import (
@@ -181,62 +183,157 @@ def ood_gate(zoo_dir: Path, manifest: dict, mids: list[str], task: str, ev: Eval
     return res
 
 
+def shift_folders(opts, data_root: Path) -> list[Path]:
+    """The held-out-domain folders: ``opts.shift_root`` (several joined with ``os.pathsep``: each
+    shift dataset carries one systematic camera calibration error, so several sets sample it), or
+    ``data_root/shift``."""
+    root = getattr(opts, "shift_root", None)
+    if not root:
+        return [Path(data_root) / "shift"]
+    return [Path(p) for p in str(root).split(os.pathsep) if p]
+
+
+def _chain(planner, ev: EvalSet) -> list:
+    """:func:`deepmp_edge.bench.refusals.frame_verdict` of each sample's frame (one per distinct frame)."""
+    cache: dict = {}
+    out = []
+    for r, d in zip(ev.rgb, ev.depth):
+        if r is None or d is None:
+            out.append(None)
+            continue
+        key = (id(r), id(d))
+        if key not in cache:
+            cache[key] = frame_verdict(planner, r, d, ev.task)
+        out.append(cache[key])
+    return out
+
+
+def _calibration_of(meta: dict | None) -> tuple[float, float]:
+    p = (meta or {}).get("domain_params") or {}
+    return float(p.get("calib_rot_deg", np.nan)), float(p.get("calib_trans", np.nan))
+
+
 def shift_domain(zoo_dir: Path, data_root: Path, manifest: dict, mids: list[str], task: str, cfg: ProMPConfig,
                  in_domain: dict, opts, log: Log) -> dict:
-    """Every model on a fresh held-out-domain set (``dataset generate --domain shift``): its end
-    error (all samples, and those its OOD gate lets through), the gate's refusal rate, and the
-    ratio to its in-domain error (the target: within 2x, or refused)."""
+    """Every model on fresh held-out-domain sets (``dataset generate --domain shift``) behind the
+    planner's full refusal chain, as the product runs it (``Planner.perceive``: the camera's
+    calibration against the table, the phantom's shape, image/depth consistency, the nipple, the
+    frame gate; then the model's own autoencoder gate, ``Planner.predict``).
+
+    Per model: the share refused (Wilson 95 %), by stage; the end error of all samples and of the
+    accepted ones (bootstrap 95 %) against twice its in-domain error (the issue-11 target: within
+    2x, or refused); how many accepted samples are beyond 2x. Per set: its systematic calibration
+    error and the measured camera tilt, so a miss can be traced to a shift parameter.
+    """
     n = opts.shift_samples.get(task, 0)
     if n <= 0 or not mids:
         return {}
+    from deepmp_edge.planning.planner import Planner
+
     name = TASK_DATASET[task]
-    path = (Path(opts.shift_root) if getattr(opts, "shift_root", None) else Path(data_root) / "shift") / name
-    if not path.is_dir():
-        log(f"generating the held-out (shift) {name} set into {path} ({n} samples) ...")
-        generate(name, path, seed=QUICK_SEED + 1, samples=n, domain="shift")
-    ds = load_dataset(path, cfg, load_depth=False)
-    everything = Split("all", 0, np.zeros(0, int), np.zeros(0, int), np.arange(len(ds)))
-    ev = build_eval_set(ds, task, everything, cfg)
-    res: dict = {"dataset": str(path), "n": len(ev), "domain": ds.info.get("domain"), "models": {}}
+    folders = shift_folders(opts, data_root)
+    model_name = mids[0].rsplit("-", 1)[0]
+    planner = Planner(model_name, zoo_dir=zoo_dir, threads=opts.threads)
     gate, why = frame_gate_of(zoo_dir)
-    frame_ok = np.ones(len(ev), bool)
+    rows: dict[str, list] = {m: [] for m in mids}  # per model: (ed, ae_ok)
+    verdicts: list = []
+    sets = []
+    base_rows: dict[str, list] = {}
+    base_failed: dict[str, int] = {}
+    samples: list[dict] = []
+    for k, folder in enumerate(folders):
+        path = folder / name
+        if not path.is_dir():
+            log(f"generating the held-out (shift) {name} set into {path} ({n} samples) ...")
+            generate(name, path, seed=QUICK_SEED + 1 + k, samples=n, domain="shift")
+        ds = load_dataset(path, cfg, load_depth=False)
+        everything = Split("all", 0, np.zeros(0, int), np.zeros(0, int), np.arange(len(ds)))
+        ev = build_eval_set(ds, task, everything, cfg)
+        vs = _chain(planner, ev)
+        verdicts += vs
+        samples += [{"set": k, "id": i, "stage": None if v is None else v.stage,
+                     "tilt_deg": None if v is None else round(float(np.degrees(v.tilt)), 3),
+                     "offset_mm": None if v is None else round(1000 * v.offset, 2),
+                     "gate_score": None if v is None else round(v.gate_score, 3),
+                     "params": (mt or {}).get("domain_params"), "ed_mm": {}, "ae_ok": {}}
+                    for i, v, mt in zip(ev.ids, vs, ev.meta)]
+        rot, trans = _calibration_of(ev.meta[0] if ev.meta else None)
+        tilts = [v.tilt for v in vs if v is not None]
+        acc = [v is not None and v.accepted for v in vs]
+        entry = {"dataset": str(path), "n": len(ev), "seed": ds.info.get("seed"), "domain": ds.info.get("domain"),
+                 "calib_rot_deg": rot, "calib_trans_mm": 1000 * trans,
+                 "tilt_deg_median": float(np.degrees(np.nanmedian(tilts))) if tilts else None,
+                 "offset_mm_median": float(1000 * np.nanmedian([v.offset for v in vs if v is not None])) if tilts else None,
+                 "chain_accepted": stats.proportion_ci(int(np.sum(acc)), len(acc)), "models": {}}
+        for mid in mids:
+            zm = load_model(mid, zoo_dir, threads=opts.threads)
+            out = run_model(zm, ev, opts.chunk)
+            m = method_metrics(out, ev)
+            ed = np.array([np.nan if v is None else v for v in m["per_sample"]["ed_mm"]])
+            thr = out.ood_threshold
+            ae_ok = np.ones(len(ev), bool) if thr is None else out.ood <= thr
+            rows[mid] += list(zip(ed, ae_ok))
+            for r, e, a in zip(samples[-len(ev):], ed, ae_ok):
+                r["ed_mm"][mid] = None if not np.isfinite(e) else round(float(e), 2)
+                r["ae_ok"][mid] = bool(a)
+            ok = np.array(acc) & ae_ok
+            entry["models"][mid] = {"ed_mm": float(np.nanmean(ed)),
+                                    "ed_accepted_mm": float(np.nanmean(ed[ok])) if ok.any() else None,
+                                    "accepted": int(ok.sum())}
+        # the classical pipeline under the set's systematic calibration error, and with the exact pose
+        runs = [("classical", run_classical)]
+        if task == "rtp" and any(e is not None for e in ev.true_extrinsics):
+            runs.append(("classical_exact", run_classical_exact))
+        for bname, fn in runs:
+            out = fn(ev)
+            m = method_metrics(out, ev)
+            base_rows.setdefault(bname, []).extend(np.nan if v is None else v for v in (m["per_sample"]["ed_mm"] if m else [None] * len(ev)))
+            base_failed[bname] = base_failed.get(bname, 0) + int((~out.ok).sum())
+        sets.append(entry)
+        log(f"  shift set {path}: {len(ev)} samples, calibration {rot:.2f} deg / {1000 * trans:.1f} mm, "
+            f"chain accepted {int(np.sum(acc))}")
+    chain_ok = np.array([v is not None and v.accepted for v in verdicts])
+    thr = gate.threshold if gate is not None else None
+    res: dict = {"datasets": [e["dataset"] for e in sets], "dataset": ", ".join(e["dataset"] for e in sets),
+                 "n": len(verdicts), "domain": "shift", "sets": sets, "models": {}, "per_sample": samples,
+                 "chain": chain_summary([v for v in verdicts if v is not None], thr)}
     if gate is not None:
-        fs, uniq = gate_scores(gate, ev.rgb, ev.depth)
-        frame_ok = ~(fs > gate.threshold)
-        res["frame_gate"] = {"threshold": gate.threshold, "frames": int(len(uniq)),
-                             "refused": stats.proportion_ci(int(np.sum(uniq > gate.threshold)), len(uniq)),
-                             "samples_refused": float(1.0 - frame_ok.mean())}
+        fs = np.array([np.nan if v is None else v.gate_score for v in verdicts])
+        res["frame_gate"] = {"threshold": thr, "frames": int(np.isfinite(fs).sum()),
+                             "refused": stats.proportion_ci(int(np.sum(fs > thr)), int(np.isfinite(fs).sum())),
+                             "samples_refused": float(np.mean(fs > thr))}
     else:
         res["frame_gate"] = {"note": why}
+    stage = [None if v is None else v.stage for v in verdicts]
     for mid in mids:
-        zm = load_model(mid, zoo_dir, threads=opts.threads)
-        out = run_model(zm, ev, opts.chunk)
-        m = method_metrics(out, ev)
-        ed = np.array([np.nan if v is None else v for v in m["per_sample"]["ed_mm"]])
-        thr = out.ood_threshold
-        ae_ok = np.ones(len(ev), bool) if thr is None else out.ood <= thr
-        passed = ae_ok & frame_ok
+        ed = np.array([r[0] for r in rows[mid]], float)
+        ae_ok = np.array([r[1] for r in rows[mid]], bool)
+        passed = chain_ok & ae_ok
         ind = in_domain.get(mid, {}).get("metrics") or {}
         ind_ed = ind.get("overall", {}).get("ave_ed_mm")
+        acc_ci = stats.bootstrap_ci(ed[passed]) if passed.any() else None
+        by_stage = {st: stats.proportion_ci(sum(x == st for x in stage), len(stage)) for st in STAGES if st in stage}
+        if np.any(chain_ok & ~ae_ok):
+            by_stage["autoencoder"] = stats.proportion_ci(int(np.sum(chain_ok & ~ae_ok)), len(stage))
         res["models"][mid] = {
-            "ed_mm": stats.bootstrap_ci(ed), "ed_accepted_mm": stats.bootstrap_ci(ed[passed]),
-            "refused": float(1.0 - passed.mean()), "refused_ae": float(1.0 - ae_ok.mean()),
-            "refused_frame_gate": float(1.0 - frame_ok.mean()), "in_domain_ed_mm": ind_ed,
+            "ed_mm": stats.bootstrap_ci(ed), "ed_accepted_mm": acc_ci,
+            "refused": float(1.0 - passed.mean()), "refused_ci": stats.proportion_ci(int(np.sum(~passed)), len(passed)),
+            "refused_by_stage": by_stage,
+            "refused_ae": float(1.0 - ae_ok.mean()),
+            "refused_frame_gate": float(np.mean([x == "frame gate" for x in stage])),
+            "in_domain_ed_mm": ind_ed,
             "ratio": None if not ind_ed else float(np.nanmean(ed) / ind_ed),
             "ratio_accepted": None if not ind_ed or not passed.any() else float(np.nanmean(ed[passed]) / ind_ed),
+            "accepted_beyond_2x": None if not ind_ed else int(np.sum(passed & (ed > 2 * ind_ed))),
             "within_2x_or_refused": bool(ind_ed and (np.nanmean(ed[passed]) <= 2 * ind_ed if passed.any() else True)),
+            "within_2x_upper_ci": bool(ind_ed and (acc_ci["hi"] <= 2 * ind_ed if acc_ci and acc_ci.get("hi") is not None
+                                                    else not passed.any())),
         }
-    # the classical pipeline under the shift domain's systematic calibration error, and with the exact pose
-    runs = [("classical", lambda: run_classical(ev))]
-    if task == "rtp" and any(e is not None for e in ev.true_extrinsics):
-        runs.append(("classical_exact", lambda: run_classical_exact(ev)))
     res["baselines"] = {}
-    for name, fn in runs:
-        out = fn()
-        m = method_metrics(out, ev)
-        ed = np.array([np.nan if v is None else v for v in (m["per_sample"]["ed_mm"] if m else [None] * len(ev))])
-        ind_ed = ((in_domain.get(f"baseline:{name}", {}).get("metrics") or {}).get("overall") or {}).get("ave_ed_mm")
-        res["baselines"][f"baseline:{name}"] = {
-            "ed_mm": stats.bootstrap_ci(ed), "failed": int((~out.ok).sum()), "in_domain_ed_mm": ind_ed,
+    for bname, eds in base_rows.items():
+        ed = np.array(eds, float)
+        ind_ed = ((in_domain.get(f"baseline:{bname}", {}).get("metrics") or {}).get("overall") or {}).get("ave_ed_mm")
+        res["baselines"][f"baseline:{bname}"] = {
+            "ed_mm": stats.bootstrap_ci(ed), "failed": int(base_failed[bname]), "in_domain_ed_mm": ind_ed,
             "ratio": None if not ind_ed or not np.isfinite(ed).any() else float(np.nanmean(ed) / ind_ed)}
     return res

@@ -67,7 +67,7 @@ def accuracy(
     floor_samples: int = typer.Option(24, "--floor-samples", min=0, help="Test scenes re-demonstrated for the noise floor (default 24)."),
     shift_rtp: int = typer.Option(48, "--shift-rtp", min=0, help="Held-out-domain RTP scenes (generated when data/shift/rtp-rgbd is absent; default 48)."),
     shift_wpp: int = typer.Option(56, "--shift-wpp", min=0, help="Held-out-domain WPP samples (default 56)."),
-    shift_data: Optional[Path] = typer.Option(None, "--shift-data", help="Folder with the held-out-domain rtp-rgbd/ and wpp/ (default: DATA/shift; generated there when absent)."),
+    shift_data: Optional[Path] = typer.Option(None, "--shift-data", help="Folder with the held-out-domain rtp-rgbd/ and wpp/ (default: DATA/shift; generated there when absent). Several folders joined with ':' are pooled (each shift set carries one systematic camera calibration error)."),
     wpp_splits: str = typer.Option("WPP9,WPP4", "--wpp-splits", help="The paper's WPP experiments to tabulate, comma-separated (default WPP9,WPP4)."),
 ) -> None:
     """Table 1 (RTP-RGBD) and Table 2 (WPP9, WPP4) beside the paper, baselines, safety acceptance.

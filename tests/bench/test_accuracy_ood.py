@@ -42,3 +42,74 @@ def test_non_phantom_frames_are_rgbd_pairs_and_the_look_is_checked():
     assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8 and depth.shape == (480, 640)
     with pytest.raises(ValueError, match="look"):
         non_phantom_frames(1, 3, "studio")
+
+
+@pytest.fixture(scope="module")
+def planner():
+    from deepmp_edge.planning.planner import Planner
+
+    return Planner(threads=1)
+
+
+def _scene_frame(seed: int, calibration=None):
+    from deepmp_edge.core.camera import camera_extrinsics
+    from deepmp_edge.sim.domain import DOMAINS
+    from deepmp_edge.sim.placement import rtp_scene
+    from deepmp_edge.sim.render import render
+
+    rng = np.random.default_rng([seed, 0])
+    sc = rtp_scene(rng, "A", DOMAINS["train"], camera_extrinsics(), calibration)
+    fr = render(sc.phantom, rng, extrinsics=sc.true_extrinsics, clutter=list(sc.distractors), style=sc.style)
+    return fr.rgb, fr.depth
+
+
+def test_the_refusal_chain_names_the_stage_the_planner_refuses_at(planner):
+    """frame_verdict runs Planner.perceive itself: an ordinary frame passes; a bare table is refused by
+    the phantom check before the frame gate (whose score is still recorded); a camera 4 deg off its
+    calibration by the camera check."""
+    from deepmp_edge.bench.refusals import chain_summary, frame_verdict
+
+    rgb, depth = _scene_frame(8140)
+    ok = frame_verdict(planner, rgb, depth)
+    assert ok.accepted and ok.reason == "" and ok.gate_score <= planner.frame_gate().threshold
+    assert np.degrees(ok.tilt) < 1.0
+    table = non_phantom_frames(1, 8141, "train")["table only"][0]
+    v_table = frame_verdict(planner, *table)
+    assert v_table.stage == "phantom" and v_table.gate_score > planner.frame_gate().threshold
+    tilted = _scene_frame(8142, (np.radians([4.0, 0.0, 0.0]), np.zeros(3)))
+    v_cam = frame_verdict(planner, *tilted)
+    assert v_cam.stage == "camera" and "recalibrate" in v_cam.reason and np.degrees(v_cam.tilt) > 3.0
+    s = chain_summary([ok, v_table, v_cam], planner.frame_gate().threshold)
+    assert s["n"] == 3 and s["refused"]["k"] == 2 and s["by_stage"]["camera"]["k"] == 1
+    assert s["gate_any"]["k"] >= 1 and s["consistency_or_gate"]["k"] == 0
+
+
+@pytest.mark.slow
+def test_shift_rows_apply_the_planners_refusal_chain(tmp_path):
+    """bench accuracy's held-out-domain rows: each sample goes through Planner.perceive (and the
+    model's autoencoder gate); a model is within 2x or refused exactly when the mean error of the
+    samples the chain accepts is at most twice its in-domain error (or none is accepted)."""
+    from deepmp_edge.bench.accuracy import AccuracyOptions
+    from deepmp_edge.bench.accuracy_report import _ood_markdown
+    from deepmp_edge.bench.ood import shift_domain
+    from deepmp_edge.bench.tables import zoo_cards
+    from deepmp_edge.core.promp import ProMPConfig
+    from deepmp_edge.io.zoo import ZOO_DIR
+    from deepmp_edge.sim import generate
+
+    generate("rtp-rgbd", tmp_path / "s0" / "rtp-rgbd", seed=84001, samples=3, domain="shift")
+    manifest = zoo_cards(ZOO_DIR, [])
+    mid = "cnn_residual-rtp"
+    opts = AccuracyOptions(shift_root=str(tmp_path / "s0"), shift_samples={"rtp": 3, "wpp": 0}, threads=1)
+    res = shift_domain(ZOO_DIR, tmp_path, manifest, [mid], "rtp", ProMPConfig.from_dict(manifest[mid]["promp"]),
+                       {mid: {"metrics": {"overall": {"ave_ed_mm": 11.0}}}}, opts, lambda s: None)
+    assert res["n"] == 3 and len(res["per_sample"]) == 3 and res["sets"][0]["seed"] == 84001
+    assert res["sets"][0]["calib_rot_deg"] >= 1.5  # the shift domain's systematic calibration error
+    r = res["models"][mid]
+    accepted = [s for s in res["per_sample"] if s["stage"] is None and s["ae_ok"][mid]]
+    assert r["refused_ci"]["k"] == 3 - len(accepted) and r["refused_ci"]["n"] == 3
+    assert sum(v["k"] for v in r["refused_by_stage"].values()) == 3 - len(accepted)
+    eds = [s["ed_mm"][mid] for s in accepted]
+    assert r["within_2x_or_refused"] == (not eds or np.mean(eds) <= 22.0 + 1e-6)
+    md = "\n".join(_ood_markdown({"shift": res}))
+    assert "refusal chain" in md and mid in md
