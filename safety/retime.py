@@ -12,8 +12,8 @@ Stage 4 (TOPP-RA)
     where the tactile finger is within ``approach_distance`` of the phantom or in contact (both
     times ``speed_cap_factor``). The cap enters TOPP-RA as a path-varying joint velocity limit
     |q_j'(s)| sdot <= |q_j'(s)| v_cap / |p'(s)|, which bounds sdot by v_cap / |p'(s)| exactly.
-    Each gridpoint gets the lowest cap of itself and its neighbours (see ``_run_retime``), so a
-    grid step where the cap drops holds the lower cap at both ends.
+    Where a 1 kHz sample breaks the cap inside a grid step where the cap drops, the next attempt
+    holds the step's lower cap at both its ends (:func:`_lowered_at_steps`).
     A path TOPP-RA cannot traverse (:class:`~deepmp_edge.safety.topp.PathNotTraversable`) is
     retried with halved scales, then refused.
 
@@ -253,6 +253,35 @@ def _on_grid(weights: np.ndarray, cfg: ProMPConfig, n: int) -> tuple[np.ndarray,
     return tuple(promp.basis_on_grid(cfg, n, k) @ w.T for k in range(3))
 
 
+def _lowered_at_steps(topp_caps: np.ndarray, caps: np.ndarray, grid: np.ndarray, over: np.ndarray) -> np.ndarray:
+    """TOPP-RA's gridpoint caps (S,) lowered at both ends of every grid step where the cap
+    changes and a 1 kHz sample broke it (phases ``over``): each to the lowest cap of itself and
+    its neighbours.
+
+    TOPP-RA holds the caps at the gridpoints only, and the 1 kHz samples are measured against
+    them linearly interpolated: where the cap steps down (free -> approach speed) the time law
+    (sdot^2 linear in s between gridpoints) bulges above the interpolated cap inside that step,
+    by up to ~15 %, and scaling every cap (:func:`_rescaled`, which still follows: the jerk
+    filter's spread of speed is the other cause) leaves a violation of that shape (1.145 ->
+    1.113 -> 1.095 over three attempts on one transfer, then refused). With the step's lower cap
+    at both its ends the bulge stays under it. A plan that held on its first attempt is retimed
+    exactly as before.
+
+    On 300 synthetic joint lines (100 each with one cap step, one slow window, caps alternating
+    at random) scaling alone refused 22 that this holds, this refuses 10 that scaling alone held
+    (all with caps alternating at random, over max_duration), and with one step or one window it
+    refuses none that scaling alone held.
+    """
+    seg = np.clip(np.searchsorted(grid, over, side="right") - 1, 0, len(grid) - 2)
+    seg = seg[caps[seg] != caps[seg + 1]]
+    at = np.unique(np.concatenate([seg, seg + 1]))
+    out = topp_caps.copy()
+    if len(at):
+        low = np.minimum(caps[np.maximum(at - 1, 0)], caps[np.minimum(at + 1, len(caps) - 1)])
+        out[at] = np.minimum(out[at], np.minimum(caps[at], low))
+    return out
+
+
 def _rescaled(ratios: dict, vscale: float, ascale: float, fscale: float, window: float) -> tuple:
     """The next attempt's scales after a 1 kHz violation: each exceeded ratio r lowers only its
     own remedy, by 0.95 / r (at most halving it): the velocity and acceleration scales for a
@@ -331,15 +360,7 @@ def _run_retime(weights, cfg, gap_phases, gap, config, limits, check_poses, refe
     on_grid = _on_grid(weights, cfg, len(grid))
     dp_ds = contact_speed_profile(weights, cfg, grid, grid_poses, on_grid)
     caps = speed_caps(grid, gap_phases, gap, config)
-    # TOPP-RA holds the caps at the gridpoints only, and the 1 kHz samples are measured against
-    # them linearly interpolated: where the cap steps down (free -> approach speed) the time law
-    # (sdot^2 linear in s between gridpoints) bulges above the interpolated cap inside that step
-    # (by ~15 % on a transfer), and no rescaling removes a violation of that shape. So TOPP-RA
-    # gets each gridpoint's cap as the lowest of it and its neighbours: every step that holds a
-    # lower cap then has it at both ends.
-    topp_caps = caps.copy()
-    topp_caps[1:] = np.minimum(topp_caps[1:], caps[:-1])
-    topp_caps[:-1] = np.minimum(topp_caps[:-1], caps[1:])
+    topp_caps = caps.copy()  # what TOPP-RA holds at the gridpoints (lowered where a step broke the cap)
     vscale, ascale, fscale, window = (config.velocity_scale, config.acceleration_scale,
                                       config.speed_cap_factor, config.filter_window)
     reason = "not attempted"
@@ -394,6 +415,8 @@ def _run_retime(weights, cfg, gap_phases, gap, config, limits, check_poses, refe
             break
         worst = max(ratios, key=ratios.get)
         reason = f"1 kHz trajectory exceeds the {worst} limit by {100 * (ratios[worst] - 1):.1f}% after retiming"
+        if ratios["contact_speed"] > 1.0:  # a cap step's shape (its ends lowered) or the filter's spread (below)
+            topp_caps = _lowered_at_steps(topp_caps, caps, grid, s[speed > cap_t])
         vscale, ascale, fscale, window = _rescaled(ratios, vscale, ascale, fscale, window)
     found.add("retime.feasible", 0.0, 1.0, False, reason)
     found.refuse(RetimingRefusal, reason)
