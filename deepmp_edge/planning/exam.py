@@ -173,8 +173,20 @@ def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal
     return out
 
 
+class _Known(Refusal):
+    """A first attempt refused when it was planned ahead (``_wedge``'s ``known``), with its reason."""
+
+
+@dataclass(frozen=True)
+class _Refused:
+    """Why a piece planned ahead was refused (it crosses process boundaries: plain data)."""
+
+    reason: str
+    conditioning: bool = False  # a ConditioningRefusal: the model's wedge is not this one
+
+
 def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.ndarray,
-           q_now: np.ndarray) -> list[Plan]:
+           q_now: np.ndarray, known: _Refused | None = None) -> list[Plan]:
     """Wedge ``path`` and the transfer before it: from the nipple posture the reach ended in,
     or, when the wedge cannot be followed from there, from postures solved backwards from its
     end (up to ``PlanningConfig.wedge_start_candidates`` of :func:`wedge_start_states`); when
@@ -188,19 +200,24 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     head, ``q = start + Phi w``) extrapolates from a posture solved backwards (a flipped wrist is
     half a turn away on joints 5 and 7) to motions 150-300 mm long; its motion and shape, from its
     own posture, are what the conditioning keeps and checks against the measured wedge, while the
-    wedge itself starts exactly at the robot's state."""
+    wedge itself starts exactly at the robot's state.
+
+    ``known``: how the first attempt (from the nipple posture, to the first end) was already
+    refused, so it is not planned again."""
     first: Refusal | None = None
     cfg = planner.config
     steps = max(1, int(cfg.wedge_end_retreat_steps))
-    for end_height in WPP_END_HEIGHT + cfg.wedge_end_retreat * np.arange(steps + 1) / steps:
+    for n, end_height in enumerate(WPP_END_HEIGHT + cfg.wedge_end_retreat * np.arange(steps + 1) / steps):
         goal_skin, pixel = wedge_goal(perception, path, end_height)
         pred = planner.predict(perception, "wpp", pixel, nipple_q)
         try:
+            if n == 0 and known is not None:
+                raise (ConditioningRefusal if known.conditioning else _Known)(known.reason)
             return _wedge_from(planner, perception, pred, goal_skin, nipple_q, q_now)
         except ConditioningRefusal as exc:  # the model's wedge is not this one: no other start helps
             first, last = first or exc, exc
             continue
-        except (IKError, safety.PlanRefused) as exc:
+        except (IKError, safety.PlanRefused, _Known) as exc:
             first = first or exc
         last = IKError(f"wedge {path}: no posture at the nipple follows the wedge backwards from its end", 0.0, nipple_q)
         for _, alt in zip(range(cfg.wedge_start_candidates), wedge_start_states(pred, perception, goal_skin, cfg)):
@@ -211,24 +228,25 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     raise last from first
 
 
-def _first_wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.ndarray) -> Plan | None:
+def _first_wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.ndarray) -> Plan | _Refused:
     """Wedge ``path`` from the nipple posture to its first end (``WPP_END_HEIGHT``): the first
-    attempt of :func:`_wedge` with the robot at the nipple; None when refused (the search of
-    :func:`_wedge` then decides, with its reasons)."""
+    attempt of :func:`_wedge` with the robot at the nipple, or why it was refused."""
     try:
         goal_skin, pixel = wedge_goal(perception, path, WPP_END_HEIGHT)
         pred = planner.predict(perception, "wpp", pixel, nipple_q)
         return plan_prediction(pred, perception, nipple_q, planner.safety_config, planner.config, goal_skin)
-    except Refusal:
-        return None
+    except (IKError, safety.PlanRefused, ConditioningRefusal) as exc:
+        return _Refused(str(exc), isinstance(exc, ConditioningRefusal))
+    except Refusal as exc:  # no end on the skin for this wedge (DetectionError): _wedge says so again
+        return _Refused(str(exc), conditioning=True)
 
 
-def _transfer_or_none(planner: Planner, perception: Perception, q_from: np.ndarray, q_to: np.ndarray) -> Plan | None:
-    """:func:`plan_transfer` between two contacts, None when refused."""
+def _transfer_or_refused(planner: Planner, perception: Perception, q_from: np.ndarray, q_to: np.ndarray) -> Plan | _Refused:
+    """:func:`plan_transfer` between two contacts, or why it was refused."""
     try:
         return plan_transfer(q_from, q_to, perception.scene, planner.safety_config, planner.config)
-    except Refusal:
-        return None
+    except (IKError, safety.PlanRefused) as exc:
+        return _Refused(str(exc))
 
 
 def plan_exam(planner: Planner, image: np.ndarray, depth: np.ndarray, start_state: np.ndarray | None = None,
@@ -258,23 +276,26 @@ def plan_exam(planner: Planner, image: np.ndarray, depth: np.ndarray, start_stat
     paths = [int(k) for k in paths]
     run = workers.map if workers is not None else serial_map
     firsts = run(planner, _first_wedge, [(perception, k, nipple_q) for k in paths])
-    back_from = [i for i in range(len(paths) - 1) if firsts[i] is not None and firsts[i + 1] is not None]
-    backs = dict(zip(back_from, run(planner, _transfer_or_none,
+    ok = [isinstance(f, Plan) for f in firsts]
+    back_from = [i for i in range(len(paths) - 1) if ok[i] and ok[i + 1]]
+    backs = dict(zip(back_from, run(planner, _transfer_or_refused,
                                     [(perception, firsts[i].safe.q[-1], nipple_q) for i in back_from])))
     segments, skipped = [rtp], []
     q_now = nipple_q
     for i, k in enumerate(paths):
-        planned = None
-        if firsts[i] is not None and np.array_equal(q_now, nipple_q):
-            planned = [firsts[i]]
-        elif firsts[i] is not None:  # back to the nipple first: planned already when the robot is where it was assumed
-            back = backs.get(i - 1) if i - 1 in backs and np.array_equal(q_now, firsts[i - 1].safe.q[-1]) else None
-            back = back or _transfer_or_none(planner, perception, q_now, nipple_q)
-            if back is not None and np.max(np.abs(back.safe.q[-1] - nipple_q)) <= EXACT_STATE:
-                planned = [back, firsts[i]]
+        planned, known = None, None  # the plan, or how its first attempt was refused
+        if np.array_equal(q_now, nipple_q):
+            planned, known = ([firsts[i]], None) if ok[i] else (None, firsts[i])
+        else:  # back to the nipple first: planned already when the robot is where it was assumed
+            ahead = i - 1 in backs and np.array_equal(q_now, firsts[i - 1].safe.q[-1])
+            back = backs[i - 1] if ahead else _transfer_or_refused(planner, perception, q_now, nipple_q)
+            if not isinstance(back, Plan):
+                known = back
+            elif np.max(np.abs(back.safe.q[-1] - nipple_q)) <= EXACT_STATE:
+                planned, known = ([back, firsts[i]], None) if ok[i] else (None, firsts[i])
         if planned is None:
             try:
-                planned = _wedge(planner, perception, k, nipple_q, q_now)
+                planned = _wedge(planner, perception, k, nipple_q, q_now, known)
             except Refusal as exc:  # the last attempt's reason, and the first's when it differs
                 first = exc.__cause__
                 why = str(exc) + (f" (first attempt: {first})" if first is not None and str(first) != str(exc) else "")

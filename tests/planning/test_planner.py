@@ -295,11 +295,11 @@ def test_cli_refuses_an_incomplete_exam_unless_partial_is_allowed(frames, tmp_pa
 
     calls = []
 
-    def no_wedge(planner, perception, path, nipple_q, q_now):
+    def no_wedge(planner, perception, path, nipple_q, q_now, known=None):
         calls.append(path)
         raise Refusal(f"wedge {path} refused for the test")
 
-    monkeypatch.setattr(exam_mod, "_first_wedge", lambda planner, perception, path, nipple_q: None)
+    monkeypatch.setattr(exam_mod, "_first_wedge", lambda planner, perception, path, nipple_q: exam_mod._Refused("for the test"))
     monkeypatch.setattr(exam_mod, "_wedge", no_wedge)  # every wedge's search refuses it
     _, _, _, img, dep = frames["wpp"]
     out = tmp_path / "exam.json"
