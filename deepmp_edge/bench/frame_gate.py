@@ -36,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.core.camera import D435I
-from deepmp_edge.core.frame_ood import FrameOODConfig, calibrate, fit_frame_ood, frame_features, frame_ood_scores
+from deepmp_edge.bench import stats
+from deepmp_edge.core.frame_ood import FrameOODConfig, calibrate, conformal_rank, fit_frame_ood, frame_features, frame_ood_scores
 from deepmp_edge.core.splits import make_split
 from deepmp_edge.io.frame_gate import write_frame_gate
 from deepmp_edge.io.inputs import read_depth, read_image
@@ -76,9 +77,6 @@ def conformal_rate(n: int, k: int) -> dict:
 
 def fit_gate(data: Path, fit: list[Path], val: list[Path], config: FrameOODConfig, log=print) -> tuple:
     """Fit and calibrate the gate; returns (model, info dict)."""
-    from deepmp_edge.bench import stats
-    from deepmp_edge.core.frame_ood import conformal_rank
-
     t0 = time.perf_counter()
     main_root = data / "rtp-rgbd"
     split = random_split_of(main_root)

@@ -28,13 +28,15 @@ from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.splits import Split
 from deepmp_edge.io.frame_gate import load_frame_gate
 from deepmp_edge.io.zoo import TASK_DATASET, ZooError, load_model
+from deepmp_edge.planning.planner import Planner
 from deepmp_edge.sim import generate, load_dataset
 from deepmp_edge.sim.phantom import Phantom
 from deepmp_edge.sim.domain import DOMAINS
 from deepmp_edge.sim.placement import rtp_scene
 from deepmp_edge.sim.render import Box, render_scene
 
-__all__ = ["OOD_KINDS", "LOOKS", "frame_feeds", "frame_gate_of", "gate_scores", "non_phantom_frames", "ood_gate", "shift_domain"]
+__all__ = ["OOD_KINDS", "LOOKS", "frame_feeds", "frame_gate_of", "gate_scores", "non_phantom_frames", "ood_gate", "shift_domain",
+           "shift_folders"]
 
 
 OOD_KINDS = ("table only", "a box", "hand-like blob")
@@ -224,12 +226,14 @@ def shift_domain(zoo_dir: Path, data_root: Path, manifest: dict, mids: list[str]
     accepted ones (bootstrap 95 %) against twice its in-domain error (the issue-11 target: within
     2x, or refused); how many accepted samples are beyond 2x. Per set: its systematic calibration
     error and the measured camera tilt, so a miss can be traced to a shift parameter.
+
+    WPP: the chain judges the rendered home frames of :func:`~deepmp_edge.bench.eval_set.wpp_home_frames`
+    (the sample's phantom through the nominal camera, no sensor effects), so its camera check
+    cannot fire there; the RTP rows judge each sample's own frame.
     """
     n = opts.shift_samples.get(task, 0)
     if n <= 0 or not mids:
         return {}
-    from deepmp_edge.planning.planner import Planner
-
     name = TASK_DATASET[task]
     folders = shift_folders(opts, data_root)
     model_name = mids[0].rsplit("-", 1)[0]

@@ -22,6 +22,7 @@ import numpy as np
 
 from deepmp_edge.bench import stats
 from deepmp_edge.core.errors import Refusal
+from deepmp_edge.core.frame_ood import PARTS
 from deepmp_edge.core.validate import InputError
 from deepmp_edge.io.frame_gate import FrameOutOfDistribution
 from deepmp_edge.planning.consistency import InconsistentFrame
@@ -116,8 +117,6 @@ def chain_summary(verdicts: list[Verdict], threshold: float | None = None) -> di
     (refused by the consistency check or the frame gate); ``gate_any``; ``gate_part``
     {part: count} of the frame gate's refusals (the part with the largest ratio).
     """
-    from deepmp_edge.core.frame_ood import PARTS
-
     n = len(verdicts)
     st = [v.stage for v in verdicts]
     by = {s: stats.proportion_ci(sum(x == s for x in st), n) for s in STAGES if any(x == s for x in st)}
