@@ -63,13 +63,13 @@ def _variants():
         "memory pattern off": ("enable_mem_pattern = False", _set("enable_mem_pattern", False), (), False),
         "parallel execution": ("execution_mode = ORT_PARALLEL, inter_op_num_threads = 2",
                                lambda o: (setattr(o, "execution_mode", ort.ExecutionMode.ORT_PARALLEL), setattr(o, "inter_op_num_threads", 2)), (), False),
-        "denormals kept": ("session.set_denormal_as_zero = 0", _entry("session.set_denormal_as_zero", "0"), (), False),
+        "denormals flushed": ("session.set_denormal_as_zero = 1", _entry("session.set_denormal_as_zero", "1"), (), False),
     }
 
 
 #: The variant names :func:`option_sweep` measures (each changes one thing from the tuned session).
 VARIANTS = ("model file (no runtime graph)", "optimisation BASIC", "optimisation EXTENDED", "ALL without NCHWc", "spinning on",
-            "memory arena off", "memory pattern off", "parallel execution", "denormals kept")
+            "memory arena off", "memory pattern off", "parallel execution", "denormals flushed")
 
 
 def time_pair_cpu(a: Callable[[], object], b: Callable[[], object], runs: int, warmup: int) -> dict:

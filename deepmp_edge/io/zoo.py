@@ -185,9 +185,13 @@ def session_options(threads: int | None = None):
     Graph optimisation ALL (constant folding, Conv+BN/activation fusion, layout transforms), one
     sequential inter-op thread, ``threads`` intra-op threads (onnxruntime's default, one per
     physical core, when None), no spin-waiting between operators (an idle spinning thread takes
-    a core the safety stage needs; measured on 2 loaded cores it was slower, not faster),
-    denormals flushed to zero, the CPU memory arena and memory-pattern planning on (every call
-    has the same shapes, so buffers are planned once and reused).
+    a core the safety stage needs; measured on 2 loaded cores it was slower, not faster), the
+    CPU memory arena and memory-pattern planning on (every call has the same shapes, so buffers
+    are planned once and reused). Denormals are not flushed to zero: onnxruntime sets the flush
+    and denormals-are-zero bits of the calling thread, which stay set after the call, so every
+    later float operation of the process (the safety stage, the plan reader) would see
+    subnormals as 0, depending on whether a model had run before; keeping them cost nothing
+    measurable (1.004x [0.98, 1.03], ``bench latency``'s option sweep).
     """
     import onnxruntime as ort
 
@@ -203,7 +207,7 @@ def session_options(threads: int | None = None):
     opts.enable_mem_pattern = True
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+    opts.add_session_config_entry("session.set_denormal_as_zero", "0")  # see the docstring
     return opts
 
 
