@@ -47,7 +47,7 @@ def sweep(
     ae_epochs: int = typer.Option(60, "--ae-epochs", min=1),
     ae_minutes: float = typer.Option(0.0, "--ae-minutes", min=0),
     loss: str = typer.Option("task", "--loss", help="joint or task."),
-    arch: str = typer.Option("paper", "--arch", help="paper or keypoint (cnn heads)."),
+    arch: str = typer.Option("paper", "--arch", help="paper, keypoint or endpoint (cnn heads; see zoo export --help)."),
     aux_keypoint: float = typer.Option(0.0, "--aux-keypoint", min=0),
     start_input: bool = typer.Option(False, "--start-input"),
     target_encoding: str = typer.Option("pixel", "--target-encoding"),

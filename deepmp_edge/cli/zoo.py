@@ -104,7 +104,7 @@ def export(
     start_input: bool = typer.Option(False, "--start-input", help="WPP cnn / cnn_residual: the robot's start state (at the nipple) as an input, the motion predicted relative to it (the planner feeds it)."),
     ae_minutes: Optional[float] = typer.Option(None, "--ae-minutes", min=0, help="Wall-time cap of the autoencoder, minutes (default: --minutes; 0: none)."),
     threads: int = typer.Option(2, "--threads", min=1, help="torch intra-op threads of the training (default 2)."),
-    arch: str = typer.Option("paper", "--arch", help="cnn / cnn_residual architecture: paper (the reference trunk) or keypoint (plus CoordConv soft-argmax image keypoints beside it); recorded in the card."),
+    arch: str = typer.Option("paper", "--arch", help="cnn / cnn_residual architecture: paper (the reference trunk), keypoint (plus CoordConv soft-argmax image keypoints beside it) or endpoint (WPP start-relative heads: a predicted end point and two Gauss-Newton IK steps in the graph); recorded in the card."),
     aux_keypoint: float = typer.Option(0.0, "--aux-keypoint", min=0, help="--arch keypoint: weight of the auxiliary loss pulling keypoint 0 to the demonstration's target pixel (training labels only; RTP)."),
     list_: bool = typer.Option(False, "--list", help="List the model names and exit."),
 ) -> None:
