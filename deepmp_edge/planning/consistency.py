@@ -91,8 +91,8 @@ class Consistency:
     """Image vs depth: nipple pixel (u, v) in the image (None if no visible blob), dome apex pixel,
     their offset in metres at the apex's range, the blob's contrast, the body contrast, the
     mean red/blue ratio over the dome, the offset of the darkest blob whatever its contrast
-    (``candidate_offset``: where a faint areola is), and the contrast of the darkest blob within
-    ``max_nipple_offset`` of the apex (``apex_contrast``)."""
+    (``candidate_offset``: where a faint areola is), and the confident blob's chromaticity
+    contrast to its surroundings (``blob_chroma``)."""
 
     nipple_pixel: np.ndarray | None
     apex_pixel: np.ndarray
@@ -101,7 +101,6 @@ class Consistency:
     body_contrast: float
     red_blue: float = 1.3
     candidate_offset: float | None = None
-    apex_contrast: float = 0.0
     blob_chroma: float = float("inf")
 
     def shading(self, config: ConsistencyConfig = _DEFAULT) -> bool:
@@ -228,14 +227,9 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
             if np.isfinite(masked.flat[k]) else None)
     offset = cand if nipple is not None else None
     chroma = _chroma_contrast(rgb, u, v) if nipple is not None else float("inf")
-    # the darkest blob near the apex (within max_nipple_offset at the apex's range), in the same window
-    px = config.max_nipple_offset * np.sqrt(intr.fx * intr.fy) / rng
-    vv, uu = np.mgrid[0 : g.shape[0], 0 : g.shape[1]]
-    near = np.where(window & ((uu - apex[0]) ** 2 + (vv - apex[1]) ** 2 <= px * px), dog, np.inf)
-    apex_contrast = float(-near.min()) if np.isfinite(near.min()) else 0.0
     mean = np.asarray(rgb, dtype=np.float64)[mask].mean(axis=0)
     return Consistency(nipple, apex, offset, strength, _body_contrast(rgb, outside, inside), float(mean[0] / max(mean[2], 1.0)),
-                       cand, apex_contrast, chroma)
+                       cand, chroma)
 
 
 def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,

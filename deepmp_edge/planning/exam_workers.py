@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 from deepmp_edge.core.errors import DeepMPError, InputError
 from deepmp_edge.io.zoo import ZooError
 from deepmp_edge.planning.planner import Planner
+
+if TYPE_CHECKING:
+    from concurrent.futures import ProcessPoolExecutor
 
 __all__ = ["ExamWorkers", "planner_spec", "serial_map"]
 
@@ -100,7 +101,10 @@ class ExamWorkers:
             raise InputError("exam workers: made for another planner")
         if not items:
             return []
-        if self._pool is None:
+        if self._pool is None:  # the pool's modules load here: ``plan`` (one exam, no workers) never needs them
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
             self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
                                              initializer=_start, initargs=(planner_spec(planner),))
         return list(self._pool.map(_call, [fn] * len(items), items))

@@ -41,7 +41,7 @@ def test_a_strong_blob_off_the_apex_is_refused_whatever_the_faint_rule():
 
 
 def _off_apex(contrast, chroma, body):
-    return Consistency(np.array([300.0, 250.0]), np.array([320.0, 240.0]), 0.03, contrast, body, 1.3, 0.03, 5.0, chroma)
+    return Consistency(np.array([300.0, 250.0]), np.array([320.0, 240.0]), 0.03, contrast, body, 1.3, 0.03, blob_chroma=chroma)
 
 
 def test_a_weak_off_apex_blob_of_the_skins_own_hue_is_shading_not_an_areola():
