@@ -164,7 +164,8 @@ def _ood_markdown(ev: dict) -> list[str]:
         out += [f"Held-out domain ({len(sets) or 1} fresh shift set(s), {sh['n']} scenes, parameters outside the training ranges; "
                 f"each set carries one systematic camera calibration error).{gl} 'refused' = the planner's full refusal chain "
                 "as the product runs it (`Planner.perceive`: camera calibration against the table, phantom shape, image/depth "
-                "consistency, nipple, frame gate; then the model's autoencoder gate). The chain refuses "
+                "consistency, nipple, frame gate; for a raw prediction the camera domain: measured tilt and offset within "
+                "the training domain's, `planning/camera_domain.py`; then the model's autoencoder gate). The chain refuses "
                 f"{_pct(ch.get('refused'))} of the frames: " + ", ".join(f"{k} {_pct(v)}" for k, v in (ch.get('by_stage') or {}).items())
                 + ".", ""]
         srows = [[m, _ci(v["ed_mm"]), _ci(v["ed_accepted_mm"]), _pct(v.get("refused_ci")) if v.get("refused_ci") else v["refused"],

@@ -196,7 +196,8 @@ def shift_folders(opts, data_root: Path) -> list[Path]:
 
 
 def _chain(planner, ev: EvalSet) -> list:
-    """:func:`deepmp_edge.bench.refusals.frame_verdict` of each sample's frame (one per distinct frame)."""
+    """:func:`deepmp_edge.bench.refusals.frame_verdict` of each sample's frame (one per distinct frame), with the
+    raw networks' camera-domain check: the rows judge raw predictions."""
     cache: dict = {}
     out = []
     for r, d in zip(ev.rgb, ev.depth):
@@ -205,7 +206,7 @@ def _chain(planner, ev: EvalSet) -> list:
             continue
         key = (id(r), id(d))
         if key not in cache:
-            cache[key] = frame_verdict(planner, r, d, ev.task)
+            cache[key] = frame_verdict(planner, r, d, ev.task, raw=True)
         out.append(cache[key])
     return out
 
@@ -220,7 +221,9 @@ def shift_domain(zoo_dir: Path, data_root: Path, manifest: dict, mids: list[str]
     """Every model on fresh held-out-domain sets (``dataset generate --domain shift``) behind the
     planner's full refusal chain, as the product runs it (``Planner.perceive``: the camera's
     calibration against the table, the phantom's shape, image/depth consistency, the nipple, the
-    frame gate; then the model's own autoencoder gate, ``Planner.predict``).
+    frame gate; then, for a raw prediction, the camera's tilt and offset within the training
+    domain's, :mod:`deepmp_edge.planning.camera_domain`; then the model's own autoencoder gate,
+    ``Planner.predict``).
 
     Per model: the share refused (Wilson 95 %), by stage; the end error of all samples and of the
     accepted ones (bootstrap 95 %) against twice its in-domain error (the issue-11 target: within

@@ -5,9 +5,12 @@ a camera further off its calibration than the planner corrects (``camera``), no 
 object (``phantom``: :func:`deepmp_edge.planning.perception.check_phantom`), an image that does not
 show the depth's scene (``consistency``: :mod:`deepmp_edge.planning.consistency`), no nipple or
 no collision scene (``nipple``, ``scene``), then the frame-level OOD gate (``frame gate``:
-:mod:`deepmp_edge.io.frame_gate`). :func:`frame_verdict` calls ``Planner.perceive`` itself and
-names the stage that refused; the model's own autoencoder gate (``Planner.predict``) is per
-model and is applied by the caller.
+:mod:`deepmp_edge.io.frame_gate`). A raw (unconditioned) prediction is refused next when the camera
+is tilted or offset beyond the training frames' (``camera domain``:
+:mod:`deepmp_edge.planning.camera_domain`, ``Planner.plan(conditioning=False)``).
+:func:`frame_verdict` calls ``Planner.perceive`` itself (and the camera-domain check with
+``raw=True``) and names the stage that refused; the model's own autoencoder gate
+(``Planner.predict``) is per model and is applied by the caller.
 
 :func:`chain_summary` counts the refusals per stage with Wilson 95 % intervals, and the share
 refused by the consistency check or the frame gate (the two statistical checks an in-domain
@@ -25,14 +28,16 @@ from deepmp_edge.core.errors import Refusal
 from deepmp_edge.core.frame_ood import PARTS
 from deepmp_edge.core.validate import InputError
 from deepmp_edge.io.frame_gate import FrameOutOfDistribution
+from deepmp_edge.planning.camera_domain import CameraOutOfDomain, check_camera_domain
 from deepmp_edge.planning.consistency import InconsistentFrame
 from deepmp_edge.planning.values import OutOfDistribution
 from deepmp_edge.safety.scene import level_camera
 
 __all__ = ["STAGES", "Verdict", "frame_verdict", "chain_summary"]
 
-#: The refusing stages of ``Planner.perceive``, in the order it applies them.
-STAGES = ("table", "camera", "phantom", "consistency", "nipple", "scene", "frame gate")
+#: The refusing stages of ``Planner.perceive``, in the order it applies them, then the raw
+#: networks' camera-domain check (``Planner.plan(conditioning=False)``).
+STAGES = ("table", "camera", "phantom", "consistency", "nipple", "scene", "frame gate", "camera domain")
 
 
 @dataclass(frozen=True)
@@ -67,6 +72,8 @@ class Verdict:
 def _stage_of(exc: Exception) -> str:
     if isinstance(exc, FrameOutOfDistribution):
         return "frame gate"
+    if isinstance(exc, CameraOutOfDomain):
+        return "camera domain"
     if isinstance(exc, InconsistentFrame):
         return "consistency"
     msg = exc.reason if isinstance(exc, OutOfDistribution) else str(exc)
@@ -81,13 +88,15 @@ def _stage_of(exc: Exception) -> str:
     return "scene"
 
 
-def frame_verdict(planner, rgb: np.ndarray, depth: np.ndarray, task: str = "rtp") -> Verdict:
+def frame_verdict(planner, rgb: np.ndarray, depth: np.ndarray, task: str = "rtp", raw: bool = False) -> Verdict:
     """``planner.perceive`` on one RGB-D frame (the planner's camera), and the stage that refused.
 
     Parameters
     ----------
     planner : :class:`deepmp_edge.planning.planner.Planner`
     rgb : array, shape (H, W, 3), uint8; depth : array, shape (H, W), metres
+    raw : also the raw networks' camera-domain check (:func:`~deepmp_edge.planning.camera_domain.check_camera_domain`),
+        as ``Planner.plan(conditioning=False)`` applies it: the chain for a raw prediction
     """
     parts = planner.frame_gate().parts(rgb, depth)
     frame = planner.frame(rgb, depth, task)
@@ -97,7 +106,9 @@ def frame_verdict(planner, rgb: np.ndarray, depth: np.ndarray, task: str = "rtp"
     except InputError:
         tilt = offset = float("nan")
     try:
-        planner.perceive(frame, task)
+        perception = planner.perceive(frame, task)
+        if raw:
+            check_camera_domain(perception.camera, planner.model_id(task))
     except (Refusal, InputError) as exc:
         return Verdict(_stage_of(exc), str(exc).splitlines()[0], parts, tilt, offset)
     return Verdict(None, "", parts, tilt, offset)

@@ -35,6 +35,7 @@ from deepmp_edge.io.frame_gate import FrameGate, load_frame_gate
 from deepmp_edge.io.inputs import check_depth, check_image
 from deepmp_edge.io.zoo import ZOO_DIR, load_manifest, load_model
 from deepmp_edge.planning import surface
+from deepmp_edge.planning.camera_domain import check_camera_domain
 from deepmp_edge.planning.conditioning import ConditioningStep, prior_covariance
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.consistency import check_frame_consistency
@@ -378,6 +379,8 @@ class Planner:
         start = None if start_state is None else as_array("start_state", start_state, shape=(7,))
         if perception is None:
             perception = self.perceive(self.frame(image, depth, task), task)
+        if not conditioning:  # the raw network reads the image as taken: its camera must be a training one (issue 11)
+            check_camera_domain(perception.camera, self.model_id(task))
         goal_skin = None
         if task == "wpp":
             try:

@@ -84,6 +84,21 @@ def test_the_refusal_chain_names_the_stage_the_planner_refuses_at(planner):
     assert s["gate_any"]["k"] >= 1 and s["consistency_or_gate"]["k"] == 0
 
 
+def test_the_raw_chain_adds_the_camera_domain_after_the_planners_perception(planner):
+    """A camera 1.5 deg off its calibration: within what the planner corrects (perceive accepts it),
+    beyond what the raw networks were trained on (raw=True refuses it at 'camera domain', as
+    Planner.plan(conditioning=False) does); an ordinary frame passes both ways."""
+    from deepmp_edge.bench.refusals import STAGES, chain_summary, frame_verdict
+
+    tilted = _scene_frame(95211, (np.radians([0.0, 1.5, 0.0]), np.zeros(3)))
+    cond, raw = frame_verdict(planner, *tilted), frame_verdict(planner, *tilted, raw=True)
+    assert cond.accepted and 1.2 < np.degrees(cond.tilt) < 1.8
+    assert raw.stage == "camera domain" == STAGES[-1] and raw.reason.startswith("out of distribution for cnn_residual-rtp")
+    ok = frame_verdict(planner, *_scene_frame(95212), raw=True)
+    assert ok.accepted, ok.reason
+    assert chain_summary([raw, ok])["by_stage"]["camera domain"]["k"] == 1
+
+
 @pytest.mark.slow
 def test_shift_rows_apply_the_planners_refusal_chain(tmp_path):
     """bench accuracy's held-out-domain rows: each sample goes through Planner.perceive (and the
