@@ -14,10 +14,19 @@ what stage 3 guarantees between its checks; near the phantom the contact rules (
 early touch, lift) are held to ``check_step * CONTACT_STEP_FRACTION`` (1 mm by default). The
 grid is as coarse as those guarantees allow under the bound: the axis distance (not the
 distance to the joint's origin) cut the exam's check poses by 14 % at the same guarantee.
+
+The clearance rules (table, phantom, self-collision: every link but the tactile finger's contact
+rules) only need ``check_step``: stage 6's margins take exactly that off. They are checked at a
+subset of the check poses (:func:`clearance_poses`: no point moves more than ``check_step``
+between two of its poses, by the same travel bound), not at the fivefold denser poses the
+contact rules need near the phantom. On an exam (the bench frame's 16 calls) that is about a
+third of the poses for the clearance rules; the contact rules and the poses, phases and gaps
+handed to stages 4-6 are unchanged.
 """
 
 from __future__ import annotations
 
+from bisect import bisect_right
 from functools import lru_cache
 
 import numpy as np
@@ -31,7 +40,7 @@ from deepmp_edge.safety.robot_geometry import joint_poses as _batched_joint_pose
 from deepmp_edge.safety.scene import Scene
 from deepmp_edge.safety.sphere_tier import posed_centres
 
-__all__ = ["FINE", "CONTACT_STEP_FRACTION", "check_grid"]
+__all__ = ["FINE", "CONTACT_STEP_FRACTION", "check_grid", "clearance_poses"]
 
 #: Subdivision of each trajectory segment used to measure joint total variation.
 FINE = 4
@@ -104,3 +113,22 @@ def check_grid(weights: np.ndarray, cfg: ProMPConfig, geo: RobotGeometry, scene:
     q = np.concatenate([qs, qe])[order]
     poses = np.concatenate([ps, _batched_joint_poses(qe)])[order]  # [K, 8, 4, 4]
     return phases, q, poses, np.concatenate([[0.0], np.cumsum(moves)])
+
+
+def clearance_poses(travel: np.ndarray, step: float) -> np.ndarray:
+    """Indices (S,) of the check poses the clearance rules (table, phantom, self-collision) are
+    checked at: the first and the last, and between them as few as ``travel`` (K,), from
+    :func:`check_grid`, allows so that no point moves more than ``step`` between two chosen
+    poses (greedy: from each chosen pose the farthest one within ``step``; where two
+    consecutive check poses are already farther apart, both are kept, so the bound is never
+    worse than the whole grid's). The contact rules keep every check pose."""
+    k_n = len(travel)
+    if k_n <= 2:
+        return np.arange(k_n)
+    tr = np.asarray(travel, dtype=float).tolist()  # bisect on a list: a few hundred steps in microseconds
+    out = [0]
+    i = 0
+    while i < k_n - 1:
+        i = max(bisect_right(tr, tr[i] + step) - 1, i + 1)
+        out.append(i)
+    return np.array(out, dtype=np.int64)

@@ -49,7 +49,7 @@ import numpy as np
 
 from deepmp_edge.core.promp import ProMPConfig
 
-from deepmp_edge.safety.check_grid import check_grid
+from deepmp_edge.safety.check_grid import check_grid, clearance_poses
 from deepmp_edge.safety.clearance_rules import REPORT_DISTANCE_RANGE, phantom_rule, self_rule, table_rule
 from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.contact_rules import contact_rules
@@ -93,6 +93,29 @@ class CollisionResult:
     q: np.ndarray | None = None
     poses: np.ndarray | None = None
     tier_two: dict | None = None
+
+
+@dataclass
+class _Subset(Findings):
+    """Findings of the rules checked at a subset of the check poses (their indices ``index``,
+    (S,)): ``where`` names the check pose by its index in the whole grid, as everywhere else."""
+
+    index: np.ndarray | None = None
+
+    def where(self, k: int | None) -> str:
+        return super().where(None if k is None else int(self.index[k]))
+
+
+@dataclass(frozen=True)
+class _AtPoses:
+    """Tier one of the whole check grid, built only at the poses (and for the geometries) asked:
+    what the contact rules need (:meth:`TierOne.subset`)."""
+
+    poses: np.ndarray
+    make: object
+
+    def subset(self, ks: np.ndarray, geoms: np.ndarray | None = None):
+        return self.make(self.poses[ks], geoms)
 
 
 def joint_poses(q: np.ndarray) -> np.ndarray:
@@ -150,29 +173,40 @@ def _run_collision(weights, promp_config, scene, task, config, tiers) -> StageOu
         raise ValueError(f"tiers: expected 'spheres' or 'boxes', got {tiers!r}")
     geo = robot_geometry()
     model = sphere_model(geo)
-    phases, q, poses, _ = check_grid(weights, promp_config, geo, scene, config)
+    phases, q, poses, travel = check_grid(weights, promp_config, geo, scene, config)
     groups = np.array(geo.groups)
     k_n = len(phases)
+    sub = clearance_poses(travel, config.check_step)  # the clearance rules' poses (module head)
     table_limit = np.where(groups == "arm", config.clearance_table, config.clearance_table_tool)
     clear_limit = np.where(groups == "tool", config.clearance_phantom_tool, config.clearance_phantom)
     clear_limit = np.where(groups == "tactile", 0.0, clear_limit)
     reach = max(REPORT_DISTANCE_RANGE, float(clear_limit.max()) + SPHERE_MARGIN)
-    tier = TierOne(poses, scene, geo, model) if tiers == "spheres" else FullBounds(box_bounds(poses, scene, geo))
-    stats = {"table": 0, "phantom": 0, "self": 0, "poses": k_n}
+    cposes = poses[sub]
+
+    def tier_at(p: np.ndarray, geoms: np.ndarray | None = None):
+        return TierOne(p, scene, geo, model, geoms) if tiers == "spheres" else FullBounds(box_bounds(p, scene, geo))
+
+    tier = tier_at(cposes)
+    stats = {"table": 0, "phantom": 0, "self": 0, "poses": k_n, "clearance_poses": len(sub)}
     found = Findings(phases)
+    cfound = _Subset(phases, found.checks, found.refusals, index=sub)  # the same lists: checks stay in order
     links = sorted(set(geo.links), key=geo.links.index)
 
-    table_rule(found, geo, poses, scene, tier, table_limit, links, stats)
+    table_rule(cfound, geo, cposes, scene, tier, table_limit, links, stats)
     contact_gap = np.full(k_n, np.inf)
     if scene.has_phantom:
-        phantom_rule(found, geo, poses, scene, tier, clear_limit, reach, links, config, stats)
-        contact_gap = contact_rules(found, geo, poses, q, scene, tier, task, config)
+        phantom_rule(cfound, geo, cposes, scene, tier, clear_limit, reach, links, config, stats)
+        # the contact rules ask tier one for the tactile finger only, for RTP and transfers only
+        ctier = tier if len(sub) == k_n else _AtPoses(poses, tier_at)
+        contact_gap = contact_rules(found, geo, poses, q, scene, ctier, task, config)
     else:
         found.add("contact.phantom_present", 0.0, 1.0, True,
                   "no phantom in the scene: phantom and contact rules not checked")
-    self_rule(found, geo, poses, tier.self_pairs(SPHERE_MARGIN), config, stats)
+    self_rule(cfound, geo, cposes, tier.self_pairs(SPHERE_MARGIN), config, stats)
     found.add("collision.check_poses", k_n, 0, True,
               f"poses checked (no point moves more than {config.check_step * 1000:g} mm between two); "
+              f"the clearance rules at {len(sub)} of them, no point moving more than "
+              f"{config.check_step * 1000:g} mm between two of those either; "
               f"tier one ({tiers}) left {stats['table']} table, {stats['phantom']} phantom and "
               f"{stats['self']} pair checks to the meshes")
 

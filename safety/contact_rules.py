@@ -21,9 +21,9 @@ import numpy as np
 
 from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.findings import Findings, first_index
-from deepmp_edge.safety.mesh_tier import _collide, _fcl_phantom, _fcl_robot, _place, _transform
+from deepmp_edge.safety.mesh_tier import _collide, _fcl_phantom, _fcl_robot, _placement, _put, _transform
 from deepmp_edge.safety.report import IndentationRefusal
-from deepmp_edge.safety.robot_geometry import RobotGeometry
+from deepmp_edge.safety.robot_geometry import RobotGeometry, robot_geometry
 from deepmp_edge.safety.scene import RASTER_RES, Scene
 from deepmp_edge.safety.spheres import SPHERE_MARGIN
 from deepmp_edge.safety.sphere_tier import TierOne
@@ -101,6 +101,54 @@ def _normal_depth(scene: Scene, p: np.ndarray, vertical: np.ndarray) -> np.ndarr
     return vertical / np.sqrt(1.0 + gx**2 + gy**2)
 
 
+#: Growths (m, largest first) of the tactile boxes tried before the plain box at an early-touch
+#: candidate: the first grown copy that does not collide proves the box that far from the
+#: phantom, over the next candidates whose vertices all stay within that of where they were.
+TOUCH_LADDER = (0.006, 0.003)
+
+
+@lru_cache(maxsize=2)
+def _grown_tactile(tg: tuple) -> dict:
+    """{geometry: [(growth, fcl copy grown by it on every side), ...]} for the tactile boxes (a
+    box grown by d holds every point within d of the box; same local pose as the plain box)."""
+    import fcl
+
+    geo = robot_geometry()
+    out = {}
+    for g in tg:
+        if geo.boxes[g] is None:
+            raise RuntimeError(f"tactile geometry {geo.names[g]}: expected a box")
+        out[g] = [(d, (fcl.CollisionObject(fcl.Box(*(2 * (geo.boxes[g] + d)))), geo.box_poses[g])) for d in TOUCH_LADDER]
+    return out
+
+
+def _first_touch(plain, grown: list, local_verts: np.ndarray, at: np.ndarray, phantom) -> int | None:
+    """Index of the first of the joint-7 poses ``at`` (m, 4, 4) where fcl finds the plain copy of
+    one tactile box touching the phantom, or None. Candidates are taken in order; where a grown
+    copy (by d) does not collide, the box is farther than d from the phantom's surface (or, not
+    the case here, wholly inside it: its vertices would be below the surface, a touch the caller
+    already counted), so the next candidates whose vertices moved less than d are skipped
+    (:func:`_next_check`: a rigid motion moves no point of a box more than its farthest vertex)."""
+    from deepmp_edge.safety.clearance_rules import _next_check
+
+    m = len(at)
+    verts = _transform(at, local_verts)  # [m, 8, 3]
+    none = np.zeros(m, dtype=bool)
+    i = 0
+    while i < m:
+        tf = _placement(plain, at[i])  # every copy shares the local pose
+        spare = 0.0
+        for d, copy in grown:
+            if not _collide(_put(copy, tf), phantom):
+                spare = d
+                break
+        else:
+            if _collide(_put(plain, tf), phantom):
+                return i
+        i = _next_check(verts, none, i, spare)
+    return None
+
+
 def contact_rules(found: Findings, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, scene: Scene, tier: TierOne,
                   task: str, config: SafetyConfig) -> np.ndarray:
     """The tactile finger's indentation and contact rules at check poses (K, 8, 4, 4) with joint
@@ -132,11 +180,15 @@ def contact_rules(found: Findings, geo: RobotGeometry, poses: np.ndarray, q: np.
             early &= arc > config.rtp_contact_window * arc[-1]
         touch = early & (deepest > 0)
         # the finger's spheres within the margin of the phantom (bounds up to twice the margin)
-        near = np.min([tier.phantom(int(g), 2 * SPHERE_MARGIN) for g in tg], axis=0) <= SPHERE_MARGIN
-        for kk in np.flatnonzero(early & ~touch & near):
-            if any(_collide(_place(plain[g], poses[kk, 7]), phantom) for g in tg):
-                touch[kk] = True
-                break
+        cand = np.flatnonzero(early & ~touch)
+        if len(cand):  # tier one at those poses only (its bounds are per pose)
+            at = tier.subset(cand, tg)
+            cand = cand[np.min([at.phantom(int(g), 2 * SPHERE_MARGIN) for g in tg], axis=0) <= SPHERE_MARGIN]
+        firsts = [_first_touch(plain[g], grown[g], geo.vertices[g], poses[cand, 7], phantom) for g in tg
+                  for grown in [_grown_tactile(tuple(int(x) for x in tg))]] if len(cand) else []
+        hit = [f for f in firsts if f is not None]
+        if hit:
+            touch[cand[min(hit)]] = True
         k = first_index(touch)
         early_depth = float(deepest[early].max()) if early.any() else -np.inf
         found.add("contact.rtp_early_touch", early_depth, 0.0, k is None,

@@ -222,22 +222,46 @@ class TierOne:
     scene : Scene
     geo : RobotGeometry
     model : SphereModel
+    geoms : array of geometry indices, optional
+        Only these geometries are posed (all by default): the bounds of any other are not
+        available (their balls and boxes are NaN, never a bound; asking for one raises).
     """
 
-    def __init__(self, poses: np.ndarray, scene: Scene, geo: RobotGeometry, model: SphereModel) -> None:
+    def __init__(self, poses: np.ndarray, scene: Scene, geo: RobotGeometry, model: SphereModel,
+                 geoms: np.ndarray | None = None) -> None:
         self.poses, self.scene, self.geo, self.model = poses, scene, geo, model
         self.joints = np.asarray(geo.joints)
-        at = poses[:, self.joints, :3]  # [K, G, 3, 4]: each geometry's joint placement
-        rot = at[..., :3]  # [K, G, 3, 3]
-        self.ball_centres = _times(rot, model.bound_centres) + at[..., 3]  # [K, G, 3]
+        ng = len(self.joints)
+        sel = np.arange(ng) if geoms is None else np.unique(np.asarray(geoms, dtype=np.int64))
+        self.posed = np.zeros(ng, dtype=bool)
+        self.posed[sel] = True
+        at = poses[:, self.joints[sel], :3]  # [K, n, 3, 4]: each geometry's joint placement
+        rot = at[..., :3]  # [K, n, 3, 3]
+        bc, bh = _local_boxes(geo)
         self.ball_radii = model.bound_radii
         self.hb = height_bound(scene) if scene.has_phantom else None
         self.refined = 0  # (pose, geometry) pairs refined to spheres, for the report
         self._box_gap = None  # [K, G], see _box_gaps
-        # each geometry's vertex box in its joint frame, posed: a world box holding it
-        bc, bh = _local_boxes(geo)
-        self.box_centres = _times(rot, bc) + at[..., 3]  # [K, G, 3]
-        self.box_halves = _times(np.abs(rot), bh)  # [K, G, 3]
+        if len(sel) == ng:
+            self.ball_centres = _times(rot, model.bound_centres) + at[..., 3]  # [K, G, 3]
+            # each geometry's vertex box in its joint frame, posed: a world box holding it
+            self.box_centres = _times(rot, bc) + at[..., 3]  # [K, G, 3]
+            self.box_halves = _times(np.abs(rot), bh)  # [K, G, 3]
+        else:
+            self.ball_centres, self.box_centres, self.box_halves = (np.full((len(poses), ng, 3), np.nan)
+                                                                   for _ in range(3))
+            self.ball_centres[:, sel] = _times(rot, model.bound_centres[sel]) + at[..., 3]
+            self.box_centres[:, sel] = _times(rot, bc[sel]) + at[..., 3]
+            self.box_halves[:, sel] = _times(np.abs(rot), bh[sel])
+
+    def subset(self, ks: np.ndarray, geoms: np.ndarray | None = None) -> "TierOne":
+        """Tier one at poses ``ks`` only (every bound is per pose: the same values there), for
+        ``geoms`` only (all by default)."""
+        return TierOne(self.poses[ks], self.scene, self.geo, self.model, geoms)
+
+    def _need(self, gs) -> None:
+        if not self.posed[np.asarray(gs, dtype=np.int64)].all():
+            raise ValueError("tier one: a geometry outside the posed ones was asked for")
 
     def spheres(self, g: int, ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Geometry g's spheres at poses ``ks`` (m,): centres (m, n_g, 3), radii (n_g,)."""
@@ -250,6 +274,7 @@ class TierOne:
     def table_ball(self, g: int) -> np.ndarray:
         """Height of geometry g's bounding ball (or, where higher, its posed vertex box: exact for
         a box) above the table, shape (K,)."""
+        self._need([g])
         ball = self.ball_centres[:, g, 2] - self.ball_radii[g]
         box = self.box_centres[:, g, 2] - self.box_halves[:, g, 2]
         return np.maximum(ball, box) - self.scene.table_height
@@ -281,6 +306,7 @@ class TierOne:
         """:meth:`phantom_ball` of geometries ``gs`` (n,), each up to its own ``reach`` (n,), in
         one pass: (K, n)."""
         gs, reach = np.asarray(gs), np.asarray(reach, dtype=float)
+        self._need(gs)
         if self.hb is None:
             return np.full((len(self.poses), len(gs)), np.inf)
         out = self._box_gaps()[:, gs]  # [K, n] (a copy)
@@ -322,6 +348,7 @@ class TierOne:
         """Gap of every SRDF self-collision pair, shape (K, P): the balls' gap, the spheres'
         where the balls come within ``margin``."""
         pairs = self.geo.self_pairs
+        self._need(pairs.ravel())
         pa, pb = pairs[:, 0], pairs[:, 1]
         bc, br = self.ball_centres, self.ball_radii
         gap = norm3(bc[:, pa] - bc[:, pb]) - br[pa] - br[pb]  # [K, P]
@@ -352,6 +379,10 @@ class FullBounds:
 
     def __init__(self, bounds: SphereBounds) -> None:
         self.bounds, self.refined = bounds, 0
+
+    def subset(self, ks: np.ndarray, geoms: np.ndarray | None = None) -> "FullBounds":
+        b = self.bounds
+        return FullBounds(SphereBounds(b.table[ks], b.phantom[ks], b.self_pairs[ks], b.reach))
 
     def table_ball(self, g: int) -> np.ndarray:
         return self.bounds.table[:, g].copy()
