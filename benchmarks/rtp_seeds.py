@@ -15,7 +15,9 @@ every scene), the per-region mean (regions A-D), stay at HOME; the classical pip
 nipple in RGB-D, back-project, IK, minimum-jerk motion) with the nominal (calibrated) camera pose
 and with each frame's exact pose. Every figure has a bootstrap 95% CI over samples; mean ± sd is
 over training seeds; paired tests (:func:`deepmp_edge.bench.stats.paired_test`) compare each seed
-with each baseline, the classical pipeline and, seed by seed, the new models with the zoo's.
+with each baseline, the classical pipeline and, seed by seed, the new models with the zoo's, and the
+residual head with the plain one of the same architecture (the paper's RTP claim: seed by seed and
+on the per-sample error averaged over the seeds).
 
 Usage: python benchmarks/rtp_seeds.py --runs runs/zoo-a runs/zoo-b ... [--old zoo] [--out benchmarks/results]
 """
@@ -144,6 +146,16 @@ def main() -> None:
                 if g2 != g and g2.startswith(mid + " ") and arch != "paper" and g2.endswith(" paper"):
                     for a, b in zip(sorted(names), sorted(names2)):
                         claims.append({"a": a, "b": b, "metric": "ed", **paired_test(per[a]["ed"], per[b]["ed"])})
+        for g, names in groups.items():  # residual vs plain head, one architecture, seed by seed and seed-averaged
+            mid, arch = g.split(" ", 1)
+            plain = groups.get(f"{mid.replace('cnn_residual-', 'cnn-')} {arch}", []) if mid.startswith("cnn_residual-") else []
+            for a, b in zip(sorted(names), sorted(plain)):
+                claims.append({"a": a, "b": b, "metric": "ed", **paired_test(per[a]["ed"], per[b]["ed"])})
+            if len(names) > 1 and len(plain) == len(names):
+                mean_a = np.nanmean([per[n]["ed"] for n in names], axis=0)
+                mean_b = np.nanmean([per[n]["ed"] for n in plain], axis=0)
+                claims.append({"a": f"{g} ({len(names)} seeds, per-sample mean)", "b": f"{g.replace('cnn_residual-', 'cnn-')} "
+                               f"({len(plain)} seeds, per-sample mean)", "metric": "ed", **paired_test(mean_a, mean_b)})
         results["sets"][sname] = {"n": int(len(ev)), "ids": list(ev.ids), "methods": stats, "seeds": seeds, "claims": claims}
         md += [f"## {sname} ({len(ev)} samples)", "",
                "| method | AveED mm [95% CI] | ED p50 mm | ED p95 mm | AveMSE rad² [95% CI] | predicted |",
