@@ -78,7 +78,7 @@ def run_demo(out: str | Path, seed: int = 7, model: str = "cnn_residual") -> lis
         f"(raw model test AveED: {_card_ed(planner, 'rtp')})",
     ]
     for w in exam.wedges:
-        m = wedge_truth(phantom, w.safe.q, planner.config.indentation)
+        m = wedge_truth(phantom, w.safe.q, planner.config.wedge_indentation)
         lines.append(f"wedge: {m['length_mm']:.0f} mm long towards {np.degrees(m['theta']):+.0f} deg, "
                      f"{100 * m['contact_fraction']:.0f} % of it in contact with the true skin, ending "
                      f"{m['end_mm']:.1f} mm from the ideal wedge end")

@@ -3,8 +3,10 @@
 Scenes are drawn fresh from a seed, rendered by the simulator and planned through the public API
 exactly as ``deepmp-edge plan`` does: reach scenes put the phantom anywhere in the RTP regions
 A-D at any yaw (the RTP models' domain); exam scenes take one of the WPP configurations I-IV
-moved up to 15 mm and turned up to 0.15 rad (the WPP models were trained on those four poses
-only: elsewhere their predictions are refused as disagreeing with the measurement). What
+moved up to 15 mm and turned up to 0.15 rad (the poses the WPP models were trained on) and,
+with ``reach_exams``, reach scenes (wherever a user may put the phantom: the wedge models then
+see poses they were not trained on, and the conditioning must bring them onto the measured
+wedge or refuse them). What
 the plan does is then measured INDEPENDENTLY of the planner, against the simulator's true
 phantom (its analytic surface, not the depth the planner saw):
 
@@ -18,7 +20,8 @@ phantom (its analytic surface, not the depth the planner saw):
   warm planning time.
 - Raw networks (``conditioning=False``, the paper's setting) beside the conditioned plans.
 
-Every rate and quantile comes with a bootstrap 95% confidence interval over scenes.
+Every share comes with its Wilson 95% interval, every quantile with a bootstrap 95% interval over
+scenes.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from deepmp_edge.planning.planner import Planner
 # the generator's own scene draws (per task, with its in-view check), so the benchmark's scenes
 # are the training domain's by construction
 from deepmp_edge.sim.demonstrations import RTP_REGIONS, WPP_CONFIGURATIONS
+from deepmp_edge.bench.stats import proportion_ci
 from deepmp_edge.sim.domain import DOMAINS, dataset_calibration
 from deepmp_edge.sim.placement import rtp_scene, wpp_scene
 from deepmp_edge.sim.phantom import Phantom, surface_height
@@ -47,7 +51,9 @@ __all__ = ["TaskOptions", "DOMAIN_NAMES", "draw_task_scene", "run_task", "task_m
 
 @dataclass(frozen=True)
 class TaskOptions:
-    """Benchmark size: ``rtp`` reach scenes and ``exams`` full examinations, from ``seed``.
+    """Benchmark size: ``rtp`` reach scenes, ``exams`` full examinations on the WPP configurations
+    I-IV (the paper's exam set-up) and ``reach_exams`` on reach scenes (the phantom anywhere in
+    the RTP regions A-D at any yaw: where a user may put it), from ``seed``.
 
     ``domain``: 'train' draws every scene from generator 2's training domain (phantom shape and
     looks, camera jitter, lens, D435i depth artefacts, gripper, shadows, distractors: what a
@@ -59,6 +65,7 @@ class TaskOptions:
     seed: int = 2026
     rtp: int = 40
     exams: int = 10
+    reach_exams: int = 0
     model: str = "cnn_residual"
     threads: int = 1
     domain: str = "train"
@@ -109,6 +116,16 @@ def bootstrap_ci(values: np.ndarray, stat, n: int = 2000, seed: int = 0) -> tupl
     return float(stat(v)), float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))
 
 
+def share_ci(flags) -> tuple[float, float, float]:
+    """The share of true ``flags`` and its Wilson 95% interval (NaN for an empty sample): a
+    bootstrap of 20 successes in 20 would claim [1, 1]."""
+    f = np.asarray(flags, dtype=bool)
+    if len(f) == 0:
+        return float("nan"), float("nan"), float("nan")
+    c = proportion_ci(int(f.sum()), len(f))
+    return float(c["share"]), c["lo"], c["hi"]
+
+
 def run_task(opts: TaskOptions, log=print) -> dict:
     """Run the benchmark; returns a JSON-able dict (see the module docstring)."""
     if opts.domain not in DOMAIN_NAMES:
@@ -132,18 +149,21 @@ def run_task(opts: TaskOptions, log=print) -> dict:
                 rtp["in_contact"].append(float(true_depth(ph, plan.contact_end[None])[0]) >= CONTACT_RANGE[0])
         log(f"rtp {i + 1}/{opts.rtp}: conditioned {len(rtp['conditioned'])} ok, raw {len(rtp['raw'])} ok")
     wedges, exams = [], []
-    for i in range(opts.exams):
-        ph, rgb, depth = draw_task_scene(rng, opts.domain, True, calib)
+    n_exams = opts.exams + opts.reach_exams
+    for i in range(n_exams):
+        kind = "wpp" if i < opts.exams else "reach"
+        ph, rgb, depth = draw_task_scene(rng, opts.domain, kind == "wpp", calib)
         t0 = time.perf_counter()
         try:
             exam = plan_exam(planner, rgb, depth, allow_partial=True)
         except Refusal as exc:
-            exams.append({"ok": False, "wedges": 0, "reason": str(exc)[:200], "seconds": time.perf_counter() - t0})
+            exams.append({"ok": False, "wedges": 0, "scene": kind, "reason": str(exc)[:200],
+                          "seconds": time.perf_counter() - t0})
             wedges += [{"accepted": False, "reason": "exam refused"}] * 7
             continue
         dt = time.perf_counter() - t0
         for w in exam.wedges:
-            m = wedge_truth(ph, w.safe.q, ind)
+            m = wedge_truth(ph, w.safe.q, planner.config.wedge_indentation)
             m["accepted"] = True
             m["start_offset_rad"] = float(np.max(np.abs(w.safe.q[0] - w.safe.report.start_state)))
             wedges.append(m)
@@ -156,27 +176,27 @@ def run_task(opts: TaskOptions, log=print) -> dict:
         near = np.zeros(len(skin), bool)
         for chunk in np.array_split(np.arange(len(pts)), max(1, len(pts) // 200)):
             near |= (((skin[:, None] - pts[None, chunk]) ** 2).sum(-1) <= 0.01**2).any(1)
-        exams.append({"ok": len(exam.wedges) == 7, "wedges": len(exam.wedges), "coverage": float(near.mean()),
+        exams.append({"ok": len(exam.wedges) == 7, "wedges": len(exam.wedges), "scene": kind, "coverage": float(near.mean()),
                       "coverage_planner": exam.coverage, "seconds": dt})
-        log(f"exam {i + 1}/{opts.exams}: {len(exam.wedges)}/7 wedges, coverage {near.mean():.2f}, {dt:.1f} s")
+        log(f"exam {i + 1}/{n_exams} ({kind} scene): {len(exam.wedges)}/7 wedges, coverage {near.mean():.2f}, {dt:.1f} s")
     acc = [w for w in wedges if w["accepted"]]
     res = {
         "options": opts.__dict__,
         "rtp": {
             "scenes": opts.rtp,
-            "accepted": bootstrap_ci(np.r_[np.ones(len(rtp["conditioned"])), np.zeros(len(rtp["refused"]))], np.mean),
+            "accepted": share_ci(np.r_[np.ones(len(rtp["conditioned"])), np.zeros(len(rtp["refused"]))]),
             "end_mm_p50": bootstrap_ci(rtp["conditioned"], np.median),
             "end_mm_p95": bootstrap_ci(rtp["conditioned"], lambda v: np.percentile(v, 95)),
             "end_mm_max": float(np.max(rtp["conditioned"])) if rtp["conditioned"] else float("nan"),
-            "in_contact": bootstrap_ci(np.asarray(rtp["in_contact"], float), np.mean),
+            "in_contact": share_ci(rtp["in_contact"]),
             "raw_end_mm_p50": bootstrap_ci(rtp["raw"], np.median),
             "raw_end_mm_p95": bootstrap_ci(rtp["raw"], lambda v: np.percentile(v, 95)),
-            "raw_accepted": bootstrap_ci(np.r_[np.ones(len(rtp["raw"])), np.zeros(len(rtp["raw_refused"]))], np.mean),
+            "raw_accepted": share_ci(np.r_[np.ones(len(rtp["raw"])), np.zeros(len(rtp["raw_refused"]))]),
             "refusals": rtp["refused"],
         },
         "wpp": {
             "wedges": len(wedges),
-            "accepted": bootstrap_ci(np.array([w["accepted"] for w in wedges], float), np.mean),
+            "accepted": share_ci([w["accepted"] for w in wedges]),
             "end_mm_p95": bootstrap_ci([w["end_mm"] for w in acc], lambda v: np.percentile(v, 95)),
             "end_mm_p50": bootstrap_ci([w["end_mm"] for w in acc], np.median),
             "contact_fraction_min": float(min((w["contact_fraction"] for w in acc), default=float("nan"))),
@@ -187,7 +207,9 @@ def run_task(opts: TaskOptions, log=print) -> dict:
         },
         "exam": {
             "exams": opts.exams,
-            "all_seven": bootstrap_ci(np.array([e["ok"] for e in exams], float), np.mean),
+            "all_seven": share_ci([e["ok"] for e in exams]),
+            "all_seven_wpp_scenes": share_ci([e["ok"] for e in exams if e["scene"] == "wpp"]),
+            "all_seven_reach_scenes": share_ci([e["ok"] for e in exams if e["scene"] == "reach"]),
             "coverage_p50": bootstrap_ci([e["coverage"] for e in exams if "coverage" in e], np.median),
             "seconds_p50": bootstrap_ci([e["seconds"] for e in exams], np.median),
             "per_exam": exams,
@@ -210,7 +232,8 @@ def task_markdown(res: dict, machine: str = "") -> str:
         "",
         f"Model `{o['model']}`, seed {o['seed']} (scenes never used in development), domain `{o.get('domain', 'nominal')}`, "
         f"{o['rtp']} reach scenes and "
-        f"{o['exams']} exams; measured against the simulator's true phantom, not the planner's depth. Values are "
+        f"{o['exams']} exams on the WPP configurations I-IV and {o.get('reach_exams', 0)} on reach scenes (phantom anywhere "
+        "in A-D); measured against the simulator's true phantom, not the planner's depth. Values are "
         "`estimate [95% bootstrap CI]`." + (f" Machine: {machine}." if machine else ""),
         "",
         "| measure | conditioned (the planner) | raw network (paper setting) | target |",
@@ -226,6 +249,8 @@ def task_markdown(res: dict, machine: str = "") -> str:
         f"| WPP length p50, mm | {_ci(w['length_mm_p50'])} | | |",
         f"| WPP start vs robot state, max rad | {w['start_offset_rad_max']:.2g} | | 0 |",
         f"| exams with all seven wedges | {_ci(e['all_seven'])} | | >= 0.90 |",
+        f"| ... on the WPP configurations I-IV | {_ci(e.get('all_seven_wpp_scenes', e['all_seven']))} | | |",
+        f"| ... on reach scenes (phantom anywhere in A-D) | {_ci(e.get('all_seven_reach_scenes', (float('nan'),) * 3))} | | |",
         f"| coverage (true skin within 10 mm of a wedge) p50 | {_ci(e['coverage_p50'])} | | reported |",
         f"| exam planning time p50, s (this machine, shared) | {_ci(e['seconds_p50'])} | | < 2 warm |",
         "",

@@ -132,7 +132,8 @@ def task(
     out: Optional[Path] = typer.Option(None, "--out", help="Results folder for task.md and task.json (default: benchmarks/results; out/bench with --quick)."),
     seed: int = typer.Option(2026, "--seed", help="Seed of the fresh scenes (default 2026; never a development seed)."),
     rtp: int = typer.Option(40, "--rtp", min=1, help="Reach scenes (default 40)."),
-    exams: int = typer.Option(10, "--exams", min=0, help="Full examinations (default 10)."),
+    exams: int = typer.Option(10, "--exams", min=0, help="Full examinations on the WPP configurations I-IV (default 10)."),
+    reach_exams: int = typer.Option(10, "--reach-exams", min=0, help="Full examinations on reach scenes, the phantom anywhere in the regions A-D (default 10)."),
     model: str = typer.Option("cnn_residual", "--model", help="Zoo model (default cnn_residual)."),
     domain: str = typer.Option("train", "--domain", help="Scenes: train (generator 2's training domain: phantom shapes and looks, camera jitter, depth artefacts, clutter), shift (the held-out domain) or nominal (the default phantom, nominal camera)."),
 ) -> None:
@@ -142,14 +143,15 @@ def task(
     error (mm), share of each wedge in contact, exams with all seven wedges, skin coverage, exam
     planning time; conditioned plans beside the raw networks, each with a bootstrap 95% CI.
 
-    Example: deepmp-edge bench task --rtp 40 --exams 10 --seed 2026
+    Example: deepmp-edge bench task --rtp 40 --exams 10 --reach-exams 10 --seed 2026
     """
     from deepmp_edge.bench.machine import describe
     from deepmp_edge.bench.task import DOMAIN_NAMES, TaskOptions, run_task, task_markdown
 
     if domain not in DOMAIN_NAMES:
         raise fail(f"--domain: expected one of {', '.join(DOMAIN_NAMES)}, got {domain!r}", EXIT_BAD_INPUT)
-    opts = TaskOptions(seed=seed, rtp=6 if quick else rtp, exams=1 if quick else exams, model=model, domain=domain)
+    opts = TaskOptions(seed=seed, rtp=6 if quick else rtp, exams=1 if quick else exams,
+                       reach_exams=0 if quick else reach_exams, model=model, domain=domain)
     with _zoo_errors():
         res = run_task(opts, log=_log)
     machine = describe(measure_peak=False)

@@ -79,6 +79,16 @@ class PlanningConfig:
     indentation : float
         Planned depth of the tactile patch into the skin along its normal (the demonstrations
         press 2-4 mm).
+    wedge_indentation : float
+        Planned depth along a wedge, after its start (the robot's state at the nipple contact).
+        The true press differs from it by what the depth gets wrong: the silicone reads 0-2 mm
+        too far (deeper), and the camera's unobservable turn about the vertical and sideways
+        shift (0.2 deg, 1 mm sd) move the measured dome sideways, which on its slopes reads the
+        skin up to 4-5 mm too high or too low. Against the task's contact band (0.5-8 mm along
+        the true normal), on 8 development exams (56 wedges, the skin near the nipple from
+        :mod:`relief`): 3 mm left two wedges 36-46 % off the true skin where the depth read it
+        high, and the deepest true press was 7.1 mm; 3.5 mm: 12-18 % off on those two, deepest
+        7.7 mm. Deeper would push the other side past 8 mm.
     min_scene_indentation, max_extra_indentation : float
         The nipple contact is pressed ``indentation`` below the detected nipple (its height from
         the raw depth points); where the scene's skin (a 6-pixel grid, about 5 mm at the phantom,
@@ -142,7 +152,11 @@ class PlanningConfig:
         wedge nearer its full length: 3 mm higher on the 50 degree outer slope is ~3.5 mm shorter).
     wedge_start_candidates : int
         How many postures solved backwards from a wedge's end an exam tries as its start when
-        the wedge cannot be followed from the nipple posture the reach ended in.
+        the wedge cannot be followed from the nipple posture the reach ended in. Only a wedge
+        whose first attempt fails pays for them. On 42 development scenes with the phantom
+        anywhere in the reach regions, 3 exams lost one wedge with 2 candidates (the arm
+        folded to joint 4's and 6's limits near the base, or a wrist at its limit); with 6 all
+        three were complete.
     hover : float
         Height of a transfer above the skin at its middle.
     transfer_knots : int
@@ -167,6 +181,7 @@ class PlanningConfig:
     """
 
     indentation: float = 0.003
+    wedge_indentation: float = 0.0035
     min_scene_indentation: float = 0.001
     max_extra_indentation: float = 0.002
     normal_span: float = 0.015
@@ -185,7 +200,7 @@ class PlanningConfig:
     wpp_max_start_offset: float = 0.006
     wedge_end_retreat: float = 0.006
     wedge_end_retreat_steps: int = 2
-    wedge_start_candidates: int = 2
+    wedge_start_candidates: int = 6
     hover: float = 0.015
     transfer_knots: int = 24
     phantom_min_height: float = 0.03

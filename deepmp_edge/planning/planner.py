@@ -51,6 +51,7 @@ from deepmp_edge.planning.values import (
     SurfaceRefusal,
 )
 from deepmp_edge.planning.via_points import condition_rtp, condition_wpp
+from deepmp_edge.planning.relief import nipple_relief
 from deepmp_edge.safety.scene import level_camera
 from deepmp_edge.safety.task import require, task_checks
 
@@ -97,7 +98,9 @@ def perceive(frame: Frame, config: PlanningConfig) -> Perception:
     point = point - float(np.clip(short, 0.0, config.max_extra_indentation)) * normal
     contact = surface.Contact(point=point, normal=normal, skin=nip.position[None].copy())
     yaw = estimate_yaw(frame.depth, frame.intrinsics, frame.extrinsics)
-    return Perception(frame=frame, scene=scene, shape=shape, nipple=nip, nipple_contact=contact, yaw=yaw, camera=cam)
+    relief = nipple_relief(frame.depth, frame.intrinsics, frame.extrinsics, nip.pixel, nip.position[:2])
+    return Perception(frame=frame, scene=scene, shape=shape, nipple=nip, nipple_contact=contact, yaw=yaw, camera=cam,
+                      relief=relief)
 
 
 def wedge_goal(perception: Perception, path: int, end_height: float = WPP_END_HEIGHT) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,7 @@ from deepmp_edge.core.errors import Refusal
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.planning import surface
 from deepmp_edge.planning.perception import Detection, PhantomShape
+from deepmp_edge.planning.relief import Relief
 from deepmp_edge.safety.scene import CameraCorrection
 from deepmp_edge.safety.task import TaskGoal
 
@@ -77,6 +78,8 @@ class Perception:
     yaw : float, rad, the phantom's major axis (half-turn ambiguity resolved towards +x)
     camera : CameraCorrection or None, how the camera pose was corrected against the table
         (``frame.extrinsics`` is the corrected pose)
+    relief : Relief or None, the skin around the nipple at the depth's full resolution
+        (:mod:`deepmp_edge.planning.relief`; wedges take their first centimetre from it)
     """
 
     frame: Frame
@@ -86,6 +89,7 @@ class Perception:
     nipple_contact: surface.Contact
     yaw: float
     camera: CameraCorrection | None = None
+    relief: Relief | None = None
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,31 @@ from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.values import ConditioningRefusal, Perception, Prediction
 from deepmp_edge.safety.task import TaskGoal
 
-__all__ = ["condition_rtp", "condition_wpp", "wedge_start_states"]
+__all__ = ["condition_rtp", "condition_wpp", "wedge_start_states", "wedge_contacts"]
+
+
+def wedge_contacts(perception: Perception, xy: np.ndarray, normal: np.ndarray, config: PlanningConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A wedge's contact points (K, 3) at plan-view knots ``xy`` (K, 2) pressed along ``normal``
+    (K, 3), and the skin above them (K, 3).
+
+    The skin is the scene's, except within a centimetre of the nipple, where it is the depth's
+    own at full resolution (:mod:`deepmp_edge.planning.relief`: the scene's raster cuts the
+    nipple's bump, and a wedge on it would press its first centimetre up to 3 mm deeper than
+    planned). There a contact is ``wedge_indentation`` below that skin, and further along the
+    normal, by at most ``max_extra_indentation``, where the scene (which the task checks read)
+    would put it less than ``min_scene_indentation`` deep: as the reach's nipple contact is made.
+    """
+    scene = perception.scene
+    z = scene.surface_height(xy)
+    relief = getattr(perception, "relief", None)
+    if relief is not None:
+        z = relief.blend(xy, z)
+    skin = np.column_stack([xy, z])
+    points = skin - config.wedge_indentation * normal
+    if relief is not None:
+        short = config.min_scene_indentation - scene.normal_depth(points)
+        points = points - np.clip(short, 0.0, config.max_extra_indentation)[:, None] * normal
+    return points, skin
 
 
 def _goal_state(q_model_end: np.ndarray, contact: surface.Contact, config: PlanningConfig, what: str) -> np.ndarray:
@@ -75,7 +99,7 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
         raise ConditioningRefusal(
             f"wpp: the robot's finger is {1000 * off:.0f} mm from the nipple contact (a wedge path starts "
             f"there; at most {1000 * config.wpp_max_start_offset:.0f} mm): reach the nipple first (task rtp)")
-    end = surface.skin_contact(scene, goal_skin[None, :2], config.indentation, config.normal_span)
+    end = surface.skin_contact(scene, goal_skin[None, :2], config.wedge_indentation, config.normal_span)
     # what the model is trusted for here is the motion: its displacement from its own start must
     # match the measured wedge (its absolute start is conditioned away: q(0) = the robot's state)
     p_model = forward_kinematics(pred.trajectory[[0, -1]])[0]
@@ -94,15 +118,15 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     # the path runs to the skin point above the goal (pressing it along the normal moves it a
     # little inwards once, at the last knot; not twice)
     xy, clipped = surface.wedge_line(p_start[:2], end.skin[0, :2], model_xy, config.max_lateral)
-    measured = surface.skin_contact(scene, xy, config.indentation, config.normal_span)
+    measured = surface.skin_contact(scene, xy, config.wedge_indentation, config.normal_span)
     axis0 = -forward_kinematics(start)[1][:, 2]  # the finger's axis where the robot is
     normal = surface.cap_tilt(surface.smooth_normals(measured.normal, first=axis0), config.max_finger_tilt)
-    contact = surface.Contact(point=np.vstack([p_start, (measured.skin - config.indentation * normal)[1:]]),
-                              normal=normal, skin=measured.skin)
+    points, skin = wedge_contacts(perception, xy, normal, config)
+    contact = surface.Contact(point=np.vstack([p_start, points[1:]]), normal=normal, skin=skin)
     rotations = surface.wedge_rotations(forward_kinematics(start)[1], normal, end.point[0, :2] - p_start[:2])
     lift = surface.patch_lift(scene, contact.point, rotations, config.max_patch_depth)
     lift[0] = 0.0  # the start is the robot's state
-    contact = surface.Contact(point=contact.point - lift[:, None] * rotations[:, :, 2], normal=normal, skin=measured.skin)
+    contact = surface.Contact(point=contact.point - lift[:, None] * rotations[:, :, 2], normal=normal, skin=skin)
     knots = surface.surface_knots(start, contact, rotations, config.rest_gain)
     mean_f, cov_f, fine = refine(pred.weights, cov, cfg, config.wedge_basis)
     floor = prior_covariance(None, fine, config.prior_floor_std, config.prior_length * 10 / config.wedge_basis)
@@ -144,14 +168,14 @@ def wedge_start_states(pred: Prediction, perception: Perception, goal_skin: np.n
     """
     scene = perception.scene
     p0 = perception.nipple_contact.point[0]
-    end = surface.skin_contact(scene, goal_skin[None, :2], config.indentation, config.normal_span).point[0]
+    end = surface.skin_contact(scene, goal_skin[None, :2], config.wedge_indentation, config.normal_span).point[0]
     d = end[:2] - p0[:2]
     xy = p0[:2] + np.linspace(0.0, 1.0, config.wedge_knots)[:, None] * d
-    measured = surface.skin_contact(scene, xy, config.indentation, config.normal_span)
+    measured = surface.skin_contact(scene, xy, config.wedge_indentation, config.normal_span)
     normal = surface.cap_tilt(surface.smooth_normals(measured.normal), config.max_finger_tilt)
-    points = measured.skin - config.indentation * normal
+    points, skin = wedge_contacts(perception, xy, normal, config)
     points[0] = p0
-    back = surface.Contact(point=points[::-1], normal=normal[::-1], skin=measured.skin[::-1])
+    back = surface.Contact(point=points[::-1], normal=normal[::-1], skin=skin[::-1])
     rng = np.random.default_rng(7919)
     seeds = [pred.trajectory[-1], _wrist_flipped(pred.trajectory[-1])] + [HOME + rng.normal(0.0, 0.6, 7)
                                                                          for _ in range(extra_seeds)]
