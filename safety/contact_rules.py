@@ -26,7 +26,7 @@ from deepmp_edge.safety.report import IndentationRefusal
 from deepmp_edge.safety.robot_geometry import RobotGeometry, robot_geometry
 from deepmp_edge.safety.scene import RASTER_RES, Scene
 from deepmp_edge.safety.spheres import SPHERE_MARGIN
-from deepmp_edge.safety.sphere_tier import TierOne
+from deepmp_edge.safety.sphere_tier import TierOne, height_bound
 
 __all__ = ["tactile_depths", "contact_rules"]
 
@@ -72,21 +72,47 @@ def _slope_factor(scene: Scene) -> tuple[np.ndarray, np.ndarray, int]:
 
 def tactile_depths(scene: Scene, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Deepest normal depth per pose and the last point's, for points (K, n, 3): (K,), (K,),
-    both exactly :meth:`Scene.normal_depth`'s values (see the module docstring)."""
+    both exactly :meth:`Scene.normal_depth`'s values (see the module docstring).
+
+    The last point (the contact point) is looked up first; where its normal depth's lower bound
+    ``L`` is >= 0 (pressing), a point whose vertical depth's upper bound (the height bound of
+    :func:`~deepmp_edge.safety.sphere_tier.height_bound` over the finger's footprint, or the
+    table, minus its z) is below ``L`` cannot be the deepest (its normal depth is at most its
+    vertical depth when that is >= 0, negative otherwise) and is not looked up at all."""
     k_n, n = pts.shape[:2]
     flat = pts.reshape(-1, 3)
-    v = scene.depth(flat).reshape(k_n, n)  # vertical
     origin, factor, pad = _slope_factor(scene)
-    idx = np.floor((flat[:, :2] - origin) / RASTER_RES).astype(np.int64) + pad
-    idx = np.minimum(np.maximum(idx, 0), np.array(factor.shape) - 1)  # off the padded raster: the border (no bound)
-    s = factor[idx[:, 0], idx[:, 1]].reshape(k_n, n)
+
+    def slope(p: np.ndarray) -> np.ndarray:
+        idx = np.floor((p[:, :2] - origin) / RASTER_RES).astype(np.int64) + pad
+        idx = np.minimum(np.maximum(idx, 0), np.array(factor.shape) - 1)  # off the padded raster: the border (no bound)
+        return factor[idx[:, 0], idx[:, 1]]
+
+    last = pts[:, -1]
+    v_last = scene.depth(last)
+    s_last = slope(last)
+    low = np.where(v_last >= 0, v_last * s_last, v_last)  # [K] lower bound of the contact point's depth
+    hb = height_bound(scene)
+    x, y = pts[..., 0], pts[..., 1]  # the finger's footprint, one coordinate at a time (a middle-axis reduction is slow)
+    top = np.maximum(hb.max_in(x.min(axis=1), y.min(axis=1), x.max(axis=1), y.max(axis=1)), scene.table_height)  # [K]
+    keep = (low[:, None] < 0) | (top[:, None] - pts[..., 2] >= low[:, None])
+    keep[:, -1] = True  # every row keeps its contact point (last in the row, row-major order)
+    rows, cols = np.nonzero(keep)  # [M], sorted by row
+    last_k = cols == n - 1
+    others = ~last_k
+    p_k = pts[rows, cols]  # [M, 3]
+    v = np.empty(len(rows))
+    s = np.empty(len(rows))
+    v[last_k], s[last_k] = v_last, s_last
+    v[others] = scene.depth(p_k[others])  # vertical
+    s[others] = slope(p_k[others])
     lb = np.where(v >= 0, v * s, v)
     ub = np.where(v >= 0, v, v * s)
-    need = ub >= lb.max(axis=1, keepdims=True)
-    need[:, -1] = True
-    depth = np.full((k_n, n), -np.inf)
-    depth[need] = _normal_depth(scene, flat[need.ravel()], v[need])
-    return depth.max(axis=1), depth[:, -1]
+    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])  # [K]: every row has a kept point
+    need = (ub >= np.maximum.reduceat(lb, starts)[rows]) | last_k
+    depth = np.full(len(rows), -np.inf)
+    depth[need] = _normal_depth(scene, p_k[need], v[need])
+    return np.maximum.reduceat(depth, starts), depth[last_k]
 
 
 def _normal_depth(scene: Scene, p: np.ndarray, vertical: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ import numpy as np
 
 from deepmp_edge.core.robot import TACTILE_OFFSET, load_panda
 
-__all__ = ["RobotGeometry", "robot_geometry", "read_stl", "box_mesh", "joint_poses", "norm3", "PATCH_CENTRE", "PATCH_HALF"]
+__all__ = ["RobotGeometry", "robot_geometry", "read_stl", "box_mesh", "joint_poses", "norm3", "max3", "min_rows", "max_rows", "PATCH_CENTRE", "PATCH_HALF"]
 
 #: Tactile patch box in the ``panda_leftfinger`` frame: centre and half sides, metres. Its +z face
 #: is at the contact point's z, so the contact point lies on the patch surface.
@@ -40,6 +40,38 @@ def norm3(d: np.ndarray) -> np.ndarray:
     sum of squares written out (the same sum in the same order; numpy's reduction over a
     length-3 axis costs several times the arithmetic)."""
     return np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2)
+
+
+def max3(d: np.ndarray) -> np.ndarray:
+    """Maximum over the last axis (of length 3), shape d.shape[:-1]: the same values as
+    ``d.max(axis=-1)`` (NaN propagates alike), written out (a reduction over a length-3 axis
+    costs some 30 times the two elementwise maxima)."""
+    return np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2])
+
+
+def _rows(a: np.ndarray, op) -> np.ndarray:
+    """``op`` (np.minimum or np.maximum) reduced over axis 1 of a (m, n, c), shape (m, c)."""
+    if a.shape[1] <= 12:  # a few elementwise passes over (m, c)
+        out = a[:, 0].copy()
+        for i in range(1, a.shape[1]):
+            op(out, a[:, i], out=out)
+        return out
+    out = np.empty((a.shape[0], a.shape[2]))
+    for k in range(a.shape[2]):  # one column at a time: a reduction over a contiguous-ish row
+        op.reduce(a[..., k], axis=1, out=out[:, k])
+    return out
+
+
+def min_rows(a: np.ndarray) -> np.ndarray:
+    """``a.min(axis=1)`` for a (m, n, c) with n >= 1, the same values (min and max are exact in
+    any order), several times cheaper: numpy's reduction over a middle axis of short rows is
+    slow."""
+    return _rows(a, np.minimum)
+
+
+def max_rows(a: np.ndarray) -> np.ndarray:
+    """``a.max(axis=1)`` for a (m, n, c) with n >= 1: see :func:`min_rows`."""
+    return _rows(a, np.maximum)
 
 
 def read_stl(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

@@ -28,7 +28,7 @@ from functools import lru_cache
 import numpy as np
 
 from deepmp_edge.safety.mesh_tier import posed_vertices
-from deepmp_edge.safety.robot_geometry import RobotGeometry, norm3
+from deepmp_edge.safety.robot_geometry import RobotGeometry, max3, max_rows, min_rows, norm3
 from deepmp_edge.safety.scene import RASTER_RES, Scene
 from deepmp_edge.safety.spheres import SPHERE_MARGIN, SphereModel
 
@@ -293,7 +293,7 @@ class TierOne:
             plo, phi_ = self.scene.phantom_bounds
             lo = np.maximum(c - r, self.box_centres - self.box_halves)
             hi = np.minimum(c + r, self.box_centres + self.box_halves)
-            self._box_gap = np.maximum(np.maximum(plo - hi, lo - phi_), 0.0).max(axis=2)
+            self._box_gap = max3(np.maximum(np.maximum(plo - hi, lo - phi_), 0.0))
         return self._box_gap
 
     def phantom_ball(self, g: int, reach: float) -> np.ndarray:
@@ -323,8 +323,8 @@ class TierOne:
             return np.full(len(ks), np.inf)
         c, r = self.spheres(g, ks)
         plo, phi_ = self.scene.phantom_bounds
-        lo, hi = (c - r[:, None]).min(axis=1), (c + r[:, None]).max(axis=1)  # [m, 3] sphere-set boxes
-        out = np.maximum(np.maximum(plo - hi, lo - phi_), 0.0).max(axis=1)
+        lo, hi = min_rows(c - r[:, None]), max_rows(c + r[:, None])  # [m, 3] sphere-set boxes
+        out = max3(np.maximum(np.maximum(plo - hi, lo - phi_), 0.0))
         near = np.flatnonzero(out < reach)  # elsewhere the box gap is the larger
         if len(near):
             out[near] = np.maximum(phantom_gap(self.hb, c[near], r[None], reach).min(axis=1), out[near])
@@ -361,9 +361,9 @@ class TierOne:
             # against the other's bounding ball, and the gap between the sphere sets' boxes
             ga = (norm3(ca - bc[ks, b, None]) - ra).min(axis=1) - br[b]
             gb = (norm3(cb - bc[ks, a, None]) - rb).min(axis=1) - br[a]
-            lo_a, hi_a = (ca - ra[:, None]).min(axis=1), (ca + ra[:, None]).max(axis=1)
-            lo_b, hi_b = (cb - rb[:, None]).min(axis=1), (cb + rb[:, None]).max(axis=1)
-            gbox = np.maximum(lo_a - hi_b, lo_b - hi_a).max(axis=1)
+            lo_a, hi_a = min_rows(ca - ra[:, None]), max_rows(ca + ra[:, None])
+            lo_b, hi_b = min_rows(cb - rb[:, None]), max_rows(cb + rb[:, None])
+            gbox = max3(np.maximum(lo_a - hi_b, lo_b - hi_a))
             gap[ks, p] = np.maximum(np.maximum(ga, gb), gbox)
             near = np.flatnonzero(gap[ks, p] < margin)
             if len(near):
@@ -452,7 +452,7 @@ def box_bounds(poses: np.ndarray, scene: Scene, geo: RobotGeometry) -> SphereBou
     phantom = np.full(table.shape, np.inf)
     if scene.has_phantom:
         plo, phi_ = scene.phantom_bounds
-        phantom = np.maximum(np.maximum(plo - hi, lo - phi_), 0.0).max(axis=2)
+        phantom = max3(np.maximum(np.maximum(plo - hi, lo - phi_), 0.0))
     pa, pb = geo.self_pairs[:, 0], geo.self_pairs[:, 1]
     overlap = np.all((lo[:, pa] <= hi[:, pb]) & (lo[:, pb] <= hi[:, pa]), axis=2)
     return SphereBounds(table=table, phantom=phantom, self_pairs=np.where(overlap, -1.0, 1.0), reach=np.inf)
