@@ -21,6 +21,7 @@ import numpy as np
 
 from deepmp_edge.core.camera import Intrinsics, depth_to_points, transform_points
 from deepmp_edge.core.geometry import rotation_between
+from deepmp_edge.core.raster import fill_holes  # the depth's hole filling (re-exported: callers import it here)
 from deepmp_edge.core.validate import as_array
 from deepmp_edge.core.errors import InputError
 
@@ -288,29 +289,6 @@ def _ransac_plane(p: np.ndarray, rng: np.random.Generator, iters: int = 200, tol
     return nb, float(nb @ centre), inl
 
 
-def fill_holes(depth: np.ndarray, max_radius_px: int = 24) -> np.ndarray:
-    """Fill invalid (0) depth pixels with the nearest surface towards the camera, (H, W).
-
-    Each pass gives an invalid pixel the smallest valid depth in its 5x5 neighbourhood (the
-    higher of the surfaces around a hole: the conservative choice for collision checks, and no
-    hole through the phantom for the contact checks); holes wider than ``2 * max_radius_px``
-    stay partly invalid.
-    """
-    import cv2
-
-    d = np.asarray(depth, dtype=np.float32).copy()
-    big = np.float32(1e6)
-    kernel = np.ones((5, 5), np.uint8)
-    for _ in range(max(1, max_radius_px // 2)):
-        hole = d <= 0
-        if not hole.any():
-            break
-        nearest = cv2.erode(np.where(hole, big, d), kernel)
-        fill = hole & (nearest < big)
-        d[fill] = nearest[fill]
-    return d
-
-
 @dataclass(frozen=True)
 class CameraCorrection:
     """The camera pose corrected against the table it sees.
@@ -437,7 +415,7 @@ def scene_from_depth(
         tri = pts[faces]
         edges = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
         faces = faces[edges <= max_edge]
-    used = np.unique(faces)
+    used = np.flatnonzero(np.bincount(faces.reshape(-1), minlength=len(pts)))  # np.unique(faces), sorted
     remap = np.full(len(pts), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     return Scene(table, pts[used], remap[faces], source="depth")

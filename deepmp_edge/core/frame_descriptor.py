@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from deepmp_edge.core.raster import largest_region, median_above
+
 __all__ = ["HEIGHT_LEVELS", "OBJECT_HEIGHT", "COMPONENT_HEIGHT", "AREA_FLOOR", "N_DESCRIPTOR", "DESCRIPTOR_SD_FLOOR",
            "table_heights", "frame_descriptor", "largest_object", "subsample", "descriptor_of"]
 
@@ -65,7 +67,7 @@ def table_heights(depth: np.ndarray, stride: int = 4, iterations: int = 5) -> np
         r = zp - z
         mad = float(np.median(np.abs(r[keep] - np.median(r[keep]))))
         keep = np.abs(r) < max(0.004, 2.5 * 1.4826 * mad)
-    vv, uu = np.mgrid[0:h, 0:w]
+    uu, vv = np.arange(w)[None, :], np.arange(h)[:, None]  # broadcast: the same numbers as a full grid
     plane = 1.0 / np.maximum(coef[0] * uu / w + coef[1] * vv / h + coef[2], 1e-6)
     out[ok] = (plane - d)[ok]
     return out
@@ -117,14 +119,14 @@ def largest_object(ht: np.ndarray, level: float = COMPONENT_HEIGHT) -> np.ndarra
     ----------
     ht : array, shape (H, W), metres above the table, NaN where invalid (:func:`table_heights`)
     """
-    import cv2
-
     ok = np.isfinite(ht)
-    filled = cv2.medianBlur(np.where(ok, ht, 0.0).astype(np.float32), 3)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats((filled > level).astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return np.zeros(ht.shape, bool)
-    return (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))) & ok
+    out = np.zeros(ht.shape, bool)
+    region = largest_region(median_above(np.where(ok, ht, 0.0).astype(np.float32), level, 3))
+    if region is None:
+        return out
+    mask, (y0, y1, x0, x1) = region
+    out[y0:y1, x0:x1] = mask & ok[y0:y1, x0:x1]
+    return out
 
 
 def _descriptor(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
@@ -132,7 +134,7 @@ def _descriptor(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
     n_ok = max(int(ok.sum()), 1)
     hv = np.where(ok, ht, -1.0)
     big = largest_object(ht)  # the phantom (distractor boxes and the gripper are other regions)
-    hb = np.where(big, hv, -1.0)
+    hb = hv[big]  # the object's heights (every other pixel counts as below every level)
     profile = [np.log10(max(np.sum(hb > t) / n_ok, AREA_FLOOR)) for t in HEIGHT_LEVELS]
     lum = col @ np.array([0.299, 0.587, 0.114])
     obj = big & (hv >= OBJECT_HEIGHT)

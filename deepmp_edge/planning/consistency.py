@@ -60,7 +60,8 @@ import numpy as np
 from deepmp_edge.core.camera import Intrinsics
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.planning.config import ConsistencyConfig
-from deepmp_edge.planning.perception import OBJECT_HEIGHT, height_map
+from deepmp_edge.core.raster import median_window
+from deepmp_edge.planning.perception import OBJECT_HEIGHT, DepthHeights, depth_heights, height_map
 
 __all__ = ["InconsistentFrame", "TextureStats", "Consistency", "texture_stats", "consistency", "check_frame_consistency"]
 
@@ -123,17 +124,20 @@ def _grey(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
 
 
-def texture_stats(rgb: np.ndarray, config: ConsistencyConfig = _DEFAULT) -> TextureStats:
-    """Grey-level spread and the share of pixels with local contrast of an image (H, W, 3)."""
+def texture_stats(rgb: np.ndarray, config: ConsistencyConfig = _DEFAULT, grey: np.ndarray | None = None) -> TextureStats:
+    """Grey-level spread and the share of pixels with local contrast of an image (H, W, 3)
+    (``grey``: its :func:`_grey` levels when the caller has them)."""
     import cv2
 
-    g = _grey(rgb)
+    g = _grey(rgb) if grey is None else grey
     lap = np.abs(cv2.Laplacian(g, cv2.CV_32F))
     return TextureStats(float(g.std()), float(np.mean(lap > config.laplacian_level)))
 
 
 def _dome(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float, apex_band: float):
-    """(mask (H, W) of the largest raised object, apex pixel (2,), apex range m, above-apex mask) or None.
+    """(mask (H, W) of the largest raised object, apex pixel (2,), apex range m, above-apex mask) or None,
+    on the whole frame (:func:`_dome_window`, which the check uses, computes the same on the
+    object's window).
 
     The above-apex mask marks what is well above the dome or unmeasured (the gripper fingers in
     front of the camera): no nipple is searched there.
@@ -153,6 +157,44 @@ def _dome(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_hei
     holes = cv2.morphologyEx((~np.isfinite(h)).astype(np.uint8), cv2.MORPH_OPEN, np.ones((9, 9), np.uint8))
     above = (holes > 0) | (hf > top + 0.02)
     return mask, apex, rng, cv2.dilate(above.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+
+
+def _dome_window(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float, apex_band: float,
+          margin: int = 0, heights: DepthHeights | None = None):
+    """(mask, apex pixel (2,), apex range m, above-apex mask, window) or None, where the window
+    (y0, y1, x0, x1) is the largest raised object's bounding box grown by ``margin`` pixels
+    (clipped to the image) and both masks are cropped to it (nothing outside lies within
+    ``margin`` of the dome: every later step reads the window only).
+
+    The above-apex mask marks what is well above the dome or unmeasured (the gripper fingers in
+    front of the camera): no nipple is searched there. Its opening (9 x 9) and dilation (15 x 15)
+    are computed on the window grown by 16 pixels more, so the cropped result equals the
+    full-frame one.
+    """
+    import cv2
+
+    geo = (depth_heights(depth, intr, extrinsics, table_height) if heights is None
+           else heights.check(depth, table_height))
+    h, h32, region = geo.heights, geo.filled, geo.dome  # the largest object of the 5 x 5 median-filtered heights
+    if region is None:
+        return None
+    obj, (y, y_end, x, x_end) = region
+    rows, cols = h.shape
+    win = (max(y - margin, 0), min(y_end + margin, rows), max(x - margin, 0), min(x_end + margin, cols))
+    ext = (max(win[0] - 16, 0), min(win[1] + 16, rows), max(win[2] - 16, 0), min(win[3] + 16, cols))
+    mask_e = np.zeros((ext[1] - ext[0], ext[3] - ext[2]), bool)
+    mask_e[y - ext[0]:y_end - ext[0], x - ext[2]:x_end - ext[2]] = obj
+    hf_e = median_window(h32, 5, ext)
+    top = float(np.percentile(hf_e[mask_e], 99.5))
+    v, u = np.nonzero(mask_e & (hf_e > top - apex_band))
+    v, u = v + ext[0], u + ext[2]
+    apex = np.array([u.mean(), v.mean()])
+    rng = float(np.median(depth[v, u][depth[v, u] > 0])) if np.any(depth[v, u] > 0) else float(np.median(depth[depth > 0]))
+    holes = cv2.morphologyEx((~np.isfinite(h[ext[0]:ext[1], ext[2]:ext[3]])).astype(np.uint8), cv2.MORPH_OPEN,
+                             np.ones((9, 9), np.uint8))
+    above = cv2.dilate(((holes > 0) | (hf_e > top + 0.02)).astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    inner = (slice(win[0] - ext[0], win[1] - ext[0]), slice(win[2] - ext[2], win[3] - ext[2]))
+    return mask_e[inner], apex, rng, above[inner], win
 
 
 def _outline_distances(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -197,17 +239,43 @@ def _chroma_contrast(rgb: np.ndarray, u: int, v: int) -> float:
     return float(100 * np.linalg.norm(c[disc].mean(axis=0) - c[ring].mean(axis=0)))
 
 
-def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
-                table_height: float = 0.0, config: ConsistencyConfig = _DEFAULT) -> Consistency | None:
-    """Measure whether the image's nipple lies on the depth's dome (module docstring); None if no dome."""
+def _blur_window(g: np.ndarray, win: tuple, sigma: float) -> np.ndarray:
+    """``cv2.GaussianBlur(g, (0, 0), sigma)`` (H, W) float32 read on ``win`` (y0, y1, x0, x1) only:
+    blurred on the window grown by the kernel's radius (clipped to the image, whose border is
+    then the frame's own), the same values as blurring the whole frame at a fraction of the cost."""
     import cv2
 
-    dome = _dome(depth, intr, extrinsics, table_height, config.apex_band)
+    r = int(round(sigma * 8 + 1)) // 2 + 1  # OpenCV's float kernel: ksize = round(8 sigma + 1) | 1
+    y0, y1, x0, x1 = win
+    w = g.shape[1]
+    # columns in whole blocks of 32 from a multiple of 32: OpenCV's vector loops then split the
+    # crop's columns as they split the frame's (a loop's scalar tail rounds differently)
+    c0 = max(x0 - r, 0) // 32 * 32
+    c1 = min(c0 + -(-(min(x1 + r, w) - c0) // 32) * 32, w)
+    e = (max(y0 - r, 0), min(y1 + r, g.shape[0]), c0, c1)
+    out = cv2.GaussianBlur(np.ascontiguousarray(g[e[0]:e[1], e[2]:e[3]]), (0, 0), sigma)
+    return out[y0 - e[0]:y1 - e[0], x0 - e[2]:x1 - e[2]]
+
+
+def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
+                table_height: float = 0.0, config: ConsistencyConfig = _DEFAULT,
+                grey: np.ndarray | None = None, heights: DepthHeights | None = None) -> Consistency | None:
+    """Measure whether the image's nipple lies on the depth's dome (module docstring); None if no dome.
+
+    Everything after the dome's mask is computed on its bounding box grown by the widest reach
+    of a rule (the search margin, the table ring; :func:`_dome`), the same values as on the whole
+    frame. ``grey``: the image's grey levels (H, W) float32 when the caller has them (:func:`_grey`);
+    ``heights``: the frame's :class:`~deepmp_edge.planning.perception.DepthHeights` when the caller has them.
+    """
+    margin = max(int(config.search_margin), 20, int(config.rim_band)) + 2
+    dome = _dome_window(depth, intr, extrinsics, table_height, config.apex_band, margin, heights)
     if dome is None:
         return None
-    mask, apex, rng, above = dome
-    g = _grey(rgb)
-    dog = cv2.GaussianBlur(g, (0, 0), config.blob_sigmas[0]) - cv2.GaussianBlur(g, (0, 0), config.blob_sigmas[1])
+    mask, apex, rng, above, win = dome
+    y0, y1, x0, x1 = win
+    g = _grey(rgb) if grey is None else grey
+    s0, s1 = config.blob_sigmas
+    dog = _blur_window(g, win, s0) - _blur_window(g, win, s1)
     # search the image where the depth has its dome (the gripper fingers and distractors
     # elsewhere in the frame are dark too; so is the dome's shaded rim: a band along the outline
     # is left out), never at the border
@@ -216,34 +284,40 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     if config.rim_band > 0:
         window &= (outside > config.rim_band) | (inside > config.rim_band)
     b = min(config.border, g.shape[0] // 4, g.shape[1] // 4)
-    window[:b], window[-b:], window[:, :b], window[:, -b:] = False, False, False, False
+    rows, cols = np.arange(y0, y1), np.arange(x0, x1)
+    window &= ((rows >= b) & (rows < g.shape[0] - b))[:, None] & ((cols >= b) & (cols < g.shape[1] - b))[None, :]
     window &= ~above
     masked = np.where(window, dog, np.inf)
     k = int(np.argmin(masked))
     v, u = np.unravel_index(k, masked.shape)
+    v, u = int(v) + y0, int(u) + x0
     strength = float(-masked.flat[k]) if np.isfinite(masked.flat[k]) else 0.0
     nipple = np.array([u, v], dtype=float) if strength >= config.min_blob_contrast else None
     cand = (float(np.linalg.norm(np.array([u, v], dtype=float) - apex) * rng / np.sqrt(intr.fx * intr.fy))
             if np.isfinite(masked.flat[k]) else None)
     offset = cand if nipple is not None else None
     chroma = _chroma_contrast(rgb, u, v) if nipple is not None else float("inf")
-    mean = np.asarray(rgb, dtype=np.float64)[mask].mean(axis=0)
-    return Consistency(nipple, apex, offset, strength, _body_contrast(rgb, outside, inside), float(mean[0] / max(mean[2], 1.0)),
+    crop = np.asarray(rgb)[y0:y1, x0:x1]
+    mean = np.asarray(crop, dtype=np.float64)[mask].mean(axis=0)
+    return Consistency(nipple, apex, offset, strength, _body_contrast(crop, outside, inside), float(mean[0] / max(mean[2], 1.0)),
                        cand, chroma)
 
 
 def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,
-                            table_height: float = 0.0, config: ConsistencyConfig = _DEFAULT) -> Consistency | None:
-    """Raise :class:`InconsistentFrame` for a texture-free image, an image/depth mismatch or swapped channels.
+                            table_height: float = 0.0, config: ConsistencyConfig = _DEFAULT,
+                            heights: DepthHeights | None = None) -> Consistency | None:
+    """Raise :class:`InconsistentFrame` for a texture-free image, an image/depth mismatch or swapped channels
+    (``heights``: the frame's :class:`~deepmp_edge.planning.perception.DepthHeights`, computed here without).
 
     Returns the measurement (None when the depth shows no dome: the phantom check refuses that).
     """
-    tex = texture_stats(rgb, config)
+    g = _grey(rgb)
+    tex = texture_stats(rgb, config, g)
     if tex.texture_free(config):
         raise InconsistentFrame(
             f"the image is uniform or texture-free (grey std {tex.grey_std:.1f} < {config.min_grey_std} or "
             f"{100 * tex.texture_fraction:.1f}% textured pixels < {100 * config.min_texture_fraction:.0f}%)")
-    c = consistency(rgb, depth, intr, extrinsics, table_height, config)
+    c = consistency(rgb, depth, intr, extrinsics, table_height, config, grey=g, heights=heights)
     if c is None:
         return c
     if c.consistent(config):

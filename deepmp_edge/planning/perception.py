@@ -11,8 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepmp_edge.core.camera import depth_to_points, Intrinsics, pixel_rays, project, transform_points
+from deepmp_edge.core.camera import Intrinsics, pixel_rays, project, transform_points
 from deepmp_edge.core.preprocess import TARGET_COLOUR
+from deepmp_edge.core.raster import largest_region, median_above, median_window
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.planning.config import PlanningConfig
 
@@ -25,6 +26,8 @@ __all__ = [
     "estimate_yaw",
     "PhantomShape",
     "check_phantom",
+    "DepthHeights",
+    "depth_heights",
 ]
 
 #: Points higher than this above the table belong to an object on it, metres.
@@ -61,16 +64,69 @@ def base_grid(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, strid
     return cam @ t[:3, :3].T + t[:3, 3]
 
 
-def height_map(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> np.ndarray:
-    """Height above the table of every pixel, shape (H, W); NaN where depth is invalid.
+def height_map(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0,
+               stride: int = 1) -> np.ndarray:
+    """Height above the table of every ``stride``-th pixel, shape (H / stride, W / stride); NaN
+    where depth is invalid.
 
-    The third row of :func:`base_grid` alone (the height needs no x, y)."""
-    d = np.asarray(depth, dtype=np.float64)
-    v, u = np.mgrid[0 : intr.height, 0 : intr.width]
+    The third row of :func:`base_grid` alone (the height needs no x, y), with the pixel rays as
+    one row and one column broadcast over the grid (the same numbers as a full pixel grid)."""
+    d = np.asarray(depth, dtype=np.float64)[::stride, ::stride]
+    x, y = pixel_rays(np.arange(0, intr.width, stride), np.arange(0, intr.height, stride), intr)
     z = np.where(d > 0, d, np.nan)
-    x, y = pixel_rays(u, v, intr)
     r = np.asarray(extrinsics, dtype=float)[2]
-    return (r[0] * x + r[1] * y + r[2]) * z + (r[3] - table_height)
+    return (r[0] * x[None, :] + r[1] * y[:, None] + r[2]) * z + (r[3] - table_height)
+
+
+def _box_points(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, box: tuple) -> np.ndarray:
+    """Base-frame position of every pixel of ``box`` (y0, y1, x0, x1), shape (y1 - y0, x1 - x0, 3),
+    NaN where the depth is invalid: each coordinate as :func:`height_map` computes the height."""
+    y0, y1, x0, x1 = box
+    d = np.asarray(depth, dtype=np.float64)[y0:y1, x0:x1]
+    x, y = pixel_rays(np.arange(x0, x1), np.arange(y0, y1), intr)
+    z = np.where(d > 0, d, np.nan)
+    t = np.asarray(extrinsics, dtype=float)
+    return np.stack([(r[0] * x[None, :] + r[1] * y[:, None] + r[2]) * z + r[3] for r in t[:3]], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class DepthHeights:
+    """A frame's heights above the table, computed once and shared by the checks of one frame
+    (:func:`depth_heights`; :func:`check_phantom`, :func:`detect_nipple`, :func:`estimate_yaw`
+    and :func:`deepmp_edge.planning.consistency.check_frame_consistency` take it as ``heights``,
+    and compute the same themselves without it).
+
+    Attributes
+    ----------
+    heights : array (H, W) float64, :func:`height_map` (NaN where the depth is invalid)
+    filled : array (H, W) float32, the heights with NaN as 0 (what the median filters read)
+    dome : (mask, box) or None, :func:`deepmp_edge.core.raster.largest_region` of the 5 x 5
+        median-filtered heights above :data:`OBJECT_HEIGHT` (the largest raised object)
+    table_height : float, m
+    """
+
+    heights: np.ndarray
+    filled: np.ndarray
+    dome: tuple | None
+    table_height: float
+
+    def check(self, depth: np.ndarray, table_height: float) -> "DepthHeights":
+        """Itself, or ValueError when it was not computed for a frame of this shape and table."""
+        if self.heights.shape != np.shape(depth) or float(table_height) != self.table_height:
+            raise ValueError(f"heights: computed for a {self.heights.shape} frame at table height {self.table_height}, "
+                             f"given {np.shape(depth)} at {table_height}")
+        return self
+
+
+def depth_heights(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> DepthHeights:
+    """The frame's :class:`DepthHeights` (depth (H, W) metres, 0 invalid; extrinsics (4, 4))."""
+    h = height_map(depth, intr, extrinsics, table_height)
+    filled = np.nan_to_num(h, nan=0.0).astype(np.float32)
+    return DepthHeights(h, filled, largest_region(median_above(filled, OBJECT_HEIGHT, 5)), float(table_height))
+
+
+def _heights(depth, intr, extrinsics, table_height, heights: DepthHeights | None) -> DepthHeights:
+    return depth_heights(depth, intr, extrinsics, table_height) if heights is None else heights.check(depth, table_height)
 
 
 @dataclass(frozen=True)
@@ -83,7 +139,7 @@ class PhantomShape:
 
 
 def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0,
-                  config: PlanningConfig = PlanningConfig()) -> PhantomShape:
+                  config: PlanningConfig = PlanningConfig(), heights: DepthHeights | None = None) -> PhantomShape:
     """Refuse a frame whose largest object on the table is not dome-shaped like a phantom.
 
     The autoencoder's reconstruction error flags images unlike the training images, but a bare
@@ -97,22 +153,24 @@ def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, t
     DetectionError
         With a one-line reason naming the measured value.
     """
-    import cv2
-
-    grid = base_grid(depth, intr, extrinsics, stride=2)  # [240, 320, 3]
-    h = grid[..., 2] - table_height
-    h_filled = cv2.medianBlur(np.nan_to_num(h, nan=0.0).astype(np.float32), 3)
-    mask = (h_filled > OBJECT_HEIGHT).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask)
-    if n <= 1:
+    if heights is None:
+        h = height_map(depth, intr, extrinsics, table_height, stride=2)  # [240, 320]
+        h32 = np.nan_to_num(h, nan=0.0).astype(np.float32)
+    else:  # every second pixel of the full heights: the same numbers
+        heights.check(depth, table_height)
+        h, h32 = heights.heights[::2, ::2], heights.filled[::2, ::2]
+    region = largest_region(median_above(h32, OBJECT_HEIGHT, 3))
+    if region is None:
         raise DetectionError("no phantom in view: nothing stands on the table")
-    obj = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))) & np.isfinite(h)
-    z = h[obj]
+    obj_box, (y0, y1, x0, x1) = region
+    hb = h[y0:y1, x0:x1]
+    obj = obj_box & np.isfinite(hb)
+    z = hb[obj]
     if len(z) < 50:
         raise DetectionError("no phantom in view: the object on the table is too small")
     top = float(np.percentile(z, 99.5))
     # footprint: each pixel of the (straight-down) view covers (stride * depth / f)^2 of the table
-    d = np.asarray(depth, dtype=np.float64)[::2, ::2]
+    d = np.asarray(depth, dtype=np.float64)[::2, ::2][y0:y1, x0:x1]
     area = float(np.sum((2 * d[obj] / intr.fx) * (2 * d[obj] / intr.fy)))
     diameter = float(2 * np.sqrt(area / np.pi))
     ratio = float(np.mean(z > 0.5 * top) / max(np.mean(z > 0.1 * top), 1e-9))
@@ -133,7 +191,7 @@ def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, t
 
 def detect_nipple(
     rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0,
-    band: float = 0.001, radius: float = 0.002,
+    band: float = 0.001, radius: float = 0.002, heights: DepthHeights | None = None,
 ) -> Detection:
     """Find the nipple: the apex of the largest raised object (the nipple's bump on the dome's top).
 
@@ -161,26 +219,25 @@ def detect_nipple(
     DetectionError
         When nothing higher than :data:`OBJECT_HEIGHT` stands on the table, or it is lower than 20 mm.
     """
-    import cv2
-
-    grid = base_grid(depth, intr, extrinsics)  # [H, W, 3]
-    h = grid[..., 2] - table_height
-    h_filled = cv2.medianBlur(np.nan_to_num(h, nan=0.0).astype(np.float32), 5)
-    mask = (h_filled > OBJECT_HEIGHT).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask)
-    if n <= 1:
+    geo = _heights(depth, intr, extrinsics, table_height, heights)
+    h, h32, region = geo.heights, geo.filled, geo.dome
+    if region is None:
         raise DetectionError("no object stands on the table")
-    obj = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    obj, box = region
+    y0, y1, x0, x1 = box
+    h_filled = median_window(h32, 5, box)  # the median-filtered heights over the object's box
     top = float(np.max(h_filled[obj]))
     if top < 0.02:
         raise DetectionError(f"the largest object is only {1000 * top:.0f} mm high: not a phantom")
+    hb = h[y0:y1, x0:x1]
     # the apex: raw points of the object within ``band`` of the filtered top (a lone flying pixel
     # above it does not survive the median filter that sets the top)
-    near = obj & np.isfinite(h) & (h >= top - band) & (h <= top + band)
+    near = obj & np.isfinite(hb) & (hb >= top - band) & (hb <= top + band)
     if not np.any(near):
         near = obj & (h_filled >= top - band)
+    grid = _box_points(depth, intr, extrinsics, box)  # [box h, box w, 3]
     xy = np.median(grid[near][:, :2], axis=0)
-    pts = grid[obj & np.isfinite(h)]
+    pts = grid[obj & np.isfinite(hb)]
     close = np.linalg.norm(pts[:, :2] - xy, axis=1) <= radius
     if not np.any(close):
         raise DetectionError("no valid depth at the detected nipple")
@@ -189,16 +246,23 @@ def detect_nipple(
     return Detection(pixel=pix, position=pos)
 
 
-def estimate_yaw(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> float:
+def estimate_yaw(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0,
+                 heights: DepthHeights | None = None) -> float:
     """Direction of the phantom footprint's major axis in the base frame, rad in (-pi/2, pi/2].
 
     The dome is slightly elliptical, its major axis along the phantom's x axis; the outline of
     its points higher than :data:`YAW_HEIGHT` gives that axis up to a half turn, resolved to the
     branch nearest the robot's +x axis.
     """
-    pts, _ = depth_to_points(depth, intr, stride=2)
-    base = transform_points(extrinsics, pts)
-    xy = base[base[:, 2] - table_height > YAW_HEIGHT, :2]
+    d = np.asarray(depth, dtype=np.float64)[::2, ::2]
+    x, y = pixel_rays(np.arange(0, intr.width, 2), np.arange(0, intr.height, 2), intr)
+    x, y = np.broadcast_to(x[None, :], d.shape), np.broadcast_to(y[:, None], d.shape)
+    t = np.asarray(extrinsics, dtype=float)
+    h = (height_map(depth, intr, extrinsics, table_height, stride=2) if heights is None
+         else heights.check(depth, table_height).heights[::2, ::2])
+    high = h > YAW_HEIGHT  # False where invalid
+    xs, ys, zs = x[high], y[high], d[high]
+    xy = np.column_stack([(r[0] * xs + r[1] * ys + r[2]) * zs + r[3] for r in t[:2]])
     if len(xy) < 50:
         raise DetectionError("no object stands on the table")
     vals, vecs = np.linalg.eigh(np.cov(xy, rowvar=False))
