@@ -161,13 +161,27 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
 
 
 def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal_skin: np.ndarray,
-                target_q: np.ndarray, q_now: np.ndarray) -> list[Plan]:
+                target_q: np.ndarray, q_now: np.ndarray, nipple_q: np.ndarray | None = None) -> list[Plan]:
     """A transfer from ``q_now`` to ``target_q`` (none if already there), then the wedge of
-    prediction ``pred`` from exactly where the transfer ends."""
+    prediction ``pred`` from exactly where the transfer ends.
+
+    When that transfer is refused and ``nipple_q`` (the posture the reach ended in) is another
+    posture, the robot goes there first and re-postures on the spot (lift off the nipple, turn,
+    come down on it again): a re-posture of up to half a wrist turn while travelling from a
+    wedge's end can sweep the finger through the skin where the same turn above the nipple does
+    not (2 of 20 development exams with the phantom anywhere in the reach regions lost a wedge
+    that way)."""
     out = []
     start = q_now
     if np.max(np.abs(q_now - target_q)) > 1e-9:
-        out.append(plan_transfer(q_now, target_q, perception.scene, planner.safety_config, planner.config))
+        scene, sc, pc = perception.scene, planner.safety_config, planner.config
+        try:
+            out.append(plan_transfer(q_now, target_q, scene, sc, pc))
+        except (IKError, safety.PlanRefused):
+            if nipple_q is None or np.max(np.abs(q_now - nipple_q)) <= 1e-9 or np.max(np.abs(target_q - nipple_q)) <= 1e-9:
+                raise
+            out.append(plan_transfer(q_now, nipple_q, scene, sc, pc))
+            out.append(plan_transfer(out[-1].safe.q[-1], target_q, scene, sc, pc))
         start = out[-1].safe.q[-1]
     out.append(plan_prediction(pred, perception, start, planner.safety_config, planner.config, goal_skin))
     return out
@@ -187,13 +201,19 @@ class _Refused:
 
 def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.ndarray,
            q_now: np.ndarray, known: _Refused | None = None) -> list[Plan]:
-    """Wedge ``path`` and the transfer before it: from the nipple posture the reach ended in,
-    or, when the wedge cannot be followed from there, from postures solved backwards from its
-    end (up to ``PlanningConfig.wedge_start_candidates`` of :func:`wedge_start_states`); when
-    none is safe, the same with the wedge ending where the skin is higher, in
+    """Wedge ``path`` and the transfer before it, searched cheapest first.
+
+    First from the nipple posture the reach ended in (after a transfer back there when the
+    robot is elsewhere), to the wedge's full end and then to ends where the skin is higher, in
     ``PlanningConfig.wedge_end_retreat_steps`` steps up to ``wedge_end_retreat`` (a few
-    millimetres shorter, where the steep outer slope brings the hand too close to the table).
-    The wedge's task goal is the end it was planned to, and the plan records it.
+    millimetres shorter, where the steep outer slope brings the hand too close to the table or
+    presses the patch's edge into the skin: no other posture helps with those). Only then from
+    postures solved backwards from the longest of those ends (up to
+    ``PlanningConfig.wedge_start_candidates`` of :func:`wedge_start_states`, each a re-posture
+    of the arm on the nipple: 4-18 s of motion). At most ``wedge_end_retreat_steps`` + 1 +
+    ``wedge_start_candidates`` attempts (9): a development exam whose two outer wedges failed
+    at every posture planned for 109 s (load 10) when every end tried every posture. The
+    wedge's task goal is the end it was planned to, and the plan records it.
 
     The model is asked from the nipple posture the reach ended in, for every start: that is the
     posture a wedge starts from in its demonstrations, and a model given the start (a start-relative
@@ -205,8 +225,10 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     ``known``: how the first attempt (from the nipple posture, to the first end) was already
     refused, so it is not planned again."""
     first: Refusal | None = None
+    last: Refusal | None = None
     cfg = planner.config
     steps = max(1, int(cfg.wedge_end_retreat_steps))
+    ends = []  # (goal on the skin, prediction) of every end the model's wedge agrees with
     for n, end_height in enumerate(WPP_END_HEIGHT + cfg.wedge_end_retreat * np.arange(steps + 1) / steps):
         goal_skin, pixel = wedge_goal(perception, path, end_height)
         pred = planner.predict(perception, "wpp", pixel, nipple_q)
@@ -218,13 +240,16 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
             first, last = first or exc, exc
             continue
         except (IKError, safety.PlanRefused, _Known) as exc:
-            first = first or exc
-        last = IKError(f"wedge {path}: no posture at the nipple follows the wedge backwards from its end", 0.0, nipple_q)
+            first, last = first or exc, exc
+        ends.append((goal_skin, pred))
+    for goal_skin, pred in ends[:1]:  # the longest end the model agrees with (bounds the search)
         for _, alt in zip(range(cfg.wedge_start_candidates), wedge_start_states(pred, perception, goal_skin, cfg)):
             try:
-                return _wedge_from(planner, perception, pred, goal_skin, alt, q_now)
+                return _wedge_from(planner, perception, pred, goal_skin, alt, q_now, nipple_q)
             except (IKError, safety.PlanRefused) as exc:
                 last = exc
+    if last is None or isinstance(last, _Known):
+        last = IKError(f"wedge {path}: no posture at the nipple follows the wedge backwards from its end", 0.0, nipple_q)
     raise last from first
 
 

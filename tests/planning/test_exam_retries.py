@@ -62,11 +62,29 @@ def test_a_wedge_from_the_nipple_posture_is_predicted_from_it(recorder):
     np.testing.assert_array_equal(r.predicted[0], NIPPLE_Q)
 
 
+def _ends() -> int:
+    """How many wedge ends an exam tries from the nipple posture (the full end and its retreats)."""
+    return max(1, PlanningConfig().wedge_end_retreat_steps) + 1
+
+
+def test_shorter_ends_from_the_nipple_posture_come_before_any_re_posture(recorder):
+    """The full wedge fails from the nipple posture: the next attempt is a shorter wedge from the
+    same posture (no transfer to another posture), and so on for every end before any
+    backward-solved start is tried."""
+    r = recorder(fail_first=_ends() - 1)
+    out = exam._wedge(_planner(r), SimpleNamespace(scene=None), 1, NIPPLE_Q, NIPPLE_Q)
+    assert [s.task for s in out] == ["wpp"] and r.transfers == []
+    assert len(r.planned) == _ends()
+    for _, start in r.planned:
+        np.testing.assert_array_equal(start, NIPPLE_Q)
+
+
 def test_a_retry_from_a_backward_solved_posture_keeps_the_models_prediction_from_the_nipple(recorder):
-    """The first attempt fails; the retry transfers to the wrist-flipped posture and starts the
-    wedge exactly there, but the model is asked only from the nipple posture the reach ended in
-    (a start-relative model extrapolates from the flipped wrist to motions 150-300 mm long)."""
-    r = recorder(fail_first=1)
+    """Every end fails from the nipple posture; the retry transfers to the wrist-flipped posture
+    and starts the wedge exactly there, but the model is asked only from the nipple posture the
+    reach ended in (a start-relative model extrapolates from the flipped wrist to motions
+    150-300 mm long)."""
+    r = recorder(fail_first=_ends())
     out = exam._wedge(_planner(r), SimpleNamespace(scene=None), 1, NIPPLE_Q, NOW_Q)
     assert [s.task for s in out] == ["transfer", "wpp"]
     np.testing.assert_array_equal(r.transfers[-1][1], ALT_Q)
@@ -75,3 +93,26 @@ def test_a_retry_from_a_backward_solved_posture_keeps_the_models_prediction_from
     for p in r.predicted:
         np.testing.assert_array_equal(p, NIPPLE_Q)
     np.testing.assert_array_equal(pred.start, NIPPLE_Q)
+
+
+def test_a_refused_re_posture_from_a_wedges_end_goes_by_the_nipple(recorder, monkeypatch):
+    """The direct transfer from where the previous wedge ended to the backward-solved posture is
+    refused: the robot goes back to the nipple posture and re-postures there."""
+    from deepmp_edge import safety
+
+    r = recorder(fail_first=_ends())
+    inner = r.plan_transfer
+
+    def refuse_direct(q_from, q_to, scene, safety_config, config):
+        if np.array_equal(q_from, NOW_Q) and np.array_equal(q_to, ALT_Q):
+            r.transfers.append((np.array(q_from), np.array(q_to)))
+            raise safety.PlanRefused("the finger sweeps through the skin", SimpleNamespace())
+        return inner(q_from, q_to, scene, safety_config, config)
+
+    monkeypatch.setattr(exam, "plan_transfer", refuse_direct)
+    out = exam._wedge(_planner(r), SimpleNamespace(scene=None), 1, NIPPLE_Q, NOW_Q)
+    assert [s.task for s in out] == ["transfer", "transfer", "wpp"]
+    np.testing.assert_array_equal(out[0].safe.q[-1], NIPPLE_Q)
+    np.testing.assert_array_equal(out[1].safe.q[0], NIPPLE_Q)
+    np.testing.assert_array_equal(out[1].safe.q[-1], ALT_Q)
+    np.testing.assert_array_equal(r.planned[-1][1], ALT_Q)
