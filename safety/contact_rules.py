@@ -8,9 +8,11 @@ whole path.
 
 The deepest point per pose is exact, but the normal depth (five height-field lookups a point) is
 evaluated only for the points that can be the deepest: the vertical depth ``v`` (one lookup)
-and a bound ``s`` of the slope factor from the raster bound every point's normal depth to
-[v s, v] (v >= 0) or [v, v s] (v < 0); a point whose upper bound is below the largest lower
-bound of its pose cannot be the deepest there (:func:`tactile_depths`).
+and bounds ``s <= factor <= S`` of the slope factor from the raster bound every point's normal
+depth to [v s, v S] (v >= 0) or [v S, v s] (v < 0); a point whose upper bound is below the
+largest lower bound of its pose cannot be the deepest there (:func:`tactile_depths`). Where the
+finger presses, most of its points are not looked up at all (their height above the surface's
+bound over the finger's footprint proves them shallower than the contact point).
 """
 
 from __future__ import annotations
@@ -28,20 +30,27 @@ from deepmp_edge.safety.scene import RASTER_RES, Scene
 from deepmp_edge.safety.spheres import SPHERE_MARGIN
 from deepmp_edge.safety.sphere_tier import TierOne, height_bound
 
-__all__ = ["tactile_depths", "contact_rules"]
+__all__ = ["tactile_depths", "exact_max", "contact_rules"]
 
 #: Half-width of :meth:`Scene.normal_depth`'s central differences, in raster cells.
 _STEP_CELLS = 2
 
 
-@lru_cache(maxsize=4)
 def _slope_factor(scene: Scene) -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`_slope_bounds` without the upper bound: (origin (2,), lower factor, pad)."""
+    origin, factor, _, pad = _slope_bounds(scene)
+    return origin, factor, pad
+
+
+@lru_cache(maxsize=4)
+def _slope_bounds(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Per raster cell, a lower bound of :meth:`Scene.normal_depth`'s slope factor
     1 / sqrt(1 + |grad|^2) for any point whose floor index is that cell: (origin (2,), factor
     (nx + 2 pad, ny + 2 pad), pad). ``surface_height`` in a cell lies between the cell's four
     nodes (the table off the raster); the difference points ``2 * RASTER_RES`` away land in the
     cells 1 to 3 away (floating point), so each gradient component is bounded by the spread of
-    those cells' ranges."""
+    those cells' ranges (and from below by how far those ranges stay apart: the upper bound of
+    the factor, (nx + 2 pad, ny + 2 pad), 1 where there is none): (origin, lower, upper, pad)."""
     origin, heights = scene._raster
     pad = 2 * _STEP_CELLS + 3
     nx, ny = heights.shape
@@ -57,20 +66,26 @@ def _slope_factor(scene: Scene) -> tuple[np.ndarray, np.ndarray, int]:
         return op(op(np.roll(a, 1, axis), a), np.roll(a, -1, axis))
 
     step = _STEP_CELLS * RASTER_RES * 2
-    grads = []
+    grads, least = [], []
     for axis in (0, 1):
         wmax, wmin = window(cmax, axis, np.maximum), window(cmin, axis, np.minimum)
         plus_max, plus_min = np.roll(wmax, -_STEP_CELLS, axis), np.roll(wmin, -_STEP_CELLS, axis)
         minus_max, minus_min = np.roll(wmax, _STEP_CELLS, axis), np.roll(wmin, _STEP_CELLS, axis)
         grads.append(np.maximum(plus_max - minus_min, minus_max - plus_min) / step)
+        # the difference lies in [plus_min - minus_max, plus_max - minus_min]: its size at least
+        least.append(np.maximum(np.maximum(plus_min - minus_max, minus_min - plus_max), 0.0) / step)
     factor = 1.0 / np.sqrt(1.0 + grads[0] ** 2 + grads[1] ** 2)
     factor[:3, :] = factor[-3:, :] = 0.0  # np.roll wraps at the border: no bound there
     factor[:, :3] = factor[:, -3:] = 0.0
     factor.setflags(write=False)
-    return origin, factor, pad
+    upper = 1.0 / np.sqrt(1.0 + least[0] ** 2 + least[1] ** 2)  # an upper bound of the factor, the same way
+    upper[:3, :] = upper[-3:, :] = 1.0
+    upper[:, :3] = upper[:, -3:] = 1.0
+    upper.setflags(write=False)
+    return origin, factor, upper, pad
 
 
-def tactile_depths(scene: Scene, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None) -> tuple[np.ndarray, ...]:
     """Deepest normal depth per pose and the last point's, for points (K, n, 3): (K,), (K,),
     both exactly :meth:`Scene.normal_depth`'s values (see the module docstring).
 
@@ -78,41 +93,79 @@ def tactile_depths(scene: Scene, pts: np.ndarray) -> tuple[np.ndarray, np.ndarra
     ``L`` is >= 0 (pressing), a point whose vertical depth's upper bound (the height bound of
     :func:`~deepmp_edge.safety.sphere_tier.height_bound` over the finger's footprint, or the
     table, minus its z) is below ``L`` cannot be the deepest (its normal depth is at most its
-    vertical depth when that is >= 0, negative otherwise) and is not looked up at all."""
+    vertical depth when that is >= 0, negative otherwise) and is not looked up at all.
+
+    With ``far`` (m): where every point's upper bound is below ``-far`` (the finger farther than
+    that above the skin), the deepest depth is that upper bound instead (below ``-far`` like the
+    exact value; the contact point's stays exact), and a third array (K,) says where the deepest
+    is exact: :func:`exact_max` makes a maximum over poses exact."""
     k_n, n = pts.shape[:2]
     flat = pts.reshape(-1, 3)
-    origin, factor, pad = _slope_factor(scene)
+    origin, factor, upper, pad = _slope_bounds(scene)
 
-    def slope(p: np.ndarray) -> np.ndarray:
+    def slope(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # lower and upper bound of each point's factor
         idx = np.floor((p[:, :2] - origin) / RASTER_RES).astype(np.int64) + pad
         idx = np.minimum(np.maximum(idx, 0), np.array(factor.shape) - 1)  # off the padded raster: the border (no bound)
-        return factor[idx[:, 0], idx[:, 1]]
+        flat_idx = idx[:, 0] * factor.shape[1] + idx[:, 1]
+        return factor.ravel()[flat_idx], upper.ravel()[flat_idx]
 
     last = pts[:, -1]
     v_last = scene.depth(last)
-    s_last = slope(last)
-    low = np.where(v_last >= 0, v_last * s_last, v_last)  # [K] lower bound of the contact point's depth
+    lo_last, hi_last = slope(last)
+    low = np.where(v_last >= 0, v_last * lo_last, v_last * hi_last)  # [K] lower bound of the contact point's depth
     hb = height_bound(scene)
     x, y = pts[..., 0], pts[..., 1]  # the finger's footprint, one coordinate at a time (a middle-axis reduction is slow)
     top = np.maximum(hb.max_in(x.min(axis=1), y.min(axis=1), x.max(axis=1), y.max(axis=1)), scene.table_height)  # [K]
     keep = (low[:, None] < 0) | (top[:, None] - pts[..., 2] >= low[:, None])
     keep[:, -1] = True  # every row keeps its contact point (last in the row, row-major order)
-    rows, cols = np.nonzero(keep)  # [M], sorted by row
-    last_k = cols == n - 1
-    others = ~last_k
-    p_k = pts[rows, cols]  # [M, 3]
-    v = np.empty(len(rows))
-    s = np.empty(len(rows))
-    v[last_k], s[last_k] = v_last, s_last
-    v[others] = scene.depth(p_k[others])  # vertical
-    s[others] = slope(p_k[others])
-    lb = np.where(v >= 0, v * s, v)
-    ub = np.where(v >= 0, v, v * s)
-    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])  # [K]: every row has a kept point
-    need = (ub >= np.maximum.reduceat(lb, starts)[rows]) | last_k
+    if keep.sum() > 0.5 * keep.size:  # little to skip (hovering): every point, without the gathers
+        rows = np.repeat(np.arange(k_n), n)
+        last_k = np.zeros((k_n, n), dtype=bool)
+        last_k[:, -1] = True
+        last_k = last_k.ravel()
+        p_k = flat
+        v = scene.depth(flat)  # vertical
+        s_lo, s_hi = slope(flat)
+        starts = np.arange(k_n) * n
+    else:
+        rows, cols = np.nonzero(keep)  # [M], sorted by row
+        last_k = cols == n - 1
+        others = ~last_k
+        p_k = pts[rows, cols]  # [M, 3]
+        v, s_lo, s_hi = np.empty(len(rows)), np.empty(len(rows)), np.empty(len(rows))
+        v[last_k], s_lo[last_k], s_hi[last_k] = v_last, lo_last, hi_last
+        v[others] = scene.depth(p_k[others])  # vertical
+        s_lo[others], s_hi[others] = slope(p_k[others])
+        starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])  # [K]: every row has a kept point
+    lb = np.where(v >= 0, v * s_lo, v * s_hi)  # the normal depth v * factor lies in [lb, ub]
+    ub = np.where(v >= 0, v * s_hi, v * s_lo)
+    top_ub = np.maximum.reduceat(ub, starts)  # [K] upper bound of the deepest depth
+    far_pose = np.zeros(k_n, dtype=bool) if far is None else top_ub < -far
+    need = ((ub >= np.maximum.reduceat(lb, starts)[rows]) & ~far_pose[rows]) | last_k
     depth = np.full(len(rows), -np.inf)
     depth[need] = _normal_depth(scene, p_k[need], v[need])
-    return np.maximum.reduceat(depth, starts), depth[last_k]
+    deepest = np.maximum.reduceat(depth, starts)
+    if far is None:
+        return deepest, depth[last_k]
+    return np.where(far_pose, top_ub, deepest), depth[last_k], ~far_pose
+
+
+def exact_max(scene: Scene, pts: np.ndarray, deepest: np.ndarray, exact: np.ndarray, mask: np.ndarray) -> float:
+    """The exact maximum of the deepest depth over the poses in ``mask`` (K,), from
+    :func:`tactile_depths` with ``far`` (``deepest`` an upper bound where not ``exact``): poses
+    whose bound reaches the largest exact value found are made exact (in place), highest bound
+    first (in chunks of 8, 16, ...), until none does."""
+    chunk = 8
+    while True:
+        done = mask & exact
+        best = float(deepest[done].max()) if done.any() else -np.inf
+        ks = np.flatnonzero(mask & ~exact & (deepest >= best))
+        if not len(ks):
+            return best
+        ks = ks[np.argsort(-deepest[ks], kind="stable")[:chunk]]
+        chunk *= 2
+        deepest[ks] = tactile_depths(scene, pts[ks])[0]
+        exact[ks] = True
 
 
 def _normal_depth(scene: Scene, p: np.ndarray, vertical: np.ndarray) -> np.ndarray:
@@ -188,14 +241,18 @@ def contact_rules(found: Findings, geo: RobotGeometry, poses: np.ndarray, q: np.
     if np.any(np.asarray(geo.joints)[tg] != 7):
         raise RuntimeError("the tactile finger is expected on joint 7")
     pts = _transform(poses[:, 7], local)  # [K, n_t + 1, 3], the contact point last
-    deepest, cdepth = tactile_depths(scene, pts)  # along the skin's normal
+    # along the skin's normal; exact wherever the finger may be within approach_distance (all
+    # that the speed caps and the rules below read), a bound farther up (maxima made exact)
+    deepest, cdepth, exact = tactile_depths(scene, pts, far=config.approach_distance)
+    everywhere = np.ones(len(deepest), dtype=bool)
+    deepest_max = exact_max(scene, pts, deepest, exact, everywhere)
     contact_gap = -deepest
     where = found.where
     k = first_index(deepest > config.indentation_limit)
-    found.add("contact.indentation", deepest.max(), config.indentation_limit, k is None,
+    found.add("contact.indentation", deepest_max, config.indentation_limit, k is None,
               f"deepest tactile-finger point below the phantom surface (along its normal), m; {where(k)}")
     if k is not None:
-        found.refusals.append((IndentationRefusal, f"tactile finger {deepest.max() * 1000:.1f} mm below the phantom "
+        found.refusals.append((IndentationRefusal, f"tactile finger {deepest_max * 1000:.1f} mm below the phantom "
                                f"surface (limit {config.indentation_limit * 1000:.1f} mm) {where(k)}"))
     if task in ("rtp", "transfer"):
         # phase of the contact window: normalised joint-space arc length (time-law free, and
@@ -216,7 +273,7 @@ def contact_rules(found: Findings, geo: RobotGeometry, poses: np.ndarray, q: np.
         if hit:
             touch[cand[min(hit)]] = True
         k = first_index(touch)
-        early_depth = float(deepest[early].max()) if early.any() else -np.inf
+        early_depth = exact_max(scene, pts, deepest, exact, early)
         found.add("contact.rtp_early_touch", early_depth, 0.0, k is None,
                   f"deepest tactile point before {1 - config.rtp_contact_window:g} of the path (must not touch), m; "
                   f"{where(k)}")

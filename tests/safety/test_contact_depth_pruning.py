@@ -67,3 +67,27 @@ def test_written_out_reductions_equal_numpys():
     b = rng.normal(size=(6, 5, 3))
     b[1, 2, 1] = np.nan
     np.testing.assert_array_equal(max3(b), b.max(axis=-1))
+
+
+def test_far_poses_get_a_bound_and_every_maximum_stays_exact(scene):
+    """With ``far``: poses more than ``far`` above the skin get an upper bound below ``-far``
+    (as the exact value is), the others and the contact point stay exact, and exact_max gives
+    the exact maximum over any set of poses (the report's indentation and early-touch values)."""
+    from deepmp_edge.safety.contact_rules import exact_max
+
+    q = np.array([contact_pose(p, dx) for p in (-0.12, -0.08, -0.05, -0.035, -0.02, -0.004, 0.003)
+                  for dx in (-0.02, 0.0, 0.02)])
+    pts = _finger_points(q)
+    brute = scene.normal_depth(pts.reshape(-1, 3)).reshape(pts.shape[:2])
+    far = 0.03
+    deepest, contact, exact = tactile_depths(scene, pts, far=far)
+    truth = brute.max(axis=1)
+    np.testing.assert_array_equal(contact, brute[:, -1])
+    np.testing.assert_array_equal(deepest[exact], truth[exact])
+    assert np.all(deepest[~exact] < -far) and np.all(truth[~exact] <= deepest[~exact])
+    assert (~exact).sum() >= 6 and exact.sum() >= 6  # both kinds occur
+    rng = np.random.default_rng(2)
+    for mask in [np.ones(len(q), bool), ~exact, exact] + [rng.random(len(q)) < 0.3 for _ in range(5)]:
+        d, e = deepest.copy(), exact.copy()
+        want = truth[mask].max() if mask.any() else -np.inf
+        assert exact_max(scene, pts, d, e, mask) == want
