@@ -150,6 +150,11 @@ class PlanningConfig:
     wedge_end_retreat_steps : int
         ... in this many equal steps (each costs a planning attempt; a smaller step keeps the
         wedge nearer its full length: 3 mm higher on the 50 degree outer slope is ~3.5 mm shorter).
+        9 mm in 3 steps: on 3 development exams with the phantom anywhere in the reach regions,
+        the 6 wedges refused from the nipple posture at full length for the gripper's finger
+        within 4 mm of the skin or the tactile patch's edge in it passed 3 mm higher (3), 6 mm
+        (1) or 9 mm (2); of 5 refused for joint limits or an IK branch jump, one passed at 6 mm
+        and none of the others at any height up to 12 mm (those need another posture).
     wedge_start_candidates : int
         How many postures solved backwards from a wedge's end an exam tries as its start when
         the wedge cannot be followed from the nipple posture the reach ended in. Only a wedge
@@ -198,8 +203,8 @@ class PlanningConfig:
     wpp_max_motion_disagreement: float = 0.12
     max_goal_joint_change: float = 1.2
     wpp_max_start_offset: float = 0.006
-    wedge_end_retreat: float = 0.006
-    wedge_end_retreat_steps: int = 2
+    wedge_end_retreat: float = 0.009
+    wedge_end_retreat_steps: int = 3
     wedge_start_candidates: int = 6
     hover: float = 0.015
     transfer_knots: int = 24

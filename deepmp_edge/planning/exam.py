@@ -211,7 +211,7 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     postures solved backwards from the longest of those ends (up to
     ``PlanningConfig.wedge_start_candidates`` of :func:`wedge_start_states`, each a re-posture
     of the arm on the nipple: 4-18 s of motion). At most ``wedge_end_retreat_steps`` + 1 +
-    ``wedge_start_candidates`` attempts (9): a development exam whose two outer wedges failed
+    ``wedge_start_candidates`` attempts (10): a development exam whose two outer wedges failed
     at every posture planned for 109 s (load 10) when every end tried every posture. The
     wedge's task goal is the end it was planned to, and the plan records it.
 
