@@ -39,7 +39,7 @@ from deepmp_edge.planning.camera_domain import check_camera_domain
 from deepmp_edge.planning.conditioning import ConditioningStep, prior_covariance
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.consistency import check_frame_consistency
-from deepmp_edge.planning.perception import DetectionError, check_phantom, detect_nipple, estimate_yaw
+from deepmp_edge.planning.perception import DetectionError, check_phantom, depth_heights, detect_nipple, estimate_yaw
 from deepmp_edge.planning.values import (
     ConditioningRefusal,
     Frame,
@@ -84,11 +84,12 @@ def perceive(frame: Frame, config: PlanningConfig) -> Perception:
             f"camera pose (at most {np.degrees(config.max_camera_tilt):.1f} deg and {1000 * config.max_camera_offset:.0f} mm"
             f" are corrected): recalibrate the camera")
     frame = replace(frame, extrinsics=cam.extrinsics)
-    shape = check_phantom(frame.depth, frame.intrinsics, frame.extrinsics, config=config)
+    heights = depth_heights(frame.depth, frame.intrinsics, frame.extrinsics)  # shared by the checks below
+    shape = check_phantom(frame.depth, frame.intrinsics, frame.extrinsics, config=config, heights=heights)
     check_frame_consistency(frame.image, frame.depth, frame.intrinsics, frame.extrinsics,
-                            config=config.consistency)  # image vs depth
+                            config=config.consistency, heights=heights)  # image vs depth
     scene = safety.scene_from_depth(frame.depth, frame.intrinsics, frame.extrinsics, replace(config.scene, level=False))
-    nip = detect_nipple(frame.image, frame.depth, frame.intrinsics, frame.extrinsics)
+    nip = detect_nipple(frame.image, frame.depth, frame.intrinsics, frame.extrinsics, heights=heights)
     # the skin at the nipple is the detection's own height (the scene's raster cuts the bump's top)
     normal = surface.skin_normal(scene, nip.position[None, :2], config.normal_span)
     point = nip.position[None] - config.indentation * normal
@@ -97,7 +98,7 @@ def perceive(frame: Frame, config: PlanningConfig) -> Perception:
     short = config.min_scene_indentation - float(scene.normal_depth(point)[0])
     point = point - float(np.clip(short, 0.0, config.max_extra_indentation)) * normal
     contact = surface.Contact(point=point, normal=normal, skin=nip.position[None].copy())
-    yaw = estimate_yaw(frame.depth, frame.intrinsics, frame.extrinsics)
+    yaw = estimate_yaw(frame.depth, frame.intrinsics, frame.extrinsics, heights=heights)
     relief = nipple_relief(frame.depth, frame.intrinsics, frame.extrinsics, nip.pixel, nip.position[:2])
     return Perception(frame=frame, scene=scene, shape=shape, nipple=nip, nipple_contact=contact, yaw=yaw, camera=cam,
                       relief=relief)
