@@ -240,12 +240,17 @@ def test_exam_chains_every_segment_and_starts_each_wedge_where_the_robot_is(cli_
     segs = d["metadata"]["segments"]
     tasks = [s["task"] for s in segs]
     assert tasks[0] == "rtp" and tasks[1] == "wpp" and set(tasks[1:]) <= {"wpp", "transfer"}
-    for a, b in zip(tasks, tasks[1:]):  # a wedge follows the reach or a transfer; a transfer leads to a wedge
-        assert (a, b) in {("rtp", "wpp"), ("rtp", "transfer"), ("wpp", "transfer"), ("transfer", "wpp")}
+    q = np.array([p["positions"] for p in d["trajectory"]["points"]])
+    nipple_q = q[segs[0]["end_index"]]
+    for i, (a, b) in enumerate(zip(tasks, tasks[1:])):  # a wedge follows the reach or a transfer; a transfer
+        assert (a, b) in {("rtp", "wpp"), ("rtp", "transfer"), ("wpp", "transfer"), ("transfer", "wpp"),
+                          ("transfer", "transfer")}  # leads to a wedge, or back to the nipple to re-posture there
+        if (a, b) == ("transfer", "transfer"):
+            assert tasks[i + 2] == "wpp"  # never three transfers in a row
+            np.testing.assert_allclose(q[segs[i + 1]["start_index"]], nipple_q, atol=1e-9)
     wedges = [s for s in segs if s["task"] == "wpp"]
     assert len(wedges) + len(d["metadata"]["skipped"]) == 7  # every wedge path is either planned or reported
     assert all(s["reason"] and "\n" not in s["reason"] for s in d["metadata"]["skipped"])
-    q = np.array([p["positions"] for p in d["trajectory"]["points"]])
     for a, b in zip(segs, segs[1:]):
         assert b["start_index"] == a["end_index"]  # one timeline: each starts where the last ended
     for w in wedges:  # ... and a wedge starts exactly at the robot's state, in contact at the nipple
