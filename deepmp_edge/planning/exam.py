@@ -161,7 +161,8 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
 
 
 def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal_skin: np.ndarray,
-                target_q: np.ndarray, q_now: np.ndarray, nipple_q: np.ndarray | None = None) -> list[Plan]:
+                target_q: np.ndarray, q_now: np.ndarray, nipple_q: np.ndarray | None = None,
+                backward: np.ndarray | None = None) -> list[Plan]:
     """A transfer from ``q_now`` to ``target_q`` (none if already there), then the wedge of
     prediction ``pred`` from exactly where the transfer ends.
 
@@ -170,7 +171,8 @@ def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal
     come down on it again): a re-posture of up to half a wrist turn while travelling from a
     wedge's end can sweep the finger through the skin where the same turn above the nipple does
     not (2 of 20 development exams with the phantom anywhere in the reach regions lost a wedge
-    that way)."""
+    that way). ``backward``: the wedge's knots solved backwards to ``target_q``
+    (:func:`~deepmp_edge.planning.via_points.condition_wpp`)."""
     out = []
     start = q_now
     if np.max(np.abs(q_now - target_q)) > 1e-9:
@@ -183,7 +185,8 @@ def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal
             out.append(plan_transfer(q_now, nipple_q, scene, sc, pc))
             out.append(plan_transfer(out[-1].safe.q[-1], target_q, scene, sc, pc))
         start = out[-1].safe.q[-1]
-    out.append(plan_prediction(pred, perception, start, planner.safety_config, planner.config, goal_skin))
+    out.append(plan_prediction(pred, perception, start, planner.safety_config, planner.config, goal_skin,
+                               backward=backward))
     return out
 
 
@@ -243,9 +246,9 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
             first, last = first or exc, exc
         ends.append((goal_skin, pred))
     for goal_skin, pred in ends[:1]:  # the longest end the model agrees with (bounds the search)
-        for _, alt in zip(range(cfg.wedge_start_candidates), wedge_start_states(pred, perception, goal_skin, cfg)):
+        for _, (alt, chain) in zip(range(cfg.wedge_start_candidates), wedge_start_states(pred, perception, goal_skin, cfg)):
             try:
-                return _wedge_from(planner, perception, pred, goal_skin, alt, q_now, nipple_q)
+                return _wedge_from(planner, perception, pred, goal_skin, alt, q_now, nipple_q, chain)
             except (IKError, safety.PlanRefused) as exc:
                 last = exc
     if last is None or isinstance(last, _Known):

@@ -147,6 +147,7 @@ def plan_prediction(
     config: PlanningConfig,
     goal_skin: np.ndarray | None = None,
     conditioning: bool = True,
+    backward: np.ndarray | None = None,
 ) -> Plan:
     """Condition a prediction on the measurement, make it safe, check its task.
 
@@ -157,6 +158,8 @@ def plan_prediction(
     start : array (7,), the robot's state (the plan starts exactly there)
     goal_skin : array (3,), WPP: the wedge's end on the skin
     conditioning : False for the paper's pure-model setting (the safety stage only, no task checks)
+    backward : array (K, 7), WPP: knots solved backwards from the wedge's end to ``start``
+        (:func:`~deepmp_edge.planning.via_points.condition_wpp`)
 
     Raises
     ------
@@ -175,7 +178,8 @@ def plan_prediction(
         else:
             if goal_skin is None:
                 raise InputError("wpp: the wedge's goal on the skin is required")
-            weights, steps, goal, plan_cfg, plan_cov = condition_wpp(pred, perception, start, goal_skin, config, cov)
+            weights, steps, goal, plan_cfg, plan_cov = condition_wpp(pred, perception, start, goal_skin, config, cov,
+                                                                     backward)
     safe = safety.make_safe(weights, start, perception.scene, pred.task, safety_config, promp_config=plan_cfg,
                             weight_cov=plan_cov)
     if goal is not None:

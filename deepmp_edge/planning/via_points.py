@@ -84,12 +84,18 @@ def condition_rtp(pred: Prediction, perception: Perception, start: np.ndarray, c
 
 
 def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, goal_skin: np.ndarray,
-                  config: PlanningConfig, cov: np.ndarray) -> tuple[np.ndarray, list[ConditioningStep], TaskGoal]:
+                  config: PlanningConfig, cov: np.ndarray,
+                  backward: np.ndarray | None = None) -> tuple[np.ndarray, list[ConditioningStep], TaskGoal]:
     """WPP weights conditioned on the robot's state, the measured wedge end and the skin between.
 
     The contact path runs on the measured skin from where the robot's finger is (it must be at
     the nipple) to the target's point, paced like the model; IK knots seeded by the model's
-    joint increments are the ProMP's via-points.
+    joint increments are the ProMP's via-points. ``backward`` (K, 7), when given, is a chain of
+    knots solved backwards from the wedge's end to ``start`` (:func:`wedge_start_states`): where
+    the chain solved forwards from ``start`` meets a joint limit, those are the via-points
+    instead (the arm's self-motion differs going the other way; on development scenes with the
+    phantom near the robot's base the forward chain failed from a posture the backward one had
+    reached).
     """
     cfg = pred.card.promp
     scene = perception.scene
@@ -127,7 +133,15 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     lift = surface.patch_lift(scene, contact.point, rotations, config.max_patch_depth)
     lift[0] = 0.0  # the start is the robot's state
     contact = surface.Contact(point=contact.point - lift[:, None] * rotations[:, :, 2], normal=normal, skin=skin)
-    knots = surface.surface_knots(start, contact, rotations, config.rest_gain)
+    how = ""
+    try:
+        knots = surface.surface_knots(start, contact, rotations, config.rest_gain)
+    except IKError:
+        if backward is None or len(backward) != len(contact.point) or np.max(np.abs(backward[0] - start)) > 1e-9:
+            raise
+        knots = np.array(backward, dtype=float)
+        knots[0] = start  # the transfer ends there within 1e-12 rad: the wedge starts at the robot's state
+        how = " (the chain solved backwards from the end: forwards it meets a joint limit)"
     mean_f, cov_f, fine = refine(pred.weights, cov, cfg, config.wedge_basis)
     floor = prior_covariance(None, fine, config.prior_floor_std, config.prior_length * 10 / config.wedge_basis)
     w1 = condition_on_via_points(mean_f, cov_f + floor, z, knots,
@@ -135,7 +149,7 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     q0 = promp.weights_to_trajectory(pred.weights, cfg)
     q1 = promp.weights_to_trajectory(w1, fine)
     steps = [_step("surface", q0, q1, f"{len(z)} contact via-points on the measured skin from the robot's "
-                   f"state to the wedge end; the model's motion is {1000 * off_m:.0f} mm from the measured wedge; "
+                   f"state to the wedge end{how}; the model's motion is {1000 * off_m:.0f} mm from the measured wedge; "
                    f"sideways deviation clipped by {1000 * clipped:.1f} mm; contacts eased back by up to "
                    f"{1000 * lift.max():.1f} mm where the patch would press the skin deeper than "
                    f"{1000 * config.max_patch_depth:.0f} mm (the nipple's bump under its edge)")]
@@ -156,7 +170,9 @@ def _wrist_flipped(q: np.ndarray) -> np.ndarray:
 
 def wedge_start_states(pred: Prediction, perception: Perception, goal_skin: np.ndarray,
                        config: PlanningConfig, extra_seeds: int = 16):
-    """Postures at the nipple (each (7,)) from which wedge ``goal_skin`` may be followed, best first.
+    """Postures at the nipple, best first, from which wedge ``goal_skin`` may be followed: each
+    ``(q, knots)``, the posture (7,) and the chain (K, 7) from it to the wedge's end, solved
+    backwards (reversed here, so ``knots[0]`` is ``q``).
 
     Solved backwards: the wedge's end posture by IK from the model's own q(T) (its wrist
     branch), from its wrist-flipped twin (:func:`_wrist_flipped`) and from a fixed set of seeds
@@ -189,9 +205,13 @@ def wedge_start_states(pred: Prediction, perception: Perception, goal_skin: np.n
         try:
             q_end = inverse_kinematics(points[-1], rotation=r_end, q0=seed, rest_gain=config.rest_gain)
             rots = surface.wedge_rotations(r_end, back.normal, -d)
-            q = surface.surface_knots(q_end, back, rots, config.rest_gain)[-1]
+            lift = surface.patch_lift(scene, back.point, rots, config.max_patch_depth)
+            lift[-1] = 0.0  # the nipple contact the robot is pressed to
+            eased = surface.Contact(point=back.point - lift[:, None] * rots[:, :, 2], normal=back.normal, skin=back.skin)
+            chain = surface.surface_knots(q_end, eased, rots, config.rest_gain)
+            q = chain[-1]
         except IKError:
             continue
         if all(np.max(np.abs(q - g)) > 0.3 for g in given):
             given.append(q)
-            yield q
+            yield q, chain[::-1].copy()

@@ -16,6 +16,7 @@ from deepmp_edge.planning.config import PlanningConfig
 NIPPLE_Q = np.linspace(0.1, 0.7, 7)
 ALT_Q = NIPPLE_Q + np.array([0.0, 0.0, 0.0, 0.0, 3.0, 0.0, -3.0])  # a wrist-flipped start
 NOW_Q = NIPPLE_Q + 0.2  # where the previous wedge ended
+BACKWARD = np.linspace(ALT_Q, ALT_Q + 0.1, 24)  # the wedge's chain solved backwards to ALT_Q
 
 
 class _Recorder:
@@ -26,8 +27,9 @@ class _Recorder:
         self.predicted.append(np.array(start))
         return SimpleNamespace(start=np.array(start))
 
-    def plan_prediction(self, pred, perception, start, safety_config, config, goal_skin):
+    def plan_prediction(self, pred, perception, start, safety_config, config, goal_skin, backward=None):
         self.planned.append((pred, np.array(start)))
+        self.backward = backward
         if len(self.planned) <= self.fail_first:
             raise IKError("the wedge cannot be followed from here", 0.0, start)
         return SimpleNamespace(task="wpp", safe=SimpleNamespace(q=np.array([start, start])))
@@ -44,7 +46,7 @@ def recorder(monkeypatch):
         monkeypatch.setattr(exam, "plan_prediction", r.plan_prediction)
         monkeypatch.setattr(exam, "plan_transfer", r.plan_transfer)
         monkeypatch.setattr(exam, "wedge_goal", lambda perception, path, end_height: (np.zeros(3), np.zeros(2)))
-        monkeypatch.setattr(exam, "wedge_start_states", lambda pred, perception, goal, cfg: iter([ALT_Q]))
+        monkeypatch.setattr(exam, "wedge_start_states", lambda pred, perception, goal, cfg: iter([(ALT_Q, BACKWARD)]))
         return r
     return make
 
@@ -90,6 +92,7 @@ def test_a_retry_from_a_backward_solved_posture_keeps_the_models_prediction_from
     np.testing.assert_array_equal(r.transfers[-1][1], ALT_Q)
     (pred, start) = r.planned[-1]
     np.testing.assert_array_equal(start, ALT_Q)  # the wedge starts where the robot is
+    assert r.backward is BACKWARD  # with the chain solved backwards to that posture at hand
     for p in r.predicted:
         np.testing.assert_array_equal(p, NIPPLE_Q)
     np.testing.assert_array_equal(pred.start, NIPPLE_Q)
