@@ -162,32 +162,42 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
 
 def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal_skin: np.ndarray,
                 target_q: np.ndarray, q_now: np.ndarray, nipple_q: np.ndarray | None = None,
-                backward: np.ndarray | None = None) -> list[Plan]:
-    """A transfer from ``q_now`` to ``target_q`` (none if already there), then the wedge of
-    prediction ``pred`` from exactly where the transfer ends.
+                backward: np.ndarray | None = None, back: Plan | None = None) -> list[Plan]:
+    """The wedge of prediction ``pred`` from ``target_q``, after the transfer that brings the
+    robot there from ``q_now`` (none if it is there already).
 
-    When that transfer is refused and ``nipple_q`` (the posture the reach ended in) is another
+    The wedge is planned first, from ``target_q``: a refused wedge costs no transfer (on the demo
+    scene's exam, four refused attempts each re-planned the same 0.12 s transfer back to the
+    nipple). The transfer is then ``back`` when given (planned already from ``q_now`` to
+    ``target_q``), else planned; it ends on ``target_q`` within ``EXACT_STATE``, and the wedge is
+    planned again from its end should it not.
+
+    When the transfer is refused and ``nipple_q`` (the posture the reach ended in) is another
     posture, the robot goes there first and re-postures on the spot (lift off the nipple, turn,
     come down on it again): a re-posture of up to half a wrist turn while travelling from a
     wedge's end can sweep the finger through the skin where the same turn above the nipple does
-    not (2 of 20 development exams with the phantom anywhere in the reach regions lost a wedge
+    not (1 of 20 development exams with the phantom anywhere in the reach regions lost a wedge
     that way). ``backward``: the wedge's knots solved backwards to ``target_q``
     (:func:`~deepmp_edge.planning.via_points.condition_wpp`)."""
-    out = []
-    start = q_now
-    if np.max(np.abs(q_now - target_q)) > 1e-9:
-        scene, sc, pc = perception.scene, planner.safety_config, planner.config
+    sc, pc = planner.safety_config, planner.config
+    if np.max(np.abs(q_now - target_q)) <= 1e-9:
+        return [plan_prediction(pred, perception, q_now, sc, pc, goal_skin, backward=backward)]
+    wedge = plan_prediction(pred, perception, target_q, sc, pc, goal_skin, backward=backward)
+    if back is not None:
+        transfers = [back]
+    else:
+        scene = perception.scene
         try:
-            out.append(plan_transfer(q_now, target_q, scene, sc, pc))
+            transfers = [plan_transfer(q_now, target_q, scene, sc, pc)]
         except (IKError, safety.PlanRefused):
             if nipple_q is None or np.max(np.abs(q_now - nipple_q)) <= 1e-9 or np.max(np.abs(target_q - nipple_q)) <= 1e-9:
                 raise
-            out.append(plan_transfer(q_now, nipple_q, scene, sc, pc))
-            out.append(plan_transfer(out[-1].safe.q[-1], target_q, scene, sc, pc))
-        start = out[-1].safe.q[-1]
-    out.append(plan_prediction(pred, perception, start, planner.safety_config, planner.config, goal_skin,
-                               backward=backward))
-    return out
+            transfers = [plan_transfer(q_now, nipple_q, scene, sc, pc)]
+            transfers.append(plan_transfer(transfers[-1].safe.q[-1], target_q, scene, sc, pc))
+    end = transfers[-1].safe.q[-1]
+    if np.max(np.abs(end - target_q)) > EXACT_STATE:
+        wedge = plan_prediction(pred, perception, end, sc, pc, goal_skin, backward=backward)
+    return transfers + [wedge]
 
 
 class _Known(Refusal):
@@ -203,7 +213,7 @@ class _Refused:
 
 
 def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.ndarray,
-           q_now: np.ndarray, known: _Refused | None = None) -> list[Plan]:
+           q_now: np.ndarray, known: _Refused | None = None, back: Plan | None = None) -> list[Plan]:
     """Wedge ``path`` and the transfer before it, searched cheapest first.
 
     First from the nipple posture the reach ended in (after a transfer back there when the
@@ -226,7 +236,8 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     wedge itself starts exactly at the robot's state.
 
     ``known``: how the first attempt (from the nipple posture, to the first end) was already
-    refused, so it is not planned again."""
+    refused, so it is not planned again; ``back``: the transfer from ``q_now`` to the nipple
+    posture, when already planned."""
     first: Refusal | None = None
     last: Refusal | None = None
     cfg = planner.config
@@ -238,7 +249,7 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
         try:
             if n == 0 and known is not None:
                 raise (ConditioningRefusal if known.conditioning else _Known)(known.reason)
-            return _wedge_from(planner, perception, pred, goal_skin, nipple_q, q_now)
+            return _wedge_from(planner, perception, pred, goal_skin, nipple_q, q_now, back=back)
         except ConditioningRefusal as exc:  # the model's wedge is not this one: no other start helps
             first, last = first or exc, exc
             continue
@@ -311,19 +322,19 @@ def plan_exam(planner: Planner, image: np.ndarray, depth: np.ndarray, start_stat
     segments, skipped = [rtp], []
     q_now = nipple_q
     for i, k in enumerate(paths):
-        planned, known = None, None  # the plan, or how its first attempt was refused
+        planned, known, back = None, None, None  # the plan, how its first attempt was refused, the way back
         if np.array_equal(q_now, nipple_q):
             planned, known = ([firsts[i]], None) if ok[i] else (None, firsts[i])
         else:  # back to the nipple first: planned already when the robot is where it was assumed
             ahead = i - 1 in backs and np.array_equal(q_now, firsts[i - 1].safe.q[-1])
             back = backs[i - 1] if ahead else _transfer_or_refused(planner, perception, q_now, nipple_q)
             if not isinstance(back, Plan):
-                known = back
+                known, back = back, None
             elif np.max(np.abs(back.safe.q[-1] - nipple_q)) <= EXACT_STATE:
                 planned, known = ([back, firsts[i]], None) if ok[i] else (None, firsts[i])
         if planned is None:
             try:
-                planned = _wedge(planner, perception, k, nipple_q, q_now, known)
+                planned = _wedge(planner, perception, k, nipple_q, q_now, known, back)
             except Refusal as exc:  # the last attempt's reason, and the first's when it differs
                 first = exc.__cause__
                 why = str(exc) + (f" (first attempt: {first})" if first is not None and str(first) != str(exc) else "")

@@ -93,6 +93,8 @@ def test_a_retry_from_a_backward_solved_posture_keeps_the_models_prediction_from
     (pred, start) = r.planned[-1]
     np.testing.assert_array_equal(start, ALT_Q)  # the wedge starts where the robot is
     assert r.backward is BACKWARD  # with the chain solved backwards to that posture at hand
+    # the refused attempts from the nipple posture cost no transfer back there: one transfer, to ALT_Q
+    assert len(r.transfers) == 1
     for p in r.predicted:
         np.testing.assert_array_equal(p, NIPPLE_Q)
     np.testing.assert_array_equal(pred.start, NIPPLE_Q)
