@@ -4,7 +4,10 @@ Check poses (:mod:`deepmp_edge.safety.check_grid`)
     Every trajectory sample, plus intermediate phases so that no point of any link moves more
     than ``check_step`` between two checks (``check_step / 5`` where the tactile finger is within
     ``approach_distance`` of the phantom). Between two checks the clearances below hold up to
-    that step. All check poses are posed in one batched forward-kinematics pass.
+    that step. All check poses are posed in one batched forward-kinematics pass. The clearance
+    rules (table, phantom, self-collision) run at the subset of them where no point moves more
+    than ``check_step`` between two (:func:`~deepmp_edge.safety.check_grid.clearance_poses`:
+    what stage 6's margins assume); the contact rules at every check pose.
 
 Tier one (:mod:`deepmp_edge.safety.sphere_tier`, vectorised over poses, on demand)
     Every geometry is enclosed by spheres, one bounding ball and its posed vertex box; lower

@@ -21,6 +21,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from deepmp_edge.safety.clearance_rules import _next_check
 from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.findings import Findings, first_index
 from deepmp_edge.safety.mesh_tier import _collide, _fcl_phantom, _fcl_robot, _placement, _put, _transform
@@ -208,8 +209,6 @@ def _first_touch(plain, grown: list, local_verts: np.ndarray, at: np.ndarray, ph
     the case here, wholly inside it: its vertices would be below the surface, a touch the caller
     already counted), so the next candidates whose vertices moved less than d are skipped
     (:func:`_next_check`: a rigid motion moves no point of a box more than its farthest vertex)."""
-    from deepmp_edge.safety.clearance_rules import _next_check
-
     m = len(at)
     verts = _transform(at, local_verts)  # [m, 8, 3]
     none = np.zeros(m, dtype=bool)

@@ -223,8 +223,7 @@ class TierOne:
     geo : RobotGeometry
     model : SphereModel
     geoms : array of geometry indices, optional
-        Only these geometries are posed (all by default): the bounds of any other are not
-        available (their balls and boxes are NaN, never a bound; asking for one raises).
+        Only these are posed (all by default); asking for another geometry's bound raises.
     """
 
     def __init__(self, poses: np.ndarray, scene: Scene, geo: RobotGeometry, model: SphereModel,
@@ -233,30 +232,22 @@ class TierOne:
         self.joints = np.asarray(geo.joints)
         ng = len(self.joints)
         sel = np.arange(ng) if geoms is None else np.unique(np.asarray(geoms, dtype=np.int64))
-        self.posed = np.zeros(ng, dtype=bool)
-        self.posed[sel] = True
-        at = poses[:, self.joints[sel], :3]  # [K, n, 3, 4]: each geometry's joint placement
+        self.posed = np.isin(np.arange(ng), sel)
+        at, (bc, bh) = poses[:, self.joints[sel], :3], _local_boxes(geo)  # [K, n, 3, 4]: joint placements
         rot = at[..., :3]  # [K, n, 3, 3]
-        bc, bh = _local_boxes(geo)
-        self.ball_radii = model.bound_radii
-        self.hb = height_bound(scene) if scene.has_phantom else None
+        self.ball_radii, self.hb = model.bound_radii, (height_bound(scene) if scene.has_phantom else None)
         self.refined = 0  # (pose, geometry) pairs refined to spheres, for the report
         self._box_gap = None  # [K, G], see _box_gaps
-        if len(sel) == ng:
-            self.ball_centres = _times(rot, model.bound_centres) + at[..., 3]  # [K, G, 3]
-            # each geometry's vertex box in its joint frame, posed: a world box holding it
-            self.box_centres = _times(rot, bc) + at[..., 3]  # [K, G, 3]
-            self.box_halves = _times(np.abs(rot), bh)  # [K, G, 3]
-        else:
-            self.ball_centres, self.box_centres, self.box_halves = (np.full((len(poses), ng, 3), np.nan)
-                                                                   for _ in range(3))
-            self.ball_centres[:, sel] = _times(rot, model.bound_centres[sel]) + at[..., 3]
-            self.box_centres[:, sel] = _times(rot, bc[sel]) + at[..., 3]
-            self.box_halves[:, sel] = _times(np.abs(rot), bh[sel])
+        posed = (_times(rot, model.bound_centres[sel]) + at[..., 3], _times(rot, bc[sel]) + at[..., 3],
+                 _times(np.abs(rot), bh[sel]))  # [K, n, 3]: the balls, each vertex box posed (holds it)
+        if len(sel) < ng:  # the other geometries NaN (never a bound)
+            posed, part = tuple(np.full((len(poses), ng, 3), np.nan) for _ in posed), posed
+            for f, x in zip(posed, part):
+                f[:, sel] = x
+        self.ball_centres, self.box_centres, self.box_halves = posed
 
     def subset(self, ks: np.ndarray, geoms: np.ndarray | None = None) -> "TierOne":
-        """Tier one at poses ``ks`` only (every bound is per pose: the same values there), for
-        ``geoms`` only (all by default)."""
+        """Tier one at poses ``ks`` (bounds are per pose: the same values), for ``geoms`` only."""
         return TierOne(self.poses[ks], self.scene, self.geo, self.model, geoms)
 
     def _need(self, gs) -> None:
@@ -381,8 +372,8 @@ class FullBounds:
         self.bounds, self.refined = bounds, 0
 
     def subset(self, ks: np.ndarray, geoms: np.ndarray | None = None) -> "FullBounds":
-        b = self.bounds
-        return FullBounds(SphereBounds(b.table[ks], b.phantom[ks], b.self_pairs[ks], b.reach))
+        return FullBounds(SphereBounds(*(x[ks] for x in (self.bounds.table, self.bounds.phantom,
+                                                          self.bounds.self_pairs)), self.bounds.reach))
 
     def table_ball(self, g: int) -> np.ndarray:
         return self.bounds.table[:, g].copy()
