@@ -300,7 +300,7 @@ def test_cli_refuses_an_incomplete_exam_unless_partial_is_allowed(frames, tmp_pa
 
     calls = []
 
-    def no_wedge(planner, perception, path, nipple_q, q_now, known=None):
+    def no_wedge(planner, perception, path, nipple_q, q_now, known=None, back=None):
         calls.append(path)
         raise Refusal(f"wedge {path} refused for the test")
 
