@@ -201,6 +201,7 @@ def run_task(opts: TaskOptions, log=print) -> dict:
             "end_mm_p50": bootstrap_ci([w["end_mm"] for w in acc], np.median),
             "contact_fraction_min": float(min((w["contact_fraction"] for w in acc), default=float("nan"))),
             "contact_fraction_p05": bootstrap_ci([w["contact_fraction"] for w in acc], lambda v: np.percentile(v, 5)),
+            "contact_under_090": share_ci([w["contact_fraction"] < 0.90 for w in acc]),
             "length_mm_p50": bootstrap_ci([w["length_mm"] for w in acc], np.median),
             "start_offset_rad_max": float(max((w["start_offset_rad"] for w in acc), default=float("nan"))),
             "refusals": [w["reason"] for w in wedges if not w["accepted"]],
@@ -234,7 +235,7 @@ def task_markdown(res: dict, machine: str = "") -> str:
         f"{o['rtp']} reach scenes and "
         f"{o['exams']} exams on the WPP configurations I-IV and {o.get('reach_exams', 0)} on reach scenes (phantom anywhere "
         "in A-D); measured against the simulator's true phantom, not the planner's depth. Values are "
-        "`estimate [95% bootstrap CI]`." + (f" Machine: {machine}." if machine else ""),
+        "`estimate [95% CI]`: Wilson intervals for shares, bootstrap over scenes for quantiles." + (f" Machine: {machine}." if machine else ""),
         "",
         "| measure | conditioned (the planner) | raw network (paper setting) | target |",
         "|---|---|---|---|",
@@ -246,6 +247,7 @@ def task_markdown(res: dict, machine: str = "") -> str:
         f"| WPP end to ideal wedge end p50, mm | {_ci(w['end_mm_p50'])} | | |",
         f"| WPP end to ideal wedge end p95, mm | {_ci(w['end_mm_p95'])} | | <= 10 |",
         f"| WPP share of length in contact, p5 (min {w['contact_fraction_min']:.3g}) | {_ci(w['contact_fraction_p05'])} | | >= 0.90 |",
+        f"| WPP wedges under 0.90 of their length in contact | {_ci(w.get('contact_under_090', (float('nan'),) * 3))} | | 0 |",
         f"| WPP length p50, mm | {_ci(w['length_mm_p50'])} | | |",
         f"| WPP start vs robot state, max rad | {w['start_offset_rad_max']:.2g} | | 0 |",
         f"| exams with all seven wedges | {_ci(e['all_seven'])} | | >= 0.90 |",
