@@ -242,7 +242,7 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     last: Refusal | None = None
     cfg = planner.config
     steps = max(1, int(cfg.wedge_end_retreat_steps))
-    ends = []  # (goal on the skin, prediction) of every end the model's wedge agrees with
+    longest = None  # (goal on the skin, prediction) of the longest end the model's wedge agrees with
     for n, end_height in enumerate(WPP_END_HEIGHT + cfg.wedge_end_retreat * np.arange(steps + 1) / steps):
         goal_skin, pixel = wedge_goal(perception, path, end_height)
         pred = planner.predict(perception, "wpp", pixel, nipple_q)
@@ -255,8 +255,9 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
             continue
         except (IKError, safety.PlanRefused, _Known) as exc:
             first, last = first or exc, exc
-        ends.append((goal_skin, pred))
-    for goal_skin, pred in ends[:1]:  # the longest end the model agrees with (bounds the search)
+        longest = longest or (goal_skin, pred)
+    if longest is not None:  # re-postures for that end only (bounds the search)
+        goal_skin, pred = longest
         for _, (alt, chain) in zip(range(cfg.wedge_start_candidates), wedge_start_states(pred, perception, goal_skin, cfg)):
             try:
                 return _wedge_from(planner, perception, pred, goal_skin, alt, q_now, nipple_q, chain)

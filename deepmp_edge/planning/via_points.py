@@ -19,9 +19,9 @@ from deepmp_edge.safety.task import TaskGoal
 __all__ = ["condition_rtp", "condition_wpp", "wedge_start_states", "wedge_contacts"]
 
 
-def wedge_contacts(perception: Perception, xy: np.ndarray, normal: np.ndarray, config: PlanningConfig) -> tuple[np.ndarray, np.ndarray]:
-    """A wedge's contact points (K, 3) at plan-view knots ``xy`` (K, 2) pressed along ``normal``
-    (K, 3), and the skin above them (K, 3).
+def wedge_contacts(perception: Perception, skin: np.ndarray, normal: np.ndarray, config: PlanningConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A wedge's contact points (K, 3) under the scene's skin points ``skin`` (K, 3) pressed along
+    ``normal`` (K, 3), and the skin above them (K, 3).
 
     The skin is the scene's, except within a centimetre of the nipple, where it is the depth's
     own at full resolution (:mod:`deepmp_edge.planning.relief`: the scene's raster cuts the
@@ -30,12 +30,9 @@ def wedge_contacts(perception: Perception, xy: np.ndarray, normal: np.ndarray, c
     normal, by at most ``max_extra_indentation``, where the scene (which the task checks read)
     would put it less than ``min_scene_indentation`` deep: as the reach's nipple contact is made.
     """
-    scene = perception.scene
-    z = scene.surface_height(xy)
-    relief = getattr(perception, "relief", None)
+    scene, relief = perception.scene, perception.relief
     if relief is not None:
-        z = relief.blend(xy, z)
-    skin = np.column_stack([xy, z])
+        skin = np.column_stack([skin[:, :2], relief.blend(skin[:, :2], skin[:, 2])])
     points = skin - config.wedge_indentation * normal
     if relief is not None:
         short = config.min_scene_indentation - scene.normal_depth(points)
@@ -127,7 +124,7 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     measured = surface.skin_contact(scene, xy, config.wedge_indentation, config.normal_span)
     axis0 = -forward_kinematics(start)[1][:, 2]  # the finger's axis where the robot is
     normal = surface.cap_tilt(surface.smooth_normals(measured.normal, first=axis0), config.max_finger_tilt)
-    points, skin = wedge_contacts(perception, xy, normal, config)
+    points, skin = wedge_contacts(perception, measured.skin, normal, config)
     contact = surface.Contact(point=np.vstack([p_start, points[1:]]), normal=normal, skin=skin)
     rotations = surface.wedge_rotations(forward_kinematics(start)[1], normal, end.point[0, :2] - p_start[:2])
     lift = surface.patch_lift(scene, contact.point, rotations, config.max_patch_depth)
@@ -189,7 +186,7 @@ def wedge_start_states(pred: Prediction, perception: Perception, goal_skin: np.n
     xy = p0[:2] + np.linspace(0.0, 1.0, config.wedge_knots)[:, None] * d
     measured = surface.skin_contact(scene, xy, config.wedge_indentation, config.normal_span)
     normal = surface.cap_tilt(surface.smooth_normals(measured.normal), config.max_finger_tilt)
-    points, skin = wedge_contacts(perception, xy, normal, config)
+    points, skin = wedge_contacts(perception, measured.skin, normal, config)
     points[0] = p0
     back = surface.Contact(point=points[::-1], normal=normal[::-1], skin=skin[::-1])
     rng = np.random.default_rng(7919)

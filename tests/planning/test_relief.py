@@ -87,7 +87,7 @@ def test_wedge_contacts_press_the_relief_and_read_in_contact_on_the_scene(scene)
     cfg = PlanningConfig()
     xy = ph.nipple[:2] + np.linspace(0.0, 0.04, 21)[:, None] * np.array([[1.0, 0.0]])
     normal = np.tile([0.0, 0.0, 1.0], (len(xy), 1))
-    points, skin = wedge_contacts(per, xy, normal, cfg)
+    points, skin = wedge_contacts(per, np.column_stack([xy, per.scene.surface_height(xy)]), normal, cfg)
     depth_scene = per.scene.normal_depth(points)
     near = np.linalg.norm(xy - ph.nipple[:2], axis=1) < per.relief.inner
     assert np.all(depth_scene[near] >= cfg.min_scene_indentation - 1e-9), 1000 * depth_scene[near]
