@@ -11,12 +11,16 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
+# compileall: an editable install writes no bytecode, and a shell with PYTHONDONTWRITEBYTECODE=1
+# would compile every module from source at each cold start (issue 12: ~0.3-1 s of `plan`)
 $(STAMP_RUN): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -q -e .
+	$(BIN)/python -m compileall -q deepmp_edge safety export
 	touch $@
 
 $(STAMP_TRAIN): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -q -e '.[train,dev,sim]'
+	$(BIN)/python -m compileall -q deepmp_edge safety export
 	touch $@ $(STAMP_RUN)
 
 ## demo: install the runtime (no torch) and run the main job on the embedded default

@@ -53,6 +53,7 @@ Shapes: ``rgb`` (H, W, 3) uint8 RGB; ``depth`` (H, W) float metres, 0 invalid.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -209,6 +210,22 @@ def _outline_distances(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
 
 
+def _init_lab() -> None:
+    import cv2
+
+    cv2.cvtColor(np.zeros((1, 1, 3), np.uint8), cv2.COLOR_RGB2LAB)
+
+
+#: OpenCV builds its 8-bit Lab tables on the first RGB -> Lab conversion (about 90 ms of a cold
+#: ``deepmp-edge plan``; 0.2 ms warm). A thread started when this module is imported builds them
+#: while the rest of the start-up (imports, the zoo's sessions) runs on the main thread;
+#: :func:`_body_contrast` waits for it before its own conversion, so only that thread ever builds
+#: them (the values are OpenCV's own either way). Not a daemon: a process that exits sooner waits
+#: for it (a daemon thread still inside OpenCV at exit aborts the process).
+_LAB_TABLES = threading.Thread(target=_init_lab, name="deepmp-edge-lab-tables")
+_LAB_TABLES.start()
+
+
 def _body_contrast(rgb: np.ndarray, outside: np.ndarray, inside: np.ndarray) -> float:
     """Colour distance (Lab, pooled-std units) between the dome's inside and the table ring around
     it; ``outside``, ``inside`` from :func:`_outline_distances`."""
@@ -218,6 +235,7 @@ def _body_contrast(rgb: np.ndarray, outside: np.ndarray, inside: np.ndarray) -> 
     ring = (outside > 5) & (outside <= 20)
     if inner.sum() < 20 or ring.sum() < 20:
         return 0.0
+    _LAB_TABLES.join()
     lab = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2LAB).astype(np.float32)
     a, b = lab[inner], lab[ring]
     pooled = np.sqrt((a.var(axis=0) + b.var(axis=0)) / 2) + 1.0
