@@ -177,23 +177,33 @@ def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: lis
     the balls' and the boxes' (the gap between the two boxes' projections on each box's three
     axes, separating-axis style; the box's lowest point above the table; the gap between the
     box's world-axis extent and the phantom's box).
+
+    The balls are posed at every sample, the boxes only at the (sample, pair) entries whose ball
+    bound does not drop the pair (the larger of the two bounds drops it where the ball's does):
+    the same kept pairs as posing every box at every sample, for a third of the arithmetic.
     """
     centres, radii, joints, kind = _balls(gm)
     bc, brot, bh = _boxes(gm)
     s_n = len(oMi)
     m = oMi[:, joints]  # [S, G, 4, 4]
     r, t = m[:, :, :3, :3], m[:, :, :3, 3]
-
-    def times(a: np.ndarray, v: np.ndarray) -> np.ndarray:  # a (S, G, 3, 3) @ v (G, 3), unrolled
-        return a[..., 0] * v[:, None, 0] + a[..., 1] * v[:, None, 1] + a[..., 2] * v[:, None, 2]
-
-    c = times(r, centres) + t  # [S, G, 3]
-    oc = times(r, bc) + t  # [S, G, 3] box centres
-    rot = np.stack([times(r, brot[:, :, k]) for k in range(3)], axis=3)  # [S, G, 3, 3] box axes (columns)
-    extent = times(np.abs(rot), bh)  # [S, G, 3] world-axis half extents
+    c = _times(r, centres) + t  # [S, G, 3]
+    is_lifted = np.zeros(len(joints), dtype=bool)
     if lifted:
         c[:, lifted] += lift[:, None]
-        oc[:, lifted] += lift[:, None]
+        is_lifted[lifted] = True
+
+    def boxes(s: np.ndarray, g: np.ndarray, axes: bool = True):
+        """Box centres (n, 3), axes (n, 3, 3: columns) and world half extents (n, 3) of objects
+        g (n,) at samples s (n,): the same products and sums as posing them all."""
+        rs = r[s, g]  # [n, 3, 3]
+        oc = _times(rs, bc[g]) + t[s, g]
+        up = is_lifted[g]
+        if up.any():
+            oc[up] += lift[s[up]]
+        rot = np.stack([_times(rs, brot[g, :, k]) for k in range(3)], axis=2)
+        return oc, rot, _times(np.abs(rot), bh[g])
+
     rr, table, ph, none = _pair_kinds(gm)
     lb = np.empty((s_n, len(gm.collisionPairs)))
     lb[:, none] = -np.inf
@@ -203,23 +213,39 @@ def _broadphase(gm, scene: Scene, oMi: np.ndarray, lift: np.ndarray, lifted: lis
         s, i = np.nonzero(lb[:, p] <= margins[p] + 1e-3)
         if len(s):
             a, b = a[i], b[i]
-            ra_, rb_ = rot[s, a], rot[s, b]
+            oca, ra_, _ = boxes(s, a)
+            ocb, rb_, _ = boxes(s, b)
             axes = np.concatenate([ra_, rb_], axis=2)  # [n, 3, 6] unit axes
-            d = np.abs(np.einsum("sc,sck->sk", oc[s, a] - oc[s, b], axes))
+            d = np.abs(np.einsum("sc,sck->sk", oca - ocb, axes))
             pa = np.einsum("skl,sl->sk", np.abs(np.einsum("sck,scl->skl", axes, ra_)), bh[a])
             pb = np.einsum("skl,sl->sk", np.abs(np.einsum("sck,scl->skl", axes, rb_)), bh[b])
             lb[s, p[i]] = np.maximum(lb[s, p[i]], (d - pa - pb).max(axis=1))
     if len(table):  # robot x table: the lowest point of the ball or of the box
         a, p = table[:, 0], table[:, 1]
-        lb[:, p] = np.maximum(c[:, a, 2] - radii[a], oc[:, a, 2] - extent[:, a, 2]) - scene.table_height
+        ball = c[:, a, 2] - radii[a]  # [S, n]
+        s, i = np.nonzero(ball - scene.table_height <= margins[p] + 1e-3)
+        if len(s):
+            oc, _, extent = boxes(s, a[i])
+            ball[s, i] = np.maximum(ball[s, i], oc[:, 2] - extent[:, 2])
+        lb[:, p] = ball - scene.table_height
     if len(ph):  # robot x phantom: the ball's and the box's gap to the phantom's box
         a, p = ph[:, 0], ph[:, 1]
         lo, hi = scene.phantom_bounds
         ca = c[:, a]
         ball = norm3(np.maximum(np.maximum(lo - ca, ca - hi), 0.0)) - radii[a]
-        gap = np.maximum(np.maximum(lo - (oc[:, a] + extent[:, a]), (oc[:, a] - extent[:, a]) - hi), 0.0)
-        lb[:, p] = np.maximum(ball, norm3(gap))
+        s, i = np.nonzero(ball <= margins[p] + 1e-3)
+        if len(s):
+            oc, _, extent = boxes(s, a[i])
+            gap = np.maximum(np.maximum(lo - (oc + extent), (oc - extent) - hi), 0.0)
+            ball[s, i] = np.maximum(ball[s, i], norm3(gap))
+        lb[:, p] = ball
     return lb <= margins[None] + 1e-3
+
+
+def _times(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """a (..., G, 3, 3) @ v (G, 3) per object, shape (..., G, 3), unrolled (three products and
+    two sums in a fixed order: the same values for one entry or for all)."""
+    return a[..., 0] * v[..., None, 0] + a[..., 1] * v[..., None, 1] + a[..., 2] * v[..., None, 2]
 
 
 #: Public names of the two entry points.

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import math
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -184,10 +185,43 @@ def load_panda() -> Panda:
 def _frame_id(panda: Panda, frame: str | int) -> int:
     if isinstance(frame, int):
         return frame
-    fid = panda.model.getFrameId(frame)
-    if fid >= panda.model.nframes:
-        raise ValueError(f"frame: unknown frame {frame!r}")
+    model = panda.model
+    held = _FRAME_IDS.get(id(model))
+    if held is None or held[0] is not model:  # the model itself is kept: its id is never reused
+        held = _FRAME_IDS[id(model)] = (model, {})
+    fid = held[1].get(frame)
+    if fid is None:
+        fid = model.getFrameId(frame)
+        if fid >= model.nframes:
+            raise ValueError(f"frame: unknown frame {frame!r}")
+        held[1][frame] = fid
     return fid
+
+
+#: Frame ids by name per model (a model's frames never change after :func:`load_panda`).
+_FRAME_IDS: dict = {}
+#: One pinocchio Data per (thread, model) for :func:`inverse_kinematics`: every quantity it reads
+#: (joint placements, Jacobian columns, the frame's placement) is recomputed from q each iteration.
+_IK_DATA = threading.local()
+#: damping * identity per (damping, rows), read-only.
+_DAMP: dict = {}
+
+
+def _vector(name: str, value: object, shape: tuple) -> np.ndarray:
+    """``as_array(name, value, shape=shape)`` with a fast path for a finite float64 array of
+    that shape (the same array back, as as_array gives it; anything else goes through as_array,
+    which raises where it would)."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == shape \
+            and np.isfinite(value).all():
+        return value
+    return as_array(name, value, shape=shape)
+
+
+def _ik_data(model):
+    held = getattr(_IK_DATA, "held", None)
+    if held is None or held[0] is not model:
+        held = _IK_DATA.held = (model, model.createData())
+    return held[1]
 
 
 def forward_kinematics(
@@ -289,28 +323,32 @@ def inverse_kinematics(
     import pinocchio as pin
 
     panda = panda or load_panda()
-    target = as_array("position", position, shape=(3,))
+    target = _vector("position", position, (3,))
     if axis is not None and rotation is not None:
         raise ValueError("axis, rotation: give at most one of them")
     z_des = None
     if axis is not None:
-        z_des = as_array("axis", axis, shape=(3,))
+        z_des = _vector("axis", axis, (3,))
         nrm = np.linalg.norm(z_des)
         if nrm < 1e-9:
             raise ValueError("axis: expected a non-zero direction")
         z_des = z_des / nrm
-    r_des = None if rotation is None else as_array("rotation", rotation, shape=(3, 3))
+    r_des = None if rotation is None else _vector("rotation", rotation, (3, 3))
     if not damping > 0:  # the damped system is then positive definite: its Cholesky cannot fail
         raise ValueError(f"damping: expected > 0, got {damping}")
     fid = _frame_id(panda, frame)
     lo = panda.limits.lower + margin
     hi = panda.limits.upper - margin
-    q = np.clip(as_array("q0", HOME if q0 is None else q0, shape=(N_JOINTS,)).copy(), lo, hi)
+    q = np.clip(_vector("q0", HOME if q0 is None else q0, (N_JOINTS,)).copy(), lo, hi)
     rest = q.copy()
-    model, data = panda.model, panda.model.createData()
+    model = panda.model
+    data = _ik_data(model)
     aligned = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
     n_rows = 3 if z_des is None and r_des is None else 5 if r_des is None else 6
-    damp = damping * np.eye(n_rows)
+    damp = _DAMP.get((damping, n_rows))
+    if damp is None:
+        damp = _DAMP[(damping, n_rows)] = damping * np.eye(n_rows)
+        damp.setflags(write=False)
     err_norm, err_before = np.inf, np.inf
     for it in range(max_iter):
         pin.computeJointJacobians(model, data, q)  # one kinematics pass for the pose and the Jacobian
