@@ -19,6 +19,16 @@ model's outputs identical to 1e-7); moving the decoder's Sigmoid before the inte
 onnxruntime fuses it into the conv) measured no faster and is not done. Convolutions whose channels are already a multiple of 4 are left
 alone (rewriting them measured slower: the extra ``DepthToSpace`` breaks the NCHWc chain).
 
+The second rewrite (:func:`phase_space_ood`) removes that interleave where only the OOD score
+reads it: ``ood_score = mean((sigmoid(DepthToSpace(p)) - image)^2)`` is a mean over every element,
+and ``DepthToSpace`` (DCR) only permutes elements, so it equals
+``mean((sigmoid(p) - SpaceToDepth(image))^2)`` (``SpaceToDepth`` is the inverse permutation of
+DCR ``DepthToSpace``). The reconstruction stays in the phase layout; the Sigmoid becomes the
+polyphase conv's fused activation; the image (3 channels, not the decoder's 12 phases) is
+permuted instead, and the three chained ``ReduceMean`` become one. Exact up to float summation
+order (measured |diff| of the score <= 3e-8 on held-out frames); measured ~6 % less time per call
+of the CNN models (``benchmarks/results/quantize.md``).
+
 Building needs the ``onnx`` package (the train extra) and runs where the zoo is built
 (``python -m deepmp_edge.io.zoo_runtime [--zoo DIR]``); the robot only reads the result. The
 record is ``{"file", "sha256", "size_bytes", "source_sha256", "rewrites", "max_abs_vs_source"}``;
@@ -38,7 +48,7 @@ import numpy as np
 from deepmp_edge.io.files import write_json
 from deepmp_edge.io.zoo import ZOO_DIR, load_golden, load_manifest, session_options, sha256_file, within_tolerance
 
-__all__ = ["phase_kernel", "polyphase_upsample_conv", "build_runtime_graph", "build_runtime_graphs", "RUNTIME_SUFFIX"]
+__all__ = ["phase_kernel", "polyphase_upsample_conv", "phase_space_ood", "build_runtime_graph", "build_runtime_graphs", "RUNTIME_SUFFIX"]
 
 #: File name of a model's runtime graph: ``<model_id>`` + this.
 RUNTIME_SUFFIX = ".runtime.onnx"
@@ -142,6 +152,114 @@ def polyphase_upsample_conv(model, min_channels_multiple: int = 4):
     return m, done
 
 
+def _reduced_axes(nodes: list, value) -> tuple[list, object] | None:
+    """Follow a chain of ``ReduceMean`` (keepdims 0) from a rank-4 tensor: the nodes and the
+    final node when together they reduce axes 1, 2 and 3 (the last axis at each step, or all three
+    in one node), else None."""
+    rank, chain = 4, []
+    for n in nodes:
+        a = _attrs(n)
+        axes = value(n.input[1]) if len(n.input) > 1 and n.input[1] else a.get("axes")
+        if axes is None or a.get("keepdims", 1) != 0 or a.get("noop_with_empty_axes", 0) != 0:
+            return None
+        axes = sorted(int(x) % rank for x in np.atleast_1d(axes))
+        if axes != list(range(rank - len(axes), rank)) or rank - len(axes) < 1:
+            return None
+        rank -= len(axes)
+        chain.append(n)
+        if rank == 1:
+            return chain, n
+    return None
+
+
+def phase_space_ood(model):
+    """Rewrite ``DepthToSpace(DCR, 2) -> Sigmoid -> Sub(., x) -> Pow(., 2) -> ReduceMean`` over
+    axes 1-3 (the autoencoder's OOD score; module docstring) into ``Sigmoid -> Sub(.,
+    SpaceToDepth(x)) -> Pow -> ReduceMean(axes 1, 2, 3)``, where nothing else reads the
+    interleaved reconstruction. Returns (new model, names of the rewritten DepthToSpace nodes);
+    the input model is not changed."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    g = m.graph
+    inits = {i.name: i for i in g.initializer}
+    consts = {n.output[0]: n for n in g.node if n.op_type == "Constant"}
+    consumers: dict[str, list] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    graph_outputs = {o.name for o in g.output}
+    # the compared tensor must be a graph input of static even (C, H, W): no broadcasting
+    dims = {i.name: [d.dim_value if d.HasField("dim_value") else None for d in i.type.tensor_type.shape.dim] for i in g.input}
+    images = {k for k, d in dims.items() if len(d) == 4 and None not in d[1:] and d[2] % 2 == 0 and d[3] % 2 == 0}
+
+    def value(name: str):
+        if name in inits:
+            return numpy_helper.to_array(inits[name])
+        if name in consts:
+            return numpy_helper.to_array(_attrs(consts[name])["value"])
+        return None
+
+    def only(name: str, op: str):
+        c = consumers.get(name, [])
+        return c[0] if len(c) == 1 and c[0].op_type == op and name not in graph_outputs else None
+
+    replace: dict[int, list] = {}
+    drop, done = set(), []
+    for d2s in [n for n in g.node if n.op_type == "DepthToSpace"]:
+        a = _attrs(d2s)
+        if a.get("blocksize") != 2 or a.get("mode", b"DCR") != b"DCR":
+            continue
+        sig = only(d2s.output[0], "Sigmoid")
+        sub = sig and only(sig.output[0], "Sub")
+        if sub is None or sub.input[0] != sig.output[0] or sub.input[1] not in images:
+            continue
+        pw = only(sub.output[0], "Pow")
+        if pw is None or pw.input[0] != sub.output[0] or value(pw.input[1]) is None or float(value(pw.input[1])) != 2.0:
+            continue
+        chain, cur = [], pw
+        while True:
+            nxt = only(cur.output[0], "ReduceMean")
+            if nxt is None:
+                break
+            chain.append(nxt)
+            cur = nxt
+        found = _reduced_axes(chain, value)
+        if found is None:
+            continue
+        used, last = found
+        tag = d2s.name or d2s.output[0]
+        axes = f"{tag}_ood_axes"
+        g.initializer.append(numpy_helper.from_array(np.array([1, 2, 3], np.int64), axes))
+        replace[id(d2s)] = [
+            helper.make_node("Sigmoid", [d2s.input[0]], [f"{tag}_phase_sigmoid"], name=f"{tag}_phase_sigmoid"),
+            helper.make_node("SpaceToDepth", [sub.input[1]], [f"{tag}_phase_image"], name=f"{tag}_phase_image", blocksize=2),
+            helper.make_node("Sub", [f"{tag}_phase_sigmoid", f"{tag}_phase_image"], [f"{tag}_phase_diff"], name=f"{tag}_phase_diff"),
+            helper.make_node("Pow", [f"{tag}_phase_diff", pw.input[1]], [f"{tag}_phase_sq"], name=f"{tag}_phase_sq"),
+            helper.make_node("ReduceMean", [f"{tag}_phase_sq", axes], [last.output[0]], name=f"{tag}_phase_mean", keepdims=0),
+        ]
+        drop |= {id(sig), id(sub), id(pw)} | {id(n) for n in used}
+        done.append(tag)
+    if not done:
+        return m, []
+    nodes = []
+    for n in g.node:
+        if id(n) in replace:
+            nodes.extend(replace[id(n)])
+        elif id(n) not in drop:
+            nodes.append(n)
+    del g.node[:]
+    g.node.extend(nodes)
+    used_names = {i for nd in g.node for i in nd.input}
+    keep = [i for i in g.initializer if i.name in used_names]
+    del g.initializer[:]
+    g.initializer.extend(keep)
+    onnx.checker.check_model(m)
+    return m, done
+
+
 def build_runtime_graph(model_id: str, card: dict, zoo_dir: Path, tol: float = 1e-5) -> dict | None:
     """Write ``zoo_dir/<model_id>.runtime.onnx`` and return its card record (None when no rewrite
     applies). Its outputs on the golden inputs must match the model's own within ``tol``
@@ -156,6 +274,8 @@ def build_runtime_graph(model_id: str, card: dict, zoo_dir: Path, tol: float = 1
     new, done = polyphase_upsample_conv(onnx.load(str(src)))
     if not done:
         return None
+    new, tails = phase_space_ood(new)
+    done = [f"polyphase_upsample_conv: {n}" for n in done] + [f"phase_space_ood: {n}" for n in tails]
     dst = zoo_dir / f"{model_id}{RUNTIME_SUFFIX}"
     data = new.SerializeToString()
     inputs, _ = load_golden(card, zoo_dir)
@@ -171,7 +291,7 @@ def build_runtime_graph(model_id: str, card: dict, zoo_dir: Path, tol: float = 1
         worst = max(worst, d)
     dst.write_bytes(data)
     return {"file": dst.name, "sha256": sha256_file(dst), "size_bytes": dst.stat().st_size, "source_sha256": card["sha256"],
-            "rewrites": [f"polyphase_upsample_conv: {n}" for n in done], "max_abs_vs_source": worst}
+            "rewrites": done, "max_abs_vs_source": worst}
 
 
 def build_runtime_graphs(zoo_dir: Path, model_ids: list[str] | None = None) -> dict:
