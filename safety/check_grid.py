@@ -111,7 +111,11 @@ def check_grid(weights: np.ndarray, cfg: ProMPConfig, geo: RobotGeometry, scene:
     order = np.argsort(np.concatenate([zs, extra]), kind="stable")
     phases = np.concatenate([zs, extra])[order]
     q = np.concatenate([qs, qe])[order]
-    poses = np.concatenate([ps, _batched_joint_poses(qe)])[order]  # [K, 8, 4, 4]
+    at = np.empty_like(order)  # where each sample / inserted pose goes: written once, not joined then sorted
+    at[order] = np.arange(len(order))
+    poses = np.empty((len(order),) + ps.shape[1:])  # [K, 8, 4, 4]
+    poses[at[:len(zs)]] = ps
+    poses[at[len(zs):]] = _batched_joint_poses(qe)
     return phases, q, poses, np.concatenate([[0.0], np.cumsum(moves)])
 
 
