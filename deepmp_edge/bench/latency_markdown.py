@@ -119,24 +119,34 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
         sd = res["scene_from_depth"]
         rows.append(["scene from depth", sd["p50_ms"], sd["p99_ms"], f"<= {TARGETS_12['scene_from_depth_ms']:g} ms (issue 12)",
                      f"once per frame; p90 {sd['p90_ms']:.1f} ms"])
+        for part, v in (res.get("scene_from_depth_parts") or {}).items():
+            rows.append([f"  {part}", v["p50_ms"], v["p99_ms"], "-", f"p90 {v['p90_ms']:.1f} ms"])
     elif "scene_from_depth_ms" in res:
         rows.append(["scene from depth", res["scene_from_depth_ms"], None, "-", "once per frame"])
+    pc = res.get("perceive")
+    if pc:
+        rows.append(["warm Planner.perceive (incl. the frame gate)", pc.get("p50_ms"), pc.get("p99_ms"), "-",
+                     pc.get("error", "once per frame, shared by an exam's segments")])
+    t12 = TARGETS_12
     for k, v in (res.get("warm_plan") or {}).items():
         task, th = k.split("/")
-        target = f"< {tg['warm_plan_p50_ms']:g} ms p50" if task == "rtp" else "-"
+        target = (f"<= {t12['warm_plan_rtp_ms']:g} ms (issue 12); < {tg['warm_plan_p50_ms']:g} ms p50 before" if task == "rtp"
+                  else f"<= {t12['warm_plan_wpp_ms']:g} ms (issue 12)" if task == "wpp" else "-")
         rows.append([f"warm Planner.plan {task}, {th} thread(s)", v.get("p50_ms"), v.get("p99_ms"), target, v.get("error", "")])
+    exam_target = f"<= {t12['warm_exam_s']:g} s (issue 12); < {tg['warm_exam_s']:g} s (issue 10)"
     for name, v in (res.get("warm_exam") or {}).items():
         if "error" in v:
-            rows.append([f"warm exam (plan_exam), {name}", None, None, f"< {tg['warm_exam_s']:g} s (issue 10)", v["error"]])
+            rows.append([f"warm exam (plan_exam), {name}", None, None, exam_target, v["error"]])
             continue
         cpu = "this process's CPU" if v.get("workers") else "CPU"
-        rows.append([f"warm exam (plan_exam), {name}", v["wall"]["p50_ms"], v["wall"]["p99_ms"], f"< {tg['warm_exam_s']:g} s (issue 10)",
+        rows.append([f"warm exam (plan_exam), {name}", v["wall"]["p50_ms"], v["wall"]["p99_ms"], exam_target,
                      f"{v['wedges']} wedges, {v['segments']} segments; {cpu} p50 {v['cpu']['p50_ms']:.0f} ms over {v['wall']['n']} calls"])
     c = res.get("cold_plan")
     if c:
-        rows.append(["cold `deepmp-edge plan` wall", c["wall_s"] * 1e3, max(c["wall_s_all"]) * 1e3, f"< {tg['cold_plan_s']:g} s",
-                     f"exit codes {c['exit_codes']}"])
-        rows.append(["cold plan peak RSS (MB)", c["peak_rss_mb"], None, f"< {tg['peak_rss_mb']:g} MB", "os.wait4 ru_maxrss of the child"])
+        rows.append(["cold `deepmp-edge plan` wall", c["wall_s"] * 1e3, max(c["wall_s_all"]) * 1e3,
+                     f"<= {t12['cold_plan_s']:g} s (issue 12); < {tg['cold_plan_s']:g} s before", f"exit codes {c['exit_codes']}"])
+        rows.append(["cold plan peak RSS (MB)", c["peak_rss_mb"], None,
+                     f"<= {t12['peak_rss_mb']:g} MB (issue 12); < {tg['peak_rss_mb']:g} MB before", "os.wait4 ru_maxrss of the child"])
     im = res.get("imports")
     if im:
         rows.append([f"import {im['modules']}", im["import_s"] * 1e3, None, "-",

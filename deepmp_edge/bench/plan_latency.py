@@ -22,6 +22,7 @@ from deepmp_edge.core.robot import HOME
 from deepmp_edge.planning.exam import plan_exam
 from deepmp_edge.planning.exam_workers import ExamWorkers
 from deepmp_edge.planning.planner import Planner
+from deepmp_edge.safety.scene import level_camera
 from deepmp_edge.sim.phantom import Phantom
 from deepmp_edge.sim.render import render_scene
 
@@ -78,6 +79,18 @@ def pipeline_latency(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOpt
     out["scene_from_depth_ms"] = (time.perf_counter() - t0) * 1e3
     ext = camera_extrinsics()
     out["scene_from_depth"] = percentiles(time_calls(lambda: safety.scene_from_depth(depth, D435I, ext), opts.plan_runs, 1))
+    # its two parts as Planner.perceive runs them: the camera levelled once, then the scene from the levelled camera
+    cam = level_camera(depth, D435I, ext)
+    out["scene_from_depth_parts"] = {
+        "level_camera": percentiles(time_calls(lambda: level_camera(depth, D435I, ext), opts.plan_runs, 1)),
+        "scene, levelled camera": percentiles(time_calls(
+            lambda: safety.scene_from_depth(depth, D435I, cam.extrinsics, safety.SceneConfig(level=False)), opts.plan_runs, 1)),
+    }
+    try:  # the whole perception of a warm plan (levelling, phantom, consistency, scene, nipple, yaw, the frame gate)
+        frame = planner.frame(rgb, depth, "rtp")
+        out["perceive"] = percentiles(time_calls(lambda: planner.perceive(frame, "rtp"), opts.plan_runs, 1))
+    except Exception as exc:  # refused (or crashed): recorded, not hidden
+        out["perceive"] = {"error": f"{type(exc).__name__}: {str(exc)[:160]}"}
     cfg_safety = safety.SafetyConfig.load()
     inputs = []
     try:

@@ -121,9 +121,10 @@ def depth_to_points(depth: np.ndarray, intr: Intrinsics, stride: int = 1) -> tup
     points : array, shape (P, 3), valid pixels only
     pixels : array, shape (P, 2) of int, (u, v) of each point
     """
-    d = as_array("depth", depth, shape=(intr.height, intr.width), dtype=np.float64)
+    dep = np.asarray(depth)
+    d = as_array("depth", dep, shape=(intr.height, intr.width), dtype=np.float32 if dep.dtype == np.float32 else np.float64)
     v, u = np.mgrid[0 : intr.height : stride, 0 : intr.width : stride]
-    z = d[::stride, ::stride]
+    z = d[::stride, ::stride].astype(np.float64)  # only the kept pixels in float64 (the same values)
     ok = z > 0
     uv = np.column_stack([u[ok], v[ok]])
     return backproject(uv.astype(float), z[ok], intr), uv

@@ -57,20 +57,22 @@ def table_heights(depth: np.ndarray, stride: int = 4, iterations: int = 5) -> np
         return out
     u, v, z = us[sub].astype(float) / w, vs[sub].astype(float) / h, d[::stride, ::stride][sub]
     a = np.stack([u, v, np.ones_like(u)], axis=1)
+    inv = 1.0 / z  # once (each iteration fits the kept ones' inverse depths)
     keep = np.ones(len(z), bool)
     coef = np.zeros(3)
     for _ in range(iterations):
         if keep.sum() < 50:
             break
-        coef, *_ = np.linalg.lstsq(a[keep], 1.0 / z[keep], rcond=None)
+        coef, *_ = np.linalg.lstsq(a[keep], inv[keep], rcond=None)
         zp = 1.0 / np.maximum(a @ coef, 1e-6)
         r = zp - z
-        mad = float(np.median(np.abs(r[keep] - np.median(r[keep]))))
+        rk = r[keep]
+        mad = float(np.median(np.abs(rk - np.median(rk))))
         keep = np.abs(r) < max(0.004, 2.5 * 1.4826 * mad)
     uu, vv = np.arange(w)[None, :], np.arange(h)[:, None]  # broadcast: the same numbers as a full grid
     plane = 1.0 / np.maximum(coef[0] * uu / w + coef[1] * vv / h + coef[2], 1e-6)
-    out[ok] = (plane - d)[ok]
-    return out
+    plane -= d
+    return np.where(ok, plane, out)
 
 
 def frame_descriptor(rgb: np.ndarray, depth: np.ndarray, stride: int = 2, version: int = 2) -> np.ndarray:
@@ -184,13 +186,14 @@ def subsample(rgb: np.ndarray, depth: np.ndarray, stride: int) -> tuple[np.ndarr
     img = np.asarray(rgb)
     if img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"rgb: expected shape (H, W, 3), got {img.shape}")
-    d = np.asarray(depth, dtype=float)
+    d = np.asarray(depth)
     if d.shape != img.shape[:2]:
         raise ValueError(f"depth: expected shape {img.shape[:2]}, got {d.shape}")
+    d = d[::stride, ::stride].astype(float)  # the kept pixels only in float64 (the same values)
     col = img[::stride, ::stride].astype(float)
     if img.dtype == np.uint8:
         col /= 255.0
-    return col, d[::stride, ::stride]
+    return col, d
 
 
 def descriptor_of(col: np.ndarray, ht: np.ndarray, version: int = 2) -> np.ndarray:

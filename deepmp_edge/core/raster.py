@@ -63,23 +63,20 @@ def fill_holes(depth: np.ndarray, max_radius_px: int = 24) -> np.ndarray:
     fills applied together): the same values as eroding the whole frame once per pass, in a
     fraction of the time (a few thousand invalid pixels of 307 200).
     """
-    d = np.asarray(depth, dtype=np.float32).copy()
-    hole = d <= 0
-    if not hole.any():
+    d = np.array(depth, dtype=np.float32)  # a copy
+    h, w = d.shape
+    to = np.flatnonzero(d <= 0)  # the holes, flat indices of the output (one pass, no 2-D nonzero)
+    if len(to) == 0:
         return d
     if not np.all(np.isfinite(d)):
         return fill_holes_dense(d, max_radius_px)
     big = np.float32(1e6)
-    h, w = d.shape
     wp = w + 4
     padded = np.full((h + 4, wp), big, dtype=np.float32)  # outside the frame: no surface (erode's border)
-    inner = padded[2:-2, 2:-2]
-    inner[...] = d
-    inner[hole] = big
+    padded[2:-2, 2:-2] = d
     flat_p = padded.reshape(-1)
-    ys, xs = np.nonzero(hole)
-    at = (ys + 2) * wp + (xs + 2)  # open holes, in the padded frame
-    to = ys * w + xs  # ... and in the output
+    at = to + (to // w) * 4 + (2 * wp + 2)  # the same holes in the padded frame (row y: y * wp + x + 2 wp + 2)
+    flat_p[at] = big
     offsets = (np.arange(-2, 3)[:, None] * wp + np.arange(-2, 3)[None, :]).reshape(-1)
     out = d.reshape(-1)
     for _ in range(max(1, max_radius_px // 2)):

@@ -71,11 +71,17 @@ def height_map(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, tabl
 
     The third row of :func:`base_grid` alone (the height needs no x, y), with the pixel rays as
     one row and one column broadcast over the grid (the same numbers as a full pixel grid)."""
-    d = np.asarray(depth, dtype=np.float64)[::stride, ::stride]
+    d = np.asarray(depth)[::stride, ::stride]
     x, y = pixel_rays(np.arange(0, intr.width, stride), np.arange(0, intr.height, stride), intr)
-    z = np.where(d > 0, d, np.nan)
     r = np.asarray(extrinsics, dtype=float)[2]
-    return (r[0] * x[None, :] + r[1] * y[:, None] + r[2]) * z + (r[3] - table_height)
+    # in place on one (H, W) float64 array: the same operations in the same order as
+    # (r0 x + r1 y + r2) * where(d > 0, d, nan) + (r3 - table) (a float32 depth is widened exactly)
+    h = r[0] * x[None, :] + r[1] * y[:, None]
+    h += r[2]
+    h *= d
+    h[~(d > 0)] = np.nan
+    h += r[3] - table_height
+    return h
 
 
 def _box_points(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, box: tuple) -> np.ndarray:
@@ -121,7 +127,8 @@ class DepthHeights:
 def depth_heights(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float = 0.0) -> DepthHeights:
     """The frame's :class:`DepthHeights` (depth (H, W) metres, 0 invalid; extrinsics (4, 4))."""
     h = height_map(depth, intr, extrinsics, table_height)
-    filled = np.nan_to_num(h, nan=0.0).astype(np.float32)
+    filled = h.astype(np.float32)  # nan_to_num(h, nan=0).astype(float32): +-inf become +-inf either way
+    filled[np.isnan(h)] = 0.0
     return DepthHeights(h, filled, largest_region(median_above(filled, OBJECT_HEIGHT, 5)), float(table_height))
 
 
