@@ -171,28 +171,32 @@ def _run_verify(plan, scene: Scene, task: str, config: SafetyConfig, start_state
     allow = (task == "wpp") | (ph >= window_start) | ((task == "transfer") & (ph <= 1 - window_start))
     near[np.ix_(allow, touch_ids)] = False  # the touch-window pairs are off where touching is allowed
     rows, cols = np.nonzero(near)
-    splits = np.flatnonzero(np.diff(rows)) + 1
-    eye = np.eye(3)
+    starts = np.flatnonzero(np.r_[True, np.diff(rows) > 0]).tolist() if len(rows) else []
+    bounds = zip(starts, starts[1:] + [len(rows)])
+    rows, cols, samples = rows.tolist(), cols.tolist(), sel.tolist()  # Python ints: the loop's per-item cost
     seen, seen_placement, seen_axis, axis_at = [], [], [], []  # pinocchio's, compared after the loop
     n_first_lifted = n_main + n_tact
-    for n, pair_ids in zip(rows[np.r_[0, splits]] if len(rows) else [], np.split(cols, splits)):
-        k = sel[n]
-        pin.forwardKinematics(panda.model, data, q[k])
+    model, oMi_pin, oMg, collide = panda.model, data.oMi, gd.oMg, pin.computeCollision
+    for b0, b1 in bounds:  # the samples with a near pair, each with its pairs (sorted)
+        n, pair_ids = rows[b0], cols[b0:b1]
+        k = samples[n]
+        pin.forwardKinematics(model, data, q[k])
         seen.append(n)
-        seen_placement.append(data.oMi[7].homogeneous)
-        pin.updateGeometryPlacements(panda.model, data, gm, gd)
+        seen_placement.append(oMi_pin[7].homogeneous)
+        pin.updateGeometryPlacements(model, data, gm, gd)
         if lift_ids and pair_ids[-1] >= n_first_lifted:  # a lifted-finger pair is near
             # lift the tactile finger back along its approach axis (the skin's normal when it
             # presses straight): touching the phantom then means deeper than the limit
-            axis = pin.updateFramePlacement(panda.model, data, panda.contact_frame).rotation[:, 2]
+            axis = pin.updateFramePlacement(model, data, panda.contact_frame).rotation[:, 2]
             axis_at.append(n)
             seen_axis.append(axis)
-            lift = pin.SE3(eye, -config.indentation_limit * axis)
-            for i in pair_ids[pair_ids >= n_first_lifted].tolist():  # the lifted copies coal will see
-                g = lift_ids[i - n_first_lifted]  # in the world frame: oMg <- T(lift) * oMg
-                gd.oMg[g] = lift * gd.oMg[g]
-        for i in pair_ids.tolist():
-            if not pin.computeCollision(gm, gd, i):
+            shift = -config.indentation_limit * axis
+            for i in pair_ids:  # the lifted copies coal will see, in the world frame:
+                if i >= n_first_lifted:  # oMg <- T(lift) * oMg, i.e. its translation moved by the lift
+                    placed = oMg[lift_ids[i - n_first_lifted]]  # (the rotation times the identity is itself)
+                    placed.translation = placed.translation + shift
+        for i in pair_ids:
+            if not collide(gm, gd, i):
                 continue
             cp = gm.collisionPairs[i]
             if i < n_main:
