@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmp_edge.io.zoo import session_options
+from deepmp_edge.io.zoo import ZOO_DIR, load_golden, load_manifest, load_model, session_options
 
-__all__ = ["count_flops", "matmul_session", "same_load_floor"]
+__all__ = ["count_flops", "matmul_session", "same_load_floor", "ort_torch_floor"]
 
 
 def _dims(t) -> tuple:
@@ -113,3 +113,55 @@ def same_load_floor(run_model, flops: int, threads: int, runs: int, warmup: int,
     return {"threads": threads, "sgemm_n": n, "sgemm_gflops_p50": float(np.median(rate) / 1e9), "sgemm_gflops_best": float(rate.max() / 1e9),
             "floor_p50_ms": float(np.median(floor) * 1e3), "model_p50_ms": float(np.median(tm) * 1e3),
             "model_over_floor_p50": float(np.median(tm / floor)), "runs": int(runs)}
+
+
+def ort_torch_floor(model_id: str, zoo_dir: Path = ZOO_DIR, runs: int = 60, warmup: int = 5, threads: int = 1,
+                    previous_graph: Path | None = None) -> dict:
+    """The model path's issue-12 figures for one model at batch 1, each beside its anchor in the
+    same process: the shipped session (:func:`deepmp_edge.io.zoo.load_model`, the runtime graph)
+    over its same-load FLOP floor (:func:`same_load_floor`; FLOPs of the card's own file), torch
+    eager of the same weights over it (calls alternated, ``export/bench_torch.py``; skipped
+    without torch), and, given ``previous_graph``, that graph's time over the shipped one's
+    (alternated, order flipped every pair: the A/B of a runtime-graph change)."""
+    import time
+
+    card = load_manifest(zoo_dir)["models"][model_id]
+    zm = load_model(model_id, zoo_dir, threads=threads)
+    golden, _ = load_golden(card, zoo_dir)
+    feeds = {k: np.ascontiguousarray(v[:1], dtype=np.float32) for k, v in golden.items()}
+    run = lambda: zm.session.run(None, feeds)  # noqa: E731
+    out: dict = {"model": model_id, "graph": zm.path.name, "threads": threads,
+                 "floor": same_load_floor(run, count_flops(Path(zoo_dir) / card["file"])["flops"], threads, runs, warmup)}
+    try:
+        import deepmp_edge.export.bench_torch as bt
+    except ImportError as exc:
+        out["torch"] = f"unavailable ({exc})"
+    else:
+        tmod, src = bt.torch_module(model_id, card, zoo_dir)
+        bt.time_eager(tmod, feeds, threads, 0, warmup)
+        t_ort, t_torch = [], []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            run()
+            t_ort.append(time.perf_counter() - t0)
+            t_torch.append(bt.time_eager(tmod, feeds, threads, 1, 0)[0])
+        out["torch"] = {"source": src, "torch_p50_ms": float(np.median(t_torch) * 1e3), "ort_p50_ms": float(np.median(t_ort) * 1e3),
+                        "torch_over_ort": float(np.median(t_torch) / np.median(t_ort))}
+    if previous_graph is not None:
+        import onnxruntime as ort
+
+        prev = ort.InferenceSession(str(previous_graph), session_options(threads), providers=["CPUExecutionProvider"])
+        ta, tb = [], []
+        for r in range(runs + warmup):
+            for fn, t in ((run, ta), (lambda: prev.run(None, feeds), tb))[:: 1 if r % 2 else -1]:
+                t0 = time.perf_counter()
+                fn()
+                t.append(time.perf_counter() - t0)
+        ta, tb = np.asarray(ta[warmup:]), np.asarray(tb[warmup:])
+        rng = np.random.default_rng(0)
+        idx = rng.integers(0, len(ta), (1000, len(ta)))
+        boots = np.median(tb[idx], axis=1) / np.median(ta[idx], axis=1)
+        out["previous"] = {"graph": str(previous_graph), "shipped_p50_ms": float(np.median(ta) * 1e3), "previous_p50_ms": float(np.median(tb) * 1e3),
+                           "previous_over_shipped": float(np.median(tb) / np.median(ta)),
+                           "ci": [float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))]}
+    return out

@@ -21,7 +21,8 @@ from deepmp_edge.io.zoo import load_golden, session_options
 from deepmp_edge.sim import generate
 from deepmp_edge.sim.layout import load_dataset
 
-__all__ = ["ort_session", "calibration_frames", "quantize_static_qdq", "static_int8", "dynamic_int8"]
+__all__ = ["ort_session", "calibration_frames", "quantize_static_qdq", "STATIC_VARIANTS", "drop_outputs", "op_profile",
+           "raw_contact_shift", "static_int8", "dynamic_int8"]
 
 
 def ort_session(path: str | Path, threads: int, tuned: bool = True):
@@ -55,10 +56,17 @@ def calibration_frames(samples: int, seed: int, tmp: Path, with_depth: bool = Fa
 
 def quantize_static_qdq(src: str | Path, dst: str | Path, images: np.ndarray, exclude_last: bool = True,
                         reduce_range: bool = True, op_types: tuple | None = ("Conv", "Gemm"),
-                        exclude_first_conv: bool = False) -> dict:
-    """Static QDQ int8 (per-channel int8 weights, uint8 activations, min-max calibration on
-    ``images`` (B, 3, 256, 256)) of an image-only model; Conv and Gemm quantised, the ProMP map
-    (MatMul with the basis) and, with ``exclude_last``, the output Gemm kept in float."""
+                        exclude_first_conv: bool = False, per_channel: bool = True, weight_type: str = "s8",
+                        quant_format: str = "qdq", only: tuple | None = None) -> dict:
+    """Static int8 (uint8 activations, min-max calibration on ``images`` (B, 3, 256, 256)) of an
+    image-only model: ``op_types`` quantised (None: every type onnxruntime can), the ProMP map
+    (MatMul with the basis) and, with ``exclude_last``, the output Gemm kept in float.
+
+    ``weight_type`` 's8' (U8S8: int8 weights, with ``reduce_range`` 7-bit so that AVX2's
+    ``vpmaddubsw`` cannot saturate) or 'u8' (U8U8); ``per_channel`` weight scales or one per
+    tensor; ``quant_format`` 'qdq' (Quantize/Dequantize pairs that onnxruntime fuses into
+    QLinearConv) or 'qoperator' (QLinearConv written by the quantiser); ``only``: names of the
+    Conv/Gemm nodes to quantise (the rest of those types stay float)."""
     import onnx
     from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -77,12 +85,116 @@ def quantize_static_qdq(src: str | Path, dst: str | Path, images: np.ndarray, ex
     convs = [n.name for n in nodes if n.op_type == "Conv"]
     exclude = ([n.name for n in nodes if n.op_type == "MatMul"] + (gemms[-1:] if exclude_last else [])
                + (convs[:1] if exclude_first_conv else []))
-    quantize_static(str(pre), str(dst), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                    reduce_range=reduce_range,  # 7-bit weights: no u8s8 saturation on AVX2 without VNNI
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+    if only is not None:
+        exclude += [n for n in gemms + convs if n not in set(only) and n not in exclude]
+    quantize_static(str(pre), str(dst), Reader(), quant_format=QuantFormat.QDQ if quant_format == "qdq" else QuantFormat.QOperator,
+                    per_channel=per_channel, reduce_range=reduce_range,
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8 if weight_type == "s8" else QuantType.QUInt8,
                     calibrate_method=CalibrationMethod.MinMax,
                     op_types_to_quantize=list(op_types) if op_types else None, nodes_to_exclude=exclude)
     return {"calibration_frames": int(len(images)), "excluded": exclude, "size_bytes": Path(dst).stat().st_size}
+
+
+#: The autoencoder's convolutions (the FLOPs: 7 of the graph's 15 Conv nodes, 93 % of its
+#: multiply-adds): encoder then decoder, node names of the zoo's CNN graphs.
+AE_ENCODER = ("node_conv2d", "node_conv2d_1", "node_conv2d_2")
+AE_DECODER = ("node_conv2d_3", "node_conv2d_4", "node_conv2d_5", "node_conv2d_6_polyphase")
+_ALL = ("Conv", "Gemm", "Relu", "MaxPool", "Resize")
+#: Static int8 variants measured by the quantisation study: name -> (what, quantize_static_qdq keywords).
+STATIC_VARIANTS = {
+    "conv+gemm, per-channel, U8S8 7-bit (bench latency's)": ("Conv and Gemm only; Relu/MaxPool/Resize between them stay float", {}),
+    "all ops, per-channel, U8S8 7-bit": ("Conv, Gemm, Relu, MaxPool, Resize quantised (QDQ pairs around Relu/MaxPool fold away)", {"op_types": _ALL}),
+    "all ops, per-channel, U8U8": ("uint8 weights, full 8-bit range (no vpmaddubsw saturation)", {"op_types": _ALL, "weight_type": "u8", "reduce_range": False}),
+    "all ops, per-tensor, U8S8 7-bit": ("one weight scale per tensor", {"op_types": _ALL, "per_channel": False}),
+    "all ops, per-channel, U8S8, QOperator": ("QLinearConv written by the quantiser instead of QDQ pairs", {"op_types": _ALL, "quant_format": "qoperator"}),
+    "autoencoder convs only, U8U8": ("the 7 autoencoder convs (93 % of the FLOPs) int8; the heads float", {"op_types": _ALL[2:] + ("Conv",), "weight_type": "u8", "reduce_range": False, "only": AE_ENCODER + AE_DECODER}),
+    "decoder convs only, U8S8 7-bit": ("only the decoder (the OOD score's part) int8: the bottleneck it reads gets a QDQ pair the heads share", {"op_types": _ALL[2:] + ("Conv",), "only": AE_DECODER}),
+}
+
+
+def drop_outputs(src: str | Path, dst: str | Path, names: tuple[str, ...]) -> dict:
+    """Copy of a graph without the outputs ``names`` and every node only they needed (the
+    "skip what the plan does not use" graph: without ``ood_score`` the decoder goes)."""
+    import onnx
+
+    model = onnx.load(str(src))
+    g = model.graph
+    keep_out = [o for o in g.output if o.name not in set(names)]
+    need = {o.name for o in keep_out}
+    kept = []
+    for n in reversed(list(g.node)):
+        if any(o in need for o in n.output):
+            kept.append(n)
+            need |= {i for i in n.input if i}
+    kept.reverse()
+    del g.output[:]
+    g.output.extend(keep_out)
+    del g.node[:]
+    g.node.extend(kept)
+    used = {i for n in kept for i in n.input}
+    inits = [i for i in g.initializer if i.name in used]
+    del g.initializer[:]
+    g.initializer.extend(inits)
+    onnx.save(model, str(dst))
+    return {"nodes": len(kept), "outputs": [o.name for o in keep_out]}
+
+
+def op_profile(path: str | Path, feed: dict, threads: int = 1, runs: int = 40, skip: int = 10) -> dict:
+    """onnxruntime's own per-node kernel times (``SessionOptions.enable_profiling``) of the
+    optimised graph: per op type the median total us per call and the node count, and the nodes
+    by time. Shows what the optimiser made of a graph: QDQ pairs fused into QLinearConv or left
+    as Quantize/Dequantize around float ops, layout transposes (NCHWc reorders, NHWC Transpose)."""
+    import json
+    import tempfile
+
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory(prefix="deepmp-prof-") as tmp:
+        o = session_options(threads)
+        o.enable_profiling = True
+        o.profile_file_prefix = str(Path(tmp) / "p")
+        sess = ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
+        for _ in range(runs + skip):
+            sess.run(None, feed)
+        events = json.loads(Path(sess.end_profiling()).read_text())
+    per: dict[tuple, list] = {}
+    for e in events:
+        if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
+            per.setdefault((e["name"][:-len("_kernel_time")], e["args"].get("op_name", "?")), []).append(e["dur"])
+    nodes = sorted(((float(np.median(v[skip:] or v)), k[1], k[0]) for k, v in per.items()), reverse=True)
+    by_op: dict[str, dict] = {}
+    for us, op, _ in nodes:
+        d = by_op.setdefault(op, {"us": 0.0, "nodes": 0})
+        d["us"] += us
+        d["nodes"] += 1
+    total = sum(us for us, _, _ in nodes)
+    return {"total_us": total, "by_op": dict(sorted(by_op.items(), key=lambda kv: -kv[1]["us"])),
+            "top": [{"node": n, "op": op, "us": us} for us, op, n in nodes[:8]], "threads": threads, "runs": runs}
+
+
+def raw_contact_shift(ref_path: str | Path, q_path: str | Path, images: np.ndarray, threads: int = 1) -> dict:
+    """How far the raw network's contact point (forward kinematics of the trajectory's last
+    sample) moves from ``ref_path``'s to ``q_path``'s, per image (B, 3, 256, 256), mm; and the
+    OOD score's relative change."""
+    outs = []
+    for p in (ref_path, q_path):
+        s = ort_session(p, threads)
+        names = [o.name for o in s.get_outputs()]
+        outs.append(dict(zip(names, s.run(names, {"image": np.ascontiguousarray(images, np.float32)}))))
+    a, b = outs
+    shift = end_distances_mm(b["trajectory"].astype(float), a["trajectory"].astype(float))
+    out = {"frames": int(len(images)), "shift_mm": shift.tolist(), **_spread(shift)}
+    if "ood_score" in a and "ood_score" in b:
+        rel = np.abs(b["ood_score"].astype(float) - a["ood_score"]) / np.abs(a["ood_score"])
+        out["ood_rel_p50"], out["ood_rel_max"] = float(np.median(rel)), float(rel.max())
+    return out
+
+
+def _spread(x: np.ndarray) -> dict:
+    x = np.asarray(x, dtype=float)
+    if x.size == 0:
+        return {"p50": None, "p90": None, "max": None, "n": 0}
+    return {"p50": float(np.median(x)), "p90": float(np.percentile(x, 90)), "max": float(x.max()), "n": int(x.size)}
 
 
 def static_int8(model_id: str, card: dict, zoo_dir: Path, threads: int, runs: int, warmup: int, tmp: Path,
