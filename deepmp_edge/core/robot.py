@@ -200,8 +200,9 @@ def _frame_id(panda: Panda, frame: str | int) -> int:
 
 #: Frame ids by name per model (a model's frames never change after :func:`load_panda`).
 _FRAME_IDS: dict = {}
-#: One pinocchio Data per (thread, model) for :func:`inverse_kinematics`: every quantity it reads
-#: (joint placements, Jacobian columns, the frame's placement) is recomputed from q each iteration.
+#: One pinocchio Data per (thread, model) for :func:`inverse_kinematics` and
+#: :func:`forward_kinematics`: every quantity they read (joint placements, Jacobian columns, the
+#: frame's placement) is recomputed from q each time.
 _IK_DATA = threading.local()
 #: damping * identity per (damping, rows), read-only.
 _DAMP: dict = {}
@@ -248,7 +249,7 @@ def forward_kinematics(
     if qq.shape[1] != N_JOINTS:
         raise ValueError(f"q: expected {N_JOINTS} joint columns, got {qq.shape[1]}")
     fid = _frame_id(panda, frame)
-    data = panda.model.createData()
+    data = _ik_data(panda.model)  # every joint placement and this frame's recomputed from q
     pos = np.empty((len(qq), 3))
     rot = np.empty((len(qq), 3, 3))
     model = panda.model

@@ -1,6 +1,7 @@
-"""The inverse kinematics' per-call shortcuts change nothing: the input fast path checks what
-as_array checks, and the pinocchio Data kept per thread carries no state from one call to the
-next (the same posture bit for bit, whatever was solved before and on whichever thread)."""
+"""The kinematics' per-call shortcuts change nothing: the input fast path checks what as_array
+checks, and the pinocchio Data kept per thread (shared by inverse_kinematics and
+forward_kinematics) carries no state from one call to the next (the same posture bit for bit,
+whatever was solved before and on whichever thread)."""
 
 from __future__ import annotations
 
@@ -53,9 +54,14 @@ def test_a_call_gives_the_same_posture_whatever_came_before_it():
     targets = _targets()
     alone = [_solve(kw) for kw in targets]
     assert isinstance(alone[2], tuple) and not isinstance(alone[0], tuple) and not isinstance(alone[1], tuple)
+    fk_alone = forward_kinematics(HOME + 0.3)
+    rng = np.random.default_rng(4)
     for order in ([2, 0, 1], [1, 2, 0], [0, 0, 2, 1, 1]):
         for i in order:
             assert _same(_solve(targets[i]), alone[i]), i
+            forward_kinematics(HOME + rng.normal(0, 0.3, (3, 7)))  # the same Data, other postures between
+            got = forward_kinematics(HOME + 0.3)
+            assert np.array_equal(got[0], fk_alone[0]) and np.array_equal(got[1], fk_alone[1])
     out = {}
 
     def other_thread():  # its own Data: the same results there
