@@ -44,6 +44,7 @@ from deepmp_edge.safety.plan_bag import bag_bytes
 from deepmp_edge.safety.plan_io import PlanArrays, plan_arrays, plan_metadata, read_plan
 from deepmp_edge.safety.report import PlanRefused, SafetyReport
 from deepmp_edge.safety.scene import Scene
+from deepmp_edge.safety.skin import ContactSkin
 from deepmp_edge.safety.task import plan_file_checks
 from deepmp_edge.safety.verify import verify_plan
 
@@ -168,11 +169,14 @@ def _segments(meta: dict, n_points: int) -> list[tuple[str, int, int, list]]:
     return [(rep["task"], 0, n_points - 1, rep.get("start_state", []))]
 
 
-def _task_checks(config: SafetyConfig) -> Callable:
-    """The task rules of :mod:`deepmp_edge.safety.task` as ``f(metadata, arrays, scene)``."""
+def _task_checks(config: SafetyConfig, skin: ContactSkin | None = None) -> Callable:
+    """The task rules of :mod:`deepmp_edge.safety.task` as ``f(metadata, arrays, scene)``, on
+    ``skin`` when given (:mod:`deepmp_edge.safety.skin`: the skin the planner judged its
+    contacts on, rebuilt from the same depth), else on the scene."""
 
     def run(meta: dict, arr: PlanArrays, scene: Scene) -> list:
-        return [(c.name, c.value, c.limit, c.passed, c.detail) for c in plan_file_checks(meta, arr.q, scene, config)]
+        on = skin if skin is not None and skin.scene is scene else scene
+        return [(c.name, c.value, c.limit, c.passed, c.detail) for c in plan_file_checks(meta, arr.q, on, config)]
 
     return run
 
@@ -183,6 +187,7 @@ def gate_plan_file(
     config: SafetyConfig | None = None,
     start_state: np.ndarray | None = None,
     task_check: Callable[[dict, PlanArrays, Scene], list] | None = _DEFAULT,  # type: ignore[assignment]
+    skin: ContactSkin | None = None,
 ) -> GateResult:
     """Judge a plan file (module docstring); never raises for a failed check.
 
@@ -195,6 +200,8 @@ def gate_plan_file(
     task_check : called as ``task_check(metadata, arrays, scene)`` when the file declares a
         task; returns a list of (name, value, limit, passed, detail). Default: the rules of
         :mod:`deepmp_edge.safety.task`; None skips them (stated in the notes).
+    skin : the contact skin of ``scene`` (:func:`deepmp_edge.safety.skin.contact_skin_from_depth`)
+        the default task rules judge contacts on; None: the scene itself
 
     Returns
     -------
@@ -206,7 +213,7 @@ def gate_plan_file(
     """
     cfg = config if config is not None else SafetyConfig.load()
     if task_check is _DEFAULT:
-        task_check = _task_checks(cfg)
+        task_check = _task_checks(cfg, skin)
     p = Path(path)
     notes: list[str] = []
     table_only = scene is None

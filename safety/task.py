@@ -90,12 +90,15 @@ class TaskGoal:
 
 
 def _contact_depth(scene: Scene, p: np.ndarray) -> np.ndarray:
-    """Depth of points (P, 3) into the skin along its normal, metres (negative above it)."""
+    """Depth of points (P, 3) into the skin along its normal, metres (negative above it); the
+    skin is ``scene``'s, or a :class:`deepmp_edge.safety.skin.ContactSkin`'s (anything with
+    ``normal_depth``: the planner and the plan-file gate pass the contact skin)."""
     return np.asarray(scene.normal_depth(p), dtype=float)
 
 
 def task_checks(q: np.ndarray, scene: Scene, goal: TaskGoal, config: SafetyConfig) -> list[Check]:
-    """The checks of one segment's task on its joint trajectory ``q`` (K, 7)."""
+    """The checks of one segment's task on its joint trajectory ``q`` (K, 7); ``scene``: a Scene
+    or the :class:`~deepmp_edge.safety.skin.ContactSkin` of one (contacts are judged on it)."""
     q = as_array("q", q, shape=(None, 7))
     idx = np.unique(np.r_[np.arange(0, len(q), CHECK_STRIDE), len(q) - 1])
     p = forward_kinematics(q[idx])[0]  # [P, 3]

@@ -19,6 +19,7 @@ from deepmp_edge.core.errors import InputError
 from deepmp_edge.io.inputs import read_depth
 from deepmp_edge.safety import SafetyConfig, scene_from_depth
 from deepmp_edge.safety.gate import GateRefused, gate_plan_file
+from deepmp_edge.safety.skin import contact_skin_from_depth
 
 
 def register(app: typer.Typer) -> None:
@@ -52,8 +53,10 @@ def verify_plan_cmd(
         raise InputError("--depth and --table-only exclude each other")
     cfg = SafetyConfig.load(config)  # the installed defaults unless --config
     s0 = None if start is None else parse_floats(start, 7, "--start")
-    scene = None if depth is None else scene_from_depth(read_depth(depth, D435I), D435I, camera_extrinsics())
-    result = gate_plan_file(plan, scene, cfg, start_state=s0)
+    d = None if depth is None else read_depth(depth, D435I)
+    scene = None if d is None else scene_from_depth(d, D435I, camera_extrinsics())
+    skin = None if scene is None else contact_skin_from_depth(d, D435I, camera_extrinsics(), scene)
+    result = gate_plan_file(plan, scene, cfg, start_state=s0, skin=skin)
     result.notes.insert(0, f"judged by {'the installed safety config' if config is None else config} "
                            f"(never the config recorded in the file)")
     rep = result.report

@@ -96,6 +96,12 @@ class PlanningConfig:
         scene read 0.4-3.1 mm of the planned 3 mm while the true press was 3.1-5.1 mm) reads that
         contact less than ``min_scene_indentation`` deep (the task check's minimum is 0.5 mm), it
         is pressed further along the normal, by at most ``max_extra_indentation``.
+    wedge_min_contact : float
+        A wedge is planned again to a shorter end (``wedge_end_retreat``) unless this share of
+        its length is in contact with the measured skin (:mod:`deepmp_edge.safety.skin`), above
+        the plan-file gate's ``task_contact_fraction`` (0.9): the true skin differs from the
+        measured one by the camera's unobservable calibration error, and the issue's target is
+        0.9 of every wedge on the true skin.
     normal_span : float
         Half-width of the skin patch whose fitted plane gives the normal (smooths the depth's
         noise and the nipple's bump).
@@ -107,6 +113,13 @@ class PlanningConfig:
         (:func:`surface.patch_lift`): beside the nipple the patch's edge covers its bump. Below
         the safety stage's ``indentation_limit`` (8 mm) by the ProMP's deviation between via-points
         and the skin mesh's interpolation (about 1 mm each).
+    max_hole_indentation : float
+        Where a wedge's skin is the plane through the valid depth pixels below the scene's
+        (:mod:`deepmp_edge.safety.skin`: the scene fills the depth's holes towards the camera,
+        on the dome's steep outer flank 2-4 mm too high), its contacts follow that plane, but no
+        deeper than this in the scene, which the safety stage's rules read: 1 mm under
+        ``max_patch_depth``, since at that depth the ProMP between via-points pushed the tactile
+        patch past the 8 mm limit in stage 6 on a development exam.
     wedge_basis : int
         Basis functions per joint of a conditioned wedge's ProMP (the model's 10 cannot follow
         the wrist along the measured skin; see :func:`conditioning.refine`).
@@ -189,9 +202,11 @@ class PlanningConfig:
     wedge_indentation: float = 0.0035
     min_scene_indentation: float = 0.001
     max_extra_indentation: float = 0.002
+    wedge_min_contact: float = 0.97
     normal_span: float = 0.015
     max_finger_tilt: float = 0.7
     max_patch_depth: float = 0.006
+    max_hole_indentation: float = 0.005
     wedge_basis: int = 20
     wedge_knots: int = 24
     rest_gain: float = 0.5

@@ -31,7 +31,7 @@ from deepmp_edge.core.tasks import N_WEDGES, WPP_END_HEIGHT
 from deepmp_edge.planning.conditioning import condition_on_via_points, prior_covariance
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.exam_workers import ExamWorkers, serial_map
-from deepmp_edge.planning.planner import Perception, Plan, Planner, plan_prediction, wedge_goal
+from deepmp_edge.planning.planner import ContactMarginRefusal, Perception, Plan, Planner, plan_prediction, wedge_goal
 from deepmp_edge.planning.values import ConditioningRefusal, Prediction
 from deepmp_edge.planning.via_points import wedge_start_states
 from deepmp_edge.safety.task import TaskRefusal, coverage, exam_checks
@@ -162,7 +162,8 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
 
 def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal_skin: np.ndarray,
                 target_q: np.ndarray, q_now: np.ndarray, nipple_q: np.ndarray | None = None,
-                backward: np.ndarray | None = None, back: Plan | None = None) -> list[Plan]:
+                backward: np.ndarray | None = None, back: Plan | None = None,
+                contact_margin: bool = True) -> list[Plan]:
     """The wedge of prediction ``pred`` from ``target_q``, after the transfer that brings the
     robot there from ``q_now`` (none if it is there already).
 
@@ -178,11 +179,12 @@ def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal
     wedge's end can sweep the finger through the skin where the same turn above the nipple does
     not (1 of 20 development exams with the phantom anywhere in the reach regions lost a wedge
     that way). ``backward``: the wedge's knots solved backwards to ``target_q``
-    (:func:`~deepmp_edge.planning.via_points.condition_wpp`)."""
+    (:func:`~deepmp_edge.planning.via_points.condition_wpp`); ``contact_margin``:
+    :func:`plan_prediction`'s."""
     sc, pc = planner.safety_config, planner.config
     if np.max(np.abs(q_now - target_q)) <= 1e-9:
-        return [plan_prediction(pred, perception, q_now, sc, pc, goal_skin, backward=backward)]
-    wedge = plan_prediction(pred, perception, target_q, sc, pc, goal_skin, backward=backward)
+        return [plan_prediction(pred, perception, q_now, sc, pc, goal_skin, backward=backward, contact_margin=contact_margin)]
+    wedge = plan_prediction(pred, perception, target_q, sc, pc, goal_skin, backward=backward, contact_margin=contact_margin)
     if back is not None:
         transfers = [back]
     else:
@@ -196,7 +198,7 @@ def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal
             transfers.append(plan_transfer(transfers[-1].safe.q[-1], target_q, scene, sc, pc))
     end = transfers[-1].safe.q[-1]
     if np.max(np.abs(end - target_q)) > EXACT_STATE:
-        wedge = plan_prediction(pred, perception, end, sc, pc, goal_skin, backward=backward)
+        wedge = plan_prediction(pred, perception, end, sc, pc, goal_skin, backward=backward, contact_margin=contact_margin)
     return transfers + [wedge]
 
 
@@ -210,6 +212,7 @@ class _Refused:
 
     reason: str
     conditioning: bool = False  # a ConditioningRefusal: the model's wedge is not this one
+    margin: bool = False  # a ContactMarginRefusal: safe, short of the planner's contact margin only
 
 
 def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.ndarray,
@@ -220,12 +223,16 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     robot is elsewhere), to the wedge's full end and then to ends where the skin is higher, in
     ``PlanningConfig.wedge_end_retreat_steps`` steps up to ``wedge_end_retreat`` (a few
     millimetres shorter, where the steep outer slope brings the hand too close to the table or
-    presses the patch's edge into the skin: no other posture helps with those). Only then from
+    presses the patch's edge into the skin: no other posture helps with those; and where the
+    wedge keeps less than ``PlanningConfig.wedge_min_contact`` of its length on the measured
+    skin). Should an end fail that contact margin only, the longest such end is planned once
+    more held to the gate's minimum alone, before any re-posture. Only then from
     postures solved backwards from the longest of those ends (up to
     ``PlanningConfig.wedge_start_candidates`` of :func:`wedge_start_states`, each a re-posture
     of the arm on the nipple: 4-18 s of motion). At most ``wedge_end_retreat_steps`` + 1 +
     ``wedge_start_candidates`` attempts (10): a development exam whose two outer wedges failed
-    at every posture planned for 109 s (load 10) when every end tried every posture. The
+    at every posture planned for 109 s (load 10) when every end tried every posture (one more
+    with the contact-margin fallback). The
     wedge's task goal is the end it was planned to, and the plan records it.
 
     The model is asked from the nipple posture the reach ended in, for every start: that is the
@@ -243,6 +250,7 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
     cfg = planner.config
     steps = max(1, int(cfg.wedge_end_retreat_steps))
     longest = None  # (goal on the skin, prediction) of the longest end the model's wedge agrees with
+    margin = None  # ... and of the longest that failed only the planner's contact margin
     for n, end_height in enumerate(WPP_END_HEIGHT + cfg.wedge_end_retreat * np.arange(steps + 1) / steps):
         goal_skin, pixel = wedge_goal(perception, path, end_height)
         pred = planner.predict(perception, "wpp", pixel, nipple_q)
@@ -255,7 +263,14 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
             continue
         except (IKError, safety.PlanRefused, _Known) as exc:
             first, last = first or exc, exc
+            if margin is None and (isinstance(exc, ContactMarginRefusal) or (known is not None and known.margin and n == 0)):
+                margin = (goal_skin, pred)
         longest = longest or (goal_skin, pred)
+    if margin is not None:  # safe and in contact by the gate's measure, from the nipple posture: before any re-posture
+        try:
+            return _wedge_from(planner, perception, margin[1], margin[0], nipple_q, q_now, back=back, contact_margin=False)
+        except (IKError, safety.PlanRefused) as exc:
+            last = exc
     if longest is not None:  # re-postures for that end only (bounds the search)
         goal_skin, pred = longest
         for _, (alt, chain) in zip(range(cfg.wedge_start_candidates), wedge_start_states(pred, perception, goal_skin, cfg)):
@@ -276,7 +291,7 @@ def _first_wedge(planner: Planner, perception: Perception, path: int, nipple_q: 
         pred = planner.predict(perception, "wpp", pixel, nipple_q)
         return plan_prediction(pred, perception, nipple_q, planner.safety_config, planner.config, goal_skin)
     except (IKError, safety.PlanRefused, ConditioningRefusal) as exc:
-        return _Refused(str(exc), isinstance(exc, ConditioningRefusal))
+        return _Refused(str(exc), isinstance(exc, ConditioningRefusal), isinstance(exc, ContactMarginRefusal))
     except Refusal as exc:  # no end on the skin for this wedge (DetectionError): _wedge says so again
         return _Refused(str(exc), conditioning=True)
 

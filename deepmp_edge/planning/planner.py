@@ -52,15 +52,23 @@ from deepmp_edge.planning.values import (
 )
 from deepmp_edge.planning.via_points import condition_rtp, condition_wpp
 from deepmp_edge.planning.relief import nipple_relief
+from deepmp_edge.safety.skin import ContactSkin, hole_skin
 from deepmp_edge.safety.scene import level_camera
-from deepmp_edge.safety.task import require, task_checks
+from deepmp_edge.safety.report import Check
+from deepmp_edge.safety.task import TaskRefusal, require, task_checks
 
 __all__ = [
     "Planner", "Plan", "Frame", "Perception", "Prediction", "ModelCard", "OutOfDistribution",
-    "SurfaceRefusal", "ConditioningRefusal", "TASKS", "perceive", "plan_prediction", "wedge_goal",
+    "SurfaceRefusal", "ConditioningRefusal", "ContactMarginRefusal", "TASKS", "perceive", "plan_prediction",
+    "wedge_goal",
 ]
 
 TASKS = MODEL_TASKS
+
+
+class ContactMarginRefusal(TaskRefusal):
+    """A wedge that passes every task check but keeps less than the planner's
+    ``PlanningConfig.wedge_min_contact`` of its length on the measured skin."""
 
 
 # -- perception ------------------------------------------------------------------------------
@@ -100,8 +108,9 @@ def perceive(frame: Frame, config: PlanningConfig) -> Perception:
     contact = surface.Contact(point=point, normal=normal, skin=nip.position[None].copy())
     yaw = estimate_yaw(frame.depth, frame.intrinsics, frame.extrinsics, heights=heights)
     relief = nipple_relief(frame.depth, frame.intrinsics, frame.extrinsics, nip.pixel, nip.position[:2])
+    holes = hole_skin(frame.depth, frame.intrinsics, frame.extrinsics, scene)
     return Perception(frame=frame, scene=scene, shape=shape, nipple=nip, nipple_contact=contact, yaw=yaw, camera=cam,
-                      relief=relief)
+                      relief=relief, hole_skin=holes)
 
 
 def wedge_goal(perception: Perception, path: int, end_height: float = WPP_END_HEIGHT) -> tuple[np.ndarray, np.ndarray]:
@@ -148,6 +157,7 @@ def plan_prediction(
     goal_skin: np.ndarray | None = None,
     conditioning: bool = True,
     backward: np.ndarray | None = None,
+    contact_margin: bool = True,
 ) -> Plan:
     """Condition a prediction on the measurement, make it safe, check its task.
 
@@ -160,10 +170,14 @@ def plan_prediction(
     conditioning : False for the paper's pure-model setting (the safety stage only, no task checks)
     backward : array (K, 7), WPP: knots solved backwards from the wedge's end to ``start``
         (:func:`~deepmp_edge.planning.via_points.condition_wpp`)
+    contact_margin : WPP: hold the wedge to the planner's ``config.wedge_min_contact`` on the
+        measured skin, above the gate's ``task_contact_fraction``; False: the gate's minimum
+        only (the exam's last resort for a wedge no shorter end brings above the margin)
 
     Raises
     ------
-    ConditioningRefusal, IKError, safety.PlanRefused (TaskRefusal among them)
+    ConditioningRefusal, IKError, safety.PlanRefused (TaskRefusal among them; a
+    ContactMarginRefusal when only the planner's contact margin fails)
     """
     start = as_array("start_state", start, shape=(7,))
     cfg = pred.card.promp
@@ -183,7 +197,17 @@ def plan_prediction(
     safe = safety.make_safe(weights, start, perception.scene, pred.task, safety_config, promp_config=plan_cfg,
                             weight_cov=plan_cov)
     if goal is not None:
-        require(task_checks(safe.q, perception.scene, goal, safety_config), safe.report)
+        checks = task_checks(safe.q, ContactSkin(perception.scene, perception.hole_skin), goal, safety_config)
+        require(checks, safe.report)
+        if pred.task == "wpp" and contact_margin:  # the planner's own margin over the gate's minimum
+            frac = next(c.value for c in checks if c.name == "task.wpp.contact_fraction")
+            margin = Check("plan.wpp.contact_fraction", frac, config.wedge_min_contact, frac >= config.wedge_min_contact,
+                           "share of the path length in contact with the measured skin; the planner's minimum, "
+                           "above the plan-file gate's task_contact_fraction")
+            try:
+                require([margin], safe.report)
+            except TaskRefusal as exc:
+                raise ContactMarginRefusal(str(exc), safe.report) from None
     return Plan(
         task=pred.task, model_id=pred.card.model_id, sha256=pred.card.sha256, safe=safe, weights=safe.weights,
         weight_cov=plan_cov, promp=plan_cfg, raw_trajectory=pred.trajectory, ood_score=pred.ood_score,

@@ -17,6 +17,7 @@ from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.planning import surface
 from deepmp_edge.planning.perception import Detection, PhantomShape
 from deepmp_edge.planning.relief import Relief
+from deepmp_edge.safety.skin import HoleSkin
 from deepmp_edge.safety.scene import CameraCorrection
 from deepmp_edge.safety.task import TaskGoal
 
@@ -80,6 +81,10 @@ class Perception:
         (``frame.extrinsics`` is the corrected pose)
     relief : Relief or None, the skin around the nipple at the depth's full resolution
         (:mod:`deepmp_edge.planning.relief`; wedges take their first centimetre from it)
+    hole_skin : safety.skin.HoleSkin or None, the skin under the dome from its valid depth
+        pixels only (local plane fits, :func:`deepmp_edge.safety.skin.hole_skin`): where the
+        scene, whose holes are filled towards the camera, reads the skin higher, a wedge's
+        contacts follow it and the task checks judge them on it
     """
 
     frame: Frame
@@ -90,6 +95,7 @@ class Perception:
     yaw: float
     camera: CameraCorrection | None = None
     relief: Relief | None = None
+    hole_skin: HoleSkin | None = None
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ from deepmp_edge.planning import surface
 from deepmp_edge.planning.conditioning import ConditioningStep, condition_on_via_points, prior_covariance, refine
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.values import ConditioningRefusal, Perception, Prediction
+from deepmp_edge.safety.skin import ContactSkin
 from deepmp_edge.safety.task import TaskGoal
 
 __all__ = ["condition_rtp", "condition_wpp", "wedge_start_states", "wedge_contacts"]
@@ -29,14 +30,22 @@ def wedge_contacts(perception: Perception, skin: np.ndarray, normal: np.ndarray,
     planned). There a contact is ``wedge_indentation`` below that skin, and further along the
     normal, by at most ``max_extra_indentation``, where the scene (which the task checks read)
     would put it less than ``min_scene_indentation`` deep: as the reach's nipple contact is made.
+    Beside the depth's holes, where the scene reads the skin too high, the skin is the contact
+    skin's (:mod:`deepmp_edge.safety.skin`) and a contact no deeper than ``max_hole_indentation``
+    in the scene.
     """
-    scene, relief = perception.scene, perception.relief
+    scene, relief, holes = perception.scene, perception.relief, perception.hole_skin
+    if holes is not None:  # below the scene's hole fills (safety.skin)
+        skin = np.column_stack([skin[:, :2], ContactSkin(scene, holes).surface_height(skin[:, :2])])
     if relief is not None:
         skin = np.column_stack([skin[:, :2], relief.blend(skin[:, :2], skin[:, 2])])
     points = skin - config.wedge_indentation * normal
     if relief is not None:
         short = config.min_scene_indentation - scene.normal_depth(points)
         points = points - np.clip(short, 0.0, config.max_extra_indentation)[:, None] * normal
+    if holes is not None:  # where the skin is below the scene's: no deeper in the scene than the safety stage allows
+        over = scene.normal_depth(points) - config.max_hole_indentation
+        points = points + np.clip(over, 0.0, None)[:, None] * normal
     return points, skin
 
 

@@ -27,9 +27,10 @@ class _Recorder:
         self.predicted.append(np.array(start))
         return SimpleNamespace(start=np.array(start))
 
-    def plan_prediction(self, pred, perception, start, safety_config, config, goal_skin, backward=None):
+    def plan_prediction(self, pred, perception, start, safety_config, config, goal_skin, backward=None,
+                        contact_margin=True):
         self.planned.append((pred, np.array(start)))
-        self.backward = backward
+        self.backward, self.margins = backward, getattr(self, "margins", []) + [contact_margin]
         if len(self.planned) <= self.fail_first:
             raise IKError("the wedge cannot be followed from here", 0.0, start)
         return SimpleNamespace(task="wpp", safe=SimpleNamespace(q=np.array([start, start])))
@@ -121,3 +122,33 @@ def test_a_refused_re_posture_from_a_wedges_end_goes_by_the_nipple(recorder, mon
     np.testing.assert_array_equal(out[1].safe.q[0], NIPPLE_Q)
     np.testing.assert_array_equal(out[1].safe.q[-1], ALT_Q)
     np.testing.assert_array_equal(r.planned[-1][1], ALT_Q)
+
+
+def test_a_wedge_short_of_the_contact_margin_only_is_planned_to_the_gates_minimum_before_any_re_posture(monkeypatch):
+    """Every end from the nipple posture is safe but keeps less of its length on the measured skin
+    than the planner's margin (``wedge_min_contact``), the shorter ends too: the longest of them
+    is planned once more held to the gate's minimum alone, from the same posture, and no
+    re-posture is tried (a lost wedge, or 4-18 s of re-posture, for a wedge the gate accepts)."""
+    from deepmp_edge.planning.planner import ContactMarginRefusal
+    from deepmp_edge.safety.report import SafetyReport
+
+    calls = []
+
+    def plan_prediction(pred, perception, start, safety_config, config, goal_skin, backward=None, contact_margin=True):
+        calls.append((float(goal_skin[0]), np.array(start), contact_margin))
+        if contact_margin:
+            raise ContactMarginRefusal("task not achieved: plan.wpp.contact_fraction = 0.93 against 0.97",
+                                       SafetyReport("wpp", {}, []))
+        return SimpleNamespace(task="wpp", safe=SimpleNamespace(q=np.array([start, start])))
+
+    monkeypatch.setattr(exam, "plan_prediction", plan_prediction)
+    monkeypatch.setattr(exam, "wedge_goal", lambda perception, path, end_height: (np.array([end_height, 0, 0]), np.zeros(2)))
+    monkeypatch.setattr(exam, "wedge_start_states", lambda pred, perception, goal, cfg: iter([(ALT_Q, BACKWARD)]))
+    planner = SimpleNamespace(config=PlanningConfig(), safety_config=None,
+                              predict=lambda perception, task, pixel, start: SimpleNamespace(start=np.array(start)))
+    out = exam._wedge(planner, SimpleNamespace(scene=None), 1, NIPPLE_Q, NIPPLE_Q)
+    assert [s.task for s in out] == ["wpp"]
+    assert [c[2] for c in calls] == [True] * _ends() + [False]
+    full_end = calls[0][0]
+    assert calls[-1][0] == full_end  # the longest end, not the last retreat
+    assert all(np.array_equal(c[1], NIPPLE_Q) for c in calls)  # no re-posture
