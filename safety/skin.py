@@ -86,7 +86,8 @@ def hole_skin(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, scene
     projected through ``extrinsics`` (4, 4), grown by ``pad`` pixels), from ``depth`` (H, W)
     metres, 0 invalid; None without a phantom.
 
-    The height at each pixel is the plane fitted to the valid heights of the ``window`` x
+    The window is that of the phantom's bounding box (its eight corners projected). The height
+    at each pixel is the plane fitted to the valid heights of the ``window`` x
     ``window`` pixels around it (11 pixels: 8-9 mm at the phantom's 0.45-0.55 m, wider than
     most of the flank's holes), NaN with fewer than ``min_valid`` of them; box filters give
     each window's moments at once. Only pixels near holes are fitted (fewer than
@@ -97,7 +98,9 @@ def hole_skin(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, scene
     if not scene.has_phantom:
         return None
     ext = as_array("extrinsics", extrinsics, shape=(4, 4))
-    uv = project(transform_points(np.linalg.inv(ext), scene.phantom_vertices), intr)
+    lo, hi = scene.phantom_bounds  # its box's eight corners bound its image
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    uv = project(transform_points(np.linalg.inv(ext), corners), intr)
     uv = uv[np.all(np.isfinite(uv), axis=1)]
     if len(uv) == 0:
         return None
@@ -107,32 +110,39 @@ def hole_skin(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, scene
     if x1 <= x0 or y1 <= y0:
         return None
     d = np.asarray(d_all, dtype=np.float64)[y0:y1, x0:x1]
-    rx, ry = pixel_rays(np.arange(x0, x1), np.arange(y0, y1), intr)
-    r = ext[2]
     valid = np.isfinite(d) & (d > 0)
     w = valid.astype(np.float64)
-    z = np.where(valid, (r[0] * rx[None, :] + r[1] * ry[:, None] + r[2]) * np.where(valid, d, 0.0) + r[3], 0.0)
-    v, u = np.mgrid[0:d.shape[0], 0:d.shape[1]].astype(np.float64)
     k = (window, window)
 
     def box_sum(a: np.ndarray) -> np.ndarray:
         return cv2.boxFilter(a, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
 
-    s, su, sv = box_sum(w), box_sum(w * u), box_sum(w * v)
-    suu, svv, suv = box_sum(w * u * u), box_sum(w * v * v), box_sum(w * u * v)
-    sz, szu, szv = box_sum(z), box_sum(z * u), box_sum(z * v)
-    # each window's moments about its centre pixel: the fitted plane's value there is the intercept
-    cu, cv_ = su - u * s, sv - v * s
-    cuu = suu - 2 * u * su + u * u * s
-    cvv = svv - 2 * v * sv + v * v * s
-    cuv = suv - u * sv - v * su + u * v * s
     share = cv2.boxFilter(w, -1, (share_window, share_window), borderType=cv2.BORDER_CONSTANT)
+    s = box_sum(w)
     ok = (s >= min_valid) & (share < HOLE_SHARE)
-    a = np.stack([np.stack([s, cu, cv_], -1), np.stack([cu, cuu + 1e-6, cuv], -1),
-                  np.stack([cv_, cuv, cvv + 1e-6], -1)], -2)[ok]
-    b = np.stack([sz, szu - u * sz, szv - v * sz], -1)[ok]
     height = np.full(d.shape, np.nan)
-    height[ok] = np.linalg.solve(a, b[..., None])[:, 0, 0]
+    if not ok.any():
+        return HoleSkin(height=height, box=(y0, x0), intrinsics=intr, extrinsics=ext.copy())
+    rx, ry = pixel_rays(np.arange(x0, x1), np.arange(y0, y1), intr)
+    r = ext[2]
+    z = np.where(valid, (r[0] * rx[None, :] + r[1] * ry[:, None] + r[2]) * np.where(valid, d, 0.0) + r[3], 0.0)
+    # pixel offsets from the window's centre: each window's moments about it (the fitted plane's
+    # value at the centre is the intercept), by box filters of the products, read where fitted
+    cols = np.arange(d.shape[1], dtype=np.float64)[None, :] - (x1 - x0) / 2
+    rows = np.arange(d.shape[0], dtype=np.float64)[:, None] - (y1 - y0) / 2
+    uu, vv = np.broadcast_to(cols, d.shape), np.broadcast_to(rows, d.shape)
+    sums = [box_sum(a)[ok] for a in (w * uu, w * vv, w * uu * uu, w * vv * vv, w * uu * vv, z, z * uu, z * vv)]
+    su, sv, suu, svv, suv, sz, szu, szv = sums
+    u, v, n = uu[ok], vv[ok], s[ok]
+    cu, cv_ = su - u * n, sv - v * n
+    cuu = suu - 2 * u * su + u * u * n + 1e-6
+    cvv = svv - 2 * v * sv + v * v * n + 1e-6
+    cuv = suv - u * sv - v * su + u * v * n
+    bu, bv = szu - u * sz, szv - v * sz
+    # the 3 x 3 normal equations by Cramer's rule: the intercept only
+    det = n * (cuu * cvv - cuv * cuv) - cu * (cu * cvv - cuv * cv_) + cv_ * (cu * cuv - cuu * cv_)
+    num = sz * (cuu * cvv - cuv * cuv) - cu * (bu * cvv - cuv * bv) + cv_ * (bu * cuv - cuu * bv)
+    height[ok] = num / det
     return HoleSkin(height=height, box=(y0, x0), intrinsics=intr, extrinsics=ext.copy())
 
 
