@@ -53,6 +53,7 @@ Shapes: ``rgb`` (H, W, 3) uint8 RGB; ``depth`` (H, W) float metres, 0 invalid.
 
 from __future__ import annotations
 
+import os
 import threading
 from dataclasses import dataclass
 
@@ -221,9 +222,11 @@ def _init_lab() -> None:
 #: while the rest of the start-up (imports, the zoo's sessions) runs on the main thread;
 #: :func:`_body_contrast` waits for it before its own conversion, so only that thread ever builds
 #: them (the values are OpenCV's own either way). Not a daemon: a process that exits sooner waits
-#: for it (a daemon thread still inside OpenCV at exit aborts the process).
+#: for it (a daemon thread still inside OpenCV at exit aborts the process); a fork waits for it
+#: too (a child forked mid-build would inherit half-built tables and OpenCV's locks).
 _LAB_TABLES = threading.Thread(target=_init_lab, name="deepmp-edge-lab-tables")
 _LAB_TABLES.start()
+os.register_at_fork(before=_LAB_TABLES.join)
 
 
 def _body_contrast(rgb: np.ndarray, outside: np.ndarray, inside: np.ndarray) -> float:

@@ -37,3 +37,23 @@ def test_body_contrast_waits_for_the_lab_tables_and_matches_opencv():
     pooled = np.sqrt((a.var(axis=0) + b.var(axis=0)) / 2) + 1.0
     assert got == float(np.linalg.norm((a.mean(axis=0) - b.mean(axis=0)) / pooled))
     assert got > 3.0  # the dome's colour differs from the table's
+
+
+def test_a_fork_right_after_the_import_gets_the_lab_tables_built():
+    """A child forked while the thread may still build the tables converts to Lab like the parent."""
+    code = ("import os, numpy as np\n"
+            "import deepmp_edge.planning.consistency as c\n"
+            "import cv2\n"
+            "pid = os.fork()\n"
+            "img = np.arange(300, dtype=np.uint8).reshape(10, 10, 3)\n"
+            "lab = cv2.cvtColor(img, cv2.COLOR_RGB2LAB)\n"
+            "if pid == 0:\n"
+            "    os._exit(0 if int(lab.sum()) == LAB_SUM else 3)\n"
+            "_, status = os.waitpid(pid, 0)\n"
+            "print(os.waitstatus_to_exitcode(status), c._LAB_TABLES.is_alive())\n")
+    import cv2
+
+    want = int(cv2.cvtColor(np.arange(300, dtype=np.uint8).reshape(10, 10, 3), cv2.COLOR_RGB2LAB).sum())
+    run = subprocess.run([sys.executable, "-c", code.replace("LAB_SUM", str(want))], capture_output=True, text=True,
+                         timeout=60, check=True)
+    assert run.stdout.split() == ["0", "False"]
