@@ -63,7 +63,11 @@ class HoleSkin:
         """Fitted height under ``points`` (P, 3) (their z only places the ray), (P,); NaN outside
         the window or where the fit had too few pixels (bilinear between pixels)."""
         p = as_array("points", points, shape=(None, 3))
-        cam = transform_points(np.linalg.inv(self.extrinsics), p)
+        inv = self.__dict__.get("_inverse")
+        if inv is None:  # the camera-from-base transform, once
+            inv = np.linalg.inv(self.extrinsics)
+            object.__setattr__(self, "_inverse", inv)
+        cam = transform_points(inv, p)
         uv = project(cam, self.intrinsics) - np.array([self.box[1], self.box[0]], dtype=float)
         h, w = self.height.shape
         out = np.full(len(p), np.nan)
@@ -166,13 +170,15 @@ class ContactSkin:
 
     def normal_depth(self, points: np.ndarray, step: float = 2 * RASTER_RES) -> np.ndarray:
         """Depth below this skin along its normal, shape (P,); > 0 inside: as
-        :meth:`Scene.normal_depth` (vertical depth times the slope's cosine)."""
+        :meth:`Scene.normal_depth` (vertical depth times the slope's cosine; the five heights
+        per point looked up in one call)."""
         p = np.asarray(points, dtype=float).reshape(-1, 3)
         xy = p[:, :2]
         ex, ey = np.array([step, 0.0]), np.array([0.0, step])
-        gx = (self.surface_height(xy + ex) - self.surface_height(xy - ex)) / (2 * step)
-        gy = (self.surface_height(xy + ey) - self.surface_height(xy - ey)) / (2 * step)
-        return (self.surface_height(xy) - p[:, 2]) / np.sqrt(1.0 + gx**2 + gy**2)
+        h = self.surface_height(np.concatenate([xy, xy + ex, xy - ex, xy + ey, xy - ey])).reshape(5, -1)
+        gx = (h[1] - h[2]) / (2 * step)
+        gy = (h[3] - h[4]) / (2 * step)
+        return (h[0] - p[:, 2]) / np.sqrt(1.0 + gx**2 + gy**2)
 
 
 def contact_skin_from_depth(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, scene: Scene) -> ContactSkin:
