@@ -19,6 +19,7 @@ flips every pair), the ratio's 95 % interval a bootstrap over the pairs:
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import tempfile
 import time
@@ -294,9 +295,12 @@ def _main(argv: list[str] | None = None) -> int:
     ap.add_argument("--targets", nargs="*", metavar="MODEL", help="only the ORT / floor / torch figures of these models")
     ap.add_argument("--previous", type=Path, help="folder with the previous <model>.runtime.onnx, timed against the shipped graph")
     ap.add_argument("--repeat", type=int, default=1, help="--targets: rows per model (the machine's speed drifts)")
+    ap.add_argument("--append", action="store_true", help="--targets: keep the rows already in <out>-targets.json")
     args = ap.parse_args(argv)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.targets:
-        rows = []
+        old = args.out.with_name(args.out.stem + "-targets.json")
+        rows = json.loads(old.read_text()) if args.append and old.is_file() else []
         for _ in range(args.repeat):
             for mid in args.targets:
                 prev = args.previous / f"{mid}.runtime.onnx" if args.previous else None
