@@ -28,7 +28,7 @@ import numpy as np
 
 from deepmp_edge.core.camera import Intrinsics, pixel_rays, project, transform_points
 from deepmp_edge.core.validate import as_array
-from deepmp_edge.safety.scene import RASTER_RES, Scene
+from deepmp_edge.safety.scene import RASTER_RES, Scene, level_camera
 
 __all__ = ["HoleSkin", "ContactSkin", "hole_skin", "contact_skin_from_depth", "HOLE_TOLERANCE", "HOLE_SHARE"]
 
@@ -186,7 +186,5 @@ def contact_skin_from_depth(depth: np.ndarray, intr: Intrinsics, extrinsics: np.
     camera pose (4, 4), as the planner built it: the pose corrected against the table first
     (:func:`deepmp_edge.safety.scene.level_camera`, as :func:`scene_from_depth` does for
     ``scene``)."""
-    from deepmp_edge.safety.scene import level_camera
-
     cam = level_camera(depth, intr, extrinsics)
     return ContactSkin(scene, hole_skin(depth, intr, cam.extrinsics, scene))
