@@ -88,7 +88,14 @@ class PlanningConfig:
         the true normal), on 8 development exams (56 wedges, the skin near the nipple from
         :mod:`relief`): 3 mm left two wedges 36-46 % off the true skin where the depth read it
         high, and the deepest true press was 7.1 mm; 3.5 mm: 12-18 % off on those two, deepest
-        7.7 mm. Deeper would push the other side past 8 mm.
+        7.7 mm. Those high readings were the scene's hole fills; with the wedges on the contact
+        skin (:mod:`deepmp_edge.safety.skin`) 3 mm is back: where the depth is whole the scene
+        reads the skin 1.3 mm too low at the median (p5 -3.0 mm, tails to -4.5 mm), which at
+        3.5 mm put the true press at 4.8 mm on average and past 8 mm on one fresh bench wedge
+        (16 % of its length); at 3 mm that wedge and the development wedges that had fallen
+        under full contact at 3.5 mm (seven dev exams) kept 96-100 % of their length in contact,
+        and on 28 paired dev exams the deepest true press fell by 0.5 mm (7.5 -> 7.0 mm) with
+        every wedge's share in contact kept at or above 0.926.
     min_scene_indentation, max_extra_indentation : float
         The nipple contact is pressed ``indentation`` below the detected nipple (its height from
         the raw depth points); where the scene's skin (a 6-pixel grid, about 5 mm at the phantom,
@@ -199,7 +206,7 @@ class PlanningConfig:
     """
 
     indentation: float = 0.003
-    wedge_indentation: float = 0.0035
+    wedge_indentation: float = 0.003
     min_scene_indentation: float = 0.001
     max_extra_indentation: float = 0.002
     wedge_min_contact: float = 0.97
