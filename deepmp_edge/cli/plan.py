@@ -19,6 +19,7 @@ from deepmp_edge.cli.common import parse_floats
 from deepmp_edge.core.errors import InputError
 from deepmp_edge.io.inputs import ENCODINGS, read_depth, read_image
 from deepmp_edge.io.outputs import Staged, check_outputs
+from deepmp_edge.planning.exam import plan_exam
 from deepmp_edge.planning.plan_file import concatenate, plans_document
 from deepmp_edge.planning.planner import Planner
 from deepmp_edge.planning import plot as plan_plot  # looked up at call time (tests replace plot_plan)
@@ -115,8 +116,6 @@ def plan_command(
     img = read_image(image, intr, encoding=encoding)
     dep = read_depth(depth, intr)
     if task == "exam":
-        from deepmp_edge.planning.exam import plan_exam  # the exam's modules stay off an rtp/wpp cold start
-
         exam = plan_exam(planner, img, dep, start_state=start_state, allow_partial=allow_partial)
         plans, skipped = exam.segments, exam.skipped
     else:

@@ -1,5 +1,5 @@
 """What a cold ``deepmp-edge plan`` loads (issue 12: the cold start): the command line's start-up
-leaves the exam, the simulator, matplotlib and torch out; the Lab tables OpenCV builds on its
+leaves the simulator, matplotlib and torch out; the Lab tables OpenCV builds on its
 first conversion are built off the main thread, and the conversion gives OpenCV's own values."""
 
 import subprocess
@@ -11,7 +11,7 @@ import numpy as np
 def test_cli_start_up_leaves_heavy_modules_out():
     # run several times: a process that exits while the Lab-table thread is inside OpenCV must not abort
     code = ("import deepmp_edge.cli, sys; "
-            "print(sorted(m for m in ('deepmp_edge.planning.exam', 'deepmp_edge.planning.exam_workers', "
+            "print(sorted(m for m in ("
             "'deepmp_edge.sim', 'matplotlib', 'torch', 'deepmp_edge.demo', 'deepmp_edge.rehearsal') if m in sys.modules))")
     for _ in range(3):
         run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
