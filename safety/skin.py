@@ -30,7 +30,8 @@ from deepmp_edge.core.camera import Intrinsics, pixel_rays, project, transform_p
 from deepmp_edge.core.validate import as_array
 from deepmp_edge.safety.scene import RASTER_RES, Scene, level_camera
 
-__all__ = ["HoleSkin", "ContactSkin", "hole_skin", "contact_skin_from_depth", "HOLE_TOLERANCE", "HOLE_SHARE"]
+__all__ = ["HoleSkin", "ContactSkin", "hole_skin", "contact_skin_from_depth", "window_sample", "HOLE_TOLERANCE",
+           "HOLE_SHARE"]
 
 #: The scene's skin is replaced where it reads more than this above the fitted plane (metres):
 #: above the sensor's noise in a plane fitted to ~100 pixels (~0.1 mm) and the triangulated
@@ -62,26 +63,34 @@ class HoleSkin:
     def sample(self, points: np.ndarray) -> np.ndarray:
         """Fitted height under ``points`` (P, 3) (their z only places the ray), (P,); NaN outside
         the window or where the fit had too few pixels (bilinear between pixels)."""
-        p = as_array("points", points, shape=(None, 3))
         inv = self.__dict__.get("_inverse")
         if inv is None:  # the camera-from-base transform, once
             inv = np.linalg.inv(self.extrinsics)
             object.__setattr__(self, "_inverse", inv)
-        cam = transform_points(inv, p)
-        uv = project(cam, self.intrinsics) - np.array([self.box[1], self.box[0]], dtype=float)
-        h, w = self.height.shape
-        out = np.full(len(p), np.nan)
-        with np.errstate(invalid="ignore"):
-            u0, v0 = np.floor(uv[:, 0]), np.floor(uv[:, 1])
-            inside = (u0 >= 0) & (v0 >= 0) & (u0 < w - 1) & (v0 < h - 1) & (cam[:, 2] > 0)
-        if not np.any(inside):
-            return out
-        i, j = v0[inside].astype(int), u0[inside].astype(int)
-        fu, fv = uv[inside, 0] - j, uv[inside, 1] - i
-        z = self.height
-        out[inside] = ((1 - fv) * ((1 - fu) * z[i, j] + fu * z[i, j + 1])
-                       + fv * ((1 - fu) * z[i + 1, j] + fu * z[i + 1, j + 1]))
+        return window_sample(self.height, self.box, self.intrinsics, inv, points)
+
+
+def window_sample(height: np.ndarray, box: tuple[int, int], intr: Intrinsics, camera_from_base: np.ndarray,
+                  points: np.ndarray) -> np.ndarray:
+    """A per-pixel field ``height`` (h, w) over the image window at ``box`` (y0, x0), read under
+    base-frame ``points`` (P, 3) seen through ``camera_from_base`` (4, 4): bilinear between the
+    pixels each point projects among, (P,); NaN outside the window or behind the camera."""
+    p = as_array("points", points, shape=(None, 3))
+    cam = transform_points(camera_from_base, p)
+    uv = project(cam, intr) - np.array([box[1], box[0]], dtype=float)
+    h, w = height.shape
+    out = np.full(len(p), np.nan)
+    with np.errstate(invalid="ignore"):
+        u0, v0 = np.floor(uv[:, 0]), np.floor(uv[:, 1])
+        inside = (u0 >= 0) & (v0 >= 0) & (u0 < w - 1) & (v0 < h - 1) & (cam[:, 2] > 0)
+    if not np.any(inside):
         return out
+    i, j = v0[inside].astype(int), u0[inside].astype(int)
+    fu, fv = uv[inside, 0] - j, uv[inside, 1] - i
+    z = height
+    out[inside] = ((1 - fv) * ((1 - fu) * z[i, j] + fu * z[i, j + 1])
+                   + fv * ((1 - fu) * z[i + 1, j] + fu * z[i + 1, j + 1]))
+    return out
 
 
 def hole_skin(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, scene: Scene, window: int = 11,

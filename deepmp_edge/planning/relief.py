@@ -22,8 +22,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from deepmp_edge.core.camera import Intrinsics, pixel_rays, project, transform_points
+from deepmp_edge.core.camera import Intrinsics, pixel_rays
 from deepmp_edge.core.validate import as_array
+from deepmp_edge.safety.skin import window_sample
 
 __all__ = ["Relief", "nipple_relief"]
 
@@ -54,21 +55,7 @@ class Relief:
     def sample(self, points: np.ndarray) -> np.ndarray:
         """Relief height under ``points`` (P, 3) (their x, y; their z only places the ray), (P,);
         NaN outside the window or over invalid depth."""
-        p = as_array("points", points, shape=(None, 3))
-        cam = transform_points(np.linalg.inv(self.extrinsics), p)
-        uv = project(cam, self.intrinsics) - np.array([self.box[1], self.box[0]], dtype=float)
-        h, w = self.height.shape
-        u0, v0 = np.floor(uv[:, 0]), np.floor(uv[:, 1])
-        inside = (u0 >= 0) & (v0 >= 0) & (u0 < w - 1) & (v0 < h - 1) & (cam[:, 2] > 0)
-        out = np.full(len(p), np.nan)
-        if not np.any(inside):
-            return out
-        i, j = v0[inside].astype(int), u0[inside].astype(int)
-        fu, fv = uv[inside, 0] - j, uv[inside, 1] - i
-        z = self.height
-        out[inside] = ((1 - fv) * ((1 - fu) * z[i, j] + fu * z[i, j + 1])
-                       + fv * ((1 - fu) * z[i + 1, j] + fu * z[i + 1, j + 1]))
-        return out
+        return window_sample(self.height, self.box, self.intrinsics, np.linalg.inv(self.extrinsics), points)
 
     def blend(self, xy: np.ndarray, scene_height: np.ndarray) -> np.ndarray:
         """Skin height at ``xy`` (P, 2): the relief near the nipple, the scene's ``scene_height``
