@@ -151,12 +151,18 @@ def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None) -> t
     return np.where(far_pose, top_ub, deepest), depth[last_k], ~far_pose
 
 
+#: First chunk of poses :func:`exact_max` makes exact: a call costs about 0.7 ms whatever its size
+#: up to a few dozen poses, and an RTP reach's early-window maximum took chunks of 8, 16 and 3.
+EXACT_CHUNK = 32
+
+
 def exact_max(scene: Scene, pts: np.ndarray, deepest: np.ndarray, exact: np.ndarray, mask: np.ndarray) -> float:
     """The exact maximum of the deepest depth over the poses in ``mask`` (K,), from
     :func:`tactile_depths` with ``far`` (``deepest`` an upper bound where not ``exact``): poses
     whose bound reaches the largest exact value found are made exact (in place), highest bound
-    first (in chunks of 8, 16, ...), until none does."""
-    chunk = 8
+    first (in chunks of ``EXACT_CHUNK``, twice that, ...), until none does (the same maximum
+    whatever the chunks: they only decide how many calls it takes)."""
+    chunk = EXACT_CHUNK
     while True:
         done = mask & exact
         best = float(deepest[done].max()) if done.any() else -np.inf
