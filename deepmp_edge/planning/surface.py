@@ -23,6 +23,12 @@ from deepmp_edge.safety.robot_geometry import PATCH_CENTRE, PATCH_HALF
 __all__ = ["Contact", "align_z", "skin_normal", "skin_contact", "contact_state", "wedge_line", "surface_knots",
            "smooth_normals", "cap_tilt", "level_y", "wedge_rotations", "wedge_end", "patch_box", "patch_lift"]
 
+#: Accepted IK residual of a wedge's contact knots (metres plus radians): 0.3 mm. Near a joint
+#: limit the residual stalls just above IK's default 1e-4 (1.0-1.5e-4 on the latency bench's
+#: frame, where three wedge attempts failed that way); a knot is a via-point of a ProMP that
+#: deviates from it by about a millimetre between knots, checked against a band of 0.5-8 mm.
+KNOT_TOLERANCE = 3e-4
+
 
 @dataclass(frozen=True)
 class Contact:
@@ -193,13 +199,15 @@ def wedge_rotations(start_rot: np.ndarray, normals: np.ndarray, direction: np.nd
 
 
 def surface_knots(q_start: np.ndarray, contact: Contact, rotations: np.ndarray, rest_gain: float,
-                  max_jump: float = 0.7) -> np.ndarray:
+                  max_jump: float = 0.7, tol: float = KNOT_TOLERANCE) -> np.ndarray:
     """Joint knots (K, 7) through contacts ``contact`` (K points) at ``rotations`` (K, 3, 3),
     starting exactly at ``q_start``.
 
     Knot k is solved by 6-DoF IK from knot k-1, pulled towards it in the null space (the elbow
     stays where the robot has it); where that orientation is out of the wrist's range, by 5-DoF
     IK (the finger's axis only).
+
+    ``tol``: each knot's accepted IK residual (metres plus radians; :data:`KNOT_TOLERANCE`).
 
     Raises
     ------
@@ -211,11 +219,11 @@ def surface_knots(q_start: np.ndarray, contact: Contact, rotations: np.ndarray, 
     for k in range(1, len(out)):
         try:
             out[k] = inverse_kinematics(contact.point[k], rotation=rotations[k], q0=out[k - 1], rest_gain=rest_gain,
-                                        max_iter=600)
+                                        max_iter=600, tol=tol)
         except IKError:  # the level hand is out of the wrist's range here: let it turn about the finger
             try:
                 out[k] = inverse_kinematics(contact.point[k], axis=rotations[k][:, 2], q0=out[k - 1],
-                                            rest_gain=rest_gain, max_iter=600)
+                                            rest_gain=rest_gain, max_iter=600, tol=tol)
             except IKError as exc:
                 raise IKError(f"wedge knot {k} of {len(out) - 1}: no joint-limit-respecting posture continues the "
                               f"chain ({exc})", exc.residual, exc.q) from None
