@@ -183,8 +183,10 @@ def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal
     :func:`plan_prediction`'s."""
     sc, pc = planner.safety_config, planner.config
     if np.max(np.abs(q_now - target_q)) <= 1e-9:
-        return [plan_prediction(pred, perception, q_now, sc, pc, goal_skin, backward=backward, contact_margin=contact_margin)]
-    wedge = plan_prediction(pred, perception, target_q, sc, pc, goal_skin, backward=backward, contact_margin=contact_margin)
+        return [plan_prediction(pred, perception, q_now, sc, pc, goal_skin, backward=backward,
+                                contact_margin=contact_margin)]
+    wedge = plan_prediction(pred, perception, target_q, sc, pc, goal_skin, backward=backward,
+                            contact_margin=contact_margin)
     if back is not None:
         transfers = [back]
     else:
@@ -198,7 +200,8 @@ def _wedge_from(planner: Planner, perception: Perception, pred: Prediction, goal
             transfers.append(plan_transfer(transfers[-1].safe.q[-1], target_q, scene, sc, pc))
     end = transfers[-1].safe.q[-1]
     if np.max(np.abs(end - target_q)) > EXACT_STATE:
-        wedge = plan_prediction(pred, perception, end, sc, pc, goal_skin, backward=backward, contact_margin=contact_margin)
+        wedge = plan_prediction(pred, perception, end, sc, pc, goal_skin, backward=backward,
+                                contact_margin=contact_margin)
     return transfers + [wedge]
 
 
@@ -263,12 +266,14 @@ def _wedge(planner: Planner, perception: Perception, path: int, nipple_q: np.nda
             continue
         except (IKError, safety.PlanRefused, _Known) as exc:
             first, last = first or exc, exc
-            if margin is None and (isinstance(exc, ContactMarginRefusal) or (known is not None and known.margin and n == 0)):
+            if margin is None and (isinstance(exc, ContactMarginRefusal)
+                                   or (known is not None and known.margin and n == 0)):
                 margin = (goal_skin, pred)
         longest = longest or (goal_skin, pred)
-    if margin is not None:  # safe and in contact by the gate's measure, from the nipple posture: before any re-posture
+    if margin is not None:  # safe, and in contact by the gate's measure, from the nipple posture: before any re-posture
         try:
-            return _wedge_from(planner, perception, margin[1], margin[0], nipple_q, q_now, back=back, contact_margin=False)
+            return _wedge_from(planner, perception, margin[1], margin[0], nipple_q, q_now, back=back,
+                               contact_margin=False)
         except (IKError, safety.PlanRefused) as exc:
             last = exc
     if longest is not None:  # re-postures for that end only (bounds the search)
