@@ -167,10 +167,11 @@ class ContactSkin:
     scene: Scene
     holes: HoleSkin | None
 
-    def surface_height(self, xy: np.ndarray) -> np.ndarray:
-        """Skin height above points, shape (P,) for xy (P, 2)."""
+    def surface_height(self, xy: np.ndarray, scene_height: np.ndarray | None = None) -> np.ndarray:
+        """Skin height above points, shape (P,) for xy (P, 2); ``scene_height`` (P,): the scene's
+        there, when the caller has read it already."""
         xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        zs = self.scene.surface_height(xy)
+        zs = self.scene.surface_height(xy) if scene_height is None else np.asarray(scene_height, dtype=float)
         if self.holes is None:
             return zs
         zf = self.holes.sample(np.column_stack([xy, zs]))

@@ -86,12 +86,12 @@ def _attrs(node) -> dict:
     return {a.name: helper.get_attribute_value(a) for a in node.attribute}
 
 
-def polyphase_upsample_conv(model, min_channels_multiple: int = 4):
-    """Rewrite every nearest 2x ``Resize`` -> 3x3 ``Conv`` pair (module docstring) whose conv has
-    output channels not a multiple of ``min_channels_multiple``; returns (new model, names of the
-    rewritten convs). The input model is not changed."""
+def _indexed_copy(model):
+    """A copy of ``model`` to rewrite, and what the rewrites look up in it: (model, its graph, the
+    nodes reading each tensor name, the graph's output names, ``value(name)``: an initializer's
+    or a Constant node's array, else None)."""
     import onnx
-    from onnx import helper, numpy_helper
+    from onnx import numpy_helper
 
     m = onnx.ModelProto()
     m.CopyFrom(model)
@@ -102,7 +102,6 @@ def polyphase_upsample_conv(model, min_channels_multiple: int = 4):
     for n in g.node:
         for i in n.input:
             consumers.setdefault(i, []).append(n)
-    graph_outputs = {o.name for o in g.output}
 
     def value(name: str):
         if name in inits:
@@ -110,6 +109,18 @@ def polyphase_upsample_conv(model, min_channels_multiple: int = 4):
         if name in consts:
             return numpy_helper.to_array(_attrs(consts[name])["value"])
         return None
+
+    return m, g, consumers, {o.name for o in g.output}, value
+
+
+def polyphase_upsample_conv(model, min_channels_multiple: int = 4):
+    """Rewrite every nearest 2x ``Resize`` -> 3x3 ``Conv`` pair (module docstring) whose conv has
+    output channels not a multiple of ``min_channels_multiple``; returns (new model, names of the
+    rewritten convs). The input model is not changed."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    m, g, consumers, graph_outputs, value = _indexed_copy(model)
 
     new_nodes, skip, done = [], set(), []
     for n in g.node:
@@ -181,26 +192,10 @@ def phase_space_ood(model):
     import onnx
     from onnx import helper, numpy_helper
 
-    m = onnx.ModelProto()
-    m.CopyFrom(model)
-    g = m.graph
-    inits = {i.name: i for i in g.initializer}
-    consts = {n.output[0]: n for n in g.node if n.op_type == "Constant"}
-    consumers: dict[str, list] = {}
-    for n in g.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
-    graph_outputs = {o.name for o in g.output}
+    m, g, consumers, graph_outputs, value = _indexed_copy(model)
     # the compared tensor must be a graph input of static even (C, H, W): no broadcasting
     dims = {i.name: [d.dim_value if d.HasField("dim_value") else None for d in i.type.tensor_type.shape.dim] for i in g.input}
     images = {k for k, d in dims.items() if len(d) == 4 and None not in d[1:] and d[2] % 2 == 0 and d[3] % 2 == 0}
-
-    def value(name: str):
-        if name in inits:
-            return numpy_helper.to_array(inits[name])
-        if name in consts:
-            return numpy_helper.to_array(_attrs(consts[name])["value"])
-        return None
 
     def only(name: str, op: str):
         c = consumers.get(name, [])

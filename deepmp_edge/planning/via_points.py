@@ -36,7 +36,7 @@ def wedge_contacts(perception: Perception, skin: np.ndarray, normal: np.ndarray,
     """
     scene, relief, holes = perception.scene, perception.relief, perception.hole_skin
     if holes is not None:  # below the scene's hole fills (safety.skin)
-        skin = np.column_stack([skin[:, :2], ContactSkin(scene, holes).surface_height(skin[:, :2])])
+        skin = np.column_stack([skin[:, :2], ContactSkin(scene, holes).surface_height(skin[:, :2], skin[:, 2])])
     if relief is not None:
         skin = np.column_stack([skin[:, :2], relief.blend(skin[:, :2], skin[:, 2])])
     points = skin - config.wedge_indentation * normal
