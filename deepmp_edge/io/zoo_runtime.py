@@ -113,11 +113,26 @@ def _indexed_copy(model):
     return m, g, consumers, {o.name for o in g.output}, value
 
 
+def _with_nodes(m, nodes: list):
+    """``m`` (rewritten in place) with graph nodes ``nodes``, the initializers no node reads any
+    more dropped, and the ONNX checker passed."""
+    import onnx
+
+    g = m.graph
+    del g.node[:]
+    g.node.extend(nodes)
+    used = {i for nd in g.node for i in nd.input}
+    keep = [i for i in g.initializer if i.name in used]
+    del g.initializer[:]
+    g.initializer.extend(keep)
+    onnx.checker.check_model(m)
+    return m
+
+
 def polyphase_upsample_conv(model, min_channels_multiple: int = 4):
     """Rewrite every nearest 2x ``Resize`` -> 3x3 ``Conv`` pair (module docstring) whose conv has
     output channels not a multiple of ``min_channels_multiple``; returns (new model, names of the
     rewritten convs). The input model is not changed."""
-    import onnx
     from onnx import helper, numpy_helper
 
     m, g, consumers, graph_outputs, value = _indexed_copy(model)
@@ -153,14 +168,7 @@ def polyphase_upsample_conv(model, min_channels_multiple: int = 4):
         new_nodes.append(helper.make_node("DepthToSpace", [o], [conv.output[0]], name=f"{conv.name}_phases", blocksize=2, mode="DCR"))
         skip.add(id(conv))
         done.append(conv.name)
-    del g.node[:]
-    g.node.extend(new_nodes)
-    used = {i for nd in g.node for i in nd.input}
-    keep = [i for i in g.initializer if i.name in used]
-    del g.initializer[:]
-    g.initializer.extend(keep)
-    onnx.checker.check_model(m)
-    return m, done
+    return _with_nodes(m, new_nodes), done
 
 
 def _reduced_axes(nodes: list, value) -> tuple[list, object] | None:
@@ -189,7 +197,6 @@ def phase_space_ood(model):
     SpaceToDepth(x)) -> Pow -> ReduceMean(axes 1, 2, 3)``, where nothing else reads the
     interleaved reconstruction. Returns (new model, names of the rewritten DepthToSpace nodes);
     the input model is not changed."""
-    import onnx
     from onnx import helper, numpy_helper
 
     m, g, consumers, graph_outputs, value = _indexed_copy(model)
@@ -245,14 +252,7 @@ def phase_space_ood(model):
             nodes.extend(replace[id(n)])
         elif id(n) not in drop:
             nodes.append(n)
-    del g.node[:]
-    g.node.extend(nodes)
-    used_names = {i for nd in g.node for i in nd.input}
-    keep = [i for i in g.initializer if i.name in used_names]
-    del g.initializer[:]
-    g.initializer.extend(keep)
-    onnx.checker.check_model(m)
-    return m, done
+    return _with_nodes(m, nodes), done
 
 
 def build_runtime_graph(model_id: str, card: dict, zoo_dir: Path, tol: float = 1e-5) -> dict | None:
