@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from deepmp_edge.core.raster import largest_region, median_above
+from deepmp_edge.core.raster import channel_planes, largest_region, masked_mean_var, median_above
 
 __all__ = ["HEIGHT_LEVELS", "OBJECT_HEIGHT", "COMPONENT_HEIGHT", "AREA_FLOOR", "N_DESCRIPTOR", "DESCRIPTOR_SD_FLOOR",
            "table_heights", "frame_descriptor", "largest_object", "subsample", "descriptor_of"]
@@ -67,12 +67,30 @@ def table_heights(depth: np.ndarray, stride: int = 4, iterations: int = 5) -> np
         zp = 1.0 / np.maximum(a @ coef, 1e-6)
         r = zp - z
         rk = r[keep]
-        mad = float(np.median(np.abs(rk - np.median(rk))))
-        keep = np.abs(r) < max(0.004, 2.5 * 1.4826 * mad)
+        mad = float(_median(np.abs(rk - _median(rk))))
+        new = np.abs(r) < max(0.004, 2.5 * 1.4826 * mad)
+        if np.array_equal(new, keep):  # converged: every further iteration refits the same pixels
+            break
+        keep = new
     uu, vv = np.arange(w)[None, :], np.arange(h)[:, None]  # broadcast: the same numbers as a full grid
     plane = 1.0 / np.maximum(coef[0] * uu / w + coef[1] * vv / h + coef[2], 1e-6)
     plane -= d
     return np.where(ok, plane, out)
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D float array, the same value: the middle order statistic(s) of one
+    partition (and their mean, as numpy takes it), NaN when ``x`` holds one (the partition's
+    last place, as numpy checks), without np.median's general-axis bookkeeping."""
+    n = len(x)
+    if n < 2:
+        return np.median(x)
+    k = n // 2
+    kth = (k, n - 1) if n % 2 else (k - 1, k, n - 1)
+    part = np.partition(x, kth)
+    if np.isnan(part[-1]):
+        return np.nan
+    return np.mean(part[k:k + 1] if n % 2 else part[k - 1:k + 1])
 
 
 def frame_descriptor(rgb: np.ndarray, depth: np.ndarray, stride: int = 2, version: int = 2) -> np.ndarray:
@@ -140,14 +158,19 @@ def _descriptor(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
     profile = [np.log10(max(np.sum(hb > t) / n_ok, AREA_FLOOR)) for t in HEIGHT_LEVELS]
     lum = col @ np.array([0.299, 0.587, 0.114])
     obj = big & (hv >= OBJECT_HEIGHT)
+    planes = None
     if obj.sum() >= 20:
-        oc = col[obj]
+        planes = channel_planes(col)
         ol = lum[obj]
-        colour = [*oc.mean(axis=0), *oc.std(axis=0), float(np.quantile(ol, 0.05)), float(np.quantile(ol, 0.5))]
+        mean, var = masked_mean_var(planes, obj)  # col[obj].mean(axis=0), .var(axis=0)
+        colour = [*mean, *np.sqrt(var), float(np.quantile(ol, 0.05)), float(np.quantile(ol, 0.5))]
     else:  # no object: the colour of "nothing", far from any phantom's
         colour = [0.0] * 8
     tab = ok & (np.abs(hv) < 0.003)
-    table = list(col[tab].mean(axis=0)) if tab.sum() >= 20 else [0.0, 0.0, 0.0]
+    if tab.sum() >= 20:
+        table = list(masked_mean_var(channel_planes(col) if planes is None else planes, tab, var=False)[0])
+    else:
+        table = [0.0, 0.0, 0.0]
     top = float(np.quantile(ht[big], 0.99)) if big.sum() >= 20 else 0.0
     extra = [1.0 - ok.mean(), float(np.mean(lum < 0.12)), top]
     return np.array([*profile, *colour, *table, *extra], dtype=float)

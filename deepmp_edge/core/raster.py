@@ -3,14 +3,16 @@
 The perception checks median-filter a height map, keep what stands above a level and take the
 largest connected region; only that region's box needs the filtered values. Shapes: ``values``
 (H, W) float32, boxes (y0, y1, x0, x1) with y1, x1 exclusive. Also the depth's hole filling of
-:func:`deepmp_edge.safety.scene.scene_from_depth` (:func:`fill_holes`), on the invalid pixels only.
+:func:`deepmp_edge.safety.scene.scene_from_depth` (:func:`fill_holes`), on the invalid pixels only, and the per-channel mean and sd of an
+image's masked pixels (:func:`masked_mean_var`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["median_above", "median_window", "largest_region", "fill_holes", "fill_holes_dense"]
+__all__ = ["median_above", "median_window", "largest_region", "fill_holes", "fill_holes_dense", "channel_planes",
+           "masked_mean_var"]
 
 
 def median_above(values: np.ndarray, level: float, ksize: int) -> np.ndarray:
@@ -106,3 +108,39 @@ def fill_holes_dense(d: np.ndarray, max_radius_px: int) -> np.ndarray:
         fill = hole & (nearest < big)
         d[fill] = nearest[fill]
     return d
+
+
+def channel_planes(image: np.ndarray) -> list[np.ndarray]:
+    """The channels of an (H, W, C) image as C contiguous (H, W) planes (for :func:`masked_mean_var`)."""
+    return list(np.ascontiguousarray(np.moveaxis(np.asarray(image), -1, 0)))
+
+
+def masked_mean_var(planes: list[np.ndarray], mask: np.ndarray, var: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """``x.mean(axis=0)`` and ``x.var(axis=0)`` of ``x = image[mask]`` (N, C), the same numbers,
+    from the image's :func:`channel_planes` and a bool ``mask`` (H, W)
+    (``x.std(axis=0)`` is ``np.sqrt`` of the variance, as numpy takes it).
+
+    numpy sums the columns of a C-ordered (N, C) array row after row: one addition after another,
+    in the data's own precision (``np.cumsum``'s order, not the pairwise sum of a 1-D array), then
+    divides by the count as an integer scalar into that precision; the variance sums the squared
+    deviations from that mean the same way. Here: one contiguous gather per channel instead of the
+    (N, C) row gather, and N-step sums without numpy's C-wide inner loops (about 4x faster).
+    Returns (mean (C,), variance (C,) or None with ``var=False``), in the planes' dtype.
+    """
+    vals = [p[mask] for p in planes]
+    n = np.intp(len(vals[0]))
+    if n == 0:  # numpy's own answer (NaN, with its warning)
+        x = np.stack(vals, axis=1)
+        return x.mean(axis=0), (x.var(axis=0) if var else None)
+    dt = vals[0].dtype
+    mean = np.array([np.cumsum(v)[-1] for v in vals], dtype=dt)
+    np.true_divide(mean, n, out=mean, casting="unsafe")
+    if not var:
+        return mean, None
+    out = np.empty(len(vals), dtype=dt)
+    for k, v in enumerate(vals):
+        dev = v - mean[k]
+        np.square(dev, out=dev)
+        out[k] = np.cumsum(dev)[-1]
+    np.true_divide(out, n, out=out, casting="unsafe")
+    return mean, out
