@@ -36,6 +36,10 @@ def dual_projected_gradient(w0, hess, a, lba, uba, iters=20000):
 
     With w(lam) = w0 - H^-1 A^T lam, the dual step is the proximal map of the box's support
     function: v = lam + t A w(lam), lam <- v - t clip(v / t, lba, uba) (equalities: lba = uba).
+
+    Stops early only at an exact fixed point (y == lam and the step returns lam bit for bit): every
+    later iteration would then repeat it (k enters only through new - lam = 0), so the result is
+    bitwise that of all ``iters`` iterations; most cases get there in ~200 (test-suite time).
     """
     hinv = np.linalg.inv(hess)
     t = 1.0 / np.linalg.eigvalsh(a @ hinv @ a.T).max()
@@ -44,6 +48,8 @@ def dual_projected_gradient(w0, hess, a, lba, uba, iters=20000):
     for _ in range(iters):
         v = y + t * (a @ (w0 - hinv @ (a.T @ y)))
         new = v - t * np.clip(v / t, lba, uba)
+        if np.array_equal(new, lam) and np.array_equal(y, lam):
+            break
         k_new = 0.5 * (1 + np.sqrt(1 + 4 * k * k))
         y = new + (k - 1) / k_new * (new - lam)
         lam, k = new, k_new
