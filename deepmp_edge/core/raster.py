@@ -42,15 +42,21 @@ def median_window(values: np.ndarray, ksize: int, box: tuple) -> np.ndarray:
 
 def largest_region(mask: np.ndarray) -> tuple[np.ndarray, tuple] | None:
     """The largest 8-connected region of a bool mask (H, W): (its mask cropped to its bounding box,
-    the box), or None when the mask is empty (ties: the lowest label, OpenCV's scan order)."""
+    the box), or None when the mask is empty (ties: the lowest label, OpenCV's scan order).
+
+    OpenCV's labels (``connectedComponents``, the same labelling as ``connectedComponentsWithStats``),
+    the areas from one ``np.bincount`` and the box from the region's rows and columns: the
+    statistics OpenCV computes for every region cost about 8x the labelling on a mostly empty frame."""
     import cv2
 
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(np.asarray(mask).astype(np.uint8), connectivity=8)
+    n, labels = cv2.connectedComponents(np.asarray(mask).astype(np.uint8), connectivity=8)
     if n <= 1:
         return None
-    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    x, y, w, h = (int(v) for v in stats[k, :4])
-    return labels[y:y + h, x:x + w] == k, (y, y + h, x, x + w)
+    k = 1 + int(np.argmax(np.bincount(labels.reshape(-1), minlength=n)[1:]))
+    region = labels == k
+    rows, cols = np.flatnonzero(region.any(axis=1)), np.flatnonzero(region.any(axis=0))
+    y, y_end, x, x_end = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    return region[y:y_end, x:x_end], (y, y_end, x, x_end)
 
 
 def fill_holes(depth: np.ndarray, max_radius_px: int = 24) -> np.ndarray:

@@ -62,7 +62,7 @@ import numpy as np
 from deepmp_edge.core.camera import Intrinsics
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.planning.config import ConsistencyConfig
-from deepmp_edge.core.raster import median_window
+from deepmp_edge.core.raster import channel_planes, masked_mean_var, median_window
 from deepmp_edge.planning.perception import OBJECT_HEIGHT, DepthHeights, depth_heights, height_map
 
 __all__ = ["InconsistentFrame", "TextureStats", "Consistency", "texture_stats", "consistency", "check_frame_consistency"]
@@ -133,7 +133,8 @@ def texture_stats(rgb: np.ndarray, config: ConsistencyConfig = _DEFAULT, grey: n
 
     g = _grey(rgb) if grey is None else grey
     lap = np.abs(cv2.Laplacian(g, cv2.CV_32F))
-    return TextureStats(float(g.std()), float(np.mean(lap > config.laplacian_level)))
+    # the share as np.mean of the bools takes it: the exact count over the size, one rounding
+    return TextureStats(float(g.std()), float(np.count_nonzero(lap > config.laplacian_level) / lap.size))
 
 
 def _dome(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_height: float, apex_band: float):
@@ -239,10 +240,10 @@ def _body_contrast(rgb: np.ndarray, outside: np.ndarray, inside: np.ndarray) -> 
     if inner.sum() < 20 or ring.sum() < 20:
         return 0.0
     _LAB_TABLES.join()
-    lab = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2LAB).astype(np.float32)
-    a, b = lab[inner], lab[ring]
-    pooled = np.sqrt((a.var(axis=0) + b.var(axis=0)) / 2) + 1.0
-    return float(np.linalg.norm((a.mean(axis=0) - b.mean(axis=0)) / pooled))
+    lab = channel_planes(cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2LAB).astype(np.float32))
+    (ma, va), (mb, vb) = masked_mean_var(lab, inner), masked_mean_var(lab, ring)  # lab[mask].mean / .var (axis 0)
+    pooled = np.sqrt((va + vb) / 2) + 1.0
+    return float(np.linalg.norm((ma - mb) / pooled))
 
 
 def _chroma_contrast(rgb: np.ndarray, u: int, v: int) -> float:
@@ -319,7 +320,7 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     offset = cand if nipple is not None else None
     chroma = _chroma_contrast(rgb, u, v) if nipple is not None else float("inf")
     crop = np.asarray(rgb)[y0:y1, x0:x1]
-    mean = np.asarray(crop, dtype=np.float64)[mask].mean(axis=0)
+    mean = masked_mean_var(channel_planes(np.asarray(crop, dtype=np.float64)), mask, var=False)[0]  # crop[mask].mean(axis=0)
     return Consistency(nipple, apex, offset, strength, _body_contrast(crop, outside, inside), float(mean[0] / max(mean[2], 1.0)),
                        cand, chroma)
 

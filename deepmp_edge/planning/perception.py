@@ -95,6 +95,21 @@ def _box_points(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, box
     return np.stack([(r[0] * x[None, :] + r[1] * y[:, None] + r[2]) * z + r[3] for r in t[:3]], axis=-1)
 
 
+def _mask_points(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, box: tuple, mask: np.ndarray,
+                 coords: int = 3) -> list[np.ndarray]:
+    """The first ``coords`` base-frame coordinates (each (N,)) of the pixels of ``mask`` (a bool
+    array over ``box``), in row-major order: ``_box_points(depth, intr, extrinsics, box)[mask]``'s
+    columns, computed the same way on the N pixels only."""
+    y0, y1, x0, x1 = box
+    vv, uu = np.nonzero(mask)
+    d = np.asarray(depth)[y0:y1, x0:x1][vv, uu].astype(np.float64)
+    x, y = pixel_rays(np.arange(x0, x1), np.arange(y0, y1), intr)
+    xs, ys = x[uu], y[vv]
+    z = np.where(d > 0, d, np.nan)
+    t = np.asarray(extrinsics, dtype=float)
+    return [(r[0] * xs + r[1] * ys + r[2]) * z + r[3] for r in t[:coords]]
+
+
 @dataclass(frozen=True, eq=False)
 class DepthHeights:
     """A frame's heights above the table, computed once and shared by the checks of one frame
@@ -242,9 +257,9 @@ def detect_nipple(
     near = obj & np.isfinite(hb) & (hb >= top - band) & (hb <= top + band)
     if not np.any(near):
         near = obj & (h_filled >= top - band)
-    grid = _box_points(depth, intr, extrinsics, box)  # [box h, box w, 3]
-    xy = np.median(grid[near][:, :2], axis=0)
-    pts = grid[obj & np.isfinite(hb)]
+    # base-frame points of the masked pixels only: the numbers of _box_points(...)[mask]
+    xy = np.median(np.column_stack(_mask_points(depth, intr, extrinsics, box, near, 2)), axis=0)
+    pts = np.column_stack(_mask_points(depth, intr, extrinsics, box, obj & np.isfinite(hb), 3))
     close = np.linalg.norm(pts[:, :2] - xy, axis=1) <= radius
     if not np.any(close):
         raise DetectionError("no valid depth at the detected nipple")

@@ -188,3 +188,38 @@ def test_frame_features_are_the_previous_ones(frames):
         height = cfg.depth_scale * np.where(counts > 0, hm[..., 0], 0.0)
         want = np.concatenate([colour.ravel(), height.ravel(), _descriptor_reference(col, ht)])
         assert _same(fo.frame_features(rgb, depth, cfg), want)
+
+
+def _largest_region_reference(mask):
+    """core/raster.largest_region as it was (OpenCV's statistics of every region)."""
+    import cv2
+
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(np.asarray(mask).astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    x, y, w, h = (int(v) for v in stats[k, :4])
+    return labels[y:y + h, x:x + w] == k, (y, y + h, x, x + w)
+
+
+def test_largest_region_is_opencvs():
+    """Random blobs, equal-area ties (the lowest label wins), one pixel, empty and full masks,
+    regions touching the border: the same mask and box as OpenCV's statistics give."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    masks = [np.zeros((30, 40), bool), np.ones((30, 40), bool), np.eye(30, 40, dtype=bool)]
+    one = np.zeros((30, 40), bool)
+    one[29, 39] = True
+    tie = np.zeros((30, 40), bool)
+    tie[2:5, 30:33] = tie[20:23, 3:6] = True  # two 3x3 squares: the first in scan order
+    masks += [one, tie]
+    for _ in range(60):
+        shape = (int(rng.integers(5, 120)), int(rng.integers(5, 160)))
+        blur = cv2.GaussianBlur(rng.random(shape).astype(np.float32), (0, 0), float(rng.uniform(0.5, 4)))
+        masks.append(blur > np.quantile(blur, rng.uniform(0.3, 0.99)))
+    for m in masks:
+        got, want = raster.largest_region(m), _largest_region_reference(m)
+        assert (got is None) == (want is None)
+        if got is not None:
+            assert got[1] == want[1] and np.array_equal(got[0], want[0])
