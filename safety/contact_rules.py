@@ -31,10 +31,48 @@ from deepmp_edge.safety.scene import RASTER_RES, Scene
 from deepmp_edge.safety.spheres import SPHERE_MARGIN
 from deepmp_edge.safety.sphere_tier import TierOne, height_bound
 
-__all__ = ["tactile_depths", "exact_max", "contact_rules"]
+__all__ = ["tactile_depths", "tactile_bounds", "exact_max", "contact_rules"]
 
 #: Half-width of :meth:`Scene.normal_depth`'s central differences, in raster cells.
 _STEP_CELLS = 2
+
+
+@lru_cache(maxsize=4)
+def _raster_views(scene: Scene) -> tuple:
+    """The scene's raster as :func:`_surface_and_cells` reads it: (origin x, origin y, nx, ny,
+    and the flat heights shifted by 0, ny, 1 and ny + 1 cells: views, no copies)."""
+    origin, heights = scene._raster
+    nx, ny = heights.shape
+    h = heights.reshape(-1)
+    return float(origin[0]), float(origin[1]), nx, ny, h, h[ny:], h[1:], h[ny + 1:]
+
+
+def _surface_and_cells(scene: Scene, x: np.ndarray, y: np.ndarray, pad: int | None = None,
+                       shape: tuple | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """:meth:`Scene.surface_height` at points (x (P,), y (P,)), to the bit: the same floor
+    indices, products and sums in the same order, one gather per corner from a shifted view of
+    the raster instead of indexing with ``flat + ny`` etc. With ``pad`` and ``shape`` (the
+    padded slope rasters of :func:`_slope_bounds`) also each point's flat cell index there, from
+    the same floor index (what ``floor((xy - origin) / RASTER_RES) + pad`` clipped to the padded
+    raster gives: the same division, so the same index). Returns (heights (P,), cells (P,) or
+    None)."""
+    origin_x, origin_y, nx, ny, h00, h10, h01, h11 = _raster_views(scene)
+    if nx == 0 or ny == 0:
+        return np.full(len(x), scene.table_height), None if pad is None else np.zeros(len(x), dtype=np.int64)
+    gx, gy = (x - origin_x) / RASTER_RES, (y - origin_y) / RASTER_RES
+    fx, fy = np.floor(gx), np.floor(gy)
+    ix, iy = fx.astype(np.int64), fy.astype(np.int64)
+    fx, fy = gx - fx, gy - fy
+    ok = (ix >= 0) & (iy >= 0) & (ix < nx - 1) & (iy < ny - 1)
+    flat = np.where(ok, ix * ny + iy, 0)
+    ax, ay = 1 - fx, 1 - fy
+    val = h00.take(flat) * ax * ay + h10.take(flat) * fx * ay + h01.take(flat) * ax * fy + h11.take(flat) * fx * fy
+    heights = np.where(ok, val, scene.table_height)
+    if pad is None:
+        return heights, None
+    cx = np.minimum(np.maximum(ix + pad, 0), shape[0] - 1)  # off the padded raster: its border
+    cy = np.minimum(np.maximum(iy + pad, 0), shape[1] - 1)
+    return heights, cx * shape[1] + cy
 
 
 def _slope_factor(scene: Scene) -> tuple[np.ndarray, np.ndarray, int]:
@@ -86,7 +124,7 @@ def _slope_bounds(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, int
     return origin, factor, upper, pad
 
 
-def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None) -> tuple[np.ndarray, ...]:
+def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None, settle: bool = False) -> tuple[np.ndarray, ...]:
     """Deepest normal depth per pose and the last point's, for points (K, n, 3): (K,), (K,),
     both exactly :meth:`Scene.normal_depth`'s values (see the module docstring).
 
@@ -99,20 +137,23 @@ def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None) -> t
     With ``far`` (m): where every point's upper bound is below ``-far`` (the finger farther than
     that above the skin), the deepest depth is that upper bound instead (below ``-far`` like the
     exact value; the contact point's stays exact), and a third array (K,) says where the deepest
-    is exact: :func:`exact_max` makes a maximum over poses exact."""
+    is exact: :func:`exact_max` makes a maximum over poses exact.
+
+    With ``far`` and ``settle``: also where the bounds settle every rule the contact rules and
+    stage 4 read from a pose's deepest depth without it (:func:`tactile_bounds`), that pose
+    gets its upper bound instead (not exact)."""
     k_n, n = pts.shape[:2]
     flat = pts.reshape(-1, 3)
     origin, factor, upper, pad = _slope_bounds(scene)
 
-    def slope(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # lower and upper bound of each point's factor
-        idx = np.floor((p[:, :2] - origin) / RASTER_RES).astype(np.int64) + pad
-        idx = np.minimum(np.maximum(idx, 0), np.array(factor.shape) - 1)  # off the padded raster: the border (no bound)
-        flat_idx = idx[:, 0] * factor.shape[1] + idx[:, 1]
-        return factor.ravel()[flat_idx], upper.ravel()[flat_idx]
+    def depth_slope(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vertical depth (:meth:`Scene.depth`) and the lower and upper bound of each point's
+        slope factor (P,), from one floor index per point (:func:`_surface_and_cells`)."""
+        h, fi = _surface_and_cells(scene, p[:, 0], p[:, 1], pad, factor.shape)
+        return h - p[:, 2], factor.ravel().take(fi), upper.ravel().take(fi)
 
     last = pts[:, -1]
-    v_last = scene.depth(last)
-    lo_last, hi_last = slope(last)
+    v_last, lo_last, hi_last = depth_slope(last)
     low = np.where(v_last >= 0, v_last * lo_last, v_last * hi_last)  # [K] lower bound of the contact point's depth
     hb = height_bound(scene)
     x, y = pts[..., 0], pts[..., 1]  # the finger's footprint, one coordinate at a time (a middle-axis reduction is slow)
@@ -125,8 +166,7 @@ def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None) -> t
         last_k[:, -1] = True
         last_k = last_k.ravel()
         p_k = flat
-        v = scene.depth(flat)  # vertical
-        s_lo, s_hi = slope(flat)
+        v, s_lo, s_hi = depth_slope(flat)  # vertical depth, slope factor bounds
         starts = np.arange(k_n) * n
     else:
         rows, cols = np.nonzero(keep)  # [M], sorted by row
@@ -135,13 +175,15 @@ def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None) -> t
         p_k = pts[rows, cols]  # [M, 3]
         v, s_lo, s_hi = np.empty(len(rows)), np.empty(len(rows)), np.empty(len(rows))
         v[last_k], s_lo[last_k], s_hi[last_k] = v_last, lo_last, hi_last
-        v[others] = scene.depth(p_k[others])  # vertical
-        s_lo[others], s_hi[others] = slope(p_k[others])
+        v[others], s_lo[others], s_hi[others] = depth_slope(p_k[others])  # vertical depth, slope factor bounds
         starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])  # [K]: every row has a kept point
     lb = np.where(v >= 0, v * s_lo, v * s_hi)  # the normal depth v * factor lies in [lb, ub]
     ub = np.where(v >= 0, v * s_hi, v * s_lo)
     top_ub = np.maximum.reduceat(ub, starts)  # [K] upper bound of the deepest depth
     far_pose = np.zeros(k_n, dtype=bool) if far is None else top_ub < -far
+    if far is not None and settle:
+        # below the surface nowhere (no touch, no indentation), within ``far`` for sure (near)
+        far_pose |= (top_ub < 0.0) & (np.maximum.reduceat(lb, starts) > -far)
     need = ((ub >= np.maximum.reduceat(lb, starts)[rows]) & ~far_pose[rows]) | last_k
     depth = np.full(len(rows), -np.inf)
     depth[need] = _normal_depth(scene, p_k[need], v[need])
@@ -149,6 +191,21 @@ def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None) -> t
     if far is None:
         return deepest, depth[last_k]
     return np.where(far_pose, top_ub, deepest), depth[last_k], ~far_pose
+
+
+def tactile_bounds(scene: Scene, pts: np.ndarray, far: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the contact rules read from the finger's points (K, n, 3): the deepest depth per
+    pose (K,), the contact point's (K,, exact) and where the deepest is exact (K,). Where it is
+    not, the value is an upper bound ``u`` of the exact deepest depth ``d`` with ``u < 0`` (so
+    ``d`` < 0 too: no touch, no indentation) and ``u > -far`` exactly where ``d > -far`` (the
+    same side of stage 4's approach distance): every threshold the rules and the speed caps
+    apply gives what the exact value gives, and :func:`exact_max` makes any maximum exact.
+
+    Such a pose is either farther than ``far`` by the bounds (:func:`tactile_depths`' ``far``)
+    or settled by them: every point's normal-depth bound below 0 and some point's lower bound
+    above ``-far``. Its remaining points need no normal depth (four lookups each); a hovering
+    transfer's poses are mostly of that kind."""
+    return tactile_depths(scene, pts, far=far, settle=True)
 
 
 #: First chunk of poses :func:`exact_max` makes exact: a call costs about 0.7 ms whatever its size
@@ -179,9 +236,11 @@ def _normal_depth(scene: Scene, p: np.ndarray, vertical: np.ndarray) -> np.ndarr
     """:meth:`Scene.normal_depth` of points (P, 3) whose vertical depth (P,) is known: the same
     four height lookups (in one call) and the same arithmetic, so the same values."""
     step = 2 * RASTER_RES  # Scene.normal_depth's default difference step
-    xy = p[:, :2]
-    ex, ey = np.array([step, 0.0]), np.array([0.0, step])
-    h = scene.surface_height(np.concatenate([xy + ex, xy - ex, xy + ey, xy - ey])).reshape(4, -1)
+    x, y = p[:, 0], p[:, 1]
+    # the points xy + (step, 0), xy - (step, 0), xy + (0, step), xy - (0, step), one coordinate
+    # column at a time (y + 0.0 is y: the same coordinates as the (4P, 2) array it replaces)
+    h = _surface_and_cells(scene, np.concatenate([x + step, x - step, x, x]),
+                           np.concatenate([y, y, y + step, y - step]))[0].reshape(4, -1)
     gx = (h[0] - h[1]) / (2 * step)
     gy = (h[2] - h[3]) / (2 * step)
     return vertical / np.sqrt(1.0 + gx**2 + gy**2)
@@ -234,10 +293,16 @@ def _first_touch(plain, grown: list, local_verts: np.ndarray, at: np.ndarray, ph
 
 
 def contact_rules(found: Findings, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, scene: Scene, tier: TierOne,
-                  task: str, config: SafetyConfig) -> np.ndarray:
+                  task: str, config: SafetyConfig, bounds=None) -> np.ndarray:
     """The tactile finger's indentation and contact rules at check poses (K, 8, 4, 4) with joint
     positions q (K, 7); checks and refusals go to ``found`` (stage 3's findings); returns the
-    contact gap (K,): minus the deepest finger point's normal depth."""
+    contact gap (K,): minus the deepest finger point's normal depth where that is exact, minus
+    :func:`tactile_bounds`' bound elsewhere (on the same side of ``approach_distance``, the
+    only use stage 4 makes of it). ``bounds``: the depth function (default
+    :func:`tactile_bounds`; ``tactile_depths`` with ``far``, the reference that settles less,
+    gives the same checks and refusals)."""
+    if bounds is None:
+        bounds = tactile_bounds
     groups = np.array(geo.groups)
     plain, _ = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
     phantom = _fcl_phantom(scene)
@@ -248,7 +313,7 @@ def contact_rules(found: Findings, geo: RobotGeometry, poses: np.ndarray, q: np.
     pts = _transform(poses[:, 7], local)  # [K, n_t + 1, 3], the contact point last
     # along the skin's normal; exact wherever the finger may be within approach_distance (all
     # that the speed caps and the rules below read), a bound farther up (maxima made exact)
-    deepest, cdepth, exact = tactile_depths(scene, pts, far=config.approach_distance)
+    deepest, cdepth, exact = bounds(scene, pts, config.approach_distance)
     everywhere = np.ones(len(deepest), dtype=bool)
     deepest_max = exact_max(scene, pts, deepest, exact, everywhere)
     contact_gap = -deepest

@@ -80,31 +80,58 @@ def basis_derivatives(z: np.ndarray, config: ProMPConfig, max_order: int = 2) ->
     ``(psi, psi', ...)`` (what :func:`basis` returns for each order, at the cost of one call)."""
     if max_order not in (0, 1, 2, 3):
         raise ValueError(f"max_order: expected 0, 1, 2 or 3, got {max_order}")
-    order = max_order
     z = as_array("z", z, ndim=1)
+    return _basis_derivatives(z, config, max_order)
+
+
+def _basis_derivatives(z: np.ndarray, config: ProMPConfig, order: int) -> tuple[np.ndarray, ...]:
+    """:func:`basis_derivatives` of a validated z (T,): the same operations in the same order,
+    written into as few (T, N) buffers as they need (the same values to the bit; fewer
+    temporaries for the 1 kHz evaluations of stage 5, tens of thousands of phases)."""
     h = config.width
     d = z[:, None] - config.centres[None, :]  # [T, N]
     # Subtracting the per-row maximum exponent keeps exp() finite for narrow bases; it cancels
     # in every normalised quantity below.
-    e = -(d**2) / (2.0 * h)
-    b0 = np.exp(e - e.max(axis=1, keepdims=True))
+    e = np.square(d)  # e = -(d**2) / (2 h)
+    np.negative(e, out=e)
+    e /= 2.0 * h
+    e -= e.max(axis=1, keepdims=True)
+    b0 = np.exp(e, out=e)
     # derivatives of b with respect to z
     dh = d / h
-    b = [
-        b0,
-        -dh * b0,
-        (dh**2 - 1.0 / h) * b0 if order >= 2 else None,
-        (-(dh**3) + 3.0 * d / h**2) * b0 if order >= 3 else None,
-    ][: order + 1]  # only the orders asked for (the same values)
-    s = [bk.sum(axis=1, keepdims=True) for bk in b]  # S, S', S'', S'''
-    psi = [b[0] / s[0]]
+    b = [b0]
     if order >= 1:
-        psi.append((b[1] - psi[0] * s[1]) / s[0])
+        b1 = np.negative(dh)  # -dh * b0
+        b1 *= b0
+        b.append(b1)
     if order >= 2:
-        psi.append((b[2] - 2 * psi[1] * s[1] - psi[0] * s[2]) / s[0])
+        b2 = np.square(dh)  # (dh**2 - 1 / h) * b0
+        b2 -= 1.0 / h
+        b2 *= b0
+        b.append(b2)
+    if order >= 3:
+        b.append((-(dh**3) + 3.0 * d / h**2) * b0)
+    s = [bk.sum(axis=1, keepdims=True) for bk in b]  # S and its derivatives
+    psi = [b0 / s[0]]
+    if order >= 1:  # (b1 - psi0 S') / S, in b1's buffer
+        b1 -= psi[0] * s[1]
+        b1 /= s[0]
+        psi.append(b1)
+    if order >= 2:  # (b2 - 2 psi1 S' - psi0 S'') / S, in b2's buffer
+        t = 2 * psi[1]
+        t *= s[1]
+        b2 -= t
+        np.multiply(psi[0], s[2], out=t)
+        b2 -= t
+        b2 /= s[0]
+        psi.append(b2)
     if order >= 3:
         psi.append((b[3] - 3 * psi[2] * s[1] - 3 * psi[1] * s[2] - psi[0] * s[3]) / s[0])
     return tuple(psi)
+
+
+#: Phases per block of :func:`trajectory_derivatives`: the basis of a block stays in cache.
+DERIVATIVE_BLOCK = 1024
 
 
 @lru_cache(maxsize=64)
@@ -192,7 +219,20 @@ def trajectory_derivatives(weights: np.ndarray, config: ProMPConfig, z: np.ndarr
     w, single = _weights_blocks(weights, config)
     if not single:
         raise ValueError(f"weights: expected one weight vector ({config.n_weights},), got {np.shape(weights)}")
-    return tuple(psi @ w[0].T for psi in basis_derivatives(z, config, max_order))
+    if max_order not in (0, 1, 2, 3):
+        raise ValueError(f"max_order: expected 0, 1, 2 or 3, got {max_order}")
+    z = as_array("z", z, ndim=1)
+    wt = w[0].T  # [N, 7]
+    if len(z) <= DERIVATIVE_BLOCK:
+        return tuple(psi @ wt for psi in _basis_derivatives(z, config, max_order))
+    # the basis in blocks of phases (every row depends on its own phase only: the same values),
+    # the products with the weights in one call each, as before (a BLAS product of a few rows
+    # may sum in another order)
+    psi = tuple(np.empty((len(z), config.n_basis)) for _ in range(max_order + 1))
+    for i in range(0, len(z), DERIVATIVE_BLOCK):
+        for o, block in zip(psi, _basis_derivatives(z[i:i + DERIVATIVE_BLOCK], config, max_order)):
+            o[i:i + DERIVATIVE_BLOCK] = block
+    return tuple(p @ wt for p in psi)
 
 
 def _ridge_projector(psi: np.ndarray, ridge: float) -> np.ndarray:
