@@ -347,9 +347,8 @@ def level_camera(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, ta
     """Level the table seen through ``extrinsics`` (see :class:`CameraCorrection`).
 
     The plane is fitted (total least squares) to the points within ``band`` of the table in the
-    calibrated pose, then refitted ``iters`` times to those within ``tol`` of the previous fit
-    (the phantom's flanks, boxes and flying pixels drop out; fewer once a refit keeps the same
-    points, since every further one would fit them again).
+    calibrated pose, then refitted ``iters`` times (fewer once a refit keeps its points) to those
+    within ``tol`` of the previous fit (the phantom's flanks, boxes and flying pixels drop out).
 
     Raises
     ------
@@ -370,9 +369,9 @@ def level_camera(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, ta
             raise SceneError(f"depth: no table in view ({int(sel.sum())} points near the table plane)")
         n, c = _plane_fit(px[sel], py[sel], pz[sel])
         new = np.abs((px - c[0]) * n[0] + (py - c[1]) * n[1] + (pz - c[2]) * n[2]) < tol
-        if np.array_equal(new, sel):  # converged: every further refit fits these points again
+        sel, same = new, np.array_equal(new, sel)
+        if same:  # converged: every further refit fits these points again
             break
-        sel = new
     rot = rotation_between(n, np.array([0.0, 0.0, 1.0]))
     o = np.asarray(extrinsics, dtype=float)[:3, 3]
     table_after = float(n @ (c - o) + o[2])  # the levelled table's height (rotation about o)

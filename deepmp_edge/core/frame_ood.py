@@ -223,8 +223,6 @@ def block_mean(values: np.ndarray, valid: np.ndarray, rows: int, cols: int) -> t
     h, w = valid.shape
     if h < rows or w < cols:
         raise ValueError(f"frame: expected at least {rows} x {cols} pixels, got {h} x {w}")
-    if h % rows == 0 and w % cols == 0:
-        return _block_mean_even(values, valid, rows, cols)
     ri = (np.arange(h) * rows) // h  # cell row of each pixel row
     ci = (np.arange(w) * cols) // w
     cell = (ri[:, None] * cols + ci[None, :]).ravel()
@@ -234,27 +232,6 @@ def block_mean(values: np.ndarray, valid: np.ndarray, rows: int, cols: int) -> t
     sums = np.stack([np.bincount(cell, weights=v[:, k] * m, minlength=rows * cols) for k in range(v.shape[1])], axis=1)
     means = np.divide(sums, counts[:, None], out=np.zeros_like(sums), where=counts[:, None] > 0)
     return means.reshape(rows, cols, -1), counts.reshape(rows, cols)
-
-
-def _block_mean_even(values: np.ndarray, valid: np.ndarray, rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`block_mean` where the cells tile the frame exactly (H = rows bh, W = cols bw), the
-    same numbers: ``np.bincount`` adds a cell's weights one after another in pixel (raster) order
-    from 0.0, and so does this, for every cell at once (bh bw additions of (rows, cols, C) views
-    instead of C + 1 bincounts over every pixel)."""
-    h, w = valid.shape
-    bh, bw = h // rows, w // cols
-    m = valid.astype(float)
-    v = np.asarray(values, dtype=float).reshape(h, w, -1) * m[..., None]  # bincount's weights v[:, k] * m
-    vb = v.reshape(rows, bh, cols, bw, -1)
-    mb = m.reshape(rows, bh, cols, bw)
-    sums = np.zeros((rows, cols, vb.shape[-1]))
-    counts = np.zeros((rows, cols))
-    for dy in range(bh):
-        for dx in range(bw):
-            sums += vb[:, dy, :, dx]
-            counts += mb[:, dy, :, dx]
-    means = np.divide(sums, counts[..., None], out=np.zeros_like(sums), where=counts[..., None] > 0)
-    return means, counts
 
 
 def frame_features(rgb: np.ndarray, depth: np.ndarray, config: FrameOODConfig = FrameOODConfig()) -> np.ndarray:

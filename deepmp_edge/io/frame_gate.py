@@ -19,6 +19,7 @@ its one-line message naming the score, the threshold and the statistic that deci
 from __future__ import annotations
 
 import io
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +31,7 @@ from deepmp_edge.io.files import write_json
 from deepmp_edge.io.zoo import ZOO_DIR, TamperedModelError, ZooError, load_manifest, sha256_file
 
 __all__ = ["FRAME_OOD_KEY", "FRAME_OOD_FILE", "FrameOutOfDistribution", "FrameGate", "load_frame_gate", "check_frame",
-           "write_frame_gate"]
+           "write_frame_gate", "Background", "PendingCheck"]
 
 #: The manifest's top-level key of the gate's entry, and the statistics file's default name.
 FRAME_OOD_KEY = "frame_ood"
@@ -88,11 +89,67 @@ class FrameGate:
     def check(self, rgb: np.ndarray, depth: np.ndarray, who: str = "") -> float:
         """The frame's score, or :class:`FrameOutOfDistribution` when it is above the threshold
         (or not finite)."""
-        p = self.parts(rgb, depth)
+        return self.verdict(self.parts(rgb, depth), who)
+
+    def verdict(self, parts: np.ndarray, who: str = "") -> float:
+        """:meth:`check` of a frame whose :meth:`parts` (3,) are already computed."""
+        p = np.asarray(parts)
         s = float(np.max(p))
         if not np.isfinite(s) or s > self.threshold:
             raise FrameOutOfDistribution(s, self.threshold, PARTS[int(np.nanargmax(p))] if np.isfinite(p).any() else PARTS[0], who)
         return s
+
+    def start_check(self, rgb: np.ndarray, depth: np.ndarray, who: str = "") -> "PendingCheck":
+        """:meth:`check` begun on a thread of its own (numpy's large-array loops, LAPACK and
+        OpenCV release the GIL): the caller does other work, e.g. the rest of the frame's
+        perception, and then asks :meth:`PendingCheck.result` for the score or the refusal. The
+        same numbers as :meth:`check`; on a two-core robot PC the gate (a third of perception)
+        leaves the critical path."""
+        return PendingCheck(self, Background(self.parts, rgb, depth), who)
+
+
+class Background:
+    """``fn(*args)`` on a thread of its own, started at once; :meth:`result` waits for it and
+    returns its value (or raises what it raised), :meth:`wait` only waits. A caller waits before
+    it returns (in a ``finally``), so no such thread outlives the call that started it: none runs
+    at a fork (the exam's worker processes) or at exit."""
+
+    def __init__(self, fn, *args) -> None:
+        self._out, self._exc = None, None
+        self._thread = threading.Thread(target=self._run, args=(fn, args), name="deepmp-edge-background")
+        self._thread.start()
+
+    def _run(self, fn, args) -> None:
+        try:
+            self._out = fn(*args)
+        except BaseException as exc:  # handed to the caller by result()
+            self._exc = exc
+
+    def wait(self) -> None:
+        self._thread.join()
+
+    def result(self):
+        self._thread.join()
+        if self._exc is not None:
+            raise self._exc
+        return self._out
+
+
+@dataclass(frozen=True)
+class PendingCheck:
+    """A :meth:`FrameGate.start_check` under way."""
+
+    gate: FrameGate
+    work: Background
+    who: str = ""
+
+    def wait(self) -> None:
+        """Wait for it without judging (a caller refusing the frame for another reason)."""
+        self.work.wait()
+
+    def result(self) -> float:
+        """The frame's score, or :class:`FrameOutOfDistribution` (as :meth:`FrameGate.check`)."""
+        return self.gate.verdict(self.work.result(), self.who)
 
 
 def load_frame_gate(zoo_dir: str | Path = ZOO_DIR, manifest: dict | None = None) -> FrameGate:

@@ -63,6 +63,7 @@ from deepmp_edge.core.camera import Intrinsics
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.planning.config import ConsistencyConfig
 from deepmp_edge.core.raster import channel_planes, masked_mean_var, median_window
+from deepmp_edge.io.frame_gate import Background
 from deepmp_edge.planning.perception import OBJECT_HEIGHT, DepthHeights, depth_heights, height_map
 
 __all__ = ["InconsistentFrame", "TextureStats", "Consistency", "texture_stats", "consistency", "check_frame_consistency"]
@@ -297,18 +298,28 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     y0, y1, x0, x1 = win
     g = _grey(rgb) if grey is None else grey
     s0, s1 = config.blob_sigmas
-    dog = _blur_window(g, win, s0) - _blur_window(g, win, s1)
-    # search the image where the depth has its dome (the gripper fingers and distractors
-    # elsewhere in the frame are dark too; so is the dome's shaded rim: a band along the outline
-    # is left out), never at the border
-    outside, inside = _outline_distances(mask)
-    window = outside <= config.search_margin
-    if config.rim_band > 0:
-        window &= (outside > config.rim_band) | (inside > config.rim_band)
-    b = min(config.border, g.shape[0] // 4, g.shape[1] // 4)
-    rows, cols = np.arange(y0, y1), np.arange(x0, x1)
-    window &= ((rows >= b) & (rows < g.shape[0] - b))[:, None] & ((cols >= b) & (cols < g.shape[1] - b))[None, :]
-    window &= ~above
+    # the wide blur (sigma 15: about 40 % of the check) on a thread of its own, beside what follows
+    # (OpenCV releases the GIL): on a two-core robot PC the check's critical path drops by it
+    wide = Background(_blur_window, g, win, s1)
+    try:
+        narrow = _blur_window(g, win, s0)
+        # search the image where the depth has its dome (the gripper fingers and distractors
+        # elsewhere in the frame are dark too; so is the dome's shaded rim: a band along the
+        # outline is left out), never at the border
+        outside, inside = _outline_distances(mask)
+        window = outside <= config.search_margin
+        if config.rim_band > 0:
+            window &= (outside > config.rim_band) | (inside > config.rim_band)
+        b = min(config.border, g.shape[0] // 4, g.shape[1] // 4)
+        rows, cols = np.arange(y0, y1), np.arange(x0, x1)
+        window &= ((rows >= b) & (rows < g.shape[0] - b))[:, None] & ((cols >= b) & (cols < g.shape[1] - b))[None, :]
+        window &= ~above
+        crop = np.asarray(rgb)[y0:y1, x0:x1]
+        body = _body_contrast(crop, outside, inside)
+        mean = masked_mean_var(channel_planes(np.asarray(crop, dtype=np.float64)), mask, var=False)[0]  # crop[mask].mean(axis=0)
+    finally:
+        wide.wait()
+    dog = narrow - wide.result()
     masked = np.where(window, dog, np.inf)
     k = int(np.argmin(masked))
     v, u = np.unravel_index(k, masked.shape)
@@ -319,10 +330,7 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
             if np.isfinite(masked.flat[k]) else None)
     offset = cand if nipple is not None else None
     chroma = _chroma_contrast(rgb, u, v) if nipple is not None else float("inf")
-    crop = np.asarray(rgb)[y0:y1, x0:x1]
-    mean = masked_mean_var(channel_planes(np.asarray(crop, dtype=np.float64)), mask, var=False)[0]  # crop[mask].mean(axis=0)
-    return Consistency(nipple, apex, offset, strength, _body_contrast(crop, outside, inside), float(mean[0] / max(mean[2], 1.0)),
-                       cand, chroma)
+    return Consistency(nipple, apex, offset, strength, body, float(mean[0] / max(mean[2], 1.0)), cand, chroma)
 
 
 def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray,

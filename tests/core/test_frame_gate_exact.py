@@ -2,7 +2,7 @@
 
 The gate's threshold is one validation frame's conformal score, so its features are kept to the
 last bit: each faster piece (the table fit stopping once its kept pixels repeat, the partition
-median, the cells summed as views, the descriptor's colour statistics from channel planes) is
+median, the descriptor's colour statistics from channel planes) is
 checked here against the code it replaced, kept below as the reference."""
 
 from __future__ import annotations
@@ -45,20 +45,6 @@ def _table_heights_reference(depth, stride=4, iterations=5):
     plane = 1.0 / np.maximum(coef[0] * uu / w + coef[1] * vv / h + coef[2], 1e-6)
     plane -= d
     return np.where(ok, plane, out)
-
-
-def _block_mean_reference(values, valid, rows, cols):
-    """core/frame_ood.block_mean's bincount (every frame size)."""
-    h, w = valid.shape
-    ri = (np.arange(h) * rows) // h
-    ci = (np.arange(w) * cols) // w
-    cell = (ri[:, None] * cols + ci[None, :]).ravel()
-    m = valid.ravel().astype(float)
-    counts = np.bincount(cell, weights=m, minlength=rows * cols)
-    v = values.reshape(h * w, -1)
-    sums = np.stack([np.bincount(cell, weights=v[:, k] * m, minlength=rows * cols) for k in range(v.shape[1])], axis=1)
-    means = np.divide(sums, counts[:, None], out=np.zeros_like(sums), where=counts[:, None] > 0)
-    return means.reshape(rows, cols, -1), counts.reshape(rows, cols)
 
 
 def _descriptor_reference(col, ht):
@@ -134,17 +120,6 @@ def test_table_heights_is_the_previous_fit():
     assert _same(fd.table_heights(np.zeros((60, 80))), _table_heights_reference(np.zeros((60, 80))))
 
 
-@pytest.mark.parametrize("shape, grid", [((240, 320), (24, 32)), ((120, 160), (24, 32)), ((50, 70), (24, 32)), ((48, 64), (4, 8))])
-def test_block_mean_is_the_bincount(shape, grid):
-    rng = np.random.default_rng(shape[0])
-    for _ in range(10):
-        values = rng.normal(size=(*shape, int(rng.integers(1, 4)))) * rng.choice([1e-3, 1.0, 1e3])
-        valid = rng.random(shape) < rng.uniform(0, 1)
-        valid[: int(rng.integers(0, shape[0]))] = rng.random() < 0.5  # whole empty cells, or full ones
-        got, want = fo.block_mean(values, valid, *grid), _block_mean_reference(values, valid, *grid)
-        assert _same(got[0], want[0]) and _same(got[1], want[1])
-
-
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_masked_statistics_are_the_row_gathers(dtype):
     """float64 (the gate's colours) and float32 (the consistency check's Lab), any mask size,
@@ -182,9 +157,9 @@ def test_frame_features_are_the_previous_ones(frames):
         ht = _table_heights_reference(d, stride=2)
         assert _same(fd.table_heights(d, stride=2), ht)
         assert _same(fd.descriptor_of(col, ht, 2), _descriptor_reference(col, ht))
-        colour, _ = _block_mean_reference(col, np.ones(d.shape, bool), cfg.rows, cfg.cols)
+        colour, _ = fo.block_mean(col, np.ones(d.shape, bool), cfg.rows, cfg.cols)
         ok = np.isfinite(ht)
-        hm, counts = _block_mean_reference(np.where(ok, ht, 0.0)[..., None], ok, cfg.rows, cfg.cols)
+        hm, counts = fo.block_mean(np.where(ok, ht, 0.0)[..., None], ok, cfg.rows, cfg.cols)
         height = cfg.depth_scale * np.where(counts > 0, hm[..., 0], 0.0)
         want = np.concatenate([colour.ravel(), height.ravel(), _descriptor_reference(col, ht)])
         assert _same(fo.frame_features(rgb, depth, cfg), want)
