@@ -382,12 +382,7 @@ def level_camera(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, ta
     return CameraCorrection(extrinsics=out, tilt=tilt, offset=table_height - table_after, inliers=int(sel.sum()))
 
 
-def scene_from_depth(
-    depth: np.ndarray,
-    intr: Intrinsics,
-    extrinsics: np.ndarray,
-    config: SceneConfig | None = None,
-) -> Scene:
+def scene_from_depth(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, config: SceneConfig | None = None) -> Scene:
     """Table plane and phantom surface from a depth image.
 
     Parameters
@@ -402,9 +397,9 @@ def scene_from_depth(
 
     Returns
     -------
-    Scene (holes in the depth filled first, see :func:`fill_holes`) with ``table_height`` the median height of the table inliers (the fitted plane must
-    be horizontal within ``config.max_tilt_deg``) and the phantom mesh of every grid cell whose four
-    corners are valid and at least one lies above the table.
+    Scene (holes in the depth filled first, see :func:`fill_holes`) with ``table_height`` the median
+    height of the table inliers (the fitted plane horizontal within ``config.max_tilt_deg``) and the
+    phantom mesh of every grid cell whose four corners are valid and at least one above the table.
 
     Raises
     ------

@@ -19,19 +19,19 @@ its one-line message naming the score, the threshold and the statistic that deci
 from __future__ import annotations
 
 import io
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from deepmp_edge.core.background import Background
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.core.frame_ood import PARTS, FrameOODModel, frame_features, frame_ood_parts
 from deepmp_edge.io.files import write_json
 from deepmp_edge.io.zoo import ZOO_DIR, TamperedModelError, ZooError, load_manifest, sha256_file
 
 __all__ = ["FRAME_OOD_KEY", "FRAME_OOD_FILE", "FrameOutOfDistribution", "FrameGate", "load_frame_gate", "check_frame",
-           "write_frame_gate", "Background", "PendingCheck"]
+           "write_frame_gate", "PendingCheck"]
 
 #: The manifest's top-level key of the gate's entry, and the statistics file's default name.
 FRAME_OOD_KEY = "frame_ood"
@@ -106,33 +106,6 @@ class FrameGate:
         same numbers as :meth:`check`; on a two-core robot PC the gate (a third of perception)
         leaves the critical path."""
         return PendingCheck(self, Background(self.parts, rgb, depth), who)
-
-
-class Background:
-    """``fn(*args)`` on a thread of its own, started at once; :meth:`result` waits for it and
-    returns its value (or raises what it raised), :meth:`wait` only waits. A caller waits before
-    it returns (in a ``finally``), so no such thread outlives the call that started it: none runs
-    at a fork (the exam's worker processes) or at exit."""
-
-    def __init__(self, fn, *args) -> None:
-        self._out, self._exc = None, None
-        self._thread = threading.Thread(target=self._run, args=(fn, args), name="deepmp-edge-background")
-        self._thread.start()
-
-    def _run(self, fn, args) -> None:
-        try:
-            self._out = fn(*args)
-        except BaseException as exc:  # handed to the caller by result()
-            self._exc = exc
-
-    def wait(self) -> None:
-        self._thread.join()
-
-    def result(self):
-        self._thread.join()
-        if self._exc is not None:
-            raise self._exc
-        return self._out
 
 
 @dataclass(frozen=True)

@@ -73,17 +73,18 @@ def check_depth(depth: np.ndarray, intr: Intrinsics, name: str = "depth") -> np.
         raise InputError(f"{name}: expected float metres or uint16 millimetres, got dtype {d.dtype}")
     if d.shape != (intr.height, intr.width):
         raise InputError(f"{name}: expected shape ({intr.height}, {intr.width}) like the image, got {d.shape}")
-    d = np.where(np.isfinite(d), d, np.float32(0.0))  # REP 118: NaN / +-Inf mark invalid pixels
+    d[~np.isfinite(d)] = 0.0  # REP 118: NaN / +-Inf mark invalid pixels (d is our own copy)
     if np.any(d < 0):
         raise InputError(f"{name}: contains negative depth values")
     valid = d > 0
-    if valid.mean() < MIN_VALID_FRACTION:
-        raise InputError(f"{name}: only {100 * valid.mean():.0f}% of pixels are valid (need {100 * MIN_VALID_FRACTION:.0f}%)")
+    share = np.count_nonzero(valid) / valid.size  # valid.mean(): the exact count over the size
+    if share < MIN_VALID_FRACTION:
+        raise InputError(f"{name}: only {100 * share:.0f}% of pixels are valid (need {100 * MIN_VALID_FRACTION:.0f}%)")
     lo, hi = DEPTH_RANGE
-    vals = d[valid]
-    if vals.min() < lo or vals.max() > hi:
+    vmin, vmax = np.min(d, where=valid, initial=np.inf), np.max(d, where=valid, initial=-np.inf)  # of d[valid]
+    if vmin < lo or vmax > hi:
         raise InputError(
-            f"{name}: valid depth must lie in [{lo}, {hi}] m, got [{vals.min():.3f}, {vals.max():.3f}]"
+            f"{name}: valid depth must lie in [{lo}, {hi}] m, got [{vmin:.3f}, {vmax:.3f}]"
             " (millimetres stored as float?)"
         )
     return d

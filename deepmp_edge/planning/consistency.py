@@ -59,11 +59,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from deepmp_edge.core.background import Background
 from deepmp_edge.core.camera import Intrinsics
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.planning.config import ConsistencyConfig
 from deepmp_edge.core.raster import channel_planes, masked_mean_var, median_window
-from deepmp_edge.io.frame_gate import Background
 from deepmp_edge.planning.perception import OBJECT_HEIGHT, DepthHeights, depth_heights, height_map
 
 __all__ = ["InconsistentFrame", "TextureStats", "Consistency", "texture_stats", "consistency", "check_frame_consistency"]

@@ -12,7 +12,8 @@ import pytest
 
 from deepmp_edge.bench.ood import non_phantom_frames
 from deepmp_edge.core.camera import camera_extrinsics
-from deepmp_edge.io.frame_gate import Background, FrameOutOfDistribution, load_frame_gate
+from deepmp_edge.core.background import Background
+from deepmp_edge.io.frame_gate import FrameOutOfDistribution, load_frame_gate
 from deepmp_edge.io.zoo import ZOO_DIR
 from deepmp_edge.sim.domain import DOMAINS
 from deepmp_edge.sim.placement import rtp_scene
