@@ -69,13 +69,6 @@ def _check_rgb(image: np.ndarray) -> np.ndarray:
     return img
 
 
-#: The last image :func:`resize_image` resized and its result, both private copies: a WPP plan
-#: resizes its frame twice (the RTP model's posture, then the wedge's own input) and an exam once
-#: per wedge attempt, 2 ms each on a 640x480 frame; an identical image (every byte compared,
-#: 0.1 ms) gets the identical result back (OpenCV's resize is deterministic).
-_LAST_RESIZE: list = [None]
-
-
 def resize_image(image: np.ndarray) -> np.ndarray:
     """RGB uint8 (H, W, 3) -> RGB uint8 (256, 256, 3) by area averaging (no-op at 256x256)."""
     import cv2
@@ -83,12 +76,7 @@ def resize_image(image: np.ndarray) -> np.ndarray:
     img = _check_rgb(image)
     if img.shape[:2] == (IMAGE_SIZE, IMAGE_SIZE):
         return img.copy()
-    last = _LAST_RESIZE[0]
-    if last is not None and last[0].shape == img.shape and np.array_equal(last[0], img):
-        return last[1].copy()
-    out = cv2.resize(img, (IMAGE_SIZE, IMAGE_SIZE), interpolation=cv2.INTER_AREA)
-    _LAST_RESIZE[0] = (img.copy(), out.copy())
-    return out
+    return cv2.resize(img, (IMAGE_SIZE, IMAGE_SIZE), interpolation=cv2.INTER_AREA)
 
 
 def draw_target(image256: np.ndarray, target_uv: np.ndarray) -> np.ndarray:

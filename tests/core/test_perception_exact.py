@@ -140,23 +140,3 @@ def test_detect_nipple_and_consistency_parts_are_the_previous_ones(frames):
     tiny[14:16, 14:16] = True
     o, i = cons._outline_distances(tiny)
     assert cons._body_contrast(np.zeros((30, 30, 3), np.uint8), o, i) == 0.0 == _body_reference(np.zeros((30, 30, 3), np.uint8), o, i)
-
-
-def test_resize_image_repeats_are_the_resize():
-    """The same image again gets OpenCV's resize of it (a copy the caller may change); a changed
-    pixel, another image or another size is resized afresh."""
-    from deepmp_edge.core import preprocess as pp
-
-    rng = np.random.default_rng(6)
-    img = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
-    want = cv2.resize(img, (256, 256), interpolation=cv2.INTER_AREA)
-    first, again = pp.resize_image(img), pp.resize_image(img.copy())
-    assert np.array_equal(first, want) and np.array_equal(again, want)
-    again[:] = 0  # the caller's copy, not the remembered one
-    assert np.array_equal(pp.resize_image(img), want)
-    img[100, 200, 1] ^= 0xFF
-    assert np.array_equal(pp.resize_image(img), cv2.resize(img, (256, 256), interpolation=cv2.INTER_AREA))
-    other = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
-    assert np.array_equal(pp.resize_image(other), cv2.resize(other, (256, 256), interpolation=cv2.INTER_AREA))
-    assert np.array_equal(pp.image_tensor(img)[0], cv2.resize(img, (256, 256), interpolation=cv2.INTER_AREA)
-                          .transpose(2, 0, 1).astype(np.float32) / np.float32(255.0))
