@@ -127,6 +127,8 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
     if pc:
         rows.append(["warm Planner.perceive (incl. the frame gate)", pc.get("p50_ms"), pc.get("p99_ms"), "-",
                      pc.get("error", "once per frame, shared by an exam's segments")])
+        for part, v in (res.get("perceive_parts") or {}).items():  # each step alone, then the model's input and run
+            rows.append([f"  {part}", v["p50_ms"], v["p99_ms"], "-", f"p90 {v['p90_ms']:.2f} ms"])
     t12 = TARGETS_12
     for k, v in (res.get("warm_plan") or {}).items():
         task, th = k.split("/")

@@ -26,7 +26,7 @@ from deepmp_edge.safety.scene import level_camera
 from deepmp_edge.sim.phantom import Phantom
 from deepmp_edge.sim.render import render_scene
 
-__all__ = ["demo_frame", "pipeline_latency"]
+__all__ = ["demo_frame", "pipeline_latency", "perceive_parts"]
 
 Log = Callable[[str], None]
 
@@ -65,6 +65,56 @@ def warm_exam(rgb: np.ndarray, depth: np.ndarray, model: str, zoo_dir: Path, opt
     return out
 
 
+def perceive_parts(planner: Planner, rgb: np.ndarray, depth: np.ndarray, runs: int) -> dict:
+    """Each step of a warm RTP plan outside the safety stage, timed on its own on the frame (in
+    ``Planner.perceive``'s order, on the camera it levelled), then the model's input and its run,
+    and the main thread's CPU time of the whole perception (what the critical path is on a
+    machine with a free core: the consistency check's wide blur runs on a thread of its own)."""
+    from dataclasses import replace
+
+    from deepmp_edge.core import preprocess
+    from deepmp_edge.planning.consistency import check_frame_consistency
+    from deepmp_edge.planning.perception import check_phantom, depth_heights, detect_nipple, estimate_yaw
+    from deepmp_edge.planning.relief import nipple_relief
+    from deepmp_edge.safety.skin import hole_skin
+
+    cfg = planner.config
+    frame = planner.frame(rgb, depth, "rtp")
+    per = planner.perceive(frame, "rtp")
+    f = per.frame
+    a = (f.depth, f.intrinsics, f.extrinsics)
+    heights = depth_heights(*a)
+    zm = planner.zoo_model("rtp")
+    feeds = {"image": preprocess.image_tensor(f.image)}  # as Planner.predict feeds an RTP model
+    if "points" in zm.input_names:
+        feeds["points"] = preprocess.point_cloud(f.depth, f.intrinsics, f.extrinsics)[None]
+    if "start" in zm.input_names:
+        feeds["start"] = HOME[None].astype(np.float32)
+    steps = {
+        "frame validation (Planner.frame)": lambda: planner.frame(rgb, depth, "rtp"),
+        "level_camera": lambda: level_camera(frame.depth, frame.intrinsics, frame.extrinsics),
+        "depth heights": lambda: depth_heights(*a),
+        "phantom check": lambda: check_phantom(*a, config=cfg, heights=heights),
+        "image/depth consistency": lambda: check_frame_consistency(f.image, *a, config=cfg.consistency, heights=heights),
+        "scene, levelled camera": lambda: safety.scene_from_depth(*a, replace(cfg.scene, level=False)),
+        "nipple": lambda: detect_nipple(f.image, *a, heights=heights),
+        "yaw": lambda: estimate_yaw(*a, heights=heights),
+        "nipple relief": lambda: nipple_relief(*a, per.nipple.pixel, per.nipple.position[:2]),
+        "hole skin": lambda: hole_skin(*a, per.scene),
+        "frame OOD gate": lambda: planner.frame_gate().parts(f.image, f.depth),
+        "model input (image tensor)": lambda: preprocess.image_tensor(f.image),
+        "model run (onnxruntime)": lambda: zm.run(**feeds),
+    }
+    out = {k: percentiles(time_calls(fn, runs, 1)) for k, fn in steps.items()}
+    cpu = []
+    for _ in range(runs):
+        c0 = time.thread_time()
+        planner.perceive(frame, "rtp")
+        cpu.append(time.thread_time() - c0)
+    out["Planner.perceive, main-thread CPU"] = percentiles(cpu)
+    return out
+
+
 def pipeline_latency(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOptions, tmp: Path, log: Log, notes: list) -> dict:
     """Safety stage alone, warm Planner.plan, cold ``deepmp-edge plan``."""
     import cv2
@@ -89,6 +139,7 @@ def pipeline_latency(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOpt
     try:  # the whole perception of a warm plan (levelling, phantom, consistency, scene, nipple, yaw, the frame gate)
         frame = planner.frame(rgb, depth, "rtp")
         out["perceive"] = percentiles(time_calls(lambda: planner.perceive(frame, "rtp"), opts.plan_runs, 1))
+        out["perceive_parts"] = perceive_parts(planner, rgb, depth, opts.plan_runs)
     except Exception as exc:  # refused (or crashed): recorded, not hidden
         out["perceive"] = {"error": f"{type(exc).__name__}: {str(exc)[:160]}"}
     cfg_safety = safety.SafetyConfig.load()
