@@ -290,17 +290,25 @@ def consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics, extrinsics
     frame. ``grey``: the image's grey levels (H, W) float32 when the caller has them (:func:`_grey`);
     ``heights``: the frame's :class:`~deepmp_edge.planning.perception.DepthHeights` when the caller has them.
     """
+    g = _grey(rgb) if grey is None else grey
+    begun = _begin(depth, intr, extrinsics, table_height, config, g, heights)
+    return None if begun is None else _finish(rgb, intr, config, g, begun)
+
+
+def _begin(depth, intr, extrinsics, table_height, config, g, heights):
+    """The dome's window (:func:`_dome_window`) and the image's wide blur on it begun on a thread
+    of its own (sigma 15: about 40 % of the check; OpenCV releases the GIL, so on a two-core robot
+    PC the rest of the check runs beside it), or None without a dome."""
     margin = max(int(config.search_margin), 20, int(config.rim_band)) + 2
     dome = _dome_window(depth, intr, extrinsics, table_height, config.apex_band, margin, heights)
-    if dome is None:
-        return None
-    mask, apex, rng, above, win = dome
+    return None if dome is None else (dome, Background(_blur_window, g, dome[-1], config.blob_sigmas[1]))
+
+
+def _finish(rgb, intr, config, g, begun) -> Consistency:
+    """:func:`consistency`'s measurement from :func:`_begin`'s dome and wide blur (waited for here)."""
+    (mask, apex, rng, above, win), wide = begun
     y0, y1, x0, x1 = win
-    g = _grey(rgb) if grey is None else grey
-    s0, s1 = config.blob_sigmas
-    # the wide blur (sigma 15: about 40 % of the check) on a thread of its own, beside what follows
-    # (OpenCV releases the GIL): on a two-core robot PC the check's critical path drops by it
-    wide = Background(_blur_window, g, win, s1)
+    s0 = config.blob_sigmas[0]
     try:
         narrow = _blur_window(g, win, s0)
         # search the image where the depth has its dome (the gripper fingers and distractors
@@ -342,12 +350,23 @@ def check_frame_consistency(rgb: np.ndarray, depth: np.ndarray, intr: Intrinsics
     Returns the measurement (None when the depth shows no dome: the phantom check refuses that).
     """
     g = _grey(rgb)
-    tex = texture_stats(rgb, config, g)
-    if tex.texture_free(config):
-        raise InconsistentFrame(
-            f"the image is uniform or texture-free (grey std {tex.grey_std:.1f} < {config.min_grey_std} or "
-            f"{100 * tex.texture_fraction:.1f}% textured pixels < {100 * config.min_texture_fraction:.0f}%)")
-    c = consistency(rgb, depth, intr, extrinsics, table_height, config, grey=g, heights=heights)
+    begun, failed = None, None
+    try:  # the dome and its wide blur first, so the texture statistics run beside the blur ...
+        begun = _begin(depth, intr, extrinsics, table_height, config, g, heights)
+    except Exception as exc:  # ... but a texture-free image is refused first, as it always was
+        failed = exc
+    try:
+        tex = texture_stats(rgb, config, g)
+        if tex.texture_free(config):
+            raise InconsistentFrame(
+                f"the image is uniform or texture-free (grey std {tex.grey_std:.1f} < {config.min_grey_std} or "
+                f"{100 * tex.texture_fraction:.1f}% textured pixels < {100 * config.min_texture_fraction:.0f}%)")
+        if failed is not None:
+            raise failed
+        c = None if begun is None else _finish(rgb, intr, config, g, begun)
+    finally:
+        if begun is not None:
+            begun[1].wait()
     if c is None:
         return c
     if c.consistent(config):

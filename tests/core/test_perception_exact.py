@@ -140,3 +140,21 @@ def test_detect_nipple_and_consistency_parts_are_the_previous_ones(frames):
     tiny[14:16, 14:16] = True
     o, i = cons._outline_distances(tiny)
     assert cons._body_contrast(np.zeros((30, 30, 3), np.uint8), o, i) == 0.0 == _body_reference(np.zeros((30, 30, 3), np.uint8), o, i)
+
+
+def test_consistency_refuses_in_the_previous_order(frames):
+    """The dome and its wide blur are begun before the texture statistics: a texture-free image is
+    still refused first (even when the heights would not fit), then the heights' own error, and a
+    good frame measures as consistency() itself does."""
+    rgb, depth, ext = frames[0]
+    ext = sc.level_camera(depth, D435I, ext).extrinsics
+    heights = perc.depth_heights(depth, D435I, ext)
+    flat = np.full_like(rgb, 128)
+    with pytest.raises(cons.InconsistentFrame, match="texture-free"):
+        cons.check_frame_consistency(flat, depth, D435I, ext, table_height=0.01, heights=heights)
+    with pytest.raises(ValueError, match="heights: computed for"):
+        cons.check_frame_consistency(rgb, depth, D435I, ext, table_height=0.01, heights=heights)
+    got = cons.check_frame_consistency(rgb, depth, D435I, ext, heights=heights)
+    want = cons.consistency(rgb, depth, D435I, ext, heights=heights)
+    assert got.__dict__.keys() == want.__dict__.keys()
+    assert all(_same(v, want.__dict__[k]) if v is not None else want.__dict__[k] is None for k, v in got.__dict__.items())
