@@ -31,7 +31,7 @@ from deepmp_edge.safety.scene import RASTER_RES, Scene
 from deepmp_edge.safety.spheres import SPHERE_MARGIN
 from deepmp_edge.safety.sphere_tier import TierOne, height_bound
 
-__all__ = ["tactile_depths", "tactile_bounds", "exact_max", "contact_rules"]
+__all__ = ["tactile_depths", "exact_max", "contact_rules"]
 
 #: Half-width of :meth:`Scene.normal_depth`'s central differences, in raster cells.
 _STEP_CELLS = 2
@@ -124,7 +124,7 @@ def _slope_bounds(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, int
     return origin, factor, upper, pad
 
 
-def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None, settle: bool = False) -> tuple[np.ndarray, ...]:
+def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None) -> tuple[np.ndarray, ...]:
     """Deepest normal depth per pose and the last point's, for points (K, n, 3): (K,), (K,),
     both exactly :meth:`Scene.normal_depth`'s values (see the module docstring).
 
@@ -137,11 +137,7 @@ def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None, sett
     With ``far`` (m): where every point's upper bound is below ``-far`` (the finger farther than
     that above the skin), the deepest depth is that upper bound instead (below ``-far`` like the
     exact value; the contact point's stays exact), and a third array (K,) says where the deepest
-    is exact: :func:`exact_max` makes a maximum over poses exact.
-
-    With ``far`` and ``settle``: also where the bounds settle every rule the contact rules and
-    stage 4 read from a pose's deepest depth without it (:func:`tactile_bounds`), that pose
-    gets its upper bound instead (not exact)."""
+    is exact: :func:`exact_max` makes a maximum over poses exact."""
     k_n, n = pts.shape[:2]
     flat = pts.reshape(-1, 3)
     origin, factor, upper, pad = _slope_bounds(scene)
@@ -181,9 +177,6 @@ def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None, sett
     ub = np.where(v >= 0, v * s_hi, v * s_lo)
     top_ub = np.maximum.reduceat(ub, starts)  # [K] upper bound of the deepest depth
     far_pose = np.zeros(k_n, dtype=bool) if far is None else top_ub < -far
-    if far is not None and settle:
-        # below the surface nowhere (no touch, no indentation), within ``far`` for sure (near)
-        far_pose |= (top_ub < 0.0) & (np.maximum.reduceat(lb, starts) > -far)
     need = ((ub >= np.maximum.reduceat(lb, starts)[rows]) & ~far_pose[rows]) | last_k
     depth = np.full(len(rows), -np.inf)
     depth[need] = _normal_depth(scene, p_k[need], v[need])
@@ -191,21 +184,6 @@ def tactile_depths(scene: Scene, pts: np.ndarray, far: float | None = None, sett
     if far is None:
         return deepest, depth[last_k]
     return np.where(far_pose, top_ub, deepest), depth[last_k], ~far_pose
-
-
-def tactile_bounds(scene: Scene, pts: np.ndarray, far: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """What the contact rules read from the finger's points (K, n, 3): the deepest depth per
-    pose (K,), the contact point's (K,, exact) and where the deepest is exact (K,). Where it is
-    not, the value is an upper bound ``u`` of the exact deepest depth ``d`` with ``u < 0`` (so
-    ``d`` < 0 too: no touch, no indentation) and ``u > -far`` exactly where ``d > -far`` (the
-    same side of stage 4's approach distance): every threshold the rules and the speed caps
-    apply gives what the exact value gives, and :func:`exact_max` makes any maximum exact.
-
-    Such a pose is either farther than ``far`` by the bounds (:func:`tactile_depths`' ``far``)
-    or settled by them: every point's normal-depth bound below 0 and some point's lower bound
-    above ``-far``. Its remaining points need no normal depth (four lookups each); a hovering
-    transfer's poses are mostly of that kind."""
-    return tactile_depths(scene, pts, far=far, settle=True)
 
 
 #: First chunk of poses :func:`exact_max` makes exact: a call costs about 0.7 ms whatever its size
@@ -293,16 +271,10 @@ def _first_touch(plain, grown: list, local_verts: np.ndarray, at: np.ndarray, ph
 
 
 def contact_rules(found: Findings, geo: RobotGeometry, poses: np.ndarray, q: np.ndarray, scene: Scene, tier: TierOne,
-                  task: str, config: SafetyConfig, bounds=None) -> np.ndarray:
+                  task: str, config: SafetyConfig) -> np.ndarray:
     """The tactile finger's indentation and contact rules at check poses (K, 8, 4, 4) with joint
     positions q (K, 7); checks and refusals go to ``found`` (stage 3's findings); returns the
-    contact gap (K,): minus the deepest finger point's normal depth where that is exact, minus
-    :func:`tactile_bounds`' bound elsewhere (on the same side of ``approach_distance``, the
-    only use stage 4 makes of it). ``bounds``: the depth function (default
-    :func:`tactile_bounds`; ``tactile_depths`` with ``far``, the reference that settles less,
-    gives the same checks and refusals)."""
-    if bounds is None:
-        bounds = tactile_bounds
+    contact gap (K,): minus the deepest finger point's normal depth."""
     groups = np.array(geo.groups)
     plain, _ = _fcl_robot(config.clearance_phantom, config.clearance_phantom_tool)
     phantom = _fcl_phantom(scene)
@@ -313,7 +285,7 @@ def contact_rules(found: Findings, geo: RobotGeometry, poses: np.ndarray, q: np.
     pts = _transform(poses[:, 7], local)  # [K, n_t + 1, 3], the contact point last
     # along the skin's normal; exact wherever the finger may be within approach_distance (all
     # that the speed caps and the rules below read), a bound farther up (maxima made exact)
-    deepest, cdepth, exact = bounds(scene, pts, config.approach_distance)
+    deepest, cdepth, exact = tactile_depths(scene, pts, far=config.approach_distance)
     everywhere = np.ones(len(deepest), dtype=bool)
     deepest_max = exact_max(scene, pts, deepest, exact, everywhere)
     contact_gap = -deepest
