@@ -84,6 +84,20 @@ def _claims(models: dict) -> list[str]:
     return out
 
 
+def _threshold_origin(ood: dict) -> str:
+    """How a card's autoencoder threshold was set: calibrated on fresh frames
+    (:mod:`deepmp_edge.bench.ae_gate`) or the training split's percentile."""
+    cal = ood.get("calibration")
+    if not cal:
+        return f"the {ood['percentile']}th percentile of the training reconstruction error"
+    rate = cal["conformal_false_refusal"]
+    what = f" ({cal['statistic']})" if cal.get("statistic") else ""
+    return (f"{cal['method']}{what}; expected in-domain false refusal {100 * rate['expected']:.2f} % "
+            f"[{100 * rate['lo']:.2f}, {100 * rate['hi']:.2f}]; the training split's {ood.get('percentile')}th percentile, "
+            f"{ood['train_threshold']:.5f}, refused {ood['train_threshold_refused']['k']} of those "
+            f"{ood['train_threshold_refused']['n']} frames")
+
+
 def render_model_card(manifest: dict) -> str:
     """Markdown of the model-card section for ``manifest`` (``load_manifest``'s dict)."""
     models = manifest["models"]
@@ -148,7 +162,7 @@ def render_model_card(manifest: dict) -> str:
                 f"- Autoencoder ae-{task} (generator {gen}, split and autoencoder seed {seed}): {ae.get('parameters', '-')} parameters, {ae.get('epochs_run')} epochs "
                 f"(best {ae.get('best_epoch')}, {ae.get('stopped')}), {ae.get('wall_s', 0):.0f} s, validation MSE "
                 f"{ae.get('val_mse', float('nan')):.5f}, test MSE {ae.get('test_mse', float('nan')):.5f}; OOD threshold "
-                f"{ood['threshold']:.5f} (the {ood['percentile']}th percentile of the training reconstruction error)."
+                f"{ood['threshold']:.5f} ({_threshold_origin(ood)})."
             )
     any_card = next(iter(models.values()), None)
     if any_card:

@@ -177,7 +177,8 @@ def run_task(opts: TaskOptions, log=print) -> dict:
         for chunk in np.array_split(np.arange(len(pts)), max(1, len(pts) // 200)):
             near |= (((skin[:, None] - pts[None, chunk]) ** 2).sum(-1) <= 0.01**2).any(1)
         exams.append({"ok": len(exam.wedges) == 7, "wedges": len(exam.wedges), "scene": kind, "coverage": float(near.mean()),
-                      "coverage_planner": exam.coverage, "seconds": dt})
+                      "coverage_planner": exam.coverage, "seconds": dt,
+                      "skipped": [{"path": s.get("path"), "reason": s["reason"][:300]} for s in exam.skipped]})
         log(f"exam {i + 1}/{n_exams} ({kind} scene): {len(exam.wedges)}/7 wedges, coverage {near.mean():.2f}, {dt:.1f} s")
     acc = [w for w in wedges if w["accepted"]]
     res = {
@@ -259,6 +260,12 @@ def task_markdown(res: dict, machine: str = "") -> str:
     ]
     if r["refusals"]:
         lines += ["RTP refusals:", ""] + [f"- {x}" for x in r["refusals"]] + [""]
-    if w["refusals"]:
+    lost = [(i, x) for i, x in enumerate(e["per_exam"]) if "skipped" in x and x["skipped"]]
+    if lost:  # which exam lost which wedge, and why
+        lines += ["Wedges left out (exam index in draw order, its scene, the wedge path):", ""]
+        lines += [f"- exam {i} ({x['scene']} scene), path {s['path']}: {s['reason']}" for i, x in lost for s in x["skipped"]]
+        lines += [f"- exam {i} ({x['scene']} scene): refused whole: {x['reason']}" for i, x in enumerate(e["per_exam"]) if "reason" in x]
+        lines += [""]
+    elif w["refusals"]:
         lines += ["Wedges left out:", ""] + [f"- {x}" for x in w["refusals"]] + [""]
     return "\n".join(lines)

@@ -322,13 +322,14 @@ class Planner:
         """Collision scene (table plane and phantom surface, base frame) from a depth image."""
         return safety.scene_from_depth(depth, self.intrinsics(task), self.extrinsics(task), self.config.scene)
 
-    def predict(self, perception: Perception, task: str, target_pixel: np.ndarray | None = None,
-                start_state: np.ndarray | None = None) -> Prediction:
-        """Run the zoo model on a frame perceived by :meth:`perceive` (which ran the frame gate);
-        refuse it when the model's own autoencoder score is out of distribution."""
-        mid = self.model_id(task)
+    def run_model(self, perception: Perception, task: str, target_pixel: np.ndarray | None = None,
+                  start_state: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The zoo model's outputs (batch 1: ``weights`` (1, K), ``trajectory`` (1, 150, 7),
+        ``ood_score`` (1,)) on a perceived frame, fed as the card says (the one shared
+        preprocessing; for a WPP model the target drawn into the image and encoded, relative
+        to the detected nipple). No gate: :meth:`predict` judges the score, and the autoencoder
+        gates' calibration (:mod:`deepmp_edge.bench.ae_gate`) scores the same inputs."""
         zm = self.zoo_model(task)
-        card = ModelCard.from_dict(mid, zm.card)
         f = perception.frame
         feeds: dict[str, np.ndarray] = {}
         if task == "wpp":
@@ -344,7 +345,15 @@ class Planner:
         if "start" in names:
             s0 = HOME.copy() if start_state is None else as_array("start_state", start_state, shape=(7,))
             feeds["start"] = s0[None].astype(np.float32)
-        out = zm.run(**feeds)
+        return zm.run(**feeds)
+
+    def predict(self, perception: Perception, task: str, target_pixel: np.ndarray | None = None,
+                start_state: np.ndarray | None = None) -> Prediction:
+        """Run the zoo model on a frame perceived by :meth:`perceive` (which ran the frame gate);
+        refuse it when the model's own autoencoder score is out of distribution."""
+        mid = self.model_id(task)
+        card = ModelCard.from_dict(mid, self.zoo_model(task).card)
+        out = self.run_model(perception, task, target_pixel, start_state)
         score = float(out["ood_score"][0])
         if not np.isfinite(score) or score > card.ood_threshold:
             raise OutOfDistribution(mid, f"image reconstruction error {score:.5f} > threshold "
