@@ -58,18 +58,21 @@ def _claims(models: dict) -> list[str]:
     def overall(mid: str) -> dict | None:
         return models[mid]["metrics"]["overall"] if mid in models else None
 
-    def verdict(a: dict, b: dict) -> str:
+    def direction(a: dict, b: dict) -> str:
         mse, ed = a["ave_mse"] < b["ave_mse"], a["ave_ed_mm"] < b["ave_ed_mm"]
         if mse and ed:
-            return "holds"
+            return "lower on both"
         if not mse and not ed:
-            return "does not hold"
-        return "mixed: " + ("better AveMSE, worse AveED" if mse else "worse AveMSE, better AveED")
+            return "higher on both"
+        return "lower AveMSE, higher AveED" if mse else "higher AveMSE, lower AveED"
 
     def line(claim: str, a: dict, b: dict) -> str:
+        # a card holds means only: it cannot test a claim, so it states the direction and points to the test
         return (
-            f"- {claim} (the paper's claim): **{verdict(a, b)}** here "
-            f"(AveMSE {a['ave_mse']:.5f} vs {b['ave_mse']:.5f} rad^2, AveED {a['ave_ed_mm']:.1f} vs {b['ave_ed_mm']:.1f} mm)."
+            f"- {claim} (the paper's claim): the first model's test-split means are {direction(a, b)} "
+            f"(AveMSE {a['ave_mse']:.5f} vs {b['ave_mse']:.5f} rad^2, AveED {a['ave_ed_mm']:.1f} vs {b['ave_ed_mm']:.1f} mm); "
+            "not a test: the paired per-sample tests with 95 % intervals are `deepmp-edge bench accuracy`'s "
+            "(`benchmarks/results/accuracy.md`)."
         )
 
     r, c = overall("cnn_residual-rtp"), overall("cnn-rtp")
@@ -135,7 +138,7 @@ def render_model_card(manifest: dict) -> str:
         if cond:
             lines += _metrics_table(cond, task, only_built=True) + [""]
     lines += ["#### The paper's Tables 1 and 2 (WPP9)", ""] + _paper_table("rtp") + [""] + _paper_table("wpp") + [""]
-    lines += ["### The paper's claims, here", ""] + (_claims(models) or ["- (models not built yet)"]) + [""]
+    lines += ["### The paper's claims, here (means only; the tests are bench accuracy's)", ""] + (_claims(models) or ["- (models not built yet)"]) + [""]
 
     lines += [
         "### Training",
