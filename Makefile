@@ -28,10 +28,13 @@ demo: $(STAMP_RUN)
 	$(BIN)/deepmp-edge demo --out out/demo
 
 ## test: install runtime + training, test and simulator (MuJoCo) extras, print the quick benchmarks, run the whole test suite
+## on TEST_WORKERS pytest-xdist processes (the CI box's 2 cores; --dist loadfile keeps a file's module fixtures in
+## one worker; tests/conftest.py shares the generated datasets between workers and caps torch threads per worker)
+TEST_WORKERS ?= 2
 test: $(STAMP_TRAIN)
 	$(BIN)/deepmp-edge bench latency --quick --out out/bench-quick
 	$(BIN)/deepmp-edge bench accuracy --quick --out out/bench-quick
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 ## bench: the quick benchmarks CI prints
 bench: $(STAMP_TRAIN)

@@ -8,41 +8,78 @@
 ``scene``         the synthetic dome on the table (:func:`helpers.dome_scene`), per module
 
 The dataset directories are read-only, in pytest's session temp folder (seed 0): copy one before
-modifying anything. Shared plain helpers (the repository root, scene builders) are the module
+modifying anything. Under pytest-xdist (``make test`` runs ``-n 2``) each worker is its own session;
+the first worker to need a dataset generates it into the run's common temp folder under a file lock
+and the others read that copy (generation is seeded, so it is the same files either way; each set
+costs ~4-9 s of CPU). Shared plain helpers (the repository root, scene builders) are the module
 ``tests/helpers.py``, importable from every folder under ``tests/``.
 """
 
 from __future__ import annotations
 
+import fcntl
+import os
 from pathlib import Path
 
 import deepmp_edge  # noqa: F401  (before numpy: one BLAS thread, as the CLI runs)
 import pytest
+
+if os.environ.get("PYTEST_XDIST_WORKER") is not None:
+    # pytest-xdist: each worker gets its share of the CPUs for torch's intra-op threads (training
+    # code asks for 2 through TrainConfig / BuildOptions). Two workers on two cores with two torch
+    # threads each oversubscribe: OpenMP's barriers then cost 2-8x the wall time of one thread
+    # (measured: the autoencoder training of test_export_models, two copies at once, 24-63 s with
+    # 2 threads vs 8-11 s with 1). Every worker collects the whole suite, so it imports torch
+    # anyway (test_export_* at their top); importing it here costs nothing extra.
+    _TORCH_CAP = max(1, len(os.sched_getaffinity(0)) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+    try:
+        import torch
+    except ImportError:  # the runtime-only install: no training tests
+        torch = None
+    if torch is not None:
+        _set_num_threads = torch.set_num_threads
+
+        def _capped_set_num_threads(n: int) -> None:
+            _set_num_threads(max(1, min(int(n), _TORCH_CAP)))
+
+        torch.set_num_threads = _capped_set_num_threads
+        _capped_set_num_threads(_TORCH_CAP)
 
 TINY_RTP_SAMPLES = 24
 TINY_WPP_SAMPLES = 28
 TINY_RGB_SAMPLES = 8
 
 
-@pytest.fixture(scope="session")
-def tiny_rtp_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def _generated(tmp_path_factory: pytest.TempPathFactory, kind: str, samples: int) -> Path:
+    """``generate(kind, ..., seed=0, samples=samples)``, once per test run (see the module docstring)."""
     from deepmp_edge.sim import generate
 
-    return generate("rtp-rgbd", tmp_path_factory.mktemp("data") / "rtp-rgbd", seed=0, samples=TINY_RTP_SAMPLES)
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:  # a plain (one-process) run
+        return generate(kind, tmp_path_factory.mktemp("data") / kind, seed=0, samples=samples)
+    shared = tmp_path_factory.getbasetemp().parent / "shared-data"  # common to this run's workers
+    shared.mkdir(exist_ok=True)
+    out, done = shared / kind, shared / f"{kind}.done"
+    with open(shared / f"{kind}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not done.is_file():
+            generate(kind, out, seed=0, samples=samples, overwrite=True)  # a crashed worker's part
+            done.touch()
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_rtp_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _generated(tmp_path_factory, "rtp-rgbd", TINY_RTP_SAMPLES)
 
 
 @pytest.fixture(scope="session")
 def tiny_wpp_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from deepmp_edge.sim import generate
-
-    return generate("wpp", tmp_path_factory.mktemp("data") / "wpp", seed=0, samples=TINY_WPP_SAMPLES)
+    return _generated(tmp_path_factory, "wpp", TINY_WPP_SAMPLES)
 
 
 @pytest.fixture(scope="session")
 def tiny_rgb_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from deepmp_edge.sim import generate
-
-    return generate("rtp-rgb", tmp_path_factory.mktemp("data") / "rtp-rgb", seed=0, samples=TINY_RGB_SAMPLES)
+    return _generated(tmp_path_factory, "rtp-rgb", TINY_RGB_SAMPLES)
 
 
 @pytest.fixture(scope="session", autouse=True)
