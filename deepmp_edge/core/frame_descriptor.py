@@ -155,7 +155,7 @@ def _descriptor(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
     hv = np.where(ok, ht, -1.0)
     big = largest_object(ht)  # the phantom (distractor boxes and the gripper are other regions)
     hb = hv[big]  # the object's heights (every other pixel counts as below every level)
-    profile = [np.log10(max(np.sum(hb > t) / n_ok, AREA_FLOOR)) for t in HEIGHT_LEVELS]
+    profile = [np.log10(max(np.count_nonzero(hb > t) / n_ok, AREA_FLOOR)) for t in HEIGHT_LEVELS]
     lum = col @ np.array([0.299, 0.587, 0.114])
     obj = big & (hv >= OBJECT_HEIGHT)
     planes = None
@@ -172,7 +172,8 @@ def _descriptor(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
     else:
         table = [0.0, 0.0, 0.0]
     top = float(np.quantile(ht[big], 0.99)) if big.sum() >= 20 else 0.0
-    extra = [1.0 - ok.mean(), float(np.mean(lum < 0.12)), top]
+    # the shares as np.mean of the bools takes them: the exact counts over the size
+    extra = [1.0 - np.count_nonzero(ok) / ok.size, np.count_nonzero(lum < 0.12) / lum.size, top]
     return np.array([*profile, *colour, *table, *extra], dtype=float)
 
 
