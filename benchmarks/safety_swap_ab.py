@@ -148,7 +148,8 @@ def compare(calls_file: str, old_tree: str, files: list[str], pairs: int, reps: 
         for st in ("start", "projection", "collision", "retime", "verify"):
             if f"old {st}" in d:
                 so, sn = np.array(d[f"old {st}"]), np.array(d[f"new {st}"])
-                print(f"  {st}: old {np.median(so):.2f} ms, new {np.median(sn):.2f} ms wall, new/old {np.median(sn / so):.3f}")
+                print(f"  {st}: old {np.median(so):.2f} ms, new {np.median(sn):.2f} ms wall, "
+                      f"new/old {np.median(sn / so):.3f}")
 
 
 def main() -> None:
