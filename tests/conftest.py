@@ -31,7 +31,8 @@ if os.environ.get("PYTEST_XDIST_WORKER") is not None:
     # (measured: the autoencoder training of test_export_models, two copies at once, 24-63 s with
     # 2 threads vs 8-11 s with 1). Every worker collects the whole suite, so it imports torch
     # anyway (test_export_* at their top); importing it here costs nothing extra.
-    _TORCH_CAP = max(1, len(os.sched_getaffinity(0)) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+    _CPUS = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    _TORCH_CAP = max(1, _CPUS // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
     try:
         import torch
     except ImportError:  # the runtime-only install: no training tests
