@@ -52,6 +52,7 @@ from deepmp_edge.core.tasks import WPP_ANGLES, WPP_END_HEIGHT
 from deepmp_edge.io.files import write_json
 from deepmp_edge.io.signing import sign_manifest
 from deepmp_edge.io.zoo import load_manifest
+from deepmp_edge.io.zoo_runtime import build_runtime_graphs
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.perception import DetectionError
 from deepmp_edge.planning.planner import Planner, wedge_goal
@@ -208,7 +209,6 @@ def install_cards(zoo: Path, key: Path) -> list[str]:
     (onnx). Returns the model ids."""
     from deepmp_edge.export.model_card import write_model_card
     from deepmp_edge.export.zoo_install import embed_cards  # onnx: the training extra
-    from deepmp_edge.io.zoo_runtime import build_runtime_graphs
 
     sign_manifest(zoo, key)
     ids = embed_cards(zoo)
