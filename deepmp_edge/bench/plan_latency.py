@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
@@ -16,13 +17,18 @@ from deepmp_edge.bench.baselines import ClassicalFailure, classical_rtp
 from deepmp_edge.bench.latency_options import LatencyOptions
 from deepmp_edge.bench.safety_internals import safety_internals
 from deepmp_edge.bench.timing import cli_command, percentiles, run_wait4, time_calls
+from deepmp_edge.core import preprocess
 from deepmp_edge.core.camera import D435I, camera_extrinsics
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import HOME
 from deepmp_edge.planning.exam import plan_exam
+from deepmp_edge.planning.consistency import check_frame_consistency
 from deepmp_edge.planning.exam_workers import ExamWorkers
+from deepmp_edge.planning.perception import check_phantom, depth_heights, detect_nipple, estimate_yaw
 from deepmp_edge.planning.planner import Planner
+from deepmp_edge.planning.relief import nipple_relief
 from deepmp_edge.safety.scene import level_camera
+from deepmp_edge.safety.skin import hole_skin
 from deepmp_edge.sim.phantom import Phantom
 from deepmp_edge.sim.render import render_scene
 
@@ -70,14 +76,6 @@ def perceive_parts(planner: Planner, rgb: np.ndarray, depth: np.ndarray, runs: i
     ``Planner.perceive``'s order, on the camera it levelled), then the model's input and its run,
     and the main thread's CPU time of the whole perception (what the critical path is on a
     machine with a free core: the consistency check's wide blur runs on a thread of its own)."""
-    from dataclasses import replace
-
-    from deepmp_edge.core import preprocess
-    from deepmp_edge.planning.consistency import check_frame_consistency
-    from deepmp_edge.planning.perception import check_phantom, depth_heights, detect_nipple, estimate_yaw
-    from deepmp_edge.planning.relief import nipple_relief
-    from deepmp_edge.safety.skin import hole_skin
-
     cfg = planner.config
     frame = planner.frame(rgb, depth, "rtp")
     per = planner.perceive(frame, "rtp")
