@@ -27,7 +27,7 @@ from deepmp_edge.safety.findings import Findings, first_index
 from deepmp_edge.safety.mesh_tier import _collide, _fcl_phantom, _fcl_robot, _placement, _put, _transform
 from deepmp_edge.safety.report import IndentationRefusal
 from deepmp_edge.safety.robot_geometry import RobotGeometry, robot_geometry
-from deepmp_edge.safety.scene import RASTER_RES, Scene
+from deepmp_edge.safety.scene import RASTER_RES, Scene, raster_heights
 from deepmp_edge.safety.spheres import SPHERE_MARGIN
 from deepmp_edge.safety.sphere_tier import TierOne, height_bound
 
@@ -37,39 +37,18 @@ __all__ = ["tactile_depths", "exact_max", "contact_rules"]
 _STEP_CELLS = 2
 
 
-@lru_cache(maxsize=4)
-def _raster_views(scene: Scene) -> tuple:
-    """The scene's raster as :func:`_surface_and_cells` reads it: (origin x, origin y, nx, ny,
-    and the flat heights shifted by 0, ny, 1 and ny + 1 cells: views, no copies)."""
-    origin, heights = scene._raster
-    nx, ny = heights.shape
-    h = heights.reshape(-1)
-    return float(origin[0]), float(origin[1]), nx, ny, h, h[ny:], h[1:], h[ny + 1:]
-
-
 def _surface_and_cells(scene: Scene, x: np.ndarray, y: np.ndarray, pad: int | None = None,
                        shape: tuple | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """:meth:`Scene.surface_height` at points (x (P,), y (P,)), to the bit: the same floor
-    indices, products and sums in the same order, one gather per corner from a shifted view of
-    the raster instead of indexing with ``flat + ny`` etc. With ``pad`` and ``shape`` (the
-    padded slope rasters of :func:`_slope_bounds`) also each point's flat cell index there, from
-    the same floor index (what ``floor((xy - origin) / RASTER_RES) + pad`` clipped to the padded
-    raster gives: the same division, so the same index). Returns (heights (P,), cells (P,) or
-    None)."""
-    origin_x, origin_y, nx, ny, h00, h10, h01, h11 = _raster_views(scene)
-    if nx == 0 or ny == 0:
-        return np.full(len(x), scene.table_height), None if pad is None else np.zeros(len(x), dtype=np.int64)
-    gx, gy = (x - origin_x) / RASTER_RES, (y - origin_y) / RASTER_RES
-    fx, fy = np.floor(gx), np.floor(gy)
-    ix, iy = fx.astype(np.int64), fy.astype(np.int64)
-    fx, fy = gx - fx, gy - fy
-    ok = (ix >= 0) & (iy >= 0) & (ix < nx - 1) & (iy < ny - 1)
-    flat = np.where(ok, ix * ny + iy, 0)
-    ax, ay = 1 - fx, 1 - fy
-    val = h00.take(flat) * ax * ay + h10.take(flat) * fx * ay + h01.take(flat) * ax * fy + h11.take(flat) * fx * fy
-    heights = np.where(ok, val, scene.table_height)
+    """:meth:`Scene.surface_height` at points (x (P,), y (P,)) (:func:`~deepmp_edge.safety.scene.raster_heights`)
+    and, with ``pad`` and ``shape`` (the padded slope rasters of :func:`_slope_bounds`), each
+    point's flat cell index there from the same floor index (what ``floor((xy - origin) /
+    RASTER_RES) + pad`` clipped to the padded raster gives: the same division, so the same
+    index). Returns (heights (P,), cells (P,) or None)."""
+    heights, ix, iy = raster_heights(scene, x, y)
     if pad is None:
         return heights, None
+    if ix is None:
+        return heights, np.zeros(len(x), dtype=np.int64)
     cx = np.minimum(np.maximum(ix + pad, 0), shape[0] - 1)  # off the padded raster: its border
     cy = np.minimum(np.maximum(iy + pad, 0), shape[1] - 1)
     return heights, cx * shape[1] + cy

@@ -25,7 +25,8 @@ from deepmp_edge.core.raster import fill_holes  # the depth's hole filling (re-e
 from deepmp_edge.core.validate import as_array
 from deepmp_edge.core.errors import InputError
 
-__all__ = ["Scene", "SceneConfig", "scene_from_depth", "SceneError", "CameraCorrection", "level_camera"]
+__all__ = ["Scene", "SceneConfig", "scene_from_depth", "SceneError", "CameraCorrection", "level_camera",
+           "raster_heights"]
 
 #: Height-field cell size, metres.
 RASTER_RES = 0.003
@@ -128,24 +129,7 @@ class Scene:
 
     def surface_height(self, xy: np.ndarray) -> np.ndarray:
         """Height of the top surface (phantom or table) above points, shape (P,) for xy (P, 2)."""
-        origin, heights = self._raster
-        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        if heights.size == 0:
-            return np.full(len(xy), self.table_height)
-        nx, ny = heights.shape
-        # one coordinate column at a time, one flat gather per corner (indices clipped where off
-        # the raster, then replaced by the table): the same products and sums, in the same order,
-        # as indexing (i, j) of the 2-D grid directly
-        gx, gy = (xy[:, 0] - origin[0]) / RASTER_RES, (xy[:, 1] - origin[1]) / RASTER_RES
-        ix, iy = np.floor(gx), np.floor(gy)
-        fx, fy = gx - ix, gy - iy
-        ix, iy = ix.astype(np.int64), iy.astype(np.int64)
-        ok = (ix >= 0) & (iy >= 0) & (ix < nx - 1) & (iy < ny - 1)
-        flat = np.where(ok, ix * ny + iy, 0)
-        h = heights.reshape(-1)
-        ax, ay = 1 - fx, 1 - fy
-        val = h[flat] * ax * ay + h[flat + ny] * fx * ay + h[flat + 1] * ax * fy + h[flat + ny + 1] * fx * fy
-        return np.where(ok, val, self.table_height)
+        return raster_heights(self, *np.asarray(xy, dtype=float).reshape(-1, 2).T)[0]
 
     def depth(self, points: np.ndarray) -> np.ndarray:
         """Vertical depth below the phantom surface, shape (P,) for points (P, 3); > 0 inside."""
@@ -189,6 +173,27 @@ class Scene:
     def to_dict(self) -> dict:
         return {"source": self.source, "table_height": self.table_height,
                 "phantom_vertices": len(self.phantom_vertices), "phantom_faces": len(self.phantom_faces)}
+
+
+def raster_heights(scene: Scene, x: np.ndarray, y: np.ndarray) -> tuple:
+    """:meth:`Scene.surface_height` at x (P,), y (P,), and the int64 floor indices ix, iy (P,) of
+    each point's cell (None for an empty raster; the contact rules read their slope cells there).
+    Bilinear, the table off the raster: one gather per corner from a shifted view of the flat
+    raster, the same products and sums in the same order as 2-D indexing. Returns (heights, ix, iy)."""
+    origin, heights = scene._raster
+    if heights.size == 0:
+        return np.full(len(x), scene.table_height), None, None
+    nx, ny = heights.shape
+    gx, gy = (x - origin[0]) / RASTER_RES, (y - origin[1]) / RASTER_RES
+    fx, fy = np.floor(gx), np.floor(gy)
+    ix, iy = fx.astype(np.int64), fy.astype(np.int64)
+    fx, fy = gx - fx, gy - fy
+    ok = (ix >= 0) & (iy >= 0) & (ix < nx - 1) & (iy < ny - 1)
+    flat = np.where(ok, ix * ny + iy, 0)
+    h0 = heights.reshape(-1)
+    h1, h2, h3, ax, ay = h0[ny:], h0[1:], h0[ny + 1:], 1 - fx, 1 - fy  # corners (i+1, j), (i, j+1), (i+1, j+1)
+    val = h0.take(flat) * ax * ay + h1.take(flat) * fx * ay + h2.take(flat) * ax * fy + h3.take(flat) * fx * fy
+    return np.where(ok, val, scene.table_height), ix, iy
 
 
 def _rasterise(v: np.ndarray, f: np.ndarray, table: float) -> tuple[np.ndarray, np.ndarray]:

@@ -24,14 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from deepmp_edge.core.background import Background
 from deepmp_edge.core.errors import Refusal
 from deepmp_edge.core.frame_ood import PARTS, FrameOODModel, frame_features, frame_ood_parts
 from deepmp_edge.io.files import write_json
 from deepmp_edge.io.zoo import ZOO_DIR, TamperedModelError, ZooError, load_manifest, sha256_file
 
 __all__ = ["FRAME_OOD_KEY", "FRAME_OOD_FILE", "FrameOutOfDistribution", "FrameGate", "load_frame_gate", "check_frame",
-           "write_frame_gate", "PendingCheck"]
+           "write_frame_gate"]
 
 #: The manifest's top-level key of the gate's entry, and the statistics file's default name.
 FRAME_OOD_KEY = "frame_ood"
@@ -89,40 +88,11 @@ class FrameGate:
     def check(self, rgb: np.ndarray, depth: np.ndarray, who: str = "") -> float:
         """The frame's score, or :class:`FrameOutOfDistribution` when it is above the threshold
         (or not finite)."""
-        return self.verdict(self.parts(rgb, depth), who)
-
-    def verdict(self, parts: np.ndarray, who: str = "") -> float:
-        """:meth:`check` of a frame whose :meth:`parts` (3,) are already computed."""
-        p = np.asarray(parts)
+        p = self.parts(rgb, depth)
         s = float(np.max(p))
         if not np.isfinite(s) or s > self.threshold:
             raise FrameOutOfDistribution(s, self.threshold, PARTS[int(np.nanargmax(p))] if np.isfinite(p).any() else PARTS[0], who)
         return s
-
-    def start_check(self, rgb: np.ndarray, depth: np.ndarray, who: str = "") -> "PendingCheck":
-        """:meth:`check` begun on a thread of its own (numpy's large-array loops, LAPACK and
-        OpenCV release the GIL): the caller does other work, e.g. the rest of the frame's
-        perception, and then asks :meth:`PendingCheck.result` for the score or the refusal. The
-        same numbers as :meth:`check`; on a two-core robot PC the gate (a third of perception)
-        leaves the critical path."""
-        return PendingCheck(self, Background(self.parts, rgb, depth), who)
-
-
-@dataclass(frozen=True)
-class PendingCheck:
-    """A :meth:`FrameGate.start_check` under way."""
-
-    gate: FrameGate
-    work: Background
-    who: str = ""
-
-    def wait(self) -> None:
-        """Wait for it without judging (a caller refusing the frame for another reason)."""
-        self.work.wait()
-
-    def result(self) -> float:
-        """The frame's score, or :class:`FrameOutOfDistribution` (as :meth:`FrameGate.check`)."""
-        return self.gate.verdict(self.work.result(), self.who)
 
 
 def load_frame_gate(zoo_dir: str | Path = ZOO_DIR, manifest: dict | None = None) -> FrameGate:
