@@ -120,14 +120,14 @@ def _next_check(verts: np.ndarray, inside: np.ndarray, i: int, margin: float, wi
 
 
 @lru_cache(maxsize=4)
-def _copies(arm: float, tool: float) -> tuple[list, list, list]:
+def _copies(arm: float, tool: float) -> tuple:
     """The fcl copies of every geometry: plain, inflated by its clearance, and by each ``LADDER``
-    step more ((step, copies) pairs); checked once that all copies of a geometry share its local
-    pose (one placement per candidate serves them all)."""
+    step more ((step, copies) pairs), each object built on its first use; checked once that all
+    copies of a geometry share its local pose (one placement per candidate serves them all)."""
     plain, inflated = _fcl_robot(arm, tool)
     ladder = [(d, _fcl_robot(arm + d, tool + d)[1]) for d in LADDER]
     for g in range(len(plain)):
-        if not all(np.array_equal(c[g][1], plain[g][1]) for c in [inflated] + [cs for _, cs in ladder]):
+        if not all(np.array_equal(c.local(g), plain.local(g)) for c in [inflated] + [cs for _, cs in ladder]):
             raise RuntimeError(f"geometry {g}: the inflated copies' local pose differs from the plain one")
     return plain, inflated, ladder
 

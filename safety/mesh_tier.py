@@ -93,24 +93,51 @@ _EYE = np.eye(4)
 _EYE.setflags(write=False)
 
 
-@lru_cache(maxsize=8)
-def _fcl_robot(inflate_arm: float, inflate_tool: float) -> tuple[list, list]:
-    """fcl objects of every geometry: (plain, inflated), each a list of (CollisionObject, local (4,4))."""
-    import fcl
+class _FclCopies:
+    """fcl objects of every geometry inflated by ``inflate`` per group (plain: all 0), as a
+    sequence of (CollisionObject, local (4, 4)) indexed by geometry, each built on its first
+    use and kept: a reach uses a few of the 27 inflated copies (a mesh's BVH costs ~2 ms to
+    build), so building all of them up front was most of a cold plan's stage 3. The objects are
+    those :func:`_fcl_robot` always built (same arrays, same calls), only later."""
 
-    geo = robot_geometry()
-    plain, inflated = [], []
-    for g in range(len(geo.names)):
-        c = {"base": inflate_arm, "arm": inflate_arm, "tool": inflate_tool}.get(geo.groups[g], 0.0)
+    def __init__(self, geo: RobotGeometry, inflate: dict[str, float] | None) -> None:
+        self._geo, self._inflate = geo, inflate
+        self._built: list = [None] * len(geo.names)
+
+    def __len__(self) -> int:
+        return len(self._built)
+
+    def local(self, g: int) -> np.ndarray:
+        """Geometry g's local pose (its box's placement, or the identity for a mesh) without building it."""
+        return self._geo.box_poses[g] if self._geo.boxes[g] is not None else _EYE
+
+    def __getitem__(self, g: int) -> tuple:
+        obj = self._built[g]
+        if obj is None:
+            obj = self._built[g] = self._build(int(g))
+        return obj
+
+    def __iter__(self):
+        return (self[g] for g in range(len(self)))
+
+    def _build(self, g: int) -> tuple:
+        import fcl
+
+        geo = self._geo
+        c = 0.0 if self._inflate is None else self._inflate.get(geo.groups[g], 0.0)
         if geo.boxes[g] is not None:
-            half, local = geo.boxes[g], geo.box_poses[g]
-            plain.append((fcl.CollisionObject(fcl.Box(*(2 * half))), local))
-            inflated.append((fcl.CollisionObject(fcl.Box(*(2 * (half + c)))), local))
-        else:
-            v, f = geo.vertices[g], geo.faces[g]
-            plain.append((fcl.CollisionObject(_bvh(v, f)), _EYE))
-            inflated.append((fcl.CollisionObject(_bvh(v + c * _vertex_normals(v, f), f)), _EYE))
-    return plain, inflated
+            half = geo.boxes[g] if self._inflate is None else geo.boxes[g] + c
+            return fcl.CollisionObject(fcl.Box(*(2 * half))), geo.box_poses[g]
+        v, f = geo.vertices[g], geo.faces[g]
+        return fcl.CollisionObject(_bvh(v if self._inflate is None else v + c * _vertex_normals(v, f), f)), _EYE
+
+
+@lru_cache(maxsize=8)
+def _fcl_robot(inflate_arm: float, inflate_tool: float) -> tuple[_FclCopies, _FclCopies]:
+    """fcl objects of every geometry: (plain, inflated), each a sequence of (CollisionObject,
+    local (4,4)) built on first use (:class:`_FclCopies`)."""
+    geo = robot_geometry()
+    return _FclCopies(geo, None), _FclCopies(geo, {"base": inflate_arm, "arm": inflate_arm, "tool": inflate_tool})
 
 
 @lru_cache(maxsize=4)
