@@ -101,7 +101,7 @@ def fit_gate(data: Path, fit: list[Path], val: list[Path], config: FrameOODConfi
             "conformal_false_refusal": conformal_rate(len(sv), k),
             "config": {"rows": config.rows, "cols": config.cols, "depth_scale": config.depth_scale,
                        "components": config.components, "shrinkage": config.shrinkage, "stride": config.stride,
-                       "descriptor": config.descriptor},
+                       "descriptor": config.descriptor, "dome": config.dome, "dome_shrinkage": config.dome_shrinkage},
             "fit_wall_s": round(time.perf_counter() - t0, 1)}
     return model, info
 

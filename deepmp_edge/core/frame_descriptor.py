@@ -10,7 +10,7 @@ import numpy as np
 from deepmp_edge.core.raster import channel_planes, largest_region, masked_mean_var, median_above
 
 __all__ = ["HEIGHT_LEVELS", "OBJECT_HEIGHT", "COMPONENT_HEIGHT", "AREA_FLOOR", "N_DESCRIPTOR", "DESCRIPTOR_SD_FLOOR",
-           "table_heights", "frame_descriptor", "largest_object", "subsample", "descriptor_of"]
+           "DESCRIPTOR_NAMES", "DOME_FEATURES", "dome_index", "table_heights", "frame_descriptor", "largest_object", "subsample", "descriptor_of"]
 
 
 #: Height levels (metres above the table) of the descriptor's area profile.
@@ -25,6 +25,29 @@ COMPONENT_HEIGHT = 0.008
 #: 1-2 pixels of a 64 mm dome above 70 mm made a validation frame score 9.7, issue 10).
 AREA_FLOOR = 3e-4
 N_DESCRIPTOR = len(HEIGHT_LEVELS) + 14
+#: The name of each descriptor value, in order (:func:`frame_descriptor`): "area > 4 mm" ... the
+#: area profile, the object's colour, the table's colour, the shares and the object's top.
+DESCRIPTOR_NAMES = (*(f"area > {round(1000 * t)} mm" for t in HEIGHT_LEVELS),
+                    "object R", "object G", "object B", "object R sd", "object G sd", "object B sd",
+                    "object luminance p5", "object luminance p50", "table R", "table G", "table B",
+                    "invalid depth share", "dark share", "object top")
+
+#: The descriptor values (:data:`DESCRIPTOR_NAMES`) the frame gate's ``dome`` statistic
+#: (:mod:`deepmp_edge.core.frame_ood`) models jointly: the
+#: largest object's area profile up to 60 mm (the 70 mm share is floored on nearly every training
+#: frame, so a few pixels above it would decide alone), its top, mean colour and median luminance,
+#: and the frame's invalid-depth share (a taller, darker dome seen with more holes).
+DOME_FEATURES = ("area > 4 mm", "area > 10 mm", "area > 20 mm", "area > 30 mm", "area > 40 mm", "area > 50 mm",
+                 "area > 60 mm", "object top", "object R", "object G", "object B", "object luminance p50",
+                 "invalid depth share")
+
+
+def dome_index(names: tuple[str, ...] = DOME_FEATURES) -> np.ndarray:
+    """Indices (into the descriptor, :data:`DESCRIPTOR_NAMES`) of the named values, shape (m,)."""
+    unknown = [n for n in names if n not in DESCRIPTOR_NAMES]
+    if unknown:
+        raise ValueError(f"dome features: unknown descriptor values {unknown}")
+    return np.array([DESCRIPTOR_NAMES.index(n) for n in names], np.int64)
 
 
 def table_heights(depth: np.ndarray, stride: int = 4, iterations: int = 5) -> np.ndarray:

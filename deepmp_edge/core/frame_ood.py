@@ -24,17 +24,28 @@ frames themselves, pure numpy (every frame first subsampled by ``config.stride``
      a box or a flat hand lies far from every phantom here (no dome, a flat top, 2 cm high),
      although its image reconstructs well and lies *near* the grid mean.
 
+   - ``dome`` (format 3, issue 11): the squared Mahalanobis distance of a few descriptor values
+     together, :data:`DOME_FEATURES` (the dome's area profile up to 60 mm, its top, its mean colour
+     and median luminance, the invalid-depth share), under their own Gaussian (correlation shrunk by
+     ``dome_shrinkage``), divided by their number. The 22-value descriptor statistic averages
+     an object that is off in a few related values (a dome taller than training's, darker, seen
+     with more holes) with the 14 that are not; this one does not. It closed the shift domain's
+     tall-dome leak: on 26 development stress sets (1040 frames) the 16 frames the rest of the
+     chain let through score 4.65-7.78 here, the 716 validation frames at most 3.13
+     (``benchmarks/results/frame-gate-dome.md``).
+
    :func:`frame_ood_scores`: each statistic divided by its median over the fitting frames; the
-   score is the largest of the three (about 1 for a typical training frame).
+   score is the largest of them (about 1 for a typical training frame).
 4. :func:`calibrate`: the threshold is the conformal ``quantile`` of the scores of validation
    frames (never the fitting frames): the :func:`conformal_rank`-th smallest, so a new in-domain
    frame is refused with probability at most ``1 - quantile`` on average over the validation
    draw; the benchmark measures it again on independent frames.
 
-The committed gate (issue 10): descriptor 2, fitted on 947 frames, threshold 4.11 = the largest
-of 716 validation scores (conformal quantile 0.998: expected false-refusal rate 0.14 %, 95 % of
-validation draws give at most 0.51 %). On 800 fresh training-domain frames (seeds 81002, 81003)
-it refuses none (0 % [0, 0.48]); the format-1 gate (threshold 5.14) refused 2 of them.
+The committed gate (issue 10; format 3 with the dome statistic, issue 11): descriptor 2, fitted
+on 947 frames, threshold 4.11 = the largest of 716 validation scores (conformal quantile 0.998:
+expected false-refusal rate 0.14 %, 95 % of validation draws give at most 0.51 %; the dome
+statistic did not move it). On 800 fresh training-domain frames (seeds 81002, 81003) issue 10's
+gate refused none (0 % [0, 0.48]); the format-1 gate (threshold 5.14) refused 2 of them.
 
 :class:`FrameOODModel` converts to and from named arrays (:meth:`FrameOODModel.to_arrays`,
 :meth:`FrameOODModel.from_arrays`) for the statistics file the zoo ships; reading and checking that
@@ -50,11 +61,14 @@ import numpy as np
 from deepmp_edge.core.frame_descriptor import (
     AREA_FLOOR,
     COMPONENT_HEIGHT,
+    DESCRIPTOR_NAMES,
     DESCRIPTOR_SD_FLOOR,
+    DOME_FEATURES,
     HEIGHT_LEVELS,
     N_DESCRIPTOR,
     OBJECT_HEIGHT,
     descriptor_of,
+    dome_index,
     frame_descriptor,
     largest_object,
     subsample,
@@ -65,16 +79,17 @@ from deepmp_edge.core.validate import as_array
 __all__ = ["FrameOODConfig", "FrameOODModel", "PARTS", "HEIGHT_LEVELS", "N_DESCRIPTOR", "DESCRIPTOR_SD_FLOOR",
            "block_mean", "table_heights", "frame_descriptor", "frame_features", "fit_frame_ood", "frame_ood_parts",
            "frame_ood_scores", "calibrate", "conformal_rank", "largest_object", "FORMAT", "AREA_FLOOR", "COMPONENT_HEIGHT",
-           "OBJECT_HEIGHT"]
+           "OBJECT_HEIGHT", "DOME_FEATURES", "DESCRIPTOR_NAMES", "dome_index"]
 
 #: Version of the statistics layout (:meth:`FrameOODModel.to_arrays`): 2 adds ``descriptor``
-#: (the descriptor's version); a format-1 file is read with descriptor 1.
-FORMAT = 2
-FORMATS = (1, 2)
-#: The three statistics of :func:`frame_ood_parts`, in column order.
-PARTS = ("grid mahalanobis", "grid residual", "descriptor")
-
-
+#: (the descriptor's version); 3 adds the ``dome`` statistic's Gaussian (``dome_index``,
+#: ``dome_mean``, ``dome_scale``, ``dome_precision``). A format-1 file is read with descriptor 1,
+#: formats 1 and 2 without the dome statistic (a model without it is written as format 2).
+FORMAT = 3
+FORMATS = (1, 2, 3)
+#: The statistics of :func:`frame_ood_parts`, in column order (a model without the dome
+#: statistic has the first three: :attr:`FrameOODModel.part_names`).
+PARTS = ("grid mahalanobis", "grid residual", "descriptor", "dome")
 @dataclass(frozen=True)
 class FrameOODConfig:
     """How frames become features and how the density model is fitted.
@@ -91,6 +106,9 @@ class FrameOODConfig:
     descriptor : int, the descriptor's version: 2 (default) summarises the largest object on the
         table (:func:`largest_object`); 1, of format-1 statistics files, every pixel higher than
         :data:`OBJECT_HEIGHT` (distractor boxes included)
+    dome : bool, fit and apply the ``dome`` statistic (:data:`DOME_FEATURES`; False: the format-2
+        gate's three statistics)
+    dome_shrinkage : float in [0, 1), weight of the identity in the dome values' correlation matrix
     """
 
     rows: int = 24
@@ -101,6 +119,8 @@ class FrameOODConfig:
     stride: int = 2
     quantile: float = 0.998
     descriptor: int = 2
+    dome: bool = True
+    dome_shrinkage: float = 0.3
 
     def __post_init__(self) -> None:
         if self.rows < 2 or self.cols < 2:
@@ -117,6 +137,8 @@ class FrameOODConfig:
             raise ValueError(f"quantile: expected in [0.5, 1), got {self.quantile}")
         if self.descriptor not in (1, 2):
             raise ValueError(f"descriptor: expected 1 or 2, got {self.descriptor}")
+        if not 0.0 <= self.dome_shrinkage < 1.0:
+            raise ValueError(f"dome_shrinkage: expected in [0, 1), got {self.dome_shrinkage}")
 
     @property
     def n_grid(self) -> int:
@@ -139,9 +161,14 @@ class FrameOODModel:
     variances : array, shape (K,), training variance along each direction (> 0)
     desc_mean, desc_scale : arrays, shape (N,), descriptor mean and (floored) sd
     desc_precision : array, shape (N, N), inverse of the shrunk descriptor correlation matrix
-    refs : array, shape (3,), medians of the :data:`PARTS` statistics over the fitting frames
+    refs : array, shape (P,), medians of the :attr:`part_names` statistics over the fitting frames
+        (P = 4 with the dome statistic, else 3)
     threshold : float or None, score above which a frame is refused (None until :func:`calibrate`)
     n_fit, n_val : int, frames used to fit and to calibrate
+    dome_index : array of int, shape (m,), or None: the dome statistic's descriptor values
+        (:func:`dome_index`); None without it (format 1 and 2 files)
+    dome_mean, dome_scale : arrays, shape (m,); dome_precision : array, shape (m, m): its Gaussian
+        (mean, floored sd, inverse of the shrunk correlation matrix)
     """
 
     config: FrameOODConfig
@@ -155,15 +182,34 @@ class FrameOODModel:
     threshold: float | None = None
     n_fit: int = 0
     n_val: int = 0
+    dome_index: np.ndarray | None = None
+    dome_mean: np.ndarray | None = None
+    dome_scale: np.ndarray | None = None
+    dome_precision: np.ndarray | None = None
 
     _ARRAYS = ("mean", "basis", "variances", "desc_mean", "desc_scale", "desc_precision", "refs")
+    _DOME = ("dome_mean", "dome_scale", "dome_precision")
+
+    @property
+    def has_dome(self) -> bool:
+        return self.dome_index is not None
+
+    @property
+    def part_names(self) -> tuple[str, ...]:
+        """The names of :func:`frame_ood_parts`' columns (:data:`PARTS`, without ``dome`` when absent)."""
+        return PARTS if self.has_dome else PARTS[:3]
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """The model as named arrays (for an ``.npz``); :meth:`from_arrays` inverts it."""
+        """The model as named arrays (for an ``.npz``); :meth:`from_arrays` inverts it. Format
+        :data:`FORMAT` with the dome statistic, 2 (the same arrays as before it) without."""
         c = self.config
         out = {k: np.asarray(getattr(self, k), np.float64) for k in self._ARRAYS}
+        if self.has_dome:
+            out.update({k: np.asarray(getattr(self, k), np.float64) for k in self._DOME})
+            out["dome_index"] = np.asarray(self.dome_index, np.int64)
+            out["dome_shrinkage"] = np.array(c.dome_shrinkage, np.float64)
         out.update({
-            "format": np.array(FORMAT, np.int64),
+            "format": np.array(FORMAT if self.has_dome else 2, np.int64),
             "grid": np.array([c.rows, c.cols, c.stride], np.int64),
             "scalars": np.array([c.depth_scale, c.shrinkage, c.quantile], np.float64),
             "threshold": np.array(np.nan if self.threshold is None else self.threshold, np.float64),
@@ -184,12 +230,18 @@ class FrameOODModel:
             raise ValueError(f"frame OOD statistics: format {fmt}, expected one of {FORMATS}")
         if fmt >= 2 and "descriptor" not in arrays:
             raise ValueError("frame OOD statistics: missing descriptor")
+        dome_missing = [k for k in ("dome_index", "dome_shrinkage", *cls._DOME) if k not in arrays] if fmt >= 3 else []
+        if dome_missing:
+            raise ValueError(f"frame OOD statistics: missing {', '.join(dome_missing)}")
         version = int(np.asarray(arrays["descriptor"])) if fmt >= 2 else 1
         rows, cols, stride = (int(v) for v in as_array("grid", arrays["grid"], shape=(3,)))
         depth_scale, shrinkage, quantile = (float(v) for v in as_array("scalars", arrays["scalars"], shape=(3,)))
         basis = as_array("basis", arrays["basis"], ndim=2)
+        dome = fmt >= 3
         cfg = FrameOODConfig(rows=rows, cols=cols, depth_scale=depth_scale, components=int(basis.shape[0]),
-                             shrinkage=shrinkage, stride=stride, quantile=quantile, descriptor=version)
+                             shrinkage=shrinkage, stride=stride, quantile=quantile, descriptor=version, dome=dome,
+                             dome_shrinkage=(float(np.asarray(arrays["dome_shrinkage"])) if dome
+                                             else FrameOODConfig.dome_shrinkage))
         g, n = cfg.n_grid, N_DESCRIPTOR
         vals = {
             "mean": as_array("mean", arrays["mean"], shape=(g,)),
@@ -198,8 +250,20 @@ class FrameOODModel:
             "desc_mean": as_array("desc_mean", arrays["desc_mean"], shape=(n,)),
             "desc_scale": as_array("desc_scale", arrays["desc_scale"], shape=(n,)),
             "desc_precision": as_array("desc_precision", arrays["desc_precision"], shape=(n, n)),
-            "refs": as_array("refs", arrays["refs"], shape=(len(PARTS),)),
+            "refs": as_array("refs", arrays["refs"], shape=(4 if dome else 3,)),
         }
+        if dome:
+            idx = np.asarray(arrays["dome_index"])
+            if idx.ndim != 1 or len(idx) < 1 or idx.dtype.kind not in "iu" or idx.min() < 0 or idx.max() >= n \
+                    or len(np.unique(idx)) != len(idx):
+                raise ValueError(f"frame OOD statistics: dome_index must be distinct descriptor indices in [0, {n})")
+            m = len(idx)
+            vals.update({"dome_index": idx.astype(np.int64),
+                         "dome_mean": as_array("dome_mean", arrays["dome_mean"], shape=(m,)),
+                         "dome_scale": as_array("dome_scale", arrays["dome_scale"], shape=(m,)),
+                         "dome_precision": as_array("dome_precision", arrays["dome_precision"], shape=(m, m))})
+            if np.any(vals["dome_scale"] <= 0):
+                raise ValueError("frame OOD statistics: variances, scales and references must be > 0")
         if np.any(vals["variances"] <= 0) or np.any(vals["desc_scale"] <= 0) or np.any(vals["refs"] <= 0):
             raise ValueError("frame OOD statistics: variances, scales and references must be > 0")
         thr = float(np.asarray(arrays["threshold"]))
@@ -266,7 +330,7 @@ def _check_features(features: np.ndarray, n_features: int) -> np.ndarray:
 
 
 def frame_ood_parts(model: FrameOODModel, features: np.ndarray) -> np.ndarray:
-    """The three raw statistics (:data:`PARTS`) of each frame.
+    """The raw statistics (:attr:`FrameOODModel.part_names`) of each frame.
 
     Parameters
     ----------
@@ -274,7 +338,8 @@ def frame_ood_parts(model: FrameOODModel, features: np.ndarray) -> np.ndarray:
 
     Returns
     -------
-    parts : array, shape (n, 3): grid Mahalanobis / K, grid residual, descriptor Mahalanobis / N
+    parts : array, shape (n, P): grid Mahalanobis / K, grid residual, descriptor Mahalanobis / N,
+        and with the dome statistic (P = 4) the dome values' Mahalanobis / m
     """
     x = _check_features(features, model.config.n_features)
     g = x[:, : model.config.n_grid] - model.mean
@@ -283,11 +348,16 @@ def frame_ood_parts(model: FrameOODModel, features: np.ndarray) -> np.ndarray:
     resid = np.maximum(np.sum(g ** 2, axis=1) - np.sum(z ** 2, axis=1), 0.0)
     u = (x[:, model.config.n_grid:] - model.desc_mean) / model.desc_scale
     desc = np.einsum("ij,jk,ik->i", u, model.desc_precision, u) / len(model.desc_mean)
-    return np.stack([maha, resid, desc], axis=1)
+    if not model.has_dome:
+        return np.stack([maha, resid, desc], axis=1)
+    w = (x[:, model.config.n_grid:][:, model.dome_index] - model.dome_mean) / model.dome_scale
+    dome = np.einsum("ij,jk,ik->i", w, model.dome_precision, w) / len(model.dome_index)
+    return np.stack([maha, resid, desc, dome], axis=1)
 
 
 def frame_ood_scores(model: FrameOODModel, features: np.ndarray) -> np.ndarray:
-    """Score of each frame: the largest of its :data:`PARTS` statistics over their training medians.
+    """Score of each frame: the largest of its statistics (:attr:`FrameOODModel.part_names`) over
+    their training medians.
 
     Returns
     -------
@@ -322,13 +392,22 @@ def fit_frame_ood(features: np.ndarray, config: FrameOODConfig = FrameOODConfig(
     dx = x[:, config.n_grid:]
     dmean = dx.mean(axis=0)
     dscale = np.maximum(dx.std(axis=0, ddof=1), DESCRIPTOR_SD_FLOOR)
-    u = (dx - dmean) / dscale
-    corr = (u.T @ u) / (n - 1)
-    corr = (1.0 - config.shrinkage) * corr + config.shrinkage * np.eye(len(corr))
-    prec = np.linalg.inv(corr)
-    model = FrameOODModel(config, mean, vt[:k].copy(), var, dmean, dscale, prec, np.ones(len(PARTS)), None, n, 0)
+    prec = _shrunk_precision((dx - dmean) / dscale, config.shrinkage)
+    dome: dict = {}
+    if config.dome:
+        idx = dome_index()
+        dome = {"dome_index": idx, "dome_mean": dmean[idx].copy(), "dome_scale": dscale[idx].copy(),
+                "dome_precision": _shrunk_precision((dx[:, idx] - dmean[idx]) / dscale[idx], config.dome_shrinkage)}
+    model = FrameOODModel(config, mean, vt[:k].copy(), var, dmean, dscale, prec, np.ones(4 if config.dome else 3), None,
+                          n, 0, **dome)
     refs = np.maximum(np.median(frame_ood_parts(model, x), axis=0), 1e-12)
     return replace(model, refs=refs)
+
+
+def _shrunk_precision(u: np.ndarray, shrinkage: float) -> np.ndarray:
+    """Inverse of the correlation matrix of standardised rows ``u`` (n, m), shrunk towards the identity."""
+    corr = (u.T @ u) / (len(u) - 1)
+    return np.linalg.inv((1.0 - shrinkage) * corr + shrinkage * np.eye(len(corr)))
 
 
 def conformal_rank(n: int, quantile: float) -> int:

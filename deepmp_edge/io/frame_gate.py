@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from deepmp_edge.core.errors import Refusal
-from deepmp_edge.core.frame_ood import PARTS, FrameOODModel, frame_features, frame_ood_parts
+from deepmp_edge.core.frame_ood import FrameOODModel, frame_features, frame_ood_parts
 from deepmp_edge.io.files import write_json
 from deepmp_edge.io.zoo import ZOO_DIR, TamperedModelError, ZooError, load_manifest, sha256_file
 
@@ -40,6 +40,7 @@ _WHY = {
     "grid mahalanobis": "the frame's layout is far outside the training frames' variation",
     "grid residual": "the frame varies in a way no training frame does",
     "descriptor": "the object on the table is unlike any training phantom (shape, height or look)",
+    "dome": "the dome's shape, colour and depth holes together are unlike any training phantom's (e.g. taller and darker)",
 }
 
 
@@ -49,7 +50,7 @@ class FrameOutOfDistribution(Refusal):
     Attributes
     ----------
     score, threshold : float
-    part : str, the statistic of :data:`deepmp_edge.core.frame_ood.PARTS` with the largest ratio
+    part : str, the statistic (:data:`deepmp_edge.core.frame_ood.PARTS`) with the largest ratio
     """
 
     def __init__(self, score: float, threshold: float, part: str, who: str = "") -> None:
@@ -77,7 +78,8 @@ class FrameGate:
         return float(self.model.threshold)
 
     def parts(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """The frame's three statistics over their training medians, shape (3,) (:data:`PARTS` order)."""
+        """The frame's statistics over their training medians, shape (P,) (the model's
+        :attr:`~deepmp_edge.core.frame_ood.FrameOODModel.part_names`: 4 with the dome statistic, else 3)."""
         x = frame_features(rgb, depth, self.model.config)[None]
         return frame_ood_parts(self.model, x)[0] / self.model.refs
 
@@ -91,7 +93,9 @@ class FrameGate:
         p = self.parts(rgb, depth)
         s = float(np.max(p))
         if not np.isfinite(s) or s > self.threshold:
-            raise FrameOutOfDistribution(s, self.threshold, PARTS[int(np.nanargmax(p))] if np.isfinite(p).any() else PARTS[0], who)
+            names = self.model.part_names
+            part = names[int(np.nanargmax(p))] if np.isfinite(p).any() else names[0]
+            raise FrameOutOfDistribution(s, self.threshold, part, who)
         return s
 
 

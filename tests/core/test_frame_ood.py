@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -101,7 +103,7 @@ def test_round_trip_through_arrays_and_rejects_a_bad_layout():
     x = _features(10, 5)
     assert np.array_equal(frame_ood_scores(back, x), frame_ood_scores(model, x))
     assert back.threshold == model.threshold and back.config == model.config
-    bad = dict(arrays, refs=np.array([1.0, 0.0, 1.0]))
+    bad = dict(arrays, refs=np.array([1.0, 0.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match="> 0"):
         FrameOODModel.from_arrays(bad)
     with pytest.raises(ValueError, match="missing"):
@@ -111,7 +113,7 @@ def test_round_trip_through_arrays_and_rejects_a_bad_layout():
 
 
 def test_a_format_1_file_is_read_with_the_first_descriptor():
-    model = calibrate(fit_frame_ood(_features(8, 60), CFG), _features(9, 30), quantile=0.9)
+    model = calibrate(fit_frame_ood(_features(8, 60), replace(CFG, dome=False)), _features(9, 30), quantile=0.9)
     arrays = {k: v for k, v in model.to_arrays().items() if k != "descriptor"}
     old = FrameOODModel.from_arrays(dict(arrays, format=np.array(1)))
     assert old.config.descriptor == 1 and model.config.descriptor == 2
