@@ -32,6 +32,7 @@ from deepmp_edge.core.joints import JOINT_NAMES
 from deepmp_edge.io.files import jsonable
 from deepmp_edge.io.outputs import Staged
 from deepmp_edge.safety.plan_bag import bag_bytes, read_plan_bag
+from deepmp_edge.safety.plan_encode import plan_json_bytes
 from deepmp_edge.safety.plan_fast import decode_points_fast, gc_paused
 from deepmp_edge.safety.plan_schema import (
     FORMAT,
@@ -55,6 +56,12 @@ def _untimed(report: dict) -> dict:
     return {k: v for k, v in report.items() if k != "durations_ms"}
 
 
+def _rows(a) -> list:
+    """The rows of a (K, n) array as lists of Python floats: ``[[float(x) for x in row] for row
+    in a]``, the same numbers (float32 or float64 alike), by one ``tolist``."""
+    return np.asarray(a).astype(np.float64, copy=False).tolist()
+
+
 def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict:
     """The JSON-ready dict of a :class:`~deepmp_edge.safety.pipeline.SafePlan` plus ``extra`` keys.
 
@@ -68,13 +75,13 @@ def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict
     lengths = {len(plan.t), len(plan.q), len(plan.qd), len(plan.qdd)}
     if len(lengths) != 1:
         raise ValueError(f"plan: t, q, qd and qdd differ in length ({sorted(lengths)})")
-    points = []
-    for ti, qi, vi, ai in zip(plan.t, plan.q, plan.qd, plan.qdd):
+    points = []  # rows as Python floats by tolist (the values float() gives, a row at a time)
+    for ti, qi, vi, ai in zip(plan.t, _rows(plan.q), _rows(plan.qd), _rows(plan.qdd)):
         ns = int(round(float(ti) * 1e9))
         points.append({
-            "positions": [float(x) for x in qi],
-            "velocities": [float(x) for x in vi],
-            "accelerations": [float(x) for x in ai],
+            "positions": qi,
+            "velocities": vi,
+            "accelerations": ai,
             "effort": [],
             "time_from_start": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000},
         })
@@ -97,8 +104,10 @@ def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict
 
 
 def plan_json(d: dict) -> bytes:
-    """The bytes of a plan file: compact JSON, no NaN, key order as built (deterministic)."""
-    return json.dumps(d, allow_nan=False, separators=(",", ":")).encode()
+    """The bytes of a plan file: compact JSON, no NaN, key order as built (deterministic):
+    ``json.dumps(d, allow_nan=False, separators=(",", ":"))``, its points encoded in bulk
+    (:func:`~deepmp_edge.safety.plan_encode.plan_json_bytes`, the same bytes)."""
+    return plan_json_bytes(d)
 
 
 def write_plan(path: str | Path, plan, extra: dict | None = None, timings: bool = False) -> None:

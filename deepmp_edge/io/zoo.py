@@ -23,6 +23,7 @@ import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from deepmp_edge.core.preprocess import PREPROCESS_VERSION, image_tensor
@@ -147,7 +148,7 @@ def load_manifest(zoo_dir: str | Path = ZOO_DIR, check_signature: bool = True) -
         except _signing.UntrustedZooError as exc:
             raise UntrustedZooError(str(exc)) from None
     try:
-        manifest = json.loads(data)
+        manifest = json_loads(data)
     except ValueError as exc:
         raise ZooError(f"{path}: unreadable manifest ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
@@ -160,6 +161,19 @@ def load_manifest(zoo_dir: str | Path = ZOO_DIR, check_signature: bool = True) -
         if missing:
             raise ZooError(f"{path}: model {mid!r} lacks {', '.join(missing)}")
     return manifest
+
+
+def json_loads(data: bytes) -> object:
+    """``json.loads(data)``, the same objects, decoded by msgspec where it can (the manifest is
+    ~1 MB of JSON, read twice by a cold plan: 4 ms instead of 25-45 ms each). msgspec's floats
+    are the correctly rounded ones as CPython's (``tests/io/test_zoo_json.py``), a repeated key
+    keeps its last value alike; what msgspec refuses and ``json`` takes (NaN, Infinity, 1e400,
+    lone surrogates, UTF-16/32 or a BOM) goes to ``json.loads``, so its result or its
+    ``ValueError`` is the one ``json.loads`` gives."""
+    try:
+        return msgspec.json.decode(data)
+    except msgspec.DecodeError:
+        return json.loads(data)
 
 
 def _card(model_id: str, zoo_dir: Path) -> dict:
