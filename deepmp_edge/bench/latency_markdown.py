@@ -146,7 +146,9 @@ def latency_markdown(res: dict, machine: dict | None = None) -> str:
     c = res.get("cold_plan")
     if c:
         rows.append(["cold `deepmp-edge plan` wall", c["wall_s"] * 1e3, max(c["wall_s_all"]) * 1e3,
-                     f"<= {t12['cold_plan_s']:g} s (issue 12); < {tg['cold_plan_s']:g} s before", f"exit codes {c['exit_codes']}"])
+                     f"<= {t12['cold_plan_s']:g} s (issue 12); < {tg['cold_plan_s']:g} s before",
+                     f"{len(c['wall_s_all'])} runs: " + ", ".join(f"{w:.2f}" for w in c["wall_s_all"]) + f" s; exit codes {c['exit_codes']}"
+                     + (f"; {c['bytecode']}" if c.get("bytecode") else "")])
         rows.append(["cold plan peak RSS (MB)", c["peak_rss_mb"], None,
                      f"<= {t12['peak_rss_mb']:g} MB (issue 12); < {tg['peak_rss_mb']:g} MB before", "os.wait4 ru_maxrss of the child"])
     im = res.get("imports")

@@ -64,7 +64,7 @@ class LatencyOptions:
     threads: tuple[int, ...] = (1, 2)
     plan_runs: int = 30
     exam_runs: int = 5
-    cold_runs: int = 3
+    cold_runs: int = 5
     quick_models: int = 2
     torch: bool | None = None
     int8: bool = True

@@ -37,6 +37,20 @@ __all__ = ["demo_frame", "pipeline_latency", "perceive_parts"]
 Log = Callable[[str], None]
 
 
+def compile_package() -> str:
+    """Write the package's bytecode (``__pycache__``) before the cold runs, as a wheel's install
+    does: in a source tree run with ``PYTHONDONTWRITEBYTECODE=1`` (this project's shells) every
+    module edited since its ``.pyc`` was written would otherwise be compiled again in every cold
+    run. Returns what was compiled, for the table's note."""
+    import compileall
+
+    import deepmp_edge
+
+    roots = sorted({str(Path(p)) for mod in (deepmp_edge, safety) for p in mod.__path__})
+    ok = all(compileall.compile_dir(r, quiet=2) for r in roots)
+    return f"bytecode written first ({len(roots)} package folders{'' if ok else ', some failed'})"
+
+
 def demo_frame(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """One rendered home RGB-D frame with a phantom at the centre of region A (yaw 0.3 rad)."""
     return render_scene(Phantom(0.425, -0.03, 0.3), np.random.default_rng(seed))
@@ -202,6 +216,7 @@ def pipeline_latency(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOpt
     cv2.imwrite(str(img_path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     np.save(dep_path, depth)
     cmd = [*cli_command(), "plan", str(img_path), str(dep_path), "--model", model, "--task", "rtp", "--out", str(tmp / "plan.json"), "--zoo", str(zoo_dir)]
+    compiled = compile_package()
     runs = [run_wait4(cmd) for _ in range(opts.cold_runs)]
     out["cold_plan"] = {
         "command": "deepmp-edge plan frame.png frame.npy --model " + model + " --task rtp",
@@ -209,6 +224,7 @@ def pipeline_latency(zoo_dir: Path, model: str, manifest: dict, opts: LatencyOpt
         "wall_s_all": [r["wall_s"] for r in runs],
         "peak_rss_mb": float(max(r["peak_rss_mb"] for r in runs)),
         "exit_codes": [r["rc"] for r in runs],
+        "bytecode": compiled,
         "stderr_tail": runs[-1]["stderr_tail"],
     }
     return out
