@@ -85,12 +85,47 @@ def _geometry(scene: Scene, config: SafetyConfig):
     return gm, pairs, n_main, len(tactile_pairs), lifted, phantom
 
 
+def _local_box(o) -> tuple[np.ndarray, np.ndarray]:
+    """The local bounding box (lo, hi) of a geometry object's shape, in the shape's own frame."""
+    import coal
+
+    geom = o.geometry
+    if isinstance(geom, coal.Box):
+        return -np.asarray(geom.halfSide), np.asarray(geom.halfSide)
+    geom.computeLocalAABB()
+    return np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
+
+
+#: Each robot object's ball and oriented box, by (name, placement, shape kind): the robot's and
+#: the tactile patch's objects are the same in every scene's model (its lifted copies are clones
+#: of the tactile meshes), so their local boxes are read once per process, not once per scene.
+_OBJECT_BOUNDS: dict = {}
+
+
+def _object_bounds(o) -> tuple:
+    """(ball centre (3,), ball radius, box centre (3,), box rotation (3, 3), box half sides (3,))
+    of a robot geometry object in its parent joint's frame (read-only arrays)."""
+    m = np.asarray(o.placement.homogeneous)
+    key = (o.name, m.tobytes(), type(o.geometry).__name__)
+    got = _OBJECT_BOUNDS.get(key)
+    if got is None:
+        lo, hi = _local_box(o)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        pts = corners @ m[:3, :3].T + m[:3, 3]  # the object's local box in its joint frame
+        centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        radius = np.linalg.norm(pts - centre, axis=1).max() * (1 + 1e-9) + 1e-9
+        got = (centre, radius, m[:3, :3] @ (0.5 * (lo + hi)) + m[:3, 3], m[:3, :3].copy(), 0.5 * (hi - lo) * (1 + 1e-9) + 1e-9)
+        for a in got:
+            if isinstance(a, np.ndarray):
+                a.setflags(write=False)
+        _OBJECT_BOUNDS[key] = got
+    return got
+
+
 @lru_cache(maxsize=4)
 def _balls(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One ball per geometry object of ``gm`` in its parent joint's frame: centres (G, 3), radii
     (G,), parent joints (G,), kind (G,: 0 ball, 1 table box, 2 phantom mesh)."""
-    import coal
-
     n = len(gm.geometryObjects)
     centres, radii = np.zeros((n, 3)), np.zeros(n)
     joints, kind = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
@@ -102,17 +137,7 @@ def _balls(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if o.name == "phantom":
             kind[g] = 2
             continue
-        geom = o.geometry
-        if isinstance(geom, coal.Box):
-            corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * np.asarray(geom.halfSide)
-        else:
-            geom.computeLocalAABB()
-            lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
-            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        m = np.asarray(o.placement.homogeneous)
-        pts = corners @ m[:3, :3].T + m[:3, 3]  # the object's local box in its joint frame
-        centres[g] = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
-        radii[g] = np.linalg.norm(pts - centres[g], axis=1).max() * (1 + 1e-9) + 1e-9
+        centres[g], radii[g] = _object_bounds(o)[:2]
     return centres, radii, joints, kind
 
 
@@ -120,23 +145,12 @@ def _balls(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 def _boxes(gm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each robot object's own bounding box in its parent joint's frame (an oriented box):
     centres (G, 3), rotations (G, 3, 3), half sides (G, 3); zero-size for the table and phantom."""
-    import coal
-
     n = len(gm.geometryObjects)
     centres, rots, halves = np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
     for g, o in enumerate(gm.geometryObjects):
         if o.name in ("table", "phantom"):
             continue
-        geom = o.geometry
-        if isinstance(geom, coal.Box):
-            lo, hi = -np.asarray(geom.halfSide), np.asarray(geom.halfSide)
-        else:
-            geom.computeLocalAABB()
-            lo, hi = np.asarray(geom.aabb_local.min_), np.asarray(geom.aabb_local.max_)
-        m = np.asarray(o.placement.homogeneous)
-        centres[g] = m[:3, :3] @ (0.5 * (lo + hi)) + m[:3, 3]
-        rots[g] = m[:3, :3]
-        halves[g] = 0.5 * (hi - lo) * (1 + 1e-9) + 1e-9
+        centres[g], rots[g], halves[g] = _object_bounds(o)[2:]
     return centres, rots, halves
 
 
