@@ -114,6 +114,15 @@ class PlanningConfig:
         noise and the nipple's bump).
     max_finger_tilt : float
         rad. A wedge's finger leans at most this far from vertical (the skin normal beyond it).
+    tool_margin, max_tool_roll, max_roll_patch_depth : float
+        m, rad. Where the hand or the gripper's other finger would pass closer than
+        ``tool_margin`` above the measured skin along a wedge (vertically: on a development
+        wedge 2.8 mm where the safety stage measured 3.6 mm to the skin mesh; its tool
+        clearance is 4 mm, and the ProMP between via-points moves the hand about a millimetre)
+        and the tactile patch's deepest corner is then no deeper along the skin's normal than
+        without the roll or than ``max_roll_patch_depth`` (the safety stage's limit is 8 mm; a
+        roll turns the patch's diagonal uphill), the hand rolls about the finger's axis by up to ``max_tool_roll``,
+        growing along the wedge (:func:`surface.tool_roll`).
     max_patch_depth : float
         A wedge's contacts are eased back along the finger's axis where any point of the tactile
         patch (20 x 24 mm, flat) would be deeper than this in the measured skin
@@ -184,6 +193,9 @@ class PlanningConfig:
         three were complete.
     hover : float
         Height of a transfer above the skin at its middle.
+    repose_height : float
+        How high above its contacts a transfer that changes the arm's configuration travels when
+        the hovering one is refused (:func:`exam.high_transfer_trajectory`).
     transfer_knots : int
         Cartesian knots solved by IK along a transfer.
     phantom_min_height, phantom_max_height : float
@@ -212,7 +224,10 @@ class PlanningConfig:
     wedge_min_contact: float = 0.97
     normal_span: float = 0.015
     max_finger_tilt: float = 0.7
-    max_patch_depth: float = 0.006
+    tool_margin: float = 0.007
+    max_tool_roll: float = 0.785
+    max_roll_patch_depth: float = 0.0075
+    max_patch_depth: float = 0.007
     max_hole_indentation: float = 0.005
     wedge_basis: int = 20
     wedge_knots: int = 24
@@ -230,6 +245,7 @@ class PlanningConfig:
     wedge_start_candidates: int = 6
     hover: float = 0.015
     transfer_knots: int = 24
+    repose_height: float = 0.12
     phantom_min_height: float = 0.03
     phantom_max_height: float = 0.10
     phantom_min_diameter: float = 0.08

@@ -33,10 +33,11 @@ from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.exam_workers import ExamWorkers, serial_map
 from deepmp_edge.planning.planner import ContactMarginRefusal, Perception, Plan, Planner, plan_prediction, wedge_goal
 from deepmp_edge.planning.values import ConditioningRefusal, Prediction
+from deepmp_edge.planning.surface import tool_points
 from deepmp_edge.planning.via_points import wedge_start_states
 from deepmp_edge.safety.task import TaskRefusal, coverage, exam_checks
 
-__all__ = ["EXACT_STATE", "Exam", "transfer_trajectory", "plan_transfer", "plan_exam"]
+__all__ = ["EXACT_STATE", "Exam", "transfer_trajectory", "high_transfer_trajectory", "plan_transfer", "plan_exam"]
 
 #: rad: how closely a transfer ends on the posture it was planned to (its ProMP is conditioned on
 #: both contacts with ``EXACT_STATE`` / 100 rad of noise), so the wedge planned from that posture
@@ -138,23 +139,106 @@ def transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config: Pla
     return np.column_stack([np.interp(s, np.arange(k), knots[:, j]) for j in range(7)])
 
 
+def _vertical_knots(q: np.ndarray, height: float, k: int, rest_gain: float) -> np.ndarray:
+    """Joints (k, 7) taking the contact frame of posture ``q`` (7,) straight up by ``height``
+    (m) at its orientation, in k equal steps from ``q`` itself; each knot is solved by 6-DoF IK
+    from the previous one (the elbow stays), by 5-DoF IK (the finger's axis kept) where that
+    orientation is out of reach.
+
+    Raises
+    ------
+    IKError
+    """
+    p, r = forward_kinematics(q)
+    out = [np.asarray(q, dtype=float)]
+    for h in np.linspace(0.0, height, k)[1:]:
+        target = p + np.array([0.0, 0.0, h])
+        try:
+            out.append(inverse_kinematics(target, rotation=r, q0=out[-1], rest_gain=rest_gain, max_iter=600))
+        except IKError:  # the orientation is out of the wrist's reach up there: keep the finger's axis
+            out.append(inverse_kinematics(target, axis=r[:, 2], q0=out[-1], rest_gain=rest_gain, max_iter=600))
+    return np.array(out)
+
+
+def _lowest(scene, q: np.ndarray) -> float:
+    """The least height (m) above the scene's skin of the contact point, the hand and the other
+    finger over joint path ``q`` (K, 7)."""
+    p, r = forward_kinematics(q)
+    pts = np.concatenate([p[:, None, :], p[:, None, :] + np.einsum("kij,vj->kvi", r, tool_points())], axis=1)
+    return float(np.min(pts[..., 2] - scene.surface_height(pts[..., :2].reshape(-1, 2)).reshape(pts.shape[:2])))
+
+
+def high_transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config: PlanningConfig,
+                             n_samples: int = 150, passes: int = 6) -> np.ndarray:
+    """A re-posture between two contacts made high above the skin: straight up from ``q_from``
+    at its orientation, the joints in a straight line (a minimum-jerk phase) to the posture
+    above ``q_to``, straight down onto it.
+
+    :func:`transfer_trajectory` turns the wrist while it travels ``hover`` above the skin, each
+    knot solved from the previous one; when the two postures are far apart in joint space (a
+    re-posture to another arm configuration: on a development exam joint 2 went from 0.33 to
+    -1.45 rad and joint 5 from 0.16 to -1.62) the chain cannot follow and the last knots snap to
+    ``q_to``; the ProMP through that snap dipped the finger 15-24 mm into the skin, and the
+    safety stage refused it. Here the configuration changes in free space: first
+    ``PlanningConfig.repose_height`` up, and higher where the straight joint line swings the
+    finger, the hand or the other finger lower than ``hover`` above the skin (a wrist turning
+    half a turn sweeps the finger's length round; up to ``passes`` tries, each raised by the
+    shortfall and 5 mm: on the synthetic dome a re-posture to the other wrist branch needed
+    0.3 m). The safety stage checks the result like any other transfer.
+
+    Returns
+    -------
+    q : array, shape (n_samples, 7), from ``q_from`` to ``q_to``
+
+    Raises
+    ------
+    IKError : no posture above one of the contacts continues its vertical chain
+    """
+    k = max(3, config.transfer_knots // 4)
+    n_v = n_samples // 4
+    n_m = n_samples - 2 * n_v
+    s = min_jerk(np.linspace(0.0, 1.0, n_v))  # the vertical parts start and stop smoothly
+    m = min_jerk(np.linspace(0.0, 1.0, n_m + 2)[1:-1])[:, None]
+    height = config.repose_height
+    for _ in range(passes):
+        up = _vertical_knots(q_from, height, k, config.rest_gain)  # [k, 7]
+        down = _vertical_knots(q_to, height, k, config.rest_gain)[::-1]  # [k, 7], ending on q_to
+        middle = up[-1] + m * (down[0] - up[-1])
+        short = config.hover - _lowest(scene, middle)
+        if short <= 0.0:
+            break
+        height += short + 0.005
+    rise = np.column_stack([np.interp(s * (k - 1), np.arange(k), up[:, j]) for j in range(7)])
+    fall = np.column_stack([np.interp(s * (k - 1), np.arange(k), down[:, j]) for j in range(7)])
+    return np.vstack([rise, middle, fall])
+
+
 def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: safety.SafetyConfig,
                   config: PlanningConfig) -> Plan:
-    """A verified geometric segment between two contacts (no model)."""
+    """A verified geometric segment between two contacts (no model): :func:`transfer_trajectory`,
+    then with its descent solved on the goal, then :func:`high_transfer_trajectory`, each only
+    when the one before is refused."""
     base = ProMPConfig.for_task("wpp")  # in the wedges' fine basis: 10 functions cannot follow lift-travel-lower
     cfg = base.with_(n_basis=config.wedge_basis, width=base.width * ((base.n_basis - 1) / (config.wedge_basis - 1)) ** 2)
     cov = prior_covariance(None, cfg, config.prior_floor_std, config.prior_length * 10 / config.wedge_basis)
-    for descent_on_goal in (False, True):  # the second only when the first is refused (see transfer_trajectory)
-        back = transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples, descent_on_goal=descent_on_goal)
-        # the ProMP of the path, held exactly at both contacts (a plain fit would end beside the next one)
-        w = condition_on_via_points(promp.trajectory_to_weights(back, cfg), cov, np.array([0.0, 1.0]),
-                                    np.stack([q_from, q_to]), EXACT_STATE / 100, cfg)
+    ways = (lambda: transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples),
+            lambda: transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples, descent_on_goal=True),
+            lambda: high_transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples))
+    refused: Exception | None = None  # the last refusal by the safety stage: what a user is told
+    for way in ways:
         try:
+            back = way()
+            # the ProMP of the path, held exactly at both contacts (a plain fit would end beside the next one)
+            w = condition_on_via_points(promp.trajectory_to_weights(back, cfg), cov, np.array([0.0, 1.0]),
+                                        np.stack([q_from, q_to]), EXACT_STATE / 100, cfg)
             safe = safety.make_safe(w, q_from, scene, "transfer", safety_config, promp_config=cfg, weight_cov=cov)
             break
-        except safety.PlanRefused:
-            if descent_on_goal:
-                raise
+        except safety.PlanRefused as exc:
+            refused = exc
+        except IKError as exc:
+            refused = refused or exc
+    else:
+        raise refused
     return Plan(task="transfer", model_id="transfer", sha256="", safe=safe, weights=safe.weights, weight_cov=cov,
                 promp=cfg, raw_trajectory=back, ood_score=None, ood_threshold=None,
                 contact_end=forward_kinematics(safe.q[-1])[0], planning=config.to_dict())

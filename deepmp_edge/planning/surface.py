@@ -10,18 +10,19 @@ model's joints), so the model decides the wrist's branch and the camera decides 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from deepmp_edge.core.geometry import rotation_between
-from deepmp_edge.core.robot import IKError, inverse_kinematics
+from deepmp_edge.core.robot import HOME, IKError, TACTILE_OFFSET, forward_kinematics, inverse_kinematics
 from deepmp_edge.core.validate import as_array
-from deepmp_edge.core.robot import TACTILE_OFFSET
 from deepmp_edge.planning.perception import OBJECT_HEIGHT
-from deepmp_edge.safety.robot_geometry import PATCH_CENTRE, PATCH_HALF
+from deepmp_edge.safety.robot_geometry import PATCH_CENTRE, PATCH_HALF, joint_poses, robot_geometry
 
 __all__ = ["Contact", "align_z", "skin_normal", "skin_contact", "contact_state", "wedge_line", "surface_knots",
-           "smooth_normals", "cap_tilt", "level_y", "wedge_rotations", "wedge_end", "patch_box", "patch_lift"]
+           "smooth_normals", "cap_tilt", "level_y", "wedge_rotations", "wedge_end", "patch_box", "patch_lift",
+           "patch_depth", "face_depth",            "tool_points", "roll_about_axis", "tool_gap", "tool_roll"]
 
 #: Accepted IK residual of a wedge's contact knots (metres plus radians): 0.3 mm. Near a joint
 #: limit the residual stalls just above IK's default 1e-4 (1.0-1.5e-4 on the latency bench's
@@ -302,4 +303,129 @@ def patch_lift(scene, points: np.ndarray, rotations: np.ndarray, max_depth: floa
     inside = (np.all((local[..., :2] >= lo[:2]) & (local[..., :2] <= hi[:2]), axis=2)
               & (local[..., 2] >= lo[2] - max_depth - 0.05))
     past = np.where(inside, -max_depth - local[..., 2], -np.inf)  # > 0: the skin reaches past the moved-back face
-    return np.maximum(past.max(axis=1), 0.0)
+    depth = np.maximum(past.max(axis=1) + max_depth, face_depth(scene, points, rotations))
+    return np.maximum(depth - max_depth, 0.0)
+
+
+def face_depth(scene, points: np.ndarray, rotations: np.ndarray, grid: int = 9, iterations: int = 4,
+               step: float = 0.001) -> np.ndarray:
+    """How far (K,) the measured skin reaches into the tactile patch along its finger's axis
+    over the patch's whole pressing face, metres (0 where it does not reach the face).
+
+    The skin mesh's vertices inside the face's footprint miss the skin's highest points on the
+    footprint's edge, where its triangles cross the box's sides: on the dome's outer slope the
+    safety stage's box-against-mesh test (stage 6) found the skin 8.1 mm into a patch whose
+    vertices read 6.0 mm. Here the skin is met along the axis from a ``grid`` x ``grid`` lattice
+    on the face, edges included (Newton's method on the scene's height raster, ``iterations``
+    steps, its slope by central differences over ``step``). ``points`` (K, 3), ``rotations``
+    (K, 3, 3; contact frames, z the approach axis): base frame, metres."""
+    points = as_array("points", points, shape=(None, 3))
+    lo, hi = patch_box()
+    u = np.linspace(0.0, 1.0, grid)
+    fx, fy = np.meshgrid(lo[0] + u * (hi[0] - lo[0]), lo[1] + u * (hi[1] - lo[1]))
+    face = np.column_stack([fx.ravel(), fy.ravel(), np.zeros(fx.size)])  # [G, 3] on the face, z = 0
+    c = points[:, None, :] + np.einsum("kij,gj->kgi", rotations, face)  # [K, G, 3]
+    a = np.broadcast_to(rotations[:, None, :, 2], c.shape)  # the approach axis, into the skin
+    t = np.zeros(c.shape[:2])
+    ex, ey = np.array([step, 0.0]), np.array([0.0, step])
+    for _ in range(iterations):  # g(t) = z(t) - h(xy(t)) = 0: the skin along the axis
+        xy = (c[..., :2] + t[..., None] * a[..., :2]).reshape(-1, 2)
+        h = scene.surface_height(xy)
+        hx = (scene.surface_height(xy + ex) - scene.surface_height(xy - ex)) / (2 * step)
+        hy = (scene.surface_height(xy + ey) - scene.surface_height(xy - ey)) / (2 * step)
+        g = (c[..., 2] + t * a[..., 2]).ravel() - h
+        dg = a[..., 2].ravel() - hx * a[..., 0].ravel() - hy * a[..., 1].ravel()
+        t = t - (g / np.where(np.abs(dg) > 0.1, dg, np.copysign(0.1, dg))).reshape(t.shape)
+    return np.maximum((-t).max(axis=1), 0.0)
+
+
+def patch_depth(scene, points: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """How deep (K,) the tactile patch's deepest corner is below the measured skin along its
+    normal with the contact frame at ``points`` (K, 3), ``rotations`` (K, 3, 3)
+    (:meth:`~deepmp_edge.safety.scene.Scene.normal_depth`: the measure of the safety stage's
+    contact rule, whose limit is 8 mm), metres. On the dome's steep outer slope, with the finger
+    at its tilt cap, the patch's uphill corner is some millimetres deeper than the contact point."""
+    points = as_array("points", points, shape=(None, 3))
+    lo, hi = patch_box()
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])  # [8, 3]
+    v = points[:, None, :] + np.einsum("kij,vj->kvi", rotations, corners)  # [K, 8, 3]
+    return scene.normal_depth(v.reshape(-1, 3)).reshape(len(points), -1).max(axis=1)
+
+
+@lru_cache(maxsize=1)
+def tool_points() -> np.ndarray:
+    """The collision-mesh vertices of the hand and of the gripper's other finger (the safety
+    stage's 'tool' group) in the contact frame, shape (V, 3), metres (read-only). Both ride on
+    joint 7 with the contact frame, so the placement is the same at every posture."""
+    geo = robot_geometry()
+    j7 = joint_poses(HOME[None])[0, 7]  # base <- joint 7
+    p, r = forward_kinematics(HOME)  # base <- contact frame
+    v = np.concatenate([geo.vertices[g] for g in geo.indices("tool")])  # joint 7 frame
+    out = (v @ j7[:3, :3].T + j7[:3, 3] - p) @ r  # R^T (x - p), row-wise
+    out.setflags(write=False)
+    return out
+
+
+def roll_about_axis(rotations: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """Contact frames (K, 3, 3) turned by ``roll`` (K,) rad about their own z (the finger's axis)."""
+    rotations = as_array("rotations", rotations, shape=(None, 3, 3))
+    roll = as_array("roll", roll, shape=(len(rotations),))
+    c, s = np.cos(roll), np.sin(roll)
+    out = rotations.copy()
+    out[:, :, 0] = c[:, None] * rotations[:, :, 0] + s[:, None] * rotations[:, :, 1]
+    out[:, :, 1] = -s[:, None] * rotations[:, :, 0] + c[:, None] * rotations[:, :, 1]
+    return out
+
+
+def tool_gap(scene, points: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """How high (K,) the hand and the gripper's other finger stay above the measured skin with
+    the contact frame at ``points`` (K, 3), ``rotations`` (K, 3, 3): the least height of any of
+    their vertices above the skin below it, metres. On the dome's outer slope the vertical gap
+    reads below the safety stage's distance to the skin mesh (2.8 mm where it measured 3.6 mm
+    at a development wedge's end), so a margin on it is a margin on that distance."""
+    points = as_array("points", points, shape=(None, 3))
+    v = points[:, None, :] + np.einsum("kij,vj->kvi", rotations, tool_points())  # [K, V, 3]
+    h = np.asarray(scene.surface_height(v[..., :2].reshape(-1, 2)), dtype=float).reshape(v.shape[:2])
+    return (v[..., 2] - h).min(axis=1)
+
+
+def tool_roll(scene, points: np.ndarray, rotations: np.ndarray, margin: float, max_roll: float, lift_depth: float,
+              max_depth: float, steps: int = 9, turn_fraction: float = 0.5) -> np.ndarray:
+    """A wedge's roll about the finger (K,) rad that keeps the hand and the gripper's other
+    finger ``margin`` above the measured skin (:func:`tool_gap`), zero where they are already.
+
+    The hand is held level across the wedge (:func:`wedge_rotations`); on the dome's steep outer
+    slope, with the finger at its tilt cap, the other finger's far corner (24 mm behind the
+    contact point) then trails uphill and comes within the safety stage's 4 mm tool clearance of
+    the skin at the wedge's end. A roll about the finger's axis swings it round, off the slope,
+    but turns the patch's diagonal uphill, which presses its corner deeper
+    (:func:`patch_depth`). Rolls of ``max_roll`` * i / ``steps`` (i = 1 .. steps, either sense,
+    the smaller first) grow linearly from zero at the wedge's start (the robot's posture) to
+    their full value at ``turn_fraction`` of its knots, as the hand turns level, and hold it to
+    the end (a wrist still turning where the finger tilts most bends the ProMP between
+    via-points). Each is judged with its contacts eased back as the wedge will be
+    (:func:`patch_lift` to ``lift_depth``, the start held): the first that keeps every knot
+    ``margin`` above the skin without pressing the patch deeper than it is unrolled, or than
+    ``max_depth``, is taken, else none. ``points`` (K, 3) and ``rotations`` (K, 3, 3): base
+    frame, metres."""
+    points = as_array("points", points, shape=(None, 3))
+
+    def judged(rot: np.ndarray) -> tuple[float, float]:
+        lift = patch_lift(scene, points, rot, lift_depth)
+        lift[0] = 0.0
+        eased = points - lift[:, None] * rot[:, :, 2]
+        return float(tool_gap(scene, eased, rot).min()), float(patch_depth(scene, eased, rot).max())
+
+    zero = np.zeros(len(points))
+    gap, depth = judged(rotations)
+    if gap >= margin:
+        return zero
+    deepest = max(depth, max_depth)
+    ramp = np.minimum(1.0, np.linspace(0.0, 1.0, len(points)) / turn_fraction)
+    for i in range(1, steps + 1):
+        for sign in (1.0, -1.0):
+            roll = sign * max_roll * i / steps * ramp
+            gap, depth = judged(roll_about_axis(rotations, roll))
+            if gap >= margin and depth <= deepest:
+                return roll
+    return zero

@@ -136,6 +136,10 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     points, skin = wedge_contacts(perception, measured.skin, normal, config)
     contact = surface.Contact(point=np.vstack([p_start, points[1:]]), normal=normal, skin=skin)
     rotations = surface.wedge_rotations(forward_kinematics(start)[1], normal, end.point[0, :2] - p_start[:2])
+    roll = surface.tool_roll(scene, contact.point, rotations, config.tool_margin, config.max_tool_roll,
+                             config.max_patch_depth, config.max_roll_patch_depth)
+    if np.any(roll):
+        rotations = surface.roll_about_axis(rotations, roll)
     lift = surface.patch_lift(scene, contact.point, rotations, config.max_patch_depth)
     lift[0] = 0.0  # the start is the robot's state
     contact = surface.Contact(point=contact.point - lift[:, None] * rotations[:, :, 2], normal=normal, skin=skin)
@@ -158,7 +162,9 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
                    f"state to the wedge end{how}; the model's motion is {1000 * off_m:.0f} mm from the measured wedge; "
                    f"sideways deviation clipped by {1000 * clipped:.1f} mm; contacts eased back by up to "
                    f"{1000 * lift.max():.1f} mm where the patch would press the skin deeper than "
-                   f"{1000 * config.max_patch_depth:.0f} mm (the nipple's bump under its edge)")]
+                   f"{1000 * config.max_patch_depth:.0f} mm (the nipple's bump under its edge)"
+                   + (f"; the hand rolled about the finger by {np.degrees(roll[-1]):+.0f} deg at the end, keeping the "
+                      f"other finger {1000 * config.tool_margin:.0f} mm off the skin" if np.any(roll) else ""))]
     return w1, steps, TaskGoal("wpp", end.point[0], start=p_start), fine, cov_f + floor
 
 

@@ -1,13 +1,16 @@
 """The tactile patch over the nipple's bump: :func:`surface.patch_lift` against a brute-force check.
 
-Reference: an analytic skin (a paraboloid dome with a Gaussian nipple bump), meshed on a 1 mm
-grid; the patch's box is filled with points and tested against the analytic height directly.
+Reference: an analytic skin (a paraboloid dome with a Gaussian nipple bump; a steep plane), meshed
+on a 1 mm grid (the plane on 3 mm, the scene's own raster: ``helpers.grid_scene``); the patch's
+box is filled with points and tested against the analytic height directly.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from helpers import grid_scene, patch_deepest, tilted_frame
 
 from deepmp_edge.planning import surface
 from deepmp_edge.safety.scene import Scene
@@ -23,40 +26,14 @@ def _height(xy: np.ndarray, bump: bool) -> np.ndarray:
 
 
 def _scene(bump: bool) -> Scene:
-    g = np.arange(-RADIUS, RADIUS + 1e-9, 0.001)
-    gx, gy = np.meshgrid(CENTRE[0] + g, CENTRE[1] + g, indexing="ij")
-    xy = np.column_stack([gx.ravel(), gy.ravel()])
-    v = np.column_stack([xy, _height(xy, bump)])
-    n = len(g)
-    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
-    a = (i * n + j).ravel()
-    f = np.vstack([np.column_stack([a, a + n, a + n + 1]), np.column_stack([a, a + n + 1, a + 1])])
-    return Scene(0.0, v, f)
+    return grid_scene(lambda xy: _height(xy, bump), CENTRE, RADIUS)
 
 
-def _frame(tilt: float, towards: float) -> np.ndarray:
-    """A contact frame whose z axis points into the skin, tilted ``tilt`` rad away from vertical
-    with its tip leaning towards plan-view angle ``towards``."""
-    z = np.array([np.sin(tilt) * np.cos(towards), np.sin(tilt) * np.sin(towards), -np.cos(tilt)])
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    return np.column_stack([x, np.cross(z, x), z])
+def _deepest(point: np.ndarray, rot: np.ndarray, bump: bool) -> float:
+    return patch_deepest(point, rot, lambda xy: _height(xy, bump))
 
 
-def _deepest(point: np.ndarray, rot: np.ndarray, bump: bool, n: int = 21) -> float:
-    """Brute force: how far the patch box at ``point`` reaches into the analytic skin along its
-    axis (the largest move back that still leaves a box point below the skin), metres."""
-    lo, hi = surface.patch_box()
-    u = [np.linspace(lo[k], hi[k], n) for k in range(3)]
-    local = np.stack(np.meshgrid(*u, indexing="ij"), axis=-1).reshape(-1, 3)
-    world = point + local @ rot.T
-    moves = np.arange(0.0, 0.02, 0.0001)
-    deepest = 0.0
-    for m in moves:
-        p = world - m * rot[:, 2]
-        if np.any(_height(p[:, :2], bump) > p[:, 2]):
-            deepest = m
-    return deepest
+_frame = tilted_frame
 
 
 def _contact(offset: float, press: float, bump: bool) -> np.ndarray:
@@ -93,3 +70,29 @@ def test_no_phantom_no_lift():
     scene = Scene(0.0, np.zeros((0, 3)), np.zeros((0, 3), dtype=int))
     lift = surface.patch_lift(scene, np.array([[0.5, 0.0, 0.0]]), _frame(0.0, 0.0)[None], 0.006)
     np.testing.assert_array_equal(lift, 0.0)
+
+
+SLOPE_CENTRE = np.array([0.5, 0.0])
+
+
+def _slope(angle: float):
+    """A plane rising towards -x at ``angle`` rad, 40 mm high at SLOPE_CENTRE."""
+    return lambda xy: 0.04 - np.tan(angle) * (xy[..., 0] - SLOPE_CENTRE[0])
+
+
+@pytest.mark.parametrize("slope,tilt", [(1.05, 0.7), (1.0, 0.6), (0.87, 0.45)])
+def test_on_a_steep_slope_the_whole_face_is_eased_back(slope, tilt):
+    """On the dome's steep outer slope (50-60 degrees) with the finger at or under its tilt cap
+    (40 degrees), the skin rises into the patch at its uphill edge, between the vertices of a mesh
+    on the scene's 3 mm raster: the lift must bound the whole face, not the vertices in it (the
+    safety stage's box-against-mesh check found 8.1 mm where the vertices read 6.0 mm)."""
+    height = _slope(slope)
+    scene = grid_scene(height, SLOPE_CENTRE, 0.06, spacing=0.003)
+    normal = np.array([np.sin(slope), 0.0, np.cos(slope)])
+    point = np.array([*SLOPE_CENTRE, 0.04]) - 0.003 * normal  # pressed 3 mm along the normal
+    rot = _frame(tilt, np.pi)  # the tip leaning uphill, towards the inward normal
+    assert patch_deepest(point, rot, height) > 0.0065
+    lift = float(surface.patch_lift(scene, point[None], rot[None], 0.006)[0])
+    moved = point - lift * rot[:, 2]
+    assert abs(patch_deepest(moved, rot, height) - 0.006) < 0.0004
+    assert abs(float(surface.face_depth(scene, moved[None], rot[None])[0]) - 0.006) < 0.0004

@@ -1,0 +1,65 @@
+"""A re-posture made high above the skin (:func:`exam.high_transfer_trajectory`), the transfer an
+exam falls back on when the hovering one is refused: on the synthetic dome, between a contact
+and the same contact on the other wrist branch (joints 5 and 7 half a turn round)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from helpers import dome_scene
+
+from deepmp_edge import safety
+from deepmp_edge.core.robot import forward_kinematics, inverse_kinematics
+from deepmp_edge.planning import exam
+from deepmp_edge.planning.config import PlanningConfig
+from deepmp_edge.planning.via_points import _wrist_flipped
+from deepmp_edge.sim.dome import contact_pose, dome_height
+
+
+@pytest.fixture(scope="module")
+def postures():
+    q_from = contact_pose(0.002)
+    p, r = forward_kinematics(q_from)
+    q_to = inverse_kinematics(p, axis=r[:, 2], q0=_wrist_flipped(q_from))
+    assert np.max(np.abs(q_to - q_from)) > 2.0  # another configuration of the wrist
+    return q_from, q_to
+
+
+def test_it_rises_turns_high_and_comes_down_on_the_goal(postures):
+    q_from, q_to = postures
+    cfg = PlanningConfig()
+    q = exam.high_transfer_trajectory(q_from, q_to, dome_scene(), cfg, 150)
+    assert q.shape == (150, 7)
+    np.testing.assert_array_equal(q[0], q_from)
+    np.testing.assert_array_equal(q[-1], q_to)
+    p, r = forward_kinematics(q)
+    n_v = 150 // 4
+    for ends, q_end in ((slice(0, n_v), q_from), (slice(150 - n_v, 150), q_to)):  # straight up, straight down
+        p_end, r_end = forward_kinematics(q_end)
+        np.testing.assert_allclose(p[ends, :2], np.broadcast_to(p_end[:2], (n_v, 2)), atol=2e-3)
+        assert np.max(p[ends, 2]) >= p_end[2] + cfg.repose_height - 2e-3
+    middle = q[n_v:150 - n_v]  # on the straight joint line between the postures above the contacts
+    d = q[150 - n_v] - q[n_v - 1]
+    off = (middle - q[n_v - 1]) - ((middle - q[n_v - 1]) @ d / (d @ d))[:, None] * d
+    assert np.max(np.abs(off)) < 1e-9
+    # the wrist's half turn swings the finger's length round: raised until it clears by the hover
+    assert np.min(p[n_v:150 - n_v, 2] - dome_height(p[n_v:150 - n_v, :2])) >= cfg.hover - 1e-3
+
+
+def test_the_safety_stage_accepts_it_when_the_hovering_transfer_is_refused(postures, monkeypatch):
+    """The exam's wiring: the two hovering variants refused (here by replacing them with a path
+    through the dome), the high re-posture is planned, passes the full safety stage, and ends
+    exactly on the goal posture."""
+    q_from, q_to = postures
+    scene = dome_scene()
+
+    def through_the_dome(q0, q1, scene, config, n_samples, descent_on_goal=False):
+        return np.linspace(q0, q1, n_samples)  # the straight joint line: the finger sweeps the skin
+
+    monkeypatch.setattr(exam, "transfer_trajectory", through_the_dome)
+    plan = exam.plan_transfer(q_from, q_to, scene, safety.SafetyConfig.load(), PlanningConfig())
+    assert plan.task == "transfer" and plan.safe.report.passed
+    assert np.max(np.abs(plan.safe.q[-1] - q_to)) <= exam.EXACT_STATE
+    with pytest.raises(safety.PlanRefused):  # the replaced path itself is refused
+        exam.plan_transfer(q_from, q_to, scene, safety.SafetyConfig.load(),
+                           PlanningConfig(repose_height=-0.05))
