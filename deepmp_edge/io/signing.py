@@ -32,8 +32,11 @@ from pathlib import Path
 from typing import Iterable
 
 from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+# ``cryptography.hazmat.primitives.serialization`` (PEM keys: its import pulls in the SSH and
+# PKCS#12 formats, ~25-50 ms of every cold plan here) is imported only by the functions that read
+# or write PEM; checking a manifest's signature needs the raw keys only.
 
 from deepmp_edge.core.errors import InputError, Refusal
 from deepmp_edge.io.files import write_json
@@ -89,7 +92,8 @@ class Signature:
 
 
 def _raw(pub: Ed25519PublicKey) -> bytes:
-    return pub.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    """The raw 32-byte public key (``public_bytes(Encoding.Raw, PublicFormat.Raw)``)."""
+    return pub.public_bytes_raw()
 
 
 def key_id(pub: Ed25519PublicKey) -> str:
@@ -129,6 +133,8 @@ def load_public_key(spec: str | Path) -> Ed25519PublicKey:
         return _pub_from_b64(str(spec), "public key")
     data = path.read_bytes()
     if data.lstrip().startswith(b"-----BEGIN"):
+        from cryptography.hazmat.primitives import serialization
+
         try:
             key = serialization.load_pem_public_key(data)
         except ValueError as exc:
@@ -152,6 +158,8 @@ def load_private_key(path: str | Path) -> Ed25519PrivateKey:
         data = path.read_bytes()
     except OSError as exc:
         raise InputError(f"{path}: cannot read the private key ({exc.strerror or exc})") from None
+    from cryptography.hazmat.primitives import serialization
+
     try:
         key = serialization.load_pem_private_key(data, password=None)
     except (ValueError, TypeError) as exc:
@@ -171,6 +179,8 @@ def generate_key(path: str | Path) -> tuple[Path, Path]:
     for p in (path, pub_path):
         if p.exists():
             raise InputError(f"{p}: exists (not overwritten)")
+    from cryptography.hazmat.primitives import serialization
+
     key = Ed25519PrivateKey.generate()
     pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
     path.parent.mkdir(parents=True, exist_ok=True)
