@@ -6,8 +6,8 @@ the first, a transfer back to the nipple (lift off where the finger is, travel h
 ``PlanningConfig.hover`` above the skin, come down on the nipple). One rule for the start: every
 segment starts exactly where the previous one ended, and every wedge starts where the robot is
 (the nipple, on the posture the reach ended in). Every segment passes the full safety stage and
-its task checks on its own; transfers are geometric (no model) and are checked under the
-'transfer' contact rules (the tactile finger may touch only at both ends). The exam checks that
+its task checks on its own; transfers are geometric (no model: hovering, or high above the
+skin when the hovering one is refused) and are checked under the 'transfer' contact rules (the tactile finger may touch only at both ends). The exam checks that
 every wedge is in and that their directions are distinct, and reports the share of the skin
 within 10 mm of a palpated path.
 
