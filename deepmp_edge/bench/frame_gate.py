@@ -23,7 +23,9 @@ Usage: ``python -m deepmp_edge.bench.frame_gate --zoo zoo --key KEYFILE [--data 
 
 The committed gate (issue 10): ``--fit data/gate-extra --val VAL`` with VAL =
 ``deepmp-edge dataset generate rtp-rgbd --samples 600 --seed 81020``: 947 fit and 716
-validation frames, threshold 4.11 (the largest validation score).
+validation frames, threshold 4.11 (the largest validation score). Issue 11 refitted it with the
+same frames and the dome statistic (format 3, :data:`deepmp_edge.core.frame_ood.DOME_FEATURES`):
+the same threshold (the dome statistic's largest validation score 3.13).
 """
 
 from __future__ import annotations
