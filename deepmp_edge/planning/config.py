@@ -198,6 +198,9 @@ class PlanningConfig:
         the hovering one is refused (:func:`exam.high_transfer_trajectory`).
     transfer_knots : int
         Cartesian knots solved by IK along a transfer.
+    transfer_basis : tuple of int
+        Basis functions per joint of a transfer planned again after the first is refused, tried
+        in turn (:func:`exam.plan_transfer`).
     phantom_min_height, phantom_max_height : float
         Refuse a frame whose largest object on the table is not this high (what a breast
         phantom looks like from the home pose; :func:`perception.check_phantom`).
@@ -246,6 +249,7 @@ class PlanningConfig:
     hover: float = 0.015
     transfer_knots: int = 24
     repose_height: float = 0.12
+    transfer_basis: tuple = (25, 40)
     phantom_min_height: float = 0.03
     phantom_max_height: float = 0.10
     phantom_min_diameter: float = 0.08

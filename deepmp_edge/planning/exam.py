@@ -180,7 +180,8 @@ def high_transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config
     -1.45 rad and joint 5 from 0.16 to -1.62) the chain cannot follow and the last knots snap to
     ``q_to``; the ProMP through that snap dipped the finger 15-24 mm into the skin, and the
     safety stage refused it. Here the configuration changes in free space: first
-    ``PlanningConfig.repose_height`` up, and higher where the straight joint line swings the
+    ``PlanningConfig.repose_height`` up (half that, and so on down to three hovers, where a
+    posture does not reach that high straight up), and higher where the straight joint line swings the
     finger, the hand or the other finger lower than ``hover`` above the skin (a wrist turning
     half a turn sweeps the finger's length round; up to ``passes`` tries, each raised by the
     shortfall and 5 mm: on the synthetic dome a re-posture to the other wrist branch needed
@@ -200,14 +201,26 @@ def high_transfer_trajectory(q_from: np.ndarray, q_to: np.ndarray, scene, config
     s = min_jerk(np.linspace(0.0, 1.0, n_v))  # the vertical parts start and stop smoothly
     m = min_jerk(np.linspace(0.0, 1.0, n_m + 2)[1:-1])[:, None]
     height = config.repose_height
+    while True:  # as high as both postures reach straight up, down to three hovers
+        try:
+            up = _vertical_knots(q_from, height, k, config.rest_gain)  # [k, 7]
+            down = _vertical_knots(q_to, height, k, config.rest_gain)[::-1]  # [k, 7], ending on q_to
+            break
+        except IKError:
+            if height / 2 < 3 * config.hover:
+                raise
+            height /= 2
     for _ in range(passes):
-        up = _vertical_knots(q_from, height, k, config.rest_gain)  # [k, 7]
-        down = _vertical_knots(q_to, height, k, config.rest_gain)[::-1]  # [k, 7], ending on q_to
         middle = up[-1] + m * (down[0] - up[-1])
         short = config.hover - _lowest(scene, middle)
         if short <= 0.0:
             break
-        height += short + 0.005
+        try:
+            up2 = _vertical_knots(q_from, height + short + 0.005, k, config.rest_gain)
+            down2 = _vertical_knots(q_to, height + short + 0.005, k, config.rest_gain)[::-1]
+        except IKError:  # no higher: the safety stage judges this one
+            break
+        height, up, down = height + short + 0.005, up2, down2
     rise = np.column_stack([np.interp(s * (k - 1), np.arange(k), up[:, j]) for j in range(7)])
     fall = np.column_stack([np.interp(s * (k - 1), np.arange(k), down[:, j]) for j in range(7)])
     return np.vstack([rise, middle, fall])
@@ -217,15 +230,22 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
                   config: PlanningConfig) -> Plan:
     """A verified geometric segment between two contacts (no model): :func:`transfer_trajectory`,
     then with its descent solved on the goal, then :func:`high_transfer_trajectory`, each only
-    when the one before is refused."""
+    when the one before is refused. The first is the ProMP of its path in the wedges' basis; the
+    descent on the goal is tried in each of ``PlanningConfig.transfer_basis``'s finer bases, the
+    high one in the first of them: where the chained knots snap to the goal posture, 20
+    functions ring through the snap (on a development exam the descent-on-goal path came 1.1 mm
+    into the skin and its 20-function ProMP 8.5 mm: refused; 25 and 40 functions passed the
+    safety stage, 30 missed its retiming's contact-speed check by 0.7 %)."""
     base = ProMPConfig.for_task("wpp")  # in the wedges' fine basis: 10 functions cannot follow lift-travel-lower
-    cfg = base.with_(n_basis=config.wedge_basis, width=base.width * ((base.n_basis - 1) / (config.wedge_basis - 1)) ** 2)
-    cov = prior_covariance(None, cfg, config.prior_floor_std, config.prior_length * 10 / config.wedge_basis)
-    ways = (lambda: transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples),
-            lambda: transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples, descent_on_goal=True),
-            lambda: high_transfer_trajectory(q_from, q_to, scene, config, cfg.n_samples))
+    first, *fine = (base.with_(n_basis=n, width=base.width * ((base.n_basis - 1) / (n - 1)) ** 2)
+                    for n in (config.wedge_basis, *config.transfer_basis))
+    ways = [(first, lambda: transfer_trajectory(q_from, q_to, scene, config, first.n_samples))]
+    ways += [(c, lambda: transfer_trajectory(q_from, q_to, scene, config, first.n_samples, descent_on_goal=True))
+             for c in fine]
+    ways += [(fine[0], lambda: high_transfer_trajectory(q_from, q_to, scene, config, first.n_samples))]
     refused: Exception | None = None  # the last refusal by the safety stage: what a user is told
-    for way in ways:
+    for cfg, way in ways:
+        cov = prior_covariance(None, cfg, config.prior_floor_std, config.prior_length * 10 / cfg.n_basis)
         try:
             back = way()
             # the ProMP of the path, held exactly at both contacts (a plain fit would end beside the next one)
