@@ -4,6 +4,7 @@ warm :meth:`Planner.plan` end to end, the warm full examination (:func:`plan_exa
 
 from __future__ import annotations
 
+import compileall
 import contextlib
 import time
 from dataclasses import replace
@@ -12,6 +13,7 @@ from typing import Callable
 
 import numpy as np
 
+import deepmp_edge
 from deepmp_edge import safety
 from deepmp_edge.bench.baselines import ClassicalFailure, classical_rtp
 from deepmp_edge.bench.latency_options import LatencyOptions
@@ -42,10 +44,6 @@ def compile_package() -> str:
     does: in a source tree run with ``PYTHONDONTWRITEBYTECODE=1`` (this project's shells) every
     module edited since its ``.pyc`` was written would otherwise be compiled again in every cold
     run. Returns what was compiled, for the table's note."""
-    import compileall
-
-    import deepmp_edge
-
     roots = sorted({str(Path(p)) for mod in (deepmp_edge, safety) for p in mod.__path__})
     ok = all(compileall.compile_dir(r, quiet=2) for r in roots)
     return f"bytecode written first ({len(roots)} package folders{'' if ok else ', some failed'})"
