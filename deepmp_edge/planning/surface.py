@@ -316,8 +316,8 @@ def face_depth(scene, points: np.ndarray, rotations: np.ndarray, grid: int = 9, 
     footprint's edge, where its triangles cross the box's sides: on the dome's outer slope the
     safety stage's box-against-mesh test (stage 6) found the skin 8.1 mm into a patch whose
     vertices read 6.0 mm. Here the skin is met along the axis from a ``grid`` x ``grid`` lattice
-    on the face, edges included (Newton's method on the scene's height raster, ``iterations``
-    steps, its slope by central differences over ``step``). ``points`` (K, 3), ``rotations``
+    on the face, edges included (``iterations`` chord steps on the scene's height raster, with
+    its slope under the face by central differences over ``step``). ``points`` (K, 3), ``rotations``
     (K, 3, 3; contact frames, z the approach axis): base frame, metres."""
     points = as_array("points", points, shape=(None, 3))
     lo, hi = patch_box()
@@ -327,15 +327,15 @@ def face_depth(scene, points: np.ndarray, rotations: np.ndarray, grid: int = 9, 
     c = points[:, None, :] + np.einsum("kij,gj->kgi", rotations, face)  # [K, G, 3]
     a = np.broadcast_to(rotations[:, None, :, 2], c.shape)  # the approach axis, into the skin
     t = np.zeros(c.shape[:2])
+    xy = c[..., :2].reshape(-1, 2)
     ex, ey = np.array([step, 0.0]), np.array([0.0, step])
-    for _ in range(iterations):  # g(t) = z(t) - h(xy(t)) = 0: the skin along the axis
-        xy = (c[..., :2] + t[..., None] * a[..., :2]).reshape(-1, 2)
-        h = scene.surface_height(xy)
-        hx = (scene.surface_height(xy + ex) - scene.surface_height(xy - ex)) / (2 * step)
-        hy = (scene.surface_height(xy + ey) - scene.surface_height(xy - ey)) / (2 * step)
-        g = (c[..., 2] + t * a[..., 2]).ravel() - h
-        dg = a[..., 2].ravel() - hx * a[..., 0].ravel() - hy * a[..., 1].ravel()
-        t = t - (g / np.where(np.abs(dg) > 0.1, dg, np.copysign(0.1, dg))).reshape(t.shape)
+    hx = (scene.surface_height(xy + ex) - scene.surface_height(xy - ex)) / (2 * step)
+    hy = (scene.surface_height(xy + ey) - scene.surface_height(xy - ey)) / (2 * step)
+    dg = (a[..., 2].ravel() - hx * a[..., 0].ravel() - hy * a[..., 1].ravel()).reshape(t.shape)
+    dg = np.where(np.abs(dg) > 0.1, dg, np.copysign(0.1, dg))
+    for _ in range(iterations):  # g(t) = z(t) - h(xy(t)) = 0: the skin along the axis (the slope at t = 0)
+        h = scene.surface_height((c[..., :2] + t[..., None] * a[..., :2]).reshape(-1, 2)).reshape(t.shape)
+        t = t - (c[..., 2] + t * a[..., 2] - h) / dg
     return np.maximum((-t).max(axis=1), 0.0)
 
 
@@ -390,7 +390,7 @@ def tool_gap(scene, points: np.ndarray, rotations: np.ndarray) -> np.ndarray:
 
 
 def tool_roll(scene, points: np.ndarray, rotations: np.ndarray, margin: float, max_roll: float, lift_depth: float,
-              max_depth: float, steps: int = 9, turn_fraction: float = 0.5) -> np.ndarray:
+              max_depth: float, steps: int = 9, turn_fraction: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """A wedge's roll about the finger (K,) rad that keeps the hand and the gripper's other
     finger ``margin`` above the measured skin (:func:`tool_gap`), zero where they are already.
 
@@ -407,25 +407,30 @@ def tool_roll(scene, points: np.ndarray, rotations: np.ndarray, margin: float, m
     (:func:`patch_lift` to ``lift_depth``, the start held): the first that keeps every knot
     ``margin`` above the skin without pressing the patch deeper than it is unrolled, or than
     ``max_depth``, is taken, else none. ``points`` (K, 3) and ``rotations`` (K, 3, 3): base
-    frame, metres."""
+    frame, metres.
+
+    Returns
+    -------
+    roll : array, shape (K,), rad (all zero: the hand stays level)
+    lift : array, shape (K,), the contacts' :func:`patch_lift` with that roll (0 at the start)"""
     points = as_array("points", points, shape=(None, 3))
 
-    def judged(rot: np.ndarray) -> tuple[float, float]:
+    def judged(rot: np.ndarray) -> tuple[float, float, np.ndarray]:
         lift = patch_lift(scene, points, rot, lift_depth)
         lift[0] = 0.0
         eased = points - lift[:, None] * rot[:, :, 2]
-        return float(tool_gap(scene, eased, rot).min()), float(patch_depth(scene, eased, rot).max())
+        return float(tool_gap(scene, eased, rot).min()), float(patch_depth(scene, eased, rot).max()), lift
 
     zero = np.zeros(len(points))
-    gap, depth = judged(rotations)
+    gap, depth, level = judged(rotations)
     if gap >= margin:
-        return zero
+        return zero, level
     deepest = max(depth, max_depth)
     ramp = np.minimum(1.0, np.linspace(0.0, 1.0, len(points)) / turn_fraction)
     for i in range(1, steps + 1):
         for sign in (1.0, -1.0):
             roll = sign * max_roll * i / steps * ramp
-            gap, depth = judged(roll_about_axis(rotations, roll))
+            gap, depth, lift = judged(roll_about_axis(rotations, roll))
             if gap >= margin and depth <= deepest:
-                return roll
-    return zero
+                return roll, lift
+    return zero, level

@@ -136,12 +136,11 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     points, skin = wedge_contacts(perception, measured.skin, normal, config)
     contact = surface.Contact(point=np.vstack([p_start, points[1:]]), normal=normal, skin=skin)
     rotations = surface.wedge_rotations(forward_kinematics(start)[1], normal, end.point[0, :2] - p_start[:2])
-    roll = surface.tool_roll(scene, contact.point, rotations, config.tool_margin, config.max_tool_roll,
-                             config.max_patch_depth, config.max_roll_patch_depth)
+    # the start is the robot's state: its lift is 0
+    roll, lift = surface.tool_roll(scene, contact.point, rotations, config.tool_margin, config.max_tool_roll,
+                                   config.max_patch_depth, config.max_roll_patch_depth)
     if np.any(roll):
         rotations = surface.roll_about_axis(rotations, roll)
-    lift = surface.patch_lift(scene, contact.point, rotations, config.max_patch_depth)
-    lift[0] = 0.0  # the start is the robot's state
     contact = surface.Contact(point=contact.point - lift[:, None] * rotations[:, :, 2], normal=normal, skin=skin)
     how = ""
     try:

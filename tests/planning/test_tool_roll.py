@@ -67,11 +67,14 @@ def test_a_wedge_whose_other_finger_trails_uphill_is_rolled_clear(dome):
     points, rots = _wedge(0.063, +1.0)
     before = surface.tool_gap(dome, points, rots)
     assert before.min() < MARGIN / 2  # the fault: the other finger a few millimetres off the skin
-    roll = surface.tool_roll(dome, points, rots, MARGIN, MAX_ROLL, LIFT_DEPTH, MAX_DEPTH)
+    roll, lift = surface.tool_roll(dome, points, rots, MARGIN, MAX_ROLL, LIFT_DEPTH, MAX_DEPTH)
     assert roll[0] == 0.0 and abs(roll[-1]) > 0.0  # the start is the robot's posture
     np.testing.assert_allclose(roll[len(roll) // 2:], roll[-1])  # held over the wedge's second half
     assert abs(roll[-1]) <= MAX_ROLL + 1e-12
     rolled = surface.roll_about_axis(rots, roll)
+    expected = surface.patch_lift(dome, points, rolled, LIFT_DEPTH)
+    expected[0] = 0.0
+    np.testing.assert_array_equal(lift, expected)  # the lift that goes with the roll
     assert surface.tool_gap(dome, points, rolled).min() >= MARGIN
     deepest = max(surface.patch_depth(dome, points, rots).max(), MAX_DEPTH)
     assert surface.patch_depth(dome, points, rolled).max() <= deepest
@@ -82,4 +85,8 @@ def test_a_clear_wedge_is_not_rolled(dome, end, side):
     """With the other finger downhill, or short of the steepest slope, nothing turns."""
     points, rots = _wedge(end, side)
     assert surface.tool_gap(dome, points, rots).min() >= MARGIN
-    np.testing.assert_array_equal(surface.tool_roll(dome, points, rots, MARGIN, MAX_ROLL, LIFT_DEPTH, MAX_DEPTH), 0.0)
+    roll, lift = surface.tool_roll(dome, points, rots, MARGIN, MAX_ROLL, LIFT_DEPTH, MAX_DEPTH)
+    np.testing.assert_array_equal(roll, 0.0)
+    expected = surface.patch_lift(dome, points, rots, LIFT_DEPTH)
+    expected[0] = 0.0
+    np.testing.assert_array_equal(lift, expected)
