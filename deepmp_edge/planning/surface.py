@@ -18,6 +18,7 @@ from deepmp_edge.core.geometry import rotation_between
 from deepmp_edge.core.robot import HOME, IKError, TACTILE_OFFSET, forward_kinematics, inverse_kinematics
 from deepmp_edge.core.validate import as_array
 from deepmp_edge.planning.perception import OBJECT_HEIGHT
+from deepmp_edge.safety.ray_depth import vertical_depth
 from deepmp_edge.safety.robot_geometry import PATCH_CENTRE, PATCH_HALF, joint_poses, robot_geometry
 
 __all__ = ["Contact", "align_z", "skin_normal", "skin_contact", "contact_state", "wedge_line", "surface_knots",
@@ -307,8 +308,8 @@ def patch_lift(scene, points: np.ndarray, rotations: np.ndarray, max_depth: floa
     return np.maximum(depth - max_depth, 0.0)
 
 
-def face_depth(scene, points: np.ndarray, rotations: np.ndarray, grid: int = 9, iterations: int = 4,
-               step: float = 0.001) -> np.ndarray:
+def face_depth(scene, points: np.ndarray, rotations: np.ndarray, grid: int = 13, iterations: int = 4,
+               step: float = 0.001, tol: float = 2e-4) -> np.ndarray:
     """How far (K,) the measured skin reaches into the tactile patch along its finger's axis
     over the patch's whole pressing face, metres (0 where it does not reach the face).
 
@@ -316,8 +317,14 @@ def face_depth(scene, points: np.ndarray, rotations: np.ndarray, grid: int = 9, 
     footprint's edge, where its triangles cross the box's sides: on the dome's outer slope the
     safety stage's box-against-mesh test (stage 6) found the skin 8.1 mm into a patch whose
     vertices read 6.0 mm. Here the skin is met along the axis from a ``grid`` x ``grid`` lattice
-    on the face, edges included (``iterations`` chord steps on the scene's height raster, with
-    its slope under the face by central differences over ``step``). ``points`` (K, 3), ``rotations``
+    on the face, edges included: ``iterations`` chord steps on the skin mesh itself (its heights
+    by vertical ray casting, :func:`deepmp_edge.safety.ray_depth.vertical_depth`; the scene's
+    height raster differs from the mesh by up to a millimetre on the curved flank), with the
+    slope under the face by central differences over ``step``; a lattice point whose steps end
+    more than ``tol`` off the skin (the axis grazing a cliff of the mesh, the table's edge)
+    does not count (on development wedges such points read 20-80 mm). On the dome's flank the
+    lattice reads within a millimetre of stage 6's box test (a ridge of the mesh between two
+    lattice points on the face's edge is what it misses). ``points`` (K, 3), ``rotations``
     (K, 3, 3; contact frames, z the approach axis): base frame, metres."""
     points = as_array("points", points, shape=(None, 3))
     lo, hi = patch_box()
@@ -326,17 +333,25 @@ def face_depth(scene, points: np.ndarray, rotations: np.ndarray, grid: int = 9, 
     face = np.column_stack([fx.ravel(), fy.ravel(), np.zeros(fx.size)])  # [G, 3] on the face, z = 0
     c = points[:, None, :] + np.einsum("kij,gj->kgi", rotations, face)  # [K, G, 3]
     a = np.broadcast_to(rotations[:, None, :, 2], c.shape)  # the approach axis, into the skin
+    v = np.asarray(scene.phantom_vertices, dtype=float).reshape(-1, 3)
+    f = np.asarray(scene.phantom_faces, dtype=np.int64).reshape(-1, 3)
+
+    def height(xy: np.ndarray) -> np.ndarray:  # the skin mesh's top above xy (P, 2): stage 6's surface
+        return vertical_depth(np.column_stack([xy, np.zeros(len(xy))]), v, f, scene.table_height)
+
     t = np.zeros(c.shape[:2])
     xy = c[..., :2].reshape(-1, 2)
     ex, ey = np.array([step, 0.0]), np.array([0.0, step])
-    hx = (scene.surface_height(xy + ex) - scene.surface_height(xy - ex)) / (2 * step)
-    hy = (scene.surface_height(xy + ey) - scene.surface_height(xy - ey)) / (2 * step)
+    hx = (height(xy + ex) - height(xy - ex)) / (2 * step)
+    hy = (height(xy + ey) - height(xy - ey)) / (2 * step)
     dg = (a[..., 2].ravel() - hx * a[..., 0].ravel() - hy * a[..., 1].ravel()).reshape(t.shape)
     dg = np.where(np.abs(dg) > 0.1, dg, np.copysign(0.1, dg))
     for _ in range(iterations):  # g(t) = z(t) - h(xy(t)) = 0: the skin along the axis (the slope at t = 0)
-        h = scene.surface_height((c[..., :2] + t[..., None] * a[..., :2]).reshape(-1, 2)).reshape(t.shape)
+        h = height((c[..., :2] + t[..., None] * a[..., :2]).reshape(-1, 2)).reshape(t.shape)
         t = t - (c[..., 2] + t * a[..., 2] - h) / dg
-    return np.maximum((-t).max(axis=1), 0.0)
+    h = height((c[..., :2] + t[..., None] * a[..., :2]).reshape(-1, 2)).reshape(t.shape)
+    met = np.abs(c[..., 2] + t * a[..., 2] - h) <= tol  # where the steps met the skin (not over a cliff)
+    return np.maximum(np.where(met, -t, 0.0).max(axis=1), 0.0)
 
 
 def patch_depth(scene, points: np.ndarray, rotations: np.ndarray) -> np.ndarray:

@@ -96,3 +96,19 @@ def test_on_a_steep_slope_the_whole_face_is_eased_back(slope, tilt):
     moved = point - lift * rot[:, 2]
     assert abs(patch_deepest(moved, rot, height) - 0.006) < 0.0004
     assert abs(float(surface.face_depth(scene, moved[None], rot[None])[0]) - 0.006) < 0.0004
+
+
+@pytest.mark.parametrize("x", [-0.012, -0.006, 0.0, 0.004])
+def test_a_face_over_a_cliff_reads_no_deeper_than_the_skin_reaches(x):
+    """Where the finger's axis grazes a cliff of the mesh (a plateau's edge dropping 40 mm
+    within 3 mm, as the phantom's foot meets the table), the lattice's steps do not meet the
+    skin: those points must not count (they read 20-80 mm on development wedges), so the face
+    reads no deeper than the brute-force box does."""
+    def height(xy):
+        return np.clip(0.04 * (1.0 - (xy[..., 0] - SLOPE_CENTRE[0]) / 0.003), 0.0, 0.04)
+
+    scene = grid_scene(height, SLOPE_CENTRE, 0.06, spacing=0.003)
+    rot = _frame(0.7, 0.0)  # tilted 40 degrees, its tip leaning off the plateau
+    point = np.array([SLOPE_CENTRE[0] + x, SLOPE_CENTRE[1], 0.037])  # pressed 3 mm into the plateau
+    depth = float(surface.face_depth(scene, point[None], rot[None])[0])
+    assert depth <= patch_deepest(point, rot, height) + 0.0005
