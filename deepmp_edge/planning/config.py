@@ -115,20 +115,22 @@ class PlanningConfig:
     max_finger_tilt : float
         rad. A wedge's finger leans at most this far from vertical (the skin normal beyond it).
     tool_margin, max_tool_roll, max_roll_patch_depth : float
-        m, rad. Where the hand or the gripper's other finger would pass closer than
+        m, rad, m. Where the hand or the gripper's other finger would pass closer than
         ``tool_margin`` above the measured skin along a wedge (vertically: on a development
-        wedge 2.8 mm where the safety stage measured 3.6 mm to the skin mesh; its tool
-        clearance is 4 mm, and the ProMP between via-points moves the hand about a millimetre)
-        and the tactile patch's deepest corner is then no deeper along the skin's normal than
-        without the roll or than ``max_roll_patch_depth`` (the safety stage's limit is 8 mm; a
-        roll turns the patch's diagonal uphill), the hand rolls about the finger's axis by up to ``max_tool_roll``,
-        growing along the wedge (:func:`surface.tool_roll`).
+        wedge 2.8 mm where the safety stage measured 3.6 mm to the skin mesh, 5.9 where it
+        measured 3.9; its tool clearance is 4 mm), the hand rolls about the finger's axis by up
+        to ``max_tool_roll``, growing along the wedge (:func:`surface.tool_roll`), provided the
+        tactile patch's deepest corner is then no deeper along the skin's normal than without
+        the roll, or than ``max_roll_patch_depth`` (the safety stage's limit is 8 mm; a roll
+        turns the patch's diagonal uphill).
     max_patch_depth : float
         A wedge's contacts are eased back along the finger's axis where any point of the tactile
-        patch (20 x 24 mm, flat) would be deeper than this in the measured skin
-        (:func:`surface.patch_lift`): beside the nipple the patch's edge covers its bump. Below
-        the safety stage's ``indentation_limit`` (8 mm) by the ProMP's deviation between via-points
-        and the skin mesh's interpolation (about 1 mm each).
+        patch's face (20 x 24 mm, flat) would be deeper than this in the measured skin mesh
+        (:func:`surface.patch_lift`): beside the nipple the patch's edge covers its bump, and on
+        the steep outer slope its uphill edge digs in. 1 mm below the safety stage's
+        ``indentation_limit`` (8 mm): the face's lattice reads within half a millimetre of stage
+        6's box test, and the ProMP between via-points adds about 0.1-0.5 mm (6 mm, with only
+        the mesh's vertices in the footprint measured, lost wedges on the slope to stage 6).
     max_hole_indentation : float
         Where a wedge's skin is the plane through the valid depth pixels below the scene's
         (:mod:`deepmp_edge.safety.skin`: the scene fills the depth's holes towards the camera,
