@@ -60,7 +60,7 @@ def patch_deepest(point: np.ndarray, rot: np.ndarray, height, n: int = 21) -> fl
     """Brute force: how far the tactile patch's box with its contact frame at ``point`` (3,),
     ``rot`` (3, 3) reaches into the analytic skin ``height`` (see :func:`grid_scene`) along its
     axis (the largest move back that still leaves a box point below the skin), metres."""
-    from deepmp_edge.planning.surface import patch_box
+    from deepmp_edge.planning.patch import patch_box
 
     lo, hi = patch_box()
     u = [np.linspace(lo[k], hi[k], n) for k in range(3)]

@@ -119,14 +119,14 @@ class PlanningConfig:
         ``tool_margin`` above the measured skin along a wedge (vertically: on a development
         wedge 2.8 mm where the safety stage measured 3.6 mm to the skin mesh, 5.9 where it
         measured 3.9; its tool clearance is 4 mm), the hand rolls about the finger's axis by up
-        to ``max_tool_roll``, growing along the wedge (:func:`surface.tool_roll`), provided the
+        to ``max_tool_roll``, growing along the wedge (:func:`patch.tool_roll`), provided the
         tactile patch's deepest corner is then no deeper along the skin's normal than without
         the roll, or than ``max_roll_patch_depth`` (the safety stage's limit is 8 mm; a roll
         turns the patch's diagonal uphill).
     max_patch_depth : float
         A wedge's contacts are eased back along the finger's axis where any point of the tactile
         patch's face (20 x 24 mm, flat) would be deeper than this in the measured skin mesh
-        (:func:`surface.patch_lift`): beside the nipple the patch's edge covers its bump, and on
+        (:func:`patch.patch_lift`): beside the nipple the patch's edge covers its bump, and on
         the steep outer slope its uphill edge digs in. 1 mm below the safety stage's
         ``indentation_limit`` (8 mm): the face's lattice reads within half a millimetre of stage
         6's box test, and the ProMP between via-points adds about 0.1-0.5 mm (6 mm, with only
@@ -197,12 +197,12 @@ class PlanningConfig:
         Height of a transfer above the skin at its middle.
     repose_height : float
         How high above its contacts a transfer that changes the arm's configuration travels when
-        the hovering one is refused (:func:`exam.high_transfer_trajectory`).
+        the hovering one is refused (:func:`transfer.high_transfer_trajectory`).
     transfer_knots : int
         Cartesian knots solved by IK along a transfer.
     transfer_basis : tuple of int
         Basis functions per joint of a transfer planned again after the first is refused, tried
-        in turn (:func:`exam.plan_transfer`).
+        in turn (:func:`transfer.plan_transfer`).
     phantom_min_height, phantom_max_height : float
         Refuse a frame whose largest object on the table is not this high (what a breast
         phantom looks like from the home pose; :func:`perception.check_phantom`).

@@ -10,7 +10,7 @@ import numpy as np
 
 from deepmp_edge.core import promp
 from deepmp_edge.core.robot import HOME, IKError, forward_kinematics, inverse_kinematics
-from deepmp_edge.planning import surface
+from deepmp_edge.planning import patch, surface
 from deepmp_edge.planning.conditioning import ConditioningStep, condition_on_via_points, prior_covariance, refine
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.values import ConditioningRefusal, Perception, Prediction
@@ -137,10 +137,10 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
     contact = surface.Contact(point=np.vstack([p_start, points[1:]]), normal=normal, skin=skin)
     rotations = surface.wedge_rotations(forward_kinematics(start)[1], normal, end.point[0, :2] - p_start[:2])
     # the start is the robot's state: its lift is 0
-    roll, lift = surface.tool_roll(scene, contact.point, rotations, config.tool_margin, config.max_tool_roll,
+    roll, lift = patch.tool_roll(scene, contact.point, rotations, config.tool_margin, config.max_tool_roll,
                                    config.max_patch_depth, config.max_roll_patch_depth)
     if np.any(roll):
-        rotations = surface.roll_about_axis(rotations, roll)
+        rotations = patch.roll_about_axis(rotations, roll)
     contact = surface.Contact(point=contact.point - lift[:, None] * rotations[:, :, 2], normal=normal, skin=skin)
     how = ""
     try:
@@ -216,7 +216,7 @@ def wedge_start_states(pred: Prediction, perception: Perception, goal_skin: np.n
         try:
             q_end = inverse_kinematics(points[-1], rotation=r_end, q0=seed, rest_gain=config.rest_gain)
             rots = surface.wedge_rotations(r_end, back.normal, -d)
-            lift = surface.patch_lift(scene, back.point, rots, config.max_patch_depth)
+            lift = patch.patch_lift(scene, back.point, rots, config.max_patch_depth)
             lift[-1] = 0.0  # the nipple contact the robot is pressed to
             eased = surface.Contact(point=back.point - lift[:, None] * rots[:, :, 2], normal=back.normal, skin=back.skin)
             chain = surface.surface_knots(q_end, eased, rots, config.rest_gain)

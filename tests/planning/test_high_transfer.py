@@ -1,4 +1,4 @@
-"""A re-posture made high above the skin (:func:`exam.high_transfer_trajectory`), the transfer an
+"""A re-posture made high above the skin (:func:`transfer.high_transfer_trajectory`), the transfer an
 exam falls back on when the hovering one is refused: on the synthetic dome, between a contact
 and the same contact on the other wrist branch (joints 5 and 7 half a turn round)."""
 
@@ -10,7 +10,7 @@ from helpers import dome_scene
 
 from deepmp_edge import safety
 from deepmp_edge.core.robot import forward_kinematics, inverse_kinematics
-from deepmp_edge.planning import exam
+from deepmp_edge.planning import transfer
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.via_points import _wrist_flipped
 from deepmp_edge.sim.dome import contact_pose, dome_height
@@ -28,7 +28,7 @@ def postures():
 def test_it_rises_turns_high_and_comes_down_on_the_goal(postures):
     q_from, q_to = postures
     cfg = PlanningConfig()
-    q = exam.high_transfer_trajectory(q_from, q_to, dome_scene(), cfg, 150)
+    q = transfer.high_transfer_trajectory(q_from, q_to, dome_scene(), cfg, 150)
     assert q.shape == (150, 7)
     np.testing.assert_array_equal(q[0], q_from)
     np.testing.assert_array_equal(q[-1], q_to)
@@ -56,10 +56,10 @@ def test_the_safety_stage_accepts_it_when_the_hovering_transfer_is_refused(postu
     def through_the_dome(q0, q1, scene, config, n_samples, descent_on_goal=False):
         return np.linspace(q0, q1, n_samples)  # the straight joint line: the finger sweeps the skin
 
-    monkeypatch.setattr(exam, "transfer_trajectory", through_the_dome)
-    plan = exam.plan_transfer(q_from, q_to, scene, safety.SafetyConfig.load(), PlanningConfig())
+    monkeypatch.setattr(transfer, "transfer_trajectory", through_the_dome)
+    plan = transfer.plan_transfer(q_from, q_to, scene, safety.SafetyConfig.load(), PlanningConfig())
     assert plan.task == "transfer" and plan.safe.report.passed
-    assert np.max(np.abs(plan.safe.q[-1] - q_to)) <= exam.EXACT_STATE
+    assert np.max(np.abs(plan.safe.q[-1] - q_to)) <= transfer.EXACT_STATE
     with pytest.raises(safety.PlanRefused):  # the replaced path itself is refused
-        exam.plan_transfer(q_from, q_to, scene, safety.SafetyConfig.load(),
+        transfer.plan_transfer(q_from, q_to, scene, safety.SafetyConfig.load(),
                            PlanningConfig(repose_height=-0.05))

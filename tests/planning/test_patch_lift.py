@@ -1,4 +1,4 @@
-"""The tactile patch over the nipple's bump: :func:`surface.patch_lift` against a brute-force check.
+"""The tactile patch over the nipple's bump: :func:`patch.patch_lift` against a brute-force check.
 
 Reference: an analytic skin (a paraboloid dome with a Gaussian nipple bump; a steep plane), meshed
 on a 1 mm grid (the plane on 3 mm, the scene's own raster: ``helpers.grid_scene``); the patch's
@@ -12,7 +12,7 @@ import pytest
 
 from helpers import grid_scene, patch_deepest, tilted_frame
 
-from deepmp_edge.planning import surface
+from deepmp_edge.planning import patch
 from deepmp_edge.safety.scene import Scene
 
 CENTRE, RADIUS, HEIGHT = np.array([0.5, -0.05]), 0.07, 0.05
@@ -47,7 +47,7 @@ def test_a_smooth_dome_needs_no_lift():
     scene = _scene(bump=False)
     points = np.stack([_contact(d, 0.003, False) for d in (0.0, 0.01)])
     rots = np.stack([_frame(0.0, 0.0)] * 2)
-    lift = surface.patch_lift(scene, points, rots, 0.006)
+    lift = patch.patch_lift(scene, points, rots, 0.006)
     np.testing.assert_array_equal(lift, 0.0)
     assert max(_deepest(p, r, False) for p, r in zip(points, rots)) < 0.006
 
@@ -60,7 +60,7 @@ def test_the_patch_over_the_bump_is_eased_back_to_the_bound(offset, tilt):
     point = _contact(offset, 0.003, True)
     rot = _frame(tilt, 0.0)  # tip leaning outwards, off the dome's top, as along a wedge
     assert _deepest(point, rot, True) > 0.0065  # the fault: deeper than the bound without the lift
-    lift = float(surface.patch_lift(scene, point[None], rot[None], 0.006)[0])
+    lift = float(patch.patch_lift(scene, point[None], rot[None], 0.006)[0])
     assert lift > 0.0
     moved = point - lift * rot[:, 2]
     assert abs(_deepest(moved, rot, True) - 0.006) < 0.0004
@@ -68,7 +68,7 @@ def test_the_patch_over_the_bump_is_eased_back_to_the_bound(offset, tilt):
 
 def test_no_phantom_no_lift():
     scene = Scene(0.0, np.zeros((0, 3)), np.zeros((0, 3), dtype=int))
-    lift = surface.patch_lift(scene, np.array([[0.5, 0.0, 0.0]]), _frame(0.0, 0.0)[None], 0.006)
+    lift = patch.patch_lift(scene, np.array([[0.5, 0.0, 0.0]]), _frame(0.0, 0.0)[None], 0.006)
     np.testing.assert_array_equal(lift, 0.0)
 
 
@@ -92,23 +92,23 @@ def test_on_a_steep_slope_the_whole_face_is_eased_back(slope, tilt):
     point = np.array([*SLOPE_CENTRE, 0.04]) - 0.003 * normal  # pressed 3 mm along the normal
     rot = _frame(tilt, np.pi)  # the tip leaning uphill, towards the inward normal
     assert patch_deepest(point, rot, height) > 0.0065
-    lift = float(surface.patch_lift(scene, point[None], rot[None], 0.006)[0])
+    lift = float(patch.patch_lift(scene, point[None], rot[None], 0.006)[0])
     moved = point - lift * rot[:, 2]
     assert abs(patch_deepest(moved, rot, height) - 0.006) < 0.0004
-    assert abs(float(surface.face_depth(scene, moved[None], rot[None])[0]) - 0.006) < 0.0004
+    assert abs(float(patch.box_depth(scene, moved[None], rot[None])[0]) - 0.006) < 0.0004
 
 
 @pytest.mark.parametrize("x", [-0.012, -0.006, 0.0, 0.004])
 def test_a_face_over_a_cliff_reads_no_deeper_than_the_skin_reaches(x):
     """Where the finger's axis grazes a cliff of the mesh (a plateau's edge dropping 40 mm
-    within 3 mm, as the phantom's foot meets the table), the lattice's steps do not meet the
-    skin: those points must not count (they read 20-80 mm on development wedges), so the face
-    reads no deeper than the brute-force box does."""
+    within 3 mm, as the phantom's foot meets the table), the box reads what the brute-force box
+    reads (a lattice stepped along the axis read 20-80 mm over such cliffs on development
+    wedges)."""
     def height(xy):
         return np.clip(0.04 * (1.0 - (xy[..., 0] - SLOPE_CENTRE[0]) / 0.003), 0.0, 0.04)
 
     scene = grid_scene(height, SLOPE_CENTRE, 0.06, spacing=0.003)
     rot = _frame(0.7, 0.0)  # tilted 40 degrees, its tip leaning off the plateau
     point = np.array([SLOPE_CENTRE[0] + x, SLOPE_CENTRE[1], 0.037])  # pressed 3 mm into the plateau
-    depth = float(surface.face_depth(scene, point[None], rot[None])[0])
-    assert depth <= patch_deepest(point, rot, height) + 0.0005
+    depth = float(patch.box_depth(scene, point[None], rot[None])[0])
+    assert abs(depth - patch_deepest(point, rot, height)) < 0.0005
