@@ -40,12 +40,15 @@ def patch_lift(scene, points: np.ndarray, rotations: np.ndarray, max_depth: floa
     beside the nipple (5-10 mm from it, the finger tilting off the dome) its edge covers the
     nipple's bump, which stands several millimetres above the skin under the contact point, and
     would press it deeper than the safety stage's indentation limit (stage 6 moves the finger
-    back by that limit along its axis and refuses any contact with the skin mesh left). The test
-    here is the same one on the same mesh (the scene's phantom vertices, not its 3 mm raster,
-    which flattens the bump): every vertex is taken into each contact frame, and one inside the
-    box's footprint that reaches past the face moved back by ``max_depth`` sets the contact's
-    move (exact in one step: a move along the axis keeps the footprint). ``points`` (K, 3) and
-    ``rotations`` (K, 3, 3; contact frames, z the approach axis) are base frame; metres.
+    back by that limit along its axis and refuses any contact with the skin mesh left); on the
+    steep outer slope its uphill edge digs in. The test here is the same one on the same mesh
+    (the scene's phantom vertices and faces, not its 3 mm raster, which flattens the bump):
+    every vertex is taken into each contact frame, and one inside the box's footprint that
+    reaches past the face moved back by ``max_depth`` sets the contact's move (exact in one
+    step: a move along the axis keeps the footprint); where the mesh's triangles cross the box's
+    sides between vertices, stage 6's own box test (:func:`box_depth`) sets it. ``points``
+    (K, 3) and ``rotations`` (K, 3, 3; contact frames, z the approach axis) are base frame;
+    metres.
     """
     points = as_array("points", points, shape=(None, 3))
     rotations = as_array("rotations", rotations, shape=(len(points), 3, 3))
