@@ -20,7 +20,21 @@ from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.robot_geometry import norm3, robot_geometry
 from deepmp_edge.safety.scene import Scene
 
-__all__ = ["collision_model", "broadphase"]
+__all__ = ["collision_model", "broadphase", "phantom_bvh"]
+
+
+@lru_cache(maxsize=4)
+def phantom_bvh(scene: Scene):
+    """coal's bounding-volume tree (OBBRSS) of the scene's phantom mesh, built once per scene: the
+    mesh stage 6 checks against, and the planner's patch-depth test (:mod:`deepmp_edge.planning.patch`)."""
+    import coal
+
+    bvh = coal.BVHModelOBBRSS()
+    bvh.beginModel(len(scene.phantom_faces), len(scene.phantom_vertices))
+    bvh.addVertices(np.ascontiguousarray(scene.phantom_vertices, dtype=float))
+    bvh.addTriangles(np.ascontiguousarray(scene.phantom_faces, dtype=np.int64))
+    bvh.endModel()
+    return bvh
 
 
 @lru_cache(maxsize=4)
@@ -50,12 +64,7 @@ def _geometry(scene: Scene, config: SafetyConfig):
     phantom = None
     lifted = []
     if scene.has_phantom:
-        bvh = coal.BVHModelOBBRSS()
-        bvh.beginModel(len(scene.phantom_faces), len(scene.phantom_vertices))
-        bvh.addVertices(np.ascontiguousarray(scene.phantom_vertices, dtype=float))
-        bvh.addTriangles(np.ascontiguousarray(scene.phantom_faces, dtype=np.int64))
-        bvh.endModel()
-        phantom = gm.addGeometryObject(pin.GeometryObject("phantom", 0, pin.SE3.Identity(), bvh))
+        phantom = gm.addGeometryObject(pin.GeometryObject("phantom", 0, pin.SE3.Identity(), phantom_bvh(scene)))
         for g in robot_ids:
             group = geo.groups[g]
             if group in ("base", "arm"):

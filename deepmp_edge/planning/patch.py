@@ -18,6 +18,7 @@ import numpy as np
 
 from deepmp_edge.core.robot import HOME, TACTILE_OFFSET, forward_kinematics
 from deepmp_edge.core.validate import as_array
+from deepmp_edge.safety.coal_model import phantom_bvh
 from deepmp_edge.safety.robot_geometry import PATCH_CENTRE, PATCH_HALF, joint_poses, robot_geometry
 
 __all__ = ["patch_box", "patch_lift", "box_depth", "patch_depth", "tool_points", "roll_about_axis", "tool_gap",
@@ -70,32 +71,6 @@ def patch_lift(scene, points: np.ndarray, rotations: np.ndarray, max_depth: floa
     return np.maximum(depth - max_depth, 0.0)
 
 
-def _phantom_bvh(scene):
-    """coal's bounding-volume tree of the scene's skin mesh, kept for read-only arrays (a
-    scene's), keyed by the arrays themselves (at most four kept), as
-    :mod:`deepmp_edge.safety.ray_depth` keeps its face index."""
-    import coal
-
-    v, f = scene.phantom_vertices, scene.phantom_faces
-    key = (id(v), id(f))
-    hit = _BVH.get(key)
-    if hit is not None and hit[0] is v and hit[1] is f:
-        return hit[2]
-    bvh = coal.BVHModelOBBRSS()
-    bvh.beginModel(0, 0)
-    bvh.addVertices(np.ascontiguousarray(v, dtype=float))
-    bvh.addTriangles(np.ascontiguousarray(f, dtype=np.int64))
-    bvh.endModel()
-    if isinstance(v, np.ndarray) and isinstance(f, np.ndarray) and not v.flags.writeable and not f.flags.writeable:
-        if len(_BVH) >= 4:
-            _BVH.pop(next(iter(_BVH)))
-        _BVH[key] = (v, f, bvh)
-    return bvh
-
-
-_BVH: dict = {}
-
-
 def box_depth(scene, points: np.ndarray, rotations: np.ndarray, above: float = 0.0, reach: float = 0.03,
               resolution: float = 5e-5) -> np.ndarray:
     """How far (K,) the measured skin mesh reaches into the tactile patch's box along its finger's
@@ -117,7 +92,7 @@ def box_depth(scene, points: np.ndarray, rotations: np.ndarray, above: float = 0
     out = np.zeros(len(points))
     if not scene.has_phantom or len(scene.phantom_faces) == 0:
         return out
-    bvh, origin = _phantom_bvh(scene), coal.Transform3s()
+    bvh, origin = phantom_bvh(scene), coal.Transform3s()
     lo, hi = patch_box()
     box, centre = coal.Box(*(hi - lo)), (lo + hi) / 2
     request = coal.CollisionRequest()
