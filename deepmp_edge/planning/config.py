@@ -203,6 +203,14 @@ class PlanningConfig:
     transfer_basis : tuple of int
         Basis functions per joint of a transfer planned again after the first is refused, tried
         in turn (:func:`transfer.plan_transfer`).
+    slow_transfer : float
+        Seconds. A hovering transfer that lasts longer than this is planned high as well
+        (:func:`transfer.high_transfer_trajectory`) and the shorter of the two is kept. A
+        hovering re-posture swings the arm with the finger within the safety stage's approach
+        distance of the skin, so it moves at the contact-speed cap: on the demo frame one took
+        21.9 s where the high one took 8.6 s; a transfer that does not change the arm's
+        configuration lasts 4-7 s either way (the high one 0.3 s longer), and planning the high
+        one costs about 0.1 s.
     phantom_min_height, phantom_max_height : float
         Refuse a frame whose largest object on the table is not this high (what a breast
         phantom looks like from the home pose; :func:`perception.check_phantom`).
@@ -252,6 +260,7 @@ class PlanningConfig:
     transfer_knots: int = 24
     repose_height: float = 0.12
     transfer_basis: tuple = (25, 40)
+    slow_transfer: float = 8.0
     phantom_min_height: float = 0.03
     phantom_max_height: float = 0.10
     phantom_min_diameter: float = 0.08

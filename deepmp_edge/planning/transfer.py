@@ -2,8 +2,9 @@
 
 Between wedges the finger lifts off where it is, travels hovering ``PlanningConfig.hover`` above
 the skin and comes down on the nipple (:func:`transfer_trajectory`); a re-posture the hovering
-transfer cannot make safely rises high, changes the arm's configuration in free space and comes
-straight down (:func:`high_transfer_trajectory`). :func:`plan_transfer` makes the ProMP of such a
+transfer cannot make safely, or makes only slowly (the arm swinging round with the finger near the
+skin, at the contact-speed cap), rises high, changes the arm's configuration in free space and
+comes straight down (:func:`high_transfer_trajectory`). :func:`plan_transfer` makes the ProMP of such a
 path, held exactly at both contacts, and passes it through the full safety stage under the
 'transfer' contact rules (the tactile finger may touch only at both ends).
 """
@@ -191,23 +192,22 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
     high one in the first of them: where the chained knots snap to the goal posture, 20
     functions ring through the snap (on a development exam the descent-on-goal path came 1.1 mm
     into the skin and its 20-function ProMP 8.5 mm: refused; 25 and 40 functions passed the
-    safety stage, 30 missed its retiming's contact-speed check by 0.7 %)."""
+    safety stage, 30 missed its retiming's contact-speed check by 0.7 %).
+
+    A hovering transfer accepted but longer than ``PlanningConfig.slow_transfer`` seconds (a
+    re-posture crawling at the contact-speed cap near the skin) is planned high as well, and the
+    shorter of the two is kept; a refused high one leaves the hovering one as it was."""
     base = ProMPConfig.for_task("wpp")  # in the wedges' fine basis: 10 functions cannot follow lift-travel-lower
     first, *fine = (base.with_(n_basis=n, width=base.width * ((base.n_basis - 1) / (n - 1)) ** 2)
                     for n in (config.wedge_basis, *config.transfer_basis))
     ways = [(first, lambda: transfer_trajectory(q_from, q_to, scene, config, first.n_samples))]
     ways += [(c, lambda: transfer_trajectory(q_from, q_to, scene, config, first.n_samples, descent_on_goal=True))
              for c in fine]
-    ways += [(fine[0], lambda: high_transfer_trajectory(q_from, q_to, scene, config, first.n_samples))]
+    high = (fine[0], lambda: high_transfer_trajectory(q_from, q_to, scene, config, first.n_samples))
     refused: Exception | None = None  # the last refusal by the safety stage: what a user is told
-    for cfg, way in ways:
-        cov = prior_covariance(None, cfg, config.prior_floor_std, config.prior_length * 10 / cfg.n_basis)
+    for i, (cfg, way) in enumerate([*ways, high]):
         try:
-            back = way()
-            # the ProMP of the path, held exactly at both contacts (a plain fit would end beside the next one)
-            w = condition_on_via_points(promp.trajectory_to_weights(back, cfg), cov, np.array([0.0, 1.0]),
-                                        np.stack([q_from, q_to]), EXACT_STATE / 100, cfg)
-            safe = safety.make_safe(w, q_from, scene, "transfer", safety_config, promp_config=cfg, weight_cov=cov)
+            chosen = _verified(q_from, q_to, scene, safety_config, config, cfg, way)
             break
         except safety.PlanRefused as exc:
             refused = exc
@@ -215,6 +215,31 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
             refused = refused or exc
     else:
         raise refused
+    if i < len(ways) and chosen[0].duration > config.slow_transfer:  # a hovering one, slow
+        try:
+            other = _verified(q_from, q_to, scene, safety_config, config, *high)
+            if other[0].duration < chosen[0].duration:
+                chosen, cfg = other, high[0]
+        except (safety.PlanRefused, IKError):
+            pass
+    safe, cov, back = chosen
     return Plan(task="transfer", model_id="transfer", sha256="", safe=safe, weights=safe.weights, weight_cov=cov,
                 promp=cfg, raw_trajectory=back, ood_score=None, ood_threshold=None,
                 contact_end=forward_kinematics(safe.q[-1])[0], planning=config.to_dict())
+
+
+def _verified(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: safety.SafetyConfig,
+              config: PlanningConfig, cfg: ProMPConfig, way) -> tuple:
+    """The path ``way()`` (150, 7) as a ProMP in ``cfg`` held exactly at both contacts, through
+    the full safety stage: (safe trajectory, weight covariance, the path).
+
+    Raises
+    ------
+    safety.PlanRefused, IKError
+    """
+    cov = prior_covariance(None, cfg, config.prior_floor_std, config.prior_length * 10 / cfg.n_basis)
+    back = way()
+    # the ProMP of the path, held exactly at both contacts (a plain fit would end beside the next one)
+    w = condition_on_via_points(promp.trajectory_to_weights(back, cfg), cov, np.array([0.0, 1.0]),
+                                np.stack([q_from, q_to]), EXACT_STATE / 100, cfg)
+    return safety.make_safe(w, q_from, scene, "transfer", safety_config, promp_config=cfg, weight_cov=cov), cov, back

@@ -4,6 +4,8 @@ and the same contact on the other wrist branch (joints 5 and 7 half a turn round
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from helpers import dome_scene
@@ -63,3 +65,34 @@ def test_the_safety_stage_accepts_it_when_the_hovering_transfer_is_refused(postu
     with pytest.raises(safety.PlanRefused):  # the replaced path itself is refused
         transfer.plan_transfer(q_from, q_to, scene, safety.SafetyConfig.load(),
                            PlanningConfig(repose_height=-0.05))
+
+
+def _transfer(q_from, q_to, config):
+    return transfer.plan_transfer(q_from, q_to, dome_scene(), safety.SafetyConfig.load(), config)
+
+
+def test_a_slow_hovering_re_posture_is_replaced_by_the_shorter_high_one():
+    """Between contacts 4 cm apart on the dome, the goal on the other wrist branch: the hovering
+    transfer is accepted but swings the arm round with the finger near the skin, at the contact
+    speed cap; the high one is planned as well and, being shorter, kept."""
+    q_from = contact_pose(0.002, 0.02)
+    p, r = forward_kinematics(contact_pose(0.002, -0.02))
+    q_to = inverse_kinematics(p, axis=r[:, 2], q0=_wrist_flipped(q_from))
+    cfg = PlanningConfig()
+    hovering = _transfer(q_from, q_to, replace(cfg, slow_transfer=np.inf))
+    kept = _transfer(q_from, q_to, cfg)
+    assert hovering.promp.n_basis == cfg.wedge_basis and hovering.safe.duration > cfg.slow_transfer
+    assert kept.safe.report.passed and kept.safe.duration < hovering.safe.duration
+    assert kept.promp.n_basis == cfg.transfer_basis[0]
+    rise = forward_kinematics(kept.safe.q[::50])[0][:, 2].max() - forward_kinematics(q_from)[0][2]
+    assert rise >= 3 * cfg.hover  # it went high, not hovering
+    assert np.max(np.abs(kept.safe.q[-1] - q_to)) <= transfer.EXACT_STATE
+
+
+def test_a_quick_transfer_is_planned_once():
+    """A transfer within one arm configuration lasts a few seconds: it stays as it is, bit for bit."""
+    q_from, q_to = contact_pose(0.002, 0.0), contact_pose(0.002, 0.02)
+    cfg = PlanningConfig()
+    kept = _transfer(q_from, q_to, cfg)
+    assert kept.safe.duration <= cfg.slow_transfer
+    np.testing.assert_array_equal(kept.safe.q, _transfer(q_from, q_to, replace(cfg, slow_transfer=np.inf)).safe.q)
