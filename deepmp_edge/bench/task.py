@@ -17,7 +17,8 @@ phantom (its analytic surface, not the depth the planner saw):
   in contact with the true skin (0.5-8 mm along the true normal); its start against the robot's
   state (it must start exactly there).
 - Exam: all seven wedges in; the share of the true skin within 10 mm of a palpated path;
-  warm planning time.
+  warm planning time; how long the robot takes to execute it (the segments' retimed durations)
+  and its longest transfer.
 - Raw networks (``conditioning=False``, the paper's setting) beside the conditioned plans.
 
 Every share comes with its Wilson 95% interval, every quantile with a bootstrap 95% interval over
@@ -176,8 +177,11 @@ def run_task(opts: TaskOptions, log=print) -> dict:
         near = np.zeros(len(skin), bool)
         for chunk in np.array_split(np.arange(len(pts)), max(1, len(pts) // 200)):
             near |= (((skin[:, None] - pts[None, chunk]) ** 2).sum(-1) <= 0.01**2).any(1)
+        transfers = [s.duration for s in exam.segments if s.task == "transfer"]
         exams.append({"ok": len(exam.wedges) == 7, "wedges": len(exam.wedges), "scene": kind, "coverage": float(near.mean()),
                       "coverage_planner": exam.coverage, "seconds": dt,
+                      "execution_s": float(sum(s.duration for s in exam.segments)),
+                      "longest_transfer_s": float(max(transfers, default=0.0)),
                       "skipped": [{"path": s.get("path"), "reason": s["reason"][:300]} for s in exam.skipped]})
         log(f"exam {i + 1}/{n_exams} ({kind} scene): {len(exam.wedges)}/7 wedges, coverage {near.mean():.2f}, {dt:.1f} s")
     acc = [w for w in wedges if w["accepted"]]
@@ -214,6 +218,10 @@ def run_task(opts: TaskOptions, log=print) -> dict:
             "all_seven_reach_scenes": share_ci([e["ok"] for e in exams if e["scene"] == "reach"]),
             "coverage_p50": bootstrap_ci([e["coverage"] for e in exams if "coverage" in e], np.median),
             "seconds_p50": bootstrap_ci([e["seconds"] for e in exams], np.median),
+            "execution_s_p50": bootstrap_ci([e["execution_s"] for e in exams if "execution_s" in e], np.median),
+            "execution_s_max": float(max((e["execution_s"] for e in exams if "execution_s" in e), default=float("nan"))),
+            "longest_transfer_s": float(max((e["longest_transfer_s"] for e in exams if "longest_transfer_s" in e),
+                                            default=float("nan"))),
             "per_exam": exams,
         },
     }
@@ -256,6 +264,8 @@ def task_markdown(res: dict, machine: str = "") -> str:
         f"| ... on reach scenes (phantom anywhere in A-D) | {_ci(e.get('all_seven_reach_scenes', (float('nan'),) * 3))} | | |",
         f"| coverage (true skin within 10 mm of a wedge) p50 | {_ci(e['coverage_p50'])} | | reported |",
         f"| exam planning time p50, s (this machine, shared) | {_ci(e['seconds_p50'])} | | < 2 warm |",
+        f"| exam execution time on the robot p50, s (max {e.get('execution_s_max', float('nan')):.3g}; "
+        f"longest transfer {e.get('longest_transfer_s', float('nan')):.3g}) | {_ci(e.get('execution_s_p50', (float('nan'),) * 3))} | | reported |",
         "",
     ]
     if r["refusals"]:

@@ -25,6 +25,9 @@ def test_exams_on_reach_scenes_are_run_and_reported_apart():
     md = task_markdown(res)
     assert "on reach scenes (phantom anywhere in A-D)" in md and "Wilson" in md
     assert "WPP wedges under 0.90 of their length in contact" in md
+    # the robot's time: every segment, so more than its longest transfer (this scene's exam is planned)
+    assert per[0]["execution_s"] > per[0]["longest_transfer_s"] > 0.0
+    assert res["exam"]["execution_s_p50"][0] == per[0]["execution_s"] and "exam execution time on the robot" in md
     assert all(len(e["skipped"]) == 7 - e["wedges"] for e in per if "skipped" in e)
     per[0]["skipped"] = [{"path": 6, "reason": "collision: panda_rightfinger comes within 3.8 mm of the phantom"}]
     assert "- exam 0 (reach scene), path 6: collision: panda_rightfinger" in task_markdown(res)  # which exam lost which wedge
