@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from deepmp_edge.core.order_stats import median
 __all__ = ["vertical_depth", "normal_depth"]
 
 
@@ -19,7 +20,7 @@ class _Cells:
 
     def __init__(self, lo: np.ndarray, hi: np.ndarray) -> None:
         lo, hi = lo - 1e-12, hi + 1e-12
-        self.res = max(float(np.median((hi - lo).max(axis=1))), 1e-6)
+        self.res = max(float(median((hi - lo).max(axis=1))), 1e-6)
         self.origin = lo.min(axis=0)
         c0 = np.floor((lo - self.origin) / self.res).astype(np.int64)
         c1 = np.floor((hi - self.origin) / self.res).astype(np.int64)

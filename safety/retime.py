@@ -49,6 +49,7 @@ import numpy as np
 
 from deepmp_edge.core import promp
 from deepmp_edge.core.joints import CONTROL_RATE_HZ
+from deepmp_edge.core.order_stats import unique_sorted
 from deepmp_edge.core.promp import ProMPConfig
 from deepmp_edge.core.robot import JointLimits, load_panda
 
@@ -274,7 +275,7 @@ def _lowered_at_steps(topp_caps: np.ndarray, caps: np.ndarray, grid: np.ndarray,
     """
     seg = np.clip(np.searchsorted(grid, over, side="right") - 1, 0, len(grid) - 2)
     seg = seg[caps[seg] != caps[seg + 1]]
-    at = np.unique(np.concatenate([seg, seg + 1]))
+    at = unique_sorted(np.concatenate([seg, seg + 1]))
     out = topp_caps.copy()
     if len(at):
         low = np.minimum(caps[np.maximum(at - 1, 0)], caps[np.minimum(at + 1, len(caps) - 1)])

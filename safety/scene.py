@@ -21,12 +21,12 @@ import numpy as np
 
 from deepmp_edge.core.camera import Intrinsics, depth_to_points, pixel_rays, transform_points
 from deepmp_edge.core.geometry import rotation_between
+from deepmp_edge.core.order_stats import median
 from deepmp_edge.core.raster import fill_holes  # the depth's hole filling (re-exported: callers import it here)
 from deepmp_edge.core.validate import as_array
 from deepmp_edge.core.errors import InputError
 
-__all__ = ["Scene", "SceneConfig", "scene_from_depth", "SceneError", "CameraCorrection", "level_camera",
-           "raster_heights"]
+__all__ = ["Scene", "SceneConfig", "scene_from_depth", "SceneError", "CameraCorrection", "level_camera", "raster_heights"]
 
 #: Height-field cell size, metres.
 RASTER_RES = 0.003
@@ -429,7 +429,7 @@ def scene_from_depth(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray
             f"depth: no horizontal table plane found (best plane tilted {tilt:.1f} deg, "
             f"{inl.sum()} of {len(pts)} points)"
         )
-    table = float(np.median(pts[inl, 2]))
+    table = float(median(pts[inl, 2]))
     # grid of the strided pixels: index every valid point by its (row, col) in the strided grid
     rows, cols = (intr.height + stride - 1) // stride, (intr.width + stride - 1) // stride
     grid = np.full((rows, cols), -1, dtype=np.int64)

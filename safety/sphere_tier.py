@@ -4,9 +4,8 @@ The spheres of :mod:`deepmp_edge.safety.spheres` enclose every geometry, so for 
 and geometry (one vectorised pass, no loop in Python over poses) this module bounds from below
 - the height of each sphere's lowest point above the table plane,
 - its distance to the phantom: ``c_z - r - H`` with H an upper bound of every phantom triangle's
-  height over the square footprint of half side ``r + reach`` around the centre (a 2-D
-  range-maximum table over a 3 mm grid, :class:`HeightBound`, built once per scene), valid up
-  to ``reach``,
+  height over the square footprint of half side ``r + reach`` around the centre (a 2-D range-maximum
+  table over a 3 mm grid, :class:`HeightBound`, built once per scene), valid up to ``reach``,
 - the gap between spheres of the SRDF's self-collision pairs (``|c_a - c_b| - r_a - r_b``).
 
 :class:`TierOne` works on demand, per geometry: one bounding ball and the geometry's vertex
@@ -27,6 +26,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from deepmp_edge.core.order_stats import unique_sorted
 from deepmp_edge.safety.mesh_tier import posed_vertices
 from deepmp_edge.safety.robot_geometry import RobotGeometry, max3, max_rows, min_rows, norm3
 from deepmp_edge.safety.scene import RASTER_RES, Scene
@@ -41,7 +41,7 @@ def posed_centres(centres: np.ndarray, joints: np.ndarray, poses: np.ndarray) ->
     joints (S,) and joint poses (K, J, 4, 4). One (3K x 3) x (3 x S_j) product per joint."""
     k = poses.shape[0]
     out = np.empty((k, len(centres), 3))
-    for j in np.unique(joints):
+    for j in unique_sorted(joints):
         sel = np.flatnonzero(joints == j)
         m = poses[:, j, :3]  # [K, 3, 4]
         w = (m[:, :, :3].reshape(-1, 3) @ centres[sel].T).reshape(k, 3, len(sel))  # [K, 3, S_j]
@@ -231,7 +231,7 @@ class TierOne:
         self.poses, self.scene, self.geo, self.model = poses, scene, geo, model
         self.joints = np.asarray(geo.joints)
         ng = len(self.joints)
-        sel = np.arange(ng) if geoms is None else np.unique(np.asarray(geoms, dtype=np.int64))
+        sel = np.arange(ng) if geoms is None else unique_sorted(np.asarray(geoms, dtype=np.int64))
         self.posed = np.isin(np.arange(ng), sel)
         at, (bc, bh) = poses[:, self.joints[sel], :3], _local_boxes(geo)  # [K, n, 3, 4]: joint placements
         rot = at[..., :3]  # [K, n, 3, 3]

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deepmp_edge.core.order_stats import unique_sorted
 from deepmp_edge.safety.robot_geometry import RobotGeometry, robot_geometry
 
 __all__ = [
@@ -308,7 +309,7 @@ def _build(geo: RobotGeometry) -> SphereModel:
 def _finish(centres: np.ndarray, radii: np.ndarray, geometry: np.ndarray, joints_of: np.ndarray) -> SphereModel:
     n_geo = len(joints_of)
     centres, radii, geometry = np.array(centres, dtype=float), np.array(radii, dtype=float), np.array(geometry, dtype=np.int64)
-    if np.any(np.diff(geometry) < 0) or set(np.unique(geometry)) != set(range(n_geo)):
+    if np.any(np.diff(geometry) < 0) or set(unique_sorted(geometry)) != set(range(n_geo)):
         raise ValueError("sphere model: spheres must be grouped by geometry, every geometry present")
     counts = np.bincount(geometry, minlength=n_geo)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])

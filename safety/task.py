@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from deepmp_edge.core.robot import forward_kinematics
+from deepmp_edge.core.order_stats import unique_sorted
 from deepmp_edge.core.validate import as_array
 from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.report import Check, PlanRefused, SafetyReport
@@ -100,7 +101,7 @@ def task_checks(q: np.ndarray, scene: Scene, goal: TaskGoal, config: SafetyConfi
     """The checks of one segment's task on its joint trajectory ``q`` (K, 7); ``scene``: a Scene
     or the :class:`~deepmp_edge.safety.skin.ContactSkin` of one (contacts are judged on it)."""
     q = as_array("q", q, shape=(None, 7))
-    idx = np.unique(np.r_[np.arange(0, len(q), CHECK_STRIDE), len(q) - 1])
+    idx = unique_sorted(np.r_[np.arange(0, len(q), CHECK_STRIDE), len(q) - 1])
     p = forward_kinematics(q[idx])[0]  # [P, 3]
     lo, hi = config.task_indentation_min, config.indentation_limit
     if goal.task == "rtp":

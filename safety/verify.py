@@ -40,6 +40,7 @@ from typing import ClassVar
 import numpy as np
 
 from deepmp_edge.core.joints import CONTROL_RATE_HZ, N_JOINTS
+from deepmp_edge.core.order_stats import unique_sorted
 from deepmp_edge.core.robot import load_panda
 from deepmp_edge.core.validate import as_array
 
@@ -306,8 +307,8 @@ def _check_samples(q: np.ndarray, step: float) -> np.ndarray:
     """Indices such that no robot point moves more than ``step`` between two (plus the last)."""
     moves = np.abs(np.diff(q, axis=0)) @ _reach_bounds()  # [K-1] displacement bound per sample
     cum = np.concatenate([[0.0], np.cumsum(moves)])
-    idx = np.unique(np.searchsorted(cum, np.arange(0.0, cum[-1] + step, step), side="right") - 1)
-    return np.unique(np.concatenate([idx, [len(q) - 1]]))
+    idx = unique_sorted(np.searchsorted(cum, np.arange(0.0, cum[-1] + step, step), side="right") - 1)
+    return unique_sorted(np.concatenate([idx, [len(q) - 1]]))
 
 
 def _arc_phase(q: np.ndarray) -> np.ndarray:

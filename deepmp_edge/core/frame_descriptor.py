@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from deepmp_edge.core.order_stats import quantile
 from deepmp_edge.core.raster import channel_planes, largest_region, masked_mean_var, median_above
 
 __all__ = ["HEIGHT_LEVELS", "OBJECT_HEIGHT", "COMPONENT_HEIGHT", "AREA_FLOOR", "N_DESCRIPTOR", "DESCRIPTOR_SD_FLOOR",
@@ -186,7 +187,7 @@ def _descriptor(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
         planes = channel_planes(col)
         ol = lum[obj]
         mean, var = masked_mean_var(planes, obj)  # col[obj].mean(axis=0), .var(axis=0)
-        colour = [*mean, *np.sqrt(var), float(np.quantile(ol, 0.05)), float(np.quantile(ol, 0.5))]
+        colour = [*mean, *np.sqrt(var), float(quantile(ol, 0.05)), float(quantile(ol, 0.5))]
     else:  # no object: the colour of "nothing", far from any phantom's
         colour = [0.0] * 8
     tab = ok & (np.abs(hv) < 0.003)
@@ -194,7 +195,7 @@ def _descriptor(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
         table = list(masked_mean_var(channel_planes(col) if planes is None else planes, tab, var=False)[0])
     else:
         table = [0.0, 0.0, 0.0]
-    top = float(np.quantile(ht[big], 0.99)) if big.sum() >= 20 else 0.0
+    top = float(quantile(ht[big], 0.99)) if big.sum() >= 20 else 0.0
     # the shares as np.mean of the bools takes them: the exact counts over the size
     extra = [1.0 - np.count_nonzero(ok) / ok.size, np.count_nonzero(lum < 0.12) / lum.size, top]
     return np.array([*profile, *colour, *table, *extra], dtype=float)
@@ -212,12 +213,12 @@ def _descriptor_v1(col: np.ndarray, ht: np.ndarray) -> np.ndarray:
     if obj.sum() >= 20:
         oc = col[obj]
         ol = lum[obj]
-        colour = [*oc.mean(axis=0), *oc.std(axis=0), float(np.quantile(ol, 0.05)), float(np.quantile(ol, 0.5))]
+        colour = [*oc.mean(axis=0), *oc.std(axis=0), float(quantile(ol, 0.05)), float(quantile(ol, 0.5))]
     else:
         colour = [0.0] * 8
     tab = ok & (np.abs(hv) < 0.003)
     table = list(col[tab].mean(axis=0)) if tab.sum() >= 20 else [0.0, 0.0, 0.0]
-    top = float(np.quantile(ht[ok], 0.99)) if ok.any() else 0.0
+    top = float(quantile(ht[ok], 0.99)) if ok.any() else 0.0
     extra = [1.0 - ok.mean(), float(np.mean(lum < 0.12)), top]
     return np.array([*profile, *colour, *table, *extra], dtype=float)
 

@@ -74,6 +74,7 @@ from deepmp_edge.core.frame_descriptor import (
     subsample,
     table_heights,
 )
+from deepmp_edge.core.order_stats import unique_sorted
 from deepmp_edge.core.validate import as_array
 
 __all__ = ["FrameOODConfig", "FrameOODModel", "PARTS", "HEIGHT_LEVELS", "N_DESCRIPTOR", "DESCRIPTOR_SD_FLOOR",
@@ -255,7 +256,7 @@ class FrameOODModel:
         if dome:
             idx = np.asarray(arrays["dome_index"])
             if idx.ndim != 1 or len(idx) < 1 or idx.dtype.kind not in "iu" or idx.min() < 0 or idx.max() >= n \
-                    or len(np.unique(idx)) != len(idx):
+                    or len(unique_sorted(idx)) != len(idx):
                 raise ValueError(f"frame OOD statistics: dome_index must be distinct descriptor indices in [0, {n})")
             m = len(idx)
             vals.update({"dome_index": idx.astype(np.int64),

@@ -62,6 +62,7 @@ import numpy as np
 from deepmp_edge.core.background import Background
 from deepmp_edge.core.camera import Intrinsics
 from deepmp_edge.core.errors import Refusal
+from deepmp_edge.core.order_stats import median, percentile
 from deepmp_edge.planning.config import ConsistencyConfig
 from deepmp_edge.core.raster import channel_planes, masked_mean_var, median_window
 from deepmp_edge.planning.perception import OBJECT_HEIGHT, DepthHeights, depth_heights, height_map
@@ -154,10 +155,10 @@ def _dome(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, table_hei
     if n <= 1:
         return None
     mask = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    top = float(np.percentile(hf[mask], 99.5))
+    top = float(percentile(hf[mask], 99.5))
     v, u = np.nonzero(mask & (hf > top - apex_band))
     apex = np.array([u.mean(), v.mean()])
-    rng = float(np.median(depth[v, u][depth[v, u] > 0])) if np.any(depth[v, u] > 0) else float(np.median(depth[depth > 0]))
+    rng = float(median(depth[v, u][depth[v, u] > 0])) if np.any(depth[v, u] > 0) else float(median(depth[depth > 0]))
     holes = cv2.morphologyEx((~np.isfinite(h)).astype(np.uint8), cv2.MORPH_OPEN, np.ones((9, 9), np.uint8))
     above = (holes > 0) | (hf > top + 0.02)
     return mask, apex, rng, cv2.dilate(above.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
@@ -189,11 +190,11 @@ def _dome_window(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, ta
     mask_e = np.zeros((ext[1] - ext[0], ext[3] - ext[2]), bool)
     mask_e[y - ext[0]:y_end - ext[0], x - ext[2]:x_end - ext[2]] = obj
     hf_e = median_window(h32, 5, ext)
-    top = float(np.percentile(hf_e[mask_e], 99.5))
+    top = float(percentile(hf_e[mask_e], 99.5))
     v, u = np.nonzero(mask_e & (hf_e > top - apex_band))
     v, u = v + ext[0], u + ext[2]
     apex = np.array([u.mean(), v.mean()])
-    rng = float(np.median(depth[v, u][depth[v, u] > 0])) if np.any(depth[v, u] > 0) else float(np.median(depth[depth > 0]))
+    rng = float(median(depth[v, u][depth[v, u] > 0])) if np.any(depth[v, u] > 0) else float(median(depth[depth > 0]))
     holes = cv2.morphologyEx((~np.isfinite(h[ext[0]:ext[1], ext[2]:ext[3]])).astype(np.uint8), cv2.MORPH_OPEN,
                              np.ones((9, 9), np.uint8))
     above = cv2.dilate(((holes > 0) | (hf_e > top + 0.02)).astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)

@@ -15,6 +15,7 @@ from deepmp_edge.core.camera import Intrinsics, pixel_rays, project, transform_p
 from deepmp_edge.core.preprocess import TARGET_COLOUR
 from deepmp_edge.core.raster import largest_region, median_above, median_window
 from deepmp_edge.core.errors import Refusal
+from deepmp_edge.core.order_stats import median, percentile
 from deepmp_edge.planning.config import PlanningConfig
 
 __all__ = [
@@ -190,7 +191,7 @@ def check_phantom(depth: np.ndarray, intr: Intrinsics, extrinsics: np.ndarray, t
     z = hb[obj]
     if len(z) < 50:
         raise DetectionError("no phantom in view: the object on the table is too small")
-    top = float(np.percentile(z, 99.5))
+    top = float(percentile(z, 99.5))
     # footprint: each pixel of the (straight-down) view covers (stride * depth / f)^2 of the table
     d = np.asarray(depth, dtype=np.float64)[::2, ::2][y0:y1, x0:x1]
     area = float(np.sum((2 * d[obj] / intr.fx) * (2 * d[obj] / intr.fy)))
@@ -258,12 +259,12 @@ def detect_nipple(
     if not np.any(near):
         near = obj & (h_filled >= top - band)
     # base-frame points of the masked pixels only: the numbers of _box_points(...)[mask]
-    xy = np.median(np.column_stack(_mask_points(depth, intr, extrinsics, box, near, 2)), axis=0)
+    xy = median(np.column_stack(_mask_points(depth, intr, extrinsics, box, near, 2)), axis=0)
     pts = np.column_stack(_mask_points(depth, intr, extrinsics, box, obj & np.isfinite(hb), 3))
     close = np.linalg.norm(pts[:, :2] - xy, axis=1) <= radius
     if not np.any(close):
         raise DetectionError("no valid depth at the detected nipple")
-    pos = np.array([xy[0], xy[1], float(np.median(pts[close, 2]))])
+    pos = np.array([xy[0], xy[1], float(median(pts[close, 2]))])
     pix = project(transform_points(np.linalg.inv(extrinsics), pos[None]), intr)[0]
     return Detection(pixel=pix, position=pos)
 

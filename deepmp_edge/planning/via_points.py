@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from deepmp_edge.core import promp
+from deepmp_edge.core.order_stats import unique_sorted
 from deepmp_edge.core.robot import HOME, IKError, forward_kinematics, inverse_kinematics
 from deepmp_edge.planning import patch, surface
 from deepmp_edge.planning.conditioning import ConditioningStep, condition_on_via_points, prior_covariance, refine
@@ -124,7 +125,7 @@ def condition_wpp(pred: Prediction, perception: Perception, start: np.ndarray, g
             f"({1000 * np.linalg.norm(wedge[:2]):.0f} mm towards {np.degrees(np.arctan2(wedge[1], wedge[0])):+.0f} deg;"
             f" at most {1000 * config.wpp_max_motion_disagreement:.0f} mm): it does not predict this wedge")
     n_t = len(pred.trajectory)
-    idx = np.unique(np.round(np.linspace(0, n_t - 1, config.wedge_knots)).astype(int))
+    idx = unique_sorted(np.round(np.linspace(0, n_t - 1, config.wedge_knots)).astype(int))
     z = promp.phase(n_t)[idx]
     model_xy = forward_kinematics(pred.trajectory[idx])[0][:, :2]
     # the path runs to the skin point above the goal (pressing it along the normal moves it a
