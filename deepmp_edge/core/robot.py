@@ -17,8 +17,10 @@ Two frames are added to the URDF's:
 
 from __future__ import annotations
 
-import importlib.metadata
 import math
+import os
+import re
+import sys
 import threading
 from dataclasses import dataclass
 from functools import lru_cache
@@ -109,17 +111,43 @@ def panda_files() -> tuple[Path, Path, Path]:
     -------
     (urdf, srdf, share) : paths inside the installed example-robot-data distribution.
     """
-    try:
-        dist = importlib.metadata.distribution("example-robot-data")
-    except importlib.metadata.PackageNotFoundError:
-        raise RuntimeError("example-robot-data is not installed (pip install example-robot-data)") from None
-    share = Path(str(dist.locate_file("cmeel.prefix/share")))
+    site = _distribution_site("example-robot-data")
+    if site is not None:
+        share = site / "cmeel.prefix" / "share"
+    else:  # a zip, an egg or a finder of its own: importlib.metadata's whole machinery
+        import importlib.metadata
+
+        try:
+            dist = importlib.metadata.distribution("example-robot-data")
+        except importlib.metadata.PackageNotFoundError:
+            raise RuntimeError("example-robot-data is not installed (pip install example-robot-data)") from None
+        share = Path(str(dist.locate_file("cmeel.prefix/share")))
     root = share / "example-robot-data" / "robots" / "panda_description"
     urdf, srdf = root / "urdf" / "panda.urdf", root / "srdf" / "panda.srdf"
     for p in (urdf, srdf):
         if not p.is_file():
             raise RuntimeError(f"example-robot-data is missing {p}")
     return urdf, srdf, share
+
+
+def _distribution_site(name: str) -> Path | None:
+    """The folder holding distribution ``name``'s ``.dist-info``, found the way
+    ``importlib.metadata.distribution(name)`` finds a plain one (the first ``sys.path`` folder with a
+    ``<name>-<version>.dist-info``, names compared PEP 503-normalised), or None (not found, or an
+    ``.egg-info`` found first). Importing importlib.metadata (it imports email) was 30-50 ms of
+    every cold ``deepmp-edge plan``."""
+    want = re.sub(r"[-_.]+", "_", name).lower()
+    for entry in sys.path:
+        try:
+            children = os.listdir(entry or ".")
+        except OSError:  # not a folder (a zip, a missing path)
+            continue
+        for child in children:
+            low = child.lower()
+            if low.endswith((".dist-info", ".egg-info")) \
+                    and re.sub(r"[-_.]+", "_", low.rpartition(".")[0].partition("-")[0]) == want:
+                return Path(entry or ".") if low.endswith(".dist-info") else None  # an egg: the fallback
+    return None
 
 
 @lru_cache(maxsize=1)
