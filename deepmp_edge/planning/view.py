@@ -18,7 +18,6 @@ file stays small (about 5 MB, most of it plotly.js).
 
 from __future__ import annotations
 
-import html
 import json
 import struct
 from pathlib import Path
@@ -261,6 +260,8 @@ _PAGE = """<!DOCTYPE html>
 
 def write_view(path: str | Path, plan: dict, depth: np.ndarray | None = None, **kwargs: object) -> Path:
     """Write the page of :func:`view_data` to ``path`` (atomically); returns the path."""
+    import html  # here, not at the top: html.entities is ~7 ms of every cold CLI start
+
     import plotly.offline
 
     data = view_data(plan, depth, **kwargs)

@@ -1,6 +1,7 @@
 """What a cold ``deepmp-edge plan`` loads (issue 12: the cold start): the command line's start-up
-leaves the simulator, matplotlib and torch out; the Lab tables OpenCV builds on its
-first conversion are built off the main thread, and the conversion gives OpenCV's own values."""
+leaves the simulator, matplotlib, torch, html, importlib.metadata and numpy.ma out; the Lab tables
+OpenCV builds on its first conversion are built off the main thread, and the conversion gives
+OpenCV's own values."""
 
 import subprocess
 import sys
@@ -12,7 +13,8 @@ def test_cli_start_up_leaves_heavy_modules_out():
     # run several times: a process that exits while the Lab-table thread is inside OpenCV must not abort
     code = ("import deepmp_edge.cli, sys; "
             "print(sorted(m for m in ("
-            "'deepmp_edge.sim', 'matplotlib', 'torch', 'deepmp_edge.demo', 'deepmp_edge.rehearsal') if m in sys.modules))")
+            "'deepmp_edge.sim', 'matplotlib', 'torch', 'deepmp_edge.demo', 'deepmp_edge.rehearsal', "
+            "'html', 'importlib.metadata', 'numpy.ma') if m in sys.modules))")
     for _ in range(3):
         run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
         assert run.stdout.strip() == "[]"
