@@ -11,14 +11,15 @@ the plan does is then measured INDEPENDENTLY of the planner, against the simulat
 phantom (its analytic surface, not the depth the planner saw):
 
 - RTP: where the tactile patch ends against the true nipple pressed ``indentation`` into the true
-  skin along its normal; whether it is in contact there (depth along the true normal).
+  skin along its normal; whether it is in contact there and how deep it presses (along the true normal).
 - WPP (every wedge of every exam): accepted or refused; its end against the ideal wedge end on
   the true skin in the wedge's own direction (the dataset's end rule); the share of its length
-  in contact with the true skin (0.5-8 mm along the true normal); its start against the robot's
-  state (it must start exactly there).
+  in contact with the true skin (0.5-8 mm along the true normal); its deepest press into the true
+  skin; its start against the robot's state (it must start exactly there).
 - Exam: all seven wedges in; the share of the true skin within 10 mm of a palpated path;
   warm planning time; how long the robot takes to execute it (the segments' retimed durations)
-  and its longest transfer.
+  and its longest transfer; the deepest press of a transfer's contact point into the true skin
+  (a transfer touches it only where it lifts off and lands).
 - Raw networks (``conditioning=False``, the paper's setting) beside the conditioned plans.
 
 Every share comes with its Wilson 95% interval, every quantile with a bootstrap 95% interval over
@@ -135,7 +136,7 @@ def run_task(opts: TaskOptions, log=print) -> dict:
     ind = planner.config.indentation
     rng = np.random.default_rng(opts.seed)
     calib = None if opts.domain == "nominal" else dataset_calibration(opts.seed, DOMAINS[opts.domain])
-    rtp = {"conditioned": [], "raw": [], "refused": [], "raw_refused": [], "in_contact": []}
+    rtp = {"conditioned": [], "raw": [], "refused": [], "raw_refused": [], "in_contact": [], "press_mm": []}
     for i in range(opts.rtp):
         ph, rgb, depth = draw_task_scene(rng, opts.domain, False, calib)
         goal = true_contact_target(ph, ph.nipple[:2], ind)
@@ -147,7 +148,9 @@ def run_task(opts: TaskOptions, log=print) -> dict:
                 continue
             rtp[mode].append(1000 * float(np.linalg.norm(plan.contact_end - goal)))
             if mode == "conditioned":
-                rtp["in_contact"].append(float(true_depth(ph, plan.contact_end[None])[0]) >= CONTACT_RANGE[0])
+                press = float(true_depth(ph, plan.contact_end[None])[0])
+                rtp["in_contact"].append(press >= CONTACT_RANGE[0])
+                rtp["press_mm"].append(1000 * press)
         log(f"rtp {i + 1}/{opts.rtp}: conditioned {len(rtp['conditioned'])} ok, raw {len(rtp['raw'])} ok")
     wedges, exams = [], []
     n_exams = opts.exams + opts.reach_exams
@@ -178,10 +181,13 @@ def run_task(opts: TaskOptions, log=print) -> dict:
         for chunk in np.array_split(np.arange(len(pts)), max(1, len(pts) // 200)):
             near |= (((skin[:, None] - pts[None, chunk]) ** 2).sum(-1) <= 0.01**2).any(1)
         transfers = [s.duration for s in exam.segments if s.task == "transfer"]
+        transfer_depth = [float(true_depth(ph, forward_kinematics(s.safe.q[::10])[0]).max())
+                          for s in exam.segments if s.task == "transfer"]
         exams.append({"ok": len(exam.wedges) == 7, "wedges": len(exam.wedges), "scene": kind, "coverage": float(near.mean()),
                       "coverage_planner": exam.coverage, "seconds": dt,
                       "execution_s": float(sum(s.duration for s in exam.segments)),
                       "longest_transfer_s": float(max(transfers, default=0.0)),
+                      "transfer_max_depth_mm": 1000 * max(transfer_depth, default=float("nan")),
                       "skipped": [{"path": s.get("path"), "reason": s["reason"][:300]} for s in exam.skipped]})
         log(f"exam {i + 1}/{n_exams} ({kind} scene): {len(exam.wedges)}/7 wedges, coverage {near.mean():.2f}, {dt:.1f} s")
     acc = [w for w in wedges if w["accepted"]]
@@ -194,6 +200,8 @@ def run_task(opts: TaskOptions, log=print) -> dict:
             "end_mm_p95": bootstrap_ci(rtp["conditioned"], lambda v: np.percentile(v, 95)),
             "end_mm_max": float(np.max(rtp["conditioned"])) if rtp["conditioned"] else float("nan"),
             "in_contact": share_ci(rtp["in_contact"]),
+            "press_mm_p50": bootstrap_ci(rtp["press_mm"], np.median),
+            "press_mm_max": float(max(rtp["press_mm"], default=float("nan"))),
             "raw_end_mm_p50": bootstrap_ci(rtp["raw"], np.median),
             "raw_end_mm_p95": bootstrap_ci(rtp["raw"], lambda v: np.percentile(v, 95)),
             "raw_accepted": share_ci(np.r_[np.ones(len(rtp["raw"])), np.zeros(len(rtp["raw_refused"]))]),
@@ -207,6 +215,9 @@ def run_task(opts: TaskOptions, log=print) -> dict:
             "contact_fraction_min": float(min((w["contact_fraction"] for w in acc), default=float("nan"))),
             "contact_fraction_p05": bootstrap_ci([w["contact_fraction"] for w in acc], lambda v: np.percentile(v, 5)),
             "contact_under_090": share_ci([w["contact_fraction"] < 0.90 for w in acc]),
+            "max_depth_mm_p99": bootstrap_ci([w["max_depth_mm"] for w in acc], lambda v: np.percentile(v, 99)),
+            "max_depth_mm_max": float(max((w["max_depth_mm"] for w in acc), default=float("nan"))),
+            "over_press": share_ci([w["max_depth_mm"] > 1000 * CONTACT_RANGE[1] for w in acc]),
             "length_mm_p50": bootstrap_ci([w["length_mm"] for w in acc], np.median),
             "start_offset_rad_max": float(max((w["start_offset_rad"] for w in acc), default=float("nan"))),
             "refusals": [w["reason"] for w in wedges if not w["accepted"]],
@@ -222,6 +233,7 @@ def run_task(opts: TaskOptions, log=print) -> dict:
             "execution_s_max": float(max((e["execution_s"] for e in exams if "execution_s" in e), default=float("nan"))),
             "longest_transfer_s": float(max((e["longest_transfer_s"] for e in exams if "longest_transfer_s" in e),
                                             default=float("nan"))),
+            "transfer_max_depth_mm": float(np.nanmax([e.get("transfer_max_depth_mm", np.nan) for e in exams] or [np.nan])),
             "per_exam": exams,
         },
     }
@@ -252,11 +264,16 @@ def task_markdown(res: dict, machine: str = "") -> str:
         f"| RTP end to true nipple contact p50, mm | {_ci(r['end_mm_p50'])} | {_ci(r['raw_end_mm_p50'])} | <= 4 |",
         f"| RTP end to true nipple contact p95, mm | {_ci(r['end_mm_p95'])} | {_ci(r['raw_end_mm_p95'])} | <= 8 |",
         f"| RTP in contact with the true skin | {_ci(r['in_contact'])} | | |",
+        f"| RTP press into the true skin at the end p50 (max {r.get('press_mm_max', float('nan')):.3g}), mm "
+        f"| {_ci(r.get('press_mm_p50', (float('nan'),) * 3))} | | 0.5-8 |",
         f"| WPP wedges accepted (of {w['wedges']}) | {_ci(w['accepted'])} | | >= 0.95 |",
         f"| WPP end to ideal wedge end p50, mm | {_ci(w['end_mm_p50'])} | | |",
         f"| WPP end to ideal wedge end p95, mm | {_ci(w['end_mm_p95'])} | | <= 10 |",
         f"| WPP share of length in contact, p5 (min {w['contact_fraction_min']:.3g}) | {_ci(w['contact_fraction_p05'])} | | >= 0.90 |",
         f"| WPP wedges under 0.90 of their length in contact | {_ci(w.get('contact_under_090', (float('nan'),) * 3))} | | 0 |",
+        f"| WPP deepest press into the true skin per wedge, p99 (max {w.get('max_depth_mm_max', float('nan')):.3g}), mm "
+        f"| {_ci(w.get('max_depth_mm_p99', (float('nan'),) * 3))} | | <= 8 |",
+        f"| WPP wedges pressing deeper than 8 mm anywhere | {_ci(w.get('over_press', (float('nan'),) * 3))} | | 0 |",
         f"| WPP length p50, mm | {_ci(w['length_mm_p50'])} | | |",
         f"| WPP start vs robot state, max rad | {w['start_offset_rad_max']:.2g} | | 0 |",
         f"| exams with all seven wedges | {_ci(e['all_seven'])} | | >= 0.90 |",
@@ -266,6 +283,8 @@ def task_markdown(res: dict, machine: str = "") -> str:
         f"| exam planning time p50, s (this machine, shared) | {_ci(e['seconds_p50'])} | | < 2 warm |",
         f"| exam execution time on the robot p50, s (max {e.get('execution_s_max', float('nan')):.3g}; "
         f"longest transfer {e.get('longest_transfer_s', float('nan')):.3g}) | {_ci(e.get('execution_s_p50', (float('nan'),) * 3))} | | reported |",
+        f"| transfers' deepest press into the true skin (landing on the nipple), max, mm "
+        f"| {e.get('transfer_max_depth_mm', float('nan')):.3g} | | <= 8 |",
         "",
     ]
     if r["refusals"]:

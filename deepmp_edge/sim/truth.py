@@ -40,7 +40,8 @@ def wedge_truth(ph: Phantom, q: np.ndarray, indentation: float) -> dict:
     -------
     dict with ``end_mm`` (final contact to the ideal wedge end in the wedge's own direction, by
     the dataset's end rule), ``contact_fraction`` (share of the path length touching the true
-    skin, :data:`CONTACT_RANGE`), ``length_mm`` and ``theta`` (its direction, rad)
+    skin, :data:`CONTACT_RANGE`), ``max_depth_mm`` (the contact point's deepest press into the
+    true skin along its normal), ``length_mm`` and ``theta`` (its direction, rad)
     """
     p = forward_kinematics(np.asarray(q)[::10])[0]
     d = true_depth(ph, p)
@@ -51,4 +52,4 @@ def wedge_truth(ph: Phantom, q: np.ndarray, indentation: float) -> dict:
     rho = wpp_end_radius(ph, theta)
     ideal = true_contact_target(ph, ph.nipple[:2] + rho * np.array([np.cos(theta), np.sin(theta)]), indentation)
     return {"end_mm": 1000 * float(np.linalg.norm(p[-1] - ideal)), "contact_fraction": frac,
-            "length_mm": 1000 * float(seg.sum()), "theta": theta}
+            "max_depth_mm": 1000 * float(d.max()), "length_mm": 1000 * float(seg.sum()), "theta": theta}

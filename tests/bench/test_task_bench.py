@@ -28,6 +28,10 @@ def test_exams_on_reach_scenes_are_run_and_reported_apart():
     # the robot's time: every segment, so more than its longest transfer (this scene's exam is planned)
     assert per[0]["execution_s"] > per[0]["longest_transfer_s"] > 0.0
     assert res["exam"]["execution_s_p50"][0] == per[0]["execution_s"] and "exam execution time on the robot" in md
+    # what each press does to the true skin: a wedge in contact presses it, a transfer lands on it
+    assert 0.5 <= res["wpp"]["max_depth_mm_max"] and 0.5 <= per[0]["transfer_max_depth_mm"]
+    assert res["exam"]["transfer_max_depth_mm"] == per[0]["transfer_max_depth_mm"]
+    assert "WPP wedges pressing deeper than 8 mm anywhere" in md and "transfers' deepest press" in md
     assert all(len(e["skipped"]) == 7 - e["wedges"] for e in per if "skipped" in e)
     per[0]["skipped"] = [{"path": 6, "reason": "collision: panda_rightfinger comes within 3.8 mm of the phantom"}]
     assert "- exam 0 (reach scene), path 6: collision: panda_rightfinger" in task_markdown(res)  # which exam lost which wedge
