@@ -19,6 +19,12 @@ The result is byte for byte what ``json.dumps`` writes (tests/safety/test_plan_e
   with ints msgspec takes (so no type reaches msgspec that it writes otherwise than ``json``,
   or writes where ``json`` refuses); a NaN or infinity (``json`` refuses them) or anything else
   sends the document whole to ``json.dumps``, with its result or its error.
+
+A writer that has the trajectory as arrays (``plan_io.plan_bytes``) skips the dicts altogether:
+:func:`points_json` writes the points' text straight from the arrays (msgspec writes the
+numbers of all points in one call, a separator between each point's three joint lists; the text
+is cut at the separators and joined with the keys) and :func:`document_json` puts it where the
+points belong in the rest of the document, which ``json`` writes.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ try:  # a dependency of the package; without it plan files are encoded by json a
 except ImportError:  # pragma: no cover - exercised by monkeypatching in the tests
     msgspec = None
 
-__all__ = ["plan_json_bytes", "POINT_KEYS"]
+__all__ = ["plan_json_bytes", "points_json", "document_json", "POINT_KEYS"]
 
 #: The keys of a trajectory point, in the order ``plan_to_dict`` writes them.
 POINT_KEYS = ("positions", "velocities", "accelerations", "effort", "time_from_start")
@@ -42,6 +48,14 @@ _TIME_KEYS = ("sec", "nanosec")
 #: Stands in for the points while ``json`` encodes the rest (a string no plan contains: ``json``
 #: writes its NUL characters escaped, and the document is taken only if it occurs once).
 _MARK = "\x00deepmp-edge points\x00"
+
+
+#: Stands between the joint lists in the flat array msgspec writes: no plan value can equal it
+#: (values of 1e16 or more take json's path), and msgspec writes it ``1e300``.
+_SEP = 1e300
+_SEP_TEXT = b",1e300,"
+_POINT_TEXT = (b'],"velocities":[', b'],"accelerations":[', b'],"effort":[],"time_from_start":{"sec":',
+               b',"nanosec":')
 
 
 def _json(d: object) -> bytes:
@@ -107,3 +121,52 @@ def plan_json_bytes(d: dict) -> bytes:
     if head.count(mark) != 1:
         return _json(d)
     return head.replace(mark, body)
+
+
+def points_json(ns: np.ndarray, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> bytes | None:
+    """The text ``json`` writes for the points ``plan_to_dict`` builds from these arrays, or None.
+
+    Parameters
+    ----------
+    ns : (K,) int64, time from start, ns (0 <= ns < 2**62)
+    q, qd, qdd : (K, 7) float64, finite
+
+    Returns None (the caller then writes the dicts with ``json``) without msgspec or where a
+    value is 1e16 or more in magnitude. A joint list holding a value msgspec writes in another
+    notation than ``repr`` (0 < |x| < 1e-4) is written by ``repr``, the token ``json`` writes.
+    """
+    k = len(ns)
+    if msgspec is None or k == 0:
+        return None
+    a = np.empty((k, 3, 8))
+    a[:, 0, :7], a[:, 1, :7], a[:, 2, :7], a[:, :, 7] = q, qd, qdd, _SEP
+    rows = a.reshape(3 * k, 8)[:, :7]
+    x = np.abs(rows)
+    if not (x < 1e16).all():
+        return None
+    lists = msgspec.json.encode(a.ravel()[:-1].tolist())[1:-1].split(_SEP_TEXT)
+    if len(lists) != 3 * k:  # pragma: no cover - the separator's text is msgspec's own
+        return None
+    for r in np.flatnonzero(((x < 1e-4) & (x > 0)).any(axis=1)).tolist():
+        lists[r] = ",".join(map(repr, rows[r].tolist())).encode()
+    sec = msgspec.json.encode((ns // 1_000_000_000).tolist())[1:-1].split(b",")
+    nsec = msgspec.json.encode((ns % 1_000_000_000).tolist())[1:-1].split(b",")
+    parts: list = [b'}},{"positions":['] * (10 * k)  # a point's ten pieces, then "}}]"
+    parts[0] = b'[{"positions":['
+    parts[1::10], parts[3::10], parts[5::10] = lists[0::3], lists[1::3], lists[2::3]
+    parts[2::10], parts[4::10], parts[6::10], parts[8::10] = ([t] * k for t in _POINT_TEXT)
+    parts[7::10], parts[9::10] = sec, nsec
+    parts.append(b"}}]")
+    return b"".join(parts)
+
+
+def document_json(doc: dict, points: bytes) -> bytes | None:
+    """``json`` 's bytes of ``doc`` with ``points`` (JSON text) as its ``trajectory.points``
+    (last in ``trajectory`` where ``doc`` has none), or None where the stand-in text for the
+    points is not found once. Errors of the rest of the document are ``json.dumps`` ' own."""
+    traj = doc["trajectory"]
+    head = _json({**doc, "trajectory": {**traj, "points": _MARK}})
+    mark = json.dumps(_MARK).encode()
+    if head.count(mark) != 1:
+        return None
+    return head.replace(mark, points)

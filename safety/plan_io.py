@@ -18,6 +18,14 @@ Layout (``format_version`` 2)::
 ``set_message_fields``); the header stamp is 0 ("start when received", as ROS controllers read
 it). Everything but ``timings`` is a function of the inputs, so identical inputs give identical
 files.
+
+Writing (:func:`write_plan`, :func:`plan_bytes`) goes from the trajectory arrays to the bytes:
+the points are checked on the arrays (``plan_schema.point_arrays_valid``, the dict rules in
+bulk) and written by ``plan_encode.points_json``, never as 10^5 dicts; any plan those do not
+take (a non-finite value, a time out of order, ...) goes through :func:`plan_to_dict`,
+:func:`validate_plan_dict` and :func:`plan_json`, the reference path, with its errors. Both give
+``json.dumps(plan_to_dict(...), allow_nan=False, separators=(",", ":"))`` byte for byte
+(tests/safety/test_plan_bytes.py).
 """
 
 from __future__ import annotations
@@ -32,20 +40,21 @@ from deepmp_edge.core.joints import JOINT_NAMES
 from deepmp_edge.io.files import jsonable
 from deepmp_edge.io.outputs import Staged
 from deepmp_edge.safety.plan_bag import bag_bytes, read_plan_bag
-from deepmp_edge.safety.plan_encode import plan_json_bytes
+from deepmp_edge.safety.plan_encode import document_json, plan_json_bytes, points_json
 from deepmp_edge.safety.plan_fast import decode_points_fast, gc_paused
 from deepmp_edge.safety.plan_schema import (
     FORMAT,
     FORMAT_VERSION,
     FRAME_ID,
     PlanFormatError,
+    point_arrays_valid,
     validate_plan_dict,
     validate_plan_parts,
 )
 
 __all__ = [
     "write_plan", "read_plan", "read_plan_arrays", "validate_plan_dict", "plan_to_dict", "plan_json", "plan_arrays",
-    "plan_metadata", "PlanArrays", "PlanFormatError",
+    "plan_metadata", "PlanArrays", "PlanFormatError", "plan_document", "plan_bytes", "point_arrays",
 ]
 
 RESERVED = ("safety_report",)
@@ -62,12 +71,8 @@ def _rows(a) -> list:
     return np.asarray(a).astype(np.float64, copy=False).tolist()
 
 
-def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict:
-    """The JSON-ready dict of a :class:`~deepmp_edge.safety.pipeline.SafePlan` plus ``extra`` keys.
-
-    Deterministic for identical inputs: the stage durations (wall clock) are left out, or, with
-    ``timings=True``, recorded apart under the optional top-level ``timings`` key.
-    """
+def _checked(plan, extra: dict | None) -> dict:
+    """``extra`` as a new dict, after the checks :func:`plan_to_dict` makes first."""
     extra = dict(extra or {})
     clash = sorted(set(extra) & set(RESERVED))
     if clash:
@@ -75,16 +80,57 @@ def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict
     lengths = {len(plan.t), len(plan.q), len(plan.qd), len(plan.qdd)}
     if len(lengths) != 1:
         raise ValueError(f"plan: t, q, qd and qdd differ in length ({sorted(lengths)})")
-    points = []  # rows as Python floats by tolist (the values float() gives, a row at a time)
-    for ti, qi, vi, ai in zip(plan.t, _rows(plan.q), _rows(plan.qd), _rows(plan.qdd)):
-        ns = int(round(float(ti) * 1e9))
-        points.append({
-            "positions": qi,
-            "velocities": vi,
-            "accelerations": ai,
-            "effort": [],
-            "time_from_start": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000},
-        })
+    return extra
+
+
+_FLOATS = (np.dtype(np.float16), np.dtype(np.float32), np.dtype(np.float64))
+
+
+def point_arrays(plan) -> tuple | None:
+    """The trajectory as the plan file writes it: ``(ns, q, qd, qdd)``, or None.
+
+    ns (K,) int64 is ``int(round(float(t) * 1e9))`` of each time (numpy's rint rounds half to
+    even, as ``round`` does); q, qd, qdd (K, n) float64 are the arrays' values. None where a time
+    is not finite or not below 2**62 ns in magnitude, or an array is not a float array of the
+    expected rank (:func:`plan_to_dict` then converts point by point, with its errors).
+    """
+    try:
+        t = np.asarray(plan.t)
+        arrays = [np.asarray(a) for a in (plan.q, plan.qd, plan.qdd)]
+    except (TypeError, ValueError):  # ragged or odd sequences: the reference conversion says what
+        return None
+    if t.ndim != 1 or t.dtype not in _FLOATS or any(a.ndim != 2 or a.dtype not in _FLOATS for a in arrays):
+        return None
+    x = t.astype(np.float64) * 1e9
+    if not (np.abs(x) < 2.0**62).all():  # NaN fails too
+        return None
+    return (np.rint(x).astype(np.int64), *(a.astype(np.float64, copy=False) for a in arrays))
+
+
+def _points(plan, arrays: tuple | None) -> list:
+    """The point dicts (positions, velocities, accelerations, effort, time_from_start)."""
+    if arrays is None:  # the reference conversion, a point at a time (and its errors)
+        points = []  # rows as Python floats by tolist (the values float() gives, a row at a time)
+        for ti, qi, vi, ai in zip(plan.t, _rows(plan.q), _rows(plan.qd), _rows(plan.qdd)):
+            ns = int(round(float(ti) * 1e9))
+            points.append({
+                "positions": qi,
+                "velocities": vi,
+                "accelerations": ai,
+                "effort": [],
+                "time_from_start": {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000},
+            })
+        return points
+    ns, q, qd, qdd = arrays  # the same values in bulk; numpy's // and % floor as Python's do
+    sec, nsec = (ns // 1_000_000_000).tolist(), (ns % 1_000_000_000).tolist()
+    with gc_paused():  # ~10^5 new containers: the collector's passes over them only cost time
+        return [{"positions": a, "velocities": v, "accelerations": c, "effort": [],
+                 "time_from_start": {"sec": s, "nanosec": n}}
+                for a, v, c, s, n in zip(q.tolist(), qd.tolist(), qdd.tolist(), sec, nsec)]
+
+
+def _head(plan, extra: dict, timings: bool) -> dict:
+    """The plan document without ``trajectory.points``."""
     report = plan.report.to_dict()
     meta = {"safety_report": _untimed(report)}
     meta.update(jsonable(extra))
@@ -92,7 +138,7 @@ def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "trajectory": {"header": {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": FRAME_ID},
-                       "joint_names": list(JOINT_NAMES), "points": points},
+                       "joint_names": list(JOINT_NAMES)},
         "metadata": meta,
     }
     for seg in meta.get("segments", []) or []:
@@ -101,6 +147,54 @@ def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict
     if timings:
         out["timings"] = {"durations_ms": report.get("durations_ms", {})}
     return out
+
+
+def _to_dict(plan, extra: dict | None, timings: bool) -> tuple[dict, tuple | None]:
+    extra = _checked(plan, extra)
+    arrays = point_arrays(plan)
+    points = _points(plan, arrays)
+    out = _head(plan, extra, timings)
+    out["trajectory"]["points"] = points
+    return out, arrays
+
+
+def plan_to_dict(plan, extra: dict | None = None, timings: bool = False) -> dict:
+    """The JSON-ready dict of a :class:`~deepmp_edge.safety.pipeline.SafePlan` plus ``extra`` keys.
+
+    Deterministic for identical inputs: the stage durations (wall clock) are left out, or, with
+    ``timings=True``, recorded apart under the optional top-level ``timings`` key.
+    """
+    return _to_dict(plan, extra, timings)[0]
+
+
+def plan_document(plan, extra: dict | None = None, timings: bool = False) -> dict:
+    """:func:`plan_to_dict` after :func:`validate_plan_dict` 's checks, with its errors.
+
+    The points are checked on the arrays they were built from (``point_arrays_valid``, the same
+    rules in bulk); where those fail, the dicts are validated and the error names the point.
+    """
+    d, arrays = _to_dict(plan, extra, timings)
+    if arrays is not None and point_arrays_valid(*arrays):
+        validate_plan_parts(d, len(arrays[0]))
+    else:
+        validate_plan_dict(d)
+    return d
+
+
+def plan_bytes(plan, extra: dict | None = None, timings: bool = False) -> bytes:
+    """``plan_json(plan_document(plan, extra, timings))``, the same bytes or the same error,
+    written straight from the arrays (:func:`~deepmp_edge.safety.plan_encode.points_json`)
+    without the point dicts where the points are valid and plain."""
+    checked = _checked(plan, extra)
+    arrays = point_arrays(plan)
+    if arrays is not None and point_arrays_valid(*arrays):
+        doc = _head(plan, checked, timings)
+        validate_plan_parts(doc, len(arrays[0]))
+        points = points_json(*arrays)
+        data = None if points is None else document_json(doc, points)
+        if data is not None:
+            return data
+    return plan_json(plan_document(plan, extra, timings))
 
 
 def plan_json(d: dict) -> bytes:
@@ -113,11 +207,10 @@ def plan_json(d: dict) -> bytes:
 def write_plan(path: str | Path, plan, extra: dict | None = None, timings: bool = False) -> None:
     """Write ``plan`` to ``path`` atomically (temporary file in the same folder + os.replace), 0644."""
     p = Path(path)
-    d = plan_to_dict(plan, extra, timings)
-    validate_plan_dict(d)
+    data = plan_bytes(plan, extra, timings)
     p.parent.mkdir(parents=True, exist_ok=True)
     with Staged() as st:
-        st.write_bytes(p, plan_json(d))
+        st.write_bytes(p, data)
         st.commit()
 
 

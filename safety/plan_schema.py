@@ -15,7 +15,8 @@ import numpy as np
 from deepmp_edge.core.joints import JOINT_NAMES
 from deepmp_edge.core.validate import InputError
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "FRAME_ID", "PlanFormatError", "validate_plan_dict", "validate_plan_parts"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "FRAME_ID", "PlanFormatError", "validate_plan_dict", "validate_plan_parts",
+           "point_arrays_valid"]
 
 FORMAT, FORMAT_VERSION = "deepmp-edge/plan", 2
 #: The frame the joint trajectory's header names (the Panda's base).
@@ -68,6 +69,26 @@ def validate_plan_parts(d: object, n_points: int) -> None:
     if n_points < 2:
         raise PlanFormatError("trajectory.points: expected a list of at least 2 points")
     _validate_metadata(d, n_points)
+
+
+def point_arrays_valid(ns: np.ndarray, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> bool:
+    """Whether the points ``plan_to_dict`` builds from these arrays pass every rule of
+    :func:`validate_plan_dict` about points (then :func:`validate_plan_parts` checks the rest).
+
+    Parameters
+    ----------
+    ns : (K,) int64, time from start, ns; q, qd, qdd : (K, 7) float64
+
+    The rules in bulk: at least 2 points, 7 finite numbers in each list, times from 0 on
+    (``sec >= 0``; ``nanosec`` is ``ns % 10**9``, in range) strictly increasing. False means the
+    caller validates the dicts, which names the first problem.
+    """
+    n = len(JOINT_NAMES)
+    if ns.ndim != 1 or len(ns) < 2 or any(a.shape != (len(ns), n) for a in (q, qd, qdd)):
+        return False
+    if not (np.isfinite(q).all() and np.isfinite(qd).all() and np.isfinite(qdd).all()):
+        return False
+    return bool(ns[0] >= 0 and (np.diff(ns) > 0).all())
 
 
 def _validate_head(d: object) -> None:

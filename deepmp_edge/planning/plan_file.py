@@ -18,7 +18,7 @@ import numpy as np
 from deepmp_edge import safety
 from deepmp_edge.io.outputs import Staged
 
-__all__ = ["write_plans", "plans_document", "concatenate"]
+__all__ = ["write_plans", "plans_document", "plans_json", "concatenate"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +64,19 @@ def concatenate(plans: Sequence[object]) -> tuple[_Timeline, list[dict]]:
     return timeline, segs
 
 
+def _whole(plans: Sequence[object], skipped: Sequence[dict], exam: dict | None) -> tuple[object, dict]:
+    """The plan (a segment's SafePlan, or the exam's timeline) and extra keys of the file."""
+    if not plans:
+        raise ValueError("plans: expected at least one segment")
+    if len(plans) == 1 and not skipped and exam is None:
+        return plans[0].safe, plans[0].extra()
+    timeline, segments = concatenate(plans)
+    extra = {"task": "exam", "segments": segments, "skipped": list(skipped)}
+    if exam is not None:
+        extra["exam"] = exam
+    return timeline, extra
+
+
 def plans_document(plans: Sequence[object], skipped: Sequence[dict] = (), timings: bool = False,
                    exam: dict | None = None) -> dict:
     """The plan-file dict of one segment, or of an examination's segments and left-out wedge paths.
@@ -71,26 +84,26 @@ def plans_document(plans: Sequence[object], skipped: Sequence[dict] = (), timing
     ``exam`` (:meth:`deepmp_edge.planning.exam.Exam.summary`) marks the file as an exam and is
     recorded under ``exam`` (expected wedges, coverage, its checks), for ``verify-plan``.
 
-    Deterministic for identical inputs (stage durations only under ``timings``, apart).
+    Deterministic for identical inputs (stage durations only under ``timings``, apart). Validated
+    (:func:`deepmp_edge.safety.plan_io.plan_document`: the points checked on their arrays).
     """
-    if not plans:
-        raise ValueError("plans: expected at least one segment")
-    if len(plans) == 1 and not skipped and exam is None:
-        d = safety.plan_io.plan_to_dict(plans[0].safe, plans[0].extra(), timings)
-    else:
-        timeline, segments = concatenate(plans)
-        extra = {"task": "exam", "segments": segments, "skipped": list(skipped)}
-        if exam is not None:
-            extra["exam"] = exam
-        d = safety.plan_io.plan_to_dict(timeline, extra, timings)
-    safety.validate_plan_dict(d)
-    return d
+    plan, extra = _whole(plans, skipped, exam)
+    return safety.plan_io.plan_document(plan, extra, timings)
+
+
+def plans_json(plans: Sequence[object], skipped: Sequence[dict] = (), timings: bool = False,
+               exam: dict | None = None) -> bytes:
+    """The plan file's bytes, ``plan_json(plans_document(...))`` (the same bytes, the same errors),
+    written from the trajectory arrays without the point dicts
+    (:func:`deepmp_edge.safety.plan_io.plan_bytes`): a 57 s exam in a fraction of the time."""
+    plan, extra = _whole(plans, skipped, exam)
+    return safety.plan_io.plan_bytes(plan, extra, timings)
 
 
 def write_plans(path: str | Path, plans: Sequence[object], skipped: Sequence[dict] = (), timings: bool = False,
                 exam: dict | None = None) -> None:
     """Write one segment, or an examination's segments (and the wedge paths it left out), atomically."""
-    data = safety.plan_io.plan_json(plans_document(plans, skipped, timings, exam))
+    data = plans_json(plans, skipped, timings, exam)
     with Staged() as st:
         st.write_bytes(path, data)
         st.commit()
