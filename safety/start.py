@@ -90,11 +90,11 @@ def condition_on_start(
         cov = 0.5 * (weight_cov + weight_cov.T) + (1e-3 * prior_std) ** 2 * np.eye(config.n_weights)
         prior = "model-card covariance"
     dist = promp.ProMPDistribution(mean=weights, cov=cov, config=config)
-    cond = promp.condition(dist, 0.0, start_state, obs_var=START_OBS_VAR)
+    mean = promp.condition_mean(dist, 0.0, start_state, obs_var=START_OBS_VAR)  # the covariance is not needed
     before = promp.weights_to_trajectory(weights, config)
-    after = promp.weights_to_trajectory(cond.mean, config)
+    after = promp.weights_to_trajectory(mean, config)
     return StartResult(
-        weights=cond.mean,
+        weights=mean,
         deviation=q0 - start_state,
         max_change=float(np.max(np.abs(after - before))),
         prior=prior,

@@ -44,6 +44,7 @@ __all__ = [
     "fit_distribution",
     "marginal",
     "condition",
+    "condition_mean",
     "sample",
     "phase",
 ]
@@ -372,6 +373,21 @@ def condition(
     -------
     ProMPDistribution conditioned on the via-points.
     """
+    h, gain, mean = _conditioned(dist, z, q, obs_var)
+    cov = dist.cov - gain @ h @ dist.cov
+    cov = 0.5 * (cov + cov.T)
+    return ProMPDistribution(mean=mean, cov=cov, config=dist.config, noise=dist.noise)
+
+
+def condition_mean(dist: ProMPDistribution, z: np.ndarray | float, q: np.ndarray,
+                   obs_var: float | np.ndarray = 1e-10) -> np.ndarray:
+    """``condition(dist, z, q, obs_var).mean``, shape (7 * N,), the same values, without the
+    conditioned covariance (two (7N x 7N) products a caller that keeps only the mean discards)."""
+    return _conditioned(dist, z, q, obs_var)[2]
+
+
+def _conditioned(dist: ProMPDistribution, z, q, obs_var) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """H (V*7, 7N), the gain (7N, V*7) and the conditioned mean (7N,) of :func:`condition`."""
     cfg = dist.config
     zz = np.atleast_1d(as_array("z", z, ndim=(0, 1)))
     qq = as_array("q", q, ndim=(1, 2))
@@ -381,12 +397,10 @@ def condition(
     h = observation_matrix(zz, cfg)  # [V*7, 7N]
     r = np.asarray(obs_var, dtype=float)
     r = np.diag(np.broadcast_to(r, (h.shape[0],))) if r.ndim <= 1 else r
-    s = h @ dist.cov @ h.T + r  # [V*7, V*7]
-    gain = np.linalg.solve(s, h @ dist.cov).T  # [7N, V*7] = Sigma H^T S^-1 (S symmetric)
-    mean = dist.mean + gain @ (qq.ravel() - h @ dist.mean)
-    cov = dist.cov - gain @ h @ dist.cov
-    cov = 0.5 * (cov + cov.T)
-    return ProMPDistribution(mean=mean, cov=cov, config=cfg, noise=dist.noise)
+    hc = h @ dist.cov  # [V*7, 7N], once: S and the gain read the same product
+    s = hc @ h.T + r  # [V*7, V*7] (h @ cov @ h.T evaluates left to right: the same values)
+    gain = np.linalg.solve(s, hc).T  # [7N, V*7] = Sigma H^T S^-1 (S symmetric)
+    return h, gain, dist.mean + gain @ (qq.ravel() - h @ dist.mean)
 
 
 def sample(dist: ProMPDistribution, n: int, rng: np.random.Generator) -> np.ndarray:

@@ -103,7 +103,7 @@ def condition_on_via_points(mean: np.ndarray, cov: np.ndarray, z: np.ndarray, q:
     q = as_array("q", q, shape=(len(z), config.n_joints))
     var = np.repeat(np.broadcast_to(np.asarray(std, dtype=float) ** 2, (len(z),)), config.n_joints)
     dist = ProMPDistribution(mean=as_array("mean", mean, shape=(config.n_weights,)), cov=cov, config=config)
-    return promp.condition(dist, z, q, obs_var=var).mean
+    return promp.condition_mean(dist, z, q, obs_var=var)
 
 
 def refine(mean: np.ndarray, cov: np.ndarray, config: ProMPConfig, n_basis: int) -> tuple[np.ndarray, np.ndarray, ProMPConfig]:
