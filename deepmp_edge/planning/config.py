@@ -203,6 +203,15 @@ class PlanningConfig:
     transfer_basis : tuple of int
         Basis functions per joint of a transfer planned again after the first is refused, tried
         in turn (:func:`transfer.plan_transfer`).
+    transfer_press_margin : float
+        A transfer's contact point may press at most this much (m) deeper into the measured skin
+        than at the deeper of the two contacts it joins (:func:`transfer.press_excess`); a deeper
+        one is planned another way (:func:`transfer.plan_transfer`). On a fresh bench exam a
+        transfer's 20-function ProMP rounded the bottom of its descent onto the nipple 3.0 mm
+        below its landing (5.3 mm into the measured skin where it landed 2.3 mm deep; 8.8 mm into
+        the true skin, past the safety stage's 8 mm, which holds on the measured skin only); on
+        120 transfers of 20 development exams the excess was 0 at the median, 0.74 mm at the p99,
+        one transfer over 1 mm.
     slow_transfer : float
         Seconds. A hovering transfer that lasts longer than this is planned high as well
         (:func:`transfer.high_transfer_trajectory`) and the shorter of the two is kept. A
@@ -260,6 +269,7 @@ class PlanningConfig:
     transfer_knots: int = 24
     repose_height: float = 0.12
     transfer_basis: tuple = (25, 40)
+    transfer_press_margin: float = 0.001
     slow_transfer: float = 8.0
     phantom_min_height: float = 0.03
     phantom_max_height: float = 0.10

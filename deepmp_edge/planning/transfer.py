@@ -23,7 +23,7 @@ from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.patch import tool_points
 from deepmp_edge.planning.planner import Plan
 
-__all__ = ["EXACT_STATE", "transfer_trajectory", "high_transfer_trajectory", "plan_transfer"]
+__all__ = ["EXACT_STATE", "transfer_trajectory", "high_transfer_trajectory", "plan_transfer", "press_excess"]
 
 #: rad: how closely a transfer ends on the posture it was planned to (its ProMP is conditioned on
 #: both contacts with ``EXACT_STATE`` / 100 rad of noise), so the wedge planned from that posture
@@ -194,6 +194,12 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
     into the skin and its 20-function ProMP 8.5 mm: refused; 25 and 40 functions passed the
     safety stage, 30 missed its retiming's contact-speed check by 0.7 %).
 
+    A transfer lands on the contact it ends at, and lifts off the one it starts at: where it
+    passes the safety stage but its contact point presses more than
+    ``PlanningConfig.transfer_press_margin`` deeper than at the deeper of its two contacts
+    (:func:`press_excess`: the ProMP rounding the bottom of the descent), the next way is tried,
+    and should none keep to that the one that dips least is taken.
+
     A hovering transfer accepted but longer than ``PlanningConfig.slow_transfer`` seconds (a
     re-posture crawling at the contact-speed cap near the skin) is planned high as well, and the
     shorter of the two is kept; a refused high one leaves the hovering one as it was."""
@@ -205,20 +211,31 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
              for c in fine]
     high = (fine[0], lambda: high_transfer_trajectory(q_from, q_to, scene, config, first.n_samples))
     refused: Exception | None = None  # the last refusal by the safety stage: what a user is told
+    pressing = None  # (excess, candidate, its basis) of the safe one that dips least past its contacts
+    at = None  # the way taken, when it keeps to its contacts' press
     for i, (cfg, way) in enumerate([*ways, high]):
         try:
             chosen = _verified(q_from, q_to, scene, safety_config, config, cfg, way)
-            break
         except safety.PlanRefused as exc:
             refused = exc
+            continue
         except IKError as exc:
             refused = refused or exc
-    else:
-        raise refused
-    if i < len(ways) and chosen[0].duration > config.slow_transfer:  # a hovering one, slow
+            continue
+        excess = press_excess(scene, chosen[0].q)
+        if excess <= config.transfer_press_margin:
+            at = i
+            break
+        if pressing is None or excess < pressing[0]:
+            pressing = (excess, chosen, cfg)
+    else:  # none keeps to its contacts' press: the one that dips least (all passed the safety stage)
+        if pressing is None:
+            raise refused
+        _, chosen, cfg = pressing
+    if at is not None and at < len(ways) and chosen[0].duration > config.slow_transfer:  # a hovering one, slow
         try:
             other = _verified(q_from, q_to, scene, safety_config, config, *high)
-            if other[0].duration < chosen[0].duration:
+            if other[0].duration < chosen[0].duration and press_excess(scene, other[0].q) <= config.transfer_press_margin:
                 chosen, cfg = other, high[0]
         except (safety.PlanRefused, IKError):
             pass
@@ -226,6 +243,14 @@ def plan_transfer(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: sa
     return Plan(task="transfer", model_id="transfer", sha256="", safe=safe, weights=safe.weights, weight_cov=cov,
                 promp=cfg, raw_trajectory=back, ood_score=None, ood_threshold=None,
                 contact_end=forward_kinematics(safe.q[-1])[0], planning=config.to_dict())
+
+
+def press_excess(scene, q: np.ndarray) -> float:
+    """How much deeper (m) the contact point of joint trajectory ``q`` (K, 7; 1 kHz) presses into
+    the scene's skin, along its normal, than at the deeper of its two ends (0 when it is deepest
+    there), every 10th sample and the last."""
+    d = scene.normal_depth(forward_kinematics(np.vstack([q[::10], q[-1:]]))[0])
+    return max(0.0, float(d.max() - max(d[0], d[-1])))
 
 
 def _verified(q_from: np.ndarray, q_to: np.ndarray, scene, safety_config: safety.SafetyConfig,

@@ -96,3 +96,39 @@ def test_a_quick_transfer_is_planned_once():
     kept = _transfer(q_from, q_to, cfg)
     assert kept.safe.duration <= cfg.slow_transfer
     np.testing.assert_array_equal(kept.safe.q, _transfer(q_from, q_to, replace(cfg, slow_transfer=np.inf)).safe.q)
+
+
+def test_a_transfer_that_lands_deeper_than_its_contact_is_planned_another_way(monkeypatch):
+    """A hovering transfer whose descent overshoots: the finger comes down 3 mm below the
+    contact it lands on, then back up to it (its last 40 of 150 path samples). The safety stage accepts it (5 mm into the skin,
+    within 8 mm, at the end), but it presses deeper than either contact: the next way is taken,
+    one that keeps to them."""
+    q_from, q_to = contact_pose(0.002, 0.0), contact_pose(0.002, 0.02)
+    scene, cfg = dome_scene(), PlanningConfig()
+    real = transfer.transfer_trajectory
+
+    def overshooting(q0, q1, scene, config, n_samples, descent_on_goal=False):
+        q = real(q0, q1, scene, config, n_samples, descent_on_goal=descent_on_goal)
+        p, r = forward_kinematics(q1)
+        top = forward_kinematics(q[n_samples - 40])[0][2] - p[2]  # the descent's last 40 samples: down past it, back up
+        dz = np.r_[np.linspace(top, -0.003, 30), np.linspace(-0.003, 0.0, 10)]
+        for j, h in zip(range(n_samples - 40, n_samples - 1), dz):
+            q[j] = inverse_kinematics(p + np.array([0.0, 0.0, h]), rotation=r, q0=q[j])
+        return q
+
+    monkeypatch.setattr(transfer, "transfer_trajectory", overshooting)
+    dipping = _transfer(q_from, q_to, replace(cfg, transfer_press_margin=np.inf))
+    assert dipping.promp.n_basis == cfg.wedge_basis and dipping.safe.report.passed
+    assert transfer.press_excess(scene, dipping.safe.q) > 2 * cfg.transfer_press_margin
+    kept = _transfer(q_from, q_to, cfg)
+    assert kept.safe.report.passed and transfer.press_excess(scene, kept.safe.q) <= cfg.transfer_press_margin
+    assert np.max(np.abs(kept.safe.q[-1] - q_to)) <= transfer.EXACT_STATE
+
+
+def test_press_excess_is_the_dip_below_the_deeper_contact():
+    q_from, q_to = contact_pose(0.002, 0.0), contact_pose(0.004, 0.0)  # lifts off 2 mm deep, lands 4 mm deep
+    scene = dome_scene()
+    path = np.linspace(q_from, q_to, 3001)
+    assert transfer.press_excess(scene, path) < 2e-4  # no deeper than the deeper contact on the way
+    deeper = np.vstack([path, np.linspace(q_to, contact_pose(0.006, 0.0), 500), np.linspace(contact_pose(0.006, 0.0), q_to, 500)])
+    assert transfer.press_excess(scene, deeper) == pytest.approx(0.002, abs=2e-4)
