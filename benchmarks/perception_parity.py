@@ -6,7 +6,7 @@ Recipe (the old code as a renamed snapshot of a commit, importable beside the ne
     git archive <commit> | tar -x -C /tmp/p/head
     cp -r /tmp/p/head/deepmp_edge /tmp/p/old/deepmp_edge_old   # + safety/, zoo/, export/ inside it
     grep -rl deepmp_edge --include=*.py /tmp/p/old | xargs sed -i 's/\\bdeepmp_edge\\b/deepmp_edge_old/g'
-    python benchmarks/perception_parity.py nonph                      # the bench non-phantom frames -> /tmp/p/nonph.npz
+    python benchmarks/perception_parity.py nonph                      # optional: the non-phantom frames, made once
     SUBSET=1 PYTHONPATH=/tmp/p/old python benchmarks/perception_parity.py record deepmp_edge_old old.pkl
     SUBSET=1 python benchmarks/perception_parity.py record deepmp_edge new.pkl
     PYTHONPATH=/tmp/p/old python benchmarks/perception_parity.py compare old.pkl new.pkl
@@ -17,43 +17,17 @@ each on its own (a refusal does not stop the later stages), and keeps their outp
 ``compare`` reports per stage how many frames differ, are bit-identical, the worst relative
 difference, and the refusal chain derived from the stages (perceive's order, then the gate).
 SUBSET=1: data/rtp-rgbd (545) + the first 300 of data/gate-extra (in-domain), data/shift/rtp-rgbd
-(48) and the 180 non-phantom frames; SHARD=i/n records every n-th frame from the i-th.
+(48) and the 180 non-phantom frames; SHARD=i/n records every n-th frame from the i-th. A set absent
+from data/ (a fresh clone) is simulated by the project's generator (benchmarks/parity_frames.py).
 """
 import sys
 import numpy as np, os
-from pathlib import Path
-ROOT = Path(__file__).resolve().parents[1] / "data"
-SETS = {"rtp": ROOT / "rtp-rgbd", "extra": ROOT / "gate-extra", "heldout": ROOT / "heldout/rtp-rgbd", "shift": ROOT / "shift/rtp-rgbd"}
-def frame_ids():
-    out = []
-    for k, r in SETS.items():
-        for f in sorted(os.listdir(r / "color_img")):
-            out.append((k, f[:-4]))
-    nb = np.load("/tmp/p/nonph.npz")
-    out += [("nonph", str(i)) for i in range(len(nb["rgb"]))]
-    return out
-_nb = None
-def load(k, i):
-    global _nb
-    if k == "nonph":
-        if _nb is None:
-            with np.load("/tmp/p/nonph.npz") as z:
-                _nb = {k: z[k] for k in z.files}
-        return _nb["rgb"][int(i)], _nb["depth"][int(i)]
-    import cv2
-    rgb = cv2.imread(str(SETS[k] / "color_img" / f"{i}.png"))[..., ::-1].copy()
-    d = np.load(SETS[k] / "depth" / f"{i}.npy")
-    return rgb, d
+
+from parity_frames import frame_ids, load, nonphantom  # the frames, generated on a fresh clone
 
 
 def make_nonph():
-    from deepmp_edge.bench.ood import non_phantom_frames
-    rgb, dep, kinds = [], [], []
-    for look in ("train", "plain"):
-        for k, lst in non_phantom_frames(30, 9001, look).items():
-            for r, d in lst:
-                rgb.append(r); dep.append(d); kinds.append(k + "/" + look)
-    np.savez_compressed("/tmp/p/nonph.npz", rgb=np.array(rgb), depth=np.array(dep), kinds=np.array(kinds))
+    print(len(nonphantom()["rgb"]), "non-phantom frames")
 
 
 def record():

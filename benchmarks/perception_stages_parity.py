@@ -7,49 +7,34 @@ Recipe (the old code as a renamed snapshot, importable beside the new)::
     git archive <commit> | tar -x -C /tmp/P/head
     cp -r /tmp/P/head/deepmp_edge /tmp/P/old/deepmp_edge_old      # + safety/, zoo/, export/ inside it
     grep -rl deepmp_edge --include=*.py /tmp/P/old | xargs sed -i 's/\\bdeepmp_edge\\b/deepmp_edge_old/g'
-    python benchmarks/perception_parity.py nonph                       # the 180 non-phantom frames -> /tmp/p/nonph.npz
     OLD=/tmp/P/old python benchmarks/perception_stages_parity.py [EVERY]   # every EVERY-th frame (default all)
 
 Frames: data/rtp-rgbd, data/gate-extra, data/heldout/rtp-rgbd, data/shift/rtp-rgbd (validated as the
-planner validates them) and the 180 non-phantom frames. The printed times are not alternated (the
-new stage runs first on each frame): use benchmarks/warm_plan_ab.py or perception_ab.py for speed.
+planner validates them; a set absent from data/ is simulated, benchmarks/parity_frames.py) and the
+180 non-phantom frames. The printed times are not alternated (the new stage runs first on each
+frame): use benchmarks/warm_plan_ab.py or perception_ab.py for speed.
 """
 import dataclasses
 import os
 import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 sys.path.insert(0, os.environ.get("OLD", "/tmp/P/old"))
 import deepmp_edge  # noqa: E402  (before numpy: one OpenBLAS thread)
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1] / "data"
-SETS = {"rtp": ROOT / "rtp-rgbd", "extra": ROOT / "gate-extra", "heldout": ROOT / "heldout/rtp-rgbd", "shift": ROOT / "shift/rtp-rgbd"}
-def frame_ids(every=1):
-    out = []
-    for k, r in SETS.items():
-        if not (r / "color_img").is_dir(): continue
-        for f in sorted(os.listdir(r / "color_img")):
-            out.append((k, f[:-4]))
-    out += [("nonph", str(i)) for i in range(180)]
-    return out[::every]
-_nb = None
+import parity_frames  # noqa: E402  (the frames, generated on a fresh clone)
+
+frame_ids = parity_frames.frame_ids
+
+
 def load(k, i):
-    global _nb
     from deepmp_edge.io.inputs import check_depth, check_image
     from deepmp_edge.core.camera import D435I
-    if k == "nonph":
-        if _nb is None:
-            with np.load("/tmp/p/nonph.npz") as z:
-                _nb = {k: z[k] for k in z.files}
-        rgb, d = _nb["rgb"][int(i)], _nb["depth"][int(i)]
-    else:
-        import cv2
-        rgb = cv2.imread(str(SETS[k] / "color_img" / f"{i}.png"))[..., ::-1].copy()
-        d = np.load(SETS[k] / "depth" / f"{i}.npy")
+    rgb, d = parity_frames.load(k, i)
     return check_image(rgb, D435I), check_depth(d, D435I)
+
 
 import deepmp_edge.planning.planner as NPl, deepmp_edge_old.planning.planner as OPl
 import deepmp_edge.safety.scene as NS, deepmp_edge_old.safety.scene as OS

@@ -31,9 +31,8 @@ import numpy as np
 
 
 def record(out: str) -> None:
-    import deepmp_edge.safety as safety
     from deepmp_edge.bench.plan_latency import demo_frame
-    from deepmp_edge.core.errors import Refusal
+    from deepmp_edge.bench.safety_stage import recorded_make_safe
     from deepmp_edge.planning.exam import plan_exam
     from deepmp_edge.planning.planner import Planner
 
@@ -41,23 +40,9 @@ def record(out: str) -> None:
     rgb, depth = demo_frame()
     planner.plan(rgb, depth, "rtp")
     plan_exam(planner, rgb, depth, allow_partial=True)  # warm
-    real, calls = safety.make_safe, []
-
-    def recorded(*a, **k):
-        try:
-            sp = real(*a, **k)
-        except Refusal as exc:
-            calls.append((a, k, type(exc).__name__))
-            raise
-        calls.append((a, k, "accepted"))
-        return sp
-
-    safety.make_safe = recorded
-    try:
+    with recorded_make_safe() as calls:  # bench/safety_stage's recorder
         planner.plan(rgb, depth, "rtp")
         plan_exam(planner, rgb, depth, allow_partial=True)
-    finally:
-        safety.make_safe = real
     with open(out, "wb") as fh:
         pickle.dump(calls, fh)
     print(f"{len(calls)} make_safe calls: {[a[3] for a, _, _ in calls]}")

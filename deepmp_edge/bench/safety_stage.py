@@ -18,6 +18,7 @@ CPU beside it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -121,6 +122,29 @@ class _ToppraRetime(RetimeStage):
                            draft.limits, col.poses, reference=True)
 
 
+@contextlib.contextmanager
+def recorded_make_safe():
+    """Every ``safety.make_safe`` call made inside the block (the planner calls it through the
+    package), appended to the list it yields as (args, kwargs, outcome): 'accepted' or the
+    refusal's class name; the real function is put back on exit."""
+    calls, real = [], safety.make_safe
+
+    def record(*a, **k):
+        try:
+            out = real(*a, **k)
+        except Refusal as exc:
+            calls.append((a, k, type(exc).__name__))
+            raise
+        calls.append((a, k, "accepted"))
+        return out
+
+    safety.make_safe = record
+    try:
+        yield calls
+    finally:
+        safety.make_safe = real
+
+
 def _exam_calls(seed: int) -> tuple[list, list]:
     """The make_safe calls (args, kwargs, outcome) of one warm exam of the demo scene, and the
     warm exam's CPU seconds over three plans."""
@@ -138,22 +162,8 @@ def _exam_calls(seed: int) -> tuple[list, list]:
         np.save(dp, depth)
         img, dep = read_image(ip, intr), read_depth(dp, intr)
     plan_exam(planner, img, dep, allow_partial=True)  # cold: caches, solver, imports
-    calls, real = [], safety.make_safe
-
-    def record(*a, **k):
-        try:
-            out = real(*a, **k)
-        except Refusal as exc:
-            calls.append((a, k, type(exc).__name__))
-            raise
-        calls.append((a, k, "accepted"))
-        return out
-
-    safety.make_safe = record
-    try:
+    with recorded_make_safe() as calls:
         plan_exam(planner, img, dep, allow_partial=True)
-    finally:
-        safety.make_safe = real
     cpu = []
     for _ in range(3):
         c0 = time.process_time()
