@@ -8,8 +8,14 @@ clearance above the skin and indentation into it, with the slow zone (contact po
 approach distance of the skin, where the cap is the approach speed) shaded in every panel.
 
 :func:`plan_series` computes those series (pure numpy, tested on its own). Matplotlib is
-imported inside :func:`plot_plan` (Agg backend, no display), so the planner's import time does
-not pay for it.
+imported inside :func:`plot_plan` (a Figure on its own Agg canvas: no pyplot, no display), so
+the planner's import time does not pay for it.
+
+Speed (a 57 s exam, 14 segments): the contact point of every 1 kHz sample by one batched
+forward-kinematics pass (:func:`_contact_points`); the segment starts and the slow zone drawn as
+one collection per panel; titles placed at the top of their axes (``y=1.0``, where
+matplotlib's search for decorations above them put them anyway); hidden tick labels switched off
+instead of made invisible; PNG written at zlib level 1. The pixels are the same as before.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ from typing import Sequence
 import numpy as np
 
 from deepmp_edge.core.camera import D435I, Intrinsics, camera_extrinsics, project, transform_points
-from deepmp_edge.core.robot import forward_kinematics, load_panda
+from deepmp_edge.core.robot import CONTACT_FRAME, forward_kinematics, load_panda
 from deepmp_edge.safety.config import SafetyConfig
 from deepmp_edge.safety.scene import scene_from_depth
 
@@ -98,8 +104,7 @@ def plan_series(plans: Sequence[object], scene: object | None = None, config: ob
         offset = ts[-1][-1]
     t = np.concatenate(ts)
     q = np.concatenate(qs)
-    contact, _ = forward_kinematics(q)
-    contact = np.asarray(contact, dtype=float)
+    contact = _contact_points(q)
     dt_all = np.gradient(t) if len(t) > 1 else np.ones(1)
     speed = np.linalg.norm(np.gradient(contact, axis=0), axis=1) / np.maximum(dt_all, 1e-9)
     if scene is not None:
@@ -129,6 +134,28 @@ def plan_series(plans: Sequence[object], scene: object | None = None, config: ob
         slow=slow,
         segment=np.concatenate(segs),
     )
+
+
+def _contact_points(q: np.ndarray) -> np.ndarray:
+    """The contact point (K, 3) m in the base frame for q (K, 7): ``forward_kinematics(q)[0]``
+    batched in numpy, the URDF's joint placements times each joint's z rotation (the products
+    pinocchio computes, in another order: equal to ~1e-15 m), instead of one pinocchio call per
+    sample (0.3-0.4 s on a 57 s exam). Falls back to forward_kinematics for another chain."""
+    model = load_panda().model
+    frame = model.frames[model.getFrameId(CONTACT_FRAME)]
+    if frame.parentJoint != 7 or len(q) == 0 or any(
+            model.joints[j].shortname() != "JointModelRZ" or model.parents[j] != j - 1 for j in range(1, 8)):
+        return np.asarray(forward_kinematics(q)[0], dtype=float).reshape(-1, 3)
+    k = len(q)
+    c, s = np.cos(q), np.sin(q)
+    rot, pos = np.tile(np.eye(3), (k, 1)), np.zeros((k, 3))  # rot: (3K, 3), the K rotations stacked
+    for j in range(7):  # base <- joint j+1 = (base <- joint j) placement Rz(q_j); one gemm each
+        place = np.array(model.jointPlacements[j + 1].homogeneous)
+        pos += (rot @ place[:3, 3]).reshape(k, 3)
+        m = (rot @ place[:3, :3]).reshape(k, 3, 3)
+        cj, sj = c[:, j, None], s[:, j, None]
+        rot = np.stack([m[..., 0] * cj + m[..., 1] * sj, m[..., 1] * cj - m[..., 0] * sj, m[..., 2]], axis=-1).reshape(3 * k, 3)
+    return pos + (rot @ np.array(frame.placement.homogeneous)[:3, 3]).reshape(k, 3)
 
 
 def _distance_to(points: np.ndarray, vertices: np.ndarray, t: np.ndarray, samples: int = 1500, chunk: int = 200) -> np.ndarray:
@@ -194,12 +221,11 @@ def plot_plan(
         measured for the clearance and indentation panel (or pass ``scene``)
     scene : safety.Scene, optional: the measured scene itself
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # a figure of its own: no pyplot state
+    from matplotlib.collections import PolyCollection
+    from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
-    
+
     ext = camera_extrinsics() if extrinsics is None else np.asarray(extrinsics, dtype=float)
     cfg = _safety_config()
     if scene is None and depth is not None:
@@ -207,7 +233,8 @@ def plot_plan(
     ser = plan_series(plans, scene, cfg)
     h, w = image.shape[:2]
 
-    fig = plt.figure(figsize=(16, 9.5), dpi=100)
+    fig = Figure(figsize=(16, 9.5), dpi=100)
+    FigureCanvasAgg(fig)
     grid = fig.add_gridspec(6, 2, width_ratios=[1.25, 1.0], wspace=0.16, hspace=0.42, left=0.02, right=0.985, top=0.93, bottom=0.06)
     ax_img = fig.add_subplot(grid[:, 0])
     ax_img.imshow(image)
@@ -265,7 +292,7 @@ def plot_plan(
     ax_img.set_yticks([])
     ax_img.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.0, -0.01), ncol=2, fontsize=8,
                   framealpha=0.85)
-    ax_img.set_title(title, fontsize=10)
+    ax_img.set_title(title, fontsize=10, y=1.0)  # y given: no search for decorations above (none)
 
     axes = [fig.add_subplot(grid[i, 1]) for i in range(6)]
     for ax in axes[1:]:
@@ -291,7 +318,7 @@ def plot_plan(
         ax.set_ylim(-1.15, 1.15)
         what = "(q - mid) / half range" if name == "position" else f"{name} / Franka limit"
         extra = f", planner limit {scale:g} dotted" if scale is not None else ""
-        ax.set_title(f"joint {what} (limits dashed{extra}); peak |{peak:.2f}|", fontsize=9)
+        ax.set_title(f"joint {what} (limits dashed{extra}); peak |{peak:.2f}|", fontsize=9, y=1.0)
     axes[0].legend(ncol=7, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 1.0), framealpha=0.7, handlelength=1.2, columnspacing=0.8)
 
     ax = axes[4]
@@ -299,7 +326,7 @@ def plot_plan(
     ax.plot(ts, 1000 * ser.cap[::step], color="#d62728", lw=1.2, ls="--", drawstyle="steps-post", label="cap")
     ax.set_ylim(0, 1000 * max(float(cfg.free_speed) * 1.15, float(np.nanmax(ser.speed)) * 1.1 if len(t) else 0))
     ax.fill_between([], [], color=SLOW_COLOUR, label=f"slow zone (contact point within {1000 * cfg.approach_distance:g} mm of the skin)")
-    ax.set_title(f"contact-point speed (mm/s): cap {1000 * cfg.free_speed:.0f} free, {1000 * cfg.approach_speed:.0f} in the slow zone", fontsize=9)
+    ax.set_title(f"contact-point speed (mm/s): cap {1000 * cfg.free_speed:.0f} free, {1000 * cfg.approach_speed:.0f} in the slow zone", fontsize=9, y=1.0)
     ax.legend(fontsize=7, loc="center left", framealpha=0.8)
 
     ax = axes[5]
@@ -311,23 +338,25 @@ def plot_plan(
         top = max(60.0, 1000 * cfg.approach_distance * 1.5)
         ax.set_ylim(-1, min(top, max(1000 * float(np.nanmax(ser.clearance)) * 1.05, 1000 * cfg.approach_distance * 1.3)))
         ax.legend(fontsize=7, loc="upper right", framealpha=0.7, ncol=2)
-        ax.set_title("contact point vs the measured skin (mm)", fontsize=9)
+        ax.set_title("contact point vs the measured skin (mm)", fontsize=9, y=1.0)
     else:
         ax.text(0.5, 0.5, "no depth given: clearance and indentation not drawn", ha="center", va="center", transform=ax.transAxes, fontsize=9)
-        ax.set_title("contact point vs the measured skin (mm)", fontsize=9)
+        ax.set_title("contact point vs the measured skin (mm)", fontsize=9, y=1.0)
     ax.set_xlabel("time (s)", fontsize=9)
 
     starts = [t[ser.segment == k][0] for k in range(1, len(plans))]
+    spans = [[(t[a], 0), (t[a], 1), (t[b], 1), (t[b], 0)] for a, b in _spans(ser.slow)]
     for ax in axes:
-        for a, b in _spans(ser.slow):
-            ax.axvspan(t[a], t[b], color=SLOW_COLOUR, alpha=0.6, lw=0, zorder=0)
-        for s0 in starts:
-            ax.axvline(s0, color="grey", lw=0.8, ls="-.")
+        if spans:  # the slow zone: one collection per panel, the rectangles axvspan draws
+            ax.add_collection(PolyCollection(spans, transform=ax.get_xaxis_transform(), facecolors=SLOW_COLOUR, alpha=0.6,
+                                             linewidths=0, zorder=0), autolim=False)
+        if starts:  # the segments' starts: one collection per panel (an axvline each took 4 ms)
+            ax.vlines(starts, 0, 1, transform=ax.get_xaxis_transform(), colors="grey", lw=0.8, linestyles="-.")
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.25)
         ax.set_xlim(t[0], t[-1])
     for ax in axes[:-1]:
-        plt.setp(ax.get_xticklabels(), visible=False)
+        ax.tick_params(labelbottom=False)
     slow_s = float(np.sum(np.diff(t)[ser.slow[:-1]])) if len(t) > 1 else 0.0
     verdict = "SAFE" if all(p.safe.report.passed for p in plans) else "REFUSED"
     fig.suptitle(
@@ -337,7 +366,6 @@ def plot_plan(
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
+    fig.savefig(tmp, pil_kwargs={"compress_level": 1})  # the same pixels; zlib level 6 took 0.1-0.4 s more
     tmp.replace(out)
     return out

@@ -93,3 +93,13 @@ def test_plot_writes_a_png_with_the_frame_and_the_panels(reach, scene, tmp_path)
     assert slow[:, 950:].sum() > 1000
     packed = (png[..., 0].astype(np.uint32) << 16) | (png[..., 1].astype(np.uint32) << 8) | png[..., 2]
     assert len(np.unique(packed)) > 200
+
+
+def test_the_batched_contact_point_is_forward_kinematics(reach):
+    from deepmp_edge.planning.plot import _contact_points
+
+    rng = np.random.default_rng(3)
+    lim = load_panda().limits
+    q = np.concatenate([reach.safe.q, rng.uniform(lim.lower, lim.upper, (500, 7))])
+    np.testing.assert_allclose(_contact_points(q), forward_kinematics(q)[0], rtol=0, atol=1e-12)
+    assert _contact_points(q[:0]).shape == (0, 3)
