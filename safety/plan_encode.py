@@ -34,6 +34,8 @@ from itertools import chain
 
 import numpy as np
 
+from deepmp_edge.safety.plan_fast import gc_paused
+
 try:  # a dependency of the package; without it plan files are encoded by json alone (slower)
     import msgspec
 except ImportError:  # pragma: no cover - exercised by monkeypatching in the tests
@@ -105,7 +107,16 @@ def _other_notation(pts: list, rows: list) -> list | None:
 
 def plan_json_bytes(d: dict) -> bytes:
     """``json.dumps(d, allow_nan=False, separators=(",", ":")).encode()``, the points (``d``'s
-    ``trajectory.points``) encoded in bulk where they are the plain points the module names."""
+    ``trajectory.points``) encoded in bulk where they are the plain points the module names.
+
+    The cyclic garbage collector is paused meanwhile: the copies and ``Raw`` tokens made here
+    set off its full passes over the document's ~10^5 containers (a third of the time on an
+    exam; nothing made here is cyclic)."""
+    with gc_paused():
+        return _plan_json_bytes(d)
+
+
+def _plan_json_bytes(d: dict) -> bytes:
     traj = d.get("trajectory") if type(d) is dict else None
     pts = traj.get("points") if type(traj) is dict else None
     rows = _plain_points(pts) if msgspec is not None and type(pts) is list else None
