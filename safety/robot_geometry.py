@@ -27,7 +27,7 @@ import numpy as np
 
 from deepmp_edge.core.robot import TACTILE_OFFSET, load_panda
 
-__all__ = ["RobotGeometry", "robot_geometry", "read_stl", "box_mesh", "joint_poses", "norm3", "max3", "min_rows", "max_rows", "PATCH_CENTRE", "PATCH_HALF"]
+__all__ = ["RobotGeometry", "robot_geometry", "read_stl", "box_mesh", "joint_poses", "contact_points", "norm3", "max3", "min_rows", "max_rows", "PATCH_CENTRE", "PATCH_HALF"]
 
 #: Tactile patch box in the ``panda_leftfinger`` frame: centre and half sides, metres. Its +z face
 #: is at the contact point's z, so the contact point lies on the patch surface.
@@ -241,4 +241,18 @@ def joint_poses(q: np.ndarray) -> np.ndarray:
         out[:, j + 1, :, 0] = m[:, :, 0] * c[:, j, None] + m[:, :, 1] * s[:, j, None]
         out[:, j + 1, :, 1] = m[:, :, 1] * c[:, j, None] - m[:, :, 0] * s[:, j, None]
         out[:, j + 1, :, 2:] = m[:, :, 2:]
+    return out
+
+
+def contact_points(q: np.ndarray, block: int = 4096) -> np.ndarray:
+    """The contact point in the base frame, shape (K, 3) m for q (K, 7): what
+    ``forward_kinematics(q)[0]`` gives, from :func:`joint_poses` (joint 7's pose times
+    :attr:`RobotGeometry.contact_point`) in blocks of ``block`` configurations, instead of a
+    pinocchio call per configuration (a plot's or a check's 1 kHz samples)."""
+    q = np.asarray(q, dtype=float).reshape(-1, 7)
+    c = robot_geometry().contact_point
+    out = np.empty((len(q), 3))
+    for a in range(0, len(q), block):
+        t = joint_poses(q[a:a + block])[:, 7]
+        out[a:a + block] = t[:, :3, :3] @ c + t[:, :3, 3]
     return out

@@ -22,6 +22,7 @@ from deepmp_edge.planning.conditioning import condition_on_via_points, prior_cov
 from deepmp_edge.planning.config import PlanningConfig
 from deepmp_edge.planning.patch import tool_points
 from deepmp_edge.planning.planner import Plan
+from deepmp_edge.safety.robot_geometry import contact_points
 
 __all__ = ["EXACT_STATE", "transfer_trajectory", "high_transfer_trajectory", "plan_transfer", "press_excess"]
 
@@ -249,7 +250,7 @@ def press_excess(scene, q: np.ndarray) -> float:
     """How much deeper (m) the contact point of joint trajectory ``q`` (K, 7; 1 kHz) presses into
     the scene's skin, along its normal, than at the deeper of its two ends (0 when it is deepest
     there), every 10th sample and the last."""
-    d = scene.normal_depth(forward_kinematics(np.vstack([q[::10], q[-1:]]))[0])
+    d = scene.normal_depth(contact_points(np.vstack([q[::10], q[-1:]])))
     return max(0.0, float(d.max() - max(d[0], d[-1])))
 
 
