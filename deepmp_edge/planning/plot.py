@@ -27,8 +27,9 @@ from typing import Sequence
 import numpy as np
 
 from deepmp_edge.core.camera import D435I, Intrinsics, camera_extrinsics, project, transform_points
-from deepmp_edge.core.robot import CONTACT_FRAME, forward_kinematics, load_panda
+from deepmp_edge.core.robot import load_panda
 from deepmp_edge.safety.config import SafetyConfig
+from deepmp_edge.safety.robot_geometry import contact_points
 from deepmp_edge.safety.scene import scene_from_depth
 
 __all__ = ["PlanSeries", "plan_series", "plot_plan", "project_path", "SEGMENT_COLOURS"]
@@ -138,24 +139,9 @@ def plan_series(plans: Sequence[object], scene: object | None = None, config: ob
 
 def _contact_points(q: np.ndarray) -> np.ndarray:
     """The contact point (K, 3) m in the base frame for q (K, 7): ``forward_kinematics(q)[0]``
-    batched in numpy, the URDF's joint placements times each joint's z rotation (the products
-    pinocchio computes, in another order: equal to ~1e-15 m), instead of one pinocchio call per
-    sample (0.3-0.4 s on a 57 s exam). Falls back to forward_kinematics for another chain."""
-    model = load_panda().model
-    frame = model.frames[model.getFrameId(CONTACT_FRAME)]
-    if frame.parentJoint != 7 or len(q) == 0 or any(
-            model.joints[j].shortname() != "JointModelRZ" or model.parents[j] != j - 1 for j in range(1, 8)):
-        return np.asarray(forward_kinematics(q)[0], dtype=float).reshape(-1, 3)
-    k = len(q)
-    c, s = np.cos(q), np.sin(q)
-    rot, pos = np.tile(np.eye(3), (k, 1)), np.zeros((k, 3))  # rot: (3K, 3), the K rotations stacked
-    for j in range(7):  # base <- joint j+1 = (base <- joint j) placement Rz(q_j); one gemm each
-        place = np.array(model.jointPlacements[j + 1].homogeneous)
-        pos += (rot @ place[:3, 3]).reshape(k, 3)
-        m = (rot @ place[:3, :3]).reshape(k, 3, 3)
-        cj, sj = c[:, j, None], s[:, j, None]
-        rot = np.stack([m[..., 0] * cj + m[..., 1] * sj, m[..., 1] * cj - m[..., 0] * sj, m[..., 2]], axis=-1).reshape(3 * k, 3)
-    return pos + (rot @ np.array(frame.placement.homogeneous)[:3, 3]).reshape(k, 3)
+    batched in numpy (:func:`deepmp_edge.safety.robot_geometry.contact_points`, equal to ~1e-16 m)
+    instead of one pinocchio call per sample (0.4-0.6 s on a 57 s exam; this ~0.1 s)."""
+    return contact_points(np.asarray(q, dtype=float).reshape(-1, 7))
 
 
 def _distance_to(points: np.ndarray, vertices: np.ndarray, t: np.ndarray, samples: int = 1500, chunk: int = 200) -> np.ndarray:
