@@ -20,11 +20,10 @@ from deepmp_edge.core.errors import InputError
 from deepmp_edge.io.inputs import ENCODINGS, read_depth, read_image
 from deepmp_edge.io.outputs import Staged, check_outputs
 from deepmp_edge.planning.exam import plan_exam
-from deepmp_edge.planning.plan_file import concatenate, plans_document
+from deepmp_edge.planning.plan_file import concatenate, plans_document, plans_json
 from deepmp_edge.planning.planner import Planner
 from deepmp_edge.planning import plot as plan_plot  # looked up at call time (tests replace plot_plan)
 from deepmp_edge.safety.plan_bag import require_rosbags, write_plan_bag
-from deepmp_edge.safety.plan_io import plan_json
 
 #: Tasks of ``plan --task``.
 PLAN_TASKS = ("rtp", "wpp", "exam")
@@ -130,10 +129,14 @@ def plan_command(
         timeline, segs = concatenate(plans) if len(plans) > 1 else (plans[0].safe, None)
         rehearsal = rehearse_plan(timeline, depth=dep, segments=segs, sweep=True)  # every sweep case must pass
 
-    doc = plans_document(plans, skipped, timings=timings, exam=exam.summary() if task == "exam" else None)
+    summary = exam.summary() if task == "exam" else None
+    # a JSON file straight from the trajectory arrays (the bytes of plan_json(plans_document(...)));
+    # the bag from the document's dict
+    data = plans_json(plans, skipped, timings=timings, exam=summary) if fmt == "json" else None
+    doc = plans_document(plans, skipped, timings=timings, exam=summary) if fmt == "ros2-bag" else None
     with Staged() as st:  # nothing is renamed into place unless every output was made
         if fmt == "json":
-            st.write_bytes(out, plan_json(doc))
+            st.write_bytes(out, data)
         if plot is not None:
             plan_plot.plot_plan(st.temp(plot), img, plans, depth=dep)
             if rehearsal is not None:  # the rehearsal's force panels beside the plan's: PLOT-forces.png
